@@ -1,0 +1,1 @@
+"""Agents: TEXPLORE-VANIR and the paper's baselines, behind one interface."""

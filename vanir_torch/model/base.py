@@ -1,0 +1,123 @@
+"""The interfaces every model implements, so the planner, the rewards and the evaluation never
+know which model they are talking to.
+
+Two roles:
+
+* `Forest`: G independent random forests at once (one per trial and state feature), each of m
+  trees over D inputs predicting one of K classes. Hard (C4.5-style) and soft (differentiable)
+  trees implement it. A forest knows nothing of trials, features or Light World.
+* `TransitionModel`: a factored model of P(s' | s, a) for a batch of B trials, predicting for
+  every feature i a distribution over the relative change s'_i - s_i. The forest model and the
+  tabular model implement it; its answer is a `FactoredPrediction`.
+
+State values are float32. So that a state predicted by a model (s + change) is bit-identical to
+the same state produced by an environment, values and changes are kept on a decimal grid:
+`round_to_grid` rounds to `VALUE_DECIMALS` decimals (in float64, then back to float32), which
+gives the nearest float32 to the decimal number, the same float that `(20 - d) / 20` gives.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+VALUE_DECIMALS = 6
+
+
+def round_to_grid(values: Tensor) -> Tensor:
+    """Round to `VALUE_DECIMALS` decimals; float32 in, float32 out (the arithmetic is float64)."""
+    scale = 10.0**VALUE_DECIMALS
+    return (torch.round(values.double() * scale) / scale).to(values.dtype)
+
+
+class Forest(ABC):
+    """G independent forests of `num_trees` trees each (G = trials x features)."""
+
+    num_trees: int
+
+    @abstractmethod
+    def fit(
+        self,
+        inputs: Tensor,
+        targets: Tensor,
+        tree_mask: Tensor,
+        class_mask: Tensor,
+        seeds: Tensor,
+        refit: Tensor | None = None,
+    ) -> None:
+        """Fit every tree of the selected groups on its own subset of the experiences.
+
+        inputs [G, N, D] float (may be an expanded view), targets [G, N] int64 class ids,
+        tree_mask [G, m, N] bool (experience n is in tree t's sample), class_mask [G, K] bool
+        (classes that exist; targets only use these), seeds [G] int64 (each group's own random
+        stream, so a group's trees do not depend on which other groups are fitted with it),
+        refit [G] bool or None (None: all groups; otherwise the other groups keep their trees).
+        """
+
+    @abstractmethod
+    def predict(self, inputs: Tensor) -> Tensor:
+        """inputs [G, Q, D] -> class distributions [G, m, Q, K] of every tree (rows sum to 1)."""
+
+
+@dataclass
+class FactoredPrediction:
+    """A model's answer for S state-actions in each of B trials.
+
+    tree_probs [B, S, F, m, K]: each tree's distribution over the change classes of feature i
+    (m = 1 for models without an ensemble). change_values [B, F, K]: the change s'_i - s_i each
+    class stands for (0 in padding). class_mask [B, F, K]: the classes that exist.
+    """
+
+    tree_probs: Tensor
+    change_values: Tensor
+    class_mask: Tensor
+
+    def mean(self) -> Tensor:
+        """The forest prediction: the average of the trees' distributions, [B, S, F, K]."""
+        return self.tree_probs.mean(dim=3)
+
+    def sample(self, states: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """Sample next states [B, S, F] from the product of the per-feature mean predictions."""
+        probs = self.mean()
+        batch, queries, features, classes = probs.shape
+        flat = probs.reshape(-1, classes)
+        drawn = torch.multinomial(flat, 1, generator=generator).reshape(batch, queries, features)
+        values = self.change_values.unsqueeze(1).expand(batch, queries, features, classes)
+        change = values.gather(3, drawn.unsqueeze(3)).squeeze(3)
+        return round_to_grid(states + change)
+
+    def feature_probability(self, states: Tensor, next_states: Tensor) -> Tensor:
+        """P(s'_i | s, a) of each feature under the mean prediction, [B, S, F].
+
+        A change that is not in the vocabulary has probability 0.
+        """
+        change = round_to_grid(next_states - states)  # [B, S, F]
+        matches = (change.unsqueeze(3) == self.change_values.unsqueeze(1)) & self.class_mask.unsqueeze(1)
+        return (self.mean() * matches).sum(dim=3)
+
+    def probability(self, states: Tensor, next_states: Tensor) -> Tensor:
+        """P(s' | s, a) as the product over features of the mean predictions, [B, S]."""
+        return self.feature_probability(states, next_states).prod(dim=2)
+
+
+class TransitionModel(ABC):
+    """A factored model of P(s' | s, a) for B trials, learned from experience."""
+
+    num_trials: int
+    num_features: int
+    num_actions: int
+
+    @abstractmethod
+    def add(self, states: Tensor, actions: Tensor, next_states: Tensor) -> None:
+        """Record one experience per trial: states [B, F], actions [B], next_states [B, F]."""
+
+    @abstractmethod
+    def fit(self) -> Tensor:
+        """Bring the model up to date with the recorded experiences; returns changed [B] bool."""
+
+    @abstractmethod
+    def predict(self, states: Tensor, actions: Tensor) -> FactoredPrediction:
+        """states [B, S, F], actions [B, S] -> the prediction for each state-action."""
