@@ -1,0 +1,119 @@
+"""The tensor state table and the batched UCT planner on small MDPs with known optima."""
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from vanir_torch.planner import PlannerConfig, UCTPlanner
+from vanir_torch.state_table import StateTable, state_codes
+
+
+@settings(max_examples=30, deadline=None)
+@given(codes=st.lists(st.lists(st.integers(0, 40), min_size=1, max_size=30), min_size=1, max_size=3))
+def test_state_table_insert_then_lookup_finds_every_code_once(codes):
+    width = max(len(row) for row in codes)
+    padded = torch.tensor([row + [row[0]] * (width - len(row)) for row in codes])
+    table = StateTable(len(codes), 128)
+    slots, added = table.insert(padded)
+    assert torch.equal(table.lookup(padded), slots)
+    for row, row_slots in zip(padded.tolist(), slots.tolist()):
+        # equal codes share a slot, different codes do not
+        by_code = {}
+        for code, slot in zip(row, row_slots):
+            assert by_code.setdefault(code, slot) == slot
+        assert len(set(by_code.values())) == len(by_code)
+    assert table.size.tolist() == [len(set(row)) for row in codes]
+    assert added.sum().item() == sum(len(set(row)) for row in codes)
+    # a second insert adds nothing
+    _, added_again = table.insert(padded)
+    assert not added_again.any()
+
+
+def test_state_table_stops_at_half_full_and_reports_missing_codes():
+    table = StateTable(1, 8)
+    slots, _ = table.insert(torch.arange(10)[None])
+    assert table.size.tolist() == [4]
+    assert (slots >= 0).sum().item() == 4
+    assert (table.lookup(torch.tensor([[100, 101]])) == -1).all()
+
+
+def test_state_codes_tell_states_apart_and_ignore_the_batch_layout():
+    states = torch.tensor([[0.0, 1.0], [1.0, 0.0], [0.05, 1.0], [0.0, 1.0]])
+    codes = state_codes(states)
+    assert codes[0] == codes[3] and len(set(codes[:3].tolist())) == 3
+    assert (codes >= 0).all()
+    assert torch.equal(state_codes(states.reshape(2, 2, 2)).reshape(-1), codes)
+
+
+class Chain:
+    """States 0..length-1 on a line; action 1 moves right, others left; reaching the end pays 1
+    and restarts at 0. The optimum earns one reward every `length` steps."""
+
+    reward_range = 1.0
+
+    def __init__(self, length: int):
+        self.length = length
+
+    def step(self, states, actions, generator):
+        position = states[..., 0]
+        moved = torch.where(actions == 1, position + 1, (position - 1).clamp_min(0))
+        reward = (moved >= self.length).float()
+        moved = torch.where(moved >= self.length, torch.zeros_like(moved), moved)
+        return moved[..., None], reward
+
+
+def _run(planner, simulator, steps, batch, generator):
+    states = torch.zeros(batch, 1)
+    total = torch.zeros(batch)
+    for _ in range(steps):
+        actions = planner.act(simulator, states, generator)
+        states, rewards = simulator.step(states[:, None], actions[:, None], generator)
+        states, total = states[:, 0], total + rewards[:, 0]
+    return total
+
+
+def test_uct_finds_the_optimal_policy_on_a_chain_in_every_trial():
+    generator = torch.Generator().manual_seed(0)
+    planner = UCTPlanner(PlannerConfig(num_simulations=16, parallel_rollouts=16, max_depth=12), 4, 3)
+    total = _run(planner, Chain(8), steps=160, batch=4, generator=generator)
+    # 160 steps / 8 = 20 at best; the first rewards come after a little exploration
+    assert (total >= 18).all(), total
+
+
+def test_uct_values_persist_beyond_the_rollout_depth():
+    # rollouts of depth 4 cannot see the reward 10 steps away; the persistent table carries it back
+    generator = torch.Generator().manual_seed(1)
+    planner = UCTPlanner(PlannerConfig(num_simulations=8, parallel_rollouts=8, max_depth=4), 2, 2)
+    total = _run(planner, Chain(10), steps=400, batch=2, generator=generator)
+    assert (total >= 30).all(), total
+
+
+def test_planner_is_deterministic_given_the_generator():
+    totals = []
+    for _ in range(2):
+        generator = torch.Generator().manual_seed(5)
+        planner = UCTPlanner(PlannerConfig(num_simulations=4, parallel_rollouts=4, max_depth=5), 3, 3)
+        totals.append(_run(planner, Chain(6), steps=40, batch=3, generator=generator))
+    assert torch.equal(totals[0], totals[1])
+
+
+def test_model_change_caps_the_counts_of_changed_trials_only():
+    generator = torch.Generator().manual_seed(2)
+    planner = UCTPlanner(PlannerConfig(num_simulations=64, parallel_rollouts=16, max_depth=10), 2, 3)
+    planner.plan(Chain(5), torch.zeros(2, 1), generator)
+    root = planner.table.lookup(state_codes(torch.zeros(2, 1, 1)))[:, 0]
+    assert (planner.state_visits[torch.arange(2), root] > 60).all()
+    q_before = planner.q_values.clone()
+    planner.on_model_change(torch.tensor([True, False]))
+    assert planner.state_visits[0, root[0]] == 60 and planner.state_visits[1, root[1]] > 60
+    assert planner.action_visits[0].max() <= 10 and planner.action_visits[1].max() > 10
+    assert torch.equal(planner.q_values, q_before)
+
+
+@pytest.mark.parametrize(
+    "field, value", [("discount", 1.0), ("max_depth", 0), ("table_capacity", 1000), ("lambda_return", -0.1)]
+)
+def test_planner_config_rejects_bad_values(field, value):
+    with pytest.raises(ValueError, match=field):
+        PlannerConfig(**{field: value})

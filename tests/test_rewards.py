@@ -1,0 +1,130 @@
+"""The intrinsic rewards against hand computations (paper eqs. 3 and 5)."""
+
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from vanir_torch.rewards import RewardWeights, novelty_reward, planning_reward, variance_reward
+
+
+def _one_query(tree_probs):
+    """[m, K] tree distributions of one feature -> [B=1, S=1, F=1, m, K] plus an all-true mask."""
+    probs = torch.tensor(tree_probs, dtype=torch.float32)[None, None, None]
+    return probs, torch.ones(1, 1, probs.shape[-1], dtype=torch.bool)
+
+
+def test_variance_is_zero_when_trees_agree_even_on_a_stochastic_distribution():
+    probs, mask = _one_query([[0.3, 0.7], [0.3, 0.7], [0.3, 0.7]])
+    assert variance_reward(probs, mask, scale="literal").item() == pytest.approx(0.0, abs=1e-7)
+    assert variance_reward(probs, mask).item() == pytest.approx(0.0, abs=1e-7)
+
+
+def test_variance_matches_a_hand_computation_for_two_trees_and_two_classes():
+    probs, mask = _one_query([[0.2, 0.8], [0.6, 0.4]])
+    p, q = (0.2, 0.8), (0.6, 0.4)
+    kl_pq = sum(a * math.log(a / b) for a, b in zip(p, q))
+    kl_qp = sum(b * math.log(b / a) for a, b in zip(p, q))
+    literal = variance_reward(probs, mask, scale="literal").item()
+    assert literal == pytest.approx(kl_pq + kl_qp, rel=1e-5)
+    scaled = variance_reward(probs, mask).item()
+    assert scaled == pytest.approx((kl_pq + kl_qp) / 2 / math.log(100.0), rel=1e-5)
+
+
+def test_variance_floors_zero_probabilities_instead_of_returning_inf():
+    probs, mask = _one_query([[1.0, 0.0], [0.0, 1.0]])
+    value = variance_reward(probs, mask, scale="literal").item()
+    floored = (1 / 1.01, 0.01 / 1.01)  # floor 0.01 then renormalise
+    expected = 2 * sum(a * math.log(a / b) for a, b in zip(floored, floored[::-1]))
+    assert math.isfinite(value) and value == pytest.approx(expected, rel=1e-5)
+    # the scaled version of total disagreement is close to its maximum, 1
+    assert 0.95 < variance_reward(probs, mask).item() <= 1.0
+
+
+def test_variance_ignores_padding_classes():
+    probs, _ = _one_query([[0.2, 0.8, 0.0], [0.6, 0.4, 0.0]])
+    mask = torch.tensor([[[True, True, False]]])
+    unpadded, unpadded_mask = _one_query([[0.2, 0.8], [0.6, 0.4]])
+    assert variance_reward(probs, mask).item() == pytest.approx(variance_reward(unpadded, unpadded_mask).item())
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    trees=st.integers(2, 5),
+    classes=st.integers(2, 6),
+    features=st.integers(1, 4),
+    seed=st.integers(0, 10_000),
+)
+def test_variance_is_non_negative_and_zero_iff_identical(trees, classes, features, seed):
+    generator = torch.Generator().manual_seed(seed)
+    logits = torch.randn(2, 3, features, trees, classes, generator=generator)
+    probs = logits.softmax(-1)
+    mask = torch.ones(2, features, classes, dtype=torch.bool)
+    assert (variance_reward(probs, mask, scale="literal") >= 0).all()
+    assert (variance_reward(probs, mask) >= 0).all()
+    identical = probs[:, :, :, :1].expand_as(probs)
+    assert variance_reward(identical, mask, scale="literal").abs().max().item() < 1e-5
+
+
+def _novelty(query_states, query_actions, seen_states, seen_actions, scale, feature_range=(4.0, 2.0)):
+    return novelty_reward(
+        torch.tensor([query_states], dtype=torch.float32),
+        torch.tensor([query_actions]),
+        torch.tensor([seen_states], dtype=torch.float32),
+        torch.tensor([seen_actions]),
+        torch.tensor([len(seen_states)]),
+        torch.tensor(feature_range),
+        num_actions=3,
+        scale=scale,
+    )[0]
+
+
+def test_novelty_is_zero_for_a_seen_pair():
+    seen = [[1.0, 0.0], [3.0, 2.0]]
+    for scale in ("literal", "texplore_code"):
+        assert _novelty([[3.0, 2.0]], [1], seen, [2, 1], scale).tolist() == [0.0]
+
+
+def test_novelty_literal_matches_a_hand_computation():
+    # query (2, 1) with action 0; seen (1, 0) a0 -> |1|+|1| = 2; seen (2, 1) a2 -> 0 + one-hot 2 = 2;
+    # seen (4, 2) a0 -> 2 + 1 = 3. Nearest: 2.
+    value = _novelty([[2.0, 1.0]], [0], [[1.0, 0.0], [2.0, 1.0], [4.0, 2.0]], [0, 2, 0], "literal")
+    assert value.tolist() == [2.0]
+
+
+def test_novelty_scaled_uses_same_action_pairs_and_feature_ranges():
+    # same-action seen pairs only: (1, 0) -> (1/4 + 1/2) / 2 = 0.375; (4, 2) -> (2/4 + 1/2) / 2 = 0.5
+    value = _novelty([[2.0, 1.0]], [0], [[1.0, 0.0], [2.0, 1.0], [4.0, 2.0]], [0, 2, 0], "texplore_code")
+    assert value.tolist() == [pytest.approx(0.375)]
+    # an action never taken is as novel as can be
+    assert _novelty([[2.0, 1.0]], [1], [[1.0, 0.0]], [0], "texplore_code").tolist() == [1.0]
+
+
+def test_novelty_ignores_rows_beyond_num_seen_and_chunks_consistently():
+    generator = torch.Generator().manual_seed(3)
+    queries = torch.randint(0, 5, (2, 50, 3), generator=generator).float()
+    query_actions = torch.randint(0, 2, (2, 50), generator=generator)
+    seen = torch.randint(0, 5, (2, 20, 3), generator=generator).float()
+    seen_actions = torch.randint(0, 2, (2, 20), generator=generator)
+    num_seen = torch.tensor([20, 7])
+    args = (queries, query_actions, seen, seen_actions, num_seen, torch.full((3,), 4.0), 2)
+    whole = novelty_reward(*args, scale="literal")
+    chunked = novelty_reward(*args, scale="literal", chunk_size=7)
+    assert torch.equal(whole, chunked)
+    # trial 1 only knows its first 7 rows: a brute-force minimum over those
+    points = torch.cat([queries[1], torch.eye(2)[query_actions[1]]], dim=1)
+    seen_points = torch.cat([seen[1, :7], torch.eye(2)[seen_actions[1, :7]]], dim=1)
+    brute = (points[:, None] - seen_points[None]).abs().sum(-1).amin(1)
+    assert torch.allclose(whole[1], brute)
+
+
+def test_planning_reward_combines_the_terms_and_rejects_negative_weights():
+    weights = RewardWeights(variance=1.0, novelty=3.0, external=1.0)
+    total = planning_reward(weights, torch.tensor([0.5]), torch.tensor([0.25]), torch.tensor([1.0]))
+    assert total.tolist() == [pytest.approx(0.5 + 0.75 + 1.0)]
+    with pytest.raises(ValueError, match="novelty"):
+        RewardWeights(novelty=-1.0)
+    with pytest.raises(ValueError, match="reward scale"):
+        variance_reward(*_one_query([[0.5, 0.5], [0.5, 0.5]]), scale="paper")

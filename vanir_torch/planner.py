@@ -1,0 +1,231 @@
+"""Batched UCT on a model, with values that persist across steps (TEXPLORE's planner).
+
+Design (defended here because it is what makes long horizons affordable): like the authors' code,
+the planner keeps one value table per trial keyed by the exact state, `Q [B, C, A]` with visit
+counts `N(s) [B, C]` and `N(s, a) [B, C, A]`, found through a tensor hash table (`StateTable`).
+The table persists from step to step, so a rollout only has to reach states whose values earlier
+rollouts already learned, and a short rollout depth plans a long horizon.
+
+Each planning call runs `num_simulations` rollouts per trial, `parallel_rollouts` at a time: a
+*wave* is a `[B, R]` batch of rollouts that step through the model in lockstep.
+
+* `select`: UCB1, `Q + c * bonus_scale * sqrt(ln N(s) / N(s, a))`, untried actions first, with the
+  bonus scaled to the reward range and the horizon, `bonus_scale = max(reward range, 1) / (1 - gamma)`.
+  Rollouts of one wave that stand in the same state take the best, second best, ... action, so a
+  wave spreads over the actions instead of repeating one.
+* `simulate`: the model samples the next states and gives the rewards for the whole wave at once.
+* `expand`: at the end of the wave every state it visited enters the table (Q uniform in
+  [0, initial_value_spread), counts 0), in one batched insert.
+* `backward`: from the leaf up, `q = r + gamma * value_below`; Q moves toward q with the rate
+  `10 / (N(s, a) + 10)`, and the value passed up is the lambda-return
+  `lambda * q + (1 - lambda) * max_a Q(s)`.
+
+When the model changes, `on_model_change` caps the counts (N(s) <= 60, N(s, a) <= 10) so UCB
+explores again, keeping Q, as the authors do. The acting policy is greedy in Q at the current state.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import torch
+from torch import Tensor
+
+from vanir_torch.state_table import StateTable, state_codes
+
+
+class Simulator(Protocol):
+    """What the planner plans on: a batched model step with rewards (learned or exact)."""
+
+    reward_range: float
+    """The spread of one-step rewards (max - min), used to scale the UCB bonus."""
+
+    def step(self, states: Tensor, actions: Tensor, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        """states [B, R, F], actions [B, R] -> next_states [B, R, F], rewards [B, R]."""
+        ...
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """UCT hyperparameters; the defaults marked 'authors' are TEXPLORE's."""
+
+    num_simulations: int = 32
+    """rollouts per trial per decision (the lockstep planning budget)."""
+    parallel_rollouts: int = 16
+    """rollouts per trial run side by side in one wave."""
+    max_depth: int = 40
+    """model steps per rollout; the persistent table carries values beyond it (authors: 200)."""
+    discount: float = 0.99
+    """gamma (authors)."""
+    lambda_return: float = 0.1
+    """lambda of the lambda-return backed up along a rollout (authors)."""
+    exploration_constant: float = 2.0
+    """c in Q + c * bonus_scale * sqrt(ln N(s) / N(s, a)) (authors: 2)."""
+    learning_rate_offset: float = 10.0
+    """Q moves toward the target with rate offset / (N(s, a) + offset) (authors: 10)."""
+    initial_value_spread: float = 0.01
+    """a new state's Q is uniform in [0, spread): random tie-breaking (authors: 0.01)."""
+    state_visit_cap: int = 60
+    """N(s) is capped to this when the model changes, so UCB explores again (authors: 60)."""
+    action_visit_cap: int = 10
+    """N(s, a) is capped to this when the model changes (authors: 10)."""
+    table_capacity: int = 1 << 15
+    """slots per trial in the value table (a power of two; at most half are used)."""
+
+    def __post_init__(self) -> None:
+        positive = ("num_simulations", "parallel_rollouts", "max_depth", "table_capacity")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"planner {name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 < self.discount < 1.0:
+            raise ValueError(f"planner discount must be in (0, 1), got {self.discount}")
+        if not 0.0 <= self.lambda_return <= 1.0:
+            raise ValueError(f"planner lambda_return must be in [0, 1], got {self.lambda_return}")
+        if self.table_capacity & (self.table_capacity - 1):
+            raise ValueError(f"planner table_capacity must be a power of two, got {self.table_capacity}")
+
+
+class UCTPlanner:
+    """Batched UCT over B trials with a persistent per-trial value table."""
+
+    def __init__(self, config: PlannerConfig, num_trials: int, num_actions: int, device: torch.device | str = "cpu"):
+        self.config = config
+        self.num_trials = num_trials
+        self.num_actions = num_actions
+        self.device = torch.device(device)
+        capacity = config.table_capacity
+        self.table = StateTable(num_trials, capacity, device=self.device)
+        self.q_values = torch.zeros(num_trials, capacity, num_actions, device=self.device)
+        self.state_visits = torch.zeros(num_trials, capacity, device=self.device)
+        self.action_visits = torch.zeros(num_trials, capacity, num_actions, device=self.device)
+
+    # ---- public API -------------------------------------------------------------------------
+
+    def plan(self, simulator: Simulator, root_states: Tensor, generator: torch.Generator) -> None:
+        """Run the simulation budget from root_states [B, F], updating the value table."""
+        self._insert(state_codes(root_states)[:, None], generator)
+        waves = math.ceil(self.config.num_simulations / self.config.parallel_rollouts)
+        for _ in range(waves):
+            self._wave(simulator, root_states, generator)
+
+    def greedy_actions(self, root_states: Tensor) -> Tensor:
+        """argmax_a Q(s, a) at root_states [B, F] -> actions [B] (random-initialised ties)."""
+        slots = self.table.lookup(state_codes(root_states)[:, None])[:, 0]
+        q = self._gather_q(slots[:, None])[:, 0]  # [B, A]
+        return q.argmax(dim=1)
+
+    def act(self, simulator: Simulator, root_states: Tensor, generator: torch.Generator) -> Tensor:
+        """Plan from root_states [B, F] and return the greedy actions [B]."""
+        self.plan(simulator, root_states, generator)
+        return self.greedy_actions(root_states)
+
+    def on_model_change(self, changed: Tensor) -> None:
+        """Cap the visit counts of the trials whose model changed (changed [B] bool)."""
+        cap_state = torch.where(changed[:, None], self.config.state_visit_cap, math.inf)
+        cap_action = torch.where(changed[:, None, None], self.config.action_visit_cap, math.inf)
+        self.state_visits = torch.minimum(self.state_visits, cap_state)
+        self.action_visits = torch.minimum(self.action_visits, cap_action)
+
+    def values(self, states: Tensor) -> Tensor:
+        """max_a Q(s, a) for states [B, S, F] (0 for states the table has not seen), [B, S]."""
+        slots = self.table.lookup(state_codes(states))
+        return self._gather_q(slots).amax(dim=2)
+
+    # ---- one wave: select / simulate, expand, backward --------------------------------------
+
+    def _wave(self, simulator: Simulator, root_states: Tensor, generator: torch.Generator) -> None:
+        config = self.config
+        batch, rollouts, depth = self.num_trials, config.parallel_rollouts, config.max_depth
+        states = root_states[:, None, :].expand(batch, rollouts, root_states.shape[-1]).contiguous()
+        bonus_scale = max(float(simulator.reward_range), 1.0) / (1.0 - config.discount)
+        path_codes = torch.empty(depth + 1, batch, rollouts, dtype=torch.int64, device=self.device)
+        path_actions = torch.empty(depth, batch, rollouts, dtype=torch.int64, device=self.device)
+        path_rewards = torch.empty(depth, batch, rollouts, device=self.device)
+        for level in range(depth):
+            codes = state_codes(states)
+            path_codes[level] = codes
+            actions = self._select(codes, bonus_scale)
+            states, rewards = simulator.step(states, actions, generator)
+            path_actions[level] = actions
+            path_rewards[level] = rewards
+        path_codes[depth] = state_codes(states)
+        slots = self._insert(path_codes.permute(1, 0, 2).reshape(batch, -1), generator)
+        slots = slots.reshape(batch, depth + 1, rollouts).permute(1, 0, 2)
+        self._backward(slots, path_actions, path_rewards)
+
+    def _select(self, codes: Tensor, bonus_scale: float) -> Tensor:
+        """UCB1 actions [B, R] for the states with codes [B, R]."""
+        slots = self.table.lookup(codes)
+        q = self._gather_q(slots)
+        state_visits = self._gather(self.state_visits, slots, 0.0)
+        action_visits = self._gather(self.action_visits, slots, 0.0)
+        bonus = self.config.exploration_constant * bonus_scale * torch.sqrt(
+            torch.log(state_visits.clamp_min(1.0))[..., None] / action_visits.clamp_min(1e-9)
+        )
+        ucb = torch.where(action_visits > 0, q + bonus, math.inf)  # untried actions first
+        # Rollouts of the wave that share a state take its 1st, 2nd, ... best action, so one wave
+        # spreads over the actions. Untried actions tie at inf; Q's random start orders them.
+        order = torch.argsort(torch.where(torch.isinf(ucb), 1e30 + q, ucb), dim=-1, descending=True)
+        rollouts = codes.shape[1]
+        earlier = torch.ones(rollouts, rollouts, dtype=torch.bool, device=self.device).tril(-1)
+        rank = ((codes[:, :, None] == codes[:, None, :]) & earlier).sum(dim=2) % self.num_actions
+        return order.gather(2, rank[..., None]).squeeze(2)
+
+    def _backward(self, slots: Tensor, actions: Tensor, rewards: Tensor) -> None:
+        """Back up lambda-returns along the wave's paths: slots [H+1, B, R], actions/rewards [H, B, R]."""
+        config = self.config
+        depth, batch, rollouts = actions.shape
+        capacity, num_actions = self.table.capacity, self.num_actions
+        value_below = self._gather_q(slots[depth]).amax(dim=2)  # [B, R]
+        trial = torch.arange(batch, device=self.device)[:, None].expand(batch, rollouts)
+        for level in reversed(range(depth)):
+            target = rewards[level] + config.discount * value_below
+            slot, action = slots[level], actions[level]
+            known = slot >= 0
+            # Group the rollouts that update the same (trial, state, action) at this level.
+            flat = ((trial * capacity + slot.clamp_min(0)) * num_actions + action)[known]
+            groups, member = torch.unique(flat, return_inverse=True)
+            count = torch.zeros(groups.shape[0], device=self.device).index_add_(0, member, torch.ones_like(member, dtype=torch.float32))
+            mean_target = torch.zeros_like(count).index_add_(0, member, target[known]) / count
+            q_flat, visits_flat = self.q_values.view(-1), self.action_visits.view(-1)
+            rate = config.learning_rate_offset / (visits_flat[groups] + config.learning_rate_offset)
+            # c updates with the same target at rate alpha move Q by 1 - (1 - alpha)^c of the gap.
+            step = 1.0 - (1.0 - rate) ** count
+            q_flat[groups] += step * (mean_target - q_flat[groups])
+            visits_flat[groups] += count
+            self.state_visits.view(-1).index_add_(0, groups // num_actions, count)
+            updated_max = self._gather_q(slot).amax(dim=2)
+            value_below = torch.where(
+                known,
+                config.lambda_return * target + (1.0 - config.lambda_return) * updated_max,
+                target,
+            )
+
+    # ---- table helpers ----------------------------------------------------------------------
+
+    def _insert(self, codes: Tensor, generator: torch.Generator) -> Tensor:
+        """Insert codes [B, Q]; new states get a fresh Q and zero counts. Returns slots [B, Q]."""
+        slots, added = self.table.insert(codes)
+        trials = torch.arange(self.num_trials, device=self.device)[:, None].expand_as(slots)[added]
+        new_slots = slots[added]
+        fresh = torch.rand(new_slots.shape[0], self.num_actions, generator=generator, device=self.device)
+        self.q_values[trials, new_slots] = fresh * self.config.initial_value_spread
+        self.state_visits[trials, new_slots] = 0.0
+        self.action_visits[trials, new_slots] = 0.0
+        return slots
+
+    def _gather_q(self, slots: Tensor) -> Tensor:
+        """Q [B, S, A] at slots [B, S]; zeros where the slot is -1."""
+        return self._gather(self.q_values, slots, 0.0)
+
+    @staticmethod
+    def _gather(values: Tensor, slots: Tensor, missing: float) -> Tensor:
+        """values [B, C, ...] at slots [B, S] -> [B, S, ...], `missing` where slot is -1."""
+        index = slots.clamp_min(0)
+        trailing = values.shape[2:]
+        expanded = index.reshape(*index.shape, *([1] * len(trailing))).expand(*index.shape, *trailing)
+        picked = values.gather(1, expanded)
+        known = (slots >= 0).reshape(*slots.shape, *([1] * len(trailing)))
+        return torch.where(known, picked, torch.full_like(picked, missing))

@@ -1,0 +1,133 @@
+"""The two intrinsic rewards of TEXPLORE-VANIR (paper section 3.2) and the planning reward.
+
+* `variance_reward`: D(s, a), the disagreement of the trees of each feature's forest, as the sum of
+  pairwise KL divergences between their predicted change distributions (paper eq. 3).
+* `novelty_reward`: delta(s, a), the L1 distance from (s, a) to the nearest state-action the model
+  was trained on (paper eq. 5).
+
+Both come in two scales (`RewardScale`): `"literal"` is the paper's formula as printed; `"texplore_code"`
+(the default, DESIGN.md section 5) is the scaling of the authors' code that produced the figures, which
+keeps both rewards in [0, 1] so that the coefficients v and n mean the same thing in every domain.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+RewardScale = Literal["texplore_code", "literal"]
+REWARD_SCALES: tuple[str, ...] = ("texplore_code", "literal")
+
+
+def _check_scale(scale: str) -> None:
+    if scale not in REWARD_SCALES:
+        raise ValueError(f"unknown reward scale {scale!r}; allowed: {', '.join(REWARD_SCALES)}")
+
+
+def variance_reward(
+    tree_probs: Tensor,
+    class_mask: Tensor,
+    probability_floor: float = 0.01,
+    scale: RewardScale = "texplore_code",
+) -> Tensor:
+    """D(s, a) for every query: tree_probs [B, S, F, m, K], class_mask [B, F, K] -> [B, S].
+
+    Probabilities of the existing classes are floored at `probability_floor` and renormalised, so
+    every KL term is finite and D is exactly 0 when all trees predict the same distribution (even a
+    stochastic one). `"literal"`: sum over features and ordered tree pairs (paper eq. 3).
+    `"texplore_code"`: per feature the mean over the m(m-1) ordered pairs divided by
+    log(1 / probability_floor) (the largest KL the floor allows), then the mean over features.
+    """
+    _check_scale(scale)
+    if not 0.0 < probability_floor < 1.0:
+        raise ValueError(f"probability_floor must be in (0, 1), got {probability_floor}")
+    mask = class_mask[:, None, :, None, :]  # [B, 1, F, 1, K]
+    floored = torch.where(mask, tree_probs.clamp_min(probability_floor), torch.zeros_like(tree_probs))
+    probs = floored / floored.sum(dim=-1, keepdim=True)
+    log_probs = torch.where(mask, probs.log(), torch.zeros_like(probs))
+    # KL(P_j || P_k) = sum_c P_j(c) (log P_j(c) - log P_k(c)) for all ordered pairs at once:
+    # sum_j sum_k KL = m * sum_j sum_c P_j log P_j - sum_c (sum_j P_j)(sum_k log P_k).
+    num_trees = tree_probs.shape[3]
+    self_term = (probs * log_probs).sum(dim=(3, 4))  # [B, S, F]
+    cross_term = (probs.sum(dim=3) * log_probs.sum(dim=3)).sum(dim=3)  # [B, S, F]
+    pairwise_kl_sum = (num_trees * self_term - cross_term).clamp_min(0.0)  # rounding can dip below 0
+    if scale == "literal":
+        return pairwise_kl_sum.sum(dim=2)
+    num_pairs = max(num_trees * (num_trees - 1), 1)
+    per_feature = pairwise_kl_sum / (num_pairs * math.log(1.0 / probability_floor))
+    return per_feature.mean(dim=2)
+
+
+def novelty_reward(
+    query_states: Tensor,
+    query_actions: Tensor,
+    seen_states: Tensor,
+    seen_actions: Tensor,
+    num_seen: Tensor,
+    feature_range: Tensor,
+    num_actions: int,
+    scale: RewardScale = "texplore_code",
+    chunk_size: int = 4096,
+) -> Tensor:
+    """delta(s, a) for every query: the L1 distance to the nearest seen state-action, [B, S].
+
+    query_states [B, S, F], query_actions [B, S]; seen_states [B, N, F], seen_actions [B, N]; only
+    the first num_seen[b] seen rows of trial b count; feature_range [F] (high - low).
+    `"literal"` (paper eq. 5): L1 over <s, a> with the action one-hot, so another action adds 2.
+    `"texplore_code"`: only seen pairs with the same action, each feature difference divided by its
+    range, the sum divided by the number of features (so delta lies in [0, 1]).
+    With nothing seen to compare with, delta is the largest distance the scale allows.
+    The search over the seen set is one masked `cdist(p=1)` per chunk of queries.
+    """
+    _check_scale(scale)
+    batch, num_queries, num_features = query_states.shape
+    if scale == "texplore_code":
+        range_safe = torch.where(feature_range > 0, feature_range, torch.ones_like(feature_range))
+        query_points, seen_points = query_states / range_safe, seen_states / range_safe
+        largest = torch.tensor(1.0, device=query_states.device)
+        normaliser = float(num_features)
+    else:
+        eye = torch.eye(num_actions, device=query_states.device, dtype=query_states.dtype)
+        query_points = torch.cat([query_states, eye[query_actions]], dim=-1)
+        seen_points = torch.cat([seen_states, eye[seen_actions]], dim=-1)
+        largest = feature_range.sum() + 2.0
+        normaliser = 1.0
+    seen_index = torch.arange(seen_states.shape[1], device=seen_states.device)
+    valid_seen = seen_index[None, :] < num_seen[:, None]  # [B, N]
+    pieces = []
+    for start in range(0, num_queries, chunk_size):
+        stop = min(start + chunk_size, num_queries)
+        distance = torch.cdist(query_points[:, start:stop], seen_points, p=1.0)  # [B, s, N]
+        usable = valid_seen[:, None, :].expand_as(distance)
+        if scale == "texplore_code":
+            usable = usable & (query_actions[:, start:stop, None] == seen_actions[:, None, :])
+        distance = torch.where(usable, distance / normaliser, largest)
+        pieces.append(distance.amin(dim=2) if distance.shape[2] > 0 else largest.expand(batch, stop - start))
+    return torch.cat(pieces, dim=1) if pieces else query_states.new_zeros(batch, 0)
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """The coefficients of the planning reward v * D + n * delta + external (paper eqs. 4 and 6)."""
+
+    variance: float = 1.0
+    """v: weight of the variance (tree disagreement) reward."""
+    novelty: float = 3.0
+    """n: weight of the novelty reward; the paper's best agent uses v=1, n=3."""
+    external: float = 1.0
+    """weight of the task's external reward (0 in the exploration phase, which has none)."""
+
+    def __post_init__(self) -> None:
+        for name in ("variance", "novelty", "external"):
+            value = getattr(self, name)
+            if not (value >= 0.0 and math.isfinite(value)):
+                raise ValueError(f"reward weight {name} must be a finite number >= 0, got {value}")
+
+
+def planning_reward(weights: RewardWeights, variance: Tensor, novelty: Tensor, external: Tensor) -> Tensor:
+    """The reward the planner maximises: v * D(s,a) + n * delta(s,a) + external(s,a,s')."""
+    return weights.variance * variance + weights.novelty * novelty + weights.external * external

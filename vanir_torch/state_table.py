@@ -1,0 +1,123 @@
+"""A tensor hash table from exact states to slots, one table per trial, for the planner.
+
+The planner keeps values per exact state (as the authors' TEXPLORE code does), so it needs to find
+"the row of this state" for a whole batch of states at once, and to add the new ones. States are
+packed into one int64 code by `state_codes` (a 64-bit mix of the float bits; two different states
+share a code with probability about 2^-63 per pair, which we treat as never). Each trial has its own
+open-addressing table with linear probing: `keys [B, C]`, C a power of two, `EMPTY` where free.
+Users keep their own value arrays `[B, C, ...]` and index them with the slots this table returns.
+
+Lookups and inserts are vectorised over the whole batch; the only loop is over probe steps, which
+ends as soon as every query is resolved (a handful of steps at the load factors used here).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+EMPTY = -1
+_MASK63 = (1 << 63) - 1
+
+
+def _mix64(values: Tensor) -> Tensor:
+    """splitmix64's finaliser on int64 tensors (wrapping arithmetic), a good bit mixer."""
+    values = values ^ (values >> 31 & 0x1FFFFFFFF)
+    values = values * -7046029254386353131  # 0x9E3779B97F4A7C15 as a signed int64
+    values = values ^ (values >> 29 & 0x7FFFFFFFF)
+    values = values * -4658895280553007687  # 0xBF58476D1CE4E5B9 as a signed int64
+    values = values ^ (values >> 32 & 0xFFFFFFFF)
+    return values
+
+
+def state_codes(states: Tensor) -> Tensor:
+    """Pack exact states [..., F] (float32) into non-negative int64 codes [...].
+
+    Each feature's float bits are mixed with its position, the mixed words are summed (wrapping)
+    and mixed again: one vectorised pass over all features.
+    """
+    bits = states.contiguous().to(torch.float32).view(torch.int32).to(torch.int64) & 0xFFFFFFFF
+    position = torch.arange(states.shape[-1], device=states.device, dtype=torch.int64)
+    words = _mix64(bits + (position + 1) * 0x100000001)
+    return _mix64(words.sum(dim=-1)) & _MASK63
+
+
+class StateTable:
+    """One open-addressing hash table of state codes per trial: keys [B, C]."""
+
+    def __init__(self, num_trials: int, capacity: int, device: torch.device | str = "cpu") -> None:
+        if capacity < 2 or capacity & (capacity - 1):
+            raise ValueError(f"capacity must be a power of two >= 2, got {capacity}")
+        self.capacity = capacity
+        self.keys = torch.full((num_trials, capacity), EMPTY, dtype=torch.int64, device=device)
+        self.size = torch.zeros(num_trials, dtype=torch.int64, device=device)
+
+    def _home(self, codes: Tensor) -> Tensor:
+        return _mix64(codes) & (self.capacity - 1)
+
+    def lookup(self, codes: Tensor) -> Tensor:
+        """codes [B, Q] -> slots [B, Q], -1 where the state is not in its trial's table."""
+        home = self._home(codes)
+        slots = torch.full_like(codes, -1)
+        pending = torch.ones_like(codes, dtype=torch.bool)
+        for probe in range(self.capacity):
+            index = (home + probe) & (self.capacity - 1)
+            stored = self.keys.gather(1, index)
+            found = pending & (stored == codes)
+            slots = torch.where(found, index, slots)
+            pending = pending & ~found & (stored != EMPTY)
+            if probe % 4 == 3 and not bool(pending.any()):
+                break
+        return slots
+
+    def insert(self, codes: Tensor, valid: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Add the codes [B, Q] (where valid [B, Q]) that are absent.
+
+        Returns (slots [B, Q], added [B, Q]): every query's slot, and which queries added their code.
+
+        Duplicates within the batch get the same slot. When a trial's table would pass half full,
+        its new states are not added (slot -1): the planner then treats them as unvisited, and the
+        load factor, which bounds the probe count, stays low.
+        """
+        batch, num_queries = codes.shape
+        valid = torch.ones_like(codes, dtype=torch.bool) if valid is None else valid
+        home = self._home(codes)
+        offset = torch.zeros_like(codes)
+        slots = torch.full_like(codes, -1)
+        added_here = torch.zeros_like(codes, dtype=torch.bool)
+        pending = valid.clone()
+        query_id = torch.arange(num_queries, device=codes.device).expand(batch, num_queries)
+        row = torch.arange(batch, device=codes.device)[:, None].expand(batch, num_queries)
+        room = (self.capacity // 2 - self.size).clamp_min(0)  # [B] new states each trial may take
+        nobody = torch.iinfo(torch.int64).max
+        claim = torch.full((batch, self.capacity), nobody, dtype=torch.int64, device=codes.device)
+        for step in range(2 * self.capacity):
+            index = (home + offset) & (self.capacity - 1)
+            stored = self.keys.gather(1, index)
+            found = pending & (stored == codes)
+            slots = torch.where(found, index, slots)
+            pending = pending & ~found
+            # An empty slot goes to the lowest query id that wants it (deterministic). A query
+            # that loses stays put and sees the winner's code next round: its own (found) or
+            # another one (probe on).
+            wants = pending & (stored == EMPTY)
+            claim.scatter_reduce_(1, index, torch.where(wants, query_id, nobody), "amin")
+            first = wants & (claim.gather(1, index) == query_id)
+            claim.scatter_(1, index, torch.full_like(index, nobody))
+            # Each trial takes new states only while it has room (by query id order).
+            won = first & (torch.cumsum(first.long(), dim=1) <= room[:, None])
+            self.keys[row[won], index[won]] = codes[won]
+            added = won.sum(dim=1)
+            room = room - added
+            self.size += added
+            slots = torch.where(won, index, slots)
+            added_here |= won
+            pending = pending & ~won & ~(first & ~won)
+            offset = offset + (pending & (stored != EMPTY)).long()
+            if step % 4 == 3 and not bool(pending.any()):
+                break
+        return slots, added_here
+
+    def clear(self) -> None:
+        self.keys.fill_(EMPTY)
+        self.size.zero_()
