@@ -236,6 +236,32 @@ class LightWorld:
         """Every reachable state, [M, 17], sorted by internal code (cached; do not modify)."""
         return self._reachable_states
 
+    def make_state(
+        self,
+        room: int,
+        ns: int,
+        ew: int,
+        have_key: bool = False,
+        door_open: bool = False,
+        key: tuple[int, int] | None = None,
+    ) -> Tensor:
+        """One state [17] from its parts (key = (key_ns, key_ew), required while the key is not
+        held in a room with a key); ValueError if that state is not reachable."""
+        key_shown = ROOM_HAS_KEY[room] and not have_key if 0 <= room < NUM_ROOMS else False
+        if key_shown and key is None:
+            raise ValueError(f"room {room} without the key held needs key=(key_ns, key_ew)")
+        key_ns, key_ew = key if key_shown else (0, 0)
+        as_long = lambda value: torch.tensor(int(value), device=self.device)  # noqa: E731
+        state = RoomState(
+            as_long(room), as_long(ns), as_long(ew), as_long(have_key).bool(), as_long(door_open).bool(), as_long(key_ns), as_long(key_ew)
+        )
+        in_table = (0 <= state.room < NUM_ROOMS) and all(0 <= int(value) < 8 for value in state[1:])
+        if not in_table or int(self._code_to_index[_pack(state)]) < 0:
+            raise ValueError(
+                f"unreachable Light World state: room={room} ns={ns} ew={ew} have_key={have_key} door_open={door_open} key={key}"
+            )
+        return self._encode(state)
+
     def initial_states(self, batch_size: int, generator: torch.Generator | None = None) -> Tensor:
         """[B, 17] start states: room 0, agent and key each uniform over the interior, no key, door closed."""
         if batch_size < 0:
@@ -356,11 +382,11 @@ class LightWorld:
         on_lock = (state.ns == self._lock_ns[state.room]) & (state.ew == self._lock_ew[state.room])
         on_door = (state.ns == self._door_ns[state.room]) & (state.ew == self._door_ew[state.room])
         on_key = ~state.have_key & (state.ns == state.key_ns) & (state.ew == state.key_ew)
-        category = torch.full_like(state.room, PressCategory.OTHER)
-        category = torch.where(on_door, PressCategory.DOOR, category)
-        category = torch.where(on_key, PressCategory.KEY, category)
+        category = torch.full_like(state.room, int(PressCategory.OTHER))
+        category = torch.where(on_door, int(PressCategory.DOOR), category)
+        category = torch.where(on_key, int(PressCategory.KEY), category)
         lock_correct = state.have_key & ~state.door_open
-        lock_category = torch.where(lock_correct, PressCategory.LOCK_CORRECT, PressCategory.LOCK_INCORRECT)
+        lock_category = torch.where(lock_correct, int(PressCategory.LOCK_CORRECT), int(PressCategory.LOCK_INCORRECT))
         return torch.where(on_lock, lock_category, category)
 
     def render_ansi(self, state: Tensor) -> str:
