@@ -9,6 +9,7 @@ matrix-vector product per step to go.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -44,7 +45,7 @@ class OptimalTaskValues:
 
 
 def transition_matrix(world: LightWorld) -> tuple[Tensor, Tensor]:
-    """The exact model on the reachable states: (P sparse COO [M * A, M] float64, r [M * A] float64).
+    """The exact model on the reachable states: (P sparse CSR [M * A, M] float64, r [M * A] float64).
 
     Row s * A + a of P is P(. | s, a); r[s * A + a] is the probability that (s, a) changes room.
     """
@@ -62,6 +63,9 @@ def transition_matrix(world: LightWorld) -> tuple[Tensor, Tensor]:
         (num_states * num_actions, num_states),
         check_invariants=False,  # built from valid indices; the check only costs time
     ).coalesce()
+    with warnings.catch_warnings():  # CSR is "beta" in torch, and ~15x faster than COO here
+        warnings.simplefilter("ignore", UserWarning)
+        matrix = matrix.to_sparse_csr()
     room_changes = world.task_reward(states.repeat_interleave(num_actions, dim=0).unsqueeze(1).expand_as(outcomes), None, outcomes)
     expected_rewards = (probs * room_changes.double() * mask).sum(dim=1)
     return matrix, expected_rewards

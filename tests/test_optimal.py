@@ -39,7 +39,7 @@ def value(solution, world, state, steps_to_go):
 def test_transition_matrix_rows_are_distributions(world):
     matrix, expected_rewards = transition_matrix(world)
     assert matrix.shape == (world.num_reachable_states * 6, world.num_reachable_states)
-    row_sums = torch.sparse.sum(matrix, dim=1).to_dense()
+    row_sums = matrix @ torch.ones(world.num_reachable_states, dtype=torch.float64)
     assert torch.allclose(row_sums, torch.ones_like(row_sums), atol=1e-12)
     assert ((expected_rewards >= 0) & (expected_rewards <= 1)).all()
     # Only the open door pays (1 state per room): the outward move w.p. 0.8 and the two moves
