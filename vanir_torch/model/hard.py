@@ -335,20 +335,20 @@ class HardForest(Forest):
         """inputs [g, N, D] -> bin ids [g * N, D] (rank of the value among the column's distinct
         values) and bin values [D, bins] (+inf past a column's last distinct value)."""
         groups, samples, num_inputs = inputs.shape
-        flat = inputs.reshape(groups * samples, num_inputs).float()
-        if flat.shape[0] == 0:
-            return flat.long(), torch.full((num_inputs, 1), math.inf, device=flat.device)
-        sorted_values, order = flat.sort(dim=0)
+        columns = inputs.reshape(groups * samples, num_inputs).float().T.contiguous()  # [D, g * N]
+        if columns.shape[1] == 0:
+            return columns.T.long(), torch.full((num_inputs, 1), math.inf, device=columns.device)
+        sorted_values, order = columns.sort(dim=1)  # rows are contiguous: a fast sort per input
         is_new = torch.ones_like(sorted_values, dtype=torch.bool)
-        is_new[1:] = sorted_values[1:] != sorted_values[:-1]
-        rank_sorted = torch.cumsum(is_new.long(), dim=0) - 1
-        num_bins = int(rank_sorted[-1].max()) + 1
+        is_new[:, 1:] = sorted_values[:, 1:] != sorted_values[:, :-1]
+        rank_sorted = torch.cumsum(is_new, dim=1) - 1
+        num_bins = int(rank_sorted[:, -1].max()) + 1
         if num_bins > self.config.max_bins:
             raise ValueError(f"an input takes {num_bins} distinct values, more than max_bins={self.config.max_bins}")
-        bins = torch.empty_like(rank_sorted).scatter_(0, order, rank_sorted)
-        bin_values = torch.full((num_inputs, num_bins), math.inf, device=flat.device)
-        bin_values.scatter_(1, rank_sorted.T, sorted_values.T)
-        return bins, bin_values
+        bins = torch.empty_like(rank_sorted).scatter_(1, order, rank_sorted)
+        bin_values = torch.full((num_inputs, num_bins), math.inf, device=columns.device)
+        bin_values.scatter_(1, rank_sorted, sorted_values)
+        return bins.T.contiguous(), bin_values
 
     def _prior_distribution(self, targets: Tensor, tree_mask: Tensor, class_mask: Tensor) -> Tensor:
         """The class distribution of each group's experiences in any tree, [g, K] (empty trees
@@ -400,7 +400,7 @@ class HardForest(Forest):
             histogram = torch.bincount(
                 cell.reshape(-1), minlength=nodes.numel() * num_inputs * num_bins * num_classes
             ).view(nodes.numel(), num_inputs, num_bins, num_classes).double()
-            score = self._split_scores(histogram, class_counts[nodes])  # [C, D, bins, T]
+            score = split_scores(histogram, self.config.criterion, self.config.candidate_tests)  # [C, D, bins, T]
             if self.config.split_dropout > 0:
                 draw = uniform(
                     node_seed[nodes].view(-1, 1, 1, 1),
@@ -419,36 +419,6 @@ class HardForest(Forest):
         best_bin = (best_flat // num_tests) % num_bins
         best_input = best_flat // (num_tests * num_bins)
         return best_score, best_input, best_bin, best_equality
-
-    def _split_scores(self, histogram: Tensor, node_counts: Tensor) -> Tensor:
-        """histogram [C, D, bins, K] of a node's samples, node_counts [C, K] -> the score of every
-        test [C, D, bins, T] (T = 1: x <= v; T = 2: also x == v), -inf for impossible tests."""
-        left = [histogram.cumsum(dim=2)]
-        if self.config.candidate_tests == "threshold_and_equality":
-            left.append(histogram)
-        left_counts = torch.stack(left, dim=3)  # [C, D, bins, T, K]
-        totals = node_counts.view(node_counts.shape[0], 1, 1, 1, -1)
-        right_counts = totals - left_counts
-        size = totals.sum(dim=4)
-        left_size = left_counts.sum(dim=4)
-        right_size = size - left_size
-        occupied = (histogram.sum(dim=3) > 0).unsqueeze(3)  # v is a value seen at the node
-        possible = occupied & (right_size > 0)
-
-        def size_times_entropy(counts: Tensor) -> Tensor:  # n * H(counts / n), in nats
-            total = counts.sum(dim=-1)
-            return torch.special.xlogy(total, total) - torch.special.xlogy(counts, counts).sum(dim=-1)
-
-        parent = size_times_entropy(totals)
-        children = size_times_entropy(left_counts) + size_times_entropy(right_counts)
-        gain = (parent - children) / size / _LN2  # bits
-        if self.config.criterion == "gain_ratio":
-            split_information = (
-                torch.special.xlogy(size, size) - torch.special.xlogy(left_size, left_size)
-                - torch.special.xlogy(right_size, right_size)
-            ) / size / _LN2
-            gain = gain / split_information.clamp_min(1e-300)
-        return gain.masked_fill(~possible, -math.inf)
 
     def _assemble(self, records: list[tuple[Tensor, ...]], groups: int, num_classes: int, depth: int) -> HardTrees:
         """Scatter the per-level node records into the flat [g, m, M] tables."""
@@ -513,3 +483,38 @@ class HardForest(Forest):
         self.trees = None if not state else HardTrees.from_state_dict(
             {name: tensor.to(self.device) for name, tensor in state.items()}
         )
+
+
+def split_scores(histogram: Tensor, criterion: str = "information_gain", candidate_tests: str = "threshold") -> Tensor:
+    """The score of every candidate test of C nodes, from their histograms.
+
+    histogram [C, D, bins, K]: class counts of each node's samples per input and value bin (bins
+    sorted by value). Returns [C, D, bins, T] in bits, where T = 1 ("threshold": test x <= v_b)
+    or T = 2 ("threshold_and_equality": also x == v_b), -inf for impossible tests (a value bin
+    with no sample at the node, or a test that sends every sample left). criterion
+    "information_gain": H(node) - n_L/n H(left) - n_R/n H(right); "gain_ratio": that gain divided
+    by the split information H(n_L/n, n_R/n).
+    """
+    bin_sizes = histogram.sum(dim=3)  # [C, D, bins]
+    left_counts, left_sizes = [histogram.cumsum(dim=2)], [bin_sizes.cumsum(dim=2)]
+    if candidate_tests == "threshold_and_equality":
+        left_counts.append(histogram)
+        left_sizes.append(bin_sizes)
+    left_count = torch.stack(left_counts, dim=3)  # [C, D, bins, T, K]
+    left_size = torch.stack(left_sizes, dim=3)  # [C, D, bins, T]
+    node_counts = histogram[:, :1].sum(dim=2, keepdim=True).unsqueeze(3)  # [C, 1, 1, 1, K]
+    size = node_counts.sum(dim=4)
+    right_size = size - left_size
+    possible = (bin_sizes > 0).unsqueeze(3) & (right_size > 0)
+
+    def xlogx(values: Tensor) -> Tensor:
+        return torch.special.xlogy(values, values)
+
+    # n * H(counts / n) = n log n - sum_k c_k log c_k, in nats.
+    parent = xlogx(size) - xlogx(node_counts).sum(dim=4)
+    children = xlogx(left_size) + xlogx(right_size) - (xlogx(left_count) + xlogx(node_counts - left_count)).sum(dim=4)
+    gain = (parent - children) / size / _LN2
+    if criterion == "gain_ratio":
+        split_information = (xlogx(size) - xlogx(left_size) - xlogx(right_size)) / size / _LN2
+        gain = gain / split_information.clamp_min(1e-300)
+    return gain.masked_fill(~possible, -math.inf)

@@ -1,0 +1,213 @@
+"""The tensorized hard forest: split scores by hand, agreement with sklearn, batching invariance."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from sklearn.tree import DecisionTreeClassifier
+
+from vanir_torch.model.hard import HardForest, HardForestConfig, split_scores
+from vanir_torch.model.random_streams import uniform
+
+
+def entropy_bits(counts):
+    total = sum(counts)
+    return -sum(c / total * math.log2(c / total) for c in counts if c > 0)
+
+
+def fit_forest(config, inputs, targets, num_classes, tree_mask=None, seeds=None, refit=None, forest=None):
+    groups, samples, _ = inputs.shape
+    if tree_mask is None:
+        tree_mask = torch.ones(groups, config.num_trees, samples, dtype=torch.bool)
+    if seeds is None:
+        seeds = torch.arange(groups)
+    forest = forest if forest is not None else HardForest(config)
+    class_mask = torch.ones(groups, num_classes, dtype=torch.bool)
+    forest.fit(inputs, targets, tree_mask, class_mask, seeds, refit)
+    return forest
+
+
+def random_problem(generator, groups=3, samples=120, num_inputs=4, num_values=5, num_classes=3, noise=0.15):
+    inputs = torch.randint(0, num_values, (groups, samples, num_inputs), generator=generator).float()
+    clean = ((inputs[..., 0] > 1).long() + 2 * (inputs[..., 1] == 3).long()) % num_classes
+    flip = torch.rand(groups, samples, generator=generator) < noise
+    noisy = torch.randint(0, num_classes, (groups, samples), generator=generator)
+    return inputs, torch.where(flip, noisy, clean)
+
+
+# ---------------------------------------------------------------- split scores by hand
+# One node, one input with values 0, 1, 2 and classes:  x=0: [a, a]  x=1: [a, b, b]  x=2: [b]
+HAND_HISTOGRAM = torch.tensor([[[[2.0, 0.0], [1.0, 2.0], [0.0, 1.0]]]])  # [C=1, D=1, bins=3, K=2]
+
+
+def test_information_gain_matches_hand_computation():
+    parent = entropy_bits([3, 3])
+    gain_x_le_0 = parent - (2 / 6) * entropy_bits([2, 0]) - (4 / 6) * entropy_bits([1, 3])
+    gain_x_le_1 = parent - (5 / 6) * entropy_bits([3, 2]) - (1 / 6) * entropy_bits([0, 1])
+    scores = split_scores(HAND_HISTOGRAM.double())[0, 0, :, 0]
+    assert scores[0].item() == pytest.approx(gain_x_le_0, abs=1e-12)
+    assert scores[1].item() == pytest.approx(gain_x_le_1, abs=1e-12)
+    assert scores[2].item() == -math.inf  # x <= 2 sends everything left
+
+
+def test_gain_ratio_and_equality_tests_match_hand_computation():
+    parent = entropy_bits([3, 3])
+    scores = split_scores(HAND_HISTOGRAM.double(), "gain_ratio", "threshold_and_equality")[0, 0]  # [bins, T]
+    gain_x_le_0 = parent - (2 / 6) * entropy_bits([2, 0]) - (4 / 6) * entropy_bits([1, 3])
+    assert scores[0, 0].item() == pytest.approx(gain_x_le_0 / entropy_bits([2, 4]), abs=1e-12)
+    gain_x_eq_1 = parent - (3 / 6) * entropy_bits([1, 2]) - (3 / 6) * entropy_bits([2, 1])
+    assert scores[1, 1].item() == pytest.approx(gain_x_eq_1 / entropy_bits([3, 3]), abs=1e-12)
+    gain_x_eq_2 = parent - (1 / 6) * entropy_bits([0, 1]) - (5 / 6) * entropy_bits([3, 2])
+    assert scores[2, 1].item() == pytest.approx(gain_x_eq_2 / entropy_bits([1, 5]), abs=1e-12)
+
+
+@pytest.mark.parametrize("criterion", ["information_gain", "gain_ratio"])
+def test_root_split_is_the_best_candidate(criterion):
+    # Input 1 separates the classes better than input 0; the root must split on it.
+    inputs = torch.tensor([[0, 0], [0, 1], [1, 2], [1, 3], [2, 4], [2, 5]], dtype=torch.float32)
+    targets = torch.tensor([0, 0, 0, 1, 1, 1])
+    config = HardForestConfig(num_trees=1, split_dropout=0.0, criterion=criterion)
+    forest = fit_forest(config, inputs.unsqueeze(0), targets.unsqueeze(0), 2)
+    assert forest.trees.split_input[0, 0, 0].item() == 1
+    assert forest.trees.threshold[0, 0, 0].item() == 2.0
+    assert forest.trees.depth == 1
+
+
+def test_equality_test_is_chosen_when_it_separates_best():
+    inputs = torch.arange(5, dtype=torch.float32).view(1, 5, 1).repeat(1, 2, 1)
+    targets = (inputs[..., 0] == 2).long()
+    config = HardForestConfig.texplore_code(num_trees=1, split_dropout=0.0)
+    forest = fit_forest(config, inputs, targets, 2)
+    assert bool(forest.trees.is_equality[0, 0, 0]) and forest.trees.threshold[0, 0, 0].item() == 2.0
+    assert forest.trees.depth == 1
+    probe = torch.tensor([[[2.0], [3.0], [1.5]]])
+    assert forest.predict(probe)[0, 0, :, 1].tolist() == [1.0, 0.0, 0.0]
+
+
+# ---------------------------------------------------------------- agreement with sklearn
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_one_tree_matches_sklearn_entropy_tree_on_its_training_set(seed):
+    generator = torch.Generator().manual_seed(seed)
+    inputs, targets = random_problem(generator, groups=4, num_classes=3)
+    forest = fit_forest(HardForestConfig(num_trees=1, split_dropout=0.0), inputs, targets, 3)
+    ours = forest.predict(inputs)[:, 0].numpy()  # [G, N, K]
+    for group in range(inputs.shape[0]):
+        tree = DecisionTreeClassifier(criterion="entropy", random_state=0)
+        tree.fit(inputs[group].numpy(), targets[group].numpy())
+        theirs = np.zeros_like(ours[group])
+        theirs[:, tree.classes_] = tree.predict_proba(inputs[group].numpy())
+        np.testing.assert_allclose(ours[group], theirs, atol=1e-6)
+
+
+def test_tree_grown_to_purity_predicts_its_training_set_exactly():
+    generator = torch.Generator().manual_seed(3)
+    inputs, targets = random_problem(generator, groups=2, noise=0.0)
+    forest = fit_forest(HardForestConfig(num_trees=1, split_dropout=0.0), inputs, targets, 3)
+    predicted = forest.predict(inputs)[:, 0]  # [G, N, K]
+    expected = torch.nn.functional.one_hot(targets, 3).float()
+    assert torch.equal(predicted, expected)
+
+
+# ---------------------------------------------------------------- randomness and batching
+def test_fitting_groups_together_equals_fitting_each_alone():
+    generator = torch.Generator().manual_seed(4)
+    inputs, targets = random_problem(generator, groups=4, samples=80)
+    inputs[2] = inputs[2] * 0.5 + 7.0  # other values in one group must not change the others' trees
+    tree_mask = torch.rand(4, 5, 80, generator=generator) < 0.55
+    seeds = torch.tensor([11, 12, 13, 14])
+    config = HardForestConfig(split_dropout=0.3)
+    together = fit_forest(config, inputs, targets, 3, tree_mask, seeds).predict(inputs)
+    for group in range(4):
+        alone = fit_forest(
+            config, inputs[group : group + 1], targets[group : group + 1], 3,
+            tree_mask[group : group + 1], seeds[group : group + 1],
+        ).predict(inputs[group : group + 1])
+        assert torch.equal(together[group], alone[0])
+
+
+def test_split_dropout_makes_trees_depend_on_the_seed():
+    generator = torch.Generator().manual_seed(5)
+    inputs, targets = random_problem(generator, groups=1, samples=150)
+    inputs, targets = inputs.expand(16, -1, -1), targets.expand(16, -1)
+    forest = fit_forest(HardForestConfig(num_trees=1, split_dropout=0.5), inputs, targets, 3)
+    roots = forest.trees.split_input[:, 0, 0] * 100 + forest.trees.threshold[:, 0, 0]
+    assert roots.unique().numel() > 1
+    again = fit_forest(HardForestConfig(num_trees=1, split_dropout=0.5), inputs, targets, 3)
+    assert torch.equal(forest.trees.split_input, again.trees.split_input)
+
+
+def test_counter_based_uniforms_are_uniform():
+    draws = uniform(torch.tensor(7), torch.arange(20000))
+    assert 0.0 <= draws.min() and draws.max() < 1.0
+    # Fraction below 0.2 within 5 standard deviations of a Binomial(20000, 0.2) / 20000.
+    assert abs((draws < 0.2).double().mean().item() - 0.2) < 5 * math.sqrt(0.2 * 0.8 / 20000)
+
+
+def test_refit_keeps_the_other_groups_trees():
+    generator = torch.Generator().manual_seed(6)
+    inputs, targets = random_problem(generator, groups=3, samples=60)
+    config = HardForestConfig()
+    forest = fit_forest(config, inputs, targets, 3)
+    before = forest.predict(inputs)
+    shuffled = targets.roll(7, dims=1)
+    refit = torch.tensor([False, True, False])
+    fit_forest(config, inputs, shuffled, 3, refit=refit, forest=forest)
+    after = forest.predict(inputs)
+    assert torch.equal(after[0], before[0]) and torch.equal(after[2], before[2])
+    expected = fit_forest(config, inputs, shuffled, 3).predict(inputs)
+    assert torch.equal(after[1], expected[1])
+
+
+def test_a_tree_without_samples_predicts_its_groups_class_distribution():
+    inputs = torch.tensor([[[0.0], [1.0], [2.0], [3.0]]])
+    targets = torch.tensor([[0, 0, 0, 1]])
+    tree_mask = torch.tensor([[[True, True, True, True], [False, False, False, False]]])
+    forest = fit_forest(HardForestConfig(num_trees=2, split_dropout=0.0), inputs, targets, 3, tree_mask)
+    empty_tree = forest.predict(inputs)[0, 1]
+    assert torch.allclose(empty_tree, torch.tensor([0.75, 0.25, 0.0]).expand(4, 3))
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    samples=st.integers(1, 40),
+    num_classes=st.integers(1, 4),
+    dropout=st.sampled_from([0.0, 0.2, 0.6]),
+    texplore=st.booleans(),
+)
+def test_predictions_are_probability_distributions(seed, samples, num_classes, dropout, texplore):
+    generator = torch.Generator().manual_seed(seed)
+    inputs = torch.randint(0, 4, (2, samples, 3), generator=generator).float()
+    targets = torch.randint(0, num_classes, (2, samples), generator=generator)
+    tree_mask = torch.rand(2, 3, samples, generator=generator) < 0.5
+    config = (HardForestConfig.texplore_code if texplore else HardForestConfig)(num_trees=3, split_dropout=dropout)
+    forest = fit_forest(config, inputs, targets, num_classes, tree_mask)
+    queries = torch.randint(-1, 5, (2, 7, 3), generator=generator).float()
+    probs = forest.predict(queries)
+    assert probs.shape == (2, 3, 7, num_classes)
+    assert (probs >= 0).all()
+    assert torch.allclose(probs.sum(dim=3), torch.ones(2, 3, 7))
+
+
+def test_bad_input_raises_value_error():
+    forest = HardForest(HardForestConfig(num_trees=2))
+    inputs = torch.zeros(1, 3, 2)
+    ok = dict(
+        targets=torch.zeros(1, 3, dtype=torch.long), tree_mask=torch.ones(1, 2, 3, dtype=torch.bool),
+        class_mask=torch.ones(1, 2, dtype=torch.bool), seeds=torch.zeros(1, dtype=torch.long),
+    )
+    with pytest.raises(ValueError, match="tree_mask"):
+        forest.fit(inputs, **{**ok, "tree_mask": torch.ones(1, 3, 3, dtype=torch.bool)})
+    with pytest.raises(ValueError, match="targets"):
+        forest.fit(inputs, **{**ok, "targets": torch.full((1, 3), 5)})
+    with pytest.raises(ValueError, match="refit"):
+        forest.fit(inputs, **ok, refit=torch.ones(1, dtype=torch.bool))
+    with pytest.raises(ValueError, match="predict"):
+        forest.predict(inputs)
+    with pytest.raises(ValueError, match="split_dropout"):
+        HardForestConfig(split_dropout=1.0)
+    with pytest.raises(ValueError, match="criterion"):
+        HardForestConfig(criterion="gini")

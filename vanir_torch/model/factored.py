@@ -1,0 +1,352 @@
+"""The factored transition model of TEXPLORE-VANIR (paper section 3.1, Figure 1).
+
+For each trial and each state feature i, a random forest predicts the relative change
+s'_i - s_i from the input (state features, one-hot action). A change is a class of a per-feature
+vocabulary of observed change values that grows when a new value is seen; class 0 is always the
+change 0.0, so a model with no experience predicts "no change" with probability 1.
+
+Each tree of feature i's forest gets each experience with probability w (`sample_prob`); if no tree
+got it, one tree drawn at random does. The draws are counter-based (a hash of the trial's seed, the
+feature, the tree and the experience index), so a trial's model depends only on its seed and
+its experiences.
+
+Refit policies (`fit()` after each `add`):
+* "always" (the paper's default reading): rebuild the forests whose trees received the new
+  experience. Every experience reaches at least one tree of every feature's forest, so this
+  rebuilds every forest of every trial that added an experience.
+* "on_surprise" (texplore_code): rebuild a forest only when a tree that received the new
+  experience gave its outcome probability < `surprise_threshold` at its leaf. Most steps then
+  rebuild nothing, and the caller's caches stay valid. A rebuild rebuilds all m trees of the
+  forest from their current samples (the refit unit of `Forest` is the forest); trees whose
+  samples did not change come out identical, because tree growth is deterministic given the
+  seed and data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import torch
+from torch import Tensor
+
+from vanir_torch.model.base import FactoredPrediction, Forest, TransitionModel, round_to_grid
+from vanir_torch.model.hard import HardForest, HardForestConfig
+from vanir_torch.model.random_streams import hash_keys, uniform
+
+REFIT_POLICIES = ("always", "on_surprise")
+
+# Stream ids, so that the different uses of a trial's seed never share random numbers.
+_BAG_STREAM = 1
+_FALLBACK_STREAM = 2
+_FOREST_STREAM = 3
+
+
+@dataclass(frozen=True)
+class FactoredModelConfig:
+    """Hyperparameters of the factored forest model."""
+
+    num_trees: int = 5
+    """Trees per feature forest (m); overrides `forest.num_trees`."""
+    sample_prob: float = 0.55
+    """w: each tree gets each experience with this probability (one random tree if none did)."""
+    refit_policy: str = "always"
+    """"always" (paper) or "on_surprise" (texplore_code); see the module docstring."""
+    surprise_threshold: float = 0.75
+    """on_surprise rebuilds a forest when a receiving tree gave the outcome less than this probability."""
+    max_experiences: int = 4096
+    """Experiences stored per trial (preallocated); adding more raises ValueError."""
+    initial_classes: int = 8
+    """Initial capacity of each feature's change vocabulary (grows by reallocation when needed)."""
+    forest: HardForestConfig = field(default_factory=HardForestConfig)
+    """The hard forest's hyperparameters (used when no forest object is given)."""
+
+    def __post_init__(self) -> None:
+        if self.num_trees < 1:
+            raise ValueError(f"num_trees must be >= 1, got {self.num_trees}")
+        if not 0.0 < self.sample_prob <= 1.0:
+            raise ValueError(f"sample_prob must be in (0, 1], got {self.sample_prob}")
+        if self.refit_policy not in REFIT_POLICIES:
+            raise ValueError(f"refit_policy must be one of {REFIT_POLICIES}, got {self.refit_policy!r}")
+        if not 0.0 < self.surprise_threshold <= 1.0:
+            raise ValueError(f"surprise_threshold must be in (0, 1], got {self.surprise_threshold}")
+        if self.max_experiences < 1:
+            raise ValueError(f"max_experiences must be >= 1, got {self.max_experiences}")
+        if self.initial_classes < 1:
+            raise ValueError(f"initial_classes must be >= 1, got {self.initial_classes}")
+
+    @classmethod
+    def texplore_code(cls, **overrides) -> "FactoredModelConfig":
+        """The authors' C++ behaviour: refit on surprise, gain-ratio trees with equality tests."""
+        preset = cls(refit_policy="on_surprise", forest=HardForestConfig.texplore_code())
+        return replace(preset, **overrides)
+
+
+class ChangeVocabulary:
+    """Per trial and feature, the distinct relative changes seen so far, as class ids.
+
+    values [B, F, K_cap] float32 (class 0 is 0.0; unused slots 0), sizes [B, F] int64 (classes in
+    use, >= 1). `num_classes` is the largest size, the K of every prediction.
+    """
+
+    def __init__(self, num_trials: int, num_features: int, capacity: int, device: torch.device) -> None:
+        self.values = torch.zeros(num_trials, num_features, capacity, device=device)
+        self.sizes = torch.ones(num_trials, num_features, dtype=torch.int64, device=device)
+        self.num_classes = 1
+
+    def class_mask(self) -> Tensor:
+        """[B, F, K] bool: the classes that exist."""
+        classes = torch.arange(self.num_classes, device=self.sizes.device)
+        return classes < self.sizes.unsqueeze(2)
+
+    def change_values(self) -> Tensor:
+        """[B, F, K]: the change each class stands for."""
+        return self.values[:, :, : self.num_classes]
+
+    def encode(self, changes: Tensor) -> Tensor:
+        """changes [B, F] (on the grid) -> class ids [B, F], adding the values not seen before."""
+        matches = (self.values == changes.unsqueeze(2)) & (
+            torch.arange(self.values.shape[2], device=changes.device) < self.sizes.unsqueeze(2)
+        )
+        known = matches.any(dim=2)
+        class_ids = torch.where(known, matches.long().argmax(dim=2), self.sizes)
+        unknown = ~known
+        needed = int((self.sizes + unknown.long()).max())  # one host sync per experience
+        if needed > self.values.shape[2]:
+            grown = torch.zeros(*self.values.shape[:2], 2 * needed, device=self.values.device)
+            grown[:, :, : self.values.shape[2]] = self.values
+            self.values = grown
+        # A known change rewrites its own (equal) value; an unknown one takes the next free slot.
+        self.values.scatter_(2, class_ids.unsqueeze(2), changes.unsqueeze(2))
+        self.sizes += unknown.long()
+        self.num_classes = max(self.num_classes, needed)
+        return class_ids
+
+    def state_dict(self) -> dict[str, Tensor]:
+        return {"change_values": self.values.clone(), "vocabulary_sizes": self.sizes.clone()}
+
+    def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        self.values = state["change_values"].to(self.sizes.device).clone()
+        self.sizes = state["vocabulary_sizes"].to(self.sizes.device).clone()
+        self.num_classes = int(self.sizes.max())
+
+
+def check_transition_args(
+    model: TransitionModel, states: Tensor, actions: Tensor, next_states: Tensor | None = None
+) -> None:
+    """ValueError unless states [B, F] / [B, S, F] float, actions [B] / [B, S] int64 in range."""
+    batch, features = model.num_trials, model.num_features
+    if states.dim() not in (2, 3) or states.shape[0] != batch or states.shape[-1] != features:
+        raise ValueError(f"states must be [B={batch}, (S,) F={features}], got shape {tuple(states.shape)}")
+    if actions.shape != states.shape[:-1]:
+        raise ValueError(f"actions must have shape {tuple(states.shape[:-1])}, got {tuple(actions.shape)}")
+    if actions.dtype != torch.int64:
+        raise ValueError(f"actions must be int64, got {actions.dtype}")
+    if actions.numel() and (int(actions.min()) < 0 or int(actions.max()) >= model.num_actions):
+        raise ValueError(f"actions must be in [0, {model.num_actions}), got {actions.min()}..{actions.max()}")
+    if next_states is not None and next_states.shape != states.shape:
+        raise ValueError(f"next_states must have shape {tuple(states.shape)}, got {tuple(next_states.shape)}")
+
+
+class FactoredForestModel(TransitionModel):
+    """Per-trial, per-feature random forests over relative changes, for B trials at once."""
+
+    def __init__(
+        self,
+        config: FactoredModelConfig | None,
+        num_trials: int,
+        num_features: int,
+        num_actions: int,
+        feature_low: Tensor,
+        feature_high: Tensor,
+        seeds: Tensor | int,
+        forest: Forest | None = None,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        """feature_low, feature_high [F]: the range of each feature (states outside raise
+        ValueError in `add`). seeds: [B] int64, one per trial, or an int (trial b gets seed + b).
+        forest: any `Forest` with `config.num_trees` trees; default a `HardForest`."""
+        self.config = config if config is not None else FactoredModelConfig()
+        self.device = torch.device(device)
+        if num_trials < 1 or num_features < 1 or num_actions < 1:
+            raise ValueError(
+                f"num_trials, num_features, num_actions must be >= 1, got {num_trials}, {num_features}, {num_actions}"
+            )
+        self.num_trials, self.num_features, self.num_actions = num_trials, num_features, num_actions
+        self.feature_low = torch.as_tensor(feature_low, dtype=torch.float32, device=self.device)
+        self.feature_high = torch.as_tensor(feature_high, dtype=torch.float32, device=self.device)
+        if self.feature_low.shape != (num_features,) or self.feature_high.shape != (num_features,):
+            raise ValueError(f"feature_low and feature_high must be [F={num_features}]")
+        if (self.feature_low > self.feature_high).any():
+            raise ValueError("feature_low must be <= feature_high")
+        if isinstance(seeds, int):
+            seeds = seeds + torch.arange(num_trials)
+        self.seeds = torch.as_tensor(seeds, dtype=torch.int64, device=self.device)
+        if self.seeds.shape != (num_trials,):
+            raise ValueError(f"seeds must be an int or [B={num_trials}], got shape {tuple(self.seeds.shape)}")
+        if forest is None:
+            forest = HardForest(replace(self.config.forest, num_trees=self.config.num_trees), device=self.device)
+        if forest.num_trees != self.config.num_trees:
+            raise ValueError(f"forest has {forest.num_trees} trees, config.num_trees is {self.config.num_trees}")
+        self.forest = forest
+        features = torch.arange(num_features, device=self.device)
+        self.forest_seeds = hash_keys(self.seeds.unsqueeze(1), features, _FOREST_STREAM).reshape(-1)  # [G]
+
+        capacity = self.config.max_experiences
+        num_inputs = num_features + num_actions
+        self._inputs = torch.zeros(num_trials, capacity, num_inputs, device=self.device)
+        self._targets = torch.zeros(num_trials, num_features, capacity, dtype=torch.int64, device=self.device)
+        self._tree_mask = torch.zeros(
+            num_trials, num_features, self.config.num_trees, capacity, dtype=torch.bool, device=self.device
+        )
+        self.vocabulary = ChangeVocabulary(num_trials, num_features, self.config.initial_classes, self.device)
+        self._stale = torch.zeros(num_trials, num_features, dtype=torch.bool, device=self.device)  # forests to rebuild
+        self.num_experiences = 0
+        self._fitted = False
+
+    # -------------------------------------------------------------- experience
+    def inputs(self) -> Tensor:
+        """The seen state-action inputs [B, N, D] (state features, then the one-hot action)."""
+        return self._inputs[:, : self.num_experiences]
+
+    def encode_inputs(self, states: Tensor, actions: Tensor) -> Tensor:
+        """states [..., F], actions [...] -> model inputs [..., D]."""
+        one_hot = torch.nn.functional.one_hot(actions, self.num_actions).to(states.dtype)
+        return torch.cat([states, one_hot], dim=-1)
+
+    def add(self, states: Tensor, actions: Tensor, next_states: Tensor) -> None:
+        """Record one experience per trial: states [B, F], actions [B], next_states [B, F]."""
+        check_transition_args(self, states, actions, next_states)
+        if states.dim() != 2:
+            raise ValueError(f"add takes one experience per trial, states [B, F], got {tuple(states.shape)}")
+        states, actions, next_states = (t.to(self.device) for t in (states, actions, next_states))
+        for name, values in (("states", states), ("next_states", next_states)):
+            if ((values < self.feature_low) | (values > self.feature_high) | values.isnan()).any():
+                raise ValueError(f"{name} has values outside [feature_low, feature_high]")
+        index = self.num_experiences
+        if index >= self.config.max_experiences:
+            raise ValueError(f"model is full: max_experiences={self.config.max_experiences} reached")
+        class_ids = self.vocabulary.encode(round_to_grid(next_states.float() - states.float()))  # [B, F]
+        new_input = self.encode_inputs(states.float(), actions)  # [B, D]
+        bag = self._draw_bag(index)  # [B, F, m]
+        if self.config.refit_policy == "always" or not self._fitted:
+            self._stale.fill_(True)
+        else:
+            outcome_prob = self._tree_probs_of(new_input, class_ids)  # [B, F, m]
+            self._stale |= (bag & (outcome_prob < self.config.surprise_threshold)).any(dim=2)
+        self._inputs[:, index] = new_input
+        self._targets[:, :, index] = class_ids
+        self._tree_mask[:, :, :, index] = bag
+        self.num_experiences += 1
+
+    def _draw_bag(self, index: int) -> Tensor:
+        """Which trees get experience `index`, [B, F, m]: each w.p. w, else one random tree."""
+        num_trees = self.config.num_trees
+        seeds = self.seeds.view(-1, 1, 1)
+        features = torch.arange(self.num_features, device=self.device).view(1, -1, 1)
+        trees = torch.arange(num_trees, device=self.device).view(1, 1, -1)
+        bag = uniform(seeds, features, trees, index, _BAG_STREAM) < self.config.sample_prob
+        fallback_tree = (uniform(seeds, features, index, _FALLBACK_STREAM) * num_trees).long()  # [B, F, 1]
+        return bag | ((trees == fallback_tree) & ~bag.any(dim=2, keepdim=True))
+
+    def _tree_probs_of(self, new_input: Tensor, class_ids: Tensor) -> Tensor:
+        """Each current tree's probability of the given outcome, [B, F, m]; new_input [B, D],
+        class_ids [B, F] (a class the trees do not know has probability 0)."""
+        tree_probs = self._forest_predict(new_input.unsqueeze(1))  # [B, 1, F, m, K_fit]
+        known_classes = tree_probs.shape[-1]
+        index = class_ids.clamp_max(known_classes - 1).view(self.num_trials, 1, self.num_features, 1, 1)
+        probs = tree_probs.gather(4, index.expand(-1, -1, -1, self.config.num_trees, 1))[:, 0, :, :, 0]
+        return torch.where(class_ids.unsqueeze(2) < known_classes, probs, torch.zeros_like(probs))
+
+    # ----------------------------------------------------------------- fitting
+    def fit(self) -> Tensor:
+        """Rebuild the stale forests (see the refit policies); returns changed [B] bool."""
+        changed = self._stale.any(dim=1)
+        if self.num_experiences == 0 or not bool(changed.any()):
+            return torch.zeros(self.num_trials, dtype=torch.bool, device=self.device)
+        count, groups = self.num_experiences, self.num_trials * self.num_features
+        inputs = self.inputs().unsqueeze(1).expand(-1, self.num_features, -1, -1).reshape(groups, count, -1)
+        self.forest.fit(
+            inputs,
+            self._targets[:, :, :count].reshape(groups, count),
+            self._tree_mask[:, :, :, :count].reshape(groups, self.config.num_trees, count),
+            self.vocabulary.class_mask().reshape(groups, -1),
+            self.forest_seeds,
+            refit=self._stale.reshape(-1) if self._fitted else None,
+        )
+        self._fitted = True
+        self._stale.zero_()
+        return changed
+
+    # -------------------------------------------------------------- prediction
+    def predict(self, states: Tensor, actions: Tensor) -> FactoredPrediction:
+        """states [B, S, F], actions [B, S] -> FactoredPrediction (tree_probs [B, S, F, m, K]).
+
+        Before the first fit every tree predicts class 0 ("no change") with probability 1.
+        Between an `add` and the next `fit` the trees are those of the last fit.
+        """
+        check_transition_args(self, states, actions)
+        if states.dim() != 3:
+            raise ValueError(f"predict takes states [B, S, F], got {tuple(states.shape)}")
+        inputs = self.encode_inputs(states.to(self.device).float(), actions.to(self.device))
+        tree_probs = self._forest_predict(inputs)
+        num_classes = self.vocabulary.num_classes
+        tree_probs = torch.nn.functional.pad(tree_probs, (0, num_classes - tree_probs.shape[-1]))
+        return FactoredPrediction(tree_probs, self.vocabulary.change_values(), self.vocabulary.class_mask())
+
+    def _forest_predict(self, inputs: Tensor) -> Tensor:
+        """inputs [B, S, D] -> tree_probs [B, S, F, m, K_fit] (K_fit: classes at the last fit)."""
+        batch, queries, _ = inputs.shape
+        num_trees = self.config.num_trees
+        if not self._fitted:
+            no_change = torch.zeros(batch, queries, self.num_features, num_trees, 1, device=self.device)
+            return no_change.fill_(1.0)
+        grouped = inputs.unsqueeze(1).expand(-1, self.num_features, -1, -1).reshape(
+            batch * self.num_features, queries, -1
+        )
+        probs = self.forest.predict(grouped)  # [G, m, S, K_fit]
+        probs = probs.reshape(batch, self.num_features, num_trees, queries, -1)
+        return probs.permute(0, 3, 1, 2, 4)
+
+    # ----------------------------------------------------------- checkpointing
+    def state_dict(self) -> dict[str, Tensor]:
+        """Everything needed to resume, as plain tensors (the forest's trees under "forest.")."""
+        count = self.num_experiences
+        state = {
+            "seeds": self.seeds.clone(),
+            "inputs": self._inputs[:, :count].clone(),
+            "targets": self._targets[:, :, :count].clone(),
+            "tree_mask": self._tree_mask[:, :, :, :count].clone(),
+            "stale": self._stale.clone(),
+            "num_experiences": torch.tensor(count),
+            "fitted": torch.tensor(self._fitted),
+            **self.vocabulary.state_dict(),
+        }
+        if self._fitted and hasattr(self.forest, "state_dict"):
+            state.update({f"forest.{name}": tensor for name, tensor in self.forest.state_dict().items()})
+        return state
+
+    def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        """Restore a `state_dict` of a model with the same config and sizes."""
+        count = int(state["num_experiences"])
+        if count > self.config.max_experiences:
+            raise ValueError(f"state has {count} experiences, more than max_experiences={self.config.max_experiences}")
+        self.seeds = state["seeds"].to(self.device).clone()
+        features = torch.arange(self.num_features, device=self.device)
+        self.forest_seeds = hash_keys(self.seeds.unsqueeze(1), features, _FOREST_STREAM).reshape(-1)
+        self._inputs.zero_()
+        self._targets.zero_()
+        self._tree_mask.zero_()
+        self._inputs[:, :count] = state["inputs"].to(self.device)
+        self._targets[:, :, :count] = state["targets"].to(self.device)
+        self._tree_mask[:, :, :, :count] = state["tree_mask"].to(self.device)
+        self._stale = state["stale"].to(self.device).clone()
+        self.num_experiences = count
+        self._fitted = bool(state["fitted"])
+        self.vocabulary.load_state_dict(state)
+        forest_state = {name[len("forest."):]: t for name, t in state.items() if name.startswith("forest.")}
+        if self._fitted and forest_state:
+            self.forest.load_state_dict(forest_state)
+        elif self._fitted:
+            # No saved trees: rebuild every forest at the next fit (growth is deterministic).
+            self._fitted = False
+            self._stale.fill_(True)
