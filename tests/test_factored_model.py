@@ -1,0 +1,151 @@
+"""The factored forest model: bagging, vocabulary, refit policies, Light World accuracy."""
+
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from envs.lightworld import FEATURE_NAMES, LightWorld
+from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
+
+
+def make_model(num_trials=2, num_features=2, num_actions=2, seeds=0, **config):
+    config.setdefault("max_experiences", 64)
+    return FactoredForestModel(
+        FactoredModelConfig(**config), num_trials, num_features, num_actions,
+        torch.full((num_features,), -10.0), torch.full((num_features,), 10.0), seeds,
+    )
+
+
+def test_before_any_experience_the_model_predicts_no_change():
+    model = make_model()
+    states = torch.zeros(2, 3, 2)
+    prediction = model.predict(states, torch.zeros(2, 3, dtype=torch.long))
+    assert prediction.tree_probs.shape == (2, 3, 2, 5, 1)
+    assert torch.equal(prediction.change_values, torch.zeros(2, 2, 1))
+    assert torch.equal(prediction.probability(states, states), torch.ones(2, 3))
+
+
+def test_vocabulary_grows_past_its_initial_capacity():
+    model = make_model(num_trials=1, num_features=1, initial_classes=1)
+    for step in range(5):
+        state = torch.tensor([[float(step)]])
+        model.add(state, torch.tensor([0]), state + 0.5 * step)
+    assert model.vocabulary.num_classes == 5
+    assert sorted(model.vocabulary.change_values()[0, 0].tolist()) == [0.0, 0.5, 1.0, 1.5, 2.0]
+    assert model.fit().tolist() == [True]
+
+
+def test_deterministic_rule_is_learned_and_on_surprise_skips_predicted_outcomes():
+    # Feature 0 moves +1 under action 1 and stays under action 0; feature 1 never changes.
+    model = make_model(num_trials=1, refit_policy="on_surprise", sample_prob=1.0)
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        state = torch.randint(-5, 5, (1, 2), generator=generator).float()
+        action = torch.randint(0, 2, (1,), generator=generator)
+        model.add(state, action, state + torch.stack([action.float(), torch.zeros(1)], dim=1))
+        model.fit()
+    states = torch.tensor([[[3.0, 1.0], [3.0, 1.0]]])
+    actions = torch.tensor([[0, 1]])
+    next_states = torch.tensor([[[3.0, 1.0], [4.0, 1.0]]])
+    assert torch.allclose(model.predict(states, actions).probability(states, next_states), torch.ones(1, 2))
+    model.add(states[:, 1], actions[:, 1], next_states[:, 1])  # predicted with probability 1
+    assert model.fit().tolist() == [False]
+    model.add(states[:, 1], actions[:, 1], states[:, 1] + 2.0)  # a surprise
+    assert model.fit().tolist() == [True]
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**40), sample_prob=st.sampled_from([0.1, 0.55, 0.9]))
+def test_bagging_rate_is_w_and_every_experience_reaches_a_tree(seed, sample_prob):
+    num_trees, experiences = 5, 400
+    model = make_model(num_trials=2, num_features=3, seeds=torch.tensor([seed, seed + 1]),
+                       sample_prob=sample_prob, max_experiences=experiences)
+    bags = torch.stack([model._draw_bag(index) for index in range(experiences)], dim=-1)  # [B, F, m, N]
+    assert bags.any(dim=2).all()  # each experience reaches >= 1 tree of every forest
+    # P(tree gets it) = w + (1 - w)^m / m (the fallback tree); a 5-sigma binomial bound.
+    rate = sample_prob + (1 - sample_prob) ** num_trees / num_trees
+    trials = bags.numel()
+    assert abs(bags.float().mean().item() - rate) < 5 * math.sqrt(rate * (1 - rate) / trials)
+
+
+def test_batched_trials_equal_each_trial_alone():
+    generator = torch.Generator().manual_seed(1)
+    steps = 30
+    states = torch.randint(-3, 3, (steps, 3, 2), generator=generator).float()
+    actions = torch.randint(0, 2, (steps, 3), generator=generator)
+    noise = torch.randint(-1, 2, (steps, 3, 2), generator=generator).float()
+    seeds = torch.tensor([5, 9, 2])
+    together = make_model(num_trials=3, seeds=seeds)
+    alone = [make_model(num_trials=1, seeds=seeds[b : b + 1]) for b in range(3)]
+    for step in range(steps):
+        together.add(states[step], actions[step], states[step] + noise[step])
+        for b, model in enumerate(alone):
+            model.add(states[step, b : b + 1], actions[step, b : b + 1], states[step, b : b + 1] + noise[step, b : b + 1])
+    together.fit()
+    queries = torch.randint(-3, 3, (3, 10, 2), generator=generator).float()
+    query_actions = torch.randint(0, 2, (3, 10), generator=generator)
+    batched = together.predict(queries, query_actions)
+    for b, model in enumerate(alone):
+        model.fit()
+        single = model.predict(queries[b : b + 1], query_actions[b : b + 1])
+        # Class ids depend on each trial's own order of first sightings: compare probabilities.
+        next_states = queries[b : b + 1] + noise[0, b : b + 1].unsqueeze(1)
+        assert torch.equal(single.feature_probability(queries[b : b + 1], next_states),
+                           batched.feature_probability(queries, queries + noise[0].unsqueeze(1))[b : b + 1])
+
+
+def test_state_dict_round_trip_predicts_the_same():
+    model = make_model(refit_policy="on_surprise")
+    generator = torch.Generator().manual_seed(2)
+    for _ in range(10):
+        states = torch.randint(-3, 3, (2, 2), generator=generator).float()
+        model.add(states, torch.randint(0, 2, (2,), generator=generator), states + 1.0)
+        model.fit()
+    restored = make_model(refit_policy="on_surprise")
+    restored.load_state_dict(model.state_dict())
+    queries = torch.randint(-3, 3, (2, 6, 2), generator=generator).float()
+    actions = torch.randint(0, 2, (2, 6), generator=generator)
+    assert torch.equal(model.predict(queries, actions).tree_probs, restored.predict(queries, actions).tree_probs)
+    assert torch.equal(restored.inputs(), model.inputs()) and restored.num_experiences == 10
+
+
+def test_light_world_deterministic_features_are_learned():
+    env = LightWorld()
+    generator = torch.Generator().manual_seed(3)
+    batch, train_steps, test_steps = 2, 400, 150
+    model = FactoredForestModel(FactoredModelConfig(max_experiences=train_steps), batch, 17, 6,
+                                env.feature_low, env.feature_high, seeds=7)
+    states = env.initial_states(batch, generator)
+    held_out = []
+    for step in range(train_steps + test_steps):
+        actions = torch.randint(0, 6, (batch,), generator=generator)
+        next_states, _ = env.step(states, actions, generator)
+        if step < train_steps:
+            model.add(states, actions, next_states)
+        else:
+            held_out.append((states, actions, next_states))
+        states = next_states
+    model.fit()
+    test_states, test_actions, test_next = (torch.stack(parts, dim=1) for parts in zip(*held_out))
+    in_room_0 = (test_states[..., FEATURE_NAMES.index("room_id")] == 0) & (test_next[..., 4] == 0)
+    probs = model.predict(test_states, test_actions).feature_probability(test_states, test_next)  # [B, S, F]
+    for name in ("have_key", "door_open", "room_id"):
+        assert probs[..., FEATURE_NAMES.index(name)][in_room_0].mean() > 0.95, name
+    # Pressing or picking up never moves the agent: ns and ew do not change.
+    interact = (test_actions >= 4) & in_room_0
+    assert probs[..., :2][interact].mean() > 0.95
+
+
+def test_bad_input_raises_value_error():
+    model = make_model()
+    with pytest.raises(ValueError, match="actions"):
+        model.add(torch.zeros(2, 2), torch.tensor([0, 5]), torch.zeros(2, 2))
+    with pytest.raises(ValueError, match="states"):
+        model.add(torch.zeros(3, 2), torch.tensor([0, 0, 0]), torch.zeros(3, 2))
+    with pytest.raises(ValueError, match="outside"):
+        model.add(torch.full((2, 2), 11.0), torch.tensor([0, 0]), torch.zeros(2, 2))
+    with pytest.raises(ValueError, match="refit_policy"):
+        FactoredModelConfig(refit_policy="sometimes")
