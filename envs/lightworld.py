@@ -112,7 +112,9 @@ class LightWorldPreset:
 
 
 PRESETS: dict[str, LightWorldPreset] = {
-    "paper": LightWorldPreset("paper", sensor_range=20, sensor_divisor=20.0, move_success_prob=0.8, action_failure_prob=0.0),
+    "paper": LightWorldPreset(
+        "paper", sensor_range=20, sensor_divisor=20.0, move_success_prob=0.8, action_failure_prob=0.0
+    ),
     "texplore_code": LightWorldPreset(
         "texplore_code", sensor_range=10, sensor_divisor=1.0, move_success_prob=0.9, action_failure_prob=0.1
     ),
@@ -252,13 +254,14 @@ class LightWorld:
             raise ValueError(f"room {room} without the key held needs key=(key_ns, key_ew)")
         key_ns, key_ew = key if key_shown else (0, 0)
         as_long = lambda value: torch.tensor(int(value), device=self.device)  # noqa: E731
-        state = RoomState(
-            as_long(room), as_long(ns), as_long(ew), as_long(have_key).bool(), as_long(door_open).bool(), as_long(key_ns), as_long(key_ew)
-        )
-        in_table = (0 <= state.room < NUM_ROOMS) and all(0 <= int(value) < 8 for value in state[1:])
-        if not in_table or int(self._code_to_index[_pack(state)]) < 0:
+        parts = (room, ns, ew, have_key, door_open, key_ns, key_ew)
+        state = RoomState(*(as_long(part) for part in parts))
+        state = state._replace(have_key=state.have_key.bool(), door_open=state.door_open.bool())
+        fits_code = 0 <= room < NUM_ROOMS and all(0 <= int(part) < 8 for part in parts[1:])
+        if not fits_code or int(self._code_to_index[_pack(state)]) < 0:
             raise ValueError(
-                f"unreachable Light World state: room={room} ns={ns} ew={ew} have_key={have_key} door_open={door_open} key={key}"
+                f"unreachable Light World state: room={room} ns={ns} ew={ew} "
+                f"have_key={have_key} door_open={door_open} key={key}"
             )
         return self._encode(state)
 
@@ -266,40 +269,13 @@ class LightWorld:
         """[B, 17] start states: room 0, agent and key each uniform over the interior, no key, door closed."""
         if batch_size < 0:
             raise ValueError(f"batch_size must be >= 0, got {batch_size}")
-        shape = (batch_size,)
-        cells = torch.randint(
-            0, int(self._interior_count[0]), (2, batch_size), generator=generator, device=self.device
-        )
-        zeros = torch.zeros(shape, dtype=torch.int64, device=self.device)
-        false = torch.zeros(shape, dtype=torch.bool, device=self.device)
-        state = RoomState(
-            room=zeros,
-            ns=self._interior_ns[0, cells[0]],
-            ew=self._interior_ew[0, cells[0]],
-            have_key=false,
-            door_open=false,
-            key_ns=self._interior_ns[0, cells[1]],
-            key_ew=self._interior_ew[0, cells[1]],
-        )
-        return self._encode(state)
+        starts = self._start_states()
+        drawn = torch.randint(0, len(starts.room), (batch_size,), generator=generator, device=self.device)
+        return self._encode(RoomState(*(value[drawn] for value in starts)))
 
     def initial_state_indices(self) -> Tensor:
         """Indices into reachable_states of the start distribution's support, [30 * 30] (uniform)."""
-        count = int(self._interior_count[0])
-        agent_cell, key_cell = torch.cartesian_prod(
-            torch.arange(count, device=self.device), torch.arange(count, device=self.device)
-        ).unbind(1)
-        zeros = torch.zeros_like(agent_cell)
-        state = RoomState(
-            zeros,
-            self._interior_ns[0, agent_cell],
-            self._interior_ew[0, agent_cell],
-            zeros.bool(),
-            zeros.bool(),
-            self._interior_ns[0, key_cell],
-            self._interior_ew[0, key_cell],
-        )
-        return self._code_to_index[_pack(state)]
+        return self._code_to_index[_pack(self._start_states())]
 
     def step(self, states: Tensor, actions: Tensor, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
         """Sample next states. states [..., 17], actions int [...] -> (next_states [..., 17], rewards [...]).
@@ -397,7 +373,8 @@ class LightWorld:
         decoded = [int(value) for value in self._decode_valid(state)]
         room, ns, ew, have_key, door_open, key_ns, key_ew = decoded
         height, width = ROOM_HEIGHTS[room], ROOM_WIDTHS[room]
-        grid = [["#" if row in (0, height - 1) or col in (0, width - 1) else "." for col in range(width)] for row in range(height)]
+        is_wall = lambda row, col: row in (0, height - 1) or col in (0, width - 1)  # noqa: E731
+        grid = [["#" if is_wall(row, col) else "." for col in range(width)] for row in range(height)]
         grid[LOCK_CELLS[room][0]][LOCK_CELLS[room][1]] = "L"
         grid[DOOR_CELLS[room][0]][DOOR_CELLS[room][1]] = "D" if door_open else "d"
         if ROOM_HAS_KEY[room] and not have_key:
@@ -453,7 +430,9 @@ class LightWorld:
         door_open = values[..., 3] > 0.5
         # Key distance from its sensors: d = range - reading * divisor, on the side that reads > 0.
         preset = self.preset
-        distance = lambda reading: torch.round(preset.sensor_range - reading * preset.sensor_divisor).long()  # noqa: E731
+        distance = lambda reading: torch.round(  # noqa: E731
+            preset.sensor_range - reading * preset.sensor_divisor
+        ).long()
         key_n, key_e, key_w, key_s = values[..., 5:9].unbind(-1)
         key_ns = torch.where(key_n > 0, ns + distance(key_n), ns - distance(key_s))
         key_ew = torch.where(key_e > 0, ew + distance(key_e), ew - distance(key_w))
@@ -557,40 +536,48 @@ class LightWorld:
         branch_state = RoomState(*(value.unsqueeze(1).expand_as(directions) for value in state))
         moved, left_room = self._move(branch_state, directions)
         acted = self._interact(branch_state, actions.unsqueeze(1).expand_as(directions))
-        acted = RoomState(*(torch.where(torch.arange(3, device=self.device) == 1, old, new) for old, new in zip(branch_state, acted)))
+        fails = torch.arange(3, device=self.device) == 1  # branch 1 of pickup / press: no effect
+        acted = RoomState(*(torch.where(fails, old, new) for old, new in zip(branch_state, acted)))
         next_state = RoomState(*(torch.where(is_move, m, a) for m, a in zip(moved, acted)))
         left_room = left_room & is_move
 
-        move_probs = torch.tensor([preset.move_success_prob, preset.side_prob, preset.side_prob], dtype=torch.float64, device=self.device)
-        act_probs = torch.tensor([1 - preset.action_failure_prob, preset.action_failure_prob, 0.0], dtype=torch.float64, device=self.device)
+        as_probs = lambda values: torch.tensor(values, dtype=torch.float64, device=self.device)  # noqa: E731
+        move_probs = as_probs([preset.move_success_prob, preset.side_prob, preset.side_prob])
+        act_probs = as_probs([1 - preset.action_failure_prob, preset.action_failure_prob, 0.0])
         branch_probs = torch.where(is_move, move_probs, act_probs)  # [N, 3]
 
         # Expand each branch over key cells: [N, 3, I_max]; non-exits keep only cell 0.
         key_cell = torch.arange(self.max_interior, device=self.device)
         redraw = left_room & self._has_key[next_state.room]
         num_cells = torch.where(redraw, self._interior_count[next_state.room], 1)  # [N, 3]
-        cell_probs = torch.where(key_cell < num_cells.unsqueeze(2), branch_probs.unsqueeze(2) / num_cells.unsqueeze(2), 0.0)
-        expanded = RoomState(*(value.unsqueeze(2).expand(*value.shape, self.max_interior) for value in next_state))
-        expanded = self._place_key(expanded, left_room.unsqueeze(2).expand_as(cell_probs), key_cell.expand_as(cell_probs))
+        num_cells = num_cells.unsqueeze(2)
+        cell_probs = torch.where(key_cell < num_cells, branch_probs.unsqueeze(2) / num_cells, 0.0)  # [N, 3, I_max]
+        expanded = RoomState(*(value.unsqueeze(2).expand_as(cell_probs) for value in next_state))
+        exits = left_room.unsqueeze(2).expand_as(cell_probs)
+        expanded = self._place_key(expanded, exits, key_cell.expand_as(cell_probs))
         codes = torch.where(cell_probs > 0, _pack(expanded), _NO_OUTCOME)
         return codes.flatten(1), cell_probs.flatten(1)
+
+    def _start_states(self) -> RoomState:
+        """The support of the start distribution [30 * 30]: every (agent cell, key cell) of room 0."""
+        count = int(self._interior_count[0])
+        cells = torch.arange(count, device=self.device)
+        agent_cell, key_cell = torch.cartesian_prod(cells, cells).unbind(1)
+        zeros = torch.zeros_like(agent_cell)
+        return RoomState(
+            room=zeros,
+            ns=self._interior_ns[0, agent_cell],
+            ew=self._interior_ew[0, agent_cell],
+            have_key=zeros.bool(),
+            door_open=zeros.bool(),
+            key_ns=self._interior_ns[0, key_cell],
+            key_ew=self._interior_ew[0, key_cell],
+        )
 
     def _enumerate_reachable_codes(self) -> Tensor:
         """Breadth-first closure of the start distribution under all actions, sorted int64 codes [M]."""
         known = torch.zeros(0, dtype=torch.int64, device=self.device)
-        count = int(self._interior_count[0])
-        cells = torch.cartesian_prod(torch.arange(count, device=self.device), torch.arange(count, device=self.device))
-        zeros = torch.zeros(len(cells), dtype=torch.int64, device=self.device)
-        start = RoomState(
-            zeros,
-            self._interior_ns[0, cells[:, 0]],
-            self._interior_ew[0, cells[:, 0]],
-            zeros.bool(),
-            zeros.bool(),
-            self._interior_ns[0, cells[:, 1]],
-            self._interior_ew[0, cells[:, 1]],
-        )
-        frontier = _pack(start).unique()
+        frontier = _pack(self._start_states()).unique()
         while len(frontier) > 0:  # one iteration per BFS depth
             known = torch.cat([known, frontier]).unique()
             frontier_states = _unpack(frontier.repeat_interleave(NUM_ACTIONS))
@@ -656,7 +643,10 @@ class LightWorldEnv(gymnasium.Env):
         self.world = LightWorld(preset)
         self.render_mode = render_mode
         self.observation_space = gymnasium.spaces.Box(
-            low=self.world.feature_low.numpy(), high=self.world.feature_high.numpy(), shape=(NUM_FEATURES,), dtype=np.float32
+            low=self.world.feature_low.numpy(),
+            high=self.world.feature_high.numpy(),
+            shape=(NUM_FEATURES,),
+            dtype=np.float32,
         )
         self.action_space = gymnasium.spaces.Discrete(NUM_ACTIONS)
         self._state: Tensor | None = None

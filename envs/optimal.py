@@ -52,9 +52,8 @@ def transition_matrix(world: LightWorld) -> tuple[Tensor, Tensor]:
     states = world.reachable_states()
     num_states, num_actions = len(states), world.num_actions
     rows = torch.arange(num_states * num_actions, device=world.device)
-    outcomes, probs, mask = world.transition_distribution(
-        states.repeat_interleave(num_actions, dim=0), rows % num_actions
-    )
+    sources = states.repeat_interleave(num_actions, dim=0)  # [M * A, 17], row s * A + a
+    outcomes, probs, mask = world.transition_distribution(sources, rows % num_actions)
     source_rows = rows.unsqueeze(1).expand_as(mask)[mask]
     target_columns = world.state_index(outcomes[mask])
     matrix = torch.sparse_coo_tensor(
@@ -66,7 +65,9 @@ def transition_matrix(world: LightWorld) -> tuple[Tensor, Tensor]:
     with warnings.catch_warnings():  # CSR is "beta" in torch, and ~15x faster than COO here
         warnings.simplefilter("ignore", UserWarning)
         matrix = matrix.to_sparse_csr()
-    room_changes = world.task_reward(states.repeat_interleave(num_actions, dim=0).unsqueeze(1).expand_as(outcomes), None, outcomes)
+    room_changes = world.task_reward(
+        sources.unsqueeze(1).expand_as(outcomes), (rows % num_actions).unsqueeze(1).expand_as(mask), outcomes
+    )
     expected_rewards = (probs * room_changes.double() * mask).sum(dim=1)
     return matrix, expected_rewards
 

@@ -53,7 +53,7 @@ def distribution(world, state, action):
     outcomes, probs, mask = world.transition_distribution(state.unsqueeze(0), torch.tensor([action]))
     result = {}
     for outcome, prob in zip(outcomes[0][mask[0]], probs[0][mask[0]]):
-        cell = (int(outcome[ROOM_ID]), int(outcome[0]), int(outcome[1]), int(outcome[HAVE_KEY]), int(outcome[DOOR_OPEN]))
+        cell = tuple(int(outcome[feature]) for feature in (ROOM_ID, 0, 1, HAVE_KEY, DOOR_OPEN))
         result[cell] = result.get(cell, 0.0) + float(prob)
     return result
 
@@ -103,7 +103,9 @@ def test_lock_and_door_cells_are_entered_from_the_interior_while_locked(world):
     )
     # Room 1: the door (0, 1) is reached by a slip south from (1, 1) while moving west into the wall.
     room1 = world.make_state(1, 1, 1, key=(3, 2))
-    assert distribution(world, room1, WEST) == approx({(1, 1, 1, 0, 0): 0.8, (1, 2, 1, 0, 0): 0.1, (1, 0, 1, 0, 0): 0.1})
+    assert distribution(world, room1, WEST) == approx(
+        {(1, 1, 1, 0, 0): 0.8, (1, 2, 1, 0, 0): 0.1, (1, 0, 1, 0, 0): 0.1}
+    )
 
 
 def test_wall_cells_only_lead_back_into_the_interior(world):
@@ -117,12 +119,16 @@ def test_wall_cells_only_lead_back_into_the_interior(world):
 
 def test_entry_cell_cannot_be_reentered(world):
     beside_entry = world.make_state(1, 3, 1, key=(2, 2))
-    assert distribution(world, beside_entry, WEST) == approx({(1, 3, 1, 0, 0): 0.8, (1, 4, 1, 0, 0): 0.1, (1, 2, 1, 0, 0): 0.1})
+    assert distribution(world, beside_entry, WEST) == approx(
+        {(1, 3, 1, 0, 0): 0.8, (1, 4, 1, 0, 0): 0.1, (1, 2, 1, 0, 0): 0.1}
+    )
     on_entry = world.make_state(1, 3, 0, key=(2, 2))
     assert distribution(world, on_entry, EAST) == approx({(1, 3, 1, 0, 0): 0.8, (1, 3, 0, 0, 0): 0.2})
     # Room 0's entry (0, 2) from (1, 2) going south.
     above_entry = world.make_state(0, 1, 2, key=(4, 4))
-    assert distribution(world, above_entry, SOUTH) == approx({(0, 1, 2, 0, 0): 0.8, (0, 1, 3, 0, 0): 0.1, (0, 1, 1, 0, 0): 0.1})
+    assert distribution(world, above_entry, SOUTH) == approx(
+        {(0, 1, 2, 0, 0): 0.8, (0, 1, 3, 0, 0): 0.1, (0, 1, 1, 0, 0): 0.1}
+    )
 
 
 @pytest.mark.parametrize(
@@ -148,7 +154,8 @@ def test_leaving_through_the_open_door(world, code_world, room, door, exit_actio
         assert (arrived[:, HAVE_KEY] == next_has_key).all() and (arrived[:, DOOR_OPEN] == 0).all()
         assert (arrived[:, DOOR_SENSORS] == 0).all()
         # The reward is paid exactly on these outcomes.
-        rewards = env_world.task_reward(state.expand_as(outcomes[0]), torch.full((outcomes.shape[1],), exit_action), outcomes[0])
+        actions = torch.full((outcomes.shape[1],), exit_action)
+        rewards = env_world.task_reward(state.expand_as(outcomes[0]), actions, outcomes[0])
         assert torch.equal(rewards.bool() & mask[0], left & mask[0])
 
 
@@ -291,7 +298,8 @@ def test_step_samples_match_the_exact_distribution(preset, parts, action):
 def test_key_redraw_is_uniform_and_the_room_is_entered(world):
     state = world.make_state(0, 5, 6, have_key=True, door_open=True)
     samples = 60_000
-    next_states, rewards = world.step(state.expand(samples, -1), torch.full((samples,), EAST), torch.Generator().manual_seed(3))
+    actions = torch.full((samples,), EAST)
+    next_states, rewards = world.step(state.expand(samples, -1), actions, torch.Generator().manual_seed(3))
     entered = next_states[:, ROOM_ID] == 1
     assert torch.equal(rewards.bool(), entered)
     keys = world.state_index(next_states[entered])

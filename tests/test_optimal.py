@@ -79,7 +79,7 @@ def test_shortest_paths_bound_the_first_reward(world, deterministic_world, solut
     assert optimal_task_reward(world, 8) == 0.0
     best_start = world.make_state(0, 2, 5, key=(2, 5))
     assert value(solution, world, best_start, 9) > 0.0
-    assert float(optimal_task_values(deterministic_world, 9).values[9, deterministic_world.state_index(best_start)]) == 1.0
+    assert value(optimal_task_values(deterministic_world, 9), deterministic_world, best_start, 9) == 1.0
 
 
 def test_values_grow_with_the_horizon_by_at_most_one_per_step(solution):
@@ -92,8 +92,11 @@ def test_rewards_of_longer_horizons_are_consistent(world):
     short, long = optimal_task_values(world, 60), optimal_task_values(world, 120)
     # Backups do not depend on the final horizon: the first 60 rows agree.
     assert torch.allclose(short.values, long.values[:61])
-    assert optimal_task_reward(world, 120) == pytest.approx(float(long.values[120, world.initial_state_indices()].mean()))
-    assert optimal_task_reward(world, 120) > optimal_task_reward(world, 60) > 0.0
+    # optimal_task_reward averages over the start distribution: room 0, no key, the 900 cells.
+    start_values = long.values[:, world.initial_state_indices()].mean(dim=1)
+    reward = optimal_task_reward(world, 120)
+    assert reward == pytest.approx(float(start_values[120]))
+    assert reward > float(start_values[60]) > 0.0
 
 
 @pytest.mark.parametrize("preset, horizon", [("paper", 1000), ("texplore_code", 300)])
