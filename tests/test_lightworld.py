@@ -295,6 +295,19 @@ def test_step_samples_match_the_exact_distribution(preset, parts, action):
     assert chisquare(counts, wrong_probs * samples).pvalue < 1e-10
 
 
+@pytest.mark.parametrize("preset", ["paper", "texplore_code"])
+def test_every_sampled_step_lies_in_the_support_of_its_distribution(preset):
+    env_world = LightWorld(preset)
+    generator = torch.Generator().manual_seed(1)
+    states = env_world.sample_valid_states(5000, generator)
+    actions = torch.randint(0, 6, (5000,), generator=generator)
+    next_states, rewards = env_world.step(states, actions, generator)
+    outcomes, probs, mask = env_world.transition_distribution(states, actions)
+    in_support = ((outcomes == next_states.unsqueeze(1)).all(dim=2) & mask).any(dim=1)
+    assert in_support.all()
+    assert torch.equal(rewards, env_world.task_reward(states, actions, next_states))
+
+
 def test_key_redraw_is_uniform_and_the_room_is_entered(world):
     state = world.make_state(0, 5, 6, have_key=True, door_open=True)
     samples = 60_000
