@@ -1,0 +1,108 @@
+"""TEXPLORE-VANIR (paper section 3): learn a factored forest model, plan on it with UCT for the
+variance and novelty rewards (plus any task reward), act, add the experience, refit, repeat."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from vanir_torch.agents.base import Agent
+from vanir_torch.environment import EnvSpec
+from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
+from vanir_torch.model.soft import SoftForest, SoftForestConfig
+from vanir_torch.planner import PlannerConfig, UCTPlanner
+from vanir_torch.rewards import REWARD_SCALES, RewardScale, RewardWeights
+from vanir_torch.simulator import ExternalReward, LearnedModelSimulator, SeenStateActions
+
+FOREST_TYPES = ("hard", "soft")
+
+
+@dataclass(frozen=True)
+class TexploreVanirConfig:
+    """Hyperparameters of TEXPLORE-VANIR; v and n are the paper's reward coefficients."""
+
+    variance_weight: float = 1.0
+    """v, the coefficient of the variance reward D(s, a)."""
+    novelty_weight: float = 3.0
+    """n, the coefficient of the novelty reward delta(s, a); (v, n) = (1, 3) is the paper's best."""
+    forest: Literal["hard", "soft"] = "hard"
+    """the trees of every feature's forest: "hard" (C4.5-style, paper) or "soft" (differentiable)."""
+    reward_scale: RewardScale = "texplore_code"
+    """"texplore_code" (authors' scaling, both rewards in [0, 1]) or "literal" (paper eqs. 3, 5)."""
+    model: FactoredModelConfig = field(default_factory=FactoredModelConfig)
+    """the factored forest model (trees per forest, sample rate w, refit policy)."""
+    soft_forest: SoftForestConfig = field(default_factory=SoftForestConfig)
+    """the soft trees' training schedule, used when forest = "soft"."""
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    """the UCT planning budget and constants."""
+
+    def __post_init__(self) -> None:
+        RewardWeights(self.variance_weight, self.novelty_weight)  # validates both weights
+        if self.forest not in FOREST_TYPES:
+            raise ValueError(f"forest must be one of {', '.join(FOREST_TYPES)}, got {self.forest!r}")
+        if self.reward_scale not in REWARD_SCALES:
+            raise ValueError(f"reward_scale must be one of {', '.join(REWARD_SCALES)}, got {self.reward_scale!r}")
+        if self.variance_weight > 0 and self.model.num_trees < 2:
+            raise ValueError(f"the variance reward needs >= 2 trees per forest, got num_trees={self.model.num_trees}")
+
+
+class TexploreVanirAgent(Agent):
+    """B TEXPLORE-VANIR agents: one forest model, seen set and UCT value table per trial."""
+
+    def __init__(
+        self,
+        config: TexploreVanirConfig,
+        spec: EnvSpec,
+        num_trials: int,
+        seed: int,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        self.config, self.spec, self.num_trials = config, spec, num_trials
+        self.device = torch.device(device)
+        forest = None
+        if config.forest == "soft":
+            forest = SoftForest(replace(config.soft_forest, num_trees=config.model.num_trees), device=self.device)
+        low, high = spec.feature_low.to(self.device), spec.feature_high.to(self.device)
+        self.model = FactoredForestModel(
+            config.model, num_trials, spec.num_features, spec.num_actions, low, high, seeds=seed, forest=forest,
+            device=self.device,
+        )
+        self.seen = SeenStateActions(num_trials, spec.num_features, config.model.max_experiences, self.device)
+        self.learning = True
+        self._last_log: dict[str, Tensor] = {}
+        self.set_task(external_reward=None, intrinsic=True, learn=True)
+
+    def set_task(self, external_reward: ExternalReward | None, intrinsic: bool, learn: bool) -> None:
+        """Plan for v * D + n * delta (if intrinsic) + external; a new reward starts a new value table."""
+        config = self.config
+        weights = RewardWeights(
+            variance=config.variance_weight if intrinsic else 0.0,
+            novelty=config.novelty_weight if intrinsic else 0.0,
+            external=1.0,
+        )
+        self.simulator = LearnedModelSimulator(
+            self.model, self.seen, weights, self.spec.feature_low.to(self.device),
+            self.spec.feature_high.to(self.device), config.reward_scale, external_reward,
+        )
+        self.planner = UCTPlanner(config.planner, self.num_trials, self.spec.num_actions, self.device)
+        self.learning = learn
+
+    def act(self, states: Tensor, generator: torch.Generator) -> Tensor:
+        actions = self.planner.act(self.simulator, states, generator)
+        intrinsic = self.simulator.intrinsic_rewards(states[:, None], actions[:, None])
+        self._last_log = {"variance_reward": intrinsic.variance[:, 0], "novelty_reward": intrinsic.novelty[:, 0]}
+        return actions
+
+    def observe(self, states: Tensor, actions: Tensor, next_states: Tensor, rewards: Tensor) -> None:
+        if not self.learning:
+            return
+        self.model.add(states, actions, next_states)
+        self.seen.add(states, actions)
+        changed = self.model.fit()
+        self.planner.on_model_change(changed)
+
+    def step_log(self) -> dict[str, Tensor]:
+        return self._last_log

@@ -1,0 +1,106 @@
+"""What an agent needs to know about an environment, and batched access to any gymnasium env.
+
+Agents and the experiment loop talk to a *batched environment*: an object with
+`initial_states(B, generator) -> [B, F]` and `step(states [B, F], actions [B], generator) ->
+(next_states [B, F], rewards [B])`. `envs.lightworld.LightWorld` is one natively (tensor dynamics);
+`GymBatchEnv` makes one of any gymnasium env with a `Discrete` action space and a flat `Box` or
+`MultiDiscrete` observation space, by running B copies of it side by side.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium
+import numpy as np
+import torch
+from torch import Tensor
+
+from vanir_torch.model.base import round_to_grid
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """The shape of a factored domain: its features, their ranges, and its actions."""
+
+    num_features: int
+    """F, the number of state features."""
+    num_actions: int
+    """A, the number of discrete actions."""
+    feature_low: Tensor
+    """[F] the smallest value of each feature."""
+    feature_high: Tensor
+    """[F] the largest value of each feature."""
+
+    @property
+    def feature_range(self) -> Tensor:
+        """[F] high - low, the scale of the novelty reward."""
+        return self.feature_high - self.feature_low
+
+    @classmethod
+    def of(cls, env) -> "EnvSpec":
+        """The spec of a batched environment (LightWorld, GymBatchEnv)."""
+        return cls(env.num_features, env.num_actions, env.feature_low, env.feature_high)
+
+    @classmethod
+    def from_spaces(cls, observation_space: gymnasium.Space, action_space: gymnasium.Space) -> "EnvSpec":
+        """Read the spec off gymnasium spaces; anything but Discrete actions and a flat Box or
+        MultiDiscrete observation raises ValueError."""
+        if not isinstance(action_space, gymnasium.spaces.Discrete):
+            raise ValueError(f"the action space must be gymnasium.spaces.Discrete, got {action_space}")
+        if isinstance(observation_space, gymnasium.spaces.Box) and len(observation_space.shape) == 1:
+            low = np.asarray(observation_space.low, dtype=np.float64)
+            high = np.asarray(observation_space.high, dtype=np.float64)
+            if not (np.isfinite(low).all() and np.isfinite(high).all()):
+                raise ValueError(f"the Box observation space needs finite bounds, got low={low}, high={high}")
+        elif isinstance(observation_space, gymnasium.spaces.MultiDiscrete) and len(observation_space.shape) == 1:
+            low = np.zeros(observation_space.shape, dtype=np.float64)
+            high = np.asarray(observation_space.nvec, dtype=np.float64) - 1
+        else:
+            raise ValueError(
+                f"the observation space must be a flat Box or MultiDiscrete, got {observation_space}"
+            )
+        to_tensor = lambda values: round_to_grid(torch.tensor(values, dtype=torch.float32))  # noqa: E731
+        return cls(int(low.shape[0]), int(action_space.n), to_tensor(low), to_tensor(high))
+
+
+class GymBatchEnv:
+    """B copies of a gymnasium env behind the batched interface (states as float32 tensors).
+
+    Gymnasium envs hold their own state, so `step` checks that it is handed the states it
+    returned last: the batched interface is for simulation from arbitrary states only with
+    tensor dynamics such as LightWorld's. Episodes that end are reset in place.
+    """
+
+    def __init__(self, env_id: str, num_trials: int, seed: int, device: torch.device | str = "cpu", **make_kwargs):
+        self.envs = [gymnasium.make(env_id, **make_kwargs) for _ in range(num_trials)]
+        spec = EnvSpec.from_spaces(self.envs[0].observation_space, self.envs[0].action_space)
+        self.num_features, self.num_actions = spec.num_features, spec.num_actions
+        self.feature_low, self.feature_high = spec.feature_low.to(device), spec.feature_high.to(device)
+        self.seed = seed
+        self.device = torch.device(device)
+        self._current: Tensor | None = None
+
+    def _to_tensor(self, observations: list) -> Tensor:
+        stacked = torch.tensor(np.stack([np.asarray(o, dtype=np.float32) for o in observations]), device=self.device)
+        return round_to_grid(stacked)
+
+    def initial_states(self, batch_size: int, generator: torch.Generator | None = None) -> Tensor:
+        if batch_size != len(self.envs):
+            raise ValueError(f"GymBatchEnv holds {len(self.envs)} envs, asked for {batch_size} initial states")
+        observations = [env.reset(seed=self.seed + index)[0] for index, env in enumerate(self.envs)]
+        self._current = self._to_tensor(observations)
+        return self._current
+
+    def step(self, states: Tensor, actions: Tensor, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+        if self._current is None or not torch.equal(states, self._current):
+            raise ValueError("GymBatchEnv.step must be given the states it returned last (gym envs keep their own state)")
+        observations, rewards = [], []
+        for env, action in zip(self.envs, actions.tolist()):
+            observation, reward, terminated, truncated, _ = env.step(int(action))
+            if terminated or truncated:
+                observation, _ = env.reset()
+            observations.append(observation)
+            rewards.append(float(reward))
+        self._current = self._to_tensor(observations)
+        return self._current, torch.tensor(rewards, device=self.device)
