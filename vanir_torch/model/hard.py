@@ -462,13 +462,13 @@ class HardForest(Forest):
         split_input = trees.split_input.reshape(-1).clamp_min(0)  # leaves test input 0 against +inf
         threshold = trees.threshold.reshape(-1)
         is_equality = trees.is_equality.reshape(-1)
-        left, right = trees.left.reshape(-1), trees.right.reshape(-1)
+        children = torch.stack([trees.left, trees.right], dim=3).reshape(-1)  # [2 * G * m * M]: left, right
         node = tree_base.expand(groups, queries, trees_per_group).contiguous()  # [G, Q, m]
         for _ in range(trees.depth):  # one gather step per level; leaves map to themselves
             value = inputs.gather(2, split_input[node]).float()
             test_value = threshold[node]
-            goes_left = torch.where(is_equality[node], value == test_value, value <= test_value)
-            node = tree_base + torch.where(goes_left, left[node], right[node])
+            goes_right = torch.where(is_equality[node], value != test_value, value > test_value)
+            node = tree_base + children[2 * node + goes_right]
         num_classes = trees.distribution.shape[3]
         leaf = trees.distribution.reshape(-1, num_classes)[node]  # [G, Q, m, K]
         return leaf.permute(0, 2, 1, 3)
