@@ -18,7 +18,7 @@ from vanir_torch.model.soft import (
 )
 
 # Small trees and short anneals keep the file fast; the defaults are exercised on Light World.
-FAST = SoftForestConfig(depth=3, steps=120)
+FAST = SoftForestConfig(depth=3, steps=80)
 
 
 def threshold_problem(num_groups: int, num_samples: int, num_inputs: int, seed: int):
@@ -42,6 +42,12 @@ def fitted_threshold_forest(config: SoftForestConfig = FAST, num_groups: int = 3
     class_mask = torch.ones(num_groups, 2, dtype=torch.bool)
     forest.fit(inputs[:, :300], targets[:, :300], tree_mask, class_mask, torch.arange(num_groups) + 100)
     return forest, inputs, targets, tree_mask, class_mask
+
+
+@pytest.fixture(scope="module")
+def threshold_forest():
+    """One fitted forest shared by the tests that only read it."""
+    return fitted_threshold_forest()
 
 
 @settings(max_examples=20, deadline=None)
@@ -95,8 +101,8 @@ def test_hand_made_tree_routes_exactly():
     torch.testing.assert_close(soft.sum(-1), torch.ones(1, 1, 4))
 
 
-def test_learns_a_threshold_to_high_accuracy_soft_and_hard():
-    forest, inputs, targets, _, _ = fitted_threshold_forest()
+def test_learns_a_threshold_to_high_accuracy_soft_and_hard(threshold_forest):
+    forest, inputs, targets, _, _ = threshold_forest
     held_out_inputs, held_out_targets = inputs[:, 300:], targets[:, 300:]
     for hard in (False, True):
         forest_probs = forest.predict(held_out_inputs, hard=hard).mean(dim=1)  # [G, Q, K]
@@ -104,8 +110,8 @@ def test_learns_a_threshold_to_high_accuracy_soft_and_hard():
         assert accuracy > 0.95, f"hard={hard}: accuracy {accuracy:.3f}"
 
 
-def test_annealed_routing_is_the_hard_routing():
-    forest, inputs, _, _, _ = fitted_threshold_forest()
+def test_annealed_routing_is_the_hard_routing(threshold_forest):
+    forest, inputs, _, _, _ = threshold_forest
     # Continuous queries: no query sits exactly on a threshold, where the soft limit is 1/2.
     queries = inputs[:, 300:] + 0.37 * torch.rand(inputs[:, 300:].shape, generator=torch.Generator().manual_seed(5))
     hard_routing = forest.leaf_probabilities(queries, hard=True)
@@ -119,7 +125,7 @@ def test_annealed_routing_is_the_hard_routing():
 
 @pytest.mark.parametrize("warm_start", [False, True])
 def test_refit_leaves_other_groups_untouched_and_relearns_the_refitted(warm_start):
-    config = SoftForestConfig(depth=3, steps=120, warm_start=warm_start, warm_start_steps=60)
+    config = SoftForestConfig(depth=3, steps=80, warm_start=warm_start, warm_start_steps=40)
     forest, inputs, targets, tree_mask, class_mask = fitted_threshold_forest(config)
     queries = inputs[:, 300:]
     before = forest.predict(queries).clone()
@@ -211,3 +217,47 @@ def test_bad_input_raises_value_error_naming_the_value():
         SoftForestConfig(depth=0)
     with pytest.raises(ValueError, match="optimiser"):
         SoftForestConfig(optimiser="lbfgs")
+
+
+def lightworld_transitions(num_train: int, num_test: int, seed: int):
+    """Random-agent transitions of Light World (uniform valid states, uniform actions).
+
+    Returns inputs [n, 23] (state, one-hot action), change-class targets [17, n], the held-out
+    exact classes [17, T] (the first outcome's change), deterministic [T, 17] (the feature's
+    change is the same in every outcome) and class_mask [17, K]; n = num_train, T = num_test.
+    """
+    from envs.lightworld import LightWorld
+    from vanir_torch.model.base import round_to_grid
+
+    env = LightWorld(preset="paper")
+    generator = torch.Generator().manual_seed(seed)
+    states = env.sample_valid_states(num_train + num_test, generator)
+    actions = torch.randint(0, 6, (num_train + num_test,), generator=generator)
+    next_states, _ = env.step(states, actions, generator)
+    inputs = torch.cat([states, torch.nn.functional.one_hot(actions, 6).float()], dim=1)
+    train_changes = round_to_grid(next_states[:num_train] - states[:num_train])  # [N, 17]
+    outcomes, _, outcome_mask = env.transition_distribution(states[num_train:], actions[num_train:])
+    exact_changes = round_to_grid(outcomes - states[num_train:, None])  # [T, outcomes, 17]
+    deterministic = ((exact_changes == exact_changes[:, :1]) | ~outcome_mask[..., None]).all(dim=1)
+    # The vocabulary of feature i: every change value seen in training or held out.
+    all_changes = torch.cat([train_changes, exact_changes[:, 0]], dim=0).T  # [17, N + T]
+    vocabularies = [torch.unique(row, return_inverse=True) for row in all_changes]
+    num_classes = max(len(values) for values, _ in vocabularies)
+    class_mask = torch.stack([torch.arange(num_classes) < len(values) for values, _ in vocabularies])
+    classes = torch.stack([index for _, index in vocabularies])  # [17, N + T]
+    return inputs[:num_train], classes[:, :num_train], classes[:, num_train:], inputs[num_train:], deterministic, class_mask
+
+
+def test_lightworld_deterministic_changes_are_predicted_accurately():
+    # Measured: 0.979 of the held-out deterministic (state-action, feature) changes at depth 5,
+    # 100 steps, N = 400 (docs/soft_trees.md); the bound leaves room for other seeds.
+    config = SoftForestConfig(depth=5, steps=100)
+    inputs, targets, held_out_classes, held_out_inputs, deterministic, class_mask = lightworld_transitions(400, 500, 0)
+    num_features = targets.shape[0]
+    tree_mask = torch.rand(num_features, config.num_trees, 400, generator=torch.Generator().manual_seed(1)) < 0.55
+    forest = SoftForest(config)
+    forest.fit(inputs.expand(num_features, -1, -1), targets, tree_mask, class_mask, torch.arange(num_features))
+    predicted = forest.predict(held_out_inputs.expand(num_features, -1, -1), hard=True).mean(dim=1).argmax(-1)
+    correct = (predicted == held_out_classes).T  # [T, 17]
+    accuracy = correct[deterministic].float().mean()
+    assert accuracy > 0.96, f"deterministic-change accuracy {accuracy:.4f}"
