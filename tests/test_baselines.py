@@ -7,6 +7,7 @@ import torch
 from scipy import stats
 
 from envs.lightworld import PICKUP, PRESS, LightWorld
+from vanir_torch.agents.iac import IACAgent, IACConfig, RegionTreeModel, best_split, learning_progress
 from vanir_torch.agents.least_taken import LeastTakenAgent, LeastTakenConfig, least_taken_actions
 from vanir_torch.agents.random_agent import RandomAgent, RandomAgentConfig
 from vanir_torch.environment import EnvSpec
@@ -54,10 +55,12 @@ def make_agent(kind, spec, num_trials, seed=0):
         return RandomAgent(RandomAgentConfig("tabular", SMALL_MODEL), spec, num_trials, seed)
     if kind == "least_taken":
         return LeastTakenAgent(LeastTakenConfig(SMALL_MODEL), spec, num_trials, seed)
+    if kind == "iac":  # a low split threshold, so that 30 steps grow a tree
+        return IACAgent(IACConfig(split_threshold=6, max_experiences=64), spec, num_trials, seed)
     raise AssertionError(kind)
 
 
-@pytest.mark.parametrize("kind", ["random", "tabular", "least_taken"])
+@pytest.mark.parametrize("kind", ["random", "tabular", "least_taken", "iac"])
 def test_baseline_runs_light_world_and_its_model_predicts_distributions(world, kind):
     agent = make_agent(kind, EnvSpec.of(world), num_trials=3)
     states, actions, _ = run_steps(agent, world, num_trials=3, steps=30)
@@ -123,3 +126,122 @@ def test_least_taken_agent_counts_per_exact_state(world):
     # An unseen state has all counts 0.
     fresh = torch.stack([world.make_state(room=0, ns=1, ew=1, key=(1, 2))] * 2)
     assert agent.state_counts(fresh).tolist() == [[0] * 6, [0] * 6]
+
+
+def test_iac_grows_regions_on_light_world(world):
+    agent = make_agent("iac", EnvSpec.of(world), num_trials=3)
+    run_steps(agent, world, num_trials=3, steps=30)
+    assert (agent.model.num_leaves() >= 3).all()  # 30 exemplars, at most 6 per leaf before it splits
+    assert (agent.model.region_sizes() <= 6).all()
+    assert agent.step_log()["num_regions"].shape == (3,)
+
+
+def test_best_split_finds_the_variance_minimising_cut():
+    x = torch.tensor([4.0, 0.0, 5.0, 2.0, 1.0, 3.0])
+    noise = torch.tensor([3.0, 1.0, 4.0, 1.0, 5.0, 9.0])
+    inputs = torch.stack([torch.stack([x, noise], dim=1)] * 3)  # [G=3, N=6, D=2]
+    outputs = torch.stack([
+        (x >= 3).float(),  # a step at x = 3: cut between 2 and 3 on dimension 0
+        (noise > 3.5).float(),  # a step in the second dimension: cut between 3 and 4
+        (x >= 3).float(),
+    ]).unsqueeze(2)
+    mask = torch.ones(3, 6, dtype=torch.bool)
+    mask[2] = torch.tensor([False, True, False, True, True, False])  # x in {0, 2, 1}, all outputs 0
+    dims, cuts, found = best_split(inputs, outputs, mask)
+    assert found.tolist() == [True, True, True]
+    assert dims[:2].tolist() == [0, 1] and cuts[:2].tolist() == [2.5, 3.5]
+    # Group 2: every cut scores 0; the most balanced one wins (dimension 0, between 0 and 1 or
+    # 1 and 2 are equally balanced with 3 points: the first, 0.5; dimension 1 has values {1, 1, 5}).
+    assert dims[2].item() == 0 and cuts[2].item() == 0.5
+    same = best_split(torch.ones(1, 4, 2), torch.rand(1, 4, 1), torch.ones(1, 4, dtype=torch.bool))
+    assert same[2].tolist() == [False]  # no two distinct inputs: no split
+
+
+def test_region_splits_at_the_hand_cut_and_routes_by_it():
+    spec = EnvSpec(1, 2, torch.tensor([0.0]), torch.tensor([10.0]))
+    model = RegionTreeModel(IACConfig(split_threshold=5), 1, 1, 2, spec.feature_low, spec.feature_high)
+    for value in [4.0, 0.0, 5.0, 2.0, 1.0, 3.0]:
+        state = torch.tensor([[value]])
+        model.add(state, torch.tensor([0]), state + float(value >= 3))  # change 0 below 3, +1 from 3
+        model.fit()
+    assert model.num_leaves().tolist() == [2]
+    assert model.split_dim[0, 0].item() == 0 and model.cut[0, 0].item() == 2.5
+    leaves = model.leaves(torch.tensor([[[2.0], [3.0], [0.0], [9.0]]]), torch.zeros(1, 4, dtype=torch.long))
+    assert leaves[0, 0] == leaves[0, 2] and leaves[0, 1] == leaves[0, 3] and leaves[0, 0] != leaves[0, 1]
+    # Each leaf's predictor extrapolates its own rule to unseen states.
+    states = torch.tensor([[[0.5], [8.0]]])
+    prediction = model.predict(states, torch.zeros(1, 2, dtype=torch.long))
+    assert torch.equal(prediction.probability(states, states + torch.tensor([[[0.0], [1.0]]])), torch.ones(1, 2))
+
+
+def test_region_predictor_gives_empirical_frequencies_and_errors_before_learning():
+    model = RegionTreeModel(IACConfig(), 1, 2, 2, torch.zeros(2), torch.full((2,), 10.0))
+    state, action = torch.tensor([[1.0, 1.0]]), torch.tensor([1])
+    query = state.unsqueeze(1)
+    assert torch.equal(model.predict(query, action.unsqueeze(1)).probability(query, query), torch.ones(1, 1))
+    for outcome in ([2.0, 1.0], [2.0, 1.0], [2.0, 1.0], [0.0, 1.0]):
+        model.add(state, action, torch.tensor([outcome]))
+    # The first exemplar: feature 0 changed (predicted probability 0), feature 1 did not (1).
+    # The fourth: feature 0 went -1 (never seen: 0), feature 1 as predicted.
+    assert torch.allclose(model.errors[0, :4], torch.tensor([0.5, 0.0, 0.0, 0.5]))
+    prediction = model.predict(query, action.unsqueeze(1))
+    up = prediction.feature_probability(query, torch.tensor([[[2.0, 1.0]]]))
+    assert torch.allclose(up, torch.tensor([[[0.75, 1.0]]]))
+    # A state never seen with this action takes the nearest exemplar's distribution; another
+    # action, never taken, also takes the (only) exemplars' distribution in the region.
+    near = torch.tensor([[[1.0, 2.0]]])
+    assert torch.allclose(model.predict(near, action.unsqueeze(1)).feature_probability(
+        near, near + torch.tensor([1.0, 0.0])), torch.tensor([[[0.75, 1.0]]]))
+    other = torch.tensor([[0]])
+    assert torch.allclose(model.predict(query, other).feature_probability(
+        query, query + torch.tensor([1.0, 0.0])), torch.tensor([[[0.75, 1.0]]]))
+
+
+def test_learning_progress_on_a_hand_made_error_curve():
+    # Region 0: 1.0 .. 0.5 (6 errors), region 1: 2 errors, region 2: 0.5, 0.5, 0.1, 0.3; interleaved.
+    errors = torch.tensor([[1.0, 0.5, 0.9, 0.7, 0.5, 0.8, 0.1, 0.7, 0.6, 0.3, 0.5, 0.2]])
+    regions = torch.tensor([[0, 2, 0, 1, 2, 0, 2, 0, 0, 2, 0, 1]])
+    progress = learning_progress(errors, regions, num_regions=4, window=2, delay=2)
+    # Region 0: mean(0.8, 0.7) - mean(0.6, 0.5) = 0.2; region 1: 2 errors <= delay: 0;
+    # region 2: mean(0.5, 0.5) - mean(0.1, 0.3) = 0.3; region 3: empty.
+    assert torch.allclose(progress, torch.tensor([[0.2, 0.0, 0.3, 0.0]]))
+    # Windows reach past the curve's start: the delayed mean uses what there is.
+    progress = learning_progress(errors, regions, num_regions=4, window=3, delay=4)
+    assert torch.allclose(progress, torch.tensor([[(1.0 + 0.9) / 2 - (0.7 + 0.6 + 0.5) / 3, 0.0, 0.0, 0.0]]))
+
+
+def test_iac_prefers_the_action_whose_region_error_decreases_fastest():
+    spec = EnvSpec(1, 3, torch.tensor([0.0]), torch.tensor([10.0]))
+    config = IACConfig(split_threshold=5, smoothing_window=2, progress_delay=2, random_action_prob=0.0)
+    agent = IACAgent(config, spec, num_trials=2, seed=0)
+    curves = {  # per action: trial 0's errors, trial 1's errors (trial 1 swaps actions 0 and 2)
+        0: ([1.0, 0.8, 0.6, 0.4, 0.2, 0.1, 0.05, 0.0], [0.3] * 8),
+        1: ([0.5 - 0.01 * i for i in range(8)], [0.5 - 0.01 * i for i in range(8)]),
+        2: ([0.3] * 8, [1.0, 0.8, 0.6, 0.4, 0.2, 0.1, 0.05, 0.0]),
+    }
+    state = torch.full((2, 1), 5.0)
+    for step in range(8):
+        for action in range(3):
+            # The outcome depends on the action only, so the regions split by action.
+            next_state = state + (1.0 - action)
+            errors = torch.tensor([curves[action][0][step], curves[action][1][step]])
+            agent.model.record(state, torch.full((2,), action), next_state, errors)
+            agent.model.fit()
+    progress = agent.action_progress(state)
+    assert torch.allclose(progress, torch.tensor([[0.125, 0.02, 0.0], [0.0, 0.02, 0.125]]))
+    generator = torch.Generator().manual_seed(0)
+    assert agent.act(state, generator).tolist() == [0, 2]
+
+
+def test_iac_random_action_probability_one_is_uniform(world):
+    agent = IACAgent(IACConfig(random_action_prob=1.0, max_experiences=1), EnvSpec.of(world), 600, 0)
+    generator = torch.Generator().manual_seed(5)
+    states = world.initial_states(600, generator)
+    draws = torch.cat([agent.act(states, generator) for _ in range(10)])
+    assert stats.chisquare(torch.bincount(draws, minlength=6).numpy()).pvalue > 1e-3
+
+
+@pytest.mark.parametrize("field, value", [("split_threshold", 0), ("random_action_prob", 1.5), ("progress_delay", 0)])
+def test_iac_config_rejects_bad_values(field, value):
+    with pytest.raises(ValueError, match=field):
+        IACConfig(**{field: value})
