@@ -1,0 +1,198 @@
+"""The paper's model-accuracy metric (section 4) and the exact reference models it is checked with.
+
+Every `interval` steps, a model is asked for the next-state distributions of a fixed sample of
+state-actions (states uniform over the valid states, actions uniform), and its predictions are
+compared with the exact distributions. The accuracy is `1 - mean total-variation error`, in two
+versions:
+
+* **per-feature**: the mean over features of the TV distance between the predicted and the true
+  marginal distribution of the feature's next value;
+* **joint**: the TV distance between the predicted joint distribution of the next state (the product
+  of the per-feature predictions, as the planner samples it) and the true joint distribution.
+
+A factored model cannot be better on the joint version than the product of the true marginals,
+because Light World's moves correlate the two position features; `ExactMarginalModel` is that model,
+so its joint accuracy is the ceiling drawn beside the curves.
+
+The sample is drawn once per run (from `seed`) and shared by all trials, so differences between trials
+are differences between their models, not between their test sets.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from vanir_torch.model.base import FactoredPrediction, TransitionModel, round_to_grid
+
+
+@dataclass
+class _Pairs:
+    """A flat list of (query, something) pairs with the true probability of each."""
+
+    query: Tensor  # [P] index into the sample
+    probability: Tensor  # [P] float64
+
+
+class AccuracyProbe:
+    """A fixed sample of state-actions with their exact next-state distributions, to score models.
+
+    world: an environment with `sample_valid_states`, `num_actions` and the exact
+    `transition_distribution(states [N, F], actions [N]) -> (outcomes [N, K, F], probs [N, K], mask)`.
+    """
+
+    def __init__(self, world, num_samples: int = 5000, seed: int = 0, chunk_size: int = 500) -> None:
+        if num_samples < 1:
+            raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+        generator = torch.Generator(device="cpu").manual_seed(seed)
+        self.states = world.sample_valid_states(num_samples, generator)  # [S, F]
+        self.actions = torch.randint(world.num_actions, (num_samples,), generator=generator).to(self.states.device)
+        self.chunk_size = chunk_size
+        outcomes, probs, mask = world.transition_distribution(self.states, self.actions)
+        self._joint_pairs(outcomes, probs, mask)
+        self._marginal_pairs(outcomes, probs, mask)
+
+    @property
+    def num_samples(self) -> int:
+        return self.states.shape[0]
+
+    def _joint_pairs(self, outcomes: Tensor, probs: Tensor, mask: Tensor) -> None:
+        """Every (query, possible next state) with its probability, flattened."""
+        query, slot = mask.nonzero(as_tuple=True)
+        self.joint = _Pairs(query, probs[query, slot].double())
+        self.joint_change = round_to_grid(outcomes[query, slot] - self.states[query])  # [P, F]
+
+    def _marginal_pairs(self, outcomes: Tensor, probs: Tensor, mask: Tensor) -> None:
+        """Every (query, feature, possible change of the feature) with its marginal probability."""
+        num_features = self.states.shape[1]
+        change = round_to_grid(outcomes - self.states[:, None, :])  # [S, K, F]
+        query, slot = mask.nonzero(as_tuple=True)
+        query = query[:, None].expand(-1, num_features).reshape(-1)
+        feature = torch.arange(num_features, device=change.device).repeat(slot.shape[0])
+        value = change[mask].reshape(-1)
+        weight = probs[mask].double()[:, None].expand(-1, num_features).reshape(-1)
+        keys = torch.stack([query, feature, value.view(torch.int32).long()], dim=1)
+        unique_keys, inverse = torch.unique(keys, dim=0, return_inverse=True)
+        marginal = torch.zeros(unique_keys.shape[0], dtype=torch.float64, device=change.device)
+        marginal.index_add_(0, inverse, weight)
+        self.marginal = _Pairs(unique_keys[:, 0], marginal)
+        self.marginal_feature = unique_keys[:, 1]
+        self.marginal_value = unique_keys[:, 2].int().view(torch.float32)
+
+    def accuracy(self, model: TransitionModel) -> dict[str, Tensor]:
+        """Score a model on the sample: {"joint": [B], "per_feature": [B]} accuracies in [0, 1]."""
+        batch = model.num_trials
+        joint_error = torch.zeros(batch, dtype=torch.float64, device=self.states.device)
+        feature_error = torch.zeros_like(joint_error)
+        for start in range(0, self.num_samples, self.chunk_size):
+            stop = min(start + self.chunk_size, self.num_samples)
+            states = self.states[start:stop].expand(batch, -1, -1)
+            prediction = model.predict(states, self.actions[start:stop].expand(batch, -1))
+            joint_error += self._joint_error(prediction, start, stop).sum(dim=1)
+            feature_error += self._feature_error(prediction, start, stop).sum(dim=1)
+        num_features = self.states.shape[1]
+        return {
+            "joint": (1.0 - joint_error / self.num_samples).float(),
+            "per_feature": (1.0 - feature_error / (self.num_samples * num_features)).float(),
+        }
+
+    def _joint_error(self, prediction: FactoredPrediction, start: int, stop: int) -> Tensor:
+        """TV distance of each query's predicted joint distribution, [B, stop - start]."""
+        in_chunk = (self.joint.query >= start) & (self.joint.query < stop)
+        query = self.joint.query[in_chunk] - start
+        change = self.joint_change[in_chunk]  # [P, F]
+        mean = prediction.mean()[:, query]  # [B, P, F, K]
+        matches = (change[None, :, :, None] == prediction.change_values[:, None]) & prediction.class_mask[:, None]
+        predicted = (mean * matches).sum(dim=3).double().prod(dim=2)  # [B, P]
+        return _total_variation(predicted, self.joint.probability[in_chunk], query, stop - start)
+
+    def _feature_error(self, prediction: FactoredPrediction, start: int, stop: int) -> Tensor:
+        """Sum over features of each query's per-feature TV distance, [B, stop - start]."""
+        in_chunk = (self.marginal.query >= start) & (self.marginal.query < stop)
+        query = self.marginal.query[in_chunk] - start
+        feature = self.marginal_feature[in_chunk]
+        value = self.marginal_value[in_chunk]
+        mean = prediction.mean()[:, query, feature]  # [B, P, K]
+        vocabulary = prediction.change_values[:, feature]  # [B, P, K]
+        matches = (vocabulary == value[None, :, None]) & prediction.class_mask[:, feature]
+        predicted = (mean * matches).sum(dim=2).double()  # [B, P]
+        # Each (query, feature) row is its own distribution; there are F rows per query.
+        num_features = self.states.shape[1]
+        row = query * num_features + feature
+        per_row = _total_variation(predicted, self.marginal.probability[in_chunk], row, (stop - start) * num_features)
+        return per_row.reshape(-1, stop - start, num_features).sum(dim=2)
+
+
+def _total_variation(predicted: Tensor, true: Tensor, row: Tensor, num_rows: int) -> Tensor:
+    """TV distance per row from the pairs of the true support: predicted, true [B, P] / [P], row [P].
+
+    TV = 1/2 (sum over the true support of |predicted - true| + predicted mass outside it), and the
+    mass outside is 1 - the predicted mass on the support (the predictions are distributions).
+    """
+    batch = predicted.shape[0]
+    gap = torch.zeros(batch, num_rows, dtype=torch.float64, device=predicted.device)
+    gap.index_add_(1, row, (predicted - true[None]).abs())
+    inside = torch.zeros_like(gap).index_add_(1, row, predicted)
+    return 0.5 * (gap + (1.0 - inside).clamp_min(0.0))
+
+
+class ExactMarginalModel(TransitionModel):
+    """The true per-feature marginals of an exact world as a factored model (m = 1 tree).
+
+    Its per-feature accuracy is 1 and its joint accuracy is the ceiling of every factored model.
+    It does not learn: add and fit do nothing.
+    """
+
+    def __init__(self, world, num_trials: int = 1) -> None:
+        self.world, self.num_trials = world, num_trials
+        self.num_features, self.num_actions = world.num_features, world.num_actions
+        # The vocabulary: every change value of each feature over all reachable state-actions.
+        states = world.reachable_states().repeat_interleave(world.num_actions, dim=0)
+        actions = torch.arange(world.num_actions, device=states.device).repeat(world.reachable_states().shape[0])
+        outcomes, _, mask = world.transition_distribution(states, actions)
+        changes = round_to_grid(outcomes - states[:, None, :])[mask]  # [P, F]
+        values = [torch.unique(changes[:, feature]) for feature in range(self.num_features)]
+        width = max(len(v) for v in values)
+        self.change_values = torch.zeros(self.num_features, width, device=states.device)
+        self.class_mask = torch.zeros(self.num_features, width, dtype=torch.bool, device=states.device)
+        for feature, feature_values in enumerate(values):  # once, at construction
+            self.change_values[feature, : len(feature_values)] = feature_values
+            self.class_mask[feature, : len(feature_values)] = True
+
+    def add(self, states: Tensor, actions: Tensor, next_states: Tensor) -> None:
+        pass
+
+    def fit(self) -> Tensor:
+        return torch.zeros(self.num_trials, dtype=torch.bool)
+
+    def predict(self, states: Tensor, actions: Tensor) -> FactoredPrediction:
+        batch, queries, num_features = states.shape
+        outcomes, probs, mask = self.world.transition_distribution(states.reshape(-1, num_features), actions.reshape(-1))
+        change = round_to_grid(outcomes - states.reshape(-1, 1, num_features))  # [N, K_o, F]
+        matches = change[..., None] == self.change_values[None, None]  # [N, K_o, F, K]
+        weights = (probs * mask).float()[:, :, None, None]
+        marginals = (matches.float() * weights).sum(dim=1)  # [N, F, K]
+        tree_probs = marginals.reshape(batch, queries, num_features, 1, -1)
+        expand = lambda table: table[None].expand(batch, -1, -1)  # noqa: E731
+        return FactoredPrediction(tree_probs, expand(self.change_values), expand(self.class_mask))
+
+
+class NoChangeModel(TransitionModel):
+    """Predicts that nothing changes, with certainty: the model of an agent that learned nothing."""
+
+    def __init__(self, num_trials: int, num_features: int, num_actions: int) -> None:
+        self.num_trials, self.num_features, self.num_actions = num_trials, num_features, num_actions
+
+    def add(self, states: Tensor, actions: Tensor, next_states: Tensor) -> None:
+        pass
+
+    def fit(self) -> Tensor:
+        return torch.zeros(self.num_trials, dtype=torch.bool)
+
+    def predict(self, states: Tensor, actions: Tensor) -> FactoredPrediction:
+        batch, queries, num_features = states.shape
+        tree_probs = torch.ones(batch, queries, num_features, 1, 1, device=states.device)
+        values = torch.zeros(batch, num_features, 1, device=states.device)
+        return FactoredPrediction(tree_probs, values, torch.ones_like(values, dtype=torch.bool))

@@ -1,0 +1,278 @@
+"""One experiment: every agent of a config, B trials each in one batch, through the paper's phases.
+
+For each agent (paper section 4):
+1. **exploration**: `exploration_steps` steps with no external reward; the model's accuracy every
+   `evaluation_interval` steps on a fixed sample (`evaluation.AccuracyProbe`); every press action by
+   the category of the state it was taken in.
+2. **task**: the agent's learned model, planned on with UCT for the task reward (1 per room
+   transition) and no intrinsic reward, for `task_steps` steps; the cumulative reward beside the exact
+   optimum. `task_reset` restarts the world from the start distribution (default: yes, so every
+   agent faces the same task); `task_keep_learning` lets the model keep learning (default: no, the
+   paper tests "using their learned transition models").
+3. **combined**: a fresh agent from scratch, intrinsic + external reward, `combined_steps` steps; the
+   cumulative external reward. Agents that do not plan act as in exploration.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from envs.lightworld import PRESETS, LightWorld, PressCategory
+from envs.optimal import optimal_task_reward
+from vanir_torch.agents.base import Agent
+from vanir_torch.agents.least_taken import LeastTakenAgent, LeastTakenConfig
+from vanir_torch.agents.random_agent import RandomAgent, RandomAgentConfig
+from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirConfig
+from vanir_torch.environment import EnvSpec
+from vanir_torch.evaluation import AccuracyProbe, ExactMarginalModel
+from vanir_torch.model.factored import FactoredModelConfig
+from vanir_torch.planner import PlannerConfig, UCTPlanner
+from vanir_torch.progress import progress
+from vanir_torch.rewards import RewardWeights
+from vanir_torch.simulator import LearnedModelSimulator, SeenStateActions
+
+AGENT_KINDS = ("texplore_vanir", "random", "least_taken", "tabular", "iac")
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """One agent of an experiment (a line of a paper figure)."""
+
+    name: str
+    """label in the results and plots, e.g. "vanir_v1_n3"."""
+    kind: Literal["texplore_vanir", "random", "least_taken", "tabular", "iac"] = "texplore_vanir"
+    """which agent: TEXPLORE-VANIR or one of the paper's baselines."""
+    variance_weight: float = 1.0
+    """v (texplore_vanir only)."""
+    novelty_weight: float = 3.0
+    """n (texplore_vanir only)."""
+    forest: Literal["hard", "soft"] = "hard"
+    """the trees of the forest model (texplore_vanir only)."""
+
+    def __post_init__(self) -> None:
+        if not self.name or not self.name.replace("_", "").replace("-", "").isalnum():
+            raise ValueError(f"agent name must be letters, digits, '_' or '-', got {self.name!r}")
+        RewardWeights(self.variance_weight, self.novelty_weight)
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """A batch of trials of each agent on Light World through the paper's evaluation phases."""
+
+    agents: tuple[AgentSpec, ...] = (AgentSpec(name="vanir_v1_n3"),)
+    """the agents to run, each as its own batch of num_trials trials."""
+    preset: Literal["paper", "texplore_code"] = "paper"
+    """Light World's dynamics: the paper's text or the authors' code."""
+    num_trials: int = 30
+    """B, independent trials per agent (the paper: 30)."""
+    seed: int = 0
+    """the seed of everything: same config + seed = same numbers."""
+    exploration_steps: int = 1000
+    """steps of the exploration phase with no external reward (the paper: 1000)."""
+    evaluation_interval: int = 25
+    """steps between model-accuracy evaluations (the paper: 25)."""
+    evaluation_samples: int = 5000
+    """state-actions in the accuracy sample (the paper: 5000)."""
+    task_steps: int = 1000
+    """steps of the task phase on the learned model (the paper: 1000; 0 skips it)."""
+    task_reset: bool = True
+    """restart the world from the start distribution before the task phase."""
+    task_keep_learning: bool = False
+    """let the model keep learning during the task phase."""
+    combined_steps: int = 1000
+    """steps of the intrinsic + external phase from scratch (the paper: 1000; 0 skips it)."""
+    model: FactoredModelConfig = field(default_factory=FactoredModelConfig)
+    """the forest model of every agent that learns one."""
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    """the UCT planner of every planning phase."""
+    device: str = "cpu"
+    """torch device of every tensor ("cpu", "cuda", ...)."""
+
+    def __post_init__(self) -> None:
+        if not self.agents:
+            raise ValueError("agents must list at least one agent")
+        names = [agent.name for agent in self.agents]
+        duplicate = next((name for name in names if names.count(name) > 1), None)
+        if duplicate:
+            raise ValueError(f"agent names must be unique, {duplicate!r} appears twice")
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
+        for name in ("num_trials", "evaluation_interval", "evaluation_samples"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("exploration_steps", "task_steps", "combined_steps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.exploration_steps + 1 > self.model.max_experiences and self.exploration_steps > 0:
+            raise ValueError(
+                f"model.max_experiences={self.model.max_experiences} is below exploration_steps={self.exploration_steps}"
+            )
+
+
+@dataclass
+class AgentRun:
+    """Everything one agent's batch of trials produced; tensors are [steps, B] unless noted."""
+
+    name: str
+    accuracy_steps: list[int] = field(default_factory=list)
+    accuracy_joint: list[Tensor] = field(default_factory=list)  # each [B]
+    accuracy_per_feature: list[Tensor] = field(default_factory=list)  # each [B]
+    states: Tensor | None = None  # [T + 1, B, F] the exploration trajectory
+    actions: Tensor | None = None  # [T, B]
+    press_category: Tensor | None = None  # [T, B] the PressCategory of a press, -1 for other actions
+    variance_reward: Tensor | None = None  # [T, B] D(s, a) of the action taken (0 if not computed)
+    novelty_reward: Tensor | None = None  # [T, B]
+    task_rewards: Tensor | None = None  # [T_task, B]
+    combined_rewards: Tensor | None = None  # [T_combined, B]
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def make_agent(spec: AgentSpec, config: ExperimentConfig, env_spec: EnvSpec, seed: int) -> Agent:
+    """Build the agent of a spec for num_trials trials."""
+    trials, device = config.num_trials, config.device
+    if spec.kind == "texplore_vanir":
+        vanir = TexploreVanirConfig(
+            variance_weight=spec.variance_weight,
+            novelty_weight=spec.novelty_weight,
+            forest=spec.forest,
+            model=config.model,
+            planner=config.planner,
+        )
+        return TexploreVanirAgent(vanir, env_spec, trials, seed, device)
+    if spec.kind in ("random", "tabular"):
+        model_type = "forest" if spec.kind == "random" else "tabular"
+        return RandomAgent(RandomAgentConfig(model_type=model_type, model=config.model), env_spec, trials, seed, device)
+    if spec.kind == "least_taken":
+        return LeastTakenAgent(LeastTakenConfig(model=config.model), env_spec, trials, seed, device)
+    if spec.kind == "iac":
+        from vanir_torch.agents.iac import IACAgent, IACConfig
+
+        return IACAgent(IACConfig(), env_spec, trials, seed, device)
+    raise ValueError(f"unknown agent kind {spec.kind!r}; allowed: {', '.join(AGENT_KINDS)}")
+
+
+def _generator(seed: int, device: str) -> torch.Generator:
+    return torch.Generator(device=device).manual_seed(seed)
+
+
+def run_agent(
+    spec: AgentSpec, config: ExperimentConfig, world: LightWorld, probe: AccuracyProbe, show_progress: bool = True
+) -> AgentRun:
+    """Run one agent's B trials through exploration, task and combined phases."""
+    env_spec = EnvSpec.of(world)
+    run = AgentRun(spec.name)
+    agent_seed = config.seed * 1_000_003 + sum(map(ord, spec.name))  # every agent its own streams
+    generator = _generator(agent_seed, config.device)
+    agent = make_agent(spec, config, env_spec, agent_seed)
+
+    started = time.perf_counter()
+    _explore(agent, spec, config, world, probe, generator, run, show_progress)
+    run.seconds["exploration"] = time.perf_counter() - started
+
+    if config.task_steps > 0:
+        started = time.perf_counter()
+        run.task_rewards = _task(agent, spec, config, world, generator, run, show_progress)
+        run.seconds["task"] = time.perf_counter() - started
+
+    if config.combined_steps > 0:
+        started = time.perf_counter()
+        fresh = make_agent(spec, config, env_spec, agent_seed + 1)
+        fresh.set_task(world.task_reward, intrinsic=True, learn=True)
+        states = world.initial_states(config.num_trials, generator)
+        rewards = []
+        for _ in progress(range(config.combined_steps), f"{spec.name} combined", enabled=show_progress):
+            actions = fresh.act(states, generator)
+            next_states, reward = world.step(states, actions, generator)
+            fresh.observe(states, actions, next_states, reward)
+            rewards.append(reward)
+            states = next_states
+        run.combined_rewards = torch.stack(rewards)
+        run.seconds["combined"] = time.perf_counter() - started
+    return run, agent
+
+
+def _explore(agent, spec, config, world, probe, generator, run, show_progress) -> None:
+    steps, trials = config.exploration_steps, config.num_trials
+    states = world.initial_states(trials, generator)
+    trajectory, actions_taken, press, variance, novelty = [states], [], [], [], []
+    zero_reward = torch.zeros(trials, device=states.device)
+
+    def evaluate(step: int) -> None:
+        if agent.model is None:
+            return
+        scores = probe.accuracy(agent.model)
+        run.accuracy_steps.append(step)
+        run.accuracy_joint.append(scores["joint"])
+        run.accuracy_per_feature.append(scores["per_feature"])
+
+    evaluate(0)
+    for step in progress(range(steps), f"{spec.name} explore", enabled=show_progress):
+        actions = agent.act(states, generator)
+        category = world.press_category(states)
+        press.append(torch.where(actions == world.action_names.index("press"), category, -1))
+        log = agent.step_log()
+        variance.append(log.get("variance_reward", zero_reward))
+        novelty.append(log.get("novelty_reward", zero_reward))
+        next_states, _ = world.step(states, actions, generator)
+        agent.observe(states, actions, next_states, zero_reward)  # no external reward while exploring
+        trajectory.append(next_states)
+        actions_taken.append(actions)
+        states = next_states
+        if (step + 1) % config.evaluation_interval == 0:
+            evaluate(step + 1)
+    run.states = torch.stack(trajectory)
+    if steps:
+        run.actions, run.press_category = torch.stack(actions_taken), torch.stack(press)
+        run.variance_reward, run.novelty_reward = torch.stack(variance), torch.stack(novelty)
+
+
+def _task(agent, spec, config, world, generator, run, show_progress) -> Tensor:
+    """Plan on the agent's learned model for the task reward alone (no intrinsic reward)."""
+    model, trials = agent.model, config.num_trials
+    env_spec = EnvSpec.of(world)
+    simulator = LearnedModelSimulator(
+        model,
+        SeenStateActions(trials, env_spec.num_features, 1, config.device),
+        RewardWeights(variance=0.0, novelty=0.0, external=1.0),
+        env_spec.feature_low,
+        env_spec.feature_high,
+        external_reward=world.task_reward,
+    )
+    planner = UCTPlanner(config.planner, trials, env_spec.num_actions, config.device)
+    states = world.initial_states(trials, generator) if config.task_reset else run.states[-1]
+    rewards = []
+    for _ in progress(range(config.task_steps), f"{spec.name} task", enabled=show_progress):
+        actions = planner.act(simulator, states, generator)
+        next_states, reward = world.step(states, actions, generator)
+        if config.task_keep_learning:
+            model.add(states, actions, next_states)
+            planner.on_model_change(model.fit())
+        rewards.append(reward)
+        states = next_states
+    return torch.stack(rewards)
+
+
+@dataclass
+class ExperimentReferences:
+    """Numbers every agent of an experiment is compared with."""
+
+    optimal_task_reward: float
+    """the exact optimal expected task reward over task_steps steps from the start (value iteration)."""
+    optimal_combined_reward: float
+    """the same over combined_steps steps."""
+    joint_accuracy_ceiling: float
+    """the joint accuracy of the true per-feature marginals, the best any factored model can do."""
+
+
+def references(config: ExperimentConfig, world: LightWorld, probe: AccuracyProbe) -> ExperimentReferences:
+    ceiling = probe.accuracy(ExactMarginalModel(world, 1))["joint"][0].item()
+    optimum = lambda steps: optimal_task_reward(world, steps) if steps > 0 else 0.0  # noqa: E731
+    return ExperimentReferences(optimum(config.task_steps), optimum(config.combined_steps), ceiling)
+
+
+PRESS_CATEGORY_NAMES = tuple(category.name.lower() for category in PressCategory)

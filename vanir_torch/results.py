@@ -1,0 +1,162 @@
+"""The results folder of a run: per-agent metrics (CSV), the raw run (for resuming), a summary.
+
+Layout of `<out>/`:
+```
+config.json                  the full config of the run
+summary.json                 per agent: final accuracies, task and combined rewards (mean, 95% CI), presses
+timings.json                 wall time per agent and phase (kept apart so metrics stay byte-identical)
+<agent>/accuracy.csv         step, trial, joint, per_feature
+<agent>/exploration.csv      step, trial, action, press_category, variance_reward, novelty_reward
+<agent>/rewards.csv          phase, step, trial, reward, cumulative   (task and combined phases)
+<agent>/run.pt               the whole AgentRun, so a resumed sweep skips this agent
+<agent>/model.pt             the learned model's state_dict (when the agent has a model)
+plots/*.png                  the paper's figures for this run (with matplotlib installed)
+recording.rrd                the rerun recording
+```
+Each agent folder is written to a temporary name and renamed when complete, so an interrupted run
+never leaves a half-written agent behind.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from vanir_torch.experiment import PRESS_CATEGORY_NAMES, AgentRun, ExperimentReferences
+
+Z_95 = 1.959964  # normal 97.5% quantile: the 95% interval of a mean over trials
+
+
+def mean_interval(values: Tensor) -> dict[str, float]:
+    """Mean and 95% normal interval half-width of per-trial values [B]."""
+    values = values.double()
+    count = values.numel()
+    std = values.std(unbiased=True).item() if count > 1 else 0.0
+    return {"mean": values.mean().item(), "ci95": Z_95 * std / math.sqrt(count)}
+
+
+def _format(value) -> str:
+    return repr(round(float(value), 8)) if isinstance(value, float) else str(value)
+
+
+def _write_csv(path: Path, header: list[str], columns: list[Tensor | list]) -> None:
+    rows = zip(*[column.tolist() if isinstance(column, Tensor) else column for column in columns])
+    with path.open("w") as handle:
+        handle.write(",".join(header) + "\n")
+        for row in rows:
+            handle.write(",".join(_format(value) for value in row) + "\n")
+
+
+def _long_format(table: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """[T, B] -> (step, trial, value) columns, step-major."""
+    steps, trials = table.shape
+    step = torch.arange(steps).repeat_interleave(trials)
+    trial = torch.arange(trials).repeat(steps)
+    return step, trial, table.reshape(-1)
+
+
+def save_agent_run(run: AgentRun, folder: Path, model=None) -> None:
+    """Write one agent's results atomically into `folder`."""
+    partial = folder.with_name(folder.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir(parents=True)
+    if run.accuracy_steps:
+        joint, per_feature = torch.stack(run.accuracy_joint).cpu(), torch.stack(run.accuracy_per_feature).cpu()
+        _, trial, joint_values = _long_format(joint)
+        step = torch.tensor(run.accuracy_steps).repeat_interleave(joint.shape[1])
+        _write_csv(partial / "accuracy.csv", ["step", "trial", "joint", "per_feature"],
+                   [step, trial, joint_values.double(), per_feature.reshape(-1).double()])
+    if run.actions is not None:
+        step, trial, actions = _long_format(run.actions.cpu())
+        _write_csv(
+            partial / "exploration.csv",
+            ["step", "trial", "action", "press_category", "variance_reward", "novelty_reward"],
+            [step, trial, actions, run.press_category.cpu().reshape(-1),
+             run.variance_reward.cpu().reshape(-1).double(), run.novelty_reward.cpu().reshape(-1).double()],
+        )
+    reward_columns: list[list] = [[], [], [], [], []]
+    for phase, table in (("task", run.task_rewards), ("combined", run.combined_rewards)):
+        if table is None:
+            continue
+        step, trial, reward = _long_format(table.cpu())
+        cumulative = table.cpu().cumsum(dim=0).reshape(-1)
+        for column, values in zip(reward_columns, ([phase] * len(step), step.tolist(), trial.tolist(),
+                                                    reward.double().tolist(), cumulative.double().tolist())):
+            column.extend(values)
+    if reward_columns[0]:
+        _write_csv(partial / "rewards.csv", ["phase", "step", "trial", "reward", "cumulative"], reward_columns)
+    torch.save(_cpu(asdict(run)), partial / "run.pt")
+    if model is not None and hasattr(model, "state_dict"):
+        torch.save(_cpu(model.state_dict()), partial / "model.pt")
+    shutil.rmtree(folder, ignore_errors=True)
+    partial.rename(folder)
+
+
+def _cpu(value):
+    if isinstance(value, Tensor):
+        return value.cpu()
+    if isinstance(value, dict):
+        return {key: _cpu(item) for key, item in value.items()}
+    if isinstance(value, list):
+        return [_cpu(item) for item in value]
+    return value
+
+
+def load_agent_run(folder: Path) -> AgentRun | None:
+    """The AgentRun saved in `folder`, or None when that agent has not finished."""
+    path = folder / "run.pt"
+    if not path.exists():
+        return None
+    return AgentRun(**torch.load(path, weights_only=True))
+
+
+def summarise(run: AgentRun) -> dict:
+    """The numbers of one agent a reader looks for first."""
+    summary: dict = {}
+    if run.accuracy_steps:
+        summary["final_step"] = run.accuracy_steps[-1]
+        summary["final_accuracy_per_feature"] = mean_interval(run.accuracy_per_feature[-1])
+        summary["final_accuracy_joint"] = mean_interval(run.accuracy_joint[-1])
+    if run.task_rewards is not None:
+        summary["task_reward"] = mean_interval(run.task_rewards.sum(dim=0))
+    if run.combined_rewards is not None:
+        summary["combined_reward"] = mean_interval(run.combined_rewards.sum(dim=0))
+    if run.press_category is not None:
+        trials = run.press_category.shape[1]
+        summary["presses_per_trial"] = {
+            name: (run.press_category == index).sum().item() / trials for index, name in enumerate(PRESS_CATEGORY_NAMES)
+        }
+    return summary
+
+
+def write_summary(out: Path, runs: list[AgentRun], refs: ExperimentReferences) -> dict:
+    summary = {"references": asdict(refs), "agents": {run.name: summarise(run) for run in runs}}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    timings = {run.name: run.seconds for run in runs}
+    (out / "timings.json").write_text(json.dumps(timings, indent=2, sort_keys=True) + "\n")
+    return summary
+
+
+def format_summary(summary: dict) -> str:
+    """A plain-text table of the summary for the terminal."""
+    refs = summary["references"]
+    lines = [
+        f"{'agent':<20} {'accuracy/feature':>18} {'accuracy/joint':>16} {'task reward':>14} {'combined':>14}",
+    ]
+    cell = lambda entry: f"{entry['mean']:.3f} ± {entry['ci95']:.3f}" if entry else "-"  # noqa: E731
+    for name, agent in summary["agents"].items():
+        lines.append(
+            f"{name:<20} {cell(agent.get('final_accuracy_per_feature')):>18} {cell(agent.get('final_accuracy_joint')):>16}"
+            f" {cell(agent.get('task_reward')):>14} {cell(agent.get('combined_reward')):>14}"
+        )
+    lines.append(
+        f"optimal task reward {refs['optimal_task_reward']:.2f}; joint-accuracy ceiling of a factored model "
+        f"{refs['joint_accuracy_ceiling']:.3f}"
+    )
+    return "\n".join(lines)

@@ -1,0 +1,122 @@
+"""`python -m vanir_torch.train [CONFIG] [--set key=value ...]`: run an experiment and write its results.
+
+With no arguments it runs `train/default.toml`, a short TEXPLORE-VANIR run on Light World. Every
+agent of the config runs as one batch of `num_trials` trials; each finished agent is saved at once,
+so running the same command again after an interruption skips what finished. Results: see
+`vanir_torch.results`; the recording: `vanir_torch.recording`.
+
+Examples:
+    python -m vanir_torch.train train/figure3_accuracy.toml
+    python -m vanir_torch.train --set num_trials=5 --set exploration_steps=200 --out runs/quick
+    python -m vanir_torch.train --set planner.max_depth=20 --no-record
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from vanir_torch.config import ConfigError, apply_overrides, from_dict, load_toml, to_dict
+from vanir_torch.experiment import ExperimentConfig, references, run_agent
+from vanir_torch.results import format_summary, load_agent_run, save_agent_run, write_summary
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "train" / "default.toml"
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m vanir_torch.train", description=__doc__.splitlines()[0])
+    parser.add_argument("config", nargs="?", default=str(DEFAULT_CONFIG), help="TOML config (default: train/default.toml)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config field, e.g. --set num_trials=5 --set planner.max_depth=20")
+    parser.add_argument("--out", help="results folder (default: runs/<config name>-seed<seed>)")
+    parser.add_argument("--overwrite", action="store_true", help="discard results already in the folder")
+    parser.add_argument("--no-record", action="store_true", help="do not write the rerun recording")
+    parser.add_argument("--spawn", action="store_true", help="also stream the recording to a rerun viewer")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch intra-op threads (default 1: the tensors are small, one thread is fastest)")
+    return parser.parse_args(argv)
+
+
+def load_config(path: str, overrides: list[str]) -> ExperimentConfig:
+    return from_dict(ExperimentConfig, apply_overrides(load_toml(path), overrides))
+
+
+def prepare_folder(out: Path, config: ExperimentConfig, overwrite: bool) -> None:
+    """Create the results folder, check it is writable and belongs to this config (before any work)."""
+    config_json = json.dumps(to_dict(config), indent=2, sort_keys=True) + "\n"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as error:
+        raise ConfigError(f"results folder {out} cannot be written: {error.strerror or error}") from None
+    existing = out / "config.json"
+    if existing.exists() and existing.read_text() != config_json:
+        if not overwrite:
+            raise ConfigError(
+                f"results folder {out} holds a run of another config; pass --overwrite or choose another --out"
+            )
+        for agent in config.agents:
+            (out / agent.name / "run.pt").unlink(missing_ok=True)
+    elif overwrite:
+        for agent in config.agents:
+            (out / agent.name / "run.pt").unlink(missing_ok=True)
+    existing.write_text(config_json)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    torch.set_num_threads(max(args.threads, 1))
+    try:
+        config = load_config(args.config, args.overrides)
+        out = Path(args.out) if args.out else Path("runs") / f"{Path(args.config).stem}-seed{config.seed}"
+        prepare_folder(out, config, args.overwrite)
+    except ConfigError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+    from envs.lightworld import LightWorld
+    from vanir_torch.evaluation import AccuracyProbe
+
+    started = time.perf_counter()
+    world = LightWorld(config.preset, device=config.device)
+    probe = AccuracyProbe(world, config.evaluation_samples, seed=config.seed)
+    runs = []
+    for spec in config.agents:
+        folder = out / spec.name
+        run = load_agent_run(folder)
+        if run is None:
+            run, agent = run_agent(spec, config, world, probe, show_progress=not args.quiet)
+            save_agent_run(run, folder, model=agent.model)
+        elif not args.quiet:
+            print(f"{spec.name}: finished earlier, loaded from {folder}", file=sys.stderr)
+        runs.append(run)
+
+    refs = references(config, world, probe)
+    summary = write_summary(out, runs, refs)
+    from vanir_torch.plots import write_plots
+
+    plots = write_plots(out / "plots", runs, refs)
+    recording = None
+    if not args.no_record:
+        from vanir_torch.recording import write_recording
+
+        recording = write_recording(out / "recording.rrd", config, world, runs, refs, spawn=args.spawn)
+    print(format_summary(summary))
+    print(f"results: {out}  ({time.perf_counter() - started:.1f} s)")
+    if plots:
+        print(f"plots: {', '.join(str(path) for path in plots)}")
+    if recording is not None:
+        print(f"recording: {recording}  (play back: rerun {recording})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
