@@ -108,6 +108,12 @@ class ExperimentConfig:
         for name in ("exploration_steps", "task_steps", "combined_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for agent in self.agents:
+            if agent.kind == "texplore_vanir" and agent.variance_weight > 0 and self.model.num_trees < 2:
+                raise ValueError(
+                    f"agent {agent.name!r} uses the variance reward, which needs model.num_trees >= 2, "
+                    f"got {self.model.num_trees}"
+                )
         if self.exploration_steps + 1 > self.model.max_experiences and self.exploration_steps > 0:
             raise ValueError(
                 f"model.max_experiences={self.model.max_experiences} is below exploration_steps={self.exploration_steps}"

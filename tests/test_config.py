@@ -1,0 +1,65 @@
+"""Config loading: every bad field is a one-line error naming it; overrides and TOML round trips."""
+
+import pytest
+
+from vanir_torch.config import ConfigError, apply_overrides, from_dict, parse_override, to_dict
+from vanir_torch.experiment import AgentSpec, ExperimentConfig
+
+BAD_CONFIGS = [
+    ({"num_trials": 0}, "num_trials must be >= 1"),
+    ({"num_trials": "many"}, "num_trials must be an integer"),
+    ({"num_trials": 2.5}, "num_trials must be an integer"),
+    ({"num_trails": 3}, "unknown config key 'num_trails'"),
+    ({"preset": "papers"}, "preset must be one of 'paper', 'texplore_code'"),
+    ({"task_reset": "yes"}, "task_reset must be true or false"),
+    ({"exploration_steps": -1}, "exploration_steps must be >= 0"),
+    ({"evaluation_interval": 0}, "evaluation_interval must be >= 1"),
+    ({"agents": []}, "agents must list at least one agent"),
+    ({"agents": [{"name": "a", "novelty_weight": -1.0}]}, "novelty must be a finite number >= 0"),
+    ({"agents": [{"name": "a", "variance_weight": -2}]}, "variance must be a finite number >= 0"),
+    ({"agents": [{"name": "a", "kind": "curious"}]}, "agents[0].kind must be one of"),
+    ({"agents": [{"name": "a", "forest": "fuzzy"}]}, "agents[0].forest must be one of 'hard', 'soft'"),
+    ({"agents": [{"name": "a"}, {"name": "a"}]}, "agent names must be unique"),
+    ({"agents": [{"name": "a b"}]}, "agent name must be letters"),
+    ({"agents": [{"name": "a", "colour": "red"}]}, "unknown config key agents[0].'colour'"),
+    ({"model": {"sample_prob": 0.0}}, "sample_prob must be in (0, 1]"),
+    ({"model": {"sample_prob": 1.5}}, "sample_prob must be in (0, 1]"),
+    ({"model": {"num_trees": 1}}, "needs model.num_trees >= 2"),
+    ({"model": {"refit_policy": "sometimes"}}, "refit_policy must be one of"),
+    ({"planner": {"discount": 1.0}}, "discount must be in (0, 1)"),
+    ({"planner": {"max_depth": 0}}, "max_depth must be >= 1"),
+    ({"planner": {"table_capacity": 1000}}, "table_capacity must be a power of two"),
+    ({"planner": {"depth": 3}}, "unknown config key planner.'depth'"),
+    ({"model": {"max_experiences": 100}, "exploration_steps": 500}, "max_experiences=100 is below"),
+]
+
+
+@pytest.mark.parametrize("data, message", BAD_CONFIGS, ids=[message for _, message in BAD_CONFIGS])
+def test_bad_config_is_a_one_line_error_naming_the_field(data, message):
+    with pytest.raises(ConfigError) as caught:
+        from_dict(ExperimentConfig, data)
+    text = str(caught.value)
+    assert message in text and "\n" not in text
+
+
+def test_a_good_config_round_trips_through_plain_data():
+    config = from_dict(
+        ExperimentConfig,
+        {"num_trials": 3, "agents": [{"name": "vanir", "novelty_weight": 1}, {"name": "rand", "kind": "random"}],
+         "planner": {"max_depth": 7}},
+    )
+    assert config.agents[1] == AgentSpec(name="rand", kind="random")
+    assert config.planner.max_depth == 7 and isinstance(config.agents[0].novelty_weight, float)
+    assert from_dict(ExperimentConfig, to_dict(config)) == config
+
+
+def test_overrides_reach_nested_fields_and_every_agent():
+    data = {"agents": [{"name": "a"}, {"name": "b"}]}
+    updated = apply_overrides(data, ["num_trials=5", "planner.max_depth=9", "agents.forest=soft", "preset=texplore_code"])
+    assert updated["num_trials"] == 5 and updated["planner"] == {"max_depth": 9}
+    assert [agent["forest"] for agent in updated["agents"]] == ["soft", "soft"]
+    assert updated["preset"] == "texplore_code"
+    assert data == {"agents": [{"name": "a"}, {"name": "b"}]}  # the input is not modified
+    assert parse_override("task_reset=false") == (["task_reset"], False)
+    with pytest.raises(ConfigError, match="key=value"):
+        parse_override("num_trials")

@@ -1,0 +1,72 @@
+"""The accuracy metric on hand-made worlds, and the exact reference models on Light World."""
+
+import pytest
+import torch
+
+from envs.lightworld import LightWorld
+from vanir_torch.evaluation import AccuracyProbe, ExactMarginalModel, NoChangeModel
+
+
+class TwoFeatureWorld:
+    """One state (0, 0) and one action: x grows w.p. 0.75, otherwise y grows."""
+
+    num_features, num_actions = 2, 1
+
+    def sample_valid_states(self, n, generator=None):
+        return torch.zeros(n, 2)
+
+    def reachable_states(self):
+        return torch.zeros(1, 2)
+
+    def transition_distribution(self, states, actions):
+        count = states.shape[0]
+        outcomes = states[:, None, :] + torch.tensor([[1.0, 0.0], [0.0, 1.0]])[None]
+        probs = torch.tensor([[0.75, 0.25]], dtype=torch.float64).expand(count, 2)
+        return outcomes, probs, torch.ones(count, 2, dtype=torch.bool)
+
+
+def test_no_change_model_scores_the_hand_computed_values():
+    probe = AccuracyProbe(TwoFeatureWorld(), num_samples=4)
+    scores = probe.accuracy(NoChangeModel(2, 2, 1))
+    # joint: all predicted mass on (0, 0), outside the support -> TV 1
+    assert scores["joint"].tolist() == [0.0, 0.0]
+    # x: TV((1:.75, 0:.25), (0:1)) = .75; y: TV((0:.75, 1:.25), (0:1)) = .25; mean .5
+    assert scores["per_feature"].tolist() == [pytest.approx(0.5)] * 2
+
+
+def test_exact_marginals_are_perfect_per_feature_and_lose_the_correlation_jointly():
+    world = TwoFeatureWorld()
+    scores = AccuracyProbe(world, num_samples=3).accuracy(ExactMarginalModel(world, 2))
+    assert scores["per_feature"].tolist() == [pytest.approx(1.0)] * 2
+    # product of marginals: (1,0) .5625, (0,1) .0625, (1,1) .1875, (0,0) .1875 -> TV .375
+    assert scores["joint"].tolist() == [pytest.approx(0.625)] * 2
+
+
+@pytest.fixture(scope="module")
+def light_world():
+    return LightWorld("paper")
+
+
+def test_exact_marginal_model_is_exact_per_feature_on_light_world(light_world):
+    probe = AccuracyProbe(light_world, num_samples=400, seed=1)
+    scores = probe.accuracy(ExactMarginalModel(light_world, 1))
+    assert scores["per_feature"].item() == pytest.approx(1.0, abs=1e-6)
+    # moves correlate the position and sensor features, so the joint ceiling is well below 1,
+    # yet above a model that predicts no change
+    assert probe.accuracy(NoChangeModel(1, 17, 6))["joint"].item() < scores["joint"].item() < 0.9
+
+
+def test_chunking_does_not_change_the_scores(light_world):
+    whole = AccuracyProbe(light_world, num_samples=300, seed=2, chunk_size=300)
+    chunked = AccuracyProbe(light_world, num_samples=300, seed=2, chunk_size=70)
+    model = NoChangeModel(2, 17, 6)
+    for key in ("joint", "per_feature"):
+        assert torch.allclose(whole.accuracy(model)[key], chunked.accuracy(model)[key])
+
+
+def test_the_probe_sample_is_fixed_by_its_seed(light_world):
+    first, second = AccuracyProbe(light_world, 50, seed=3), AccuracyProbe(light_world, 50, seed=3)
+    assert torch.equal(first.states, second.states) and torch.equal(first.actions, second.actions)
+    assert bool(light_world.is_valid(first.states).all())
+    with pytest.raises(ValueError, match="num_samples"):
+        AccuracyProbe(light_world, 0)

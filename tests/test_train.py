@@ -1,0 +1,78 @@
+"""Smoke tests of the real entry point on a tiny budget, one per agent kind, and its results folder."""
+
+import json
+
+import pytest
+import torch
+
+from vanir_torch import train
+
+TINY = [
+    "num_trials=2",
+    "exploration_steps=30",
+    "evaluation_interval=10",
+    "evaluation_samples=100",
+    "task_steps=5",
+    "combined_steps=5",
+    "planner.num_simulations=4",
+    "planner.parallel_rollouts=4",
+    "planner.max_depth=4",
+]
+
+
+def _agents(*kinds):
+    table = ", ".join(f'{{name = "{kind}", kind = "{kind}"}}' for kind in kinds)
+    return f"agents=[{table}]"
+
+
+@pytest.mark.parametrize("kind", ["texplore_vanir", "random", "least_taken", "tabular", "iac"])
+def test_each_agent_runs_through_every_phase(kind, tmp_path, capsys):
+    out = tmp_path / "run"
+    code = train.main(["--quiet", "--no-record", "--out", str(out), *sum((["--set", o] for o in TINY), []),
+                       "--set", _agents(kind)])
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())["agents"][kind]
+    accuracy = summary["final_accuracy_per_feature"]["mean"]
+    assert 0.0 <= accuracy <= 1.0 and summary["final_step"] == 30
+    lines = (out / kind / "accuracy.csv").read_text().splitlines()
+    assert lines[0] == "step,trial,joint,per_feature" and len(lines) == 1 + 4 * 2  # steps 0, 10, 20, 30
+    assert (out / kind / "exploration.csv").read_text().count("\n") == 1 + 30 * 2
+    assert "results:" in capsys.readouterr().out
+
+
+def test_same_seed_gives_identical_metric_files(tmp_path):
+    outputs = []
+    for name in ("first", "second"):
+        out = tmp_path / name
+        train.main(["--quiet", "--no-record", "--out", str(out), *sum((["--set", o] for o in TINY), [])])
+        outputs.append(out)
+    for file in ("summary.json", "vanir_v1_n3/accuracy.csv", "vanir_v1_n3/exploration.csv", "vanir_v1_n3/rewards.csv"):
+        assert (outputs[0] / file).read_bytes() == (outputs[1] / file).read_bytes(), file
+
+
+def test_rerunning_skips_finished_agents_and_a_changed_config_is_refused(tmp_path, capsys):
+    out = tmp_path / "run"
+    arguments = ["--no-record", "--out", str(out), *sum((["--set", o] for o in TINY), [])]
+    assert train.main(["--quiet", *arguments]) == 0
+    before = (out / "vanir_v1_n3" / "run.pt").stat().st_mtime_ns
+    assert train.main(arguments) == 0
+    assert "finished earlier" in capsys.readouterr().err
+    assert (out / "vanir_v1_n3" / "run.pt").stat().st_mtime_ns == before
+    assert train.main(["--quiet", *arguments, "--set", "seed=1"]) == 2
+    assert "holds a run of another config" in capsys.readouterr().err
+
+
+def test_bad_config_and_unwritable_folder_fail_before_running(tmp_path, capsys):
+    assert train.main(["--quiet", "--no-record", "--out", str(tmp_path / "x"), "--set", "num_trials=0"]) == 2
+    assert "num_trials must be >= 1" in capsys.readouterr().err
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    assert train.main(["--quiet", "--no-record", "--out", str(blocker / "run")]) == 2
+    assert "cannot be written" in capsys.readouterr().err
+
+
+def test_the_saved_model_loads_back(tmp_path):
+    out = tmp_path / "run"
+    train.main(["--quiet", "--no-record", "--out", str(out), *sum((["--set", o] for o in TINY), [])])
+    state = torch.load(out / "vanir_v1_n3" / "model.pt", weights_only=True)
+    assert isinstance(state, dict) and state
