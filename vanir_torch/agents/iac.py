@@ -354,8 +354,14 @@ class RegionTreeModel(TransitionModel):
             self._pending[rows, leaf] &= ~has_candidate
             count = self.num_experiences
             members = (self.regions[:, :count] == leaf.unsqueeze(1)) & has_candidate.unsqueeze(1)  # [B, N]
-            dim, cut, found = best_split(self.points[:, :count], self.outputs[:, :count], members)
-            split = has_candidate & found
+            # Only the trials with a candidate search (usually one or two per step).
+            searching = has_candidate.nonzero().squeeze(1)
+            dim = torch.zeros_like(leaf)
+            cut = torch.zeros(self.num_trials, device=self.device)
+            split = torch.zeros_like(has_candidate)
+            dim[searching], cut[searching], split[searching] = best_split(
+                self.points[searching, :count], self.outputs[searching, :count], members[searching]
+            )
             first = self.num_nodes
             self.split_dim[rows, leaf] = torch.where(split, dim, self.split_dim[rows, leaf])
             self.cut[rows, leaf] = torch.where(split, cut, self.cut[rows, leaf])
