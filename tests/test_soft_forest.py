@@ -261,3 +261,13 @@ def test_lightworld_deterministic_changes_are_predicted_accurately():
     correct = (predicted == held_out_classes).T  # [T, 17]
     accuracy = correct[deterministic].float().mean()
     assert accuracy > 0.96, f"deterministic-change accuracy {accuracy:.4f}"
+
+
+def test_groups_without_experience_predict_uniform_over_their_classes():
+    forest = SoftForest(SoftForestConfig(depth=2, steps=5))
+    class_mask = torch.tensor([[True, True, False], [True, True, True]])
+    no_experience = torch.zeros(2, 0, dtype=torch.int64)
+    forest.fit(torch.zeros(2, 0, 3), no_experience, torch.zeros(2, 5, 0, dtype=torch.bool), class_mask, torch.arange(2))
+    probs = forest.predict(torch.rand(2, 4, 3, generator=torch.Generator().manual_seed(0)))
+    torch.testing.assert_close(probs[0], torch.tensor([0.5, 0.5, 0.0]).expand(5, 4, 3))
+    torch.testing.assert_close(probs[1], torch.full((5, 4, 3), 1 / 3))

@@ -442,8 +442,10 @@ def _observed_range(inputs: Tensor, observed: Tensor) -> tuple[Tensor, Tensor]:
     (x - lower) * scale in [0, 1] on the observed data; a constant input gets scale 1.
     """
     mask = observed.unsqueeze(2)
-    lower = torch.where(mask, inputs, torch.inf).amin(dim=1)
-    upper = torch.where(mask, inputs, -torch.inf).amax(dim=1)
+    # A padding row of +-inf keeps the reductions defined when N = 0.
+    padding = inputs.new_full((inputs.shape[0], 1, inputs.shape[2]), torch.inf)
+    lower = torch.cat([torch.where(mask, inputs, torch.inf), padding], dim=1).amin(dim=1)
+    upper = torch.cat([torch.where(mask, inputs, -torch.inf), -padding], dim=1).amax(dim=1)
     seen = torch.isfinite(lower)  # False where the group has no experience at all
     lower = torch.where(seen, lower, 0.0)
     spread = torch.where(seen, upper - lower, 0.0)
