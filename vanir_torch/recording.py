@@ -1,0 +1,384 @@
+"""The rerun recording of a run (`<out>/recording.rrd`), with a blueprint that lays it out.
+
+Play it back with `rerun <out>/recording.rrd`. Layout (docs/recording.md has the full table):
+```
+accuracy/{joint,per_feature}/<agent>/mean        model accuracy at each evaluation, mean over trials
+accuracy/{joint,per_feature}/<agent>/trial_<b>   ... of one trial
+accuracy/joint/ceiling                            the joint accuracy of the exact factored marginals
+intrinsic/{variance,novelty}/<agent>/mean|trial_<b>  the intrinsic reward of each action taken
+rewards/{task,combined}/<agent>/mean|trial_<b>   cumulative external reward of the phase
+rewards/{task,combined}/optimal                   the exact optimum, scaled by step / steps
+presses/<agent>/<category>                        cumulative presses of a category (and pickups) per trial
+scene/<agent>/trial_<b>/room_<r>/...              walls, lock, door, key, agent, trail, events
+log/config, log/<agent>                           the config as JSON; one entry per phase
+```
+Timelines: `step`, the step within its phase (exploration, task or combined, as in the CSVs of
+`vanir_torch.results`), and `run_step`, the step over one agent's run with its phases one after
+another. Every time series is sent as one column (`send_columns`), so a paper-scale run (1000
+steps, 30 trials) costs a few hundred calls, none per step.
+
+Scene coordinates: x = ew, y = -ns (a cell per unit; the viewer's y axis points down, so north is
+up). A row per exploration state t = 0..T (`step` t is the state before action t); where the agent
+is in another room, the room's agent, key and trail are empty.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from envs.lightworld import (
+    DOOR_CELLS,
+    FEATURE_NAMES,
+    LOCK_CELLS,
+    NUM_ROOMS,
+    PICKUP,
+    ROOM_HAS_KEY,
+    ROOM_HEIGHTS,
+    ROOM_WIDTHS,
+    LightWorld,
+)
+from vanir_torch.config import to_dict
+from vanir_torch.experiment import PRESS_CATEGORY_NAMES, AgentRun, ExperimentConfig, ExperimentReferences
+
+APPLICATION_ID = "vanir-torch"
+TRAIL_LENGTH = 50
+"""The trail drawn at a step: the agent's last positions in the room, at most this many (a trail of
+the whole visit would make the recording grow with the square of the steps)."""
+
+NS, EW, HAVE_KEY, DOOR_OPEN, ROOM_ID = (FEATURE_NAMES.index(name) for name in ("ns", "ew", "have_key", "door_open", "room_id"))
+KEY_SENSORS = slice(FEATURE_NAMES.index("key_n"), FEATURE_NAMES.index("key_s") + 1)  # n, e, w, s
+
+EVENT_NAMES = (*PRESS_CATEGORY_NAMES, "pickup")
+"""Marked events: a press by its `PressCategory`, then a pickup (index len(PRESS_CATEGORY_NAMES))."""
+EVENT_COLORS = np.array(
+    [[0, 200, 0], [230, 120, 0], [200, 0, 200], [220, 0, 0], [150, 150, 150], [0, 200, 255]], dtype=np.uint8
+)
+WALL_COLOR, LOCK_COLOR, KEY_COLOR, AGENT_COLOR, TRAIL_COLOR = (
+    (110, 110, 110), (255, 140, 0), (255, 215, 0), (30, 144, 255), (135, 206, 250),
+)  # fmt: skip
+DOOR_OPEN_COLOR, DOOR_CLOSED_COLOR = (255, 255, 80), (110, 60, 20)
+
+
+def cell_positions(ns: np.ndarray, ew: np.ndarray) -> np.ndarray:
+    """Scene coordinates [..., 2] of cells (ns, ew): x = ew, y = -ns."""
+    return np.stack([ew, -ns], axis=-1).astype(np.float32)
+
+
+def key_cells(states: np.ndarray, world: LightWorld) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(key_ns, key_ew, shown) of states [..., F]: the key cell decoded from the key sensors, and
+    whether the key lies in the room (not held, in a room with a key)."""
+    preset = world.preset
+    distance = lambda reading: np.rint(preset.sensor_range - reading * preset.sensor_divisor)  # noqa: E731
+    key_n, key_e, key_w, key_s = np.moveaxis(states[..., KEY_SENSORS].astype(np.float64), -1, 0)
+    ns, ew = states[..., NS], states[..., EW]
+    key_ns = np.where(key_n > 0, ns + distance(key_n), ns - distance(key_s))
+    key_ew = np.where(key_e > 0, ew + distance(key_e), ew - distance(key_w))
+    rooms = states[..., ROOM_ID].astype(np.int64)
+    shown = (states[..., HAVE_KEY] < 0.5) & np.asarray(ROOM_HAS_KEY)[rooms]
+    return key_ns, key_ew, shown
+
+
+def write_recording(
+    path: Path,
+    config: ExperimentConfig,
+    world: LightWorld,
+    runs: list[AgentRun],
+    refs: ExperimentReferences,
+    spawn: bool = False,
+) -> Path:
+    """Write the recording of `runs` to `path` (and stream it to a viewer with spawn=True); returns path."""
+    path = Path(path)
+    config_json = json.dumps(to_dict(config), indent=2, sort_keys=True)
+    run_id = f"{path.parent.name}-{hashlib.sha1(config_json.encode()).hexdigest()[:8]}"
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
+    blueprint = make_blueprint(config, runs)
+    sinks = [rr.FileSink(str(path))]
+    if spawn:
+        try:
+            rr.spawn(connect=False, default_blueprint=blueprint)
+            sinks.append(rr.GrpcSink())
+        except Exception as error:  # no viewer binary, no display, ...: the file is still written
+            warnings.warn(f"no rerun viewer could be started ({error}); writing {path} only", stacklevel=2)
+    rec.set_sinks(*sinks, default_blueprint=blueprint)
+    rec.send_recording_name(path.parent.name)
+
+    _log_static_series_styles(rec, runs)
+    _send_text(rec, "log/config", [0], [0], [f"config\n{config_json}"])
+    if any(run.accuracy_steps for run in runs):
+        last = max(config.exploration_steps, 1)
+        _send_scalars(rec, "accuracy/joint/ceiling", [0, last], [refs.joint_accuracy_ceiling] * 2)
+    for phase, steps, optimum in (
+        ("task", config.task_steps, refs.optimal_task_reward),
+        ("combined", config.combined_steps, refs.optimal_combined_reward),
+    ):
+        if steps > 0 and any(getattr(run, f"{phase}_rewards") is not None for run in runs):
+            offset = _phase_offsets(config)[phase]
+            _send_scalars(rec, f"rewards/{phase}/optimal", [0, steps], [0.0, optimum], offset)
+    for run in runs:
+        _log_agent(rec, config, world, run, refs)
+    rec.flush()
+    rec.disconnect()
+    return path
+
+
+def _phase_offsets(config: ExperimentConfig) -> dict[str, int]:
+    """The run_step at which each phase starts: the phases run one after another."""
+    return {
+        "exploration": 0,
+        "task": config.exploration_steps,
+        "combined": config.exploration_steps + config.task_steps,
+    }
+
+
+def _indexes(steps, offset: int) -> list[rr.TimeColumn]:
+    steps = np.asarray(steps, dtype=np.int64)
+    return [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("run_step", sequence=steps + offset)]
+
+
+def _send_scalars(rec: rr.RecordingStream, entity: str, steps, values, offset: int = 0) -> None:
+    """One series as one column."""
+    values = np.asarray(values, dtype=np.float64)
+    rec.send_columns(entity, indexes=_indexes(steps, offset), columns=rr.Scalars.columns(scalars=values))
+
+
+def _send_table(rec: rr.RecordingStream, entity: str, steps, table: np.ndarray, offset: int = 0) -> None:
+    """A table [T, B]: its mean over trials at `entity`/mean, each trial at `entity`/trial_<b>."""
+    _send_scalars(rec, f"{entity}/mean", steps, table.mean(axis=1), offset)
+    for trial in range(table.shape[1]):
+        _send_scalars(rec, f"{entity}/trial_{trial}", steps, table[:, trial], offset)
+
+
+def _send_text(rec: rr.RecordingStream, entity: str, steps, run_steps, texts: list[str]) -> None:
+    rec.send_columns(
+        entity,
+        indexes=[rr.TimeColumn("step", sequence=steps), rr.TimeColumn("run_step", sequence=run_steps)],
+        columns=rr.TextLog.columns(text=texts, level=["INFO"] * len(texts)),
+    )
+
+
+def _log_static_series_styles(rec: rr.RecordingStream, runs: list[AgentRun]) -> None:
+    """Legend names of the mean lines and references (a trial line keeps its entity name)."""
+    rec.log("accuracy/joint/ceiling", rr.SeriesLines(names="factored ceiling", colors=[0, 0, 0], widths=2), static=True)
+    for phase in ("task", "combined"):
+        rec.log(f"rewards/{phase}/optimal", rr.SeriesLines(names="optimal", widths=2), static=True)
+    for run in runs:
+        for group in ("accuracy/joint", "accuracy/per_feature", "intrinsic/variance", "intrinsic/novelty",
+                      "rewards/task", "rewards/combined"):
+            rec.log(f"{group}/{run.name}/mean", rr.SeriesLines(names=f"{run.name} (mean)", widths=3), static=True)
+
+
+def _log_agent(
+    rec: rr.RecordingStream, config: ExperimentConfig, world: LightWorld, run: AgentRun, refs: ExperimentReferences
+) -> None:
+    offsets = _phase_offsets(config)
+    log_steps, log_run_steps, log_texts = [], [], []
+
+    def note(phase: str, step: int, text: str) -> None:
+        log_steps.append(step)
+        log_run_steps.append(offsets[phase] + step)
+        log_texts.append(f"{run.name} {phase}: {text}")
+
+    note("exploration", 0, f"{config.exploration_steps} steps, no external reward, {config.num_trials} trials")
+    if run.accuracy_steps:
+        steps = run.accuracy_steps
+        for name, values in (("joint", run.accuracy_joint), ("per_feature", run.accuracy_per_feature)):
+            table = np.stack([value.cpu().double().numpy() for value in values])
+            _send_table(rec, f"accuracy/{name}/{run.name}", steps, table)
+        final = run.accuracy_joint[-1].double().mean().item()
+        note("exploration", config.exploration_steps,
+             f"done; joint accuracy {final:.3f} at step {steps[-1]} (ceiling {refs.joint_accuracy_ceiling:.3f})")
+    if run.actions is not None:
+        steps = np.arange(run.actions.shape[0])
+        _send_table(rec, f"intrinsic/variance/{run.name}", steps, run.variance_reward.cpu().double().numpy())
+        _send_table(rec, f"intrinsic/novelty/{run.name}", steps, run.novelty_reward.cpu().double().numpy())
+        _log_presses(rec, run)
+    if run.states is not None:
+        _log_scenes(rec, world, run)
+
+    for phase, table, optimum in (
+        ("task", run.task_rewards, refs.optimal_task_reward),
+        ("combined", run.combined_rewards, refs.optimal_combined_reward),
+    ):
+        if table is None:
+            continue
+        rewards = table.cpu().double().numpy()
+        cumulative = np.concatenate([np.zeros((1, rewards.shape[1])), rewards.cumsum(axis=0)])  # after 0..T steps
+        _send_table(rec, f"rewards/{phase}/{run.name}", np.arange(len(cumulative)), cumulative, offsets[phase])
+        note(phase, 0, f"{len(rewards)} steps" + (" on the learned model" if phase == "task" else " from scratch"))
+        note(phase, len(rewards), f"reward {cumulative[-1].mean():.2f} per trial (optimum {optimum:.2f})")
+    _send_text(rec, f"log/{run.name}", log_steps, log_run_steps, log_texts)
+
+
+def _log_presses(rec: rr.RecordingStream, run: AgentRun) -> None:
+    """Cumulative events per trial (mean over trials) after 0..T steps, one series per event kind."""
+    events = _event_kinds(run.press_category.cpu().numpy(), run.actions.cpu().numpy())
+    steps = np.arange(events.shape[0] + 1)
+    for kind, name in enumerate(EVENT_NAMES):
+        per_step = (events == kind).mean(axis=1)
+        _send_scalars(rec, f"presses/{run.name}/{name}", steps, np.concatenate([[0.0], per_step.cumsum()]))
+
+
+def _event_kinds(press_category: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """[T, B] index into EVENT_NAMES of each action, -1 for moves."""
+    return np.where(actions == PICKUP, len(PRESS_CATEGORY_NAMES), press_category)
+
+
+def _log_scenes(rec: rr.RecordingStream, world: LightWorld, run: AgentRun) -> None:
+    """Every trial's rooms: static walls and lock, then per step the door, key, agent, trail, events."""
+    states = run.states.cpu().numpy()  # [T + 1, B, F]
+    num_states, trials = states.shape[:2]
+    steps = np.arange(num_states)
+    rooms = np.rint(states[..., ROOM_ID]).astype(np.int64)
+    ns, ew = np.rint(states[..., NS]), np.rint(states[..., EW])
+    positions = cell_positions(ns, ew)  # [T + 1, B, 2]
+    key_ns, key_ew, key_shown = key_cells(states, world)
+    key_positions = cell_positions(key_ns, key_ew)
+    door_open = states[..., DOOR_OPEN] > 0.5
+    events = np.full((num_states, trials), -1, dtype=np.int64)  # the event of the action taken in state t
+    if run.actions is not None:
+        events[:-1] = _event_kinds(run.press_category.cpu().numpy(), run.actions.cpu().numpy())
+
+    indexes = _indexes(steps, 0)
+    for trial in range(trials):
+        for room in range(NUM_ROOMS):
+            entity = f"scene/{run.name}/trial_{trial}/room_{room}"
+            _log_room_geometry(rec, entity, room)
+            here = rooms[:, trial] == room
+            door_color = np.where(door_open[:, trial, None], DOOR_OPEN_COLOR, DOOR_CLOSED_COLOR).astype(np.uint8)
+            door_label = np.where(door_open[:, trial], "door (open)", "door")
+            rec.send_columns(
+                f"{entity}/door",
+                indexes=indexes,
+                columns=rr.Boxes2D.columns(
+                    centers=np.repeat(cell_positions(*np.array(DOOR_CELLS[room]))[None], num_states, axis=0),
+                    half_sizes=np.full((num_states, 2), 0.5, dtype=np.float32),
+                    colors=door_color,
+                    labels=door_label.tolist(),
+                ),
+            )
+            shown = here & key_shown[:, trial]
+            rec.send_columns(
+                f"{entity}/key",
+                indexes=indexes,
+                columns=rr.Points2D.columns(positions=key_positions[shown, trial]).partition(shown.astype(np.int64)),
+            )
+            rec.send_columns(
+                f"{entity}/agent",
+                indexes=indexes,
+                columns=rr.Points2D.columns(positions=positions[here, trial]).partition(here.astype(np.int64)),
+            )
+            window = _trail_windows(here)
+            lengths = np.array([len(rows) for rows in window])
+            strips = [positions[rows, trial] for rows in window if len(rows)]
+            rec.send_columns(
+                f"{entity}/trail",
+                indexes=indexes,
+                columns=rr.LineStrips2D.columns(strips=strips).partition((lengths > 0).astype(np.int64)),
+            )
+            marked = [rows[events[rows, trial] >= 0] for rows in window]
+            flat = np.concatenate(marked) if marked else np.zeros(0, dtype=np.int64)
+            kinds = events[flat, trial]
+            rec.send_columns(
+                f"{entity}/events",
+                indexes=indexes,
+                columns=rr.Points2D.columns(
+                    positions=positions[flat, trial],
+                    colors=EVENT_COLORS[kinds],
+                    labels=[EVENT_NAMES[kind] for kind in kinds],
+                ).partition(np.array([len(rows) for rows in marked], dtype=np.int64)),
+            )
+
+
+def _trail_windows(here: np.ndarray) -> list[np.ndarray]:
+    """For each step t, the steps of the trail drawn at t: the last TRAIL_LENGTH steps of the
+    current visit to the room, up to t ([] where the agent is elsewhere)."""
+    steps = np.arange(len(here))
+    entered = here & ~np.concatenate([[False], here[:-1]])
+    visit_start = np.maximum.accumulate(np.where(entered, steps, 0))
+    start = np.maximum(visit_start, steps - TRAIL_LENGTH + 1)
+    return [np.arange(start[t], t + 1) if here[t] else np.zeros(0, dtype=np.int64) for t in steps]
+
+
+def _log_room_geometry(rec: rr.RecordingStream, entity: str, room: int) -> None:
+    """The room's wall cells and lock, static (the door changes: it is logged per step)."""
+    height, width = ROOM_HEIGHTS[room], ROOM_WIDTHS[room]
+    special = {LOCK_CELLS[room], DOOR_CELLS[room]}
+    walls = [
+        (row, col)
+        for row in range(height)
+        for col in range(width)
+        if (row in (0, height - 1) or col in (0, width - 1)) and (row, col) not in special
+    ]
+    wall_ns, wall_ew = np.array(walls).T
+    rec.log(
+        f"{entity}/walls",
+        rr.Boxes2D(centers=cell_positions(wall_ns, wall_ew), half_sizes=[0.5, 0.5], colors=WALL_COLOR),
+        static=True,
+    )
+    rec.log(
+        f"{entity}/lock",
+        rr.Boxes2D(centers=cell_positions(*np.array(LOCK_CELLS[room])), half_sizes=[0.45, 0.45], colors=LOCK_COLOR,
+                   labels="lock"),
+        static=True,
+    )
+
+
+def make_blueprint(config: ExperimentConfig, runs: list[AgentRun]) -> rrb.Blueprint:
+    """Time series on the left (accuracy, intrinsic rewards, external rewards, presses), each as a
+    tab of the means and a tab with every trial; on the right the rooms of trial 0 of each agent
+    and the text log."""
+    names = [run.name for run in runs]
+
+    def series(title: str, group: str, extra: list[str] = ()) -> rrb.Tabs:
+        means = [f"+ {group}/{name}/mean" for name in names] + [f"+ {path}" for path in extra]
+        every = [f"+ {group}/{name}/**" for name in names] + [f"+ {path}" for path in extra]
+        return rrb.Tabs(
+            rrb.TimeSeriesView(name=title, origin="/", contents=means),
+            rrb.TimeSeriesView(name=f"{title}, per trial", origin="/", contents=every),
+        )
+
+    charts = [
+        series("accuracy (joint)", "accuracy/joint", ["accuracy/joint/ceiling"]),
+        series("accuracy (per feature)", "accuracy/per_feature"),
+        rrb.Tabs(series("variance reward", "intrinsic/variance"), series("novelty reward", "intrinsic/novelty")),
+        rrb.Tabs(
+            series("task reward (cumulative)", "rewards/task", ["rewards/task/optimal"]),
+            series("combined reward (cumulative)", "rewards/combined", ["rewards/combined/optimal"]),
+        ),
+        rrb.TimeSeriesView(name="presses per trial (cumulative)", origin="presses"),
+    ]
+    rooms = rrb.Tabs(
+        *[
+            rrb.Grid(
+                *[
+                    rrb.Spatial2DView(
+                        name=f"{name} trial 0 room {room}",
+                        origin=f"scene/{name}/trial_0/room_{room}",
+                        visual_bounds=rrb.VisualBounds2D(
+                            x_range=[-1, ROOM_WIDTHS[room]], y_range=[-ROOM_HEIGHTS[room], 1]
+                        ),
+                    )
+                    for room in range(NUM_ROOMS)
+                ],
+                grid_columns=2,
+                name=name,
+            )
+            for name in names
+        ]
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(*charts),
+            rrb.Vertical(rooms, rrb.TextLogView(name="log", origin="log"), row_shares=[3, 1]),
+            column_shares=[1, 1],
+        ),
+        rrb.TimePanel(timeline="step"),
+        collapse_panels=False,
+    )
