@@ -13,8 +13,9 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from vanir_torch.model.base import TransitionModel
+from vanir_torch.model.base import FactoredPrediction, TransitionModel
 from vanir_torch.rewards import RewardScale, RewardWeights, novelty_reward, planning_reward, variance_reward
+from vanir_torch.state_table import StateTable, state_codes
 
 ExternalReward = Callable[[Tensor, Tensor, Tensor], Tensor]
 """external(states [..., F], actions [...], next_states [..., F]) -> rewards [...]."""
@@ -52,9 +53,49 @@ class IntrinsicRewards:
     novelty: Tensor
 
 
+class PredictionCache:
+    """What the learned model says about each (state, action) a planner visits, computed once.
+
+    Rollouts revisit the same state-actions constantly (DESIGN.md section 11), so the simulator
+    keeps, per trial, the model's mean next-feature distributions and the two intrinsic rewards of
+    every (state, action) it has evaluated: `mean_probs [B, C, F, K]`, `variance [B, C]`,
+    `novelty [B, C]`, found by a `StateTable` keyed on (state, action). Entries stay valid until the
+    trial's model changes (`invalidate`); a new experience only lowers novelty, which `add_seen`
+    updates in place.
+    """
+
+    def __init__(self, num_trials: int, num_features: int, capacity: int, device: torch.device) -> None:
+        self.table = StateTable(num_trials, capacity, device)
+        self.num_features, self.device = num_features, device
+        self.states = torch.zeros(num_trials, capacity, num_features, device=device)
+        self.actions = torch.zeros(num_trials, capacity, dtype=torch.int64, device=device)
+        self.variance = torch.zeros(num_trials, capacity, device=device)
+        self.novelty = torch.zeros(num_trials, capacity, device=device)
+        self.mean_probs = torch.zeros(num_trials, capacity, num_features, 0, device=device)
+
+    @staticmethod
+    def keys(states: Tensor, actions: Tensor) -> Tensor:
+        """int64 codes [B, S] of (state, action) pairs."""
+        return state_codes(torch.cat([states, actions[..., None].to(states.dtype)], dim=-1))
+
+    def invalidate(self, trials: Tensor) -> None:
+        """Forget every entry of the trials [B] bool whose model changed."""
+        self.table.keys[trials] = -1
+        self.table.size[trials] = 0
+
+    def make_room(self) -> None:
+        """Empty the tables that are full, so the next decision can cache again."""
+        self.invalidate(self.table.size >= self.table.capacity // 2)
+
+
 class LearnedModelSimulator:
     """Plans on the learned model: next states sampled from the product of the per-feature forest
-    predictions (clamped to the feature ranges), rewards v * D + n * delta + external."""
+    predictions (clamped to the feature ranges), rewards v * D + n * delta + external.
+
+    With `cache` on, each distinct (state, action) is sent to the model once until the model
+    changes (`PredictionCache`); the agent reports changes with `on_model_change` and new
+    experiences with `on_experience`.
+    """
 
     def __init__(
         self,
@@ -66,12 +107,18 @@ class LearnedModelSimulator:
         reward_scale: RewardScale = "texplore_code",
         external_reward: ExternalReward | None = None,
         external_reward_range: float = 1.0,
+        cache_capacity: int = 0,
     ) -> None:
         self.model, self.seen, self.weights = model, seen, weights
         self.feature_low, self.feature_high = feature_low, feature_high
         self.reward_scale = reward_scale
         self.external_reward = external_reward
         self.external_reward_range = external_reward_range
+        self.cache = (
+            PredictionCache(model.num_trials, model.num_features, cache_capacity, feature_low.device)
+            if cache_capacity
+            else None
+        )
 
     @property
     def reward_range(self) -> float:
@@ -95,27 +142,90 @@ class LearnedModelSimulator:
             prediction = prediction if prediction is not None else self.model.predict(states, actions)
             variance = variance_reward(prediction.tree_probs, prediction.class_mask, scale=self.reward_scale)
         if self.weights.novelty > 0:
-            novelty = novelty_reward(
-                states,
-                actions,
-                self.seen.states[:, : self.seen.count],
-                self.seen.actions[:, : self.seen.count],
-                self.seen.counts(),
-                self.feature_high - self.feature_low,
-                self.model.num_actions,
-                scale=self.reward_scale,
-            )
+            novelty = self._novelty(states, actions, self.seen.states[:, : self.seen.count],
+                                    self.seen.actions[:, : self.seen.count], self.seen.counts())
         return IntrinsicRewards(variance, novelty)
 
+    def _novelty(self, states, actions, seen_states, seen_actions, num_seen) -> Tensor:
+        return novelty_reward(
+            states, actions, seen_states, seen_actions, num_seen,
+            self.feature_high - self.feature_low, self.model.num_actions, scale=self.reward_scale,
+        )
+
+    # ---- keeping the cache valid ------------------------------------------------------------
+
+    def on_model_change(self, changed: Tensor) -> None:
+        """The models of trials changed [B] bool: their cached predictions are void."""
+        if self.cache is not None:
+            self.cache.invalidate(changed)
+
+    def on_experience(self, states: Tensor, actions: Tensor) -> None:
+        """A state-action per trial (states [B, F], actions [B]) joined the seen set: the cached
+        novelty of every entry becomes min(old, distance to it)."""
+        cache = self.cache
+        if cache is None or self.weights.novelty <= 0:
+            return
+        ones = torch.ones(states.shape[0], dtype=torch.int64, device=states.device)
+        distance = self._novelty(cache.states, cache.actions, states[:, None], actions[:, None], ones)
+        cache.novelty = torch.minimum(cache.novelty, distance)
+
+    # ---- the planner's step -----------------------------------------------------------------
+
     def step(self, states: Tensor, actions: Tensor, generator: torch.Generator) -> tuple[Tensor, Tensor]:
-        prediction = self.model.predict(states, actions)
-        next_states = prediction.sample(states, generator)
+        if self.cache is None:
+            prediction = self.model.predict(states, actions)
+            mean, values = prediction.mean(), prediction.change_values
+            intrinsic = self.intrinsic_rewards(states, actions, prediction)
+        else:
+            mean, values, intrinsic = self._cached(states, actions)
+        next_states = _sample_changes(states, mean, values, generator)
         next_states = torch.maximum(torch.minimum(next_states, self.feature_high), self.feature_low)
-        intrinsic = self.intrinsic_rewards(states, actions, prediction)
         external = torch.zeros_like(intrinsic.variance)
         if self.external_reward is not None and self.weights.external > 0:
             external = self.external_reward(states, actions, next_states)
         return next_states, planning_reward(self.weights, intrinsic.variance, intrinsic.novelty, external)
+
+    def _cached(self, states: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, IntrinsicRewards]:
+        """Mean predictions [B, S, F, K], change values [B, F, K] and rewards from the cache,
+        asking the model only about the pairs it has not seen (padded to the most per trial)."""
+        cache = self.cache
+        keys = PredictionCache.keys(states, actions)
+        slots = cache.table.lookup(keys)
+        missing = slots < 0
+        most_missing = int(missing.sum(dim=1).max())
+        values = self.model.vocabulary.change_values() if hasattr(self.model, "vocabulary") else None
+        if most_missing:
+            # The missing queries of each trial first, then as many others as the widest trial needs.
+            order = torch.argsort(missing.to(torch.int8), dim=1, descending=True, stable=True)[:, :most_missing]
+            query_states = states.gather(1, order[..., None].expand(-1, -1, states.shape[-1]))
+            query_actions = actions.gather(1, order)
+            prediction = self.model.predict(query_states, query_actions)
+            values = prediction.change_values
+            intrinsic = self.intrinsic_rewards(query_states, query_actions, prediction)
+            mean = prediction.mean()
+            if mean.shape[-1] != cache.mean_probs.shape[-1]:  # the vocabulary grew: start afresh
+                cache.invalidate(torch.ones_like(cache.table.size, dtype=torch.bool))
+                cache.mean_probs = torch.zeros(*cache.mean_probs.shape[:3], mean.shape[-1], device=mean.device)
+                slots = torch.full_like(slots, -1)
+            new_slots, _ = cache.table.insert(keys.gather(1, order), valid=missing.gather(1, order))
+            stored = new_slots >= 0
+            trial = torch.arange(keys.shape[0], device=keys.device)[:, None].expand_as(new_slots)[stored]
+            at = new_slots[stored]
+            cache.states[trial, at], cache.actions[trial, at] = query_states[stored], query_actions[stored]
+            cache.mean_probs[trial, at] = mean[stored]
+            cache.variance[trial, at], cache.novelty[trial, at] = intrinsic.variance[stored], intrinsic.novelty[stored]
+            slots = cache.table.lookup(keys)
+            if bool((slots < 0).any()):  # the table is full: answer those directly, uncached
+                direct = self.model.predict(states, actions)
+                return direct.mean(), direct.change_values, self.intrinsic_rewards(states, actions, direct)
+        trial = torch.arange(keys.shape[0], device=keys.device)[:, None].expand_as(slots)
+        cached = IntrinsicRewards(cache.variance[trial, slots], cache.novelty[trial, slots])
+        return cache.mean_probs[trial, slots], values, cached
+
+
+def _sample_changes(states: Tensor, mean: Tensor, change_values: Tensor, generator: torch.Generator) -> Tensor:
+    """Next states [B, S, F]: each feature's change drawn from mean [B, S, F, K]."""
+    return FactoredPrediction(mean.unsqueeze(3), change_values, change_values == change_values).sample(states, generator)
 
 
 class ExactSimulator:
@@ -128,4 +238,35 @@ class ExactSimulator:
         batch, rollouts, features = states.shape
         next_states, _ = self.world.step(states.reshape(-1, features), actions.reshape(-1), generator)
         next_states = next_states.reshape(batch, rollouts, features)
+        return next_states, self.reward(states, actions, next_states)
+
+
+class EnumeratedSimulator:
+    """The exact dynamics of a world with an enumerable state space, as a lookup table.
+
+    Built once from `world.transition_distribution` over every reachable state-action, a step is a
+    handful of gathers (state index -> outcome row -> sampled successor), far cheaper than running
+    the world's own step in every rollout. world: `reachable_states() [M, F]`,
+    `state_index(states) -> [...]`, `transition_distribution`, `num_actions`.
+    """
+
+    def __init__(self, world, reward: ExternalReward, reward_range: float = 1.0) -> None:
+        self.world, self.reward, self.reward_range = world, reward, reward_range
+        states = world.reachable_states()
+        num_states, num_actions = states.shape[0], world.num_actions
+        outcomes, probs, mask = world.transition_distribution(
+            states.repeat_interleave(num_actions, dim=0), torch.arange(num_actions).repeat(num_states)
+        )
+        self.successor = world.state_index(outcomes)  # [M * A, K]
+        cumulative = torch.where(mask, probs, torch.zeros_like(probs)).cumsum(dim=1)
+        # The last real outcome absorbs rounding, so a uniform draw always lands on one.
+        last = mask.sum(dim=1, keepdim=True) - 1
+        self.cumulative = cumulative.scatter(1, last, 1.0).where(mask, torch.full_like(cumulative, 2.0)).float()
+        self.states, self.num_actions = states, num_actions
+
+    def step(self, states: Tensor, actions: Tensor, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        row = self.world.state_index(states) * self.num_actions + actions  # [B, R]
+        draw = torch.rand(row.shape, generator=generator, device=states.device)
+        outcome = (draw[..., None] >= self.cumulative[row]).sum(dim=-1)  # [B, R]
+        next_states = self.states[self.successor[row, outcome]]
         return next_states, self.reward(states, actions, next_states)

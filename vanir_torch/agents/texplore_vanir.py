@@ -38,6 +38,8 @@ class TexploreVanirConfig:
     """the soft trees' training schedule, used when forest = "soft"."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     """the UCT planning budget and constants."""
+    prediction_cache: int = 4096
+    """slots per trial caching the model's answer per (state, action) between model changes (0: off)."""
 
     def __post_init__(self) -> None:
         RewardWeights(self.variance_weight, self.novelty_weight)  # validates both weights
@@ -86,11 +88,14 @@ class TexploreVanirAgent(Agent):
         self.simulator = LearnedModelSimulator(
             self.model, self.seen, weights, self.spec.feature_low.to(self.device),
             self.spec.feature_high.to(self.device), config.reward_scale, external_reward,
+            cache_capacity=config.prediction_cache,
         )
         self.planner = UCTPlanner(config.planner, self.num_trials, self.spec.num_actions, self.device)
         self.learning = learn
 
     def act(self, states: Tensor, generator: torch.Generator) -> Tensor:
+        if self.simulator.cache is not None:
+            self.simulator.cache.make_room()
         actions = self.planner.act(self.simulator, states, generator)
         intrinsic = self.simulator.intrinsic_rewards(states[:, None], actions[:, None])
         self._last_log = {"variance_reward": intrinsic.variance[:, 0], "novelty_reward": intrinsic.novelty[:, 0]}
@@ -101,7 +106,9 @@ class TexploreVanirAgent(Agent):
             return
         self.model.add(states, actions, next_states)
         self.seen.add(states, actions)
+        self.simulator.on_experience(states, actions)
         changed = self.model.fit()
+        self.simulator.on_model_change(changed)
         self.planner.on_model_change(changed)
 
     def step_log(self) -> dict[str, Tensor]:

@@ -1,0 +1,68 @@
+"""The planner's simulators: the cached learned-model step equals the uncached one, and the
+enumerated exact simulator samples the exact Light World distribution."""
+
+import pytest
+import torch
+
+from envs.lightworld import LightWorld
+from vanir_torch.environment import EnvSpec
+from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
+from vanir_torch.rewards import RewardWeights
+from vanir_torch.simulator import EnumeratedSimulator, LearnedModelSimulator, SeenStateActions
+
+
+@pytest.fixture(scope="module")
+def world():
+    return LightWorld("paper")
+
+
+def _simulators(world, trials=2):
+    spec = EnvSpec.of(world)
+    model = FactoredForestModel(FactoredModelConfig(max_experiences=200), trials, 17, 6,
+                                spec.feature_low, spec.feature_high, seeds=3)
+    seen = SeenStateActions(trials, 17, 200)
+    weights = RewardWeights(variance=1.0, novelty=3.0, external=1.0)
+    make = lambda capacity: LearnedModelSimulator(  # noqa: E731
+        model, seen, weights, spec.feature_low, spec.feature_high, external_reward=world.task_reward,
+        cache_capacity=capacity,
+    )
+    return model, seen, make(0), make(256)
+
+
+def test_cached_steps_equal_uncached_steps_through_model_changes(world):
+    model, seen, plain, cached = _simulators(world)
+    generator = torch.Generator().manual_seed(0)
+    states = world.initial_states(2, generator)
+    for step in range(40):
+        # learn from a random walk, then query both simulators with the same random stream
+        actions = torch.randint(6, (2,), generator=generator)
+        next_states, _ = world.step(states, actions, generator)
+        model.add(states, actions, next_states)
+        seen.add(states, actions)
+        cached.on_experience(states, actions)
+        changed = model.fit()
+        cached.on_model_change(changed)
+        queries = world.sample_valid_states(2 * 8, generator).reshape(2, 8, 17)
+        queries[:, :4] = states[:, None]  # repeated pairs exercise cache hits
+        query_actions = torch.randint(6, (2, 8), generator=generator)
+        seed = int(torch.randint(1 << 30, (1,), generator=generator))
+        expected = plain.step(queries, query_actions, torch.Generator().manual_seed(seed))
+        got = cached.step(queries, query_actions, torch.Generator().manual_seed(seed))
+        assert torch.equal(expected[0], got[0]), step
+        assert torch.allclose(expected[1], got[1], atol=1e-6), step
+        states = next_states
+    assert int(cached.cache.table.size.sum()) > 0
+
+
+def test_enumerated_simulator_matches_the_exact_distribution(world):
+    simulator = EnumeratedSimulator(world, world.task_reward)
+    state = world.make_state(room=0, ns=1, ew=1, have_key=False, door_open=False, key=(3, 3))
+    draws = 20_000
+    for action in (0, 2, 4):
+        states = state.expand(1, draws, 17).contiguous()
+        next_states, _ = simulator.step(states, torch.full((1, draws), action), torch.Generator().manual_seed(action))
+        outcomes, probs, mask = world.transition_distribution(state[None], torch.tensor([action]))
+        for outcome, probability in zip(outcomes[0][mask[0]], probs[0][mask[0]]):
+            frequency = (next_states[0] == outcome).all(dim=1).double().mean().item()
+            # 5 standard errors of a binomial frequency
+            assert abs(frequency - probability.item()) < 5 * (probability.item() * (1 - probability.item()) / draws) ** 0.5 + 1e-9
