@@ -93,10 +93,15 @@ class TexploreVanirAgent(Agent):
         self.planner = UCTPlanner(config.planner, self.num_trials, self.spec.num_actions, self.device)
         self.learning = learn
 
-    def act(self, states: Tensor, generator: torch.Generator) -> Tensor:
+    def plan(self, states: Tensor, generator: torch.Generator) -> None:
+        """Spend one planning budget from states [B, F] on the current model."""
         if self.simulator.cache is not None:
             self.simulator.cache.make_room()
-        actions = self.planner.act(self.simulator, states, generator)
+        self.planner.plan(self.simulator, states, generator)
+
+    def act(self, states: Tensor, generator: torch.Generator) -> Tensor:
+        self.plan(states, generator)
+        actions = self.planner.greedy_actions(states)
         intrinsic = self.simulator.intrinsic_rewards(states[:, None], actions[:, None])
         self._last_log = {"variance_reward": intrinsic.variance[:, 0], "novelty_reward": intrinsic.novelty[:, 0]}
         return actions
