@@ -149,3 +149,12 @@ def test_bad_input_raises_value_error():
         model.add(torch.full((2, 2), 11.0), torch.tensor([0, 0]), torch.zeros(2, 2))
     with pytest.raises(ValueError, match="refit_policy"):
         FactoredModelConfig(refit_policy="sometimes")
+
+
+def test_on_surprise_is_the_default_and_always_rebuilds_every_forest_each_step():
+    assert FactoredModelConfig().refit_policy == "on_surprise"
+    model = make_model(num_trials=2, refit_policy="always", sample_prob=1.0)
+    state = torch.zeros(2, 2)
+    for _ in range(3):  # the same, perfectly predicted experience: "always" still rebuilds
+        model.add(state, torch.zeros(2, dtype=torch.long), state)
+        assert model.fit().tolist() == [True, True]

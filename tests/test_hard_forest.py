@@ -211,3 +211,68 @@ def test_bad_input_raises_value_error():
         HardForestConfig(split_dropout=1.0)
     with pytest.raises(ValueError, match="criterion"):
         HardForestConfig(criterion="gini")
+
+
+def reference_predict(trees, inputs):
+    """Walk each tree node by node in Python: [G, m, Q, K]."""
+    groups, num_trees, _ = trees.split_input.shape
+    out = torch.zeros(groups, num_trees, inputs.shape[1], trees.distribution.shape[3])
+    for group in range(groups):
+        for tree in range(num_trees):
+            for query in range(inputs.shape[1]):
+                node = 0
+                while trees.split_input[group, tree, node] >= 0:
+                    value = inputs[group, query, trees.split_input[group, tree, node]]
+                    threshold = trees.threshold[group, tree, node]
+                    right = value != threshold if trees.is_equality[group, tree, node] else value > threshold
+                    node = (trees.right if right else trees.left)[group, tree, node]
+                out[group, tree, query] = trees.distribution[group, tree, node]
+    return out
+
+
+@pytest.mark.parametrize("texplore", [False, True])
+def test_predict_matches_a_node_by_node_walk_and_tree_depths(texplore):
+    generator = torch.Generator().manual_seed(7)
+    inputs, targets = random_problem(generator, groups=3, samples=60)
+    tree_mask = torch.rand(3, 4, 60, generator=generator) < 0.5
+    config = (HardForestConfig.texplore_code if texplore else HardForestConfig)(num_trees=4, split_dropout=0.3)
+    forest = fit_forest(config, inputs, targets, 3, tree_mask)
+    queries = torch.randint(-1, 6, (3, 9, 4), generator=generator).float()
+    assert torch.equal(forest.predict(queries), reference_predict(forest.trees, queries))
+    # A tree's depth is the longest root-to-leaf path; the forest's is the largest.
+    trees = forest.trees
+    for group in range(3):
+        for tree in range(4):
+            depth_of = {0: 0}
+            for node in range(trees.num_nodes):  # children have larger ids than their parent
+                if node in depth_of and trees.split_input[group, tree, node] >= 0:
+                    for child in (trees.left[group, tree, node], trees.right[group, tree, node]):
+                        depth_of[int(child)] = depth_of[node] + 1
+            assert trees.tree_depth[group, tree].item() == max(depth_of.values())
+    assert trees.depth == trees.tree_depth.max().item()
+
+
+def test_rows_share_one_copy_of_the_inputs():
+    generator = torch.Generator().manual_seed(8)
+    trial_inputs, _ = random_problem(generator, groups=2, samples=50)  # 2 trials, 3 groups each
+    rows = torch.tensor([0, 0, 0, 1, 1, 1])
+    targets = torch.randint(0, 3, (6, 50), generator=generator)
+    tree_mask = torch.rand(6, 5, 50, generator=generator) < 0.55
+    config = HardForestConfig()
+    copied = fit_forest(config, trial_inputs[rows], targets, 3, tree_mask)
+    shared = HardForest(config)
+    shared.fit(trial_inputs, targets, tree_mask, torch.ones(6, 3, dtype=torch.bool), torch.arange(6), rows=rows)
+    queries = torch.randint(0, 5, (2, 7, 4), generator=generator).float()
+    assert torch.equal(shared.predict(queries, rows=rows), copied.predict(queries[rows]))
+    assert torch.equal(shared.predict(queries[rows]), copied.predict(queries[rows]))
+    assert torch.equal(copied.predict(queries[:1].expand(6, -1, -1)), copied.predict(queries[[0] * 6]))
+
+
+def test_refit_reads_only_the_refitted_groups():
+    generator = torch.Generator().manual_seed(9)
+    inputs, targets = random_problem(generator, groups=3, samples=40)
+    forest = fit_forest(HardForestConfig(), inputs, targets, 3)
+    inputs[0, 0, 0] = math.nan  # a group that is not refitted is not read (nor validated)
+    fit_forest(HardForestConfig(), inputs, targets, 3, refit=torch.tensor([False, True, False]), forest=forest)
+    with pytest.raises(ValueError, match="finite"):
+        fit_forest(HardForestConfig(), inputs, targets, 3, refit=torch.tensor([True, False, False]), forest=forest)

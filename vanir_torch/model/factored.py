@@ -11,15 +11,16 @@ feature, the tree and the experience index), so a trial's model depends only on 
 its experiences.
 
 Refit policies (`fit()` after each `add`):
-* "always" (the paper's default reading): rebuild the forests whose trees received the new
-  experience. Every experience reaches at least one tree of every feature's forest, so this
-  rebuilds every forest of every trial that added an experience.
-* "on_surprise" (texplore_code): rebuild a forest only when a tree that received the new
-  experience gave its outcome probability < `surprise_threshold` at its leaf. Most steps then
-  rebuild nothing, and the caller's caches stay valid. A rebuild rebuilds all m trees of the
+* "on_surprise" (the default; the authors' TEXPLORE code, the paper is silent): rebuild a
+  forest only when a tree that received the new experience gave its outcome probability
+  < `surprise_threshold` at its leaf. Most steps then rebuild nothing, and the caller's caches
+  stay valid; a step costs what the rebuilt forests cost. A rebuild rebuilds all m trees of the
   forest from their current samples (the refit unit of `Forest` is the forest); trees whose
   samples did not change come out identical, because tree growth is deterministic given the
   seed and data.
+* "always": rebuild the forests whose trees received the new experience. Every experience
+  reaches at least one tree of every feature's forest, so this rebuilds every forest of every
+  trial that added an experience: one full fit per step.
 """
 
 from __future__ import annotations
@@ -49,8 +50,8 @@ class FactoredModelConfig:
     """Trees per feature forest (m); overrides `forest.num_trees`."""
     sample_prob: float = 0.55
     """w: each tree gets each experience with this probability (one random tree if none did)."""
-    refit_policy: str = "always"
-    """"always" (paper) or "on_surprise" (texplore_code); see the module docstring."""
+    refit_policy: str = "on_surprise"
+    """"on_surprise" (the authors' code; default) or "always"; see the module docstring."""
     surprise_threshold: float = 0.75
     """on_surprise rebuilds a forest when a receiving tree gave the outcome less than this probability."""
     max_experiences: int = 4096
@@ -76,7 +77,8 @@ class FactoredModelConfig:
 
     @classmethod
     def texplore_code(cls, **overrides) -> "FactoredModelConfig":
-        """The authors' C++ behaviour: refit on surprise, gain-ratio trees with equality tests."""
+        """The authors' C++ behaviour: refit on surprise (also the default), gain-ratio trees with
+        equality tests."""
         preset = cls(refit_policy="on_surprise", forest=HardForestConfig.texplore_code())
         return replace(preset, **overrides)
 
@@ -141,8 +143,10 @@ def check_transition_args(
         raise ValueError(f"actions must have shape {tuple(states.shape[:-1])}, got {tuple(actions.shape)}")
     if actions.dtype != torch.int64:
         raise ValueError(f"actions must be int64, got {actions.dtype}")
-    if actions.numel() and (int(actions.min()) < 0 or int(actions.max()) >= model.num_actions):
-        raise ValueError(f"actions must be in [0, {model.num_actions}), got {actions.min()}..{actions.max()}")
+    if actions.numel():
+        low, high = torch.stack(torch.aminmax(actions)).tolist()  # one host sync
+        if low < 0 or high >= model.num_actions:
+            raise ValueError(f"actions must be in [0, {model.num_actions}), got {low}..{high}")
     if next_states is not None and next_states.shape != states.shape:
         raise ValueError(f"next_states must have shape {tuple(states.shape)}, got {tuple(next_states.shape)}")
 
@@ -190,6 +194,8 @@ class FactoredForestModel(TransitionModel):
         self.forest = forest
         features = torch.arange(num_features, device=self.device)
         self.forest_seeds = hash_keys(self.seeds.unsqueeze(1), features, _FOREST_STREAM).reshape(-1)  # [G]
+        self._group_trial = torch.arange(num_trials, device=self.device).repeat_interleave(num_features)  # [G]
+        self._action_ids = torch.arange(num_actions, device=self.device)
 
         capacity = self.config.max_experiences
         num_inputs = num_features + num_actions
@@ -210,7 +216,7 @@ class FactoredForestModel(TransitionModel):
 
     def encode_inputs(self, states: Tensor, actions: Tensor) -> Tensor:
         """states [..., F], actions [...] -> model inputs [..., D]."""
-        one_hot = torch.nn.functional.one_hot(actions, self.num_actions).to(states.dtype)
+        one_hot = (actions.unsqueeze(-1) == self._action_ids).to(states.dtype)  # no host sync, unlike one_hot()
         return torch.cat([states, one_hot], dim=-1)
 
     def add(self, states: Tensor, actions: Tensor, next_states: Tensor) -> None:
@@ -264,15 +270,18 @@ class FactoredForestModel(TransitionModel):
         if self.num_experiences == 0 or not bool(changed.any()):
             return torch.zeros(self.num_trials, dtype=torch.bool, device=self.device)
         count, groups = self.num_experiences, self.num_trials * self.num_features
-        inputs = self.inputs().unsqueeze(1).expand(-1, self.num_features, -1, -1).reshape(groups, count, -1)
-        self.forest.fit(
-            inputs,
-            self._targets[:, :, :count].reshape(groups, count),
+        problem = (
+            self._targets[:, :, :count].reshape(groups, count),  # views: the forest reads only what it refits
             self._tree_mask[:, :, :, :count].reshape(groups, self.config.num_trees, count),
             self.vocabulary.class_mask().reshape(groups, -1),
             self.forest_seeds,
-            refit=self._stale.reshape(-1) if self._fitted else None,
         )
+        refit = self._stale.reshape(-1) if self._fitted else None
+        if isinstance(self.forest, HardForest):  # one copy of a trial's inputs serves its F forests
+            self.forest.fit(self.inputs(), *problem, refit=refit, rows=self._group_trial)
+        else:
+            inputs = self.inputs().unsqueeze(1).expand(-1, self.num_features, -1, -1).reshape(groups, count, -1)
+            self.forest.fit(inputs, *problem, refit=refit)
         self._fitted = True
         self._stale.zero_()
         return changed
@@ -290,7 +299,8 @@ class FactoredForestModel(TransitionModel):
         inputs = self.encode_inputs(states.to(self.device).float(), actions.to(self.device))
         tree_probs = self._forest_predict(inputs)
         num_classes = self.vocabulary.num_classes
-        tree_probs = torch.nn.functional.pad(tree_probs, (0, num_classes - tree_probs.shape[-1]))
+        if tree_probs.shape[-1] < num_classes:
+            tree_probs = torch.nn.functional.pad(tree_probs, (0, num_classes - tree_probs.shape[-1]))
         return FactoredPrediction(tree_probs, self.vocabulary.change_values(), self.vocabulary.class_mask())
 
     def _forest_predict(self, inputs: Tensor) -> Tensor:
@@ -300,10 +310,13 @@ class FactoredForestModel(TransitionModel):
         if not self._fitted:
             no_change = torch.zeros(batch, queries, self.num_features, num_trees, 1, device=self.device)
             return no_change.fill_(1.0)
-        grouped = inputs.unsqueeze(1).expand(-1, self.num_features, -1, -1).reshape(
-            batch * self.num_features, queries, -1
-        )
-        probs = self.forest.predict(grouped)  # [G, m, S, K_fit]
+        if isinstance(self.forest, HardForest):  # the F forests of a trial read one copy of its queries
+            probs = self.forest.predict(inputs, rows=self._group_trial)  # [G, m, S, K_fit]
+        else:
+            grouped = inputs.unsqueeze(1).expand(-1, self.num_features, -1, -1).reshape(
+                batch * self.num_features, queries, -1
+            )
+            probs = self.forest.predict(grouped)
         probs = probs.reshape(batch, self.num_features, num_trees, queries, -1)
         return probs.permute(0, 3, 1, 2, 4)
 

@@ -36,7 +36,7 @@ import torch
 from torch import Tensor
 
 from vanir_torch.model.base import Forest
-from vanir_torch.model.random_streams import float_bits, uniform
+from vanir_torch.model.random_streams import float_bits, shift_right_logical, splitmix64
 
 CRITERIA = ("information_gain", "gain_ratio")
 CANDIDATE_TESTS = ("threshold", "threshold_and_equality")
@@ -101,7 +101,8 @@ class HardTrees:
     the test's value v (+inf at a leaf, so every query goes "left" to itself). is_equality
     [G, m, M] bool: the test is x == v instead of x <= v. left, right [G, m, M] int64: child node ids
     (a leaf's children are itself). distribution [G, m, M, K] float32: the class distribution of
-    the node's training samples. depth: the depth of the deepest tree (prediction steps).
+    the node's training samples. tree_depth [G, m] int64: each tree's depth (0 for a single leaf).
+    depth: the depth of the deepest tree (prediction steps).
     """
 
     split_input: Tensor
@@ -110,6 +111,7 @@ class HardTrees:
     left: Tensor
     right: Tensor
     distribution: Tensor
+    tree_depth: Tensor
     depth: int
 
     @property
@@ -139,6 +141,7 @@ class HardTrees:
             left=torch.cat([self.left, self_ids], dim=2),
             right=torch.cat([self.right, self_ids], dim=2),
             distribution=distribution,
+            tree_depth=self.tree_depth,
             depth=self.depth,
         )
 
@@ -150,9 +153,131 @@ class HardTrees:
 
     @classmethod
     def from_state_dict(cls, state: dict[str, Tensor]) -> "HardTrees":
-        """Inverse of `state_dict`."""
+        """Inverse of `state_dict` (a state without tree_depth gets every tree the deepest depth)."""
         tables = {name: tensor for name, tensor in state.items() if name != "depth"}
-        return cls(**tables, depth=int(state["depth"]))
+        depth = int(state["depth"])
+        if "tree_depth" not in tables:
+            tables["tree_depth"] = torch.full(tables["split_input"].shape[:2], depth, dtype=torch.int64)
+        return cls(**tables, depth=depth)
+
+
+@dataclass
+class FlatForest:
+    """`HardTrees` as one node table for prediction; built once per fit.
+
+    The T = G * m trees are laid out deepest first, so step k of the gather loop moves only the
+    walkers of the `active_trees[k]` trees deeper than k (a prefix, no compaction). A node is
+    addressed by its doubled id 2 * (position * M + local), so that child r of the node at doubled
+    id s sits at `child[s + r]`. The distinct (input, value, kind) tests of all split nodes are
+    numbered; a query's outcome of every test is computed once per call, and a step looks its
+    node's test up (`node_test[s]`). A leaf's children are itself and its test is test 0.
+
+    test_input [U] int64, test_value [U] float32, test_is_equality [U] bool: the tests (test 0
+    tests input 0 against +inf: always "left"). node_test, child [2 * T * M] and root [T] (int32
+    unless the table is too big for it):
+    doubled ids of the roots. distribution [T * M, K] in the depth order. tree_group [T]: group of
+    the tree at each position; tree_position [T]: position of tree g * m + t.
+    """
+
+    test_input: Tensor
+    test_value: Tensor
+    test_is_equality: Tensor
+    has_equality: bool
+    node_test: Tensor
+    child: Tensor
+    root: Tensor
+    distribution: Tensor
+    tree_group: Tensor
+    tree_position: Tensor
+    active_trees: list[int]
+
+    @classmethod
+    def of(cls, trees: HardTrees) -> "FlatForest":
+        groups, trees_per_group, num_nodes = trees.split_input.shape
+        num_trees = groups * trees_per_group
+        device = trees.split_input.device
+        tree_depth = trees.tree_depth.reshape(num_trees)
+        order = torch.sort(tree_depth, descending=True, stable=True).indices  # position -> tree
+        position = torch.empty_like(order)
+        position[order] = torch.arange(num_trees, device=device)
+        depths = tree_depth[order].tolist()
+        active_trees = [sum(1 for depth in depths if depth > step) for step in range(trees.depth)]
+
+        split_input = trees.split_input.reshape(num_trees, num_nodes)[order].reshape(-1)
+        value_bits = float_bits(trees.threshold.reshape(num_trees, num_nodes)[order].reshape(-1))
+        is_equality = trees.is_equality.reshape(num_trees, num_nodes)[order].reshape(-1)
+        is_split = split_input >= 0
+        # Test key: input, value bits, kind; leaves get the key of test 0 (input 0, +inf, "<=").
+        leaf_key = float_bits(torch.tensor(math.inf, device=device)) << 1
+        key = torch.where(
+            is_split, (split_input << 34) | ((value_bits & 0xFFFFFFFF) << 1) | is_equality.long(), leaf_key
+        )
+        test_key, node_test = torch.unique(torch.cat([leaf_key.view(1), key]), return_inverse=True)
+        node_test = node_test[1:]
+        zero = int((test_key == leaf_key).nonzero()[0, 0])  # move the leaf test to id 0
+        swap = torch.arange(test_key.numel(), device=device)
+        swap[0], swap[zero] = zero, 0
+        test_key, node_test = test_key[swap], swap[node_test]
+        test_bits = ((test_key >> 1) & 0xFFFFFFFF).to(torch.int32)  # low 32 bits: the float's pattern
+        test_value = test_bits.view(torch.float32)
+
+        tree_start = (torch.arange(num_trees, device=device) * num_nodes).repeat_interleave(num_nodes)
+        left = trees.left.reshape(num_trees, num_nodes)[order].reshape(-1) + tree_start
+        right = trees.right.reshape(num_trees, num_nodes)[order].reshape(-1) + tree_start
+        num_classes = trees.distribution.shape[3]
+        index_type = torch.int32 if 2 * num_trees * num_nodes < 2**31 else torch.int64
+        return cls(
+            test_input=(test_key >> 34).clamp_min(0),
+            test_value=test_value,
+            test_is_equality=(test_key & 1).bool(),
+            has_equality=bool(is_equality.any()),
+            node_test=node_test.repeat_interleave(2).to(index_type),
+            child=(2 * torch.stack([left, right], dim=1)).reshape(-1).to(index_type),
+            root=(2 * num_nodes * torch.arange(num_trees, device=device)).to(index_type),
+            distribution=trees.distribution.reshape(num_trees, num_nodes, num_classes)[order].reshape(-1, num_classes),
+            tree_group=order // trees_per_group,
+            tree_position=position,
+            active_trees=active_trees,
+        )
+
+
+@dataclass
+class Cells:
+    """The histogram layout of one fit: every (input, value bin) pair that occurs is a cell, the
+    cells of an input consecutive in value order (an input with few values takes few cells).
+
+    input, bin, start, value_key [cells] int64: the cell's input, its bin, the first cell of its
+    input, the value's bits (for the dropout hash). row_cell [rows, D]: cell * K of each
+    experience row's value of each input (int32 when it fits).
+    """
+
+    input: Tensor
+    bin: Tensor
+    start: Tensor
+    value_key: Tensor
+    row_cell: Tensor
+    num_inputs: int
+
+    @classmethod
+    def of(cls, bins: Tensor, bin_values: Tensor, num_classes: int) -> "Cells":
+        num_inputs = bin_values.shape[0]
+        device = bin_values.device
+        bins_per_input = torch.isfinite(bin_values).sum(dim=1).clamp_min(1)  # [D]
+        first_cell = torch.cumsum(bins_per_input, dim=0) - bins_per_input
+        cell_input = torch.arange(num_inputs, device=device).repeat_interleave(bins_per_input)
+        cell_start = first_cell[cell_input]
+        cell_bin = torch.arange(cell_input.numel(), device=device) - cell_start
+        row_cell = (bins + first_cell) * num_classes
+        if row_cell.numel() == 0 or int(row_cell.max()) < 2**31 // 2:  # room for the node offset too
+            row_cell = row_cell.int()
+        return cls(
+            input=cell_input,
+            bin=cell_bin,
+            start=cell_start,
+            value_key=float_bits(bin_values[cell_input, cell_bin]),
+            row_cell=row_cell,
+            num_inputs=num_inputs,
+        )
 
 
 class HardForest(Forest):
@@ -163,6 +288,7 @@ class HardForest(Forest):
         self.num_trees = self.config.num_trees
         self.device = torch.device(device)
         self.trees: HardTrees | None = None
+        self._flat: FlatForest | None = None  # the prediction table of `trees`, built on first use
 
     # ------------------------------------------------------------------ fitting
     def fit(
@@ -173,37 +299,59 @@ class HardForest(Forest):
         class_mask: Tensor,
         seeds: Tensor,
         refit: Tensor | None = None,
+        rows: Tensor | None = None,
     ) -> None:
         """Grow every tree of the selected groups (see `Forest.fit` for the shapes).
+
+        rows [G] int64 (optional): group g's experiences are inputs[rows[g]], so inputs is
+        [R, N, D] for any R (a trial's features share one copy). Only the selected groups' data
+        is read, so a refit costs what the refitted groups cost.
 
         A tree with no samples is a single leaf holding the class distribution of all of its
         group's experiences (those in any tree), or the uniform distribution over the existing
         classes when the group has none.
         """
-        groups, num_classes = self._check_fit_args(inputs, targets, tree_mask, class_mask, seeds, refit)
-        if refit is None:
-            self.trees = self._grow(inputs, targets, tree_mask, class_mask, seeds)
+        groups, num_classes = self._check_fit_shapes(inputs, targets, tree_mask, class_mask, seeds, refit, rows)
+        if rows is None and groups > 1 and inputs.stride(0) == 0:  # an expanded view: one shared copy
+            inputs, rows = inputs[:1], torch.zeros(groups, dtype=torch.int64, device=inputs.device)
+        if rows is None:
+            rows = torch.arange(groups, device=inputs.device)
+        selected = None if refit is None else refit.nonzero().squeeze(1)
+        if selected is not None:
+            rows, targets, tree_mask, class_mask, seeds = (
+                table.index_select(0, selected.to(table.device)) for table in (rows, targets, tree_mask, class_mask, seeds)
+            )
+        used_rows, group_row = torch.unique(rows, return_inverse=True)
+        inputs = inputs.index_select(0, used_rows.to(inputs.device))
+        self._check_fit_values(inputs, targets, tree_mask, class_mask)
+        self._flat = None
+        if selected is None:
+            self.trees = self._grow(inputs, group_row, targets, tree_mask, class_mask, seeds)
             return
-        assert self.trees is not None  # _check_fit_args guarantees it
-        selected = refit.nonzero().squeeze(1)
+        assert self.trees is not None  # _check_fit_shapes guarantees it
         num_nodes = self.trees.num_nodes
         if selected.numel() > 0:
-            grown = self._grow(
-                inputs[selected], targets[selected], tree_mask[selected], class_mask[selected], seeds[selected]
-            )
+            grown = self._grow(inputs, group_row, targets, tree_mask, class_mask, seeds)
             num_nodes = max(num_nodes, grown.num_nodes)
         kept = self.trees.padded(num_nodes, num_classes)
         if selected.numel() > 0:
             grown = grown.padded(num_nodes, num_classes)
-            for name in ("split_input", "threshold", "is_equality", "left", "right", "distribution"):
+            selected = selected.to(self.device)
+            for name in ("split_input", "threshold", "is_equality", "left", "right", "distribution", "tree_depth"):
                 getattr(kept, name)[selected] = getattr(grown, name)
             kept.depth = max(kept.depth, grown.depth)
         self.trees = kept
 
-    def _check_fit_args(self, inputs, targets, tree_mask, class_mask, seeds, refit) -> tuple[int, int]:
+    def _check_fit_shapes(self, inputs, targets, tree_mask, class_mask, seeds, refit, rows) -> tuple[int, int]:
+        """ValueError on bad shapes or dtypes (no tensor work); returns G, K."""
         if inputs.dim() != 3:
             raise ValueError(f"inputs must be [G, N, D], got shape {tuple(inputs.shape)}")
-        groups, samples, _ = inputs.shape
+        groups = targets.shape[0] if targets.dim() == 2 else inputs.shape[0]
+        samples = inputs.shape[1]
+        if rows is None and inputs.shape[0] != groups:
+            raise ValueError(f"inputs must be [G={groups}, N, D] without rows, got shape {tuple(inputs.shape)}")
+        if rows is not None and (rows.shape != (groups,) or rows.dtype != torch.int64):
+            raise ValueError(f"rows must be int64 [G] = ({groups},), got {rows.dtype} {tuple(rows.shape)}")
         if targets.shape != (groups, samples):
             raise ValueError(f"targets must be [G, N] = {(groups, samples)}, got {tuple(targets.shape)}")
         if tree_mask.shape != (groups, self.num_trees, samples) or tree_mask.dtype != torch.bool:
@@ -215,17 +363,7 @@ class HardForest(Forest):
             raise ValueError(f"class_mask must be bool [G, K], got {class_mask.dtype} {tuple(class_mask.shape)}")
         if seeds.shape != (groups,):
             raise ValueError(f"seeds must be [G] = ({groups},), got {tuple(seeds.shape)}")
-        if not torch.isfinite(inputs).all():
-            raise ValueError("inputs must be finite, got NaN or inf")
         num_classes = class_mask.shape[1]
-        if samples > 0:
-            used = tree_mask.any(dim=1)
-            bad = used & ((targets < 0) | (targets >= num_classes))
-            if bad.any():
-                raise ValueError(f"targets must be class ids in [0, {num_classes}), got {targets[bad][0]}")
-            target_exists = class_mask.gather(1, targets.clamp(0, num_classes - 1))
-            if (used & ~target_exists).any():
-                raise ValueError("targets use a class that class_mask marks as absent")
         if refit is not None:
             if refit.shape != (groups,) or refit.dtype != torch.bool:
                 raise ValueError(f"refit must be bool [G] = ({groups},), got {refit.dtype} {tuple(refit.shape)}")
@@ -238,29 +376,51 @@ class HardForest(Forest):
                 )
         return groups, num_classes
 
-    def _grow(self, inputs: Tensor, targets: Tensor, tree_mask: Tensor, class_mask: Tensor, seeds: Tensor) -> HardTrees:
-        """Grow all m trees of the g given groups. inputs [g, N, D], targets [g, N],
-        tree_mask [g, m, N], class_mask [g, K], seeds [g] -> HardTrees [g, m, M]."""
+    @staticmethod
+    def _check_fit_values(inputs: Tensor, targets: Tensor, tree_mask: Tensor, class_mask: Tensor) -> None:
+        """ValueError on non-finite inputs or targets outside class_mask (the groups being grown)."""
+        if not torch.isfinite(inputs).all():
+            raise ValueError("inputs must be finite, got NaN or inf")
+        num_classes = class_mask.shape[1]
+        if targets.shape[1] > 0:
+            used = tree_mask.any(dim=1)
+            bad = used & ((targets < 0) | (targets >= num_classes))
+            if bad.any():
+                raise ValueError(f"targets must be class ids in [0, {num_classes}), got {targets[bad][0]}")
+            target_exists = class_mask.gather(1, targets.clamp(0, num_classes - 1))
+            if (used & ~target_exists).any():
+                raise ValueError("targets use a class that class_mask marks as absent")
+
+    def _grow(
+        self, inputs: Tensor, group_row: Tensor, targets: Tensor, tree_mask: Tensor, class_mask: Tensor, seeds: Tensor
+    ) -> HardTrees:
+        """Grow all m trees of the g given groups. inputs [r, N, D], group_row [g] (group i's
+        experiences are inputs[group_row[i]]), targets [g, N], tree_mask [g, m, N],
+        class_mask [g, K], seeds [g] -> HardTrees [g, m, M]."""
         config = self.config
         device = self.device
         inputs = inputs.to(device)
+        group_row = group_row.to(device)
         targets = targets.to(device)
         tree_mask = tree_mask.to(device)
         class_mask = class_mask.to(device)
         seeds = seeds.to(device)
-        groups, samples, num_inputs = inputs.shape
+        groups, samples = targets.shape
         trees_per_group = self.num_trees
         num_classes = class_mask.shape[1]
         num_trees = groups * trees_per_group
 
-        bins, bin_values = self._bin_inputs(inputs)  # [g * N, D], [D, bins]
-        num_bins = bin_values.shape[1]
+        bins, bin_values = self._bin_inputs(inputs)  # [r * N, D], [D, bins]
+        cells = Cells.of(bins, bin_values, num_classes)
+        xlogx = torch.arange(samples + 1, dtype=torch.float64, device=device)
+        xlogx = torch.special.xlogy(xlogx, xlogx)  # c log c of every possible count
         prior = self._prior_distribution(targets, tree_mask, class_mask)  # [g, K]
 
         # Routed samples: one per (tree, experience) with the tree's mask set.
         pair_tree, pair_sample = tree_mask.reshape(num_trees, samples).nonzero(as_tuple=True)
-        pair_row = (pair_tree // trees_per_group) * samples + pair_sample  # row of `bins`
-        pair_target = targets.reshape(-1)[pair_row]
+        pair_group = pair_tree // trees_per_group
+        pair_row = group_row[pair_group] * samples + pair_sample  # row of `bins`
+        pair_target = targets.reshape(-1)[pair_group * samples + pair_sample]
         pair_slot = pair_tree  # index of the sample's node in the current level
 
         # The current level's nodes, ordered by (tree, local id).
@@ -268,6 +428,7 @@ class HardForest(Forest):
         node_local = torch.zeros(num_trees, dtype=torch.int64, device=device)
         node_path = torch.ones(num_trees, dtype=torch.int64, device=device)  # root 1, children 2p, 2p+1
         next_free_local = torch.ones(num_trees, dtype=torch.int64, device=device)
+        tree_depth = torch.zeros(num_trees, dtype=torch.int64, device=device)
 
         records: list[tuple[Tensor, ...]] = []
         depth = 0
@@ -275,11 +436,11 @@ class HardForest(Forest):
             num_level_nodes = node_tree.numel()
             class_counts = torch.bincount(
                 pair_slot * num_classes + pair_target, minlength=num_level_nodes * num_classes
-            ).view(num_level_nodes, num_classes).double()
+            ).view(num_level_nodes, num_classes)
             node_size = class_counts.sum(dim=1)
             node_prior = prior[node_tree // trees_per_group]
             distribution = torch.where(
-                node_size.unsqueeze(1) > 0, class_counts / node_size.clamp_min(1).unsqueeze(1), node_prior
+                node_size.unsqueeze(1) > 0, class_counts.double() / node_size.clamp_min(1).double().unsqueeze(1), node_prior
             )
             splittable = ((class_counts > 0).sum(dim=1) > 1) & (depth < config.max_depth)
 
@@ -289,8 +450,8 @@ class HardForest(Forest):
             candidates = splittable.nonzero().squeeze(1)
             if candidates.numel() > 0:
                 best_score, best_input, best_bin, best_equality = self._best_splits(
-                    candidates, pair_slot, pair_row, pair_target, bins, bin_values, class_counts,
-                    seeds[node_tree // trees_per_group], node_tree % trees_per_group, node_path,
+                    candidates, pair_slot, pair_row, pair_target, cells, class_counts,
+                    seeds[node_tree // trees_per_group], node_tree % trees_per_group, node_path, xlogx,
                 )
                 does_split = best_score > config.min_gain + _GAIN_TOLERANCE
                 splitting = candidates[does_split]
@@ -298,6 +459,7 @@ class HardForest(Forest):
                 split_bin[splitting] = best_bin[does_split]
                 split_is_equality[splitting] = best_equality[does_split]
             is_split = split_input >= 0
+            tree_depth[node_tree[is_split]] = depth + 1  # levels only grow: the last write is the max
 
             # Child ids: within a tree, split nodes (in level order) take consecutive id pairs.
             splits_before = torch.cumsum(is_split.long(), dim=0) - is_split.long()
@@ -329,10 +491,10 @@ class HardForest(Forest):
             node_path = torch.stack([2 * node_path[splitting], 2 * node_path[splitting] + 1], dim=1).reshape(-1)
             if node_tree.numel() > 0:
                 depth += 1
-        return self._assemble(records, groups, num_classes, depth)
+        return self._assemble(records, groups, num_classes, tree_depth, depth)
 
     def _bin_inputs(self, inputs: Tensor) -> tuple[Tensor, Tensor]:
-        """inputs [g, N, D] -> bin ids [g * N, D] (rank of the value among the column's distinct
+        """inputs [r, N, D] -> bin ids [r * N, D] (rank of the value among the column's distinct
         values) and bin values [D, bins] (+inf past a column's last distinct value)."""
         groups, samples, num_inputs = inputs.shape
         columns = inputs.reshape(groups * samples, num_inputs).float().T.contiguous()  # [D, g * N]
@@ -369,58 +531,76 @@ class HardForest(Forest):
         pair_slot: Tensor,
         pair_row: Tensor,
         pair_target: Tensor,
-        bins: Tensor,
-        bin_values: Tensor,
+        cells: "Cells",
         class_counts: Tensor,
         node_seed: Tensor,
         node_tree_in_group: Tensor,
         node_path: Tensor,
+        xlogx: Tensor,
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """The best test of each candidate node (the level's impure nodes), [C] each:
-        score (-inf when no test is possible), input, bin, is_equality."""
-        num_inputs, num_bins = bin_values.shape
+        score (-inf when no test is possible), input, bin, is_equality. class_counts [nodes, K]
+        int64; xlogx: the table of c log c for the counts 0..N."""
+        num_cells = cells.input.numel()
         num_classes = class_counts.shape[1]
         num_tests = 2 if self.config.candidate_tests == "threshold_and_equality" else 1
-        cells_per_node = num_inputs * num_bins * num_classes * (num_tests + 1)
+        cells_per_node = num_cells * num_classes * (num_tests + 1)
         chunk = max(1, self.config.histogram_budget // cells_per_node)
 
         position = torch.full((class_counts.shape[0],), -1, dtype=torch.int64, device=candidates.device)
         position[candidates] = torch.arange(candidates.numel(), device=candidates.device)
         pair_position = position[pair_slot]
-        input_ids = torch.arange(num_inputs, device=bins.device)
-        value_keys = float_bits(bin_values)  # [D, bins]
+        is_candidate_pair = pair_position >= 0
+        pair_position, pair_row = pair_position[is_candidate_pair], pair_row[is_candidate_pair]
+        pair_target = pair_target[is_candidate_pair]
 
         results = []
         for start in range(0, candidates.numel(), chunk):  # chunks bound memory, usually one
             nodes = candidates[start : start + chunk]
-            in_chunk = (pair_position >= start) & (pair_position < start + nodes.numel())
-            local = pair_position[in_chunk] - start
-            cell = ((local.unsqueeze(1) * num_inputs + input_ids) * num_bins + bins[pair_row[in_chunk]]) * num_classes
-            cell = cell + pair_target[in_chunk].unsqueeze(1)
+            if start == 0 and nodes.numel() == candidates.numel():
+                local, rows, targets = pair_position, pair_row, pair_target
+            else:
+                in_chunk = (pair_position >= start) & (pair_position < start + nodes.numel())
+                local, rows, targets = pair_position[in_chunk] - start, pair_row[in_chunk], pair_target[in_chunk]
+            # Cell of (node, input, bin, class): the row's precomputed (input, bin) cell * K plus
+            # one per-sample offset for the node and the class.
+            sample_offset = (local * (num_cells * num_classes) + targets).to(cells.row_cell.dtype)
+            cell = cells.row_cell.index_select(0, rows).add_(sample_offset.unsqueeze(1))
             histogram = torch.bincount(
-                cell.reshape(-1), minlength=nodes.numel() * num_inputs * num_bins * num_classes
-            ).view(nodes.numel(), num_inputs, num_bins, num_classes).double()
-            score = split_scores(histogram, self.config.criterion, self.config.candidate_tests)  # [C, D, bins, T]
+                cell.view(-1), minlength=nodes.numel() * num_cells * num_classes
+            ).view(nodes.numel(), num_cells, num_classes)
+            score = cell_scores(
+                histogram, class_counts[nodes], cells.start, self.config.criterion, self.config.candidate_tests,
+                lambda counts: xlogx.index_select(0, counts.reshape(-1)).view(counts.shape),
+            )  # [C, cells, T]
             if self.config.split_dropout > 0:
-                draw = uniform(
-                    node_seed[nodes].view(-1, 1, 1, 1),
-                    node_tree_in_group[nodes].view(-1, 1, 1, 1),
-                    node_path[nodes].view(-1, 1, 1, 1),
-                    input_ids.view(1, -1, 1, 1),
-                    value_keys.view(1, num_inputs, num_bins, 1),
-                    torch.arange(num_tests, device=bins.device).view(1, 1, 1, -1),
+                score = score.masked_fill(
+                    self._dropped(node_seed[nodes], node_tree_in_group[nodes], node_path[nodes], cells, num_tests),
+                    -math.inf,
                 )
-                score = score.masked_fill(draw < self.config.split_dropout, -math.inf)
             best_score, best_flat = score.reshape(nodes.numel(), -1).max(dim=1)
             results.append((best_score, best_flat))
         best_score = torch.cat([score for score, _ in results])
         best_flat = torch.cat([flat for _, flat in results])
-        best_equality = (best_flat % num_tests) == 1
-        best_bin = (best_flat // num_tests) % num_bins
-        best_input = best_flat // (num_tests * num_bins)
-        return best_score, best_input, best_bin, best_equality
+        best_cell = best_flat // num_tests
+        return best_score, cells.input[best_cell], cells.bin[best_cell], (best_flat % num_tests) == 1
 
-    def _assemble(self, records: list[tuple[Tensor, ...]], groups: int, num_classes: int, depth: int) -> HardTrees:
+    def _dropped(self, seed: Tensor, tree: Tensor, path: Tensor, cells: "Cells", num_tests: int) -> Tensor:
+        """[C, cells, T] bool: uniform(seed, tree, path, input, value bits, test) < split_dropout,
+        hashed key by key (`hash_keys`' chain) so the node part is hashed once per node, the input
+        part once per (node, input)."""
+        state = splitmix64(splitmix64(splitmix64(seed) ^ tree) ^ path)  # [C]
+        input_ids = torch.arange(cells.num_inputs, device=seed.device)
+        state = splitmix64(state.unsqueeze(1) ^ input_ids)  # [C, D]
+        state = splitmix64(state.index_select(1, cells.input) ^ cells.value_key)  # [C, cells]
+        tests = torch.arange(num_tests, device=seed.device)
+        state = splitmix64(state.unsqueeze(2) ^ tests)  # [C, cells, T]
+        # uniform = (state >>> 11) * 2**-53 < p  <=>  (state >>> 11) < ceil(p * 2**53)
+        return shift_right_logical(state, 11) < math.ceil(self.config.split_dropout * 2.0**53)
+
+    def _assemble(
+        self, records: list[tuple[Tensor, ...]], groups: int, num_classes: int, tree_depth: Tensor, depth: int
+    ) -> HardTrees:
         """Scatter the per-level node records into the flat [g, m, M] tables."""
         tree, local, split_input, threshold, is_equality, left, right, distribution = (
             torch.cat(parts) for parts in zip(*records)
@@ -441,37 +621,52 @@ class HardForest(Forest):
             left=table(left, self_ids),
             right=table(right, self_ids.clone()),
             distribution=table(distribution.float(), torch.zeros(num_trees * num_nodes, num_classes, device=device)),
+            tree_depth=tree_depth.view(groups, self.num_trees),
             depth=depth,
         )
 
     # ---------------------------------------------------------------- prediction
-    def predict(self, inputs: Tensor) -> Tensor:
-        """inputs [G, Q, D] (may be an expanded view) -> leaf distributions [G, m, Q, K]."""
+    def predict(self, inputs: Tensor, rows: Tensor | None = None) -> Tensor:
+        """inputs [G, Q, D] (may be an expanded view) -> leaf distributions [G, m, Q, K].
+
+        rows [G] int64 (optional): group g reads its queries from inputs[rows[g]], so inputs is
+        [R, Q, D] for any R; groups that share queries (a trial's features) then share one copy.
+        """
         if self.trees is None:
             raise ValueError("predict called before fit")
-        trees = self.trees
-        groups, trees_per_group, num_nodes = trees.split_input.shape
-        if inputs.dim() != 3 or inputs.shape[0] != groups:
+        groups, trees_per_group, _ = self.trees.split_input.shape
+        if inputs.dim() != 3 or (rows is None and inputs.shape[0] != groups):
             raise ValueError(f"inputs must be [G={groups}, Q, D], got shape {tuple(inputs.shape)}")
+        if rows is not None and rows.shape != (groups,):
+            raise ValueError(f"rows must be [G={groups}], got shape {tuple(rows.shape)}")
+        if self._flat is None:
+            self._flat = FlatForest.of(self.trees)
+        flat = self._flat
         inputs = inputs.to(self.device)
+        if rows is None and groups > 1 and inputs.stride(0) == 0:  # every group asks the same queries
+            inputs, rows = inputs[:1], torch.zeros(groups, dtype=torch.int64, device=self.device)
         queries = inputs.shape[1]
-        # Flat node index of each (group, query, tree) walker: tree_base + local node id.
-        tree_base = (torch.arange(groups * trees_per_group, device=self.device) * num_nodes).view(
-            groups, 1, trees_per_group
-        )
-        split_input = trees.split_input.reshape(-1).clamp_min(0)  # leaves test input 0 against +inf
-        threshold = trees.threshold.reshape(-1)
-        is_equality = trees.is_equality.reshape(-1)
-        children = torch.stack([trees.left, trees.right], dim=3).reshape(-1)  # [2 * G * m * M]: left, right
-        node = tree_base.expand(groups, queries, trees_per_group).contiguous()  # [G, Q, m]
-        for _ in range(trees.depth):  # one gather step per level; leaves map to themselves
-            value = inputs.gather(2, split_input[node]).float()
-            test_value = threshold[node]
-            goes_right = torch.where(is_equality[node], value != test_value, value > test_value)
-            node = tree_base + children[2 * node + goes_right]
-        num_classes = trees.distribution.shape[3]
-        leaf = trees.distribution.reshape(-1, num_classes)[node]  # [G, Q, m, K]
-        return leaf.permute(0, 2, 1, 3)
+        num_trees, num_tests = flat.tree_group.numel(), flat.test_input.numel()
+        # Outcome of every distinct test for every query: [R, Q, U]; "right" is True.
+        tested = inputs.float().index_select(2, flat.test_input)
+        if flat.has_equality:
+            outcome = torch.where(flat.test_is_equality, tested != flat.test_value, tested > flat.test_value)
+        else:
+            outcome = tested > flat.test_value
+        outcome = outcome.view(-1)
+        # Walkers [T, Q] in depth order; base: offset of the walker's query row in `outcome`.
+        tree_row = flat.tree_group if rows is None else rows.to(self.device).index_select(0, flat.tree_group)
+        base_type = torch.int32 if outcome.numel() < 2**31 else torch.int64
+        query_offset = torch.arange(0, queries * num_tests, num_tests, dtype=base_type, device=self.device)
+        base = (tree_row.to(base_type) * (queries * num_tests)).unsqueeze(1).add(query_offset).view(-1)
+        node = flat.root.repeat_interleave(queries)
+        for active_trees in flat.active_trees:  # step k moves only the trees deeper than k
+            walkers = node[: active_trees * queries]
+            test = flat.node_test.index_select(0, walkers).to(base_type).add_(base[: active_trees * queries])
+            goes_right = outcome.index_select(0, test)
+            torch.index_select(flat.child, 0, walkers + goes_right, out=walkers)
+        leaf = node.view(num_trees, queries).index_select(0, flat.tree_position).view(-1) >> 1
+        return flat.distribution.index_select(0, leaf).view(groups, trees_per_group, queries, -1)
 
     # ------------------------------------------------------------ checkpointing
     def state_dict(self) -> dict[str, Tensor]:
@@ -483,6 +678,7 @@ class HardForest(Forest):
         self.trees = None if not state else HardTrees.from_state_dict(
             {name: tensor.to(self.device) for name, tensor in state.items()}
         )
+        self._flat = None
 
 
 def split_scores(histogram: Tensor, criterion: str = "information_gain", candidate_tests: str = "threshold") -> Tensor:
@@ -495,26 +691,42 @@ def split_scores(histogram: Tensor, criterion: str = "information_gain", candida
     "information_gain": H(node) - n_L/n H(left) - n_R/n H(right); "gain_ratio": that gain divided
     by the split information H(n_L/n, n_R/n).
     """
-    bin_sizes = histogram.sum(dim=3)  # [C, D, bins]
-    left_counts, left_sizes = [histogram.cumsum(dim=2)], [bin_sizes.cumsum(dim=2)]
+    nodes, num_inputs, num_bins, num_classes = histogram.shape
+    cells = histogram.reshape(nodes, num_inputs * num_bins, num_classes)
+    start = torch.arange(num_inputs, device=histogram.device).repeat_interleave(num_bins) * num_bins
+    scores = cell_scores(
+        cells, histogram[:, 0].sum(dim=1), start, criterion, candidate_tests,
+        lambda values: torch.special.xlogy(values, values),
+    )
+    return scores.view(nodes, num_inputs, num_bins, -1)
+
+
+def cell_scores(
+    histogram: Tensor, node_counts: Tensor, start: Tensor, criterion: str, candidate_tests: str, xlogx
+) -> Tensor:
+    """`split_scores` on a flat cell layout: histogram [C, cells, K] where the cells of one
+    input are consecutive (its bins in value order), node_counts [C, K] (the class counts of
+    each node), start [cells] (the first cell of each cell's input), xlogx(counts) = c log c
+    elementwise (a table lookup for integer counts). Returns [C, cells, T]."""
+    nodes, _, num_classes = histogram.shape
+    cumulative = torch.nn.functional.pad(histogram.cumsum(dim=1), (0, 0, 1, 0))  # [C, 1 + cells, K]
+    threshold_left = cumulative[:, 1:] - cumulative.index_select(1, start)  # counts with x <= v_b
+    left_counts = [threshold_left]
     if candidate_tests == "threshold_and_equality":
-        left_counts.append(histogram)
-        left_sizes.append(bin_sizes)
-    left_count = torch.stack(left_counts, dim=3)  # [C, D, bins, T, K]
-    left_size = torch.stack(left_sizes, dim=3)  # [C, D, bins, T]
-    node_counts = histogram[:, :1].sum(dim=2, keepdim=True).unsqueeze(3)  # [C, 1, 1, 1, K]
-    size = node_counts.sum(dim=4)
-    right_size = size - left_size
-    possible = (bin_sizes > 0).unsqueeze(3) & (right_size > 0)
-
-    def xlogx(values: Tensor) -> Tensor:
-        return torch.special.xlogy(values, values)
-
+        left_counts.append(histogram)  # counts with x == v_b
+    bin_sizes = histogram.sum(dim=2)  # [C, cells]
+    node_counts = node_counts.unsqueeze(1)  # [C, 1, K]
+    size = node_counts.sum(dim=2)  # [C, 1]
     # n * H(counts / n) = n log n - sum_k c_k log c_k, in nats.
-    parent = xlogx(size) - xlogx(node_counts).sum(dim=4)
-    children = xlogx(left_size) + xlogx(right_size) - (xlogx(left_count) + xlogx(node_counts - left_count)).sum(dim=4)
-    gain = (parent - children) / size / _LN2
-    if criterion == "gain_ratio":
-        split_information = (xlogx(size) - xlogx(left_size) - xlogx(right_size)) / size / _LN2
-        gain = gain / split_information.clamp_min(1e-300)
-    return gain.masked_fill(~possible, -math.inf)
+    parent = xlogx(size) - xlogx(node_counts).sum(dim=2)
+    scores = []
+    for left_count in left_counts:
+        left_size = left_count.sum(dim=2)
+        right_size = size - left_size
+        children = xlogx(left_size) + xlogx(right_size) - (xlogx(left_count) + xlogx(node_counts - left_count)).sum(dim=2)
+        gain = (parent - children) / size / _LN2
+        if criterion == "gain_ratio":
+            split_information = (xlogx(size) - xlogx(left_size) - xlogx(right_size)) / size / _LN2
+            gain = gain / split_information.clamp_min(1e-300)
+        scores.append(gain.masked_fill(~((bin_sizes > 0) & (right_size > 0)), -math.inf))
+    return torch.stack(scores, dim=2)

@@ -20,7 +20,7 @@ _MIX_1 = -4658895280553007687  # 0xBF58476D1CE4E5B9
 _MIX_2 = -7723592293110705685  # 0x94D049BB133111EB
 
 
-def _shift_right_logical(values: Tensor, bits: int) -> Tensor:
+def shift_right_logical(values: Tensor, bits: int) -> Tensor:
     """values >> bits as if values were uint64 (torch's >> on int64 is arithmetic)."""
     return (values >> bits) & ((1 << (64 - bits)) - 1)
 
@@ -28,9 +28,9 @@ def _shift_right_logical(values: Tensor, bits: int) -> Tensor:
 def splitmix64(values: Tensor) -> Tensor:
     """The splitmix64 finaliser of int64 `values` (any shape), int64 out, same shape."""
     z = values + _GOLDEN_GAMMA
-    z = (z ^ _shift_right_logical(z, 30)) * _MIX_1
-    z = (z ^ _shift_right_logical(z, 27)) * _MIX_2
-    return z ^ _shift_right_logical(z, 31)
+    z = (z ^ shift_right_logical(z, 30)) * _MIX_1
+    z = (z ^ shift_right_logical(z, 27)) * _MIX_2
+    return z ^ shift_right_logical(z, 31)
 
 
 def hash_keys(*keys: Tensor | int) -> Tensor:
@@ -48,7 +48,7 @@ def hash_keys(*keys: Tensor | int) -> Tensor:
 
 def uniform(*keys: Tensor | int) -> Tensor:
     """A float64 uniform in [0, 1) per broadcast key tuple: the top 53 bits of `hash_keys`."""
-    return _shift_right_logical(hash_keys(*keys), 11).double() * (2.0**-53)
+    return shift_right_logical(hash_keys(*keys), 11).double() * (2.0**-53)
 
 
 def float_bits(values: Tensor) -> Tensor:
