@@ -1,0 +1,84 @@
+"""TEXPLORE-VANIR on a factored gymnasium env of the user's own, defined here."""
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+from gymnasium.envs.registration import register, registry
+
+from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirConfig
+from vanir_torch.environment import EnvSpec, GymBatchEnv
+from vanir_torch.model.factored import FactoredModelConfig
+from vanir_torch.planner import PlannerConfig
+
+
+class Corridor(gymnasium.Env):
+    """A corridor of 6 cells with a switch at the far end: left / right / toggle (only at the end)."""
+
+    observation_space = gymnasium.spaces.MultiDiscrete([6, 2])
+    action_space = gymnasium.spaces.Discrete(3)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.position, self.switch = 0, 0
+        return np.array([self.position, self.switch]), {}
+
+    def step(self, action):
+        if action == 0:
+            self.position = max(self.position - 1, 0)
+        elif action == 1:
+            self.position = min(self.position + 1, 5)
+        elif self.position == 5:
+            self.switch = 1 - self.switch
+        return np.array([self.position, self.switch]), 0.0, False, False, {}
+
+
+if "test/Corridor-v0" not in registry:
+    register(id="test/Corridor-v0", entry_point=Corridor)
+
+
+def test_the_agent_explores_a_custom_env_and_learns_its_dynamics():
+    env = GymBatchEnv("test/Corridor-v0", num_trials=2, seed=0)
+    spec = EnvSpec.of(env)
+    assert spec.num_features == 2 and spec.num_actions == 3
+    assert spec.feature_high.tolist() == [5.0, 1.0]
+    config = TexploreVanirConfig(
+        model=FactoredModelConfig(max_experiences=100),
+        planner=PlannerConfig(num_simulations=8, parallel_rollouts=8, max_depth=8),
+    )
+    agent = TexploreVanirAgent(config, spec, num_trials=2, seed=0)
+    generator = torch.Generator().manual_seed(0)
+    states = env.initial_states(2, generator)
+    visited = set()
+    for _ in range(60):
+        actions = agent.act(states, generator)
+        next_states, rewards = env.step(states, actions, generator)
+        agent.observe(states, actions, next_states, rewards)
+        visited.update(map(tuple, states.tolist()))
+        states = next_states
+    # the novelty reward draws it down the whole corridor to the switch
+    assert any(position == 5.0 for position, _ in visited)
+    # and its model knows that "right" moves right in the middle of the corridor
+    prediction = agent.model.predict(torch.tensor([[[2.0, 0.0]]]).expand(2, 1, 2), torch.ones(2, 1, dtype=torch.long))
+    next_states = prediction.sample(torch.tensor([[[2.0, 0.0]]]).expand(2, 1, 2), generator)
+    assert next_states[:, 0, 0].tolist() == [3.0, 3.0]
+
+
+@pytest.mark.parametrize(
+    "observation_space, action_space, message",
+    [
+        (gymnasium.spaces.Box(0, 1, (2, 2)), gymnasium.spaces.Discrete(2), "flat Box or MultiDiscrete"),
+        (gymnasium.spaces.Dict({"x": gymnasium.spaces.Discrete(2)}), gymnasium.spaces.Discrete(2), "flat Box"),
+        (gymnasium.spaces.Box(0, 1, (2,)), gymnasium.spaces.Box(-1, 1, (1,)), "Discrete"),
+        (gymnasium.spaces.Box(0, np.inf, (2,)), gymnasium.spaces.Discrete(2), "finite bounds"),
+    ],
+)
+def test_unsupported_spaces_are_refused_with_a_clear_message(observation_space, action_space, message):
+    with pytest.raises(ValueError, match=message):
+        EnvSpec.from_spaces(observation_space, action_space)
+
+
+def test_a_box_space_gives_its_bounds():
+    spec = EnvSpec.from_spaces(gymnasium.spaces.Box(np.array([-1.0, 0.0], dtype=np.float32), np.array([1.0, 0.5], dtype=np.float32)), gymnasium.spaces.Discrete(4))
+    assert spec.feature_low.tolist() == [-1.0, 0.0] and spec.feature_high.tolist() == [1.0, 0.5]
+    assert spec.num_actions == 4
