@@ -163,28 +163,27 @@ class HardTrees:
 
 @dataclass
 class FlatForest:
-    """`HardTrees` as one node table for prediction; built once per fit.
+    """`HardTrees` as one compact node table for prediction; built once per fit.
 
     The T = G * m trees are laid out deepest first, so step k of the gather loop moves only the
-    walkers of the `active_trees[k]` trees deeper than k (a prefix, no compaction). A node is
-    addressed by its doubled id 2 * (position * M + local), so that child r of the node at doubled
-    id s sits at `child[s + r]`. The distinct (input, value, kind) tests of all split nodes are
-    numbered; a query's outcome of every test is computed once per call, and a step looks its
-    node's test up (`node_test[s]`). A leaf's children are itself and its test is test 0.
+    walkers of the `active_trees[k]` trees deeper than k (a prefix, no compaction). The trees'
+    used nodes are packed back to back (no padding to M) and a node is 4 consecutive int32 (int64
+    if too big) entries `[test, left, right, 0]`, so a step's two lookups hit one cache line. A
+    walker holds its node's address a = 4 * node: its test is `table[a]`, its child r is
+    `table[a + 1 + r]` (an address again). The distinct (input, value, kind) tests of all split
+    nodes are numbered; a query's outcome of every test is computed once per call. A leaf's
+    children are itself and its test is test 0 (input 0 <= +inf: always "left").
 
-    test_input [U] int64, test_value [U] float32, test_is_equality [U] bool: the tests (test 0
-    tests input 0 against +inf: always "left"). node_test, child [2 * T * M] and root [T] (int32
-    unless the table is too big for it):
-    doubled ids of the roots. distribution [T * M, K] in the depth order. tree_group [T]: group of
-    the tree at each position; tree_position [T]: position of tree g * m + t.
+    test_input [U] int64, test_value [U] float32, test_is_equality [U] bool: the tests.
+    table [4 * nodes]. root [T]: the roots' addresses. distribution [nodes, K]. tree_group [T]: the
+    group of the tree at each position; tree_position [T]: the position of tree g * m + t.
     """
 
     test_input: Tensor
     test_value: Tensor
     test_is_equality: Tensor
     has_equality: bool
-    node_test: Tensor
-    child: Tensor
+    table: Tensor
     root: Tensor
     distribution: Tensor
     tree_group: Tensor
@@ -203,10 +202,20 @@ class FlatForest:
         depths = tree_depth[order].tolist()
         active_trees = [sum(1 for depth in depths if depth > step) for step in range(trees.depth)]
 
-        split_input = trees.split_input.reshape(num_trees, num_nodes)[order].reshape(-1)
-        value_bits = float_bits(trees.threshold.reshape(num_trees, num_nodes)[order].reshape(-1))
-        is_equality = trees.is_equality.reshape(num_trees, num_nodes)[order].reshape(-1)
+        def by_position(table: Tensor) -> Tensor:
+            return table.reshape(num_trees, num_nodes, *table.shape[3:])[order]
+
+        # Used nodes: a tree with s splits uses local ids 0 .. 2s (children take consecutive ids).
+        split_input = by_position(trees.split_input)
+        used = torch.arange(num_nodes, device=device) < 1 + 2 * (split_input >= 0).sum(dim=1, keepdim=True)
+        tree_start = torch.cumsum(used.sum(dim=1), dim=0) - used.sum(dim=1)  # first packed node of each tree
+        split_input = split_input[used]
+        value_bits = float_bits(by_position(trees.threshold)[used])
+        is_equality = by_position(trees.is_equality)[used]
+        start = tree_start.unsqueeze(1).expand(num_trees, num_nodes)[used]
+        left, right = by_position(trees.left)[used] + start, by_position(trees.right)[used] + start
         is_split = split_input >= 0
+
         # Test key: input, value bits, kind; leaves get the key of test 0 (input 0, +inf, "<=").
         leaf_key = float_bits(torch.tensor(math.inf, device=device)) << 1
         key = torch.where(
@@ -219,22 +228,17 @@ class FlatForest:
         swap[0], swap[zero] = zero, 0
         test_key, node_test = test_key[swap], swap[node_test]
         test_bits = ((test_key >> 1) & 0xFFFFFFFF).to(torch.int32)  # low 32 bits: the float's pattern
-        test_value = test_bits.view(torch.float32)
 
-        tree_start = (torch.arange(num_trees, device=device) * num_nodes).repeat_interleave(num_nodes)
-        left = trees.left.reshape(num_trees, num_nodes)[order].reshape(-1) + tree_start
-        right = trees.right.reshape(num_trees, num_nodes)[order].reshape(-1) + tree_start
-        num_classes = trees.distribution.shape[3]
-        index_type = torch.int32 if 2 * num_trees * num_nodes < 2**31 else torch.int64
+        table = torch.stack([node_test, 4 * left, 4 * right, torch.zeros_like(left)], dim=1).reshape(-1)
+        index_type = torch.int32 if table.numel() < 2**31 else torch.int64
         return cls(
             test_input=(test_key >> 34).clamp_min(0),
-            test_value=test_value,
+            test_value=test_bits.view(torch.float32),
             test_is_equality=(test_key & 1).bool(),
             has_equality=bool(is_equality.any()),
-            node_test=node_test.repeat_interleave(2).to(index_type),
-            child=(2 * torch.stack([left, right], dim=1)).reshape(-1).to(index_type),
-            root=(2 * num_nodes * torch.arange(num_trees, device=device)).to(index_type),
-            distribution=trees.distribution.reshape(num_trees, num_nodes, num_classes)[order].reshape(-1, num_classes),
+            table=table.to(index_type),
+            root=(4 * tree_start).to(index_type),
+            distribution=by_position(trees.distribution)[used],
             tree_group=order // trees_per_group,
             tree_position=position,
             active_trees=active_trees,
@@ -653,19 +657,20 @@ class HardForest(Forest):
             outcome = torch.where(flat.test_is_equality, tested != flat.test_value, tested > flat.test_value)
         else:
             outcome = tested > flat.test_value
-        outcome = outcome.view(-1)
+        outcome = outcome.view(-1).to(flat.table.dtype)  # added to addresses: convert once, not per step
         # Walkers [T, Q] in depth order; base: offset of the walker's query row in `outcome`.
         tree_row = flat.tree_group if rows is None else rows.to(self.device).index_select(0, flat.tree_group)
         base_type = torch.int32 if outcome.numel() < 2**31 else torch.int64
         query_offset = torch.arange(0, queries * num_tests, num_tests, dtype=base_type, device=self.device)
         base = (tree_row.to(base_type) * (queries * num_tests)).unsqueeze(1).add(query_offset).view(-1)
-        node = flat.root.repeat_interleave(queries)
+        address = flat.root.repeat_interleave(queries)  # [T * Q]
+        children = flat.table[1:]  # children[a + r] = table[a + 1 + r]
         for active_trees in flat.active_trees:  # step k moves only the trees deeper than k
-            walkers = node[: active_trees * queries]
-            test = flat.node_test.index_select(0, walkers).to(base_type).add_(base[: active_trees * queries])
+            walkers = address[: active_trees * queries]
+            test = flat.table.index_select(0, walkers).to(base_type).add_(base[: active_trees * queries])
             goes_right = outcome.index_select(0, test)
-            torch.index_select(flat.child, 0, walkers + goes_right, out=walkers)
-        leaf = node.view(num_trees, queries).index_select(0, flat.tree_position).view(-1) >> 1
+            torch.index_select(children, 0, walkers + goes_right, out=walkers)
+        leaf = address.view(num_trees, queries).index_select(0, flat.tree_position).view(-1) >> 2
         return flat.distribution.index_select(0, leaf).view(groups, trees_per_group, queries, -1)
 
     # ------------------------------------------------------------ checkpointing
