@@ -82,11 +82,14 @@ class FactoredPrediction:
     def sample(self, states: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """Sample next states [B, S, F] from the product of the per-feature mean predictions."""
         probs = self.mean()
-        batch, queries, features, classes = probs.shape
-        flat = probs.reshape(-1, classes)
-        drawn = torch.multinomial(flat, 1, generator=generator).reshape(batch, queries, features)
-        values = self.change_values.unsqueeze(1).expand(batch, queries, features, classes)
-        change = values.gather(3, drawn.unsqueeze(3)).squeeze(3)
+        # Inverse-CDF sampling: one uniform per feature, the first class whose cumulative mass
+        # passes it (cheaper than multinomial on many small rows). The last existing class takes
+        # any rounding shortfall of the cumulative sum.
+        cumulative = probs.cumsum(dim=3)
+        draw = torch.rand(probs.shape[:3], generator=generator, device=probs.device, dtype=probs.dtype)
+        last_class = (self.class_mask.sum(dim=2) - 1).unsqueeze(1)  # [B, 1, F]
+        drawn = torch.minimum((draw.unsqueeze(3) >= cumulative).sum(dim=3), last_class)
+        change = self.change_values.unsqueeze(1).expand_as(probs).gather(3, drawn.unsqueeze(3)).squeeze(3)
         return round_to_grid(states + change)
 
     def feature_probability(self, states: Tensor, next_states: Tensor) -> Tensor:
