@@ -1,0 +1,106 @@
+"""Wall time and peak memory of TEXPLORE-VANIR (v=1, n=3) exploring Light World, by where the time goes.
+
+    python benchmarks/agent.py                      # B=1 and B=30, 1000 steps each
+    python benchmarks/agent.py --trials 30 --steps 200
+
+Each batch size runs in its own process (so peak memory is its own). Printed per run: the planning
+budget, total wall time, seconds in planning (UCT + model queries), in the intrinsic rewards (part of
+planning), in the model refit, peak resident memory, and the mean step time in three windows of the
+run (how a step's cost grows with the number of experiences). For comparison: the authors' C++ needs
+about 100 s and 10-17 GB for ONE 1000-step trial at its default 10 Hz.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+
+
+def measure(trials: int, steps: int, simulations: int, depth: int, seed: int) -> dict:
+    import torch
+
+    torch.set_num_threads(1)
+    from envs.lightworld import LightWorld
+    from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirConfig
+    from vanir_torch.environment import EnvSpec
+    from vanir_torch.planner import PlannerConfig
+
+    world = LightWorld("paper")
+    planner = PlannerConfig(num_simulations=simulations, parallel_rollouts=simulations, max_depth=depth)
+    agent = TexploreVanirAgent(TexploreVanirConfig(planner=planner), EnvSpec.of(world), trials, seed)
+    seconds = {"rewards": 0.0}
+    rewards_of = agent.simulator.intrinsic_rewards
+
+    def timed_rewards(*args, **kwargs):  # the intrinsic rewards' share of planning
+        started = time.perf_counter()
+        result = rewards_of(*args, **kwargs)
+        seconds["rewards"] += time.perf_counter() - started
+        return result
+
+    agent.simulator.intrinsic_rewards = timed_rewards
+    generator = torch.Generator().manual_seed(seed)
+    states = world.initial_states(trials, generator)
+    plan_time = refit_time = 0.0
+    step_times = []
+    started = time.perf_counter()
+    for _ in range(steps):
+        step_start = time.perf_counter()
+        actions = agent.act(states, generator)
+        acted = time.perf_counter()
+        next_states, rewards = world.step(states, actions, generator)
+        observe_start = time.perf_counter()
+        agent.observe(states, actions, next_states, rewards)
+        done = time.perf_counter()
+        plan_time += acted - step_start
+        refit_time += done - observe_start
+        step_times.append(done - step_start)
+        states = next_states
+    total = time.perf_counter() - started
+    thirds = [step_times[i * steps // 3 : (i + 1) * steps // 3] for i in range(3)]
+    return {
+        "trials": trials,
+        "steps": steps,
+        "budget": f"{simulations} rollouts x depth {depth} per step",
+        "wall_s": total,
+        "planning_s": plan_time,
+        "rewards_s": seconds["rewards"],
+        "refit_s": refit_time,
+        "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "step_ms_by_third": [1000 * sum(part) / max(len(part), 1) for part in thirds],
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--trials", type=int, nargs="+", default=[1, 30])
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--simulations", type=int, default=32)
+    parser.add_argument("--depth", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        print(json.dumps(measure(args.trials[0], args.steps, args.simulations, args.depth, args.seed)))
+        return
+    rows = []
+    for trials in args.trials:
+        command = [sys.executable, __file__, "--child", "--trials", str(trials), "--steps", str(args.steps),
+                   "--simulations", str(args.simulations), "--depth", str(args.depth), "--seed", str(args.seed)]
+        output = subprocess.run(command, check=True, capture_output=True, text=True).stdout
+        rows.append(json.loads(output.strip().splitlines()[-1]))
+    print(f"TEXPLORE-VANIR v=1 n=3, hard forests, Light World (paper), {rows[0]['budget']}, 1 thread")
+    header = f"{'B':>3} {'steps':>6} {'wall s':>8} {'plan s':>8} {'rewards s':>10} {'refit s':>8} {'peak MB':>8}  step ms (1st/2nd/3rd third)"
+    print(header)
+    for row in rows:
+        thirds = " / ".join(f"{value:.0f}" for value in row["step_ms_by_third"])
+        print(f"{row['trials']:>3} {row['steps']:>6} {row['wall_s']:>8.1f} {row['planning_s']:>8.1f} "
+              f"{row['rewards_s']:>10.1f} {row['refit_s']:>8.1f} {row['peak_mb']:>8.0f}  {thirds}")
+    print("authors' C++ (paper setting): ~100 s and 10-17 GB for one 1000-step trial")
+
+
+if __name__ == "__main__":
+    main()
