@@ -14,8 +14,9 @@ log/config, log/<agent>                           the config as JSON; one entry 
 ```
 Timelines: `step`, the step within its phase (exploration, task or combined, as in the CSVs of
 `vanir_torch.results`), and `run_step`, the step over one agent's run with its phases one after
-another. Every time series is sent as one column (`send_columns`), so a paper-scale run (1000
-steps, 30 trials) costs a few hundred calls, none per step.
+another. Every time series is sent as one column (`send_columns`): a call per series and per trial and
+room of the scene, none per step (a paper-scale run, 1000 steps and 30 trials, takes about a
+thousand calls and 1.5 s).
 
 Scene coordinates: x = ew, y = -ns (a cell per unit; the viewer's y axis points down, so north is
 up). A row per exploration state t = 0..T (`step` t is the state before action t); where the agent
@@ -109,10 +110,10 @@ def write_recording(
     rec.set_sinks(*sinks, default_blueprint=blueprint)
     rec.send_recording_name(path.parent.name)
 
-    _log_static_series_styles(rec, runs)
     _send_text(rec, "log/config", [0], [0], [f"config\n{config_json}"])
     if any(run.accuracy_steps for run in runs):
         last = max(config.exploration_steps, 1)
+        rec.log("accuracy/joint/ceiling", rr.SeriesLines(names="factored ceiling", widths=2), static=True)
         _send_scalars(rec, "accuracy/joint/ceiling", [0, last], [refs.joint_accuracy_ceiling] * 2)
     for phase, steps, optimum in (
         ("task", config.task_steps, refs.optimal_task_reward),
@@ -120,6 +121,7 @@ def write_recording(
     ):
         if steps > 0 and any(getattr(run, f"{phase}_rewards") is not None for run in runs):
             offset = _phase_offsets(config)[phase]
+            rec.log(f"rewards/{phase}/optimal", rr.SeriesLines(names="optimal", widths=2), static=True)
             _send_scalars(rec, f"rewards/{phase}/optimal", [0, steps], [0.0, optimum], offset)
     for run in runs:
         _log_agent(rec, config, world, run, refs)
@@ -149,7 +151,10 @@ def _send_scalars(rec: rr.RecordingStream, entity: str, steps, values, offset: i
 
 
 def _send_table(rec: rr.RecordingStream, entity: str, steps, table: np.ndarray, offset: int = 0) -> None:
-    """A table [T, B]: its mean over trials at `entity`/mean, each trial at `entity`/trial_<b>."""
+    """A table [T, B]: its mean over trials at `entity`/mean (a thick line named after the
+    agent), each trial at `entity`/trial_<b>."""
+    agent = entity.rsplit("/", 1)[-1]
+    rec.log(f"{entity}/mean", rr.SeriesLines(names=f"{agent} (mean)", widths=3), static=True)
     _send_scalars(rec, f"{entity}/mean", steps, table.mean(axis=1), offset)
     for trial in range(table.shape[1]):
         _send_scalars(rec, f"{entity}/trial_{trial}", steps, table[:, trial], offset)
@@ -161,17 +166,6 @@ def _send_text(rec: rr.RecordingStream, entity: str, steps, run_steps, texts: li
         indexes=[rr.TimeColumn("step", sequence=steps), rr.TimeColumn("run_step", sequence=run_steps)],
         columns=rr.TextLog.columns(text=texts, level=["INFO"] * len(texts)),
     )
-
-
-def _log_static_series_styles(rec: rr.RecordingStream, runs: list[AgentRun]) -> None:
-    """Legend names of the mean lines and references (a trial line keeps its entity name)."""
-    rec.log("accuracy/joint/ceiling", rr.SeriesLines(names="factored ceiling", colors=[0, 0, 0], widths=2), static=True)
-    for phase in ("task", "combined"):
-        rec.log(f"rewards/{phase}/optimal", rr.SeriesLines(names="optimal", widths=2), static=True)
-    for run in runs:
-        for group in ("accuracy/joint", "accuracy/per_feature", "intrinsic/variance", "intrinsic/novelty",
-                      "rewards/task", "rewards/combined"):
-            rec.log(f"{group}/{run.name}/mean", rr.SeriesLines(names=f"{run.name} (mean)", widths=3), static=True)
 
 
 def _log_agent(
