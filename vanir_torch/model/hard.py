@@ -66,7 +66,7 @@ class HardForestConfig:
     max_bins: int = 4096
     """Most distinct values one input may take in a fit; more raises ValueError."""
     histogram_budget: int = 1 << 24
-    """Most histogram cells built at once; nodes of a level are processed in chunks to respect it."""
+    """Most histogram cells built at once (< 2**31); nodes of a level are processed in chunks to respect it."""
 
     def __post_init__(self) -> None:
         if self.num_trees < 1:
@@ -83,8 +83,8 @@ class HardForestConfig:
             raise ValueError(f"max_depth must be in [1, 62], got {self.max_depth}")
         if self.max_bins < 2:
             raise ValueError(f"max_bins must be >= 2, got {self.max_bins}")
-        if self.histogram_budget < 1:
-            raise ValueError(f"histogram_budget must be >= 1, got {self.histogram_budget}")
+        if not 1 <= self.histogram_budget < 2**31:
+            raise ValueError(f"histogram_budget must be in [1, 2**31), got {self.histogram_budget}")
 
     @classmethod
     def texplore_code(cls, **overrides) -> "HardForestConfig":
@@ -250,34 +250,29 @@ class Cells:
     """The histogram layout of one fit: every (input, value bin) pair that occurs is a cell, the
     cells of an input consecutive in value order (an input with few values takes few cells).
 
-    input, bin, start, value_key [cells] int64: the cell's input, its bin, the first cell of its
-    input, the value's bits (for the dropout hash). row_cell [rows, D]: cell * K of each
-    experience row's value of each input (int32 when it fits).
+    input, bin, value_key [cells] int64: the cell's input, its bin, the value's bits (for the
+    dropout hash). row_cell [rows, D] int32: the cell of each experience row's value of each input.
     """
 
     input: Tensor
     bin: Tensor
-    start: Tensor
     value_key: Tensor
     row_cell: Tensor
     num_inputs: int
 
     @classmethod
-    def of(cls, bins: Tensor, bin_values: Tensor, num_classes: int) -> "Cells":
+    def of(cls, bins: Tensor, bin_values: Tensor) -> "Cells":
         num_inputs = bin_values.shape[0]
         device = bin_values.device
         bins_per_input = torch.isfinite(bin_values).sum(dim=1).clamp_min(1)  # [D]
         first_cell = torch.cumsum(bins_per_input, dim=0) - bins_per_input
         cell_input = torch.arange(num_inputs, device=device).repeat_interleave(bins_per_input)
-        cell_start = first_cell[cell_input]
-        cell_bin = torch.arange(cell_input.numel(), device=device) - cell_start
-        row_cell = (bins + first_cell) * num_classes
-        if row_cell.numel() == 0 or int(row_cell.max()) < 2**31 // 2:  # room for the node offset too
-            row_cell = row_cell.int()
+        cell_bin = torch.arange(cell_input.numel(), device=device) - first_cell[cell_input]
+        # int32: a chunk's (node, cell, class) ids stay below histogram_budget (< 2**31).
+        row_cell = (bins + first_cell).int()
         return cls(
             input=cell_input,
             bin=cell_bin,
-            start=cell_start,
             value_key=float_bits(bin_values[cell_input, cell_bin]),
             row_cell=row_cell,
             num_inputs=num_inputs,
@@ -415,7 +410,7 @@ class HardForest(Forest):
         num_trees = groups * trees_per_group
 
         bins, bin_values = self._bin_inputs(inputs)  # [r * N, D], [D, bins]
-        cells = Cells.of(bins, bin_values, num_classes)
+        cells = Cells.of(bins, bin_values)
         xlogx = torch.arange(samples + 1, dtype=torch.float64, device=device)
         xlogx = torch.special.xlogy(xlogx, xlogx)  # c log c of every possible count
         prior = self._prior_distribution(targets, tree_mask, class_mask)  # [g, K]
@@ -566,39 +561,64 @@ class HardForest(Forest):
             else:
                 in_chunk = (pair_position >= start) & (pair_position < start + nodes.numel())
                 local, rows, targets = pair_position[in_chunk] - start, pair_row[in_chunk], pair_target[in_chunk]
-            # Cell of (node, input, bin, class): the row's precomputed (input, bin) cell * K plus
-            # one per-sample offset for the node and the class.
-            sample_offset = (local * (num_cells * num_classes) + targets).to(cells.row_cell.dtype)
-            cell = cells.row_cell.index_select(0, rows).add_(sample_offset.unsqueeze(1))
-            histogram = torch.bincount(
-                cell.view(-1), minlength=nodes.numel() * num_cells * num_classes
-            ).view(nodes.numel(), num_cells, num_classes)
-            score = cell_scores(
-                histogram, class_counts[nodes], cells.start, self.config.criterion, self.config.candidate_tests,
-                lambda counts: xlogx.index_select(0, counts.reshape(-1)).view(counts.shape),
-            )  # [C, cells, T]
+            # Sparse histogram: an entry is a (node, cell) with samples (deep nodes see few values
+            # among few samples), numbered in (node, cell) order; counts [E, K] per entry.
+            node_cell = cells.row_cell.index_select(0, rows).add_((local * num_cells).to(cells.row_cell.dtype).unsqueeze(1))
+            node_cell = node_cell.view(-1)  # [P * D]
+            occupied = torch.bincount(node_cell, minlength=nodes.numel() * num_cells).nonzero().squeeze(1)
+            entry_of = torch.empty(nodes.numel() * num_cells, dtype=node_cell.dtype, device=node_cell.device)
+            entry_of[occupied] = torch.arange(occupied.numel(), dtype=node_cell.dtype, device=node_cell.device)
+            sample_entry = entry_of.index_select(0, node_cell).view(-1, cells.num_inputs)
+            counts = torch.bincount(
+                sample_entry.mul_(num_classes).add_(targets.to(node_cell.dtype).unsqueeze(1)).view(-1),
+                minlength=occupied.numel() * num_classes,
+            ).view(-1, num_classes)
+            entry_node, entry_cell = occupied // num_cells, occupied % num_cells
+            score = self._entry_scores(counts, class_counts[nodes], entry_node, entry_cell, cells, xlogx)
             if self.config.split_dropout > 0:
-                score = score.masked_fill(
-                    self._dropped(node_seed[nodes], node_tree_in_group[nodes], node_path[nodes], cells, num_tests),
-                    -math.inf,
+                dropped = self._dropped(
+                    node_seed[nodes], node_tree_in_group[nodes], node_path[nodes], entry_node, entry_cell, cells, num_tests
                 )
-            best_score, best_flat = score.reshape(nodes.numel(), -1).max(dim=1)
-            results.append((best_score, best_flat))
-        best_score = torch.cat([score for score, _ in results])
-        best_flat = torch.cat([flat for _, flat in results])
-        best_cell = best_flat // num_tests
-        return best_score, cells.input[best_cell], cells.bin[best_cell], (best_flat % num_tests) == 1
+                score = score.masked_fill(dropped, -math.inf)
+            results.append(first_max_per_node(score, entry_node, entry_cell, nodes.numel()))
+        best_score, best_cell, best_test = (torch.cat(parts) for parts in zip(*results))
+        return best_score, cells.input[best_cell], cells.bin[best_cell], best_test == 1
 
-    def _dropped(self, seed: Tensor, tree: Tensor, path: Tensor, cells: "Cells", num_tests: int) -> Tensor:
-        """[C, cells, T] bool: uniform(seed, tree, path, input, value bits, test) < split_dropout,
-        hashed key by key (`hash_keys`' chain) so the node part is hashed once per node, the input
-        part once per (node, input)."""
+    def _entry_scores(
+        self, counts: Tensor, node_counts: Tensor, entry_node: Tensor, entry_cell: Tensor, cells: "Cells", xlogx: Tensor
+    ) -> Tensor:
+        """The scores [E, T] of the tests at the entries (node, cell) with class counts [E, K]
+        (int64; entries in (node, cell) order); node_counts [C, K]; xlogx: the table of c log c."""
+        # x <= v_b: the sum of the entries of the same node and input up to this one.
+        segment = entry_node * cells.num_inputs + cells.input[entry_cell]
+        order = torch.arange(segment.numel(), device=segment.device)
+        is_first = torch.ones_like(segment, dtype=torch.bool)
+        is_first[1:] = segment[1:] != segment[:-1]
+        segment_start = torch.cummax(torch.where(is_first, order, 0), dim=0).values
+        cumulative = torch.nn.functional.pad(counts.cumsum(dim=0), (0, 0, 1, 0))  # [1 + E, K]
+        left_counts = [cumulative[1:] - cumulative.index_select(0, segment_start)]
+        if self.config.candidate_tests == "threshold_and_equality":
+            left_counts.append(counts)  # x == v_b
+        node_counts = node_counts.index_select(0, entry_node)  # [E, K]
+        return torch.stack(
+            [test_scores(left_count, node_counts, self.config.criterion, _table_xlogx(xlogx)) for left_count in left_counts],
+            dim=1,
+        )
+
+    def _dropped(
+        self, seed: Tensor, tree: Tensor, path: Tensor, entry_node: Tensor, entry_cell: Tensor, cells: "Cells",
+        num_tests: int,
+    ) -> Tensor:
+        """[E, T] bool: uniform(seed, tree, path, input, value bits, test) < split_dropout at the
+        entries (node, cell), hashed key by key (`hash_keys`' chain) so the node part is hashed
+        once per node, the input part once per (node, input)."""
         state = splitmix64(splitmix64(splitmix64(seed) ^ tree) ^ path)  # [C]
         input_ids = torch.arange(cells.num_inputs, device=seed.device)
-        state = splitmix64(state.unsqueeze(1) ^ input_ids)  # [C, D]
-        state = splitmix64(state.index_select(1, cells.input) ^ cells.value_key)  # [C, cells]
+        state = splitmix64(state.unsqueeze(1) ^ input_ids).view(-1)  # [C * D]
+        entry_input = cells.input[entry_cell]
+        state = splitmix64(state.index_select(0, entry_node * cells.num_inputs + entry_input) ^ cells.value_key[entry_cell])
         tests = torch.arange(num_tests, device=seed.device)
-        state = splitmix64(state.unsqueeze(2) ^ tests)  # [C, cells, T]
+        state = splitmix64(state.unsqueeze(1) ^ tests)  # [E, T]
         # uniform = (state >>> 11) * 2**-53 < p  <=>  (state >>> 11) < ceil(p * 2**53)
         return shift_right_logical(state, 11) < math.ceil(self.config.split_dropout * 2.0**53)
 
@@ -712,26 +732,51 @@ def cell_scores(
     """`split_scores` on a flat cell layout: histogram [C, cells, K] where the cells of one
     input are consecutive (its bins in value order), node_counts [C, K] (the class counts of
     each node), start [cells] (the first cell of each cell's input), xlogx(counts) = c log c
-    elementwise (a table lookup for integer counts). Returns [C, cells, T]."""
-    nodes, _, num_classes = histogram.shape
+    elementwise. Returns [C, cells, T]; -inf where the bin has no sample."""
     cumulative = torch.nn.functional.pad(histogram.cumsum(dim=1), (0, 0, 1, 0))  # [C, 1 + cells, K]
-    threshold_left = cumulative[:, 1:] - cumulative.index_select(1, start)  # counts with x <= v_b
-    left_counts = [threshold_left]
+    left_counts = [cumulative[:, 1:] - cumulative.index_select(1, start)]  # counts with x <= v_b
     if candidate_tests == "threshold_and_equality":
         left_counts.append(histogram)  # counts with x == v_b
-    bin_sizes = histogram.sum(dim=2)  # [C, cells]
-    node_counts = node_counts.unsqueeze(1)  # [C, 1, K]
-    size = node_counts.sum(dim=2)  # [C, 1]
+    empty_bin = (histogram.sum(dim=2) == 0).unsqueeze(2)
+    scores = [test_scores(left_count, node_counts.unsqueeze(1), criterion, xlogx) for left_count in left_counts]
+    return torch.stack(scores, dim=2).masked_fill(empty_bin, -math.inf)
+
+
+def test_scores(left_count: Tensor, node_counts: Tensor, criterion: str, xlogx) -> Tensor:
+    """The score in bits of tests that send `left_count` [..., K] of a node's `node_counts`
+    [..., K] (broadcast) left; -inf for a test that sends every sample left."""
+    size = node_counts.sum(dim=-1)
+    left_size = left_count.sum(dim=-1)
+    right_size = size - left_size
     # n * H(counts / n) = n log n - sum_k c_k log c_k, in nats.
-    parent = xlogx(size) - xlogx(node_counts).sum(dim=2)
-    scores = []
-    for left_count in left_counts:
-        left_size = left_count.sum(dim=2)
-        right_size = size - left_size
-        children = xlogx(left_size) + xlogx(right_size) - (xlogx(left_count) + xlogx(node_counts - left_count)).sum(dim=2)
-        gain = (parent - children) / size / _LN2
-        if criterion == "gain_ratio":
-            split_information = (xlogx(size) - xlogx(left_size) - xlogx(right_size)) / size / _LN2
-            gain = gain / split_information.clamp_min(1e-300)
-        scores.append(gain.masked_fill(~((bin_sizes > 0) & (right_size > 0)), -math.inf))
-    return torch.stack(scores, dim=2)
+    parent = xlogx(size) - xlogx(node_counts).sum(dim=-1)
+    children = xlogx(left_size) + xlogx(right_size) - (xlogx(left_count) + xlogx(node_counts - left_count)).sum(dim=-1)
+    gain = (parent - children) / size / _LN2
+    if criterion == "gain_ratio":
+        split_information = (xlogx(size) - xlogx(left_size) - xlogx(right_size)) / size / _LN2
+        gain = gain / split_information.clamp_min(1e-300)
+    return gain.masked_fill(right_size == 0, -math.inf)
+
+
+def _table_xlogx(table: Tensor):
+    """c log c of integer counts by lookup in `table` (exactly the values xlogy would give)."""
+    return lambda counts: table.index_select(0, counts.reshape(-1)).view(counts.shape)
+
+
+def first_max_per_node(score: Tensor, entry_node: Tensor, entry_cell: Tensor, num_nodes: int) -> tuple[Tensor, ...]:
+    """Per node, the best entry's score, cell and test, [C] each; ties go to the first (cell,
+    test) in order, as `max` over a dense row would. score [E, T], entries sorted by node then
+    cell. A node without entries gets score -inf."""
+    num_tests = score.shape[1]
+    flat_node = entry_node.repeat_interleave(num_tests)
+    flat_score = score.reshape(-1)
+    best = torch.full((num_nodes,), -math.inf, dtype=score.dtype, device=score.device)
+    best = best.scatter_reduce(0, flat_node, flat_score, reduce="amax")
+    order = torch.arange(flat_score.numel(), device=score.device)
+    candidate = torch.where(flat_score == best[flat_node], order, flat_score.numel())
+    first = torch.full((num_nodes,), flat_score.numel(), dtype=torch.int64, device=score.device)
+    first = first.scatter_reduce(0, flat_node, candidate, reduce="amin").clamp_max(max(flat_score.numel() - 1, 0))
+    if flat_score.numel() == 0:
+        zeros = torch.zeros(num_nodes, dtype=torch.int64, device=score.device)
+        return best, zeros, zeros
+    return best, entry_cell[first // num_tests], first % num_tests
