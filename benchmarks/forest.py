@@ -1,7 +1,15 @@
 """Forest fit / predict speed on Light World data: hard trees vs soft trees vs sklearn.
 
-Run by hand: python benchmarks/forest.py [--experiences 1000] [--queries 5000] [--trials 1 30]
-Prints one table (seconds, and sklearn / ours ratios) and the per-step incremental cost.
+Run by hand (1 thread, as the agent runs):
+    python benchmarks/forest.py [--experiences 1000] [--queries 5000] [--trials 1 30]
+Prints one table per trial count B (seconds; sklearn / ours ratios), the planner's predict cost
+(S queries per trial through `FactoredForestModel.predict`) and the per-step add + fit cost of
+both refit policies.
+
+The hard forest is fitted and queried the way `FactoredForestModel` calls it: one copy of a
+trial's inputs serves its F forests (`rows`). sklearn fits one RandomForestClassifier(entropy,
+5 trees) per trial and feature, in a loop (it has no batch). The soft forest is slow (gradient
+descent); it runs only at the smallest B with `--soft-experiences` experiences.
 """
 
 from __future__ import annotations
@@ -16,13 +24,13 @@ from envs.lightworld import LightWorld
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
 from vanir_torch.model.hard import HardForest
 
-try:  # the soft forest is written in parallel; compare against it when it exists
+try:  # the soft forest is optional here
     from vanir_torch.model.soft import SoftForest
 except ImportError:
     SoftForest = None
 
 
-def random_agent_model(env, trials, steps, seed, policy="always"):
+def random_agent_model(env, trials, steps, seed, policy="on_surprise"):
     """A FactoredForestModel filled with `steps` random-agent experiences per trial (not fitted)."""
     generator = torch.Generator().manual_seed(seed)
     model = FactoredForestModel(FactoredModelConfig(refit_policy=policy, max_experiences=steps), trials,
@@ -36,13 +44,14 @@ def random_agent_model(env, trials, steps, seed, policy="always"):
     return model
 
 
-def forest_problem(model):
-    """The [G, N, D] problem the factored model hands its forest."""
-    count, groups = model.num_experiences, model.num_trials * model.num_features
-    inputs = model.inputs().unsqueeze(1).expand(-1, model.num_features, -1, -1).reshape(groups, count, -1)
-    return (inputs, model._targets[:, :, :count].reshape(groups, count),
-            model._tree_mask[:, :, :, :count].reshape(groups, model.config.num_trees, count),
-            model.vocabulary.class_mask().reshape(groups, -1), model.forest_seeds)
+def forest_problem(model, experiences=None):
+    """The problem the factored model hands its forest: (inputs [B, N, D], targets [G, N],
+    tree_mask [G, m, N], class_mask [G, K], seeds [G]) and rows [G] (group -> trial)."""
+    count, groups = experiences or model.num_experiences, model.num_trials * model.num_features
+    problem = (model.inputs()[:, :count], model._targets[:, :, :count].reshape(groups, count),
+               model._tree_mask[:, :, :, :count].reshape(groups, model.config.num_trees, count),
+               model.vocabulary.class_mask().reshape(groups, -1), model.forest_seeds)
+    return problem, torch.arange(model.num_trials).repeat_interleave(model.num_features)
 
 
 def timed(function):
@@ -51,72 +60,109 @@ def timed(function):
     return time.perf_counter() - start
 
 
-def time_torch_forest(forest, problem, queries):
-    fit = timed(lambda: forest.fit(*problem))
-    predict = timed(lambda: forest.predict(queries))
+def time_hard(problem, rows, queries):
+    forest = HardForest()
+    fit = timed(lambda: forest.fit(*problem, rows=rows))
+    predict = timed(lambda: forest.predict(queries, rows=rows))  # includes building the node table
     return fit, predict
 
 
-def time_sklearn(problem, queries, trials, features):
+def time_soft(problem, rows, queries):
+    inputs = problem[0][rows]
+    forest = SoftForest()
+    fit = timed(lambda: forest.fit(inputs, *problem[1:]))
+    predict = timed(lambda: forest.predict(queries[rows]))
+    return fit, predict
+
+
+def time_sklearn(problem, rows, queries):
     from sklearn.ensemble import RandomForestClassifier
 
-    inputs, targets = problem[0].numpy(), problem[1].numpy()
+    inputs, targets, rows = problem[0].numpy(), problem[1].numpy(), rows.numpy()
     query_inputs = queries.numpy()
     forests = []
     start = time.perf_counter()
-    for group in range(trials * features):  # sklearn has no batch: loop over trials and features
+    for group, row in enumerate(rows):  # sklearn has no batch: loop over trials and features
         forest = RandomForestClassifier(criterion="entropy", n_estimators=5, random_state=group)
-        forests.append(forest.fit(inputs[group], targets[group]))
+        forests.append(forest.fit(inputs[row], targets[group]))
     fit = time.perf_counter() - start
     start = time.perf_counter()
-    for group, forest in enumerate(forests):
-        forest.predict_proba(query_inputs[group])
+    for forest, row in zip(forests, rows):
+        forest.predict_proba(query_inputs[row])
     return fit, time.perf_counter() - start
 
 
+def time_planner_predict(model, env, planner_queries, repeats=200):
+    """Seconds per `model.predict(states [B, S, F], actions [B, S])` on a fitted model."""
+    generator = torch.Generator().manual_seed(2)
+    trials = model.num_trials
+    states = env.sample_valid_states(trials * planner_queries, generator).view(trials, planner_queries, -1)
+    actions = torch.randint(0, env.num_actions, (trials, planner_queries), generator=generator)
+    for _ in range(10):
+        model.predict(states, actions)
+    return timed(lambda: [model.predict(states, actions) for _ in range(repeats)]) / repeats
+
+
+def time_incremental(env, trials, steps, policy):
+    """Seconds of add + fit at each of `steps` random-agent steps."""
+    generator = torch.Generator().manual_seed(1)
+    model = FactoredForestModel(FactoredModelConfig(refit_policy=policy, max_experiences=steps), trials,
+                                env.num_features, env.num_actions, env.feature_low, env.feature_high, seeds=1)
+    states = env.initial_states(trials, generator)
+    per_step = []
+    for _ in range(steps):
+        actions = torch.randint(0, env.num_actions, (trials,), generator=generator)
+        next_states, _ = env.step(states, actions, generator)
+        per_step.append(timed(lambda: (model.add(states, actions, next_states), model.fit())))
+        states = next_states
+    return np.array(per_step)
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--experiences", type=int, default=1000)
     parser.add_argument("--queries", type=int, default=5000)
     parser.add_argument("--trials", type=int, nargs="+", default=[1, 30])
-    parser.add_argument("--incremental-steps", type=int, default=1000)
-    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--planner-queries", type=int, default=16)
+    parser.add_argument("--soft-experiences", type=int, default=300)
+    parser.add_argument("--incremental-steps", type=int, default=1000, help="steps of the on_surprise run")
+    parser.add_argument("--always-steps", type=int, default=200, help="steps of the always run (a full fit each)")
+    parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     env = LightWorld()
-    print(f"{args.experiences} experiences/trial, {args.queries} queries, 17 features, m=5, {args.threads} threads")
-    print(f"{'B':>4} {'model':>8} {'fit s':>9} {'predict s':>10} {'sk/ours fit':>12} {'sk/ours pred':>13}")
+    print(f"{args.queries} queries/trial, 17 features, m=5, {args.threads} thread(s)")
+    print(f"{'B':>3} {'N':>5} {'model':>8} {'fit s':>8} {'predict s':>10} {'sk/ours fit':>12} {'sk/ours pred':>13}")
+    planner = {}
     for trials in args.trials:
         model = random_agent_model(env, trials, args.experiences, seed=trials)
-        problem = forest_problem(model)
         generator = torch.Generator().manual_seed(0)
         states = env.sample_valid_states(args.queries, generator)
         actions = torch.randint(0, env.num_actions, (args.queries,), generator=generator)
-        query_inputs = model.encode_inputs(states, actions)
-        queries = query_inputs.expand(trials * env.num_features, -1, -1)
-        results = {"hard": time_torch_forest(HardForest(), problem, queries)}
-        if SoftForest is not None:
-            results["soft"] = time_torch_forest(SoftForest(), problem, queries)
-        results["sklearn"] = time_sklearn(problem, queries, trials, env.num_features)
-        sk_fit, sk_predict = results["sklearn"]
-        for name, (fit, predict) in results.items():
-            print(f"{trials:>4} {name:>8} {fit:>9.3f} {predict:>10.3f} {sk_fit / fit:>12.2f} {sk_predict / predict:>13.2f}")
+        queries = model.encode_inputs(states, actions).expand(trials, -1, -1)
+        sizes = [(args.experiences, "hard"), (args.experiences, "sklearn")]
+        if SoftForest is not None and trials == min(args.trials):
+            sizes += [(args.soft_experiences, "soft"), (args.soft_experiences, "sklearn")]
+        results = []
+        for experiences, name in sizes:
+            problem, rows = forest_problem(model, experiences)
+            timer = {"hard": time_hard, "soft": time_soft, "sklearn": time_sklearn}[name]
+            results.append((experiences, name, *timer(problem, rows, queries)))
+        sklearn_times = {experiences: (fit, predict) for experiences, name, fit, predict in results if name == "sklearn"}
+        for experiences, name, fit, predict in results:
+            sk_fit, sk_predict = sklearn_times[experiences]
+            print(f"{trials:>3} {experiences:>5} {name:>8} {fit:>8.3f} {predict:>10.3f} "
+                  f"{sk_fit / fit:>12.2f} {sk_predict / predict:>13.2f}", flush=True)
+        model.fit()
+        planner[trials] = time_planner_predict(model, env, args.planner_queries)
+    for trials, seconds in planner.items():
+        print(f"planner predict, B={trials}, S={args.planner_queries}, N={args.experiences}: {seconds * 1e3:.2f} ms/call")
 
-    for policy in ("on_surprise", "always"):
-        trials, steps = max(args.trials), args.incremental_steps
-        generator = torch.Generator().manual_seed(1)
-        model = FactoredForestModel(FactoredModelConfig(refit_policy=policy, max_experiences=steps), trials,
-                                    env.num_features, env.num_actions, env.feature_low, env.feature_high, seeds=1)
-        states = env.initial_states(trials, generator)
-        per_step = []
-        for _ in range(steps):
-            actions = torch.randint(0, env.num_actions, (trials,), generator=generator)
-            next_states, _ = env.step(states, actions, generator)
-            per_step.append(timed(lambda: (model.add(states, actions, next_states), model.fit())))
-            states = next_states
-        per_step = np.array(per_step)
-        print(f"incremental add+fit, B={trials}, {policy}: total {per_step.sum():.2f} s over {steps} steps, "
-              f"mean {per_step.mean() * 1e3:.1f} ms, last 100 mean {per_step[-100:].mean() * 1e3:.1f} ms")
+    trials = max(args.trials)
+    for policy, steps in (("on_surprise", args.incremental_steps), ("always", args.always_steps)):
+        per_step = time_incremental(env, trials, steps, policy)
+        print(f"add+fit per step, B={trials}, {policy}, {steps} steps: mean {per_step.mean() * 1e3:.1f} ms, "
+              f"last 100 mean {per_step[-100:].mean() * 1e3:.1f} ms, total {per_step.sum():.1f} s", flush=True)
 
 
 if __name__ == "__main__":
