@@ -238,9 +238,15 @@ def _explore(agent, spec, config, world, probe, generator, run, show_progress) -
 
 
 def _task(agent, spec, config, world, generator, run, show_progress) -> Tensor:
-    """Plan on the agent's learned model for the task reward alone (no intrinsic reward)."""
-    model, trials = agent.model, config.num_trials
-    env_spec = EnvSpec.of(world)
+    states = world.initial_states(config.num_trials, generator) if config.task_reset else run.states[-1]
+    return run_task(agent.model, config, world, states, generator, f"{spec.name} task", show_progress)
+
+
+def run_task(model, config: ExperimentConfig, world: LightWorld, states: Tensor, generator: torch.Generator,
+             label: str = "task", show_progress: bool = True) -> Tensor:
+    """Plan on a learned model for the task reward alone (no intrinsic reward) from states [B, F]
+    for config.task_steps steps; returns the rewards [T, B]."""
+    trials, env_spec = states.shape[0], EnvSpec.of(world)
     simulator = LearnedModelSimulator(
         model,
         SeenStateActions(trials, env_spec.num_features, 1, config.device),
@@ -250,9 +256,8 @@ def _task(agent, spec, config, world, generator, run, show_progress) -> Tensor:
         external_reward=world.task_reward,
     )
     planner = UCTPlanner(config.planner, trials, env_spec.num_actions, config.device)
-    states = world.initial_states(trials, generator) if config.task_reset else run.states[-1]
     rewards = []
-    for _ in progress(range(config.task_steps), f"{spec.name} task", enabled=show_progress):
+    for _ in progress(range(config.task_steps), label, enabled=show_progress):
         actions = planner.act(simulator, states, generator)
         next_states, reward = world.step(states, actions, generator)
         if config.task_keep_learning:

@@ -128,6 +128,11 @@ class UCTPlanner:
         self.state_visits = torch.minimum(self.state_visits, cap_state)
         self.action_visits = torch.minimum(self.action_visits, cap_action)
 
+    def reset(self, trials: Tensor) -> None:
+        """Forget the values and counts of the trials [B] bool (their reward function changed)."""
+        self.table.keys[trials] = -1
+        self.table.size[trials] = 0
+
     def values(self, states: Tensor) -> Tensor:
         """max_a Q(s, a) for states [B, S, F] (0 for states the table has not seen), [B, S]."""
         slots = self.table.lookup(state_codes(states))

@@ -9,7 +9,7 @@ timings.json                 wall time per agent and phase (kept apart so metric
 <agent>/exploration.csv      step, trial, action, press_category, variance_reward, novelty_reward
 <agent>/rewards.csv          phase, step, trial, reward, cumulative   (task and combined phases)
 <agent>/run.pt               the whole AgentRun, so a resumed sweep skips this agent
-<agent>/model.pt             the learned model's state_dict (when the agent has a model)
+<agent>/model.pt             the learned model and seen set (`vanir_torch.checkpoint`; hard-tree forest models)
 plots/*.png                  the paper's figures for this run (with matplotlib installed)
 recording.rrd                the rerun recording
 ```
@@ -28,6 +28,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from vanir_torch.checkpoint import CheckpointError, save_model
 from vanir_torch.experiment import PRESS_CATEGORY_NAMES, AgentRun, ExperimentReferences
 
 Z_95 = 1.959964  # normal 97.5% quantile: the 95% interval of a mean over trials
@@ -61,8 +62,9 @@ def _long_format(table: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return step, trial, table.reshape(-1)
 
 
-def save_agent_run(run: AgentRun, folder: Path, model=None) -> None:
-    """Write one agent's results atomically into `folder`."""
+def save_agent_run(run: AgentRun, folder: Path, model=None, seen=None) -> None:
+    """Write one agent's results atomically into `folder` (with the model as a checkpoint when
+    `checkpoint.save_model` supports it)."""
     partial = folder.with_name(folder.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir(parents=True)
@@ -92,8 +94,11 @@ def save_agent_run(run: AgentRun, folder: Path, model=None) -> None:
     if reward_columns[0]:
         _write_csv(partial / "rewards.csv", ["phase", "step", "trial", "reward", "cumulative"], reward_columns)
     torch.save(_cpu(asdict(run)), partial / "run.pt")
-    if model is not None and hasattr(model, "state_dict"):
-        torch.save(_cpu(model.state_dict()), partial / "model.pt")
+    if model is not None:
+        try:
+            save_model(partial / "model.pt", model, seen)
+        except CheckpointError:
+            pass  # a model checkpoints do not hold (tabular, soft trees, IAC regions)
     shutil.rmtree(folder, ignore_errors=True)
     partial.rename(folder)
 

@@ -38,6 +38,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--no-record", action="store_true", help="do not write the rerun recording")
     parser.add_argument("--spawn", action="store_true", help="also stream the recording to a rerun viewer")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--task-from", metavar="MODEL_PT",
+                        help="skip exploration: plan the task phase on a saved model (an <agent>/model.pt)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (default 1: the tensors are small, one thread is fastest)")
     return parser.parse_args(argv)
@@ -85,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     from envs.lightworld import LightWorld
     from vanir_torch.evaluation import AccuracyProbe
 
+    if args.task_from:
+        return task_from_checkpoint(args.task_from, config, out, show_progress=not args.quiet)
     started = time.perf_counter()
     world = LightWorld(config.preset, device=config.device)
     probe = AccuracyProbe(world, config.evaluation_samples, seed=config.seed)
@@ -94,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         run = load_agent_run(folder)
         if run is None:
             run, agent = run_agent(spec, config, world, probe, show_progress=not args.quiet)
-            save_agent_run(run, folder, model=agent.model)
+            save_agent_run(run, folder, model=agent.model, seen=getattr(agent, "seen", None))
         elif not args.quiet:
             print(f"{spec.name}: finished earlier, loaded from {folder}", file=sys.stderr)
         runs.append(run)
@@ -115,6 +119,36 @@ def main(argv: list[str] | None = None) -> int:
         print(f"plots: {', '.join(str(path) for path in plots)}")
     if recording is not None:
         print(f"recording: {recording}  (play back: rerun {recording})")
+    return 0
+
+
+def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_progress: bool) -> int:
+    """The paper's second use of a model: plan a task on it. Writes <out>/task_from_model.json."""
+    from envs.lightworld import LightWorld
+    from envs.optimal import optimal_task_reward
+    from vanir_torch.checkpoint import CheckpointError, load_model
+    from vanir_torch.experiment import run_task
+    from vanir_torch.results import mean_interval
+
+    try:
+        model, _ = load_model(path, device=config.device)
+    except CheckpointError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    world = LightWorld(config.preset, device=config.device)
+    generator = torch.Generator(device=config.device).manual_seed(config.seed)
+    states = world.initial_states(model.num_trials, generator)
+    rewards = run_task(model, config, world, states, generator, "task", show_progress)
+    result = {
+        "model": str(path),
+        "task_steps": config.task_steps,
+        "task_reward": mean_interval(rewards.sum(dim=0)),
+        "optimal_task_reward": optimal_task_reward(world, config.task_steps),
+    }
+    (out / "task_from_model.json").write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
+    reward = result["task_reward"]
+    print(f"task reward on {path}: {reward['mean']:.2f} ± {reward['ci95']:.2f} over {config.task_steps} steps "
+          f"(optimal {result['optimal_task_reward']:.2f}); written to {out / 'task_from_model.json'}")
     return 0
 
 

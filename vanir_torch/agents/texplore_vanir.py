@@ -38,6 +38,10 @@ class TexploreVanirConfig:
     """the soft trees' training schedule, used when forest = "soft"."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     """the UCT planning budget and constants."""
+    replan_on_change: bool = True
+    """clear a trial's UCT values when its model or intrinsic reward changes (False: keep them and
+    cap the counts, as the authors' code does; their stale intrinsic values then hold the agent in
+    explored places: 19 vs 63 distinct states in 200 steps, measured in docs/algorithm.md)."""
     prediction_cache: int = 4096
     """slots per trial caching the model's answer per (state, action) between model changes (0: off)."""
 
@@ -114,7 +118,12 @@ class TexploreVanirAgent(Agent):
         self.simulator.on_experience(states, actions)
         changed = self.model.fit()
         self.simulator.on_model_change(changed)
-        self.planner.on_model_change(changed)
+        # The novelty reward changes with every experience even when no tree does.
+        reward_changed = changed | (self.simulator.weights.novelty > 0)
+        if self.config.replan_on_change:
+            self.planner.reset(reward_changed)
+        else:
+            self.planner.on_model_change(reward_changed)
 
     def step_log(self) -> dict[str, Tensor]:
         return self._last_log
