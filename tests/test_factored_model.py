@@ -158,3 +158,22 @@ def test_on_surprise_is_the_default_and_always_rebuilds_every_forest_each_step()
     for _ in range(3):  # the same, perfectly predicted experience: "always" still rebuilds
         model.add(state, torch.zeros(2, dtype=torch.long), state)
         assert model.fit().tolist() == [True, True]
+
+
+def test_rebuilding_every_step_equals_one_fit_of_the_same_data():
+    # A rebuild regrows only the trees whose samples changed and keeps the others: the forests
+    # must be those a fit from scratch on the same experiences gives.
+    generator = torch.Generator().manual_seed(4)
+    stepwise = make_model(num_trials=2, refit_policy="always")
+    for _ in range(40):
+        states = torch.randint(-3, 3, (2, 2), generator=generator).float()
+        actions = torch.randint(0, 2, (2,), generator=generator)
+        stepwise.add(states, actions, states + torch.randint(-1, 2, (2, 2), generator=generator).float())
+        stepwise.fit()
+    fresh = make_model(num_trials=2, refit_policy="always")
+    fresh.load_state_dict({name: t for name, t in stepwise.state_dict().items() if not name.startswith("forest.")})
+    fresh.fit()  # no saved trees: every forest grown from scratch
+    assert torch.equal(stepwise.forest.trees.tree_depth, fresh.forest.trees.tree_depth)
+    queries = torch.randint(-3, 3, (2, 12, 2), generator=generator).float()
+    query_actions = torch.randint(0, 2, (2, 12), generator=generator)
+    assert torch.equal(stepwise.predict(queries, query_actions).tree_probs, fresh.predict(queries, query_actions).tree_probs)

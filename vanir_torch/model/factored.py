@@ -206,6 +206,9 @@ class FactoredForestModel(TransitionModel):
         )
         self.vocabulary = ChangeVocabulary(num_trials, num_features, self.config.initial_classes, self.device)
         self._stale = torch.zeros(num_trials, num_features, dtype=torch.bool, device=self.device)  # forests to rebuild
+        # Trees whose samples changed since they were last grown: a rebuild regrows only these
+        # (the others would come out identical, growth being deterministic given seed and data).
+        self._changed_trees = torch.ones(num_trials, num_features, self.config.num_trees, dtype=torch.bool, device=self.device)
         self.num_experiences = 0
         self._fitted = False
 
@@ -242,6 +245,7 @@ class FactoredForestModel(TransitionModel):
         self._inputs[:, index] = new_input
         self._targets[:, :, index] = class_ids
         self._tree_mask[:, :, :, index] = bag
+        self._changed_trees |= bag
         self.num_experiences += 1
 
     def _draw_bag(self, index: int) -> Tensor:
@@ -278,7 +282,15 @@ class FactoredForestModel(TransitionModel):
         )
         refit = self._stale.reshape(-1) if self._fitted else None
         if isinstance(self.forest, HardForest):  # one copy of a trial's inputs serves its F forests
-            self.forest.fit(self.inputs(), *problem, refit=refit, rows=self._group_trial)
+            # An empty tree predicts its forest's class distribution, which every new experience
+            # changes: regrow it too.
+            empty = ~problem[1].any(dim=2) if refit is not None else None
+            regrow = None if refit is None else self._changed_trees.reshape(groups, -1) | empty
+            self.forest.fit(self.inputs(), *problem, refit=refit, rows=self._group_trial, regrow=regrow)
+            if self._fitted:
+                self._changed_trees &= ~self._stale.unsqueeze(2)
+            else:
+                self._changed_trees.zero_()
         else:
             inputs = self.inputs().unsqueeze(1).expand(-1, self.num_features, -1, -1).reshape(groups, count, -1)
             self.forest.fit(inputs, *problem, refit=refit)
@@ -330,6 +342,7 @@ class FactoredForestModel(TransitionModel):
             "targets": self._targets[:, :, :count].clone(),
             "tree_mask": self._tree_mask[:, :, :, :count].clone(),
             "stale": self._stale.clone(),
+            "changed_trees": self._changed_trees.clone(),
             "num_experiences": torch.tensor(count),
             "fitted": torch.tensor(self._fitted),
             **self.vocabulary.state_dict(),
@@ -353,6 +366,7 @@ class FactoredForestModel(TransitionModel):
         self._targets[:, :, :count] = state["targets"].to(self.device)
         self._tree_mask[:, :, :, :count] = state["tree_mask"].to(self.device)
         self._stale = state["stale"].to(self.device).clone()
+        self._changed_trees = state.get("changed_trees", torch.ones_like(self._changed_trees)).to(self.device).clone()
         self.num_experiences = count
         self._fitted = bool(state["fitted"])
         self.vocabulary.load_state_dict(state)

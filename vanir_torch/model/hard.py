@@ -299,12 +299,15 @@ class HardForest(Forest):
         seeds: Tensor,
         refit: Tensor | None = None,
         rows: Tensor | None = None,
+        regrow: Tensor | None = None,
     ) -> None:
         """Grow every tree of the selected groups (see `Forest.fit` for the shapes).
 
         rows [G] int64 (optional): group g's experiences are inputs[rows[g]], so inputs is
         [R, N, D] for any R (a trial's features share one copy). Only the selected groups' data
-        is read, so a refit costs what the refitted groups cost.
+        is read, so a refit costs what the refitted groups cost. regrow [G, m] bool (optional,
+        with refit): in the refitted groups, only these trees are regrown; the caller vouches
+        that the others would come out as they are (their samples did not change).
 
         A tree with no samples is a single leaf holding the class distribution of all of its
         group's experiences (those in any tree), or the uniform distribution over the existing
@@ -316,9 +319,13 @@ class HardForest(Forest):
         if rows is None:
             rows = torch.arange(groups, device=inputs.device)
         selected = None if refit is None else refit.nonzero().squeeze(1)
+        if regrow is not None and (refit is None or regrow.shape != (groups, self.num_trees) or regrow.dtype != torch.bool):
+            raise ValueError(f"regrow must be bool [G, m] = ({groups}, {self.num_trees}) and come with refit")
         if selected is not None:
-            rows, targets, tree_mask, class_mask, seeds = (
-                table.index_select(0, selected.to(table.device)) for table in (rows, targets, tree_mask, class_mask, seeds)
+            regrow = torch.ones(groups, self.num_trees, dtype=torch.bool) if regrow is None else regrow
+            rows, targets, tree_mask, class_mask, seeds, regrow = (
+                table.index_select(0, selected.to(table.device))
+                for table in (rows, targets, tree_mask, class_mask, seeds, regrow)
             )
         used_rows, group_row = torch.unique(rows, return_inverse=True)
         inputs = inputs.index_select(0, used_rows.to(inputs.device))
@@ -329,16 +336,18 @@ class HardForest(Forest):
             return
         assert self.trees is not None  # _check_fit_shapes guarantees it
         num_nodes = self.trees.num_nodes
+        regrow = regrow.to(self.device)
         if selected.numel() > 0:
-            grown = self._grow(inputs, group_row, targets, tree_mask, class_mask, seeds)
+            grown = self._grow(inputs, group_row, targets, tree_mask, class_mask, seeds, regrow)
             num_nodes = max(num_nodes, grown.num_nodes)
         kept = self.trees.padded(num_nodes, num_classes)
         if selected.numel() > 0:
             grown = grown.padded(num_nodes, num_classes)
-            selected = selected.to(self.device)
+            group, tree = regrow.nonzero(as_tuple=True)
+            kept_group = selected.to(self.device)[group]
             for name in ("split_input", "threshold", "is_equality", "left", "right", "distribution", "tree_depth"):
-                getattr(kept, name)[selected] = getattr(grown, name)
-            kept.depth = max(kept.depth, grown.depth)
+                getattr(kept, name)[kept_group, tree] = getattr(grown, name)[group, tree]
+            kept.depth = int(kept.tree_depth.max())
         self.trees = kept
 
     def _check_fit_shapes(self, inputs, targets, tree_mask, class_mask, seeds, refit, rows) -> tuple[int, int]:
@@ -391,11 +400,13 @@ class HardForest(Forest):
                 raise ValueError("targets use a class that class_mask marks as absent")
 
     def _grow(
-        self, inputs: Tensor, group_row: Tensor, targets: Tensor, tree_mask: Tensor, class_mask: Tensor, seeds: Tensor
+        self, inputs: Tensor, group_row: Tensor, targets: Tensor, tree_mask: Tensor, class_mask: Tensor, seeds: Tensor,
+        regrow: Tensor | None = None,
     ) -> HardTrees:
         """Grow all m trees of the g given groups. inputs [r, N, D], group_row [g] (group i's
         experiences are inputs[group_row[i]]), targets [g, N], tree_mask [g, m, N],
-        class_mask [g, K], seeds [g] -> HardTrees [g, m, M]."""
+        class_mask [g, K], seeds [g] -> HardTrees [g, m, M]. regrow [g, m] (optional): grow only
+        these trees (the others come out as single leaves, to be discarded)."""
         config = self.config
         device = self.device
         inputs = inputs.to(device)
@@ -416,7 +427,8 @@ class HardForest(Forest):
         prior = self._prior_distribution(targets, tree_mask, class_mask)  # [g, K]
 
         # Routed samples: one per (tree, experience) with the tree's mask set.
-        pair_tree, pair_sample = tree_mask.reshape(num_trees, samples).nonzero(as_tuple=True)
+        grown_mask = tree_mask if regrow is None else tree_mask & regrow.unsqueeze(2)
+        pair_tree, pair_sample = grown_mask.reshape(num_trees, samples).nonzero(as_tuple=True)
         pair_group = pair_tree // trees_per_group
         pair_row = group_row[pair_group] * samples + pair_sample  # row of `bins`
         pair_target = targets.reshape(-1)[pair_group * samples + pair_sample]
