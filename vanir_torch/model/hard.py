@@ -679,7 +679,7 @@ class HardForest(Forest):
             self._flat = FlatForest.of(self.trees)
         flat = self._flat
         inputs = inputs.to(self.device)
-        if rows is None and groups > 1 and inputs.stride(0) == 0:  # every group asks the same queries
+        if inputs.shape[0] > 1 and inputs.stride(0) == 0:  # every group asks the same queries
             inputs, rows = inputs[:1], torch.zeros(groups, dtype=torch.int64, device=self.device)
         queries = inputs.shape[1]
         num_trees, num_tests = flat.tree_group.numel(), flat.test_input.numel()
@@ -689,17 +689,19 @@ class HardForest(Forest):
             outcome = torch.where(flat.test_is_equality, tested != flat.test_value, tested > flat.test_value)
         else:
             outcome = tested > flat.test_value
-        outcome = outcome.view(-1).to(flat.table.dtype)  # added to addresses: convert once, not per step
-        # Walkers [T, Q] in depth order; base: offset of the walker's query row in `outcome`.
+        # Layout [R, U, Q]: the walkers of one tree at one node read consecutive entries. Added to
+        # addresses, so converted to the address type once, not per step.
+        outcome = outcome.transpose(1, 2).reshape(-1).to(flat.table.dtype)
+        # Walkers [T, Q] in depth order; base: offset of the walker's (row, test 0, query) in `outcome`.
         tree_row = flat.tree_group if rows is None else rows.to(self.device).index_select(0, flat.tree_group)
         base_type = torch.int32 if outcome.numel() < 2**31 else torch.int64
-        query_offset = torch.arange(0, queries * num_tests, num_tests, dtype=base_type, device=self.device)
+        query_offset = torch.arange(queries, dtype=base_type, device=self.device)
         base = (tree_row.to(base_type) * (queries * num_tests)).unsqueeze(1).add(query_offset).view(-1)
         address = flat.root.repeat_interleave(queries)  # [T * Q]
         children = flat.table[1:]  # children[a + r] = table[a + 1 + r]
         for active_trees in flat.active_trees:  # step k moves only the trees deeper than k
             walkers = address[: active_trees * queries]
-            test = flat.table.index_select(0, walkers).to(base_type).add_(base[: active_trees * queries])
+            test = flat.table.index_select(0, walkers).to(base_type).mul_(queries).add_(base[: active_trees * queries])
             goes_right = outcome.index_select(0, test)
             torch.index_select(children, 0, walkers + goes_right, out=walkers)
         leaf = address.view(num_trees, queries).index_select(0, flat.tree_position).view(-1) >> 2
