@@ -199,34 +199,35 @@ class FlatForest:
         order = torch.sort(tree_depth, descending=True, stable=True).indices  # position -> tree
         position = torch.empty_like(order)
         position[order] = torch.arange(num_trees, device=device)
-        depths = tree_depth[order].tolist()
-        active_trees = [sum(1 for depth in depths if depth > step) for step in range(trees.depth)]
-
-        def by_position(table: Tensor) -> Tensor:
-            return table.reshape(num_trees, num_nodes, *table.shape[3:])[order]
+        # active_trees[k]: trees deeper than k = T - (trees of depth <= k).
+        shallower = torch.cumsum(torch.bincount(tree_depth, minlength=trees.depth + 1), dim=0)
+        active_trees = (num_trees - shallower[: trees.depth]).tolist()
 
         # Used nodes: a tree with s splits uses local ids 0 .. 2s (children take consecutive ids).
-        split_input = by_position(trees.split_input)
-        used = torch.arange(num_nodes, device=device) < 1 + 2 * (split_input >= 0).sum(dim=1, keepdim=True)
-        tree_start = torch.cumsum(used.sum(dim=1), dim=0) - used.sum(dim=1)  # first packed node of each tree
-        split_input = split_input[used]
-        value_bits = float_bits(by_position(trees.threshold)[used])
-        is_equality = by_position(trees.is_equality)[used]
-        start = tree_start.unsqueeze(1).expand(num_trees, num_nodes)[used]
-        left, right = by_position(trees.left)[used] + start, by_position(trees.right)[used] + start
+        # Each table is read once, at the used nodes in position order.
+        nodes_used = 1 + 2 * (trees.split_input.reshape(num_trees, num_nodes) >= 0).sum(dim=1)[order]  # [T]
+        tree_start = torch.cumsum(nodes_used, dim=0) - nodes_used  # first packed node of each position
+        packed_tree = torch.arange(num_trees, device=device).repeat_interleave(nodes_used)  # position of each node
+        local = torch.arange(packed_tree.numel(), device=device) - tree_start[packed_tree]
+        source = order[packed_tree] * num_nodes + local  # the node's slot in the [T * M] tables
+
+        def packed(table: Tensor) -> Tensor:
+            return table.reshape(num_trees * num_nodes, *table.shape[3:]).index_select(0, source)
+
+        split_input = packed(trees.split_input)
+        value_bits = float_bits(packed(trees.threshold))
+        is_equality = packed(trees.is_equality)
+        start = tree_start[packed_tree]
+        left, right = packed(trees.left) + start, packed(trees.right) + start
         is_split = split_input >= 0
 
-        # Test key: input, value bits, kind; leaves get the key of test 0 (input 0, +inf, "<=").
-        leaf_key = float_bits(torch.tensor(math.inf, device=device)) << 1
-        key = torch.where(
-            is_split, (split_input << 34) | ((value_bits & 0xFFFFFFFF) << 1) | is_equality.long(), leaf_key
-        )
-        test_key, node_test = torch.unique(torch.cat([leaf_key.view(1), key]), return_inverse=True)
-        node_test = node_test[1:]
-        zero = int((test_key == leaf_key).nonzero()[0, 0])  # move the leaf test to id 0
-        swap = torch.arange(test_key.numel(), device=device)
-        swap[0], swap[zero] = zero, 0
-        test_key, node_test = test_key[swap], swap[node_test]
+        # Test key: input, value bits, kind. Split thresholds are finite, so test 0 (input 0,
+        # +inf, "<="), the leaves' test, is none of theirs.
+        split_key = ((split_input << 34) | ((value_bits & 0xFFFFFFFF) << 1) | is_equality.long())[is_split]
+        split_key, split_test = torch.unique(split_key, return_inverse=True)
+        leaf_key = float_bits(torch.tensor([math.inf], device=device)) << 1
+        test_key = torch.cat([leaf_key, split_key])
+        node_test = torch.zeros_like(split_input).masked_scatter_(is_split, split_test + 1)
         test_bits = ((test_key >> 1) & 0xFFFFFFFF).to(torch.int32)  # low 32 bits: the float's pattern
 
         table = torch.stack([node_test, 4 * left, 4 * right, torch.zeros_like(left)], dim=1).reshape(-1)
@@ -238,7 +239,7 @@ class FlatForest:
             has_equality=bool(is_equality.any()),
             table=table.to(index_type),
             root=(4 * tree_start).to(index_type),
-            distribution=by_position(trees.distribution)[used],
+            distribution=packed(trees.distribution),
             tree_group=order // trees_per_group,
             tree_position=position,
             active_trees=active_trees,
