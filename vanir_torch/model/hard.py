@@ -4,15 +4,17 @@ A group is one independent forest problem (one trial's model of one state featur
 m trees each are grown together. The inputs of a Light World model take few distinct values, so
 split finding works on histograms of binned inputs:
 
-1. Bin: each input column is ranked by its sorted distinct values (over all groups being fitted),
-   so an input value becomes a small integer bin and "x <= v" becomes "bin <= b".
+1. Bin: each input column is ranked by its sorted distinct values (over the rows being fitted),
+   so an input value becomes a small integer bin and "x <= v" becomes "bin <= b". Every
+   (input, bin) that occurs is a cell; an input's cells are consecutive, in value order.
 2. Samples: every (tree, experience) pair with `tree_mask` set is one routed sample.
 3. Level loop (the only Python loop, over depth): count classes per node; a node is a leaf when
-   it is pure or at `max_depth`; otherwise scatter its samples into a histogram
-   [nodes, inputs, bins, classes], whose cumulative sum over bins gives the left/right class
-   counts of every threshold test at once. Entropies give the information gain (or gain ratio) of
-   every candidate; candidates are dropped at random (`split_dropout`, redrawn per node); the
-   argmax is the split unless it gains nothing (`min_gain`). Samples move to the children.
+   it is pure or at `max_depth`; otherwise its samples build a sparse histogram, the occupied
+   (node, cell) entries with their class counts, whose cumulative sum within each (node, input)
+   gives the left/right class counts of every threshold test at once. Entropies give the
+   information gain (or gain ratio) of every candidate; candidates are dropped at random
+   (`split_dropout`, redrawn per node); the first argmax is the split unless it gains nothing
+   (`min_gain`). Samples move to the children.
 
 Candidates at a node are only the values observed among the node's samples (a bin with no sample
 at the node is no test), so a group's trees do not depend on the values other groups bring into
@@ -22,9 +24,9 @@ the group's own seed and the candidate's identity. Fitting B trials together the
 same trees as fitting each alone.
 
 The fitted forest is flat tensors [G, m, M] (M = the most nodes of any tree): the split input, the
-threshold value, the test kind, the child ids and the leaf class distribution [G, m, M, K]. A leaf
-is stored as a node whose children are itself, so prediction is a fixed number of branch-free
-gather steps (the depth of the deepest tree).
+threshold value, the test kind, the child ids and the leaf class distribution [G, m, M, K]. For
+prediction they are packed once per fit into a `FlatForest`: one node table of all trees, deepest
+trees first, walked by a fixed number of branch-free gather steps (a leaf's children are itself).
 """
 
 from __future__ import annotations
