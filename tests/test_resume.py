@@ -1,0 +1,47 @@
+"""A run killed with SIGKILL and started again with the same command ends with the same results."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+TINY = [
+    "num_trials=2", "exploration_steps=40", "evaluation_interval=20", "evaluation_samples=100",
+    "task_steps=5", "combined_steps=0", "planner.num_simulations=4", "planner.parallel_rollouts=4",
+    "planner.max_depth=4",
+    'agents=[{name = "first", kind = "random"}, {name = "second", variance_weight = 1.0}, {name = "third", kind = "tabular"}]',
+]
+RESULT_FILES = ["summary.json", "config.json"] + [
+    f"{agent}/{name}" for agent in ("first", "second", "third") for name in ("accuracy.csv", "exploration.csv", "rewards.csv")
+]
+
+
+def _command(out: Path) -> list[str]:
+    overrides = sum((["--set", override] for override in TINY), [])
+    return [sys.executable, "-m", "vanir_torch.train", "--quiet", "--no-record", "--out", str(out), *overrides]
+
+
+def test_a_sweep_killed_mid_way_resumes_to_the_same_results(tmp_path):
+    reference = tmp_path / "reference"
+    subprocess.run(_command(reference), check=True, capture_output=True, timeout=600)
+
+    interrupted = tmp_path / "interrupted"
+    process = subprocess.Popen(_command(interrupted), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 600
+    # kill it while the second agent is running: the first is saved, the second is not
+    while not (interrupted / "first" / "run.pt").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    assert (interrupted / "first" / "run.pt").exists()
+    assert not (interrupted / "third" / "run.pt").exists()
+
+    saved_first = (interrupted / "first" / "run.pt").stat().st_mtime_ns
+    subprocess.run(_command(interrupted), check=True, capture_output=True, timeout=600)
+    assert (interrupted / "first" / "run.pt").stat().st_mtime_ns == saved_first  # skipped, not redone
+    for name in RESULT_FILES:
+        assert (interrupted / name).read_bytes() == (reference / name).read_bytes(), name
+    assert not list(interrupted.glob("*.partial"))
