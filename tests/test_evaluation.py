@@ -3,7 +3,6 @@
 import pytest
 import torch
 
-from envs.lightworld import LightWorld
 from vanir_torch.evaluation import AccuracyProbe, ExactMarginalModel, NoChangeModel
 
 
@@ -42,31 +41,26 @@ def test_exact_marginals_are_perfect_per_feature_and_lose_the_correlation_jointl
     assert scores["joint"].tolist() == [pytest.approx(0.625)] * 2
 
 
-@pytest.fixture(scope="module")
-def light_world():
-    return LightWorld("paper")
-
-
-def test_exact_marginal_model_is_exact_per_feature_on_light_world(light_world):
-    probe = AccuracyProbe(light_world, num_samples=400, seed=1)
-    scores = probe.accuracy(ExactMarginalModel(light_world, 1))
+def test_exact_marginal_model_is_exact_per_feature_on_world(world):
+    probe = AccuracyProbe(world, num_samples=400, seed=1)
+    scores = probe.accuracy(ExactMarginalModel(world, 1))
     assert scores["per_feature"].item() == pytest.approx(1.0, abs=1e-6)
     # moves correlate the position and sensor features, so the joint ceiling is well below 1,
     # yet above a model that predicts no change
     assert probe.accuracy(NoChangeModel(1, 17, 6))["joint"].item() < scores["joint"].item() < 0.9
 
 
-def test_chunking_does_not_change_the_scores(light_world):
-    whole = AccuracyProbe(light_world, num_samples=300, seed=2, chunk_size=300)
-    chunked = AccuracyProbe(light_world, num_samples=300, seed=2, chunk_size=70)
+def test_chunking_does_not_change_the_scores(world):
+    whole = AccuracyProbe(world, num_samples=300, seed=2, chunk_size=300)
+    chunked = AccuracyProbe(world, num_samples=300, seed=2, chunk_size=70)
     model = NoChangeModel(2, 17, 6)
     for key in ("joint", "per_feature"):
         assert torch.allclose(whole.accuracy(model)[key], chunked.accuracy(model)[key])
 
 
-def test_the_probe_sample_is_fixed_by_its_seed(light_world):
-    first, second = AccuracyProbe(light_world, 50, seed=3), AccuracyProbe(light_world, 50, seed=3)
+def test_the_probe_sample_is_fixed_by_its_seed(world):
+    first, second = AccuracyProbe(world, 50, seed=3), AccuracyProbe(world, 50, seed=3)
     assert torch.equal(first.states, second.states) and torch.equal(first.actions, second.actions)
-    assert bool(light_world.is_valid(first.states).all())
+    assert bool(world.is_valid(first.states).all())
     with pytest.raises(ValueError, match="num_samples"):
-        AccuracyProbe(light_world, 0)
+        AccuracyProbe(world, 0)

@@ -29,18 +29,6 @@ HAVE_KEY, DOOR_OPEN, ROOM_ID = 2, 3, 4
 KEY_SENSORS, LOCK_SENSORS, DOOR_SENSORS = slice(5, 9), slice(9, 13), slice(13, 17)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def single_thread():
-    # Small tensor ops: threads only fight the other jobs sharing the CI cores.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-@pytest.fixture(scope="module")
-def world():
-    return LightWorld("paper")
 
 
 @pytest.fixture(scope="module")

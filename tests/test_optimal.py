@@ -7,18 +7,6 @@ from envs.lightworld import EAST, LightWorld, LightWorldPreset
 from envs.optimal import optimal_task_reward, optimal_task_values, transition_matrix
 
 
-@pytest.fixture(scope="module", autouse=True)
-def single_thread():
-    # Small tensor ops: threads only fight the other jobs sharing the CI cores.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-@pytest.fixture(scope="module")
-def world():
-    return LightWorld("paper")
 
 
 @pytest.fixture(scope="module")

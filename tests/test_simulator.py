@@ -4,16 +4,10 @@ enumerated exact simulator samples the exact Light World distribution."""
 import pytest
 import torch
 
-from envs.lightworld import LightWorld
 from vanir_torch.environment import EnvSpec
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
 from vanir_torch.rewards import RewardWeights
 from vanir_torch.simulator import EnumeratedSimulator, LearnedModelSimulator, SeenStateActions
-
-
-@pytest.fixture(scope="module")
-def world():
-    return LightWorld("paper")
 
 
 def _simulators(world, trials=2):

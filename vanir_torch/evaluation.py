@@ -138,11 +138,20 @@ def _total_variation(predicted: Tensor, true: Tensor, row: Tensor, num_rows: int
     return 0.5 * (gap + (1.0 - inside).clamp_min(0.0))
 
 
-class ExactMarginalModel(TransitionModel):
+class _FixedModel(TransitionModel):
+    """A reference model that does not learn: add and fit do nothing."""
+
+    def add(self, states: Tensor, actions: Tensor, next_states: Tensor) -> None:
+        pass
+
+    def fit(self) -> Tensor:
+        return torch.zeros(self.num_trials, dtype=torch.bool)
+
+
+class ExactMarginalModel(_FixedModel):
     """The true per-feature marginals of an exact world as a factored model (m = 1 tree).
 
     Its per-feature accuracy is 1 and its joint accuracy is the ceiling of every factored model.
-    It does not learn: add and fit do nothing.
     """
 
     def __init__(self, world, num_trials: int = 1) -> None:
@@ -161,12 +170,6 @@ class ExactMarginalModel(TransitionModel):
             self.change_values[feature, : len(feature_values)] = feature_values
             self.class_mask[feature, : len(feature_values)] = True
 
-    def add(self, states: Tensor, actions: Tensor, next_states: Tensor) -> None:
-        pass
-
-    def fit(self) -> Tensor:
-        return torch.zeros(self.num_trials, dtype=torch.bool)
-
     def predict(self, states: Tensor, actions: Tensor) -> FactoredPrediction:
         batch, queries, num_features = states.shape
         outcomes, probs, mask = self.world.transition_distribution(states.reshape(-1, num_features), actions.reshape(-1))
@@ -179,17 +182,11 @@ class ExactMarginalModel(TransitionModel):
         return FactoredPrediction(tree_probs, expand(self.change_values), expand(self.class_mask))
 
 
-class NoChangeModel(TransitionModel):
+class NoChangeModel(_FixedModel):
     """Predicts that nothing changes, with certainty: the model of an agent that learned nothing."""
 
     def __init__(self, num_trials: int, num_features: int, num_actions: int) -> None:
         self.num_trials, self.num_features, self.num_actions = num_trials, num_features, num_actions
-
-    def add(self, states: Tensor, actions: Tensor, next_states: Tensor) -> None:
-        pass
-
-    def fit(self) -> Tensor:
-        return torch.zeros(self.num_trials, dtype=torch.bool)
 
     def predict(self, states: Tensor, actions: Tensor) -> FactoredPrediction:
         batch, queries, num_features = states.shape
