@@ -1,7 +1,6 @@
 """The planner's simulators: the cached learned-model step equals the uncached one, and the
 enumerated exact simulator samples the exact Light World distribution."""
 
-import pytest
 import torch
 
 from vanir_torch.environment import EnvSpec
