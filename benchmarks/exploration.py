@@ -1,0 +1,72 @@
+"""How well each agent explores Light World: distinct states visited, rooms reached, and the
+per-feature accuracy of its model, side by side (run by hand; prints a table).
+
+    python benchmarks/exploration.py                          # B=5, 1000 steps
+    python benchmarks/exploration.py --trials 3 --steps 300 --agents vanir_v1_n3 random
+
+This tracks the paper's claim that TEXPLORE-VANIR learns a more accurate model than a random
+agent (Figure 3); docs/reproduction.md reports where we stand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from envs.lightworld import LightWorld
+from vanir_torch.evaluation import AccuracyProbe
+from vanir_torch.experiment import AgentSpec, ExperimentConfig, make_agent
+from vanir_torch.environment import EnvSpec
+from vanir_torch.planner import PlannerConfig
+from vanir_torch.state_table import state_codes
+
+AGENTS = {
+    "vanir_v1_n3": AgentSpec("vanir_v1_n3", variance_weight=1.0, novelty_weight=3.0),
+    "vanir_v0_n1": AgentSpec("vanir_v0_n1", variance_weight=0.0, novelty_weight=1.0),
+    "vanir_v1_n0": AgentSpec("vanir_v1_n0", variance_weight=1.0, novelty_weight=0.0),
+    "random": AgentSpec("random", kind="random"),
+    "least_taken": AgentSpec("least_taken", kind="least_taken"),
+}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--trials", type=int, default=5)
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--samples", type=int, default=2000, help="accuracy sample size")
+    parser.add_argument("--agents", nargs="+", default=list(AGENTS), choices=list(AGENTS))
+    parser.add_argument("--simulations", type=int, default=32)
+    parser.add_argument("--depth", type=int, default=20)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    world = LightWorld("paper")
+    probe = AccuracyProbe(world, args.samples, seed=0)
+    planner = PlannerConfig(num_simulations=args.simulations, parallel_rollouts=args.simulations, max_depth=args.depth)
+    print(f"Light World (paper), B={args.trials}, {args.steps} steps, planner {args.simulations} x depth {args.depth}")
+    print(f"{'agent':<14} {'distinct states':>16} {'max room':>9} {'accuracy/feature':>17} {'seconds':>8}")
+    for name in args.agents:
+        spec = AGENTS[name]
+        config = ExperimentConfig(agents=(spec,), num_trials=args.trials, planner=planner)
+        agent = make_agent(spec, config, EnvSpec.of(world), seed=0)
+        generator = torch.Generator().manual_seed(1)
+        states = world.initial_states(args.trials, generator)
+        visited = [states]
+        started = time.perf_counter()
+        for _ in range(args.steps):
+            actions = agent.act(states, generator)
+            next_states, rewards = world.step(states, actions, generator)
+            agent.observe(states, actions, next_states, rewards)
+            states = next_states
+            visited.append(states)
+        seconds = time.perf_counter() - started
+        trajectory = torch.stack(visited, dim=1)  # [B, T + 1, F]
+        distinct = sum(len(set(state_codes(trajectory[b]).tolist())) for b in range(args.trials)) / args.trials
+        furthest = trajectory[..., 4].amax().item()
+        accuracy = probe.accuracy(agent.model)["per_feature"]
+        print(f"{name:<14} {distinct:>16.1f} {furthest:>9.0f} {accuracy.mean():>11.4f} ± {accuracy.std():.3f} {seconds:>8.0f}")
+
+
+if __name__ == "__main__":
+    main()
