@@ -161,7 +161,7 @@ def format_summary(summary: dict) -> str:
             f" {cell(agent.get('task_reward')):>14} {cell(agent.get('combined_reward')):>14}"
         )
     lines.append(
-        f"optimal task reward {refs['optimal_task_reward']:.2f}; joint-accuracy ceiling of a factored model "
-        f"{refs['joint_accuracy_ceiling']:.3f}"
+        f"optimal reward: task {refs['optimal_task_reward']:.2f}, combined {refs['optimal_combined_reward']:.2f}; "
+        f"joint-accuracy ceiling of a factored model {refs['joint_accuracy_ceiling']:.3f}"
     )
     return "\n".join(lines)
