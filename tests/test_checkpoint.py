@@ -8,7 +8,9 @@ from vanir_torch import train
 from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirConfig
 from vanir_torch.checkpoint import CheckpointError, load_model, save_model
 from vanir_torch.environment import EnvSpec
-from vanir_torch.model.factored import FactoredModelConfig
+from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
+from vanir_torch.model.soft import SoftForest, SoftForestConfig
+from vanir_torch.model.tabular import TabularModel
 from vanir_torch.planner import PlannerConfig
 
 
@@ -73,3 +75,71 @@ def test_the_cli_plans_a_task_on_a_saved_model(trained, tmp_path, capsys):
     assert "task reward on" in capsys.readouterr().out
     assert train.main(["--quiet", "--out", str(tmp_path / "bad"), "--task-from", str(tmp_path / "nope.pt")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def _explore_randomly(world, model, steps: int, seed: int) -> None:
+    """Feed `steps` random transitions of 2 trials to a model, fitting after each."""
+    generator = torch.Generator().manual_seed(seed)
+    states = world.initial_states(2, generator)
+    for _ in range(steps):
+        actions = torch.randint(6, (2,), generator=generator)
+        next_states, _ = world.step(states, actions, generator)
+        model.add(states, actions, next_states)
+        model.fit()
+        states = next_states
+
+
+def _queries(world):
+    states = world.sample_valid_states(2 * 40, torch.Generator().manual_seed(5)).reshape(2, 40, 17)
+    return states, torch.randint(6, (2, 40), generator=torch.Generator().manual_seed(6))
+
+
+def _assert_same_predictions(original, loaded, world) -> None:
+    states, actions = _queries(world)
+    before, after = original.predict(states, actions), loaded.predict(states, actions)
+    assert torch.equal(before.tree_probs, after.tree_probs)
+    assert torch.equal(before.change_values, after.change_values)
+    assert torch.equal(before.class_mask, after.class_mask)
+
+
+def _assert_keeps_learning_alike(original, loaded, world) -> None:
+    states, actions = _queries(world)
+    state, action = states[:, 0], actions[:, 0]
+    next_state, _ = world.step(state, action, torch.Generator().manual_seed(7))
+    for learner in (original, loaded):
+        learner.add(state, action, next_state)
+        learner.fit()
+    _assert_same_predictions(original, loaded, world)
+
+
+def test_tabular_model_round_trip_predicts_bit_identically(tmp_path):
+    world = LightWorld("paper")
+    model = TabularModel(2, 17, 6, max_experiences=64)
+    _explore_randomly(world, model, 30, seed=8)
+    state, action = world.initial_states(2, torch.Generator().manual_seed(9)), torch.tensor([0, 1])
+    model.add(state, action, world.step(state, action, torch.Generator().manual_seed(9))[0])  # added, not fitted
+    loaded, seen = load_model(save_model(tmp_path / "tabular.pt", model))
+    assert isinstance(loaded, TabularModel) and seen is None
+    assert loaded.num_experiences == 31 and loaded.max_experiences == 64
+    _assert_same_predictions(model, loaded, world)
+    queries, actions = _queries(world)
+    assert torch.equal(model.joint_probability(queries, actions, queries), loaded.joint_probability(queries, actions, queries))
+    _assert_keeps_learning_alike(model, loaded, world)
+
+
+def test_soft_forest_model_round_trip_predicts_bit_identically(tmp_path):
+    world = LightWorld("paper")
+    spec = EnvSpec.of(world)
+    soft = SoftForestConfig(num_trees=2, depth=2, steps=5, warm_start=True, warm_start_steps=3)
+    model = FactoredForestModel(FactoredModelConfig(num_trees=2, max_experiences=64), 2, 17, 6, spec.feature_low,
+                                spec.feature_high, seeds=11, forest=SoftForest(soft))
+    _explore_randomly(world, model, 12, seed=10)
+    loaded, _ = load_model(save_model(tmp_path / "soft.pt", model))
+    assert isinstance(loaded.forest, SoftForest) and loaded.forest.config == soft
+    _assert_same_predictions(model, loaded, world)
+    _assert_keeps_learning_alike(model, loaded, world)  # warm refits start from the loaded trees
+
+
+def test_models_checkpoints_do_not_hold_are_refused(tmp_path):
+    with pytest.raises(CheckpointError, match="got object"):
+        save_model(tmp_path / "model.pt", object())

@@ -2,9 +2,14 @@
 
 The paper's point is that a model learned without reward is used later for a task; a checkpoint
 carries the model across processes: `python -m vanir_torch.train --task-from <model.pt>` plans a
-task on it. A checkpoint is a torch file of plain tensors and a format tag, loaded with
-`weights_only=True` (no code runs on load). A truncated, corrupt or foreign file raises
-`CheckpointError` naming the file.
+task on it. A checkpoint is a torch file of plain tensors, strings and a format tag, loaded with
+`weights_only=True` (no code runs on load). It names the model class ("FactoredForestModel" with
+"hard" or "soft" trees, or "TabularModel") and holds what rebuilds it: the sizes, the configs
+and the model's `state_dict`. A truncated, corrupt or foreign file raises `CheckpointError`
+naming the file.
+
+`model_payload` / `model_from_payload` are the same checkpoint as an in-memory dict (what a Ray
+task hands back to the driver, see `vanir_torch.sweep`).
 """
 
 from __future__ import annotations
@@ -14,44 +19,56 @@ from pathlib import Path
 
 import torch
 
-from vanir_torch.config import from_dict, to_dict
+from vanir_torch.config import ConfigError, from_dict, to_dict
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
+from vanir_torch.model.hard import HardForest
+from vanir_torch.model.soft import SoftForest, SoftForestConfig
+from vanir_torch.model.tabular import TabularModel
 from vanir_torch.simulator import SeenStateActions
 
 FORMAT = "vanir-torch-model"
-VERSION = 1
+VERSION = 2  # 1: factored models with hard trees only (still read)
+FOREST_TYPES = {"hard": HardForest, "soft": SoftForest}
 
 
 class CheckpointError(ValueError):
     """A file that is not a loadable vanir-torch model checkpoint."""
 
 
-def save_model(path: str | Path, model: FactoredForestModel, seen: SeenStateActions | None = None) -> Path:
-    """Write the model (and the seen set) to `path` atomically (a temporary file, then a rename)."""
-    if not isinstance(model, FactoredForestModel) or not hasattr(model.forest, "state_dict"):
-        raise CheckpointError(
-            f"checkpoints hold factored models with hard trees, got {type(model).__name__}"
-            f" with {type(getattr(model, 'forest', None)).__name__}"
-        )
-    path = Path(path)
-    payload = {
-        "format": FORMAT,
-        "version": VERSION,
-        "config": to_dict(model.config),
-        "shape": torch.tensor([model.num_trials, model.num_features, model.num_actions]),
-        "feature_low": model.feature_low.cpu(),
-        "feature_high": model.feature_high.cpu(),
-        "model": {name: tensor.cpu() for name, tensor in model.state_dict().items()},
-    }
+def model_payload(model, seen: SeenStateActions | None = None) -> dict:
+    """The checkpoint of a model (and seen set) as a dict of plain tensors and strings (on the CPU)."""
+    payload: dict = {"format": FORMAT, "version": VERSION, "model_class": type(model).__name__}
+    if isinstance(model, FactoredForestModel):
+        forest_type = next((name for name, kind in FOREST_TYPES.items() if type(model.forest) is kind), None)
+        if forest_type is None:
+            raise CheckpointError(f"checkpoints hold hard or soft forests, got {type(model.forest).__name__}")
+        payload["forest_type"] = forest_type
+        payload["config"] = to_dict(model.config)
+        if forest_type == "soft":
+            payload["forest_config"] = to_dict(model.forest.config)
+        payload["feature_low"], payload["feature_high"] = model.feature_low.cpu(), model.feature_high.cpu()
+    elif isinstance(model, TabularModel):
+        payload["max_experiences"] = torch.tensor(model.max_experiences)
+    else:
+        raise CheckpointError(f"checkpoints hold FactoredForestModel or TabularModel, got {type(model).__name__}")
+    payload["shape"] = torch.tensor([model.num_trials, model.num_features, model.num_actions])
+    payload["model"] = {name: tensor.cpu() for name, tensor in model.state_dict().items()}
     if seen is not None:
         payload["seen"] = {"states": seen.states[:, : seen.count].cpu(), "actions": seen.actions[:, : seen.count].cpu()}
+    return payload
+
+
+def save_model(path: str | Path, model, seen: SeenStateActions | None = None) -> Path:
+    """Write the model (and the seen set) to `path` atomically (a temporary file, then a rename)."""
+    path = Path(path)
+    payload = model_payload(model, seen)
     partial = path.with_name(path.name + ".partial")
     torch.save(payload, partial)
     os.replace(partial, path)
     return path
 
 
-def load_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[FactoredForestModel, SeenStateActions | None]:
+def load_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[object, SeenStateActions | None]:
     """Read a checkpoint written by `save_model`; any problem is a CheckpointError naming the file."""
     path = Path(path)
     if not path.is_file():
@@ -60,24 +77,47 @@ def load_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[Fa
         payload = torch.load(path, map_location=device, weights_only=True)
     except Exception as error:  # torch raises many kinds for truncated or foreign files
         raise CheckpointError(f"{path} is not a readable vanir-torch checkpoint ({type(error).__name__})") from None
+    return model_from_payload(payload, device, source=str(path))
+
+
+def model_from_payload(payload, device: torch.device | str = "cpu", source: str = "checkpoint") -> tuple[object, SeenStateActions | None]:
+    """Rebuild the model (and seen set) of a `model_payload`; problems name `source`."""
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise CheckpointError(f"{path} is not a vanir-torch model checkpoint (no {FORMAT!r} format tag)")
-    if payload.get("version") != VERSION:
-        raise CheckpointError(f"{path} has checkpoint version {payload.get('version')}, this code reads {VERSION}")
+        raise CheckpointError(f"{source} is not a vanir-torch model checkpoint (no {FORMAT!r} format tag)")
+    version = payload.get("version")
+    if version not in (1, VERSION):
+        raise CheckpointError(f"{source} has checkpoint version {version}, this code reads 1 and {VERSION}")
+    model_class = payload.get("model_class", "FactoredForestModel")
     try:
         trials, features, actions = payload["shape"].tolist()
-        config = from_dict(FactoredModelConfig, payload["config"])
-        model = FactoredForestModel(
-            config, trials, features, actions, payload["feature_low"], payload["feature_high"],
-            seeds=payload["model"]["seeds"], device=device,
-        )
-        model.load_state_dict(payload["model"])
+        if model_class == "FactoredForestModel":
+            model = _factored_model(payload, trials, features, actions, device)
+        elif model_class == "TabularModel":
+            model = TabularModel(trials, features, actions, int(payload["max_experiences"]), device=device)
+        else:
+            raise CheckpointError(f"{source} holds an unknown model class {model_class!r}")
+        model.load_state_dict({name: tensor.to(device) for name, tensor in payload["model"].items()})
         seen = None
         if "seen" in payload:
             count = payload["seen"]["states"].shape[1]
             seen = SeenStateActions(trials, features, max(count, 1), device)
-            seen.states[:, :count], seen.actions[:, :count] = payload["seen"]["states"], payload["seen"]["actions"]
+            seen.states[:, :count] = payload["seen"]["states"].to(device)
+            seen.actions[:, :count] = payload["seen"]["actions"].to(device)
             seen.count = count
-    except (KeyError, ValueError, TypeError, RuntimeError, AttributeError) as error:
-        raise CheckpointError(f"{path} is a damaged vanir-torch checkpoint: {error}") from None
+    except CheckpointError:
+        raise
+    except (KeyError, ValueError, TypeError, RuntimeError, AttributeError, ConfigError) as error:
+        raise CheckpointError(f"{source} is a damaged vanir-torch checkpoint: {error}") from None
     return model, seen
+
+
+def _factored_model(payload: dict, trials: int, features: int, actions: int, device) -> FactoredForestModel:
+    config = from_dict(FactoredModelConfig, payload["config"])
+    forest_type = payload.get("forest_type", "hard")
+    if forest_type not in FOREST_TYPES:
+        raise ValueError(f"unknown forest type {forest_type!r}")
+    forest = SoftForest(from_dict(SoftForestConfig, payload["forest_config"]), device=device) if forest_type == "soft" else None
+    return FactoredForestModel(
+        config, trials, features, actions, payload["feature_low"], payload["feature_high"],
+        seeds=payload["model"]["seeds"], forest=forest, device=device,
+    )

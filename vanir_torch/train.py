@@ -9,6 +9,7 @@ Examples:
     python -m vanir_torch.train train/figure3_accuracy.toml
     python -m vanir_torch.train --set num_trials=5 --set exploration_steps=200 --out runs/quick
     python -m vanir_torch.train --set planner.max_depth=20 --no-record
+    python -m vanir_torch.train train/figure3_accuracy.toml --ray auto   (one Ray task per agent)
 """
 
 from __future__ import annotations
@@ -40,6 +41,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.add_argument("--task-from", metavar="MODEL_PT",
                         help="skip exploration: plan the task phase on a saved model (an <agent>/model.pt)")
+    parser.add_argument("--ray", metavar="ADDRESS",
+                        help="run each agent as a Ray task: 'auto' (this machine's cluster, else a local one) "
+                             "or a cluster address (needs pip install vanir-torch[ray])")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (default 1: the tensors are small, one thread is fastest)")
     return parser.parse_args(argv)
@@ -92,17 +96,39 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     world = LightWorld(config.preset, device=config.device)
     probe = AccuracyProbe(world, config.evaluation_samples, seed=config.seed)
+    if args.ray:
+        from vanir_torch.sweep import SweepError, run_on_ray
+
+        try:
+            runs = run_on_ray(config, out, args.ray, threads=max(args.threads, 1), quiet=args.quiet)
+        except SweepError as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+    else:
+        runs = run_locally(config, out, world, probe, show_progress=not args.quiet)
+    finish(args, config, out, world, probe, runs, started)
+    return 0
+
+
+def run_locally(config: ExperimentConfig, out: Path, world, probe, show_progress: bool) -> list:
+    """Every agent of `config` in this process, one after another; each saved as it finishes, the
+    ones saved earlier loaded instead of rerun. Returns the AgentRuns in config order."""
     runs = []
     for spec in config.agents:
         folder = out / spec.name
         run = load_agent_run(folder)
         if run is None:
-            run, agent = run_agent(spec, config, world, probe, show_progress=not args.quiet)
+            run, agent = run_agent(spec, config, world, probe, show_progress=show_progress)
             save_agent_run(run, folder, model=agent.model, seen=getattr(agent, "seen", None))
-        elif not args.quiet:
+        elif show_progress:
             print(f"{spec.name}: finished earlier, loaded from {folder}", file=sys.stderr)
         runs.append(run)
+    return runs
 
+
+def finish(args: argparse.Namespace, config: ExperimentConfig, out: Path, world, probe, runs: list,
+           started: float) -> None:
+    """What every sweep ends with, however its agents ran: summary, plots, recording, the report."""
     refs = references(config, world, probe)
     summary = write_summary(out, runs, refs)
     from vanir_torch.plots import write_plots
@@ -119,7 +145,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"plots: {', '.join(str(path) for path in plots)}")
     if recording is not None:
         print(f"recording: {recording}  (play back: rerun {recording})")
-    return 0
 
 
 def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_progress: bool) -> int:

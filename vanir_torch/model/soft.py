@@ -384,6 +384,30 @@ class SoftForest(Forest):
         temperature = self.config.temperature_end if temperature is None else temperature
         return _soft_leaf_probabilities(normalised, trees.selector_logits, trees.thresholds, temperature)
 
+    # ------------------------------------------------------------------ checkpointing
+
+    def state_dict(self) -> dict[str, Tensor]:
+        """The trees as plain tensors (empty before the first fit); the config is the caller's to keep."""
+        if self._trees is None or self._fitted is None:
+            return {}
+        state = {name: getattr(self._trees, name).clone() for name in _SoftTrees.__dataclass_fields__}
+        state["fitted"] = self._fitted.clone()
+        return state
+
+    def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        """Restore trees saved by `state_dict` (into a forest built with the same config)."""
+        if not state:
+            self._trees, self._fitted = None, None
+            return
+        trees = _SoftTrees(**{name: state[name].to(self.device).clone() for name in _SoftTrees.__dataclass_fields__})
+        _, num_trees, num_internal, _ = trees.selector_logits.shape
+        if (num_trees, num_internal) != (self.num_trees, self.num_internal):
+            raise ValueError(
+                f"state holds {num_trees} trees of {num_internal} internal nodes, this forest has "
+                f"{self.num_trees} of {self.num_internal}"
+            )
+        self._trees, self._fitted = trees, state["fitted"].to(self.device).clone()
+
 
 # ---------------------------------------------------------------------- tensor kernels
 

@@ -130,3 +130,35 @@ class TabularModel(TransitionModel):
         outcome_count = occurrences(self._sorted_outcomes, outcome)
         unchanged = (round_to_grid(next_states.float()) == round_to_grid(states.float())).all(dim=-1).float()
         return torch.where(pair_count > 0, outcome_count / pair_count.clamp_min(1), unchanged)
+
+    # ----------------------------------------------------------- checkpointing
+    def state_dict(self) -> dict[str, Tensor]:
+        """Experiences and fitted tables as plain tensors (the hash keys follow from the sizes)."""
+        count = self.num_experiences
+        return {
+            "pair_codes": self._pair_codes[:, :count].clone(),
+            "outcome_codes": self._outcome_codes[:, :count].clone(),
+            "targets": self._targets[:, :count].clone(),
+            "num_experiences": torch.tensor(count),
+            "fitted_experiences": torch.tensor(self._fitted_experiences),
+            "table_codes": self._table_codes.clone(),
+            "table_counts": self._table_counts.clone(),
+            "sorted_outcomes": self._sorted_outcomes.clone(),
+            **self.vocabulary.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        """Restore a `state_dict` of a model with the same sizes."""
+        count = int(state["num_experiences"])
+        if count > self.max_experiences:
+            raise ValueError(f"state has {count} experiences, more than max_experiences={self.max_experiences}")
+        for name in ("pair_codes", "outcome_codes", "targets"):
+            stored = getattr(self, f"_{name}")
+            stored.zero_()
+            stored[:, :count] = state[name].to(self.device)
+        self.num_experiences = count
+        self._fitted_experiences = int(state["fitted_experiences"])
+        self._table_codes = state["table_codes"].to(self.device).clone()
+        self._table_counts = state["table_counts"].to(self.device).clone()
+        self._sorted_outcomes = state["sorted_outcomes"].to(self.device).clone()
+        self.vocabulary.load_state_dict(state)
