@@ -114,11 +114,11 @@ class LearnedModelSimulator:
         self.reward_scale = reward_scale
         self.external_reward = external_reward
         self.external_reward_range = external_reward_range
-        self.cache = (
-            PredictionCache(model.num_trials, model.num_features, cache_capacity, feature_low.device)
-            if cache_capacity
-            else None
-        )
+        self.cache = None
+        if cache_capacity:
+            if not hasattr(model, "vocabulary"):
+                raise ValueError(f"the prediction cache needs a model with a change vocabulary, got {type(model).__name__}")
+            self.cache = PredictionCache(model.num_trials, model.num_features, cache_capacity, feature_low.device)
 
     @property
     def reward_range(self) -> float:
@@ -193,7 +193,7 @@ class LearnedModelSimulator:
         slots = cache.table.lookup(keys)
         missing = slots < 0
         most_missing = int(missing.sum(dim=1).max())
-        values = self.model.vocabulary.change_values() if hasattr(self.model, "vocabulary") else None
+        values = self.model.vocabulary.change_values()
         if most_missing:
             # The missing queries of each trial first, then as many others as the widest trial needs.
             order = torch.argsort(missing.to(torch.int8), dim=1, descending=True, stable=True)[:, :most_missing]
