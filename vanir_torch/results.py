@@ -9,7 +9,7 @@ timings.json                 wall time per agent and phase (kept apart so metric
 <agent>/exploration.csv      step, trial, action, press_category, variance_reward, novelty_reward
 <agent>/rewards.csv          phase, step, trial, reward, cumulative   (task and combined phases)
 <agent>/run.pt               the whole AgentRun, so a resumed sweep skips this agent
-<agent>/model.pt             the learned model and seen set (`vanir_torch.checkpoint`; hard-tree forest models)
+<agent>/model.pt             the learned model and seen set (`vanir_torch.checkpoint`; not for IAC)
 plots/*.png                  the paper's figures for this run (with matplotlib installed)
 recording.rrd                the rerun recording
 ```
@@ -98,7 +98,7 @@ def save_agent_run(run: AgentRun, folder: Path, model=None, seen=None) -> None:
         try:
             save_model(partial / "model.pt", model, seen)
         except CheckpointError:
-            pass  # a model checkpoints do not hold (tabular, soft trees, IAC regions)
+            pass  # a model checkpoints do not hold (IAC's region tree)
     shutil.rmtree(folder, ignore_errors=True)
     partial.rename(folder)
 
