@@ -276,3 +276,41 @@ def test_refit_reads_only_the_refitted_groups():
     fit_forest(HardForestConfig(), inputs, targets, 3, refit=torch.tensor([False, True, False]), forest=forest)
     with pytest.raises(ValueError, match="finite"):
         fit_forest(HardForestConfig(), inputs, targets, 3, refit=torch.tensor([True, False, False]), forest=forest)
+
+
+@pytest.mark.parametrize("texplore", [False, True])
+def test_appended_refit_regrows_the_same_trees_as_a_full_fit(texplore):
+    """Refits after appending experiences (reusing the unchanged subtrees) equal fresh full fits."""
+    generator = torch.Generator().manual_seed(7)
+    config = HardForestConfig.texplore_code() if texplore else HardForestConfig()
+    groups, total, num_classes = 4, 200, 3
+    inputs, targets = random_problem(generator, groups=groups, samples=total, num_classes=num_classes)
+    tree_mask = torch.rand(groups, config.num_trees, total, generator=generator) < 0.55
+    class_mask = torch.ones(groups, num_classes, dtype=torch.bool)
+    seeds = torch.arange(groups)
+    incremental = HardForest(config)
+    incremental.fit(inputs[:, :120], targets[:, :120], tree_mask[..., :120], class_mask, seeds)
+    for count in (121, 122, 140, 141, 200):  # some steps refit only some groups and trees
+        refit = torch.arange(groups) != count % groups
+        regrow = tree_mask[..., count - 1] | (torch.arange(config.num_trees) == 0)
+        incremental.fit(inputs[:, :count], targets[:, :count], tree_mask[..., :count], class_mask, seeds,
+                        refit=refit, regrow=regrow, appended=True)
+        # The reference: a full regrowth of the same trees.
+        full = HardForest(config)
+        full.fit(inputs[:, :count], targets[:, :count], tree_mask[..., :count], class_mask, seeds)
+        reference = HardForest(config)
+        reference.load_state_dict(incremental.state_dict())
+        reference.fit(inputs[:, :count], targets[:, :count], tree_mask[..., :count], class_mask, seeds,
+                      refit=refit, regrow=regrow)
+        nodes = max(incremental.trees.num_nodes, reference.trees.num_nodes)
+        ours, theirs = incremental.trees.padded(nodes, num_classes), reference.trees.padded(nodes, num_classes)
+        for name in ("split_input", "threshold", "is_equality", "left", "right", "distribution", "tree_depth"):
+            assert torch.equal(getattr(ours, name), getattr(theirs, name)), name
+    # Regrowing every tree at last gives the full fit's trees.
+    everything = torch.ones(groups, dtype=torch.bool)
+    incremental.fit(inputs, targets, tree_mask, class_mask, seeds, refit=everything,
+                    regrow=torch.ones(groups, config.num_trees, dtype=torch.bool), appended=True)
+    nodes = max(incremental.trees.num_nodes, full.trees.num_nodes)
+    ours, theirs = incremental.trees.padded(nodes, num_classes), full.trees.padded(nodes, num_classes)
+    for name in ("split_input", "threshold", "is_equality", "left", "right", "distribution", "tree_depth"):
+        assert torch.equal(getattr(ours, name), getattr(theirs, name)), name

@@ -286,7 +286,10 @@ class FactoredForestModel(TransitionModel):
             # changes: regrow it too.
             empty = ~problem[1].any(dim=2) if refit is not None else None
             regrow = None if refit is None else self._changed_trees.reshape(groups, -1) | empty
-            self.forest.fit(self.inputs(), *problem, refit=refit, rows=self._group_trial, regrow=regrow)
+            # Experiences are only ever appended, so a regrown tree reuses its unchanged subtrees.
+            self.forest.fit(
+                self.inputs(), *problem, refit=refit, rows=self._group_trial, regrow=regrow, appended=refit is not None
+            )
             if self._fitted:
                 self._changed_trees &= ~self._stale.unsqueeze(2)
             else:

@@ -147,6 +147,13 @@ class HardTrees:
             depth=self.depth,
         )
 
+    def index_select(self, groups: Tensor) -> "HardTrees":
+        """The trees of the given groups [g] (depth stays that of all trees)."""
+        tables = {
+            field.name: getattr(self, field.name).index_select(0, groups) for field in fields(self) if field.name != "depth"
+        }
+        return HardTrees(**tables, depth=self.depth)
+
     def state_dict(self) -> dict[str, Tensor]:
         """The tables as plain tensors (depth as a 0-d int64 tensor)."""
         state = {field.name: getattr(self, field.name) for field in fields(self) if field.name != "depth"}
@@ -291,6 +298,8 @@ class HardForest(Forest):
         self.device = torch.device(device)
         self.trees: HardTrees | None = None
         self._flat: FlatForest | None = None  # the prediction table of `trees`, built on first use
+        # [G, m] int64: N of the fit that last grew each tree (None: unknown, e.g. after a load).
+        self._grown_samples: Tensor | None = None
 
     # ------------------------------------------------------------------ fitting
     def fit(
@@ -303,6 +312,7 @@ class HardForest(Forest):
         refit: Tensor | None = None,
         rows: Tensor | None = None,
         regrow: Tensor | None = None,
+        appended: bool = False,
     ) -> None:
         """Grow every tree of the selected groups (see `Forest.fit` for the shapes).
 
@@ -310,7 +320,11 @@ class HardForest(Forest):
         [R, N, D] for any R (a trial's features share one copy). Only the selected groups' data
         is read, so a refit costs what the refitted groups cost. regrow [G, m] bool (optional,
         with refit): in the refitted groups, only these trees are regrown; the caller vouches
-        that the others would come out as they are (their samples did not change).
+        that the others would come out as they are (their samples did not change). appended (with
+        refit): the caller vouches that since the last fit experiences were only appended (the
+        first N' inputs, targets and tree_mask entries, N' that fit's N, are unchanged); a regrown
+        tree then regrows only the nodes whose samples changed, reusing the rest of its old tree
+        (the same trees a full regrowth gives: a node's subtree depends only on its samples).
 
         A tree with no samples is a single leaf holding the class distribution of all of its
         group's experiences (those in any tree), or the uniform distribution over the existing
@@ -334,14 +348,22 @@ class HardForest(Forest):
         inputs = inputs.index_select(0, used_rows.to(inputs.device))
         self._check_fit_values(inputs, targets, tree_mask, class_mask)
         self._flat = None
+        samples = targets.shape[1]
         if selected is None:
             self.trees = self._grow(inputs, group_row, targets, tree_mask, class_mask, seeds)
+            self._grown_samples = torch.full((groups, self.num_trees), samples, dtype=torch.int64, device=self.device)
             return
         assert self.trees is not None  # _check_fit_shapes guarantees it
         num_nodes = self.trees.num_nodes
         regrow = regrow.to(self.device)
         if selected.numel() > 0:
-            grown = self._grow(inputs, group_row, targets, tree_mask, class_mask, seeds, regrow)
+            previous = None
+            if appended and self._grown_samples is not None:
+                selected_here = selected.to(self.device)
+                previous = (
+                    self.trees.index_select(selected_here), self._grown_samples.index_select(0, selected_here)
+                )
+            grown = self._grow(inputs, group_row, targets, tree_mask, class_mask, seeds, regrow, previous)
             num_nodes = max(num_nodes, grown.num_nodes)
         kept = self.trees.padded(num_nodes, num_classes)
         if selected.numel() > 0:
@@ -351,6 +373,8 @@ class HardForest(Forest):
             for name in ("split_input", "threshold", "is_equality", "left", "right", "distribution", "tree_depth"):
                 getattr(kept, name)[kept_group, tree] = getattr(grown, name)[group, tree]
             kept.depth = int(kept.tree_depth.max())
+            if self._grown_samples is not None:
+                self._grown_samples[kept_group, tree] = samples
         self.trees = kept
 
     def _check_fit_shapes(self, inputs, targets, tree_mask, class_mask, seeds, refit, rows) -> tuple[int, int]:
@@ -405,11 +429,17 @@ class HardForest(Forest):
     def _grow(
         self, inputs: Tensor, group_row: Tensor, targets: Tensor, tree_mask: Tensor, class_mask: Tensor, seeds: Tensor,
         regrow: Tensor | None = None,
+        previous: tuple[HardTrees, Tensor] | None = None,
     ) -> HardTrees:
         """Grow all m trees of the g given groups. inputs [r, N, D], group_row [g] (group i's
         experiences are inputs[group_row[i]]), targets [g, N], tree_mask [g, m, N],
         class_mask [g, K], seeds [g] -> HardTrees [g, m, M]. regrow [g, m] (optional): grow only
-        these trees (the others come out as single leaves, to be discarded)."""
+        these trees (the others come out as single leaves, to be discarded). previous (optional):
+        the g groups' current trees [g, m, M'] and grown_samples [g, m], the N of the fit that grew
+        each; experiences before it are unchanged. A node whose samples are those it had then (no
+        sample at or after grown_samples) is clean: its split and distribution are copied from the
+        old tree and its samples are not routed further; only dirty nodes are histogrammed. A dirty
+        node that picks its old split keeps its old children (dirty if a new sample reaches them)."""
         config = self.config
         device = self.device
         inputs = inputs.to(device)
@@ -436,6 +466,19 @@ class HardForest(Forest):
         pair_row = group_row[pair_group] * samples + pair_sample  # row of `bins`
         pair_target = targets.reshape(-1)[pair_group * samples + pair_sample]
         pair_slot = pair_tree  # index of the sample's node in the current level
+        incremental = previous is not None
+        if incremental:
+            old_trees, grown_samples = previous
+            old_nodes = old_trees.num_nodes
+            old_split_input = old_trees.split_input.reshape(-1).to(device)
+            old_threshold = old_trees.threshold.reshape(-1).to(device)
+            old_is_equality = old_trees.is_equality.reshape(-1).to(device)
+            old_left = old_trees.left.reshape(-1).to(device)
+            old_right = old_trees.right.reshape(-1).to(device)
+            old_distribution = old_trees.distribution.reshape(num_trees * old_nodes, -1).to(device)
+            pair_new = pair_sample >= grown_samples.to(device).reshape(-1)[pair_tree]
+            node_old = torch.zeros(num_trees, dtype=torch.int64, device=device)  # old local id, -1: none
+            node_dirty = torch.ones(num_trees, dtype=torch.bool, device=device)
 
         # The current level's nodes, ordered by (tree, local id).
         node_tree = torch.arange(num_trees, device=device)
@@ -457,6 +500,13 @@ class HardForest(Forest):
                 node_size.unsqueeze(1) > 0, class_counts.double() / node_size.clamp_min(1).double().unsqueeze(1), node_prior
             )
             splittable = ((class_counts > 0).sum(dim=1) > 1) & (depth < config.max_depth)
+            if incremental:
+                splittable &= node_dirty
+                clean = ~node_dirty
+                old_slot = node_tree * old_nodes + node_old.clamp_min(0)
+                old_classes = old_distribution.shape[1]
+                distribution[clean, :old_classes] = old_distribution[old_slot[clean]].double()
+                distribution[clean, old_classes:] = 0.0
 
             split_input = torch.full((num_level_nodes,), -1, dtype=torch.int64, device=device)
             split_bin = torch.zeros(num_level_nodes, dtype=torch.int64, device=device)
@@ -472,6 +522,9 @@ class HardForest(Forest):
                 split_input[splitting] = best_input[does_split]
                 split_bin[splitting] = best_bin[does_split]
                 split_is_equality[splitting] = best_equality[does_split]
+            if incremental:
+                split_input[clean] = old_split_input[old_slot[clean]]
+                split_is_equality[clean] = old_is_equality[old_slot[clean]]
             is_split = split_input >= 0
             tree_depth[node_tree[is_split]] = depth + 1  # levels only grow: the last write is the max
 
@@ -486,6 +539,18 @@ class HardForest(Forest):
             threshold = torch.where(
                 is_split, bin_values[split_input.clamp_min(0), split_bin], torch.full_like(distribution[:, 0], math.inf)
             )
+            if incremental:
+                threshold[clean] = old_threshold[old_slot[clean]].double()
+                # Children keep their old ids when the node is clean or picked its old split.
+                same_split = (node_old >= 0) & (
+                    clean | (
+                        (split_input == old_split_input[old_slot])
+                        & (threshold == old_threshold[old_slot].double())
+                        & (split_is_equality == old_is_equality[old_slot])
+                    )
+                )
+                left_old = torch.where(same_split, old_left[old_slot], -1)
+                right_old = torch.where(same_split, old_right[old_slot], -1)
             records.append(
                 (node_tree, node_local, split_input, threshold, split_is_equality, left_local, right_local, distribution)
             )
@@ -493,6 +558,8 @@ class HardForest(Forest):
             # Route the samples of split nodes to their children; samples at leaves are done.
             in_split = is_split[pair_slot]
             pair_slot, pair_row, pair_target = pair_slot[in_split], pair_row[in_split], pair_target[in_split]
+            if incremental:
+                pair_new = pair_new[in_split]
             sample_bin = bins[pair_row, split_input[pair_slot]]
             goes_left = torch.where(
                 split_is_equality[pair_slot], sample_bin == split_bin[pair_slot], sample_bin <= split_bin[pair_slot]
@@ -503,6 +570,16 @@ class HardForest(Forest):
             node_tree = node_tree[splitting].repeat_interleave(2)
             node_local = torch.stack([left_local[splitting], right_local[splitting]], dim=1).reshape(-1)
             node_path = torch.stack([2 * node_path[splitting], 2 * node_path[splitting] + 1], dim=1).reshape(-1)
+            if incremental:
+                node_old = torch.stack([left_old[splitting], right_old[splitting]], dim=1).reshape(-1)
+                # A child is dirty unless it is an old node that no new sample reaches.
+                new_samples = torch.bincount(pair_slot[pair_new], minlength=node_old.numel())
+                node_dirty = (node_old < 0) | (new_samples > 0)
+                # Samples at clean nodes are done: the old subtree below is reused.
+                in_dirty = node_dirty[pair_slot]
+                pair_slot, pair_row, pair_target, pair_new = (
+                    pair_slot[in_dirty], pair_row[in_dirty], pair_target[in_dirty], pair_new[in_dirty]
+                )
             if node_tree.numel() > 0:
                 depth += 1
         return self._assemble(records, groups, num_classes, tree_depth, depth)
@@ -721,6 +798,7 @@ class HardForest(Forest):
             {name: tensor.to(self.device) for name, tensor in state.items()}
         )
         self._flat = None
+        self._grown_samples = None
 
 
 def split_scores(histogram: Tensor, criterion: str = "information_gain", candidate_tests: str = "threshold") -> Tensor:
