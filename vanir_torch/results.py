@@ -93,7 +93,7 @@ def save_agent_run(run: AgentRun, folder: Path, model=None, seen=None) -> None:
             column.extend(values)
     if reward_columns[0]:
         _write_csv(partial / "rewards.csv", ["phase", "step", "trial", "reward", "cumulative"], reward_columns)
-    torch.save(_cpu(asdict(run)), partial / "run.pt")
+    torch.save(to_cpu(asdict(run)), partial / "run.pt")
     if model is not None:
         try:
             save_model(partial / "model.pt", model, seen)
@@ -103,13 +103,14 @@ def save_agent_run(run: AgentRun, folder: Path, model=None, seen=None) -> None:
     partial.rename(folder)
 
 
-def _cpu(value):
+def to_cpu(value):
+    """Tensors (also inside dicts and lists) moved to the CPU, for saving."""
     if isinstance(value, Tensor):
         return value.cpu()
     if isinstance(value, dict):
-        return {key: _cpu(item) for key, item in value.items()}
+        return {key: to_cpu(item) for key, item in value.items()}
     if isinstance(value, list):
-        return [_cpu(item) for item in value]
+        return [to_cpu(item) for item in value]
     return value
 
 

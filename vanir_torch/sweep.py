@@ -18,7 +18,7 @@ import torch
 
 from vanir_torch.checkpoint import CheckpointError, model_from_payload, model_payload
 from vanir_torch.experiment import AgentRun, AgentSpec, ExperimentConfig, run_agent
-from vanir_torch.results import _cpu, load_agent_run, save_agent_run
+from vanir_torch.results import to_cpu, load_agent_run, save_agent_run
 
 
 class SweepError(RuntimeError):
@@ -39,7 +39,7 @@ def run_agent_task(spec: AgentSpec, config: ExperimentConfig, threads: int) -> t
         payload = None if agent.model is None else model_payload(agent.model, getattr(agent, "seen", None))
     except CheckpointError:
         payload = None  # IAC's regions
-    return AgentRun(**_cpu(vars(run))), payload
+    return AgentRun(**to_cpu(vars(run))), payload
 
 
 def run_on_ray(config: ExperimentConfig, out: Path, address: str, threads: int = 1, quiet: bool = False) -> list[AgentRun]:
