@@ -779,9 +779,12 @@ class HardForest(Forest):
         base = (tree_row.to(base_type) * (queries * num_tests)).unsqueeze(1).add(query_offset).view(-1)
         address = flat.root.repeat_interleave(queries)  # [T * Q]
         children = flat.table[1:]  # children[a + r] = table[a + 1 + r]
+        # The tests' offsets in `outcome` (test * Q), scaled once per call instead of once per step.
+        test_offset = flat.table.to(base_type, copy=True)
+        test_offset[0::4] *= queries
         for active_trees in flat.active_trees:  # step k moves only the trees deeper than k
             walkers = address[: active_trees * queries]
-            test = flat.table.index_select(0, walkers).to(base_type).mul_(queries).add_(base[: active_trees * queries])
+            test = test_offset.index_select(0, walkers).add_(base[: active_trees * queries])
             goes_right = outcome.index_select(0, test)
             torch.index_select(children, 0, walkers + goes_right, out=walkers)
         leaf = address.view(num_trees, queries).index_select(0, flat.tree_position).view(-1) >> 2
