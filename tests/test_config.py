@@ -31,6 +31,11 @@ BAD_CONFIGS = [
     ({"planner": {"table_capacity": 1000}}, "table_capacity must be a power of two"),
     ({"planner": {"depth": 3}}, "unknown config key planner.'depth'"),
     ({"model": {"max_experiences": 100}, "exploration_steps": 500}, "max_experiences=100 is below"),
+    ({"env": "vanir/LightWorld-v9"}, "unknown env id 'vanir/LightWorld-v9'"),
+    ({"env": "CartPole-v1"}, "the Box observation space needs finite bounds"),
+    ({"env": "FrozenLake-v1"}, "the observation space must be a flat Box or MultiDiscrete"),
+    ({"env": "Acrobot-v1"}, "the paper's protocol needs the exact model"),
+    ({"env": "MountainCarContinuous-v0"}, "the action space must be gymnasium.spaces.Discrete"),
 ]
 
 

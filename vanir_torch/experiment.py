@@ -66,6 +66,8 @@ class ExperimentConfig:
 
     agents: tuple[AgentSpec, ...] = (AgentSpec(name="vanir_v1_n3"),)
     """the agents to run, each as its own batch of num_trials trials."""
+    env: str = "vanir/LightWorld-v0"
+    """the gymnasium id of the domain; the paper's protocol needs its exact model (Light World)."""
     preset: Literal["paper", "texplore_code"] = "paper"
     """Light World's dynamics: the paper's text or the authors' code."""
     num_trials: int = 30
@@ -100,6 +102,7 @@ class ExperimentConfig:
         duplicate = next((name for name in names if names.count(name) > 1), None)
         if duplicate:
             raise ValueError(f"agent names must be unique, {duplicate!r} appears twice")
+        check_env_id(self.env)
         if self.preset not in PRESETS:
             raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
         for name in ("num_trials", "evaluation_interval", "evaluation_samples"):
@@ -118,6 +121,27 @@ class ExperimentConfig:
             raise ValueError(
                 f"model.max_experiences={self.model.max_experiences} is below exploration_steps={self.exploration_steps}"
             )
+
+
+EXPERIMENT_ENVS = ("vanir/LightWorld-v0",)
+
+
+def check_env_id(env_id: str) -> None:
+    """Refuse an env the experiment cannot run: unknown ids, unsupported spaces, no exact model."""
+    import gymnasium
+
+    import envs  # noqa: F401  (registers vanir/LightWorld-v0)
+
+    if env_id not in gymnasium.registry:
+        raise ValueError(f"unknown env id {env_id!r}; registered vanir envs: {', '.join(EXPERIMENT_ENVS)}")
+    if env_id not in EXPERIMENT_ENVS:
+        probe = gymnasium.make(env_id)
+        EnvSpec.from_spaces(probe.observation_space, probe.action_space)  # a clear error for bad spaces
+        probe.close()
+        raise ValueError(
+            f"env {env_id!r}: the paper's protocol needs the exact model of one of {', '.join(EXPERIMENT_ENVS)}; "
+            "run the agent on other envs from Python (vanir_torch.environment.GymBatchEnv)"
+        )
 
 
 @dataclass
