@@ -32,11 +32,6 @@ class EnvSpec:
     feature_high: Tensor
     """[F] the largest value of each feature."""
 
-    @property
-    def feature_range(self) -> Tensor:
-        """[F] high - low, the scale of the novelty reward."""
-        return self.feature_high - self.feature_low
-
     @classmethod
     def of(cls, env) -> "EnvSpec":
         """The spec of a batched environment (LightWorld, GymBatchEnv)."""

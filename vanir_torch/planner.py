@@ -130,13 +130,7 @@ class UCTPlanner:
 
     def reset(self, trials: Tensor) -> None:
         """Forget the values and counts of the trials [B] bool (their reward function changed)."""
-        self.table.keys[trials] = -1
-        self.table.size[trials] = 0
-
-    def values(self, states: Tensor) -> Tensor:
-        """max_a Q(s, a) for states [B, S, F] (0 for states the table has not seen), [B, S]."""
-        slots = self.table.lookup(state_codes(states))
-        return self._gather_q(slots).amax(dim=2)
+        self.table.forget(trials)
 
     # ---- one wave: select / simulate, expand, backward --------------------------------------
 

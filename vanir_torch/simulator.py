@@ -80,8 +80,7 @@ class PredictionCache:
 
     def invalidate(self, trials: Tensor) -> None:
         """Forget every entry of the trials [B] bool whose model changed."""
-        self.table.keys[trials] = -1
-        self.table.size[trials] = 0
+        self.table.forget(trials)
 
     def make_room(self) -> None:
         """Empty the tables that are full, so the next decision can cache again."""

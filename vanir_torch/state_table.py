@@ -118,6 +118,7 @@ class StateTable:
                 break
         return slots, added_here
 
-    def clear(self) -> None:
-        self.keys.fill_(EMPTY)
-        self.size.zero_()
+    def forget(self, trials: Tensor) -> None:
+        """Empty the tables of the trials [B] bool."""
+        self.keys[trials] = EMPTY
+        self.size[trials] = 0
