@@ -4,12 +4,11 @@ import pytest
 
 ray = pytest.importorskip("ray", reason="Ray is an optional extra: pip install -e '.[ray]' runs this test")
 
+from tiny import TINY_BUDGET, set_args  # noqa: E402
 from vanir_torch import train  # noqa: E402
 
-TINY = [
-    "num_trials=2", "exploration_steps=30", "evaluation_interval=10", "evaluation_samples=100",
-    "task_steps=5", "combined_steps=5", "planner.num_simulations=4", "planner.parallel_rollouts=4",
-    "planner.max_depth=4",
+TINY = TINY_BUDGET + [
+    "exploration_steps=30", "evaluation_interval=10", "task_steps=5", "combined_steps=5",
     'agents=[{name = "vanir", variance_weight = 1.0}, {name = "table", kind = "tabular"}]',
 ]
 METRIC_FILES = ["summary.json", "config.json"] + [
@@ -18,7 +17,7 @@ METRIC_FILES = ["summary.json", "config.json"] + [
 
 
 def _train(out, *extra) -> int:
-    return train.main(["--quiet", "--no-record", "--out", str(out), *sum((["--set", o] for o in TINY), []), *extra])
+    return train.main(["--quiet", "--no-record", "--out", str(out), *set_args(TINY), *extra])
 
 
 @pytest.fixture(scope="module")

@@ -17,6 +17,7 @@ from rerun.chunk import RrdReader
 
 from envs.lightworld import NUM_ROOMS, PICKUP, PRESS, LightWorld
 from vanir_torch import recording, train
+from tiny import set_args
 from vanir_torch.experiment import PRESS_CATEGORY_NAMES, ExperimentReferences
 from vanir_torch.results import load_agent_run
 
@@ -31,7 +32,7 @@ TINY = [
 
 
 def train_args(out: Path, *extra: str) -> list[str]:
-    return ["--quiet", "--out", str(out), *(arg for item in TINY for arg in ("--set", item)), *extra]
+    return ["--quiet", "--out", str(out), *set_args(TINY), *extra]
 
 
 @pytest.fixture(scope="module")

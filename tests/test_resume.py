@@ -7,10 +7,10 @@ import sys
 import time
 from pathlib import Path
 
-TINY = [
-    "num_trials=2", "exploration_steps=40", "evaluation_interval=20", "evaluation_samples=100",
-    "task_steps=5", "combined_steps=0", "planner.num_simulations=4", "planner.parallel_rollouts=4",
-    "planner.max_depth=4",
+from tiny import TINY_BUDGET, set_args
+
+TINY = TINY_BUDGET + [
+    "exploration_steps=40", "evaluation_interval=20", "task_steps=5", "combined_steps=0",
     'agents=[{name = "first", kind = "random"}, {name = "second", variance_weight = 1.0}, {name = "third", kind = "tabular"}]',
 ]
 RESULT_FILES = ["summary.json", "config.json"] + [
@@ -19,8 +19,7 @@ RESULT_FILES = ["summary.json", "config.json"] + [
 
 
 def _command(out: Path) -> list[str]:
-    overrides = sum((["--set", override] for override in TINY), [])
-    return [sys.executable, "-m", "vanir_torch.train", "--quiet", "--no-record", "--out", str(out), *overrides]
+    return [sys.executable, "-m", "vanir_torch.train", "--quiet", "--no-record", "--out", str(out), *set_args(TINY)]
 
 
 def test_a_sweep_killed_mid_way_resumes_to_the_same_results(tmp_path):

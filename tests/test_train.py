@@ -5,19 +5,10 @@ import json
 import pytest
 import torch
 
+from tiny import TINY_BUDGET, set_args
 from vanir_torch import train
 
-TINY = [
-    "num_trials=2",
-    "exploration_steps=30",
-    "evaluation_interval=10",
-    "evaluation_samples=100",
-    "task_steps=5",
-    "combined_steps=5",
-    "planner.num_simulations=4",
-    "planner.parallel_rollouts=4",
-    "planner.max_depth=4",
-]
+TINY = TINY_BUDGET + ["exploration_steps=30", "evaluation_interval=10", "task_steps=5", "combined_steps=5"]
 
 
 def _agents(*kinds):
@@ -28,7 +19,7 @@ def _agents(*kinds):
 @pytest.mark.parametrize("kind", ["texplore_vanir", "random", "least_taken", "tabular", "iac"])
 def test_each_agent_runs_through_every_phase(kind, tmp_path, capsys):
     out = tmp_path / "run"
-    code = train.main(["--quiet", "--no-record", "--out", str(out), *sum((["--set", o] for o in TINY), []),
+    code = train.main(["--quiet", "--no-record", "--out", str(out), *set_args(TINY),
                        "--set", _agents(kind)])
     assert code == 0
     summary = json.loads((out / "summary.json").read_text())["agents"][kind]
@@ -44,7 +35,7 @@ def test_same_seed_gives_identical_metric_files(tmp_path):
     outputs = []
     for name in ("first", "second"):
         out = tmp_path / name
-        train.main(["--quiet", "--no-record", "--out", str(out), *sum((["--set", o] for o in TINY), [])])
+        train.main(["--quiet", "--no-record", "--out", str(out), *set_args(TINY)])
         outputs.append(out)
     for file in ("summary.json", "vanir_v1_n3/accuracy.csv", "vanir_v1_n3/exploration.csv", "vanir_v1_n3/rewards.csv"):
         assert (outputs[0] / file).read_bytes() == (outputs[1] / file).read_bytes(), file
@@ -52,7 +43,7 @@ def test_same_seed_gives_identical_metric_files(tmp_path):
 
 def test_rerunning_skips_finished_agents_and_a_changed_config_is_refused(tmp_path, capsys):
     out = tmp_path / "run"
-    arguments = ["--no-record", "--out", str(out), *sum((["--set", o] for o in TINY), [])]
+    arguments = ["--no-record", "--out", str(out), *set_args(TINY)]
     assert train.main(["--quiet", *arguments]) == 0
     before = (out / "vanir_v1_n3" / "run.pt").stat().st_mtime_ns
     assert train.main(arguments) == 0
@@ -73,6 +64,6 @@ def test_bad_config_and_unwritable_folder_fail_before_running(tmp_path, capsys):
 
 def test_the_saved_model_loads_back(tmp_path):
     out = tmp_path / "run"
-    train.main(["--quiet", "--no-record", "--out", str(out), *sum((["--set", o] for o in TINY), [])])
+    train.main(["--quiet", "--no-record", "--out", str(out), *set_args(TINY)])
     state = torch.load(out / "vanir_v1_n3" / "model.pt", weights_only=True)
     assert isinstance(state, dict) and state

@@ -100,6 +100,9 @@ class UCTPlanner:
         self.q_values = torch.zeros(num_trials, capacity, num_actions, device=self.device)
         self.state_visits = torch.zeros(num_trials, capacity, device=self.device)
         self.action_visits = torch.zeros(num_trials, capacity, num_actions, device=self.device)
+        # [R, R] rollout r' < r: which rollouts of a wave come before another (for ranking duplicates)
+        rollouts = config.parallel_rollouts
+        self._earlier = torch.ones(rollouts, rollouts, dtype=torch.bool, device=self.device).tril(-1)
 
     # ---- public API -------------------------------------------------------------------------
 
@@ -167,9 +170,7 @@ class UCTPlanner:
         # Rollouts of the wave that share a state take its 1st, 2nd, ... best action, so one wave
         # spreads over the actions. Untried actions tie at inf; Q's random start orders them.
         order = torch.argsort(torch.where(torch.isinf(ucb), 1e30 + q, ucb), dim=-1, descending=True)
-        rollouts = codes.shape[1]
-        earlier = torch.ones(rollouts, rollouts, dtype=torch.bool, device=self.device).tril(-1)
-        rank = ((codes[:, :, None] == codes[:, None, :]) & earlier).sum(dim=2) % self.num_actions
+        rank = ((codes[:, :, None] == codes[:, None, :]) & self._earlier).sum(dim=2) % self.num_actions
         return order.gather(2, rank[..., None]).squeeze(2)
 
     def _backward(self, slots: Tensor, actions: Tensor, rewards: Tensor) -> None:
