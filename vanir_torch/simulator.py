@@ -110,6 +110,7 @@ class LearnedModelSimulator:
     ) -> None:
         self.model, self.seen, self.weights = model, seen, weights
         self.feature_low, self.feature_high = feature_low, feature_high
+        self.feature_range = feature_high - feature_low  # [F] the novelty reward's scale
         self.reward_scale = reward_scale
         self.external_reward = external_reward
         self.external_reward_range = external_reward_range
@@ -148,7 +149,7 @@ class LearnedModelSimulator:
     def _novelty(self, states, actions, seen_states, seen_actions, num_seen) -> Tensor:
         return novelty_reward(
             states, actions, seen_states, seen_actions, num_seen,
-            self.feature_high - self.feature_low, self.model.num_actions, scale=self.reward_scale,
+            self.feature_range, self.model.num_actions, scale=self.reward_scale,
         )
 
     # ---- keeping the cache valid ------------------------------------------------------------
