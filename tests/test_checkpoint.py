@@ -41,8 +41,16 @@ def test_round_trip_predicts_bit_identically_and_keeps_the_seen_set(trained):
     before, after = agent.model.predict(queries, actions), model.predict(queries, actions)
     assert torch.equal(before.tree_probs, after.tree_probs)
     assert torch.equal(before.change_values, after.change_values)
-    assert seen.count == agent.seen.count == 40
-    assert torch.equal(seen.states[:, :40], agent.seen.states[:, :40])
+    assert torch.equal(seen.counts(), agent.seen.counts()) and 1 <= seen.count <= 40
+    count = seen.count
+    assert torch.equal(seen.states[:, :count], agent.seen.states[:, :count])
+    assert torch.equal(seen.actions[:, :count], agent.seen.actions[:, :count])
+    # the loaded set still knows its pairs: a seen pair is not added again, a new one is
+    assert not seen.add(seen.states[:, 0], seen.actions[:, 0]).any()
+    unseen = seen.states[:, 0].clone()
+    unseen[:, 0] = -1.0  # off the grid: no trial has seen it
+    assert seen.add(unseen, seen.actions[:, 0]).all()
+    assert torch.equal(seen.counts(), agent.seen.counts() + 1)
     # the loaded model keeps learning exactly like the original
     state, action = queries[:, 0], actions[:, 0]
     next_state, _ = world.step(state, action, torch.Generator().manual_seed(3))

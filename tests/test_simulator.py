@@ -59,3 +59,38 @@ def test_enumerated_simulator_matches_the_exact_distribution(world):
             frequency = (next_states[0] == outcome).all(dim=1).double().mean().item()
             # 5 standard errors of a binomial frequency
             assert abs(frequency - probability.item()) < 5 * (probability.item() * (1 - probability.item()) / draws) ** 0.5 + 1e-9
+
+
+def test_the_seen_set_keeps_each_pair_once_and_the_novelty_is_that_of_every_experience(world):
+    """Deduplication changes nothing the novelty reward sees: the nearest seen pair is the same."""
+    from vanir_torch.rewards import novelty_reward
+
+    generator = torch.Generator().manual_seed(5)
+    trials, steps = 3, 60
+    seen = SeenStateActions(trials, 17, steps)
+    # a walk on few states, so pairs repeat: 4 states per trial, random actions among 3
+    pool = world.sample_valid_states(trials * 4, generator).reshape(trials, 4, 17)
+    visited_states, visited_actions, news = [], [], []
+    for _ in range(steps):
+        states = pool[torch.arange(trials), torch.randint(4, (trials,), generator=generator)]
+        actions = torch.randint(3, (trials,), generator=generator)
+        news.append(seen.add(states, actions))
+        visited_states.append(states)
+        visited_actions.append(actions)
+    all_states, all_actions = torch.stack(visited_states, 1), torch.stack(visited_actions, 1)
+    for trial in range(trials):
+        distinct = {tuple(s.tolist()) + (int(a),) for s, a in zip(all_states[trial], all_actions[trial])}
+        assert int(seen.counts()[trial]) == len(distinct) == int(torch.stack(news, 1)[trial].sum())
+        stored = {tuple(s.tolist()) + (int(a),) for s, a in
+                  zip(seen.states[trial, : seen.counts()[trial]], seen.actions[trial, : seen.counts()[trial]])}
+        assert stored == distinct
+    queries = world.sample_valid_states(trials * 20, generator).reshape(trials, 20, 17)
+    query_actions = torch.randint(6, (trials, 20), generator=generator)
+    spec = EnvSpec.of(world)
+    feature_range = spec.feature_high - spec.feature_low
+    for scale in ("texplore_code", "literal"):
+        deduplicated = novelty_reward(queries, query_actions, seen.states[:, : seen.count], seen.actions[:, : seen.count],
+                                      seen.counts(), feature_range, 6, scale=scale)
+        every = novelty_reward(queries, query_actions, all_states, all_actions, torch.full((trials,), steps),
+                               feature_range, 6, scale=scale)
+        assert torch.equal(deduplicated, every)

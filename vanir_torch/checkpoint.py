@@ -54,7 +54,12 @@ def model_payload(model, seen: SeenStateActions | None = None) -> dict:
     payload["shape"] = torch.tensor([model.num_trials, model.num_features, model.num_actions])
     payload["model"] = {name: tensor.cpu() for name, tensor in model.state_dict().items()}
     if seen is not None:
-        payload["seen"] = {"states": seen.states[:, : seen.count].cpu(), "actions": seen.actions[:, : seen.count].cpu()}
+        payload["seen"] = {
+            "states": seen.states[:, : seen.count].cpu(),
+            "actions": seen.actions[:, : seen.count].cpu(),
+            "counts": seen.counts().cpu(),
+            "capacity": torch.tensor(seen.states.shape[1]),
+        }
     return payload
 
 
@@ -99,11 +104,13 @@ def model_from_payload(payload, device: torch.device | str = "cpu", source: str 
         model.load_state_dict({name: tensor.to(device) for name, tensor in payload["model"].items()})
         seen = None
         if "seen" in payload:
-            count = payload["seen"]["states"].shape[1]
-            seen = SeenStateActions(trials, features, max(count, 1), device)
-            seen.states[:, :count] = payload["seen"]["states"].to(device)
-            seen.actions[:, :count] = payload["seen"]["actions"].to(device)
-            seen.count = count
+            stored = payload["seen"]
+            count = stored["states"].shape[1]
+            counts = stored.get("counts", torch.full((trials,), count, dtype=torch.int64))  # version 1: all rows
+            capacity = int(stored.get("capacity", max(count, 1)))
+            seen = SeenStateActions(trials, features, capacity, device)
+            valid = torch.arange(count)[None, :] < counts[:, None]
+            seen.add_many(stored["states"].to(device), stored["actions"].to(device), valid.to(device))
     except CheckpointError:
         raise
     except (KeyError, ValueError, TypeError, RuntimeError, AttributeError, ConfigError) as error:

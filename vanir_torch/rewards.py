@@ -46,17 +46,17 @@ def variance_reward(
     if not 0.0 < probability_floor < 1.0:
         raise ValueError(f"probability_floor must be in (0, 1), got {probability_floor}")
     mask = class_mask[:, None, :, None, :]  # [B, 1, F, 1, K]
-    floored = torch.where(mask, tree_probs.clamp_min(probability_floor), 0.0)
-    probs = floored / floored.sum(dim=-1, keepdim=True)
-    log_probs = torch.where(mask, probs, 1.0).log()  # log 1 = 0 on padding classes
+    probs = tree_probs.clamp_min(probability_floor).mul_(mask)  # padding classes stay 0
+    probs = probs.div_(probs.sum(dim=-1, keepdim=True))
     # KL(P_j || P_k) = sum_c P_j(c) (l_j(c) - l_k(c)) with l_j = log P_j - log P_1 (any common
     # reference cancels), so for all ordered pairs at once
     # sum_j sum_k KL = sum_c [m sum_j P_j l_j - (sum_j P_j)(sum_k l_k)]. Relative to the first tree
     # the terms are small where trees nearly agree, and exactly 0 where they agree.
+    relative = probs.add((~mask).to(probs.dtype)).log_()  # log 1 = 0 on padding classes
+    relative = relative.sub_(relative[:, :, :, :1].clone())
     num_trees = tree_probs.shape[3]
-    relative = log_probs - log_probs[:, :, :, :1]
-    self_term = (probs * relative).sum(dim=(3, 4))  # [B, S, F]
-    cross_term = (probs.sum(dim=3) * relative.sum(dim=3)).sum(dim=3)  # [B, S, F]
+    self_term = torch.linalg.vecdot(probs, relative).sum(dim=3)  # [B, S, F]
+    cross_term = torch.linalg.vecdot(probs.sum(dim=3), relative.sum(dim=3))  # [B, S, F]
     pairwise_kl_sum = (num_trees * self_term - cross_term).clamp_min(0.0)
     if scale == "literal":
         return pairwise_kl_sum.sum(dim=2)

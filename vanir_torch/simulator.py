@@ -21,28 +21,52 @@ ExternalReward = Callable[[Tensor, Tensor, Tensor], Tensor]
 """external(states [..., F], actions [...], next_states [..., F]) -> rewards [...]."""
 
 
-class SeenStateActions:
-    """The state-actions a model was trained on, per trial, for the novelty reward.
+def state_action_codes(states: Tensor, actions: Tensor) -> Tensor:
+    """int64 codes [B, S] of (state, action) pairs: states [B, S, F], actions [B, S]."""
+    return state_codes(torch.cat([states, actions[..., None].to(states.dtype)], dim=-1))
 
-    states [B, capacity, F] and actions [B, capacity], preallocated; the first `count` are used.
+
+class SeenStateActions:
+    """The distinct state-actions a model was trained on, per trial, for the novelty reward.
+
+    states [B, capacity, F] and actions [B, capacity], preallocated; trial b uses its first
+    `counts()[b]` rows. A repeated (state, action) is stored once: the distance to the nearest
+    seen pair does not depend on repeats, and an agent revisits its few hundred distinct pairs
+    over and over, so the novelty search stays small as the experiences pile up.
     """
 
     def __init__(self, num_trials: int, num_features: int, capacity: int, device: torch.device | str = "cpu"):
         self.states = torch.zeros(num_trials, capacity, num_features, device=device)
         self.actions = torch.zeros(num_trials, capacity, dtype=torch.int64, device=device)
+        self._counts = torch.zeros(num_trials, dtype=torch.int64, device=device)
+        # the table refuses new keys past half full, so it gets twice the capacity (a power of two)
+        self._table = StateTable(num_trials, 1 << max(1, (2 * capacity - 1).bit_length()), device)
         self.count = 0
+        """the most distinct pairs any trial has: the rows worth reading, states[:, :count]."""
 
-    def add(self, states: Tensor, actions: Tensor) -> None:
-        """Record one state-action per trial: states [B, F], actions [B]."""
-        if self.count >= self.states.shape[1]:
-            raise ValueError(f"the seen set is full ({self.states.shape[1]} state-actions per trial)")
-        self.states[:, self.count] = states
-        self.actions[:, self.count] = actions
-        self.count += 1
+    def add(self, states: Tensor, actions: Tensor) -> Tensor:
+        """Record one state-action per trial (states [B, F], actions [B]); returns [B] bool, True
+        where the pair was new to its trial."""
+        return self.add_many(states[:, None], actions[:, None])[:, 0]
+
+    def add_many(self, states: Tensor, actions: Tensor, valid: Tensor | None = None) -> Tensor:
+        """Record state-actions states [B, S, F], actions [B, S] (where valid [B, S]) in order;
+        returns [B, S] bool, True for the pairs that were new (the first of any repeats)."""
+        _, added = self._table.insert(state_action_codes(states, actions), valid)
+        new_counts = self._counts + added.sum(dim=1)
+        if int(new_counts.max()) > self.states.shape[1]:
+            raise ValueError(f"the seen set is full ({self.states.shape[1]} distinct state-actions per trial)")
+        trial = torch.arange(states.shape[0], device=states.device)[:, None].expand_as(added)[added]
+        row = (self._counts[:, None] + added.cumsum(dim=1) - 1)[added]
+        self.states[trial, row] = states[added].to(self.states.dtype)
+        self.actions[trial, row] = actions[added].to(torch.int64)
+        self._counts = new_counts
+        self.count = int(new_counts.max())
+        return added
 
     def counts(self) -> Tensor:
-        """[B] the number of seen state-actions of each trial."""
-        return torch.full((self.states.shape[0],), self.count, dtype=torch.int64, device=self.states.device)
+        """[B] the number of distinct seen state-actions of each trial."""
+        return self._counts
 
 
 @dataclass
@@ -72,11 +96,6 @@ class PredictionCache:
         self.variance = torch.zeros(num_trials, capacity, device=device)
         self.novelty = torch.zeros(num_trials, capacity, device=device)
         self.mean_probs = torch.zeros(num_trials, capacity, num_features, 0, device=device)
-
-    @staticmethod
-    def keys(states: Tensor, actions: Tensor) -> Tensor:
-        """int64 codes [B, S] of (state, action) pairs."""
-        return state_codes(torch.cat([states, actions[..., None].to(states.dtype)], dim=-1))
 
     def invalidate(self, trials: Tensor) -> None:
         """Forget every entry of the trials [B] bool whose model changed."""
@@ -189,7 +208,7 @@ class LearnedModelSimulator:
         """Mean predictions [B, S, F, K], change values [B, F, K] and rewards from the cache,
         asking the model only about the pairs it has not seen (padded to the most per trial)."""
         cache = self.cache
-        keys = PredictionCache.keys(states, actions)
+        keys = state_action_codes(states, actions)
         slots = cache.table.lookup(keys)
         missing = slots < 0
         most_missing = int(missing.sum(dim=1).max())

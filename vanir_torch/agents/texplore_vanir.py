@@ -114,12 +114,12 @@ class TexploreVanirAgent(Agent):
         if not self.learning:
             return
         self.model.add(states, actions, next_states)
-        self.seen.add(states, actions)
+        new_pair = self.seen.add(states, actions)
         self.simulator.on_experience(states, actions)
         changed = self.model.fit()
         self.simulator.on_model_change(changed)
-        # The novelty reward changes with every experience even when no tree does.
-        reward_changed = changed | (self.simulator.weights.novelty > 0)
+        # The novelty reward changes with every new state-action even when no tree does.
+        reward_changed = changed | (new_pair & (self.simulator.weights.novelty > 0))
         if self.config.replan_on_change:
             self.planner.reset(reward_changed)
         else:
