@@ -1,0 +1,47 @@
+"""The TEXPLORE-VANIR agent's learning step: which trials' planner values are cleared."""
+
+import torch
+
+from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirConfig
+from vanir_torch.environment import EnvSpec
+from vanir_torch.planner import PlannerConfig
+
+
+def test_planner_values_are_cleared_only_where_the_model_or_the_novelty_reward_changed(world):
+    config = TexploreVanirConfig(planner=PlannerConfig(num_simulations=4, parallel_rollouts=4, max_depth=3))
+    agent = TexploreVanirAgent(config, EnvSpec.of(world), num_trials=2, seed=0)
+    cleared = []
+    agent.planner.reset = lambda trials: cleared.append(trials.clone())
+    model_changed = torch.tensor([False, False])
+    agent.model.fit = lambda: model_changed.clone()  # the model answers "no tree changed"
+    generator = torch.Generator().manual_seed(0)
+    states = world.initial_states(2, generator)
+    actions = torch.tensor([0, 1])
+    next_states, rewards = world.step(states, actions, generator)
+
+    agent.observe(states, actions, next_states, rewards)  # new pairs in both trials: novelty changed
+    assert cleared[-1].tolist() == [True, True]
+    agent.observe(states, actions, next_states, rewards)  # the same pairs again, model unchanged
+    assert cleared[-1].tolist() == [False, False]
+    other = actions.clone()
+    other[1] = 2  # trial 1 tries another action: only its novelty reward changes
+    agent.observe(states, other, next_states, rewards)
+    assert cleared[-1].tolist() == [False, True]
+    model_changed[0] = True  # trial 0's model changes on a repeated pair
+    agent.observe(states, other, next_states, rewards)
+    assert cleared[-1].tolist() == [True, False]
+
+
+def test_without_the_novelty_reward_only_model_changes_clear_values(world):
+    config = TexploreVanirConfig(novelty_weight=0.0,
+                                 planner=PlannerConfig(num_simulations=4, parallel_rollouts=4, max_depth=3))
+    agent = TexploreVanirAgent(config, EnvSpec.of(world), num_trials=2, seed=0)
+    cleared = []
+    agent.planner.reset = lambda trials: cleared.append(trials.clone())
+    agent.model.fit = lambda: torch.tensor([True, False])
+    generator = torch.Generator().manual_seed(1)
+    states = world.initial_states(2, generator)
+    actions = torch.tensor([3, 4])
+    next_states, rewards = world.step(states, actions, generator)
+    agent.observe(states, actions, next_states, rewards)
+    assert cleared[-1].tolist() == [True, False]
