@@ -41,8 +41,8 @@ def test_round_trip_predicts_bit_identically_and_keeps_the_seen_set(trained):
     before, after = agent.model.predict(queries, actions), model.predict(queries, actions)
     assert torch.equal(before.tree_probs, after.tree_probs)
     assert torch.equal(before.change_values, after.change_values)
-    assert torch.equal(seen.counts(), agent.seen.counts()) and 1 <= seen.count <= 40
-    count = seen.count
+    assert torch.equal(seen.counts(), agent.seen.counts()) and 1 <= seen.rows_used <= 40
+    count = seen.rows_used
     assert torch.equal(seen.states[:, :count], agent.seen.states[:, :count])
     assert torch.equal(seen.actions[:, :count], agent.seen.actions[:, :count])
     # the loaded set still knows its pairs: a seen pair is not added again, a new one is
@@ -151,3 +151,30 @@ def test_soft_forest_model_round_trip_predicts_bit_identically(tmp_path):
 def test_models_checkpoints_do_not_hold_are_refused(tmp_path):
     with pytest.raises(CheckpointError, match="got object"):
         save_model(tmp_path / "model.pt", object())
+
+
+def test_a_version_2_seen_set_with_repeats_loads_as_its_distinct_pairs(trained, tmp_path):
+    _, agent, path = trained
+    payload = torch.load(path, weights_only=True)
+    states, actions = agent.seen.states[:, :3].clone(), agent.seen.actions[:, :3].clone()
+    # version 2 stored every experience, repeats included, without counts or capacity
+    payload["version"] = 2
+    payload["seen"] = {"states": torch.cat([states, states[:, :1]], 1), "actions": torch.cat([actions, actions[:, :1]], 1)}
+    old = tmp_path / "v2.pt"
+    torch.save(payload, old)
+    _, seen = load_model(old)
+    assert seen.counts().tolist() == [3, 3]
+    assert torch.equal(seen.states[:, :3], states) and torch.equal(seen.actions[:, :3], actions)
+
+
+@pytest.mark.parametrize("counts, message", [([5, 1], r"counts must be 2 values in \[0, 3\], got \[5, 1\]"),
+                                             ([-1, 1], r"got \[-1, 1\]"), ([1], r"got \[1\]")])
+def test_seen_counts_that_do_not_fit_the_stored_rows_are_refused(trained, tmp_path, counts, message):
+    _, agent, path = trained
+    payload = torch.load(path, weights_only=True)
+    payload["seen"] = {"states": agent.seen.states[:, :3], "actions": agent.seen.actions[:, :3],
+                       "counts": torch.tensor(counts), "capacity": torch.tensor(64)}
+    bad = tmp_path / "bad.pt"
+    torch.save(payload, bad)
+    with pytest.raises(CheckpointError, match=message):
+        load_model(bad)

@@ -1,6 +1,7 @@
 """The planner's simulators: the cached learned-model step equals the uncached one, and the
 enumerated exact simulator samples the exact Light World distribution."""
 
+import pytest
 import torch
 
 from vanir_torch.environment import EnvSpec
@@ -89,8 +90,23 @@ def test_the_seen_set_keeps_each_pair_once_and_the_novelty_is_that_of_every_expe
     spec = EnvSpec.of(world)
     feature_range = spec.feature_high - spec.feature_low
     for scale in ("texplore_code", "literal"):
-        deduplicated = novelty_reward(queries, query_actions, seen.states[:, : seen.count], seen.actions[:, : seen.count],
+        deduplicated = novelty_reward(queries, query_actions, seen.states[:, : seen.rows_used], seen.actions[:, : seen.rows_used],
                                       seen.counts(), feature_range, 6, scale=scale)
         every = novelty_reward(queries, query_actions, all_states, all_actions, torch.full((trials,), steps),
                                feature_range, 6, scale=scale)
         assert torch.equal(deduplicated, every)
+
+
+def test_a_full_seen_set_refuses_a_new_pair_and_records_nothing():
+    seen = SeenStateActions(2, 3, capacity=4)
+    for value in range(4):
+        assert seen.add(torch.full((2, 3), float(value)), torch.zeros(2, dtype=torch.int64)).all()
+    assert not seen.add(torch.zeros(2, 3), torch.zeros(2, dtype=torch.int64)).any()  # a repeat still fits
+    with pytest.raises(ValueError, match="seen set of trial 0 is full \\(4 distinct"):
+        seen.add(torch.full((2, 3), 9.0), torch.zeros(2, dtype=torch.int64))
+    assert seen.counts().tolist() == [4, 4]
+    assert not seen.add(torch.full((2, 3), 3.0), torch.zeros(2, dtype=torch.int64)).any()  # the table is intact
+    # a batch whose repeats keep it within the capacity is accepted
+    roomy = SeenStateActions(1, 1, capacity=2)
+    added = roomy.add_many(torch.tensor([[[1.0], [1.0], [2.0]]]), torch.zeros(1, 3, dtype=torch.int64))
+    assert added.tolist() == [[True, False, True]] and roomy.counts().tolist() == [2]

@@ -27,7 +27,7 @@ from vanir_torch.model.tabular import TabularModel
 from vanir_torch.simulator import SeenStateActions
 
 FORMAT = "vanir-torch-model"
-VERSION = 2  # 1: factored models with hard trees only (still read)
+VERSION = 3  # 1: factored models with hard trees only; 2: seen sets without per-trial counts (both still read)
 FOREST_TYPES = {"hard": HardForest, "soft": SoftForest}
 
 
@@ -55,10 +55,10 @@ def model_payload(model, seen: SeenStateActions | None = None) -> dict:
     payload["model"] = {name: tensor.cpu() for name, tensor in model.state_dict().items()}
     if seen is not None:
         payload["seen"] = {
-            "states": seen.states[:, : seen.count].cpu(),
-            "actions": seen.actions[:, : seen.count].cpu(),
+            "states": seen.states[:, : seen.rows_used].cpu(),
+            "actions": seen.actions[:, : seen.rows_used].cpu(),
             "counts": seen.counts().cpu(),
-            "capacity": torch.tensor(seen.states.shape[1]),
+            "capacity": torch.tensor(seen.capacity),
         }
     return payload
 
@@ -90,8 +90,8 @@ def model_from_payload(payload, device: torch.device | str = "cpu", source: str 
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{source} is not a vanir-torch model checkpoint (no {FORMAT!r} format tag)")
     version = payload.get("version")
-    if version not in (1, VERSION):
-        raise CheckpointError(f"{source} has checkpoint version {version}, this code reads 1 and {VERSION}")
+    if version not in (1, 2, VERSION):
+        raise CheckpointError(f"{source} has checkpoint version {version}, this code reads 1 to {VERSION}")
     model_class = payload.get("model_class", "FactoredForestModel")
     try:
         trials, features, actions = payload["shape"].tolist()
@@ -104,18 +104,31 @@ def model_from_payload(payload, device: torch.device | str = "cpu", source: str 
         model.load_state_dict({name: tensor.to(device) for name, tensor in payload["model"].items()})
         seen = None
         if "seen" in payload:
-            stored = payload["seen"]
-            count = stored["states"].shape[1]
-            counts = stored.get("counts", torch.full((trials,), count, dtype=torch.int64))  # version 1: all rows
-            capacity = int(stored.get("capacity", max(count, 1)))
-            seen = SeenStateActions(trials, features, capacity, device)
-            valid = torch.arange(count)[None, :] < counts[:, None]
-            seen.add_many(stored["states"].to(device), stored["actions"].to(device), valid.to(device))
+            seen = _seen_set(payload["seen"], trials, features, device)
     except CheckpointError:
         raise
     except (KeyError, ValueError, TypeError, RuntimeError, AttributeError, ConfigError) as error:
         raise CheckpointError(f"{source} is a damaged vanir-torch checkpoint: {error}") from None
     return model, seen
+
+
+def _seen_set(stored: dict, trials: int, features: int, device) -> SeenStateActions:
+    """The seen set of a payload; versions 1-2 stored every experience (repeats too) without counts."""
+    states, actions = stored["states"], stored["actions"]
+    rows = states.shape[1]
+    if states.shape != (trials, rows, features) or actions.shape != (trials, rows):
+        raise ValueError(f"seen states {tuple(states.shape)} and actions {tuple(actions.shape)} do not fit "
+                         f"{trials} trials of {features} features")
+    counts = stored.get("counts", torch.full((trials,), rows, dtype=torch.int64))
+    capacity = int(stored.get("capacity", max(rows, 1)))
+    if counts.shape != (trials,) or bool((counts < 0).any()) or bool((counts > rows).any()):
+        raise ValueError(f"seen counts must be {trials} values in [0, {rows}], got {counts.tolist()}")
+    if capacity < rows:
+        raise ValueError(f"seen capacity {capacity} is below its {rows} stored rows")
+    seen = SeenStateActions(trials, features, capacity, device)
+    valid = torch.arange(rows)[None, :] < counts[:, None]
+    seen.add_many(states.to(device), actions.to(device), valid.to(device))
+    return seen
 
 
 def _factored_model(payload: dict, trials: int, features: int, actions: int, device) -> FactoredForestModel:

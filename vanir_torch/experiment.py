@@ -34,7 +34,7 @@ from vanir_torch.model.factored import FactoredModelConfig
 from vanir_torch.planner import PlannerConfig, UCTPlanner
 from vanir_torch.progress import progress
 from vanir_torch.rewards import RewardWeights
-from vanir_torch.simulator import LearnedModelSimulator, SeenStateActions
+from vanir_torch.simulator import LearnedModelSimulator
 
 AGENT_KINDS = ("texplore_vanir", "random", "least_taken", "tabular", "iac")
 
@@ -273,7 +273,7 @@ def run_task(model, config: ExperimentConfig, world: LightWorld, states: Tensor,
     trials, env_spec = states.shape[0], EnvSpec.of(world)
     simulator = LearnedModelSimulator(
         model,
-        SeenStateActions(trials, env_spec.num_features, 1, config.device),
+        None,  # no novelty reward, so no seen set
         RewardWeights(variance=0.0, novelty=0.0, external=1.0),
         env_spec.feature_low,
         env_spec.feature_high,

@@ -36,13 +36,16 @@ class SeenStateActions:
     """
 
     def __init__(self, num_trials: int, num_features: int, capacity: int, device: torch.device | str = "cpu"):
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        self.capacity = capacity
         self.states = torch.zeros(num_trials, capacity, num_features, device=device)
         self.actions = torch.zeros(num_trials, capacity, dtype=torch.int64, device=device)
         self._counts = torch.zeros(num_trials, dtype=torch.int64, device=device)
-        # the table refuses new keys past half full, so it gets twice the capacity (a power of two)
-        self._table = StateTable(num_trials, 1 << max(1, (2 * capacity - 1).bit_length()), device)
-        self.count = 0
-        """the most distinct pairs any trial has: the rows worth reading, states[:, :count]."""
+        # The table takes new codes only while under half full: more than twice the capacity.
+        self._table = StateTable(num_trials, 1 << (2 * capacity).bit_length(), device)
+        self.rows_used = 0
+        """the most distinct pairs any trial has: the rows worth reading, states[:, :rows_used]."""
 
     def add(self, states: Tensor, actions: Tensor) -> Tensor:
         """Record one state-action per trial (states [B, F], actions [B]); returns [B] bool, True
@@ -51,17 +54,25 @@ class SeenStateActions:
 
     def add_many(self, states: Tensor, actions: Tensor, valid: Tensor | None = None) -> Tensor:
         """Record state-actions states [B, S, F], actions [B, S] (where valid [B, S]) in order;
-        returns [B, S] bool, True for the pairs that were new (the first of any repeats)."""
-        _, added = self._table.insert(state_action_codes(states, actions), valid)
-        new_counts = self._counts + added.sum(dim=1)
-        if int(new_counts.max()) > self.states.shape[1]:
-            raise ValueError(f"the seen set is full ({self.states.shape[1]} distinct state-actions per trial)")
+        returns [B, S] bool, True for the pairs that were new (the first of any repeats).
+
+        ValueError, with nothing recorded, if a trial would pass `capacity` distinct pairs."""
+        codes = state_action_codes(states, actions)
+        valid = torch.ones_like(codes, dtype=torch.bool) if valid is None else valid
+        unknown = valid & (self._table.lookup(codes) < 0)
+        if int((self._counts + unknown.sum(dim=1)).max()) > self.capacity:  # at most: repeats count once
+            new = torch.tensor([torch.unique(row[mask]).numel() for row, mask in zip(codes, unknown)])
+            too_many = (self._counts + new.to(self._counts.device) > self.capacity).nonzero()
+            if too_many.numel():
+                trial = int(too_many[0])
+                raise ValueError(f"the seen set of trial {trial} is full ({self.capacity} distinct state-actions)")
+        _, added = self._table.insert(codes, unknown)
         trial = torch.arange(states.shape[0], device=states.device)[:, None].expand_as(added)[added]
         row = (self._counts[:, None] + added.cumsum(dim=1) - 1)[added]
         self.states[trial, row] = states[added].to(self.states.dtype)
         self.actions[trial, row] = actions[added].to(torch.int64)
-        self._counts = new_counts
-        self.count = int(new_counts.max())
+        self._counts = self._counts + added.sum(dim=1)
+        self.rows_used = int(self._counts.max())
         return added
 
     def counts(self) -> Tensor:
@@ -84,7 +95,7 @@ class PredictionCache:
     keeps, per trial, the model's mean next-feature distributions and the two intrinsic rewards of
     every (state, action) it has evaluated: `mean_probs [B, C, F, K]`, `variance [B, C]`,
     `novelty [B, C]`, found by a `StateTable` keyed on (state, action). Entries stay valid until the
-    trial's model changes (`invalidate`); a new experience only lowers novelty, which `add_seen`
+    trial's model changes (`invalidate`); a new experience only lowers novelty, which `on_experience`
     updates in place.
     """
 
@@ -112,13 +123,14 @@ class LearnedModelSimulator:
 
     With `cache` on, each distinct (state, action) is sent to the model once until the model
     changes (`PredictionCache`); the agent reports changes with `on_model_change` and new
-    experiences with `on_experience`.
+    experiences with `on_experience`. `seen` (the novelty reward's seen set) may be None when
+    the novelty weight is 0.
     """
 
     def __init__(
         self,
         model: TransitionModel,
-        seen: SeenStateActions,
+        seen: SeenStateActions | None,
         weights: RewardWeights,
         feature_low: Tensor,
         feature_high: Tensor,
@@ -127,6 +139,8 @@ class LearnedModelSimulator:
         external_reward_range: float = 1.0,
         cache_capacity: int = 0,
     ) -> None:
+        if seen is None and weights.novelty > 0:
+            raise ValueError(f"the novelty reward (weight {weights.novelty}) needs the seen state-actions, got seen=None")
         self.model, self.seen, self.weights = model, seen, weights
         self.feature_low, self.feature_high = feature_low, feature_high
         self.feature_range = feature_high - feature_low  # [F] the novelty reward's scale
@@ -161,8 +175,8 @@ class LearnedModelSimulator:
             prediction = prediction if prediction is not None else self.model.predict(states, actions)
             variance = variance_reward(prediction.tree_probs, prediction.class_mask, scale=self.reward_scale)
         if self.weights.novelty > 0:
-            novelty = self._novelty(states, actions, self.seen.states[:, : self.seen.count],
-                                    self.seen.actions[:, : self.seen.count], self.seen.counts())
+            novelty = self._novelty(states, actions, self.seen.states[:, : self.seen.rows_used],
+                                    self.seen.actions[:, : self.seen.rows_used], self.seen.counts())
         return IntrinsicRewards(variance, novelty)
 
     def _novelty(self, states, actions, seen_states, seen_actions, num_seen) -> Tensor:
@@ -178,14 +192,17 @@ class LearnedModelSimulator:
         if self.cache is not None:
             self.cache.invalidate(changed)
 
-    def on_experience(self, states: Tensor, actions: Tensor) -> None:
-        """A state-action per trial (states [B, F], actions [B]) joined the seen set: the cached
-        novelty of every entry becomes min(old, distance to it)."""
+    def on_experience(self, states: Tensor, actions: Tensor, is_new: Tensor | None = None) -> None:
+        """A state-action per trial (states [B, F], actions [B]) joined the seen set (where is_new
+        [B] bool, the seen set's answer; None: everywhere): the cached novelty of every entry
+        becomes min(old, distance to it)."""
         cache = self.cache
-        if cache is None or self.weights.novelty <= 0:
+        if cache is None or self.weights.novelty <= 0 or (is_new is not None and not bool(is_new.any())):
             return
-        ones = torch.ones(states.shape[0], dtype=torch.int64, device=states.device)
-        distance = self._novelty(cache.states, cache.actions, states[:, None], actions[:, None], ones)
+        joined = torch.ones(states.shape[0], dtype=torch.int64, device=states.device)
+        if is_new is not None:
+            joined = is_new.to(torch.int64)  # a trial without a new pair compares with nothing
+        distance = self._novelty(cache.states, cache.actions, states[:, None], actions[:, None], joined)
         cache.novelty = torch.minimum(cache.novelty, distance)
 
     # ---- the planner's step -----------------------------------------------------------------

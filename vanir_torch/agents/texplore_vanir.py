@@ -115,7 +115,7 @@ class TexploreVanirAgent(Agent):
             return
         self.model.add(states, actions, next_states)
         new_pair = self.seen.add(states, actions)
-        self.simulator.on_experience(states, actions)
+        self.simulator.on_experience(states, actions, new_pair)
         changed = self.model.fit()
         self.simulator.on_model_change(changed)
         # The novelty reward changes with every new state-action even when no tree does.
