@@ -66,10 +66,16 @@ def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences) 
         if not with_rewards:
             continue
         figure, axis = plt.subplots(figsize=(7, 4.5))
+        best_final = 0.0
         for run in with_rewards:
             table = getattr(run, attribute).cumsum(dim=0)
             _band(axis, range(1, table.shape[0] + 1), table, run.name)
-        axis.plot([0, table.shape[0]], [0, optimum], color="black", linestyle="--", label=f"optimal ({optimum:.1f})")
+            best_final = max(best_final, table[-1].double().mean().item())
+        # The optimum is drawn only where it leaves the agents' curves readable.
+        if optimum <= 5 * max(best_final, 1.0):
+            axis.plot([0, table.shape[0]], [0, optimum], color="black", linestyle="--", label=f"optimal ({optimum:.1f})")
+        else:
+            title = f"{title} (optimum {optimum:.1f}, off this scale)"
         axis.set(title=title, xlabel="steps", ylabel="cumulative external reward")
         axis.legend(fontsize=8)
         save(figure, name)
