@@ -61,6 +61,7 @@ class SeenStateActions:
         valid = torch.ones_like(codes, dtype=torch.bool) if valid is None else valid
         unknown = valid & (self._table.lookup(codes) < 0)
         if int((self._counts + unknown.sum(dim=1)).max()) > self.capacity:  # at most: repeats count once
+            # Only on the way to a likely error: the exact number of new distinct pairs per trial.
             new = torch.tensor([torch.unique(row[mask]).numel() for row, mask in zip(codes, unknown)])
             too_many = (self._counts + new.to(self._counts.device) > self.capacity).nonzero()
             if too_many.numel():
