@@ -57,6 +57,36 @@ def test_deterministic_rule_is_learned_and_on_surprise_skips_predicted_outcomes(
     assert model.fit().tolist() == [True]
 
 
+def test_on_surprise_regrows_only_the_trees_that_got_a_surprising_experience():
+    # The authors' rule is per tree: a tree is rebuilt when it received the experience and gave
+    # the outcome probability < 0.75; every other tree keeps its structure and leaf counts.
+    model = make_model(num_trials=1, num_features=1, refit_policy="on_surprise")
+    generator = torch.Generator().manual_seed(5)
+    grid = torch.arange(-3.0, 3.0).repeat(2).view(1, 12, 1)  # every (state, action) seen below
+    grid_actions = torch.arange(2).repeat_interleave(6).view(1, 12)
+    regrown = 0
+    for step in range(60):
+        state = torch.randint(-3, 3, (1, 1), generator=generator).float()
+        action = torch.randint(0, 2, (1,), generator=generator)
+        change = (torch.rand(1, 1, generator=generator) < 0.3).float()  # stochastic: surprises recur
+        before = model.predict(grid, grid_actions)
+        outcome = before.change_values[0, 0] == change  # [K]: the outcome's class, if known
+        query = ((grid[0, :, 0] == state[0, 0]) & (grid_actions[0] == action[0])).nonzero()[0, 0]
+        outcome_prob = (before.tree_probs[0, query, 0] * outcome).sum(dim=-1)  # [m]
+        bag = model._draw_bag(model.num_experiences)[0, 0]
+        model.add(state, action, state + change)
+        model.fit()
+        if step == 0:
+            continue
+        after = model.predict(grid, grid_actions).tree_probs
+        old = torch.nn.functional.pad(before.tree_probs, (0, after.shape[-1] - before.tree_probs.shape[-1]))
+        tree_changed = (after - old).abs().amax(dim=(0, 1, 2, 4)) > 0  # [m]
+        surprised = bag & (outcome_prob < 0.75)
+        assert not (tree_changed & ~surprised).any(), step
+        regrown += int(tree_changed.sum())
+    assert regrown > 10  # surprises happened, and they changed trees
+
+
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 2**40), sample_prob=st.sampled_from([0.1, 0.55, 0.9]))
 def test_bagging_rate_is_w_and_every_experience_reaches_a_tree(seed, sample_prob):

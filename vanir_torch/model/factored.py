@@ -11,16 +11,17 @@ feature, the tree and the experience index), so a trial's model depends only on 
 its experiences.
 
 Refit policies (`fit()` after each `add`):
-* "on_surprise" (the default; the authors' TEXPLORE code, the paper is silent): rebuild a
-  forest only when a tree that received the new experience gave its outcome probability
-  < `surprise_threshold` at its leaf. Most steps then rebuild nothing, and the caller's caches
-  stay valid; a step costs what the rebuilt forests cost. A rebuild rebuilds all m trees of the
-  forest from their current samples (the refit unit of `Forest` is the forest); trees whose
-  samples did not change come out identical, because tree growth is deterministic given the
-  seed and data.
-* "always": rebuild the forests whose trees received the new experience. Every experience
-  reaches at least one tree of every feature's forest, so this rebuilds every forest of every
-  trial that added an experience: one full fit per step.
+* "on_surprise" (the default; the authors' TEXPLORE code, the paper is silent): a tree is
+  regrown only when it received the new experience and gave its outcome probability
+  < `surprise_threshold` at its leaf (the authors' BUILD_ON_ERROR mode, decided per tree). A
+  tree that received an experience it predicted well keeps its structure and leaf counts until
+  its next surprise, as in the authors' code. Most steps then regrow nothing, and the caller's
+  caches stay valid; a step costs what the regrown trees cost.
+* "always": regrow every tree that received the new experience. Every experience reaches at
+  least one tree of every feature's forest, so this refits every forest of every trial that
+  added an experience: one full fit per step.
+A regrown tree is grown from all of its current samples; trees whose samples did not change
+would come out identical, tree growth being deterministic given the seed and data.
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ class FactoredModelConfig:
     refit_policy: str = "on_surprise"
     """"on_surprise" (the authors' code; default) or "always"; see the module docstring."""
     surprise_threshold: float = 0.75
-    """on_surprise rebuilds a forest when a receiving tree gave the outcome less than this probability."""
+    """on_surprise regrows a tree that received an experience and gave its outcome less than this probability."""
     max_experiences: int = 4096
     """Experiences stored per trial (preallocated); adding more raises ValueError."""
     initial_classes: int = 8
@@ -205,10 +206,8 @@ class FactoredForestModel(TransitionModel):
             num_trials, num_features, self.config.num_trees, capacity, dtype=torch.bool, device=self.device
         )
         self.vocabulary = ChangeVocabulary(num_trials, num_features, self.config.initial_classes, self.device)
-        self._stale = torch.zeros(num_trials, num_features, dtype=torch.bool, device=self.device)  # forests to rebuild
-        # Trees whose samples changed since they were last grown: a rebuild regrows only these
-        # (the others would come out identical, growth being deterministic given seed and data).
-        self._changed_trees = torch.ones(num_trials, num_features, self.config.num_trees, dtype=torch.bool, device=self.device)
+        # The trees to regrow at the next fit (see the refit policies), [B, F, m].
+        self._stale = torch.zeros(num_trials, num_features, self.config.num_trees, dtype=torch.bool, device=self.device)
         self.num_experiences = 0
         self._fitted = False
 
@@ -238,14 +237,13 @@ class FactoredForestModel(TransitionModel):
         new_input = self.encode_inputs(states.float(), actions)  # [B, D]
         bag = self._draw_bag(index)  # [B, F, m]
         if self.config.refit_policy == "always" or not self._fitted:
-            self._stale.fill_(True)
+            self._stale |= bag
         else:
             outcome_prob = self._tree_probs_of(new_input, class_ids)  # [B, F, m]
-            self._stale |= (bag & (outcome_prob < self.config.surprise_threshold)).any(dim=2)
+            self._stale |= bag & (outcome_prob < self.config.surprise_threshold)
         self._inputs[:, index] = new_input
         self._targets[:, :, index] = class_ids
         self._tree_mask[:, :, :, index] = bag
-        self._changed_trees |= bag
         self.num_experiences += 1
 
     def _draw_bag(self, index: int) -> Tensor:
@@ -269,8 +267,10 @@ class FactoredForestModel(TransitionModel):
 
     # ----------------------------------------------------------------- fitting
     def fit(self) -> Tensor:
-        """Rebuild the stale forests (see the refit policies); returns changed [B] bool."""
-        changed = self._stale.any(dim=1)
+        """Regrow the stale trees (see the refit policies); returns changed [B] bool: the trials
+        whose trees were regrown (or all, at the first fit)."""
+        stale_forests = self._stale.any(dim=2)  # [B, F]
+        changed = stale_forests.any(dim=1)
         if self.num_experiences == 0 or not bool(changed.any()):
             return torch.zeros(self.num_trials, dtype=torch.bool, device=self.device)
         count, groups = self.num_experiences, self.num_trials * self.num_features
@@ -280,21 +280,17 @@ class FactoredForestModel(TransitionModel):
             self.vocabulary.class_mask().reshape(groups, -1),
             self.forest_seeds,
         )
-        refit = self._stale.reshape(-1) if self._fitted else None
+        refit = stale_forests.reshape(-1) if self._fitted else None
         if isinstance(self.forest, HardForest):  # one copy of a trial's inputs serves its F forests
             # An empty tree predicts its forest's class distribution, which every new experience
-            # changes: regrow it too.
+            # changes: regrow it with its forest.
             empty = ~problem[1].any(dim=2) if refit is not None else None
-            regrow = None if refit is None else self._changed_trees.reshape(groups, -1) | empty
+            regrow = None if refit is None else self._stale.reshape(groups, -1) | empty
             # Experiences are only ever appended, so a regrown tree reuses its unchanged subtrees.
             self.forest.fit(
                 self.inputs(), *problem, refit=refit, rows=self._group_trial, regrow=regrow, appended=refit is not None
             )
-            if self._fitted:
-                self._changed_trees &= ~self._stale.unsqueeze(2)
-            else:
-                self._changed_trees.zero_()
-        else:
+        else:  # the forest's refit unit is the forest: all m trees of a stale forest are retrained
             inputs = self.inputs().unsqueeze(1).expand(-1, self.num_features, -1, -1).reshape(groups, count, -1)
             self.forest.fit(inputs, *problem, refit=refit)
         self._fitted = True
@@ -344,8 +340,7 @@ class FactoredForestModel(TransitionModel):
             "inputs": self._inputs[:, :count].clone(),
             "targets": self._targets[:, :, :count].clone(),
             "tree_mask": self._tree_mask[:, :, :, :count].clone(),
-            "stale": self._stale.clone(),
-            "changed_trees": self._changed_trees.clone(),
+            "stale_trees": self._stale.clone(),
             "num_experiences": torch.tensor(count),
             "fitted": torch.tensor(self._fitted),
             **self.vocabulary.state_dict(),
@@ -368,8 +363,11 @@ class FactoredForestModel(TransitionModel):
         self._inputs[:, :count] = state["inputs"].to(self.device)
         self._targets[:, :, :count] = state["targets"].to(self.device)
         self._tree_mask[:, :, :, :count] = state["tree_mask"].to(self.device)
-        self._stale = state["stale"].to(self.device).clone()
-        self._changed_trees = state.get("changed_trees", torch.ones_like(self._changed_trees)).to(self.device).clone()
+        if "stale_trees" in state:
+            self._stale = state["stale_trees"].to(self.device).clone()
+        else:  # an older state: stale forests [B, F] and the trees changed since they were grown
+            changed_trees = state.get("changed_trees", torch.ones_like(self._stale))
+            self._stale = (state["stale"].unsqueeze(2) & changed_trees).to(self.device)
         self.num_experiences = count
         self._fitted = bool(state["fitted"])
         self.vocabulary.load_state_dict(state)
