@@ -1,10 +1,10 @@
 """Wall time and peak memory of TEXPLORE-VANIR (v=1, n=3) exploring Light World, by where the time goes.
 
-    python benchmarks/agent.py                      # B=1 and B=30, 1000 steps each
-    python benchmarks/agent.py --trials 30 --steps 200
+    python benchmarks/agent.py                      # B=1 and B=30, 1000 steps, 32 rollouts x depth 20
+    python benchmarks/agent.py --trials 30 --steps 200 --budgets 32x20 8x8
 
-Each batch size runs in its own process (so peak memory is its own). Printed per run: the planning
-budget, total wall time, seconds in planning (UCT + model queries), in the intrinsic rewards (part of
+Each (budget, batch size) runs in its own process (so peak memory is its own). Printed per run: the
+planning budget (rollouts x depth per step), total wall time, seconds in planning (UCT + model queries), in the intrinsic rewards (part of
 planning), in the model refit, peak resident memory, and the mean step time in three windows of the
 run (how a step's cost grows with the number of experiences). For comparison: the authors' C++ needs
 about 100 s and 10-17 GB for ONE 1000-step trial at its default 10 Hz.
@@ -33,15 +33,17 @@ def measure(trials: int, steps: int, simulations: int, depth: int, seed: int) ->
     planner = PlannerConfig(num_simulations=simulations, parallel_rollouts=simulations, max_depth=depth)
     agent = TexploreVanirAgent(TexploreVanirConfig(planner=planner), EnvSpec.of(world), trials, seed)
     seconds = {"rewards": 0.0}
-    rewards_of = agent.simulator.intrinsic_rewards
 
-    def timed_rewards(*args, **kwargs):  # the intrinsic rewards' share of planning
-        started = time.perf_counter()
-        result = rewards_of(*args, **kwargs)
-        seconds["rewards"] += time.perf_counter() - started
-        return result
+    def timed(method):  # the intrinsic rewards' share of planning
+        def run(*args, **kwargs):
+            started = time.perf_counter()
+            result = method(*args, **kwargs)
+            seconds["rewards"] += time.perf_counter() - started
+            return result
+        return run
 
-    agent.simulator.intrinsic_rewards = timed_rewards
+    agent.simulator.variance = timed(agent.simulator.variance)
+    agent.simulator.novelty = timed(agent.simulator.novelty)
     generator = torch.Generator().manual_seed(seed)
     states = world.initial_states(trials, generator)
     plan_time = refit_time = 0.0
@@ -64,7 +66,7 @@ def measure(trials: int, steps: int, simulations: int, depth: int, seed: int) ->
     return {
         "trials": trials,
         "steps": steps,
-        "budget": f"{simulations} rollouts x depth {depth} per step",
+        "budget": f"{simulations}x{depth}",
         "wall_s": total,
         "planning_s": plan_time,
         "rewards_s": seconds["rewards"],
@@ -78,26 +80,34 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, nargs="+", default=[1, 30])
     parser.add_argument("--steps", type=int, default=1000)
-    parser.add_argument("--simulations", type=int, default=32)
-    parser.add_argument("--depth", type=int, default=20)
+    parser.add_argument("--budgets", nargs="+", default=["32x20"], help="planning budgets, rollouts x depth per step")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    budgets = []
+    for budget in args.budgets:
+        try:
+            simulations, depth = (int(part) for part in budget.split("x"))
+        except ValueError:
+            parser.error(f"a budget is ROLLOUTSxDEPTH, e.g. 32x20; got {budget!r}")
+        budgets.append((simulations, depth))
     if args.child:
-        print(json.dumps(measure(args.trials[0], args.steps, args.simulations, args.depth, args.seed)))
+        print(json.dumps(measure(args.trials[0], args.steps, *budgets[0], args.seed)))
         return
     rows = []
-    for trials in args.trials:
-        command = [sys.executable, __file__, "--child", "--trials", str(trials), "--steps", str(args.steps),
-                   "--simulations", str(args.simulations), "--depth", str(args.depth), "--seed", str(args.seed)]
-        output = subprocess.run(command, check=True, capture_output=True, text=True).stdout
-        rows.append(json.loads(output.strip().splitlines()[-1]))
-    print(f"TEXPLORE-VANIR v=1 n=3, hard forests, Light World (paper), {rows[0]['budget']}, 1 thread")
-    header = f"{'B':>3} {'steps':>6} {'wall s':>8} {'plan s':>8} {'rewards s':>10} {'refit s':>8} {'peak MB':>8}  step ms (1st/2nd/3rd third)"
+    for budget in args.budgets:
+        for trials in args.trials:
+            command = [sys.executable, __file__, "--child", "--trials", str(trials), "--steps", str(args.steps),
+                       "--budgets", budget, "--seed", str(args.seed)]
+            output = subprocess.run(command, check=True, capture_output=True, text=True).stdout
+            rows.append(json.loads(output.strip().splitlines()[-1]))
+    print("TEXPLORE-VANIR v=1 n=3, hard forests, Light World (paper), 1 thread; budget: rollouts x depth per step")
+    header = (f"{'budget':>7} {'B':>3} {'steps':>6} {'wall s':>8} {'plan s':>8} {'rewards s':>10} {'refit s':>8} "
+              f"{'peak MB':>8}  step ms (1st/2nd/3rd third)")
     print(header)
     for row in rows:
         thirds = " / ".join(f"{value:.0f}" for value in row["step_ms_by_third"])
-        print(f"{row['trials']:>3} {row['steps']:>6} {row['wall_s']:>8.1f} {row['planning_s']:>8.1f} "
+        print(f"{row['budget']:>7} {row['trials']:>3} {row['steps']:>6} {row['wall_s']:>8.1f} {row['planning_s']:>8.1f} "
               f"{row['rewards_s']:>10.1f} {row['refit_s']:>8.1f} {row['peak_mb']:>8.0f}  {thirds}")
     print("authors' C++ (paper setting): ~100 s and 10-17 GB for one 1000-step trial")
 

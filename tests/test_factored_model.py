@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from envs.lightworld import FEATURE_NAMES, LightWorld
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
+from vanir_torch.model.soft import SoftForest, SoftForestConfig
 
 
 def make_model(num_trials=2, num_features=2, num_actions=2, seeds=0, **config):
@@ -207,3 +208,28 @@ def test_rebuilding_every_step_equals_one_fit_of_the_same_data():
     queries = torch.randint(-3, 3, (2, 12, 2), generator=generator).float()
     query_actions = torch.randint(0, 2, (2, 12), generator=generator)
     assert torch.equal(stepwise.predict(queries, query_actions).tree_probs, fresh.predict(queries, query_actions).tree_probs)
+
+
+@pytest.mark.parametrize("forest", ["hard", "soft", "unfitted"])
+def test_predict_pairs_equals_predict_of_each_pair(forest):
+    soft = SoftForest(SoftForestConfig(num_trees=5, depth=2, steps=5)) if forest == "soft" else None
+    model = FactoredForestModel(FactoredModelConfig(max_experiences=64), 3, 2, 2, torch.full((2,), -10.0),
+                                torch.full((2,), 10.0), seeds=0, forest=soft)
+    generator = torch.Generator().manual_seed(6)
+    if forest != "unfitted":
+        for _ in range(30):
+            states = torch.randint(-3, 3, (3, 2), generator=generator).float()
+            model.add(states, torch.randint(0, 2, (3,), generator=generator), states + torch.randint(-1, 2, (3, 2), generator=generator))
+        model.fit()
+    states = torch.randint(-3, 3, (3, 4, 2), generator=generator).float()
+    actions = torch.randint(0, 2, (3, 4), generator=generator)
+    dense = model.predict(states, actions)
+    trials, queries = torch.tensor([0, 0, 2, 2, 2]), torch.tensor([1, 3, 0, 1, 2])  # trial 1 asks nothing
+    pairs = model.predict_pairs(trials, states[trials, queries], actions[trials, queries])
+    assert torch.equal(pairs.tree_probs[:, 0], dense.tree_probs[trials, queries])
+    assert torch.equal(pairs.change_values, dense.change_values[trials])
+    assert torch.equal(pairs.class_mask, dense.class_mask[trials])
+    with pytest.raises(ValueError, match="trials"):
+        model.predict_pairs(trials + 1, states[trials, queries], actions[trials, queries])
+    with pytest.raises(ValueError, match="actions"):
+        model.predict_pairs(trials, states[trials, queries], actions[trials, queries] + 2)

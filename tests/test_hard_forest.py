@@ -314,3 +314,26 @@ def test_appended_refit_regrows_the_same_trees_as_a_full_fit(texplore):
     ours, theirs = incremental.trees.padded(nodes, num_classes), full.trees.padded(nodes, num_classes)
     for name in ("split_input", "threshold", "is_equality", "left", "right", "distribution", "tree_depth"):
         assert torch.equal(getattr(ours, name), getattr(theirs, name)), name
+
+
+@pytest.mark.parametrize("texplore", [False, True])
+def test_predict_pairs_asks_each_row_its_own_queries(texplore):
+    generator = torch.Generator().manual_seed(12)
+    trial_inputs, _ = random_problem(generator, groups=3, samples=60)  # 3 trials, 2 groups each
+    rows = torch.tensor([0, 0, 1, 1, 2, 2])
+    targets = torch.randint(0, 3, (6, 60), generator=generator)
+    tree_mask = torch.rand(6, 5, 60, generator=generator) < 0.55
+    forest = HardForest(HardForestConfig.texplore_code() if texplore else HardForestConfig())
+    forest.fit(trial_inputs, targets, tree_mask, torch.ones(6, 3, dtype=torch.bool), torch.arange(6), rows=rows)
+    query_rows = torch.tensor([0, 0, 0, 2, 2])  # trial 1 asks nothing
+    queries = torch.randint(0, 5, (5, 4), generator=generator).float()
+    probs = forest.predict_pairs(queries, query_rows, rows)
+    assert probs.shape == (5, 2, 5, 3)
+    dense = forest.predict(queries[None].expand(3, -1, -1), rows=rows)  # [G, m, Q, K]: every row asks all
+    for query, row in enumerate(query_rows.tolist()):
+        assert torch.equal(probs[query], dense[2 * row : 2 * row + 2, :, query])
+    assert forest.predict_pairs(queries[:0], query_rows[:0], rows).shape == (0, 2, 5, 3)
+    with pytest.raises(ValueError, match="query_rows"):
+        forest.predict_pairs(queries, query_rows.flip(0), rows)
+    with pytest.raises(ValueError, match="rows"):
+        forest.predict_pairs(queries, query_rows, torch.tensor([0, 0, 1, 2, 2, 2]))

@@ -173,12 +173,20 @@ class LearnedModelSimulator:
         zeros = torch.zeros(actions.shape, device=states.device)
         variance = novelty = zeros
         if self.weights.variance > 0:
-            prediction = prediction if prediction is not None else self.model.predict(states, actions)
-            variance = variance_reward(prediction.tree_probs, prediction.class_mask, scale=self.reward_scale)
+            variance = self.variance(prediction if prediction is not None else self.model.predict(states, actions))
         if self.weights.novelty > 0:
-            novelty = self._novelty(states, actions, self.seen.states[:, : self.seen.rows_used],
-                                    self.seen.actions[:, : self.seen.rows_used], self.seen.counts())
+            novelty = self.novelty(states, actions)
         return IntrinsicRewards(variance, novelty)
+
+    def variance(self, prediction: FactoredPrediction) -> Tensor:
+        """D(s, a) of a prediction's queries, [B, S]."""
+        return variance_reward(prediction.tree_probs, prediction.class_mask, scale=self.reward_scale)
+
+    def novelty(self, states: Tensor, actions: Tensor) -> Tensor:
+        """delta(s, a) against the seen state-actions, [B, S]: states [B, S, F], actions [B, S]."""
+        seen = self.seen
+        return self._novelty(states, actions, seen.states[:, : seen.rows_used], seen.actions[:, : seen.rows_used],
+                             seen.counts())
 
     def _novelty(self, states, actions, seen_states, seen_actions, num_seen) -> Tensor:
         return novelty_reward(
@@ -232,25 +240,33 @@ class LearnedModelSimulator:
         most_missing = int(missing.sum(dim=1).max())
         values = self.model.vocabulary.change_values()
         if most_missing:
-            # The missing queries of each trial first, then as many others as the widest trial needs.
+            # Each trial's missing queries first, padded to the most any trial misses for the
+            # table insert and the novelty search; the model is asked the missing ones only.
             order = torch.argsort(missing.to(torch.int8), dim=1, descending=True, stable=True)[:, :most_missing]
             query_states = states.gather(1, order[..., None].expand(-1, -1, states.shape[-1]))
             query_actions = actions.gather(1, order)
-            prediction = self.model.predict(query_states, query_actions)
-            values = prediction.change_values
-            intrinsic = self.intrinsic_rewards(query_states, query_actions, prediction)
-            mean = prediction.mean()
+            is_miss = missing.gather(1, order)  # [B, most_missing]
+            miss_trial = is_miss.nonzero()[:, 0]  # [M], nondecreasing
+            prediction = self.model.predict_pairs(miss_trial, query_states[is_miss], query_actions[is_miss])
+            mean = prediction.mean()[:, 0]  # [M, F, K]
+            variance = novelty = torch.zeros(miss_trial.shape, device=states.device)
+            if self.weights.variance > 0:
+                variance = self.variance(prediction)[:, 0]
+            if self.weights.novelty > 0:
+                novelty = self.novelty(query_states, query_actions)[is_miss]
             if mean.shape[-1] != cache.mean_probs.shape[-1]:  # the vocabulary grew: start afresh
                 cache.invalidate(torch.ones_like(cache.table.size, dtype=torch.bool))
                 cache.mean_probs = torch.zeros(*cache.mean_probs.shape[:3], mean.shape[-1], device=mean.device)
                 slots = torch.full_like(slots, -1)
-            new_slots, _ = cache.table.insert(keys.gather(1, order), valid=missing.gather(1, order))
-            stored = new_slots >= 0
+            new_slots, _ = cache.table.insert(keys.gather(1, order), valid=is_miss)
+            miss_index = torch.full(is_miss.shape, -1, dtype=torch.int64, device=keys.device)
+            miss_index[is_miss] = torch.arange(miss_trial.numel(), device=keys.device)
+            stored = new_slots >= 0  # a subset of is_miss
             trial = torch.arange(keys.shape[0], device=keys.device)[:, None].expand_as(new_slots)[stored]
-            at = new_slots[stored]
+            at, miss = new_slots[stored], miss_index[stored]
             cache.states[trial, at], cache.actions[trial, at] = query_states[stored], query_actions[stored]
-            cache.mean_probs[trial, at] = mean[stored]
-            cache.variance[trial, at], cache.novelty[trial, at] = intrinsic.variance[stored], intrinsic.novelty[stored]
+            cache.mean_probs[trial, at] = mean[miss]
+            cache.variance[trial, at], cache.novelty[trial, at] = variance[miss], novelty[miss]
             slots = cache.table.lookup(keys)
             if bool((slots < 0).any()):  # the table is full: answer those directly, uncached
                 direct = self.model.predict(states, actions)

@@ -134,10 +134,11 @@ class ChangeVocabulary:
 
 
 def check_transition_args(
-    model: TransitionModel, states: Tensor, actions: Tensor, next_states: Tensor | None = None
+    model: TransitionModel, states: Tensor, actions: Tensor, next_states: Tensor | None = None, batch: int | None = None
 ) -> None:
-    """ValueError unless states [B, F] / [B, S, F] float, actions [B] / [B, S] int64 in range."""
-    batch, features = model.num_trials, model.num_features
+    """ValueError unless states [B, F] / [B, S, F] float, actions [B] / [B, S] int64 in range
+    (B: the model's trials, or `batch`)."""
+    batch, features = batch if batch is not None else model.num_trials, model.num_features
     if states.dim() not in (2, 3) or states.shape[0] != batch or states.shape[-1] != features:
         raise ValueError(f"states must be [B={batch}, (S,) F={features}], got shape {tuple(states.shape)}")
     if actions.shape != states.shape[:-1]:
@@ -313,6 +314,38 @@ class FactoredForestModel(TransitionModel):
         if tree_probs.shape[-1] < num_classes:
             tree_probs = torch.nn.functional.pad(tree_probs, (0, num_classes - tree_probs.shape[-1]))
         return FactoredPrediction(tree_probs, self.vocabulary.change_values(), self.vocabulary.class_mask())
+
+    def predict_pairs(self, trials: Tensor, states: Tensor, actions: Tensor) -> FactoredPrediction:
+        """The prediction for Q state-actions of given trials: trials [Q] int64 (nondecreasing),
+        states [Q, F], actions [Q] -> a FactoredPrediction of Q one-query trials (tree_probs
+        [Q, 1, F, m, K]; change values and class masks those of each query's trial).
+
+        `predict` pads every trial to the same number of queries; this asks each trial's forests
+        only its own queries (the planner's cache misses, which differ widely between trials)."""
+        if states.dim() != 2 or trials.shape != actions.shape or trials.dtype != torch.int64:
+            raise ValueError(f"predict_pairs takes trials [Q] int64, states [Q, F], actions [Q], got "
+                             f"{tuple(trials.shape)}, {tuple(states.shape)}, {tuple(actions.shape)}")
+        check_transition_args(self, states, actions, batch=states.shape[0])
+        trials = trials.to(self.device)
+        if trials.numel() and (int(trials.min()) < 0 or int(trials.max()) >= self.num_trials):
+            raise ValueError(f"trials must be in [0, {self.num_trials}), got {trials.min()}..{trials.max()}")
+        inputs = self.encode_inputs(states.to(self.device).float(), actions.to(self.device))
+        num_trees, num_classes = self.config.num_trees, self.vocabulary.num_classes
+        if not self._fitted:
+            tree_probs = torch.zeros(trials.numel(), self.num_features, num_trees, 1, device=self.device).fill_(1.0)
+        elif isinstance(self.forest, HardForest):
+            tree_probs = self.forest.predict_pairs(inputs, trials, self._group_trial)  # [Q, F, m, K_fit]
+        else:  # forests without a ragged predict: pad each trial's queries to the most any trial has
+            per_trial = torch.bincount(trials, minlength=self.num_trials)
+            rank = torch.arange(trials.numel(), device=self.device) - (torch.cumsum(per_trial, 0) - per_trial)[trials]
+            padded = inputs.new_zeros(self.num_trials, int(per_trial.max()) if trials.numel() else 0, inputs.shape[1])
+            padded[trials, rank] = inputs
+            tree_probs = self._forest_predict(padded)[trials, rank]  # [Q, F, m, K_fit]
+        if tree_probs.shape[-1] < num_classes:
+            tree_probs = torch.nn.functional.pad(tree_probs, (0, num_classes - tree_probs.shape[-1]))
+        return FactoredPrediction(
+            tree_probs[:, None], self.vocabulary.change_values()[trials], self.vocabulary.class_mask()[trials]
+        )
 
     def _forest_predict(self, inputs: Tensor) -> Tensor:
         """inputs [B, S, D] -> tree_probs [B, S, F, m, K_fit] (K_fit: classes at the last fit)."""

@@ -763,32 +763,105 @@ class HardForest(Forest):
             inputs, rows = inputs[:1], torch.zeros(groups, dtype=torch.int64, device=self.device)
         queries = inputs.shape[1]
         num_trees, num_tests = flat.tree_group.numel(), flat.test_input.numel()
-        # Outcome of every distinct test for every query: [R, Q, U]; "right" is True.
-        tested = inputs.float().index_select(2, flat.test_input)
-        if flat.has_equality:
-            outcome = torch.where(flat.test_is_equality, tested != flat.test_value, tested > flat.test_value)
-        else:
-            outcome = tested > flat.test_value
-        # Layout [R, U, Q]: the walkers of one tree at one node read consecutive entries. Added to
-        # addresses, so converted to the address type once, not per step.
-        outcome = outcome.transpose(1, 2).reshape(-1).to(flat.table.dtype)
+        # Outcome of every distinct test for every query: [R, Q, U]; "right" is True. Layout
+        # [R, U, Q]: the walkers of one tree at one node read consecutive entries.
+        outcome = self._test_outcomes(flat, inputs).transpose(1, 2).reshape(-1)
         # Walkers [T, Q] in depth order; base: offset of the walker's (row, test 0, query) in `outcome`.
         tree_row = flat.tree_group if rows is None else rows.to(self.device).index_select(0, flat.tree_group)
         base_type = torch.int32 if outcome.numel() < 2**31 else torch.int64
         query_offset = torch.arange(queries, dtype=base_type, device=self.device)
         base = (tree_row.to(base_type) * (queries * num_tests)).unsqueeze(1).add(query_offset).view(-1)
         address = flat.root.repeat_interleave(queries)  # [T * Q]
+        active_walkers = [active_trees * queries for active_trees in flat.active_trees]
+        leaf = self._walk(flat, outcome, address, base, queries, active_walkers)
+        leaf = leaf.view(num_trees, queries).index_select(0, flat.tree_position).view(-1)
+        return flat.distribution.index_select(0, leaf).view(groups, trees_per_group, queries, -1)
+
+    def predict_pairs(self, inputs: Tensor, query_rows: Tensor, rows: Tensor) -> Tensor:
+        """Each query asked of its own row's groups only: inputs [Q, D], query_rows [Q] int64
+        (nondecreasing), rows [G] int64 (nondecreasing, every row the same number of groups
+        G_r) -> leaf distributions [Q, G_r, m, K] (query q, the i-th group of row query_rows[q]).
+
+        This is `predict` for a batch where rows ask different numbers of queries (the planner's
+        cache misses), without padding every row to the longest."""
+        if self.trees is None:
+            raise ValueError("predict_pairs called before fit")
+        groups, trees_per_group, _ = self.trees.split_input.shape
+        if inputs.dim() != 2 or query_rows.shape != inputs.shape[:1]:
+            raise ValueError(f"inputs must be [Q, D] with query_rows [Q], got {tuple(inputs.shape)}, {tuple(query_rows.shape)}")
+        if rows.shape != (groups,):
+            raise ValueError(f"rows must be [G={groups}], got shape {tuple(rows.shape)}")
+        rows, query_rows = rows.to(self.device), query_rows.to(self.device)
+        num_rows = int(rows.max()) + 1
+        groups_per_row = torch.bincount(rows, minlength=num_rows)
+        if bool((rows[1:] < rows[:-1]).any()) or bool((groups_per_row != groups_per_row[0]).any()):
+            raise ValueError("rows must be nondecreasing with the same number of groups in every row")
+        if query_rows.numel() and (bool((query_rows[1:] < query_rows[:-1]).any()) or int(query_rows.max()) >= num_rows):
+            raise ValueError(f"query_rows must be nondecreasing row ids in [0, {num_rows})")
+        groups_in_row = groups // num_rows
+        queries = inputs.shape[0]
+        if self._flat is None:
+            self._flat = FlatForest.of(self.trees)
+        flat = self._flat
+        num_tests = flat.test_input.numel()
+        outcome = self._test_outcomes(flat, inputs.to(self.device)[None])[0].reshape(-1)  # [Q * U]
+        # Walkers in depth order, position by position: the tree at position p walks the queries
+        # of its row, which are consecutive (query_rows is sorted).
+        row_queries = torch.bincount(query_rows, minlength=num_rows)
+        row_start = torch.cumsum(row_queries, dim=0) - row_queries
+        tree_row = rows.index_select(0, flat.tree_group)
+        walker_count = row_queries.index_select(0, tree_row)  # [T]
+        position_end = torch.cumsum(walker_count, dim=0)
+        num_walkers = int(position_end[-1])
+        walker_position = torch.repeat_interleave(walker_count, output_size=num_walkers)
+        walker_query = (
+            torch.arange(num_walkers, device=self.device)
+            - (position_end - walker_count).index_select(0, walker_position)
+            + row_start.index_select(0, tree_row).index_select(0, walker_position)
+        )
+        base_type = torch.int32 if outcome.numel() < 2**31 else torch.int64
+        base = walker_query.to(base_type) * num_tests
+        address = flat.root.index_select(0, walker_position)
+        active_walkers = [int(count) for count in torch.cat([position_end.new_zeros(1), position_end])[flat.active_trees].tolist()]
+        leaf = self._walk(flat, outcome, address, base, 1, active_walkers)
+        # Scatter walker (query, tree) to [Q, G_r * m]: tree g * m + t is the (g mod G_r)-th group of its row.
+        tree_index = torch.empty_like(flat.tree_position)
+        tree_index[flat.tree_position] = torch.arange(tree_index.numel(), device=self.device)
+        column = (tree_index % (groups_in_row * trees_per_group)).index_select(0, walker_position)
+        probs = torch.empty(queries * groups_in_row * trees_per_group, flat.distribution.shape[1], device=self.device)
+        probs.index_copy_(0, walker_query * (groups_in_row * trees_per_group) + column, flat.distribution.index_select(0, leaf))
+        return probs.view(queries, groups_in_row, trees_per_group, flat.distribution.shape[1])
+
+    @staticmethod
+    def _test_outcomes(flat: "FlatForest", inputs: Tensor) -> Tensor:
+        """The outcome of every distinct test for every query, [R, Q, U] in the table's index type
+        ("right" is 1): inputs [R, Q, D]. Added to addresses, so converted once, not per step."""
+        tested = inputs.float().index_select(2, flat.test_input)
+        if flat.has_equality:
+            outcome = torch.where(flat.test_is_equality, tested != flat.test_value, tested > flat.test_value)
+        else:
+            outcome = tested > flat.test_value
+        return outcome.to(flat.table.dtype)
+
+    @staticmethod
+    def _walk(
+        flat: "FlatForest", outcome: Tensor, address: Tensor, base: Tensor, test_stride: int, active_walkers: list[int]
+    ) -> Tensor:
+        """The depth-bounded gather loop: walkers start at `address` (their trees' roots, in
+        position order, so step k moves the prefix `active_walkers[k]` of the walkers whose trees
+        are deeper than k); a walker at node a goes right where outcome[base + test(a) *
+        test_stride] is 1. Returns each walker's leaf node [W]."""
         children = flat.table[1:]  # children[a + r] = table[a + 1 + r]
-        # The tests' offsets in `outcome` (test * Q), scaled once per call instead of once per step.
-        test_offset = flat.table.to(base_type, copy=True)
-        test_offset[0::4] *= queries
-        for active_trees in flat.active_trees:  # step k moves only the trees deeper than k
-            walkers = address[: active_trees * queries]
-            test = test_offset.index_select(0, walkers).add_(base[: active_trees * queries])
+        # The tests' offsets in `outcome`, scaled once per call instead of once per step.
+        test_offset = flat.table.to(base.dtype, copy=True)
+        if test_stride != 1:
+            test_offset[0::4] *= test_stride
+        for count in active_walkers:
+            walkers = address[:count]
+            test = test_offset.index_select(0, walkers).add_(base[:count])
             goes_right = outcome.index_select(0, test)
             torch.index_select(children, 0, walkers + goes_right, out=walkers)
-        leaf = address.view(num_trees, queries).index_select(0, flat.tree_position).view(-1) >> 2
-        return flat.distribution.index_select(0, leaf).view(groups, trees_per_group, queries, -1)
+        return address >> 2
 
     # ------------------------------------------------------------ checkpointing
     def state_dict(self) -> dict[str, Tensor]:
