@@ -454,6 +454,7 @@ class HardForest(Forest):
         num_trees = groups * trees_per_group
 
         bins, bin_values = self._bin_inputs(inputs)  # [r * N, D], [D, bins]
+        num_inputs = bins.shape[1]
         cells = Cells.of(bins, bin_values)
         xlogx = torch.arange(samples + 1, dtype=torch.float64, device=device)
         xlogx = torch.special.xlogy(xlogx, xlogx)  # c log c of every possible count
@@ -495,18 +496,22 @@ class HardForest(Forest):
                 pair_slot * num_classes + pair_target, minlength=num_level_nodes * num_classes
             ).view(num_level_nodes, num_classes)
             node_size = class_counts.sum(dim=1)
-            node_prior = prior[node_tree // trees_per_group]
+            node_group = node_tree // trees_per_group
+            node_prior = prior.index_select(0, node_group)
             distribution = torch.where(
                 node_size.unsqueeze(1) > 0, class_counts.double() / node_size.clamp_min(1).double().unsqueeze(1), node_prior
             )
             splittable = ((class_counts > 0).sum(dim=1) > 1) & (depth < config.max_depth)
-            if incremental:
+            if incremental:  # a clean node keeps its old split and distribution (elementwise, no masks)
                 splittable &= node_dirty
                 clean = ~node_dirty
                 old_slot = node_tree * old_nodes + node_old.clamp_min(0)
-                old_classes = old_distribution.shape[1]
-                distribution[clean, :old_classes] = old_distribution[old_slot[clean]].double()
-                distribution[clean, old_classes:] = 0.0
+                old_here = old_distribution.index_select(0, old_slot).double()
+                old_here = torch.nn.functional.pad(old_here, (0, num_classes - old_here.shape[1]))
+                distribution = torch.where(clean.unsqueeze(1), old_here, distribution)
+                old_split_here = old_split_input.index_select(0, old_slot)
+                old_equality_here = old_is_equality.index_select(0, old_slot)
+                old_threshold_here = old_threshold.index_select(0, old_slot).double()
 
             split_input = torch.full((num_level_nodes,), -1, dtype=torch.int64, device=device)
             split_bin = torch.zeros(num_level_nodes, dtype=torch.int64, device=device)
@@ -515,24 +520,23 @@ class HardForest(Forest):
             if candidates.numel() > 0:
                 best_score, best_input, best_bin, best_equality = self._best_splits(
                     candidates, pair_slot, pair_row, pair_target, cells, class_counts,
-                    seeds[node_tree // trees_per_group], node_tree % trees_per_group, node_path, xlogx,
+                    seeds.index_select(0, node_group), node_tree % trees_per_group, node_path, xlogx,
                 )
                 does_split = best_score > config.min_gain + _GAIN_TOLERANCE
-                splitting = candidates[does_split]
-                split_input[splitting] = best_input[does_split]
-                split_bin[splitting] = best_bin[does_split]
-                split_is_equality[splitting] = best_equality[does_split]
+                split_input[candidates] = torch.where(does_split, best_input, -1)
+                split_bin[candidates] = torch.where(does_split, best_bin, 0)
+                split_is_equality[candidates] = best_equality & does_split
             if incremental:
-                split_input[clean] = old_split_input[old_slot[clean]]
-                split_is_equality[clean] = old_is_equality[old_slot[clean]]
+                split_input = torch.where(clean, old_split_here, split_input)
+                split_is_equality = torch.where(clean, old_equality_here, split_is_equality)
             is_split = split_input >= 0
             tree_depth[node_tree[is_split]] = depth + 1  # levels only grow: the last write is the max
 
             # Child ids: within a tree, split nodes (in level order) take consecutive id pairs.
             splits_before = torch.cumsum(is_split.long(), dim=0) - is_split.long()
             tree_start = torch.searchsorted(node_tree, node_tree)
-            rank_in_tree = splits_before - splits_before[tree_start]
-            left_local = next_free_local[node_tree] + 2 * rank_in_tree
+            rank_in_tree = splits_before - splits_before.index_select(0, tree_start)
+            left_local = next_free_local.index_select(0, node_tree) + 2 * rank_in_tree
             next_free_local.index_add_(0, node_tree, 2 * is_split.long())
             left_local = torch.where(is_split, left_local, node_local)
             right_local = torch.where(is_split, left_local + 1, node_local)
@@ -540,45 +544,49 @@ class HardForest(Forest):
                 is_split, bin_values[split_input.clamp_min(0), split_bin], torch.full_like(distribution[:, 0], math.inf)
             )
             if incremental:
-                threshold[clean] = old_threshold[old_slot[clean]].double()
+                threshold = torch.where(clean, old_threshold_here, threshold)
                 # Children keep their old ids when the node is clean or picked its old split.
                 same_split = (node_old >= 0) & (
                     clean | (
-                        (split_input == old_split_input[old_slot])
-                        & (threshold == old_threshold[old_slot].double())
-                        & (split_is_equality == old_is_equality[old_slot])
+                        (split_input == old_split_here)
+                        & (threshold == old_threshold_here)
+                        & (split_is_equality == old_equality_here)
                     )
                 )
-                left_old = torch.where(same_split, old_left[old_slot], -1)
-                right_old = torch.where(same_split, old_right[old_slot], -1)
+                left_old = torch.where(same_split, old_left.index_select(0, old_slot), -1)
+                right_old = torch.where(same_split, old_right.index_select(0, old_slot), -1)
             records.append(
                 (node_tree, node_local, split_input, threshold, split_is_equality, left_local, right_local, distribution)
             )
 
             # Route the samples of split nodes to their children; samples at leaves are done.
-            in_split = is_split[pair_slot]
-            pair_slot, pair_row, pair_target = pair_slot[in_split], pair_row[in_split], pair_target[in_split]
+            # (One index per compaction, shared by the pair arrays: boolean masks would each
+            # recount it.)
+            kept = is_split.index_select(0, pair_slot).nonzero().squeeze(1)
+            pair_slot, pair_row, pair_target = (t.index_select(0, kept) for t in (pair_slot, pair_row, pair_target))
             if incremental:
-                pair_new = pair_new[in_split]
-            sample_bin = bins[pair_row, split_input[pair_slot]]
+                pair_new = pair_new.index_select(0, kept)
+            sample_bin = bins.view(-1).index_select(0, pair_row * num_inputs + split_input.index_select(0, pair_slot))
+            pair_split_bin = split_bin.index_select(0, pair_slot)
             goes_left = torch.where(
-                split_is_equality[pair_slot], sample_bin == split_bin[pair_slot], sample_bin <= split_bin[pair_slot]
+                split_is_equality.index_select(0, pair_slot), sample_bin == pair_split_bin, sample_bin <= pair_split_bin
             )
             split_position = torch.cumsum(is_split.long(), dim=0) - 1  # index among this level's splits
-            pair_slot = 2 * split_position[pair_slot] + (~goes_left).long()
+            pair_slot = 2 * split_position.index_select(0, pair_slot) + (~goes_left).long()
             splitting = is_split.nonzero().squeeze(1)
-            node_tree = node_tree[splitting].repeat_interleave(2)
-            node_local = torch.stack([left_local[splitting], right_local[splitting]], dim=1).reshape(-1)
-            node_path = torch.stack([2 * node_path[splitting], 2 * node_path[splitting] + 1], dim=1).reshape(-1)
+            node_tree = node_tree.index_select(0, splitting).repeat_interleave(2)
+            node_local = torch.stack([left_local, right_local], dim=1).index_select(0, splitting).reshape(-1)
+            parent_path = node_path.index_select(0, splitting)
+            node_path = torch.stack([2 * parent_path, 2 * parent_path + 1], dim=1).reshape(-1)
             if incremental:
-                node_old = torch.stack([left_old[splitting], right_old[splitting]], dim=1).reshape(-1)
+                node_old = torch.stack([left_old, right_old], dim=1).index_select(0, splitting).reshape(-1)
                 # A child is dirty unless it is an old node that no new sample reaches.
-                new_samples = torch.bincount(pair_slot[pair_new], minlength=node_old.numel())
+                new_samples = torch.bincount(pair_slot[pair_new], minlength=node_old.numel())  # few are new
                 node_dirty = (node_old < 0) | (new_samples > 0)
                 # Samples at clean nodes are done: the old subtree below is reused.
-                in_dirty = node_dirty[pair_slot]
+                kept = node_dirty.index_select(0, pair_slot).nonzero().squeeze(1)
                 pair_slot, pair_row, pair_target, pair_new = (
-                    pair_slot[in_dirty], pair_row[in_dirty], pair_target[in_dirty], pair_new[in_dirty]
+                    t.index_select(0, kept) for t in (pair_slot, pair_row, pair_target, pair_new)
                 )
             if node_tree.numel() > 0:
                 depth += 1
@@ -640,10 +648,9 @@ class HardForest(Forest):
 
         position = torch.full((class_counts.shape[0],), -1, dtype=torch.int64, device=candidates.device)
         position[candidates] = torch.arange(candidates.numel(), device=candidates.device)
-        pair_position = position[pair_slot]
-        is_candidate_pair = pair_position >= 0
-        pair_position, pair_row = pair_position[is_candidate_pair], pair_row[is_candidate_pair]
-        pair_target = pair_target[is_candidate_pair]
+        pair_position = position.index_select(0, pair_slot)
+        kept = (pair_position >= 0).nonzero().squeeze(1)
+        pair_position, pair_row, pair_target = (t.index_select(0, kept) for t in (pair_position, pair_row, pair_target))
 
         results = []
         for start in range(0, candidates.numel(), chunk):  # chunks bound memory, usually one
