@@ -772,7 +772,9 @@ class HardForest(Forest):
         num_trees, num_tests = flat.tree_group.numel(), flat.test_input.numel()
         # Outcome of every distinct test for every query: [R, Q, U]; "right" is True. Layout
         # [R, U, Q]: the walkers of one tree at one node read consecutive entries.
-        outcome = self._test_outcomes(flat, inputs).transpose(1, 2).reshape(-1)
+        # Added to addresses, so converted to the address type once, not per step (after the
+        # transpose: the layout copy then moves bools).
+        outcome = self._test_outcomes(flat, inputs).transpose(1, 2).reshape(-1).to(flat.table.dtype)
         # Walkers [T, Q] in depth order; base: offset of the walker's (row, test 0, query) in `outcome`.
         tree_row = flat.tree_group if rows is None else rows.to(self.device).index_select(0, flat.tree_group)
         base_type = torch.int32 if outcome.numel() < 2**31 else torch.int64
@@ -811,7 +813,7 @@ class HardForest(Forest):
             self._flat = FlatForest.of(self.trees)
         flat = self._flat
         num_tests = flat.test_input.numel()
-        outcome = self._test_outcomes(flat, inputs.to(self.device)[None])[0].reshape(-1)  # [Q * U]
+        outcome = self._test_outcomes(flat, inputs.to(self.device)[None])[0].reshape(-1).to(flat.table.dtype)  # [Q * U]
         # Walkers in depth order, position by position: the tree at position p walks the queries
         # of its row, which are consecutive (query_rows is sorted).
         row_queries = torch.bincount(query_rows, minlength=num_rows)
@@ -841,14 +843,14 @@ class HardForest(Forest):
 
     @staticmethod
     def _test_outcomes(flat: "FlatForest", inputs: Tensor) -> Tensor:
-        """The outcome of every distinct test for every query, [R, Q, U] in the table's index type
-        ("right" is 1): inputs [R, Q, D]. Added to addresses, so converted once, not per step."""
+        """The outcome of every distinct test for every query, [R, Q, U] bool ("right" is True):
+        inputs [R, Q, D]."""
         tested = inputs.float().index_select(2, flat.test_input)
         if flat.has_equality:
             outcome = torch.where(flat.test_is_equality, tested != flat.test_value, tested > flat.test_value)
         else:
             outcome = tested > flat.test_value
-        return outcome.to(flat.table.dtype)
+        return outcome
 
     @staticmethod
     def _walk(
