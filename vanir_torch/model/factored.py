@@ -327,8 +327,10 @@ class FactoredForestModel(TransitionModel):
                              f"{tuple(trials.shape)}, {tuple(states.shape)}, {tuple(actions.shape)}")
         check_transition_args(self, states, actions, batch=states.shape[0])
         trials = trials.to(self.device)
-        if trials.numel() and (int(trials.min()) < 0 or int(trials.max()) >= self.num_trials):
-            raise ValueError(f"trials must be in [0, {self.num_trials}), got {trials.min()}..{trials.max()}")
+        if trials.numel():
+            low, high = torch.stack(torch.aminmax(trials)).tolist()  # one host sync
+            if low < 0 or high >= self.num_trials:
+                raise ValueError(f"trials must be in [0, {self.num_trials}), got {low}..{high}")
         inputs = self.encode_inputs(states.to(self.device).float(), actions.to(self.device))
         num_trees, num_classes = self.config.num_trees, self.vocabulary.num_classes
         if not self._fitted:

@@ -801,11 +801,14 @@ class HardForest(Forest):
         if rows.shape != (groups,):
             raise ValueError(f"rows must be [G={groups}], got shape {tuple(rows.shape)}")
         rows, query_rows = rows.to(self.device), query_rows.to(self.device)
-        num_rows = int(rows.max()) + 1
-        groups_per_row = torch.bincount(rows, minlength=num_rows)
-        if bool((rows[1:] < rows[:-1]).any()) or bool((groups_per_row != groups_per_row[0]).any()):
+        num_rows = int(rows[-1]) + 1  # the largest row, if rows are sorted (checked next)
+        groups_per_row = torch.bincount(rows.clamp_min(0), minlength=num_rows)
+        bad_rows = (rows[0] < 0) | (rows[1:] < rows[:-1]).any() | (groups_per_row != groups_per_row[0]).any()
+        bad_queries = (query_rows[1:] < query_rows[:-1]).any() | ((query_rows < 0) | (query_rows >= num_rows)).any()
+        bad_rows, bad_queries = torch.stack([bad_rows, bad_queries]).tolist()  # one host sync for both checks
+        if bad_rows:
             raise ValueError("rows must be nondecreasing with the same number of groups in every row")
-        if query_rows.numel() and (bool((query_rows[1:] < query_rows[:-1]).any()) or int(query_rows.max()) >= num_rows):
+        if bad_queries:
             raise ValueError(f"query_rows must be nondecreasing row ids in [0, {num_rows})")
         groups_in_row = groups // num_rows
         queries = inputs.shape[0]
@@ -821,7 +824,10 @@ class HardForest(Forest):
         tree_row = rows.index_select(0, flat.tree_group)
         walker_count = row_queries.index_select(0, tree_row)  # [T]
         position_end = torch.cumsum(walker_count, dim=0)
-        num_walkers = int(position_end[-1])
+        # Walkers that step k moves (those of the trees deeper than k), and all: one host sync.
+        *active_walkers, num_walkers = torch.cat([position_end.new_zeros(1), position_end])[
+            flat.active_trees + [position_end.numel()]
+        ].tolist()
         walker_position = torch.repeat_interleave(walker_count, output_size=num_walkers)
         walker_query = (
             torch.arange(num_walkers, device=self.device)
@@ -831,7 +837,6 @@ class HardForest(Forest):
         base_type = torch.int32 if outcome.numel() < 2**31 else torch.int64
         base = walker_query.to(base_type) * num_tests
         address = flat.root.index_select(0, walker_position)
-        active_walkers = [int(count) for count in torch.cat([position_end.new_zeros(1), position_end])[flat.active_trees].tolist()]
         leaf = self._walk(flat, outcome, address, base, 1, active_walkers)
         # Scatter walker (query, tree) to [Q, G_r * m]: tree g * m + t is the (g mod G_r)-th group of its row.
         tree_index = torch.empty_like(flat.tree_position)
