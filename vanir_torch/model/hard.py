@@ -184,8 +184,9 @@ class FlatForest:
     children are itself and its test is test 0 (input 0 <= +inf: always "left").
 
     test_input [U] int64, test_value [U] float32, test_is_equality [U] bool: the tests.
-    table [4 * nodes]. root [T]: the roots' addresses. distribution [nodes, K]. tree_group [T]: the
-    group of the tree at each position; tree_position [T]: the position of tree g * m + t.
+    table [4 * nodes]. root [T]: the roots' addresses. distribution [nodes, K]. position_tree [T]:
+    the tree g * m + t at each position, tree_group [T] its group; tree_position [T]: the position
+    of tree g * m + t.
     """
 
     test_input: Tensor
@@ -195,6 +196,7 @@ class FlatForest:
     table: Tensor
     root: Tensor
     distribution: Tensor
+    position_tree: Tensor
     tree_group: Tensor
     tree_position: Tensor
     active_trees: list[int]
@@ -249,10 +251,38 @@ class FlatForest:
             table=table.to(index_type),
             root=(4 * tree_start).to(index_type),
             distribution=packed(trees.distribution),
+            position_tree=order,
             tree_group=order // trees_per_group,
             tree_position=position,
             active_trees=active_trees,
         )
+
+    def test_outcomes(self, inputs: Tensor) -> Tensor:
+        """The outcome of every distinct test for every query, [R, Q, U] bool ("right" is True):
+        inputs [R, Q, D]."""
+        tested = inputs.float().index_select(2, self.test_input)
+        if self.has_equality:
+            outcome = torch.where(self.test_is_equality, tested != self.test_value, tested > self.test_value)
+        else:
+            outcome = tested > self.test_value
+        return outcome
+
+    def walk(self, outcome: Tensor, address: Tensor, base: Tensor, test_stride: int, active_walkers: list[int]) -> Tensor:
+        """The depth-bounded gather loop: walkers start at `address` (their trees' roots, in
+        position order, so step k moves the prefix `active_walkers[k]` of the walkers whose trees
+        are deeper than k); a walker at node a goes right where outcome[base + test(a) *
+        test_stride] is 1. Returns each walker's leaf node [W]."""
+        children = self.table[1:]  # children[a + r] = table[a + 1 + r]
+        # The tests' offsets in `outcome`, scaled once per call instead of once per step.
+        test_offset = self.table.to(base.dtype, copy=True)
+        if test_stride != 1:
+            test_offset[0::4] *= test_stride
+        for count in active_walkers:
+            walkers = address[:count]
+            test = test_offset.index_select(0, walkers).add_(base[:count])
+            goes_right = outcome.index_select(0, test)
+            torch.index_select(children, 0, walkers + goes_right, out=walkers)
+        return address >> 2
 
 
 @dataclass
@@ -774,7 +804,7 @@ class HardForest(Forest):
         # [R, U, Q]: the walkers of one tree at one node read consecutive entries.
         # Added to addresses, so converted to the address type once, not per step (after the
         # transpose: the layout copy then moves bools).
-        outcome = self._test_outcomes(flat, inputs).transpose(1, 2).reshape(-1).to(flat.table.dtype)
+        outcome = flat.test_outcomes(inputs).transpose(1, 2).reshape(-1).to(flat.table.dtype)
         # Walkers [T, Q] in depth order; base: offset of the walker's (row, test 0, query) in `outcome`.
         tree_row = flat.tree_group if rows is None else rows.to(self.device).index_select(0, flat.tree_group)
         base_type = torch.int32 if outcome.numel() < 2**31 else torch.int64
@@ -782,7 +812,7 @@ class HardForest(Forest):
         base = (tree_row.to(base_type) * (queries * num_tests)).unsqueeze(1).add(query_offset).view(-1)
         address = flat.root.repeat_interleave(queries)  # [T * Q]
         active_walkers = [active_trees * queries for active_trees in flat.active_trees]
-        leaf = self._walk(flat, outcome, address, base, queries, active_walkers)
+        leaf = flat.walk(outcome, address, base, queries, active_walkers)
         leaf = leaf.view(num_trees, queries).index_select(0, flat.tree_position).view(-1)
         return flat.distribution.index_select(0, leaf).view(groups, trees_per_group, queries, -1)
 
@@ -816,7 +846,7 @@ class HardForest(Forest):
             self._flat = FlatForest.of(self.trees)
         flat = self._flat
         num_tests = flat.test_input.numel()
-        outcome = self._test_outcomes(flat, inputs.to(self.device)[None])[0].reshape(-1).to(flat.table.dtype)  # [Q * U]
+        outcome = flat.test_outcomes(inputs.to(self.device)[None])[0].reshape(-1).to(flat.table.dtype)  # [Q * U]
         # Walkers in depth order, position by position: the tree at position p walks the queries
         # of its row, which are consecutive (query_rows is sorted).
         row_queries = torch.bincount(query_rows, minlength=num_rows)
@@ -837,45 +867,12 @@ class HardForest(Forest):
         base_type = torch.int32 if outcome.numel() < 2**31 else torch.int64
         base = walker_query.to(base_type) * num_tests
         address = flat.root.index_select(0, walker_position)
-        leaf = self._walk(flat, outcome, address, base, 1, active_walkers)
+        leaf = flat.walk(outcome, address, base, 1, active_walkers)
         # Scatter walker (query, tree) to [Q, G_r * m]: tree g * m + t is the (g mod G_r)-th group of its row.
-        tree_index = torch.empty_like(flat.tree_position)
-        tree_index[flat.tree_position] = torch.arange(tree_index.numel(), device=self.device)
-        column = (tree_index % (groups_in_row * trees_per_group)).index_select(0, walker_position)
+        column = (flat.position_tree % (groups_in_row * trees_per_group)).index_select(0, walker_position)
         probs = torch.empty(queries * groups_in_row * trees_per_group, flat.distribution.shape[1], device=self.device)
         probs.index_copy_(0, walker_query * (groups_in_row * trees_per_group) + column, flat.distribution.index_select(0, leaf))
         return probs.view(queries, groups_in_row, trees_per_group, flat.distribution.shape[1])
-
-    @staticmethod
-    def _test_outcomes(flat: "FlatForest", inputs: Tensor) -> Tensor:
-        """The outcome of every distinct test for every query, [R, Q, U] bool ("right" is True):
-        inputs [R, Q, D]."""
-        tested = inputs.float().index_select(2, flat.test_input)
-        if flat.has_equality:
-            outcome = torch.where(flat.test_is_equality, tested != flat.test_value, tested > flat.test_value)
-        else:
-            outcome = tested > flat.test_value
-        return outcome
-
-    @staticmethod
-    def _walk(
-        flat: "FlatForest", outcome: Tensor, address: Tensor, base: Tensor, test_stride: int, active_walkers: list[int]
-    ) -> Tensor:
-        """The depth-bounded gather loop: walkers start at `address` (their trees' roots, in
-        position order, so step k moves the prefix `active_walkers[k]` of the walkers whose trees
-        are deeper than k); a walker at node a goes right where outcome[base + test(a) *
-        test_stride] is 1. Returns each walker's leaf node [W]."""
-        children = flat.table[1:]  # children[a + r] = table[a + 1 + r]
-        # The tests' offsets in `outcome`, scaled once per call instead of once per step.
-        test_offset = flat.table.to(base.dtype, copy=True)
-        if test_stride != 1:
-            test_offset[0::4] *= test_stride
-        for count in active_walkers:
-            walkers = address[:count]
-            test = test_offset.index_select(0, walkers).add_(base[:count])
-            goes_right = outcome.index_select(0, test)
-            torch.index_select(children, 0, walkers + goes_right, out=walkers)
-        return address >> 2
 
     # ------------------------------------------------------------ checkpointing
     def state_dict(self) -> dict[str, Tensor]:
