@@ -33,9 +33,9 @@ def test_cached_steps_equal_uncached_steps_through_model_changes(world):
         next_states, _ = world.step(states, actions, generator)
         model.add(states, actions, next_states)
         seen.add(states, actions)
-        cached.on_experience(states, actions)
         changed = model.fit()
         cached.on_model_change(changed)
+        cached.on_experience(states, actions)
         queries = world.sample_valid_states(2 * 8, generator).reshape(2, 8, 17)
         queries[:, :4] = states[:, None]  # repeated pairs exercise cache hits
         query_actions = torch.randint(6, (2, 8), generator=generator)

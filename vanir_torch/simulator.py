@@ -204,15 +204,20 @@ class LearnedModelSimulator:
     def on_experience(self, states: Tensor, actions: Tensor, is_new: Tensor | None = None) -> None:
         """A state-action per trial (states [B, F], actions [B]) joined the seen set (where is_new
         [B] bool, the seen set's answer; None: everywhere): the cached novelty of every entry
-        becomes min(old, distance to it)."""
+        becomes min(old, distance to it). Call it after `on_model_change`: only the trials whose
+        cache still holds entries are searched."""
         cache = self.cache
-        if cache is None or self.weights.novelty <= 0 or (is_new is not None and not bool(is_new.any())):
+        if cache is None or self.weights.novelty <= 0:
             return
-        joined = torch.ones(states.shape[0], dtype=torch.int64, device=states.device)
-        if is_new is not None:
-            joined = is_new.to(torch.int64)  # a trial without a new pair compares with nothing
-        distance = self._novelty(cache.states, cache.actions, states[:, None], actions[:, None], joined)
-        cache.novelty = torch.minimum(cache.novelty, distance)
+        joined = torch.ones(states.shape[0], dtype=torch.bool, device=states.device) if is_new is None else is_new
+        trials = (joined & (cache.table.size > 0)).nonzero().squeeze(1)
+        if trials.numel() == 0:
+            return
+        one_each = torch.ones_like(trials)
+        distance = self._novelty(
+            cache.states[trials], cache.actions[trials], states[trials, None], actions[trials, None], one_each
+        )
+        cache.novelty[trials] = torch.minimum(cache.novelty[trials], distance)
 
     # ---- the planner's step -----------------------------------------------------------------
 

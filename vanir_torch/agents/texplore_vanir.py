@@ -115,9 +115,9 @@ class TexploreVanirAgent(Agent):
             return
         self.model.add(states, actions, next_states)
         new_pair = self.seen.add(states, actions)
-        self.simulator.on_experience(states, actions, new_pair)
         changed = self.model.fit()
         self.simulator.on_model_change(changed)
+        self.simulator.on_experience(states, actions, new_pair)  # the caches that are still valid
         # The novelty reward changes with every new state-action even when no tree does.
         reward_changed = changed | (new_pair & (self.simulator.weights.novelty > 0))
         if self.config.replan_on_change:
