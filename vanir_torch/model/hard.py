@@ -291,17 +291,19 @@ class Cells:
     cells of an input consecutive in value order (an input with few values takes few cells).
 
     input, bin, value_key [cells] int64: the cell's input, its bin, the value's bits (for the
-    dropout hash). row_cell [rows, D] int32: the cell of each experience row's value of each input.
+    dropout hash). row_cell_class [rows, D] int32: the cell of each experience row's value of each
+    input, times K (the first of the cell's K class slots in a flat histogram).
     """
 
     input: Tensor
     bin: Tensor
     value_key: Tensor
-    row_cell: Tensor
+    row_cell_class: Tensor
     num_inputs: int
+    num_classes: int
 
     @classmethod
-    def of(cls, bins: Tensor, bin_values: Tensor) -> "Cells":
+    def of(cls, bins: Tensor, bin_values: Tensor, num_classes: int) -> "Cells":
         num_inputs = bin_values.shape[0]
         device = bin_values.device
         bins_per_input = torch.isfinite(bin_values).sum(dim=1).clamp_min(1)  # [D]
@@ -309,13 +311,14 @@ class Cells:
         cell_input = torch.arange(num_inputs, device=device).repeat_interleave(bins_per_input)
         cell_bin = torch.arange(cell_input.numel(), device=device) - first_cell[cell_input]
         # int32: a chunk's (node, cell, class) ids stay below histogram_budget (< 2**31).
-        row_cell = (bins + first_cell).int()
+        row_cell_class = ((bins + first_cell) * num_classes).int()
         return cls(
             input=cell_input,
             bin=cell_bin,
             value_key=float_bits(bin_values[cell_input, cell_bin]),
-            row_cell=row_cell,
+            row_cell_class=row_cell_class,
             num_inputs=num_inputs,
+            num_classes=num_classes,
         )
 
 
@@ -485,7 +488,7 @@ class HardForest(Forest):
 
         bins, bin_values = self._bin_inputs(inputs)  # [r * N, D], [D, bins]
         num_inputs = bins.shape[1]
-        cells = Cells.of(bins, bin_values)
+        cells = Cells.of(bins, bin_values, num_classes)
         xlogx = torch.arange(samples + 1, dtype=torch.float64, device=device)
         xlogx = torch.special.xlogy(xlogx, xlogx)  # c log c of every possible count
         prior = self._prior_distribution(targets, tree_mask, class_mask)  # [g, K]
@@ -690,18 +693,15 @@ class HardForest(Forest):
             else:
                 in_chunk = (pair_position >= start) & (pair_position < start + nodes.numel())
                 local, rows, targets = pair_position[in_chunk] - start, pair_row[in_chunk], pair_target[in_chunk]
-            # Sparse histogram: an entry is a (node, cell) with samples (deep nodes see few values
-            # among few samples), numbered in (node, cell) order; counts [E, K] per entry.
-            node_cell = cells.row_cell.index_select(0, rows).add_((local * num_cells).to(cells.row_cell.dtype).unsqueeze(1))
-            node_cell = node_cell.view(-1)  # [P * D]
-            occupied = torch.bincount(node_cell, minlength=nodes.numel() * num_cells).nonzero().squeeze(1)
-            entry_of = torch.empty(nodes.numel() * num_cells, dtype=node_cell.dtype, device=node_cell.device)
-            entry_of[occupied] = torch.arange(occupied.numel(), dtype=node_cell.dtype, device=node_cell.device)
-            sample_entry = entry_of.index_select(0, node_cell).view(-1, cells.num_inputs)
-            counts = torch.bincount(
-                sample_entry.mul_(num_classes).add_(targets.to(node_cell.dtype).unsqueeze(1)).view(-1),
-                minlength=occupied.numel() * num_classes,
-            ).view(-1, num_classes)
+            # Histogram: the class counts of every (node, cell), from one bincount over the
+            # samples' (node, cell, class) slots. Its entries are the (node, cell) pairs with
+            # samples (deep nodes see few values among few samples), in (node, cell) order.
+            sample_slot = (local * (num_cells * num_classes) + targets).to(cells.row_cell_class.dtype)
+            slot = cells.row_cell_class.index_select(0, rows).add_(sample_slot.unsqueeze(1))  # [P, D]
+            histogram = torch.bincount(slot.view(-1), minlength=nodes.numel() * num_cells * num_classes)
+            histogram = histogram.view(-1, num_classes)  # [nodes * cells, K]
+            occupied = histogram.any(dim=1).nonzero().squeeze(1)
+            counts = histogram.index_select(0, occupied)  # [E, K]
             entry_node, entry_cell = occupied // num_cells, occupied % num_cells
             score = self._entry_scores(counts, class_counts[nodes], entry_node, entry_cell, cells, xlogx)
             if self.config.split_dropout > 0:
