@@ -290,11 +290,14 @@ def test_appended_refit_regrows_the_same_trees_as_a_full_fit(texplore):
     seeds = torch.arange(groups)
     incremental = HardForest(config)
     incremental.fit(inputs[:, :120], targets[:, :120], tree_mask[..., :120], class_mask, seeds)
+    queries = torch.randint(-1, 6, (groups, 9, inputs.shape[2]), generator=generator).float()
     for count in (121, 122, 140, 141, 200):  # some steps refit only some groups and trees
         refit = torch.arange(groups) != count % groups
         regrow = tree_mask[..., count - 1] | (torch.arange(config.num_trees) == 0)
+        incremental.predict(queries)  # builds the prediction table, which the refit then updates
         incremental.fit(inputs[:, :count], targets[:, :count], tree_mask[..., :count], class_mask, seeds,
                         refit=refit, regrow=regrow, appended=True)
+        assert torch.equal(incremental.predict(queries), reference_predict(incremental.trees, queries)), count
         # The reference: a full regrowth of the same trees.
         full = HardForest(config)
         full.fit(inputs[:, :count], targets[:, :count], tree_mask[..., :count], class_mask, seeds)

@@ -23,10 +23,12 @@ the binning. Dropout is counter-based: a candidate is dropped when
 the group's own seed and the candidate's identity. Fitting B trials together therefore gives the
 same trees as fitting each alone.
 
-The fitted forest is flat tensors [G, m, M] (M = the most nodes of any tree): the split input, the
+The fitted forest is flat tensors [G, m, M] (M >= the most nodes of any tree): the split input, the
 threshold value, the test kind, the child ids and the leaf class distribution [G, m, M, K]. For
-prediction they are packed once per fit into a `FlatForest`: one node table of all trees, deepest
-trees first, walked by a fixed number of branch-free gather steps (a leaf's children are itself).
+prediction they are mirrored in a `FlatForest`: one node table of all trees, walked deepest trees
+first by a fixed number of branch-free gather steps (a leaf's children are itself). A refit rewrites
+the table rows of the trees it regrew; M grows with room to spare, so a new layout, which rebuilds
+the table, is rare.
 """
 
 from __future__ import annotations
@@ -172,23 +174,27 @@ class HardTrees:
 
 @dataclass
 class FlatForest:
-    """`HardTrees` as one compact node table for prediction; built once per fit.
+    """`HardTrees` as a node table for prediction, kept in step with the trees by `update`.
 
-    The T = G * m trees are laid out deepest first, so step k of the gather loop moves only the
-    walkers of the `active_trees[k]` trees deeper than k (a prefix, no compaction). The trees'
-    used nodes are packed back to back (no padding to M) and a node is 4 consecutive int32 (int64
-    if too big) entries `[test, left, right, 0]`, so a step's two lookups hit one cache line. A
-    walker holds its node's address a = 4 * node: its test is `table[a]`, its child r is
-    `table[a + 1 + r]` (an address again). The distinct (input, value, kind) tests of all split
-    nodes are numbered; a query's outcome of every test is computed once per call. A leaf's
-    children are itself and its test is test 0 (input 0 <= +inf: always "left").
+    A node is 4 consecutive int32 (int64 if too big) entries `[test, left, right, 0]`, so a step's
+    two lookups hit one cache line, at slot tree * M + node: the trees' own [T, M] layout, so a
+    refit that regrows a few trees rewrites only their slots instead of rebuilding the table. A
+    walker holds its node's address a = 4 * slot: its test is `table[a]`, its child r is
+    `table[a + 1 + r]` (an address again). Walkers go in position order, deepest tree first, so
+    step k of the gather loop moves only the walkers of the `active_trees[k]` trees deeper than k
+    (a prefix, no compaction). The distinct (input, value, kind) tests of the split nodes are
+    numbered in order of first appearance (an update appends new ones and keeps the old numbers);
+    a query's outcome of every test is computed once per call. A leaf's children are itself and
+    its test is test 0 (input 0 <= +inf: always "left").
 
-    test_input [U] int64, test_value [U] float32, test_is_equality [U] bool: the tests.
-    table [4 * nodes]. root [T]: the roots' addresses. distribution [nodes, K]. position_tree [T]:
-    the tree g * m + t at each position, tree_group [T] its group; tree_position [T]: the position
-    of tree g * m + t.
+    test_key [U] int64: (input << 34) | (value bits << 1) | is_equality of each test;
+    test_input [U] int64, test_value [U] float32, test_is_equality [U] bool: the same, unpacked.
+    table [4 * T * M]. root [T]: the roots' addresses in position order. distribution [T * M, K]:
+    a view of the trees' distributions. position_tree [T]: the tree g * m + t at each position,
+    tree_group [T] its group; tree_position [T]: the position of tree g * m + t.
     """
 
+    test_key: Tensor
     test_input: Tensor
     test_value: Tensor
     test_is_equality: Tensor
@@ -204,58 +210,69 @@ class FlatForest:
     @classmethod
     def of(cls, trees: HardTrees) -> "FlatForest":
         groups, trees_per_group, num_nodes = trees.split_input.shape
-        num_trees = groups * trees_per_group
+        num_slots = groups * trees_per_group * num_nodes
         device = trees.split_input.device
+        index_type = torch.int32 if 4 * num_slots < 2**31 else torch.int64
+        leaf_key = _test_keys(torch.zeros(1, dtype=torch.int64, device=device), torch.tensor([math.inf], device=device),
+                              torch.zeros(1, dtype=torch.bool, device=device))
+        empty = torch.empty(0, device=device)
+        flat = cls(
+            test_key=empty, test_input=empty, test_value=empty, test_is_equality=empty, has_equality=False,
+            table=torch.zeros(4 * num_slots, dtype=index_type, device=device), root=empty, distribution=empty,
+            position_tree=empty, tree_group=empty, tree_position=empty, active_trees=[],
+        )
+        flat._set_tests(leaf_key)
+        flat.update(trees, torch.arange(groups * trees_per_group, device=device))
+        return flat
+
+    def update(self, trees: HardTrees, changed_trees: Tensor) -> None:
+        """Rewrite the slots of the trees `changed_trees` [c] (ids g * m + t) from `trees`, which
+        has the layout (G, m, M, K) this table was built for, and re-sort the trees by depth."""
+        groups, trees_per_group, num_nodes = trees.split_input.shape
+        device = trees.split_input.device
+        slot = (changed_trees.unsqueeze(1) * num_nodes + torch.arange(num_nodes, device=device)).view(-1)
+        split_input, threshold, is_equality, left, right = (
+            getattr(trees, name).reshape(-1).index_select(0, slot)
+            for name in ("split_input", "threshold", "is_equality", "left", "right")
+        )
+        tree_start = slot - slot % num_nodes
+        # A leaf's key (input -1 -> 0, +inf, "<=") is test 0's; split thresholds are finite.
+        test = self._number_tests(_test_keys(split_input.clamp_min(0), threshold, is_equality))
+        rows = torch.stack([test, 4 * (tree_start + left), 4 * (tree_start + right), torch.zeros_like(test)], dim=1)
+        self.table.view(-1, 4).index_copy_(0, slot, rows.to(self.table.dtype))
+        self.distribution = trees.distribution.view(-1, trees.distribution.shape[3])
+
+        num_trees = groups * trees_per_group
         tree_depth = trees.tree_depth.reshape(num_trees)
         order = torch.sort(tree_depth, descending=True, stable=True).indices  # position -> tree
-        position = torch.empty_like(order)
-        position[order] = torch.arange(num_trees, device=device)
+        self.position_tree = order
+        self.tree_group = order // trees_per_group
+        self.tree_position = torch.empty_like(order)
+        self.tree_position[order] = torch.arange(num_trees, device=device)
+        self.root = (4 * num_nodes * order).to(self.table.dtype)
         # active_trees[k]: trees deeper than k = T - (trees of depth <= k).
         shallower = torch.cumsum(torch.bincount(tree_depth, minlength=trees.depth + 1), dim=0)
-        active_trees = (num_trees - shallower[: trees.depth]).tolist()
+        self.active_trees = (num_trees - shallower[: trees.depth]).tolist()
 
-        # Used nodes: a tree with s splits uses local ids 0 .. 2s (children take consecutive ids).
-        # Each table is read once, at the used nodes in position order.
-        nodes_used = 1 + 2 * (trees.split_input.reshape(num_trees, num_nodes) >= 0).sum(dim=1)[order]  # [T]
-        tree_start = torch.cumsum(nodes_used, dim=0) - nodes_used  # first packed node of each position
-        packed_tree = torch.arange(num_trees, device=device).repeat_interleave(nodes_used)  # position of each node
-        local = torch.arange(packed_tree.numel(), device=device) - tree_start[packed_tree]
-        source = order[packed_tree] * num_nodes + local  # the node's slot in the [T * M] tables
+    def _set_tests(self, test_key: Tensor) -> None:
+        """Number the tests with keys test_key [U] 0 .. U-1 (the unpacked fields follow)."""
+        self.test_key = test_key
+        value_bits = ((test_key >> 1) & 0xFFFFFFFF).to(torch.int32)  # low 32 bits: the float's pattern
+        self.test_input = test_key >> 34
+        self.test_value = value_bits.view(torch.float32)
+        self.test_is_equality = (test_key & 1).bool()
+        self.has_equality = bool(self.test_is_equality.any())
 
-        def packed(table: Tensor) -> Tensor:
-            return table.reshape(num_trees * num_nodes, *table.shape[3:]).index_select(0, source)
-
-        split_input = packed(trees.split_input)
-        value_bits = float_bits(packed(trees.threshold))
-        is_equality = packed(trees.is_equality)
-        start = tree_start[packed_tree]
-        left, right = packed(trees.left) + start, packed(trees.right) + start
-        is_split = split_input >= 0
-
-        # Test key: input, value bits, kind. Split thresholds are finite, so test 0 (input 0,
-        # +inf, "<="), the leaves' test, is none of theirs.
-        split_key = ((split_input << 34) | ((value_bits & 0xFFFFFFFF) << 1) | is_equality.long())[is_split]
-        split_key, split_test = torch.unique(split_key, return_inverse=True)
-        leaf_key = float_bits(torch.tensor([math.inf], device=device)) << 1
-        test_key = torch.cat([leaf_key, split_key])
-        node_test = torch.zeros_like(split_input).masked_scatter_(is_split, split_test + 1)
-        test_bits = ((test_key >> 1) & 0xFFFFFFFF).to(torch.int32)  # low 32 bits: the float's pattern
-
-        table = torch.stack([node_test, 4 * left, 4 * right, torch.zeros_like(left)], dim=1).reshape(-1)
-        index_type = torch.int32 if table.numel() < 2**31 else torch.int64
-        return cls(
-            test_input=(test_key >> 34).clamp_min(0),
-            test_value=test_bits.view(torch.float32),
-            test_is_equality=(test_key & 1).bool(),
-            has_equality=bool(is_equality.any()),
-            table=table.to(index_type),
-            root=(4 * tree_start).to(index_type),
-            distribution=packed(trees.distribution),
-            position_tree=order,
-            tree_group=order // trees_per_group,
-            tree_position=position,
-            active_trees=active_trees,
-        )
+    def _number_tests(self, keys: Tensor) -> Tensor:
+        """The test number of each key [n], numbering the keys not seen before after the others."""
+        known, position = torch.sort(self.test_key)
+        index = torch.searchsorted(known, keys).clamp_max(known.numel() - 1)
+        found = known.index_select(0, index) == keys
+        if not bool(found.all()):
+            self._set_tests(torch.cat([self.test_key, torch.unique(keys[~found])]))
+            known, position = torch.sort(self.test_key)
+            index = torch.searchsorted(known, keys)
+        return position.index_select(0, index)
 
     def test_outcomes(self, inputs: Tensor) -> Tensor:
         """The outcome of every distinct test for every query, [R, Q, U] bool ("right" is True):
@@ -274,8 +291,9 @@ class FlatForest:
         test_stride] is 1. Returns each walker's leaf node [W]."""
         children = self.table[1:]  # children[a + r] = table[a + 1 + r]
         # The tests' offsets in `outcome`, scaled once per call instead of once per step.
-        test_offset = self.table.to(base.dtype, copy=True)
-        if test_stride != 1:
+        test_offset = self.table
+        if test_stride != 1 or self.table.dtype != base.dtype:
+            test_offset = self.table.to(base.dtype, copy=True)
             test_offset[0::4] *= test_stride
         for count in active_walkers:
             walkers = address[:count]
@@ -283,6 +301,11 @@ class FlatForest:
             goes_right = outcome.index_select(0, test)
             torch.index_select(children, 0, walkers + goes_right, out=walkers)
         return address >> 2
+
+
+def _test_keys(split_input: Tensor, threshold: Tensor, is_equality: Tensor) -> Tensor:
+    """One int64 key per test (input, value, kind): (input << 34) | (value bits << 1) | is_equality."""
+    return (split_input << 34) | ((float_bits(threshold) & 0xFFFFFFFF) << 1) | is_equality.long()
 
 
 @dataclass
@@ -380,9 +403,9 @@ class HardForest(Forest):
         used_rows, group_row = torch.unique(rows, return_inverse=True)
         inputs = inputs.index_select(0, used_rows.to(inputs.device))
         self._check_fit_values(inputs, targets, tree_mask, class_mask)
-        self._flat = None
         samples = targets.shape[1]
         if selected is None:
+            self._flat = None
             self.trees = self._grow(inputs, group_row, targets, tree_mask, class_mask, seeds)
             self._grown_samples = torch.full((groups, self.num_trees), samples, dtype=torch.int64, device=self.device)
             return
@@ -397,7 +420,8 @@ class HardForest(Forest):
                     self.trees.index_select(selected_here), self._grown_samples.index_select(0, selected_here)
                 )
             grown = self._grow(inputs, group_row, targets, tree_mask, class_mask, seeds, regrow, previous)
-            num_nodes = max(num_nodes, grown.num_nodes)
+            if grown.num_nodes > num_nodes:  # with room to spare: a new layout rebuilds the prediction table
+                num_nodes = grown.num_nodes + grown.num_nodes // 4
         kept = self.trees.padded(num_nodes, num_classes)
         if selected.numel() > 0:
             grown = grown.padded(num_nodes, num_classes)
@@ -408,6 +432,10 @@ class HardForest(Forest):
             kept.depth = int(kept.tree_depth.max())
             if self._grown_samples is not None:
                 self._grown_samples[kept_group, tree] = samples
+            if self._flat is not None and kept is self.trees:  # same layout: rewrite the regrown trees only
+                self._flat.update(kept, kept_group * self.num_trees + tree)
+        if kept is not self.trees:
+            self._flat = None  # a new layout (more nodes or classes): rebuilt on the next predict
         self.trees = kept
 
     def _check_fit_shapes(self, inputs, targets, tree_mask, class_mask, seeds, refit, rows) -> tuple[int, int]:
