@@ -5,8 +5,9 @@ m trees each are grown together. The inputs of a Light World model take few dist
 split finding works on histograms of binned inputs:
 
 1. Bin: each input column is ranked by its sorted distinct values (over the rows being fitted),
-   so an input value becomes a small integer bin and "x <= v" becomes "bin <= b". Every
-   (input, bin) that occurs is a cell; an input's cells are consecutive, in value order.
+   so an input value becomes a small integer bin and "x <= v" becomes "bin <= b" (`Binning`; a
+   refit after appended experiences bins only the new ones). Every (input, bin) that occurs is a
+   cell; an input's cells are consecutive, in value order.
 2. Samples: every (tree, experience) pair with `tree_mask` set is one routed sample.
 3. Level loop (the only Python loop, over depth): count classes per node; a node is a leaf when
    it is pure or at `max_depth`; otherwise its samples build a sparse histogram, the occupied
@@ -303,6 +304,64 @@ class FlatForest:
         return address >> 2
 
 
+@dataclass
+class Binning:
+    """The inputs of a fit as value bins: each input's values ranked among its distinct values (over
+    the rows being fitted), so "x <= v" becomes "bin <= b".
+
+    Experiences are numbered sample-major, id = sample * R + row (inputs [R, N, D]), so the
+    experiences appended since a fit take the ids after the old ones and `extended` bins only them.
+    bins [N * R, D] int64; bin_values [D, bins] float32, each input's distinct values ascending,
+    +inf past its last.
+    """
+
+    bins: Tensor
+    bin_values: Tensor
+    num_rows: int
+    samples: int
+
+    @classmethod
+    def of(cls, inputs: Tensor, max_bins: int) -> "Binning":
+        """Bin inputs [R, N, D] (ValueError if one is not finite or an input has > max_bins values)."""
+        num_rows, samples, num_inputs = inputs.shape
+        columns = inputs.transpose(0, 1).reshape(samples * num_rows, num_inputs).float().T.contiguous()  # [D, N * R]
+        _check_finite(columns)
+        if columns.shape[1] == 0:
+            return cls(columns.T.long(), torch.full((num_inputs, 1), math.inf, device=columns.device), num_rows, 0)
+        sorted_values, order = columns.sort(dim=1)  # rows are contiguous: a fast sort per input
+        is_new = torch.ones_like(sorted_values, dtype=torch.bool)
+        is_new[:, 1:] = sorted_values[:, 1:] != sorted_values[:, :-1]
+        rank_sorted = torch.cumsum(is_new, dim=1) - 1
+        num_bins = int(rank_sorted[:, -1].max()) + 1
+        if num_bins > max_bins:
+            raise ValueError(f"an input takes {num_bins} distinct values, more than max_bins={max_bins}")
+        bins = torch.empty_like(rank_sorted).scatter_(1, order, rank_sorted)
+        bin_values = torch.full((num_inputs, num_bins), math.inf, device=columns.device)
+        bin_values.scatter_(1, rank_sorted, sorted_values)
+        return cls(bins.T.contiguous(), bin_values, num_rows, samples)
+
+    def extends_to(self, inputs: Tensor) -> bool:
+        """Whether inputs [R, N', D] could be these inputs with samples appended (same R and D, N' >= N)."""
+        num_rows, samples, num_inputs = inputs.shape
+        return num_rows == self.num_rows and num_inputs == self.bins.shape[1] and samples >= self.samples
+
+    def extended(self, inputs: Tensor, max_bins: int) -> "Binning":
+        """The binning of inputs [R, N', D] whose first N samples are the ones binned here: the new
+        samples' bins are found by search; a value not seen before rebins everything."""
+        new = inputs[:, self.samples :].transpose(0, 1).reshape(-1, inputs.shape[2]).float().T.contiguous()  # [D, n]
+        _check_finite(new)
+        bin_of_new = torch.searchsorted(self.bin_values, new)
+        found = self.bin_values.gather(1, bin_of_new.clamp_max(self.bin_values.shape[1] - 1)) == new
+        if not bool(found.all()):
+            return Binning.of(inputs, max_bins)
+        return Binning(torch.cat([self.bins, bin_of_new.T]), self.bin_values, self.num_rows, inputs.shape[1])
+
+
+def _check_finite(values: Tensor) -> None:
+    if not torch.isfinite(values).all():
+        raise ValueError("inputs must be finite, got NaN or inf")
+
+
 def _test_keys(split_input: Tensor, threshold: Tensor, is_equality: Tensor) -> Tensor:
     """One int64 key per test (input, value, kind): (input << 34) | (value bits << 1) | is_equality."""
     return (split_input << 34) | ((float_bits(threshold) & 0xFFFFFFFF) << 1) | is_equality.long()
@@ -356,6 +415,7 @@ class HardForest(Forest):
         self._flat: FlatForest | None = None  # the prediction table of `trees`, built on first use
         # [G, m] int64: N of the fit that last grew each tree (None: unknown, e.g. after a load).
         self._grown_samples: Tensor | None = None
+        self._binning: Binning | None = None  # the last fit's binned inputs, for appended refits
 
     # ------------------------------------------------------------------ fitting
     def fit(
@@ -400,13 +460,19 @@ class HardForest(Forest):
                 table.index_select(0, selected.to(table.device))
                 for table in (rows, targets, tree_mask, class_mask, seeds, regrow)
             )
-        used_rows, group_row = torch.unique(rows, return_inverse=True)
-        inputs = inputs.index_select(0, used_rows.to(inputs.device))
-        self._check_fit_values(inputs, targets, tree_mask, class_mask)
+        self._check_fit_values(targets, tree_mask, class_mask)
+        inputs = inputs.to(self.device)
+        if appended and self._binning is not None and self._binning.extends_to(inputs):
+            binning, group_row = self._binning.extended(inputs, self.config.max_bins), rows
+        else:  # bin only the rows the grown groups read
+            used_rows, group_row = torch.unique(rows, return_inverse=True)
+            binning = Binning.of(inputs.index_select(0, used_rows.to(inputs.device)), self.config.max_bins)
+        # Kept for the next appended refit when it covers every row.
+        self._binning = binning if binning.num_rows == inputs.shape[0] else None
         samples = targets.shape[1]
         if selected is None:
             self._flat = None
-            self.trees = self._grow(inputs, group_row, targets, tree_mask, class_mask, seeds)
+            self.trees = self._grow(binning, group_row, targets, tree_mask, class_mask, seeds)
             self._grown_samples = torch.full((groups, self.num_trees), samples, dtype=torch.int64, device=self.device)
             return
         assert self.trees is not None  # _check_fit_shapes guarantees it
@@ -419,7 +485,7 @@ class HardForest(Forest):
                 previous = (
                     self.trees.index_select(selected_here), self._grown_samples.index_select(0, selected_here)
                 )
-            grown = self._grow(inputs, group_row, targets, tree_mask, class_mask, seeds, regrow, previous)
+            grown = self._grow(binning, group_row, targets, tree_mask, class_mask, seeds, regrow, previous)
             if grown.num_nodes > num_nodes:  # with room to spare: a new layout rebuilds the prediction table
                 num_nodes = grown.num_nodes + grown.num_nodes // 4
         kept = self.trees.padded(num_nodes, num_classes)
@@ -473,10 +539,8 @@ class HardForest(Forest):
         return groups, num_classes
 
     @staticmethod
-    def _check_fit_values(inputs: Tensor, targets: Tensor, tree_mask: Tensor, class_mask: Tensor) -> None:
-        """ValueError on non-finite inputs or targets outside class_mask (the groups being grown)."""
-        if not torch.isfinite(inputs).all():
-            raise ValueError("inputs must be finite, got NaN or inf")
+    def _check_fit_values(targets: Tensor, tree_mask: Tensor, class_mask: Tensor) -> None:
+        """ValueError on targets outside class_mask (the groups being grown)."""
         num_classes = class_mask.shape[1]
         if targets.shape[1] > 0:
             used = tree_mask.any(dim=1)
@@ -488,12 +552,12 @@ class HardForest(Forest):
                 raise ValueError("targets use a class that class_mask marks as absent")
 
     def _grow(
-        self, inputs: Tensor, group_row: Tensor, targets: Tensor, tree_mask: Tensor, class_mask: Tensor, seeds: Tensor,
+        self, binning: Binning, group_row: Tensor, targets: Tensor, tree_mask: Tensor, class_mask: Tensor, seeds: Tensor,
         regrow: Tensor | None = None,
         previous: tuple[HardTrees, Tensor] | None = None,
     ) -> HardTrees:
-        """Grow all m trees of the g given groups. inputs [r, N, D], group_row [g] (group i's
-        experiences are inputs[group_row[i]]), targets [g, N], tree_mask [g, m, N],
+        """Grow all m trees of the g given groups. binning: the binned inputs [r, N, D], group_row
+        [g] (group i's experiences are input row group_row[i]), targets [g, N], tree_mask [g, m, N],
         class_mask [g, K], seeds [g] -> HardTrees [g, m, M]. regrow [g, m] (optional): grow only
         these trees (the others come out as single leaves, to be discarded). previous (optional):
         the g groups' current trees [g, m, M'] and grown_samples [g, m], the N of the fit that grew
@@ -503,7 +567,6 @@ class HardForest(Forest):
         node that picks its old split keeps its old children (dirty if a new sample reaches them)."""
         config = self.config
         device = self.device
-        inputs = inputs.to(device)
         group_row = group_row.to(device)
         targets = targets.to(device)
         tree_mask = tree_mask.to(device)
@@ -514,7 +577,7 @@ class HardForest(Forest):
         num_classes = class_mask.shape[1]
         num_trees = groups * trees_per_group
 
-        bins, bin_values = self._bin_inputs(inputs)  # [r * N, D], [D, bins]
+        bins, bin_values = binning.bins, binning.bin_values  # [N * r, D], [D, bins]
         num_inputs = bins.shape[1]
         cells = Cells.of(bins, bin_values, num_classes)
         xlogx = torch.arange(samples + 1, dtype=torch.float64, device=device)
@@ -525,7 +588,7 @@ class HardForest(Forest):
         grown_mask = tree_mask if regrow is None else tree_mask & regrow.unsqueeze(2)
         pair_tree, pair_sample = grown_mask.reshape(num_trees, samples).nonzero(as_tuple=True)
         pair_group = pair_tree // trees_per_group
-        pair_row = group_row[pair_group] * samples + pair_sample  # row of `bins`
+        pair_row = pair_sample * binning.num_rows + group_row[pair_group]  # row of `bins`
         pair_target = targets.reshape(-1)[pair_group * samples + pair_sample]
         pair_slot = pair_tree  # index of the sample's node in the current level
         incremental = previous is not None
@@ -652,25 +715,6 @@ class HardForest(Forest):
             if node_tree.numel() > 0:
                 depth += 1
         return self._assemble(records, groups, num_classes, tree_depth, depth)
-
-    def _bin_inputs(self, inputs: Tensor) -> tuple[Tensor, Tensor]:
-        """inputs [r, N, D] -> bin ids [r * N, D] (rank of the value among the column's distinct
-        values) and bin values [D, bins] (+inf past a column's last distinct value)."""
-        groups, samples, num_inputs = inputs.shape
-        columns = inputs.reshape(groups * samples, num_inputs).float().T.contiguous()  # [D, g * N]
-        if columns.shape[1] == 0:
-            return columns.T.long(), torch.full((num_inputs, 1), math.inf, device=columns.device)
-        sorted_values, order = columns.sort(dim=1)  # rows are contiguous: a fast sort per input
-        is_new = torch.ones_like(sorted_values, dtype=torch.bool)
-        is_new[:, 1:] = sorted_values[:, 1:] != sorted_values[:, :-1]
-        rank_sorted = torch.cumsum(is_new, dim=1) - 1
-        num_bins = int(rank_sorted[:, -1].max()) + 1
-        if num_bins > self.config.max_bins:
-            raise ValueError(f"an input takes {num_bins} distinct values, more than max_bins={self.config.max_bins}")
-        bins = torch.empty_like(rank_sorted).scatter_(1, order, rank_sorted)
-        bin_values = torch.full((num_inputs, num_bins), math.inf, device=columns.device)
-        bin_values.scatter_(1, rank_sorted, sorted_values)
-        return bins.T.contiguous(), bin_values
 
     def _prior_distribution(self, targets: Tensor, tree_mask: Tensor, class_mask: Tensor) -> Tensor:
         """The class distribution of each group's experiences in any tree, [g, K] (empty trees
@@ -914,6 +958,7 @@ class HardForest(Forest):
         )
         self._flat = None
         self._grown_samples = None
+        self._binning = None
 
 
 def split_scores(histogram: Tensor, criterion: str = "information_gain", candidate_tests: str = "threshold") -> Tensor:
