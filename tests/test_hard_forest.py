@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from sklearn.tree import DecisionTreeClassifier
 
-from vanir_torch.model.hard import HardForest, HardForestConfig, split_scores
+from vanir_torch.model.hard import Binning, HardForest, HardForestConfig, split_scores
 from vanir_torch.model.random_streams import uniform
 
 
@@ -317,6 +317,24 @@ def test_appended_refit_regrows_the_same_trees_as_a_full_fit(texplore):
     ours, theirs = incremental.trees.padded(nodes, num_classes), full.trees.padded(nodes, num_classes)
     for name in ("split_input", "threshold", "is_equality", "left", "right", "distribution", "tree_depth"):
         assert torch.equal(getattr(ours, name), getattr(theirs, name)), name
+
+
+@pytest.mark.parametrize("new_value", [False, True])
+def test_extending_a_binning_equals_binning_afresh(new_value):
+    generator = torch.Generator().manual_seed(13)
+    inputs = torch.randint(0, 4, (3, 30, 5), generator=generator).float()
+    inputs[:, :, 0] = torch.arange(4).repeat(23)[:30].float()  # every value of input 0 occurs early
+    if new_value:
+        inputs[1, 27, 2] = 2.5  # appended later, between two old values
+    old = Binning.of(inputs[:, :25], max_bins=16)
+    extended, fresh = old.extended(inputs, max_bins=16), Binning.of(inputs, max_bins=16)
+    assert extended.samples == 30 and extended.num_rows == 3
+    assert torch.equal(extended.bins, fresh.bins) and torch.equal(extended.bin_values, fresh.bin_values)
+    # Sample-major ids: experience n of row r is bins row n * R + r.
+    assert torch.equal(fresh.bin_values[2, fresh.bins[27 * 3 + 1, 2]], inputs[1, 27, 2])
+    with pytest.raises(ValueError, match="finite"):
+        inputs[0, 29, 1] = math.nan
+        old.extended(inputs, max_bins=16)
 
 
 @pytest.mark.parametrize("texplore", [False, True])
