@@ -591,6 +591,9 @@ class HardForest(Forest):
         pair_row = pair_sample * binning.num_rows + group_row[pair_group]  # row of `bins`
         pair_target = targets.reshape(-1)[pair_group * samples + pair_sample]
         pair_slot = pair_tree  # index of the sample's node in the current level
+        # The split dropout's hash chain starts with (seed, tree): hashed once per tree, not per node.
+        tree_ids = torch.arange(num_trees, device=device)
+        tree_key = splitmix64(splitmix64(seeds.index_select(0, tree_ids // trees_per_group)) ^ (tree_ids % trees_per_group))
         incremental = previous is not None
         if incremental:
             old_trees, grown_samples = previous
@@ -644,7 +647,7 @@ class HardForest(Forest):
             if candidates.numel() > 0:
                 best_score, best_input, best_bin, best_equality = self._best_splits(
                     candidates, pair_slot, pair_row, pair_target, cells, class_counts,
-                    seeds.index_select(0, node_group), node_tree % trees_per_group, node_path, xlogx,
+                    tree_key.index_select(0, node_tree), node_path, xlogx,
                 )
                 does_split = best_score > config.min_gain + _GAIN_TOLERANCE
                 split_input[candidates] = torch.where(does_split, best_input, -1)
@@ -737,8 +740,7 @@ class HardForest(Forest):
         pair_target: Tensor,
         cells: "Cells",
         class_counts: Tensor,
-        node_seed: Tensor,
-        node_tree_in_group: Tensor,
+        node_tree_key: Tensor,
         node_path: Tensor,
         xlogx: Tensor,
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -778,7 +780,7 @@ class HardForest(Forest):
             score = self._entry_scores(counts, class_counts[nodes], entry_node, entry_cell, cells, xlogx)
             if self.config.split_dropout > 0:
                 dropped = self._dropped(
-                    node_seed[nodes], node_tree_in_group[nodes], node_path[nodes], entry_node, entry_cell, cells, num_tests
+                    node_tree_key[nodes], node_path[nodes], entry_node, entry_cell, cells, num_tests
                 )
                 score = score.masked_fill(dropped, -math.inf)
             results.append(first_max_per_node(score, entry_node, entry_cell, nodes.numel()))
@@ -800,25 +802,29 @@ class HardForest(Forest):
         left_counts = [cumulative[1:] - cumulative.index_select(0, segment_start)]
         if self.config.candidate_tests == "threshold_and_equality":
             left_counts.append(counts)  # x == v_b
+        xlogx = _table_xlogx(xlogx)
+        # The node's own terms once per node, then per entry.
+        size, parent = (term.index_select(0, entry_node) for term in node_terms(node_counts, xlogx))
         node_counts = node_counts.index_select(0, entry_node)  # [E, K]
         return torch.stack(
-            [test_scores(left_count, node_counts, self.config.criterion, _table_xlogx(xlogx)) for left_count in left_counts],
+            [test_scores(left_count, node_counts, size, parent, self.config.criterion, xlogx) for left_count in left_counts],
             dim=1,
         )
 
     def _dropped(
-        self, seed: Tensor, tree: Tensor, path: Tensor, entry_node: Tensor, entry_cell: Tensor, cells: "Cells",
+        self, tree_key: Tensor, path: Tensor, entry_node: Tensor, entry_cell: Tensor, cells: "Cells",
         num_tests: int,
     ) -> Tensor:
         """[E, T] bool: uniform(seed, tree, path, input, value bits, test) < split_dropout at the
         entries (node, cell), hashed key by key (`hash_keys`' chain) so the node part is hashed
-        once per node, the input part once per (node, input)."""
-        state = splitmix64(splitmix64(splitmix64(seed) ^ tree) ^ path)  # [C]
-        input_ids = torch.arange(cells.num_inputs, device=seed.device)
+        once per node, the input part once per (node, input). tree_key [C]: the chain's state after
+        (seed, tree) for each node's tree."""
+        state = splitmix64(tree_key ^ path)  # [C]
+        input_ids = torch.arange(cells.num_inputs, device=path.device)
         state = splitmix64(state.unsqueeze(1) ^ input_ids).view(-1)  # [C * D]
         entry_input = cells.input[entry_cell]
         state = splitmix64(state.index_select(0, entry_node * cells.num_inputs + entry_input) ^ cells.value_key[entry_cell])
-        tests = torch.arange(num_tests, device=seed.device)
+        tests = torch.arange(num_tests, device=path.device)
         state = splitmix64(state.unsqueeze(1) ^ tests)  # [E, T]
         # uniform = (state >>> 11) * 2**-53 < p  <=>  (state >>> 11) < ceil(p * 2**53)
         return shift_right_logical(state, 11) < math.ceil(self.config.split_dropout * 2.0**53)
@@ -993,18 +999,26 @@ def cell_scores(
     if candidate_tests == "threshold_and_equality":
         left_counts.append(histogram)  # counts with x == v_b
     empty_bin = (histogram.sum(dim=2) == 0).unsqueeze(2)
-    scores = [test_scores(left_count, node_counts.unsqueeze(1), criterion, xlogx) for left_count in left_counts]
+    size, parent = (term.unsqueeze(1) for term in node_terms(node_counts, xlogx))
+    scores = [
+        test_scores(left_count, node_counts.unsqueeze(1), size, parent, criterion, xlogx) for left_count in left_counts
+    ]
     return torch.stack(scores, dim=2).masked_fill(empty_bin, -math.inf)
 
 
-def test_scores(left_count: Tensor, node_counts: Tensor, criterion: str, xlogx) -> Tensor:
-    """The score in bits of tests that send `left_count` [..., K] of a node's `node_counts`
-    [..., K] (broadcast) left; -inf for a test that sends every sample left."""
+def node_terms(node_counts: Tensor, xlogx) -> tuple[Tensor, Tensor]:
+    """A node's sample count n and n * H(counts / n) in nats (n log n - sum_k c_k log c_k), from
+    its class counts [..., K]."""
     size = node_counts.sum(dim=-1)
+    return size, xlogx(size) - xlogx(node_counts).sum(dim=-1)
+
+
+def test_scores(left_count: Tensor, node_counts: Tensor, size: Tensor, parent: Tensor, criterion: str, xlogx) -> Tensor:
+    """The score in bits of tests that send `left_count` [..., K] of a node's `node_counts`
+    [..., K] (broadcast) left; size, parent: the node's `node_terms`. -inf for a test that sends
+    every sample left."""
     left_size = left_count.sum(dim=-1)
     right_size = size - left_size
-    # n * H(counts / n) = n log n - sum_k c_k log c_k, in nats.
-    parent = xlogx(size) - xlogx(node_counts).sum(dim=-1)
     children = xlogx(left_size) + xlogx(right_size) - (xlogx(left_count) + xlogx(node_counts - left_count)).sum(dim=-1)
     gain = (parent - children) / size / _LN2
     if criterion == "gain_ratio":
