@@ -211,6 +211,7 @@ class FactoredForestModel(TransitionModel):
         self._stale = torch.zeros(num_trials, num_features, self.config.num_trees, dtype=torch.bool, device=self.device)
         self.num_experiences = 0
         self._fitted = False
+        self._some_tree_empty = True  # until a fit finds every tree with samples (they keep them)
 
     # -------------------------------------------------------------- experience
     def inputs(self) -> Tensor:
@@ -285,8 +286,13 @@ class FactoredForestModel(TransitionModel):
         if isinstance(self.forest, HardForest):  # one copy of a trial's inputs serves its F forests
             # An empty tree predicts its forest's class distribution, which every new experience
             # changes: regrow it with its forest.
-            empty = ~problem[1].any(dim=2) if refit is not None else None
-            regrow = None if refit is None else self._stale.reshape(groups, -1) | empty
+            regrow = None
+            if refit is not None:
+                regrow = self._stale.reshape(groups, -1)
+                if self._some_tree_empty:
+                    empty = ~problem[1].any(dim=2)
+                    self._some_tree_empty = bool(empty.any())
+                    regrow = regrow | empty
             # Experiences are only ever appended, so a regrown tree reuses its unchanged subtrees.
             self.forest.fit(
                 self.inputs(), *problem, refit=refit, rows=self._group_trial, regrow=regrow, appended=refit is not None
@@ -405,6 +411,7 @@ class FactoredForestModel(TransitionModel):
             self._stale = (state["stale"].unsqueeze(2) & changed_trees).to(self.device)
         self.num_experiences = count
         self._fitted = bool(state["fitted"])
+        self._some_tree_empty = True
         self.vocabulary.load_state_dict(state)
         forest_state = {name[len("forest."):]: t for name, t in state.items() if name.startswith("forest.")}
         if self._fitted and forest_state:

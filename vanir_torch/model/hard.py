@@ -460,7 +460,9 @@ class HardForest(Forest):
                 table.index_select(0, selected.to(table.device))
                 for table in (rows, targets, tree_mask, class_mask, seeds, regrow)
             )
-        self._check_fit_values(targets, tree_mask, class_mask)
+        used = tree_mask.any(dim=1)  # [g, N]: the experiences in some tree
+        self._check_fit_values(targets, used, class_mask)
+        prior = self._prior_distribution(targets, used, class_mask)
         inputs = inputs.to(self.device)
         if appended and self._binning is not None and self._binning.extends_to(inputs):
             binning, group_row = self._binning.extended(inputs, self.config.max_bins), rows
@@ -472,7 +474,7 @@ class HardForest(Forest):
         samples = targets.shape[1]
         if selected is None:
             self._flat = None
-            self.trees = self._grow(binning, group_row, targets, tree_mask, class_mask, seeds)
+            self.trees = self._grow(binning, group_row, targets, tree_mask, prior, seeds)
             self._grown_samples = torch.full((groups, self.num_trees), samples, dtype=torch.int64, device=self.device)
             return
         assert self.trees is not None  # _check_fit_shapes guarantees it
@@ -485,7 +487,7 @@ class HardForest(Forest):
                 previous = (
                     self.trees.index_select(selected_here), self._grown_samples.index_select(0, selected_here)
                 )
-            grown = self._grow(binning, group_row, targets, tree_mask, class_mask, seeds, regrow, previous)
+            grown = self._grow(binning, group_row, targets, tree_mask, prior, seeds, regrow, previous)
             if grown.num_nodes > num_nodes:  # with room to spare: a new layout rebuilds the prediction table
                 num_nodes = grown.num_nodes + grown.num_nodes // 4
         kept = self.trees.padded(num_nodes, num_classes)
@@ -539,11 +541,11 @@ class HardForest(Forest):
         return groups, num_classes
 
     @staticmethod
-    def _check_fit_values(targets: Tensor, tree_mask: Tensor, class_mask: Tensor) -> None:
-        """ValueError on targets outside class_mask (the groups being grown)."""
+    def _check_fit_values(targets: Tensor, used: Tensor, class_mask: Tensor) -> None:
+        """ValueError on targets outside class_mask (the groups being grown); used [g, N]: the
+        experiences in some tree."""
         num_classes = class_mask.shape[1]
         if targets.shape[1] > 0:
-            used = tree_mask.any(dim=1)
             bad = used & ((targets < 0) | (targets >= num_classes))
             if bad.any():
                 raise ValueError(f"targets must be class ids in [0, {num_classes}), got {targets[bad][0]}")
@@ -552,13 +554,13 @@ class HardForest(Forest):
                 raise ValueError("targets use a class that class_mask marks as absent")
 
     def _grow(
-        self, binning: Binning, group_row: Tensor, targets: Tensor, tree_mask: Tensor, class_mask: Tensor, seeds: Tensor,
+        self, binning: Binning, group_row: Tensor, targets: Tensor, tree_mask: Tensor, prior: Tensor, seeds: Tensor,
         regrow: Tensor | None = None,
         previous: tuple[HardTrees, Tensor] | None = None,
     ) -> HardTrees:
         """Grow all m trees of the g given groups. binning: the binned inputs [r, N, D], group_row
         [g] (group i's experiences are input row group_row[i]), targets [g, N], tree_mask [g, m, N],
-        class_mask [g, K], seeds [g] -> HardTrees [g, m, M]. regrow [g, m] (optional): grow only
+        prior [g, K] (what a tree without samples predicts), seeds [g] -> HardTrees [g, m, M]. regrow [g, m] (optional): grow only
         these trees (the others come out as single leaves, to be discarded). previous (optional):
         the g groups' current trees [g, m, M'] and grown_samples [g, m], the N of the fit that grew
         each; experiences before it are unchanged. A node whose samples are those it had then (no
@@ -570,11 +572,11 @@ class HardForest(Forest):
         group_row = group_row.to(device)
         targets = targets.to(device)
         tree_mask = tree_mask.to(device)
-        class_mask = class_mask.to(device)
+        prior = prior.to(device)
         seeds = seeds.to(device)
         groups, samples = targets.shape
         trees_per_group = self.num_trees
-        num_classes = class_mask.shape[1]
+        num_classes = prior.shape[1]
         num_trees = groups * trees_per_group
 
         bins, bin_values = binning.bins, binning.bin_values  # [N * r, D], [D, bins]
@@ -582,7 +584,6 @@ class HardForest(Forest):
         cells = Cells.of(bins, bin_values, num_classes)
         xlogx = torch.arange(samples + 1, dtype=torch.float64, device=device)
         xlogx = torch.special.xlogy(xlogx, xlogx)  # c log c of every possible count
-        prior = self._prior_distribution(targets, tree_mask, class_mask)  # [g, K]
 
         # Routed samples: one per (tree, experience) with the tree's mask set.
         grown_mask = tree_mask if regrow is None else tree_mask & regrow.unsqueeze(2)
@@ -719,11 +720,11 @@ class HardForest(Forest):
                 depth += 1
         return self._assemble(records, groups, num_classes, tree_depth, depth)
 
-    def _prior_distribution(self, targets: Tensor, tree_mask: Tensor, class_mask: Tensor) -> Tensor:
-        """The class distribution of each group's experiences in any tree, [g, K] (empty trees
-        predict it); uniform over the existing classes for a group with no experience."""
+    @staticmethod
+    def _prior_distribution(targets: Tensor, used: Tensor, class_mask: Tensor) -> Tensor:
+        """The class distribution of each group's experiences in any tree (used [g, N]), [g, K]
+        (empty trees predict it); uniform over the existing classes for a group with no experience."""
         groups, num_classes = class_mask.shape
-        used = tree_mask.any(dim=1)  # [g, N]
         group_ids = torch.arange(groups, device=targets.device).unsqueeze(1).expand_as(targets)
         counts = torch.bincount(
             (group_ids * num_classes + targets)[used], minlength=groups * num_classes
