@@ -272,7 +272,8 @@ class LearnedModelSimulator:
             cache.states[trial, at], cache.actions[trial, at] = query_states[stored], query_actions[stored]
             cache.mean_probs[trial, at] = mean[miss]
             cache.variance[trial, at], cache.novelty[trial, at] = variance[miss], novelty[miss]
-            slots = cache.table.lookup(keys)
+            # The misses' new slots (-1 where the table was full) next to the hits' old ones.
+            slots = slots.scatter(1, order, torch.where(is_miss, new_slots, slots.gather(1, order)))
             if bool((slots < 0).any()):  # the table is full: answer those directly, uncached
                 direct = self.model.predict(states, actions)
                 return direct.mean(), direct.change_values, self.intrinsic_rewards(states, actions, direct)
