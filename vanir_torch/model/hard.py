@@ -231,7 +231,14 @@ class FlatForest:
         has the layout (G, m, M, K) this table was built for, and re-sort the trees by depth."""
         groups, trees_per_group, num_nodes = trees.split_input.shape
         device = trees.split_input.device
-        slot = (changed_trees.unsqueeze(1) * num_nodes + torch.arange(num_nodes, device=device)).view(-1)
+        # Only the used slots: a tree with s splits uses local ids 0 .. 2s (children take
+        # consecutive ids); the slots past them are never reached.
+        splits = (trees.split_input.reshape(-1, num_nodes).index_select(0, changed_trees) >= 0).sum(dim=1)
+        used = 1 + 2 * splits
+        first = torch.cumsum(used, dim=0) - used
+        tree_of_slot = torch.repeat_interleave(used)
+        local = torch.arange(tree_of_slot.numel(), device=device) - first.index_select(0, tree_of_slot)
+        slot = changed_trees.index_select(0, tree_of_slot) * num_nodes + local
         split_input, threshold, is_equality, left, right = (
             getattr(trees, name).reshape(-1).index_select(0, slot)
             for name in ("split_input", "threshold", "is_equality", "left", "right")
@@ -241,7 +248,7 @@ class FlatForest:
         test = self._number_tests(_test_keys(split_input.clamp_min(0), threshold, is_equality))
         rows = torch.stack([test, 4 * (tree_start + left), 4 * (tree_start + right), torch.zeros_like(test)], dim=1)
         self.table.view(-1, 4).index_copy_(0, slot, rows.to(self.table.dtype))
-        self.distribution = trees.distribution.view(-1, trees.distribution.shape[3])
+        self.distribution = trees.distribution.reshape(-1, trees.distribution.shape[3])  # rebound at every update
 
         num_trees = groups * trees_per_group
         tree_depth = trees.tree_depth.reshape(num_trees)
@@ -291,14 +298,21 @@ class FlatForest:
         are deeper than k); a walker at node a goes right where outcome[base + test(a) *
         test_stride] is 1. Returns each walker's leaf node [W]."""
         children = self.table[1:]  # children[a + r] = table[a + 1 + r]
-        # The tests' offsets in `outcome`, scaled once per call instead of once per step.
-        test_offset = self.table
+        # The tests' offsets in `outcome`: test * test_stride. Scaled in a copy of the table once
+        # per call when the walkers' steps outnumber the table's nodes, else per step.
+        test_offset, step_stride = self.table, 1
         if test_stride != 1 or self.table.dtype != base.dtype:
-            test_offset = self.table.to(base.dtype, copy=True)
-            test_offset[0::4] *= test_stride
+            if sum(active_walkers) >= self.table.numel() // 4:
+                test_offset = self.table.to(base.dtype, copy=True)
+                test_offset[0::4] *= test_stride
+            else:
+                step_stride = test_stride
         for count in active_walkers:
             walkers = address[:count]
-            test = test_offset.index_select(0, walkers).add_(base[:count])
+            test = test_offset.index_select(0, walkers).to(base.dtype)
+            if step_stride != 1:
+                test.mul_(step_stride)
+            test.add_(base[:count])
             goes_right = outcome.index_select(0, test)
             torch.index_select(children, 0, walkers + goes_right, out=walkers)
         return address >> 2
