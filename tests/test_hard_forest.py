@@ -297,7 +297,11 @@ def test_appended_refit_regrows_the_same_trees_as_a_full_fit(texplore):
         incremental.predict(queries)  # builds the prediction table, which the refit then updates
         incremental.fit(inputs[:, :count], targets[:, :count], tree_mask[..., :count], class_mask, seeds,
                         refit=refit, regrow=regrow, appended=True)
-        assert torch.equal(incremental.predict(queries), reference_predict(incremental.trees, queries)), count
+        expected = reference_predict(incremental.trees, queries)  # [G, m, Q, K]
+        assert torch.equal(incremental.predict(queries), expected), count
+        pairs = incremental.predict_pairs(queries.reshape(-1, queries.shape[2]),
+                                          torch.arange(groups).repeat_interleave(queries.shape[1]), torch.arange(groups))
+        assert torch.equal(pairs[:, 0], expected.permute(0, 2, 1, 3).reshape(-1, config.num_trees, num_classes)), count
         # The reference: a full regrowth of the same trees.
         full = HardForest(config)
         full.fit(inputs[:, :count], targets[:, :count], tree_mask[..., :count], class_mask, seeds)
@@ -317,6 +321,36 @@ def test_appended_refit_regrows_the_same_trees_as_a_full_fit(texplore):
     ours, theirs = incremental.trees.padded(nodes, num_classes), full.trees.padded(nodes, num_classes)
     for name in ("split_input", "threshold", "is_equality", "left", "right", "distribution", "tree_depth"):
         assert torch.equal(getattr(ours, name), getattr(theirs, name)), name
+
+
+def test_an_appended_refit_of_no_group_changes_nothing_and_later_refits_still_match():
+    generator = torch.Generator().manual_seed(14)
+    config = HardForestConfig()
+    inputs, targets = random_problem(generator, groups=3, samples=80)
+    tree_mask = torch.rand(3, config.num_trees, 80, generator=generator) < 0.55
+    class_mask, seeds = torch.ones(3, 3, dtype=torch.bool), torch.arange(3)
+    forest = HardForest(config)
+    forest.fit(inputs[:, :60], targets[:, :60], tree_mask[..., :60], class_mask, seeds)
+    before = forest.state_dict()  # a snapshot: later refits must not write into it
+    nothing = torch.zeros(3, dtype=torch.bool)
+    forest.fit(inputs[:, :70], targets[:, :70], tree_mask[..., :70], class_mask, seeds, refit=nothing, appended=True)
+    assert all(torch.equal(before[name], tensor) for name, tensor in forest.state_dict().items())
+    everything = torch.ones(3, dtype=torch.bool)
+    forest.fit(inputs, targets, tree_mask, class_mask, seeds, refit=everything, appended=True)
+    full = HardForest(config)
+    full.fit(inputs, targets, tree_mask, class_mask, seeds)
+    queries = torch.randint(-1, 6, (3, 9, inputs.shape[2]), generator=generator).float()
+    assert torch.equal(forest.predict(queries), full.predict(queries))
+    assert not all(torch.equal(before[name], tensor) for name, tensor in forest.state_dict().items())
+    reloaded = HardForest(config)
+    reloaded.load_state_dict(before)
+    assert torch.equal(reloaded.trees.split_input, before["split_input"])
+    # An appended refit bins the new experiences of every row, so it validates them all.
+    grown = [torch.cat([table, table[..., :1]], dim=-1) for table in (targets, tree_mask)]
+    grown_inputs = torch.cat([inputs, inputs[:, :1]], dim=1)
+    grown_inputs[0, 80, 0] = math.nan  # group 0 is not refitted
+    with pytest.raises(ValueError, match="finite"):
+        forest.fit(grown_inputs, *grown, class_mask, seeds, refit=torch.tensor([False, True, True]), appended=True)
 
 
 @pytest.mark.parametrize("new_value", [False, True])

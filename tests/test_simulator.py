@@ -48,6 +48,33 @@ def test_cached_steps_equal_uncached_steps_through_model_changes(world):
     assert int(cached.cache.table.size.sum()) > 0
 
 
+def test_a_new_pair_lowers_the_cached_novelty_only_where_it_joined_and_the_cache_is_kept(world):
+    model, seen, plain, cached = _simulators(world)
+    generator = torch.Generator().manual_seed(1)
+    states = world.initial_states(2, generator)
+    for _ in range(10):
+        actions = torch.randint(6, (2,), generator=generator)
+        next_states, _ = world.step(states, actions, generator)
+        model.add(states, actions, next_states)
+        seen.add(states, actions)
+        states = next_states
+    model.fit()
+    queries = world.sample_valid_states(2 * 8, generator).reshape(2, 8, 17)
+    query_actions = torch.randint(6, (2, 8), generator=generator)
+    cached.step(queries, query_actions, torch.Generator().manual_seed(0))  # fills both trials' caches
+    cached.on_model_change(torch.tensor([False, True]))  # trial 1's cache is emptied
+    # A new pair (one of the queries, so its novelty drops to 0) joins trial 0's seen set only.
+    new_states = torch.stack([queries[0, 3], states[1]])
+    new_actions = torch.stack([query_actions[0, 3], torch.tensor(0)])
+    is_new = seen.add_many(new_states[:, None], new_actions[:, None], valid=torch.tensor([[True], [False]]))[:, 0]
+    assert is_new.tolist() == [True, False]
+    cached.on_experience(new_states, new_actions, is_new)
+    expected = plain.step(queries, query_actions, torch.Generator().manual_seed(5))
+    got = cached.step(queries, query_actions, torch.Generator().manual_seed(5))
+    assert torch.equal(expected[0], got[0])
+    assert torch.allclose(expected[1], got[1], atol=1e-6)
+
+
 def test_enumerated_simulator_matches_the_exact_distribution(world):
     simulator = EnumeratedSimulator(world, world.task_reward)
     state = world.make_state(room=0, ns=1, ew=1, have_key=False, door_open=False, key=(3, 3))

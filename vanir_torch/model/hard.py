@@ -4,9 +4,9 @@ A group is one independent forest problem (one trial's model of one state featur
 m trees each are grown together. The inputs of a Light World model take few distinct values, so
 split finding works on histograms of binned inputs:
 
-1. Bin: each input column is ranked by its sorted distinct values (over the rows being fitted),
-   so an input value becomes a small integer bin and "x <= v" becomes "bin <= b" (`Binning`; a
-   refit after appended experiences bins only the new ones). Every (input, bin) that occurs is a
+1. Bin: each input column is ranked by its sorted distinct values (over the rows being fitted;
+   every row once appended refits carry the binning over, binning only the new experiences), so
+   an input value becomes a small integer bin and "x <= v" becomes "bin <= b" (`Binning`). Every (input, bin) that occurs is a
    cell; an input's cells are consecutive, in value order.
 2. Samples: every (tree, experience) pair with `tree_mask` set is one routed sample.
 3. Level loop (the only Python loop, over depth): count classes per node; a node is a leaf when
@@ -146,7 +146,7 @@ class HardTrees:
             left=torch.cat([self.left, self_ids], dim=2),
             right=torch.cat([self.right, self_ids], dim=2),
             distribution=distribution,
-            tree_depth=self.tree_depth,
+            tree_depth=self.tree_depth.clone(),
             depth=self.depth,
         )
 
@@ -159,7 +159,8 @@ class HardTrees:
 
     def state_dict(self) -> dict[str, Tensor]:
         """The tables as plain tensors (depth as a 0-d int64 tensor)."""
-        state = {field.name: getattr(self, field.name) for field in fields(self) if field.name != "depth"}
+        # Copies: later refits rewrite the fitted tables in place.
+        state = {field.name: getattr(self, field.name).clone() for field in fields(self) if field.name != "depth"}
         state["depth"] = torch.tensor(self.depth, dtype=torch.int64)
         return state
 
@@ -184,14 +185,16 @@ class FlatForest:
     `table[a + 1 + r]` (an address again). Walkers go in position order, deepest tree first, so
     step k of the gather loop moves only the walkers of the `active_trees[k]` trees deeper than k
     (a prefix, no compaction). The distinct (input, value, kind) tests of the split nodes are
-    numbered in order of first appearance (an update appends new ones and keeps the old numbers);
+    numbered as they first appear (an update appends its new ones and keeps the old numbers; the
+    numbers of tests no tree uses any more stay taken until a rebuild, at most one per distinct
+    (input, value, kind));
     a query's outcome of every test is computed once per call. A leaf's children are itself and
     its test is test 0 (input 0 <= +inf: always "left").
 
     test_key [U] int64: (input << 34) | (value bits << 1) | is_equality of each test;
     test_input [U] int64, test_value [U] float32, test_is_equality [U] bool: the same, unpacked.
     table [4 * T * M]. root [T]: the roots' addresses in position order. distribution [T * M, K]:
-    a view of the trees' distributions. position_tree [T]: the tree g * m + t at each position,
+    the trees' distributions (rebound at every update). position_tree [T]: the tree g * m + t at each position,
     tree_group [T] its group; tree_position [T]: the position of tree g * m + t.
     """
 
@@ -321,7 +324,7 @@ class FlatForest:
 @dataclass
 class Binning:
     """The inputs of a fit as value bins: each input's values ranked among its distinct values (over
-    the rows being fitted), so "x <= v" becomes "bin <= b".
+    the rows binned), so "x <= v" becomes "bin <= b".
 
     Experiences are numbered sample-major, id = sample * R + row (inputs [R, N, D]), so the
     experiences appended since a fit take the ids after the old ones and `extended` bins only them.
@@ -338,7 +341,8 @@ class Binning:
     def of(cls, inputs: Tensor, max_bins: int) -> "Binning":
         """Bin inputs [R, N, D] (ValueError if one is not finite or an input has > max_bins values)."""
         num_rows, samples, num_inputs = inputs.shape
-        columns = inputs.transpose(0, 1).reshape(samples * num_rows, num_inputs).float().T.contiguous()  # [D, N * R]
+        # + 0.0: -0.0 and 0.0 are one value (and one bin value, whichever the rows hold).
+        columns = (inputs.transpose(0, 1).reshape(samples * num_rows, num_inputs).float() + 0.0).T.contiguous()  # [D, N * R]
         _check_finite(columns)
         if columns.shape[1] == 0:
             return cls(columns.T.long(), torch.full((num_inputs, 1), math.inf, device=columns.device), num_rows, 0)
@@ -362,7 +366,7 @@ class Binning:
     def extended(self, inputs: Tensor, max_bins: int) -> "Binning":
         """The binning of inputs [R, N', D] whose first N samples are the ones binned here: the new
         samples' bins are found by search; a value not seen before rebins everything."""
-        new = inputs[:, self.samples :].transpose(0, 1).reshape(-1, inputs.shape[2]).float().T.contiguous()  # [D, n]
+        new = (inputs[:, self.samples :].transpose(0, 1).reshape(-1, inputs.shape[2]).float() + 0.0).T.contiguous()  # [D, n]
         _check_finite(new)
         bin_of_new = torch.searchsorted(self.bin_values, new)
         found = self.bin_values.gather(1, bin_of_new.clamp_max(self.bin_values.shape[1] - 1)) == new
@@ -396,7 +400,6 @@ class Cells:
     value_key: Tensor
     row_cell_class: Tensor
     num_inputs: int
-    num_classes: int
 
     @classmethod
     def of(cls, bins: Tensor, bin_values: Tensor, num_classes: int) -> "Cells":
@@ -414,7 +417,6 @@ class Cells:
             value_key=float_bits(bin_values[cell_input, cell_bin]),
             row_cell_class=row_cell_class,
             num_inputs=num_inputs,
-            num_classes=num_classes,
         )
 
 
@@ -448,7 +450,8 @@ class HardForest(Forest):
 
         rows [G] int64 (optional): group g's experiences are inputs[rows[g]], so inputs is
         [R, N, D] for any R (a trial's features share one copy). Only the selected groups' data
-        is read, so a refit costs what the refitted groups cost. regrow [G, m] bool (optional,
+        is read, so a refit costs what the refitted groups cost (an appended refit also bins and
+        validates the new experiences of the other rows, so that its binning carries over). regrow [G, m] bool (optional,
         with refit): in the refitted groups, only these trees are regrown; the caller vouches
         that the others would come out as they are (their samples did not change). appended (with
         refit): the caller vouches that since the last fit experiences were only appended (the
@@ -477,18 +480,10 @@ class HardForest(Forest):
         used = tree_mask.any(dim=1)  # [g, N]: the experiences in some tree
         self._check_fit_values(targets, used, class_mask)
         prior = self._prior_distribution(targets, used, class_mask)
-        inputs = inputs.to(self.device)
-        if appended and self._binning is not None and self._binning.extends_to(inputs):
-            binning, group_row = self._binning.extended(inputs, self.config.max_bins), rows
-        else:  # bin only the rows the grown groups read
-            used_rows, group_row = torch.unique(rows, return_inverse=True)
-            binning = Binning.of(inputs.index_select(0, used_rows.to(inputs.device)), self.config.max_bins)
-        # Kept for the next appended refit when it covers every row.
-        self._binning = binning if binning.num_rows == inputs.shape[0] else None
         samples = targets.shape[1]
         if selected is None:
             self._flat = None
-            self.trees = self._grow(binning, group_row, targets, tree_mask, prior, seeds)
+            self.trees = self._grow(*self._binned(inputs, rows, appended), targets, tree_mask, prior, seeds)
             self._grown_samples = torch.full((groups, self.num_trees), samples, dtype=torch.int64, device=self.device)
             return
         assert self.trees is not None  # _check_fit_shapes guarantees it
@@ -501,6 +496,7 @@ class HardForest(Forest):
                 previous = (
                     self.trees.index_select(selected_here), self._grown_samples.index_select(0, selected_here)
                 )
+            binning, group_row = self._binned(inputs, rows, appended)
             grown = self._grow(binning, group_row, targets, tree_mask, prior, seeds, regrow, previous)
             if grown.num_nodes > num_nodes:  # with room to spare: a new layout rebuilds the prediction table
                 num_nodes = grown.num_nodes + grown.num_nodes // 4
@@ -519,6 +515,19 @@ class HardForest(Forest):
         if kept is not self.trees:
             self._flat = None  # a new layout (more nodes or classes): rebuilt on the next predict
         self.trees = kept
+
+    def _binned(self, inputs: Tensor, rows: Tensor, appended: bool) -> tuple[Binning, Tensor]:
+        """The binned inputs and each grown group's row in them. An appended refit extends the last
+        fit's binning, which covers every row (so it bins and validates the new experiences of all
+        rows); otherwise only the rows the groups read are binned, and kept if that is all of them."""
+        if appended and self._binning is not None and self._binning.extends_to(inputs):
+            binning, group_row = self._binning.extended(inputs.to(self.device), self.config.max_bins), rows
+        else:
+            used_rows, group_row = torch.unique(rows, return_inverse=True)
+            read = inputs.index_select(0, used_rows.to(inputs.device)).to(self.device)
+            binning = Binning.of(read, self.config.max_bins)
+        self._binning = binning if binning.num_rows == inputs.shape[0] else None
+        return binning, group_row
 
     def _check_fit_shapes(self, inputs, targets, tree_mask, class_mask, seeds, refit, rows) -> tuple[int, int]:
         """ValueError on bad shapes or dtypes (no tensor work); returns G, K."""
@@ -975,7 +984,7 @@ class HardForest(Forest):
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
         """Restore trees saved by `state_dict`."""
         self.trees = None if not state else HardTrees.from_state_dict(
-            {name: tensor.to(self.device) for name, tensor in state.items()}
+            {name: tensor.to(self.device, copy=True) for name, tensor in state.items()}  # refits write in place
         )
         self._flat = None
         self._grown_samples = None
