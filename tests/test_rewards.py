@@ -68,6 +68,23 @@ def test_variance_is_non_negative_and_zero_iff_identical(trees, classes, feature
     assert variance_reward(identical, mask, scale="literal").abs().max().item() < 1e-5
 
 
+def test_variance_of_repeated_rows_equals_each_row_alone():
+    """Distinct (tree distributions, class mask) rows are computed once: the values must be those of
+    every row computed on its own, for repeated and unique rows, and rows that differ only in mask."""
+    generator = torch.Generator().manual_seed(3)
+    pool = torch.randn(4, 5, 3, generator=generator).softmax(-1)  # 4 distinct [m=5, K=3] rows
+    picks = torch.randint(0, 4, (2, 6, 2), generator=generator)  # [B=2, S=6, F=2]
+    probs = pool[picks]
+    mask = torch.tensor([[[True, True, True], [True, True, False]], [[True, True, True], [True, True, True]]])
+    probs[:, :, 1, :, 2] = 0.0  # feature 1's class 2 is padding in trial 0 (and has no mass anywhere)
+    for scale in ("literal", "texplore_code"):
+        batched = variance_reward(probs, mask, scale=scale)
+        for b in range(2):
+            for q in range(6):
+                alone = variance_reward(probs[b : b + 1, q : q + 1], mask[b : b + 1], scale=scale)
+                assert torch.equal(batched[b, q], alone[0, 0]), (scale, b, q)
+
+
 def _novelty(query_states, query_actions, seen_states, seen_actions, scale, feature_range=(4.0, 2.0)):
     return novelty_reward(
         torch.tensor([query_states], dtype=torch.float32),

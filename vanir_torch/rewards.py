@@ -41,11 +41,30 @@ def variance_reward(
     stochastic one). `"literal"`: sum over features and ordered tree pairs (paper eq. 3).
     `"texplore_code"`: per feature the mean over the m(m-1) ordered pairs divided by
     log(1 / probability_floor) (the largest KL the floor allows), then the mean over features.
+
+    A (query, feature)'s term depends only on its m tree distributions and class mask, and a
+    planner's queries land in few distinct leaf combinations (4% of the rows were distinct in a
+    32 x 20 planning run), so each distinct row is computed once (`_distinct_rows`).
     """
     _check_scale(scale)
     if not 0.0 < probability_floor < 1.0:
         raise ValueError(f"probability_floor must be in (0, 1), got {probability_floor}")
-    mask = class_mask[:, None, :, None, :]  # [B, 1, F, 1, K]
+    batch, queries, features, num_trees, num_classes = tree_probs.shape
+    rows = tree_probs.reshape(-1, num_trees, num_classes)
+    row_mask = class_mask[:, None].expand(batch, queries, features, num_classes).reshape(-1, num_classes)
+    first, inverse = _distinct_rows(rows, row_mask)
+    pairwise_kl_sum = _pairwise_kl_sum(rows[first], row_mask[first], probability_floor)
+    pairwise_kl_sum = pairwise_kl_sum.index_select(0, inverse).view(batch, queries, features)
+    if scale == "literal":
+        return pairwise_kl_sum.sum(dim=2)
+    num_pairs = max(num_trees * (num_trees - 1), 1)
+    per_feature = pairwise_kl_sum / (num_pairs * math.log(1.0 / probability_floor))
+    return per_feature.mean(dim=2)
+
+
+def _pairwise_kl_sum(tree_probs: Tensor, class_mask: Tensor, probability_floor: float) -> Tensor:
+    """sum_j sum_k KL(P_j || P_k) of each row: tree_probs [N, m, K], class_mask [N, K] -> [N]."""
+    mask = class_mask[:, None, :]  # [N, 1, K]
     probs = tree_probs.clamp_min(probability_floor).mul_(mask)  # padding classes stay 0
     probs = probs.div_(probs.sum(dim=-1, keepdim=True))
     # KL(P_j || P_k) = sum_c P_j(c) (l_j(c) - l_k(c)) with l_j = log P_j - log P_1 (any common
@@ -53,16 +72,31 @@ def variance_reward(
     # sum_j sum_k KL = sum_c [m sum_j P_j l_j - (sum_j P_j)(sum_k l_k)]. Relative to the first tree
     # the terms are small where trees nearly agree, and exactly 0 where they agree.
     relative = probs.add((~mask).to(probs.dtype)).log_()  # log 1 = 0 on padding classes
-    relative = relative.sub_(relative[:, :, :, :1].clone())
-    num_trees = tree_probs.shape[3]
-    self_term = torch.linalg.vecdot(probs, relative).sum(dim=3)  # [B, S, F]
-    cross_term = torch.linalg.vecdot(probs.sum(dim=3), relative.sum(dim=3))  # [B, S, F]
-    pairwise_kl_sum = (num_trees * self_term - cross_term).clamp_min(0.0)
-    if scale == "literal":
-        return pairwise_kl_sum.sum(dim=2)
-    num_pairs = max(num_trees * (num_trees - 1), 1)
-    per_feature = pairwise_kl_sum / (num_pairs * math.log(1.0 / probability_floor))
-    return per_feature.mean(dim=2)
+    relative = relative.sub_(relative[:, :1].clone())
+    num_trees = tree_probs.shape[1]
+    self_term = torch.linalg.vecdot(probs, relative).sum(dim=1)  # [N]
+    cross_term = torch.linalg.vecdot(probs.sum(dim=1), relative.sum(dim=1))  # [N]
+    return (num_trees * self_term - cross_term).clamp_min(0.0)
+
+
+def _distinct_rows(rows: Tensor, row_mask: Tensor) -> tuple[Tensor, Tensor]:
+    """One representative per distinct (rows [N, m, K], row_mask [N, K]) row: first [U], the
+    first row of each, and inverse [N], each row's representative's position in `first`.
+
+    Rows are grouped by a random projection of their values and mask (one matrix-vector product),
+    then every row is checked against its representative, so a collision (never seen) can only
+    cost the saving: no row is merged with a different one."""
+    count = rows.shape[0]
+    values = torch.cat([rows.reshape(count, -1), row_mask.to(rows.dtype)], dim=1).double()
+    projection = torch.rand(values.shape[1], generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    _, inverse = torch.unique(values @ projection.to(values.device), return_inverse=True)
+    positions = torch.arange(count, device=rows.device)
+    first = torch.full((int(inverse.max()) + 1 if count else 0,), count, dtype=torch.int64, device=rows.device)
+    first = first.scatter_reduce(0, inverse, positions, reduce="amin")
+    representative = first.index_select(0, inverse)
+    if not (torch.equal(rows[representative], rows) and torch.equal(row_mask[representative], row_mask)):
+        return positions, positions
+    return first, inverse
 
 
 def novelty_reward(
