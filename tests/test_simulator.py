@@ -10,7 +10,8 @@ from vanir_torch.rewards import RewardWeights
 from vanir_torch.simulator import EnumeratedSimulator, LearnedModelSimulator, SeenStateActions
 
 
-def _simulators(world, trials=2):
+def _simulators(world, seed, trials=2):
+    """A model and seen set shared by an uncached and a cached simulator, a generator and start states."""
     spec = EnvSpec.of(world)
     model = FactoredForestModel(FactoredModelConfig(max_experiences=200), trials, 17, 6,
                                 spec.feature_low, spec.feature_high, seeds=3)
@@ -20,19 +21,32 @@ def _simulators(world, trials=2):
         model, seen, weights, spec.feature_low, spec.feature_high, external_reward=world.task_reward,
         cache_capacity=capacity,
     )
-    return model, seen, make(0), make(256)
+    generator = torch.Generator().manual_seed(seed)
+    return model, seen, make(0), make(256), generator, world.initial_states(trials, generator)
+
+
+def _random_step(world, model, seen, states, generator):
+    """One random-walk experience per trial, recorded in the model and the seen set; the next states."""
+    actions = torch.randint(6, (2,), generator=generator)
+    next_states, _ = world.step(states, actions, generator)
+    model.add(states, actions, next_states)
+    seen.add(states, actions)
+    return actions, next_states
+
+
+def _assert_steps_agree(plain, cached, queries, query_actions, seed, label=None):
+    """The uncached and cached simulators give the same next states and rewards on one random stream."""
+    expected = plain.step(queries, query_actions, torch.Generator().manual_seed(seed))
+    got = cached.step(queries, query_actions, torch.Generator().manual_seed(seed))
+    assert torch.equal(expected[0], got[0]), label
+    assert torch.allclose(expected[1], got[1], atol=1e-6), label
 
 
 def test_cached_steps_equal_uncached_steps_through_model_changes(world):
-    model, seen, plain, cached = _simulators(world)
-    generator = torch.Generator().manual_seed(0)
-    states = world.initial_states(2, generator)
+    model, seen, plain, cached, generator, states = _simulators(world, seed=0)
     for step in range(40):
         # learn from a random walk, then query both simulators with the same random stream
-        actions = torch.randint(6, (2,), generator=generator)
-        next_states, _ = world.step(states, actions, generator)
-        model.add(states, actions, next_states)
-        seen.add(states, actions)
+        actions, next_states = _random_step(world, model, seen, states, generator)
         changed = model.fit()
         cached.on_model_change(changed)
         cached.on_experience(states, actions)
@@ -40,24 +54,15 @@ def test_cached_steps_equal_uncached_steps_through_model_changes(world):
         queries[:, :4] = states[:, None]  # repeated pairs exercise cache hits
         query_actions = torch.randint(6, (2, 8), generator=generator)
         seed = int(torch.randint(1 << 30, (1,), generator=generator))
-        expected = plain.step(queries, query_actions, torch.Generator().manual_seed(seed))
-        got = cached.step(queries, query_actions, torch.Generator().manual_seed(seed))
-        assert torch.equal(expected[0], got[0]), step
-        assert torch.allclose(expected[1], got[1], atol=1e-6), step
+        _assert_steps_agree(plain, cached, queries, query_actions, seed, step)
         states = next_states
     assert int(cached.cache.table.size.sum()) > 0
 
 
 def test_a_new_pair_lowers_the_cached_novelty_only_where_it_joined_and_the_cache_is_kept(world):
-    model, seen, plain, cached = _simulators(world)
-    generator = torch.Generator().manual_seed(1)
-    states = world.initial_states(2, generator)
+    model, seen, plain, cached, generator, states = _simulators(world, seed=1)
     for _ in range(10):
-        actions = torch.randint(6, (2,), generator=generator)
-        next_states, _ = world.step(states, actions, generator)
-        model.add(states, actions, next_states)
-        seen.add(states, actions)
-        states = next_states
+        _, states = _random_step(world, model, seen, states, generator)
     model.fit()
     queries = world.sample_valid_states(2 * 8, generator).reshape(2, 8, 17)
     query_actions = torch.randint(6, (2, 8), generator=generator)
@@ -69,10 +74,7 @@ def test_a_new_pair_lowers_the_cached_novelty_only_where_it_joined_and_the_cache
     is_new = seen.add_many(new_states[:, None], new_actions[:, None], valid=torch.tensor([[True], [False]]))[:, 0]
     assert is_new.tolist() == [True, False]
     cached.on_experience(new_states, new_actions, is_new)
-    expected = plain.step(queries, query_actions, torch.Generator().manual_seed(5))
-    got = cached.step(queries, query_actions, torch.Generator().manual_seed(5))
-    assert torch.equal(expected[0], got[0])
-    assert torch.allclose(expected[1], got[1], atol=1e-6)
+    _assert_steps_agree(plain, cached, queries, query_actions, seed=5)
 
 
 def test_enumerated_simulator_matches_the_exact_distribution(world):
