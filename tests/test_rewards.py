@@ -83,6 +83,7 @@ def test_variance_of_repeated_rows_equals_each_row_alone():
             for q in range(6):
                 alone = variance_reward(probs[b : b + 1, q : q + 1], mask[b : b + 1], scale=scale)
                 assert torch.equal(batched[b, q], alone[0, 0]), (scale, b, q)
+        assert variance_reward(probs[:, :0], mask, scale=scale).shape == (2, 0)  # no queries
 
 
 def _novelty(query_states, query_actions, seen_states, seen_actions, scale, feature_range=(4.0, 2.0)):

@@ -50,7 +50,7 @@ def variance_reward(
     if not 0.0 < probability_floor < 1.0:
         raise ValueError(f"probability_floor must be in (0, 1), got {probability_floor}")
     batch, queries, features, num_trees, num_classes = tree_probs.shape
-    rows = tree_probs.reshape(-1, num_trees, num_classes)
+    rows = tree_probs.reshape(batch * queries * features, num_trees, num_classes)
     row_mask = class_mask[:, None].expand(batch, queries, features, num_classes).reshape(-1, num_classes)
     first, inverse = _distinct_rows(rows, row_mask)
     pairwise_kl_sum = _pairwise_kl_sum(rows[first], row_mask[first], probability_floor)
@@ -87,11 +87,11 @@ def _distinct_rows(rows: Tensor, row_mask: Tensor) -> tuple[Tensor, Tensor]:
     then every row is checked against its representative, so a collision (never seen) can only
     cost the saving: no row is merged with a different one."""
     count = rows.shape[0]
-    values = torch.cat([rows.reshape(count, -1), row_mask.to(rows.dtype)], dim=1).double()
+    values = torch.cat([rows.reshape(count, rows.shape[1] * rows.shape[2]), row_mask.to(rows.dtype)], dim=1).double()
     projection = torch.rand(values.shape[1], generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-    _, inverse = torch.unique(values @ projection.to(values.device), return_inverse=True)
+    keys, inverse = torch.unique(values @ projection.to(values.device), return_inverse=True)
     positions = torch.arange(count, device=rows.device)
-    first = torch.full((int(inverse.max()) + 1 if count else 0,), count, dtype=torch.int64, device=rows.device)
+    first = torch.full((keys.numel(),), count, dtype=torch.int64, device=rows.device)
     first = first.scatter_reduce(0, inverse, positions, reduce="amin")
     representative = first.index_select(0, inverse)
     if not (torch.equal(rows[representative], rows) and torch.equal(row_mask[representative], row_mask)):
