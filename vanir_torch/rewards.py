@@ -12,6 +12,7 @@ keeps both rewards in [0, 1] so that the coefficients v and n mean the same thin
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -88,8 +89,7 @@ def _distinct_rows(rows: Tensor, row_mask: Tensor) -> tuple[Tensor, Tensor]:
     cost the saving: no row is merged with a different one."""
     count = rows.shape[0]
     values = torch.cat([rows.reshape(count, rows.shape[1] * rows.shape[2]), row_mask.to(rows.dtype)], dim=1).double()
-    projection = torch.rand(values.shape[1], generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-    keys, inverse = torch.unique(values @ projection.to(values.device), return_inverse=True)
+    keys, inverse = torch.unique(values @ _projection(values.shape[1], values.device), return_inverse=True)
     positions = torch.arange(count, device=rows.device)
     first = torch.full((keys.numel(),), count, dtype=torch.int64, device=rows.device)
     first = first.scatter_reduce(0, inverse, positions, reduce="amin")
@@ -97,6 +97,12 @@ def _distinct_rows(rows: Tensor, row_mask: Tensor) -> tuple[Tensor, Tensor]:
     if not (torch.equal(rows[representative], rows) and torch.equal(row_mask[representative], row_mask)):
         return positions, positions
     return first, inverse
+
+
+@functools.lru_cache(maxsize=16)
+def _projection(size: int, device: torch.device) -> Tensor:
+    """A fixed random float64 vector [size] on `device` (made once per size: the planner's hot path)."""
+    return torch.rand(size, generator=torch.Generator().manual_seed(0), dtype=torch.float64).to(device)
 
 
 def novelty_reward(

@@ -6,8 +6,8 @@ split finding works on histograms of binned inputs:
 
 1. Bin: each input column is ranked by its sorted distinct values (over the rows being fitted;
    every row once appended refits carry the binning over, binning only the new experiences), so
-   an input value becomes a small integer bin and "x <= v" becomes "bin <= b" (`Binning`). Every (input, bin) that occurs is a
-   cell; an input's cells are consecutive, in value order.
+   an input value becomes a small integer bin and "x <= v" becomes "bin <= b" (`Binning`). Every
+   (input, bin) that occurs is a cell; an input's cells are consecutive, in value order.
 2. Samples: every (tree, experience) pair with `tree_mask` set is one routed sample.
 3. Level loop (the only Python loop, over depth): count classes per node; a node is a leaf when
    it is pure or at `max_depth`; otherwise its samples build a sparse histogram, the occupied
@@ -185,17 +185,16 @@ class FlatForest:
     `table[a + 1 + r]` (an address again). Walkers go in position order, deepest tree first, so
     step k of the gather loop moves only the walkers of the `active_trees[k]` trees deeper than k
     (a prefix, no compaction). The distinct (input, value, kind) tests of the split nodes are
-    numbered as they first appear (an update appends its new ones and keeps the old numbers; the
-    numbers of tests no tree uses any more stay taken until a rebuild, at most one per distinct
-    (input, value, kind));
-    a query's outcome of every test is computed once per call. A leaf's children are itself and
-    its test is test 0 (input 0 <= +inf: always "left").
+    numbered as they first appear: an update appends its new ones and keeps the old numbers (a
+    number no tree uses any more stays taken until a rebuild; there is at most one per distinct
+    test). A query's outcome of every test is computed once per call. A leaf's children are
+    itself and its test is test 0 (input 0 <= +inf: always "left").
 
     test_key [U] int64: (input << 34) | (value bits << 1) | is_equality of each test;
     test_input [U] int64, test_value [U] float32, test_is_equality [U] bool: the same, unpacked.
     table [4 * T * M]. root [T]: the roots' addresses in position order. distribution [T * M, K]:
-    the trees' distributions (rebound at every update). position_tree [T]: the tree g * m + t at each position,
-    tree_group [T] its group; tree_position [T]: the position of tree g * m + t.
+    the trees' distributions (rebound at every update). position_tree [T]: the tree g * m + t at
+    each position, tree_group [T] its group; tree_position [T]: the position of tree g * m + t.
     """
 
     test_key: Tensor
@@ -341,9 +340,7 @@ class Binning:
     def of(cls, inputs: Tensor, max_bins: int) -> "Binning":
         """Bin inputs [R, N, D] (ValueError if one is not finite or an input has > max_bins values)."""
         num_rows, samples, num_inputs = inputs.shape
-        # + 0.0: -0.0 and 0.0 are one value (and one bin value, whichever the rows hold).
-        columns = (inputs.transpose(0, 1).reshape(samples * num_rows, num_inputs).float() + 0.0).T.contiguous()  # [D, N * R]
-        _check_finite(columns)
+        columns = _sample_major_columns(inputs)
         if columns.shape[1] == 0:
             return cls(columns.T.long(), torch.full((num_inputs, 1), math.inf, device=columns.device), num_rows, 0)
         sorted_values, order = columns.sort(dim=1)  # rows are contiguous: a fast sort per input
@@ -366,8 +363,7 @@ class Binning:
     def extended(self, inputs: Tensor, max_bins: int) -> "Binning":
         """The binning of inputs [R, N', D] whose first N samples are the ones binned here: the new
         samples' bins are found by search; a value not seen before rebins everything."""
-        new = (inputs[:, self.samples :].transpose(0, 1).reshape(-1, inputs.shape[2]).float() + 0.0).T.contiguous()  # [D, n]
-        _check_finite(new)
+        new = _sample_major_columns(inputs[:, self.samples :])
         bin_of_new = torch.searchsorted(self.bin_values, new)
         found = self.bin_values.gather(1, bin_of_new.clamp_max(self.bin_values.shape[1] - 1)) == new
         if not bool(found.all()):
@@ -375,9 +371,15 @@ class Binning:
         return Binning(torch.cat([self.bins, bin_of_new.T]), self.bin_values, self.num_rows, inputs.shape[1])
 
 
-def _check_finite(values: Tensor) -> None:
-    if not torch.isfinite(values).all():
+def _sample_major_columns(inputs: Tensor) -> Tensor:
+    """inputs [R, N, D] -> float32 columns [D, N * R], value n * R + r of column d being
+    inputs[r, n, d]; ValueError if one is not finite."""
+    num_rows, samples, num_inputs = inputs.shape
+    # + 0.0: -0.0 becomes 0.0, so the two zeros are one value.
+    rows = inputs.transpose(0, 1).reshape(samples * num_rows, num_inputs).float() + 0.0
+    if not torch.isfinite(rows).all():
         raise ValueError("inputs must be finite, got NaN or inf")
+    return rows.T.contiguous()  # each input's values contiguous, for its sort
 
 
 def _test_keys(split_input: Tensor, threshold: Tensor, is_equality: Tensor) -> Tensor:
@@ -451,8 +453,8 @@ class HardForest(Forest):
         rows [G] int64 (optional): group g's experiences are inputs[rows[g]], so inputs is
         [R, N, D] for any R (a trial's features share one copy). Only the selected groups' data
         is read, so a refit costs what the refitted groups cost (an appended refit also bins and
-        validates the new experiences of the other rows, so that its binning carries over). regrow [G, m] bool (optional,
-        with refit): in the refitted groups, only these trees are regrown; the caller vouches
+        validates the new experiences of the other rows, so that its binning carries over). regrow
+        [G, m] bool (optional, with refit): in the refitted groups, only these trees are regrown; the caller vouches
         that the others would come out as they are (their samples did not change). appended (with
         refit): the caller vouches that since the last fit experiences were only appended (the
         first N' inputs, targets and tree_mask entries, N' that fit's N, are unchanged); a regrown
@@ -583,13 +585,13 @@ class HardForest(Forest):
     ) -> HardTrees:
         """Grow all m trees of the g given groups. binning: the binned inputs [r, N, D], group_row
         [g] (group i's experiences are input row group_row[i]), targets [g, N], tree_mask [g, m, N],
-        prior [g, K] (what a tree without samples predicts), seeds [g] -> HardTrees [g, m, M]. regrow [g, m] (optional): grow only
-        these trees (the others come out as single leaves, to be discarded). previous (optional):
-        the g groups' current trees [g, m, M'] and grown_samples [g, m], the N of the fit that grew
-        each; experiences before it are unchanged. A node whose samples are those it had then (no
-        sample at or after grown_samples) is clean: its split and distribution are copied from the
-        old tree and its samples are not routed further; only dirty nodes are histogrammed. A dirty
-        node that picks its old split keeps its old children (dirty if a new sample reaches them)."""
+        prior [g, K] (what a tree without samples predicts), seeds [g] -> HardTrees [g, m, M].
+        regrow [g, m] (optional): grow only these trees (the others come out as single leaves, to be
+        discarded). previous (optional): the g groups' current trees [g, m, M'] and grown_samples
+        [g, m], the N of the fit that grew each; experiences before it are unchanged. A node whose samples are
+        those it had then (no sample at or after grown_samples) is clean: its split and distribution are
+        copied from the old tree and its samples are not routed further; only dirty nodes are histogrammed. A
+        dirty node that picks its old split keeps its old children (dirty if a new sample reaches them)."""
         config = self.config
         device = self.device
         group_row = group_row.to(device)
