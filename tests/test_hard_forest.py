@@ -87,6 +87,47 @@ def test_equality_test_is_chosen_when_it_separates_best():
     assert forest.predict(probe)[0, 0, :, 1].tolist() == [1.0, 0.0, 0.0]
 
 
+def dense_root_scores(inputs, targets, num_classes, criterion, candidate_tests):
+    """`split_scores` of one group's root from a dense histogram: [D, values, T], with the values."""
+    values = [torch.unique(inputs[:, column]) for column in range(inputs.shape[1])]
+    num_bins = max(len(column_values) for column_values in values)
+    histogram = torch.zeros(1, inputs.shape[1], num_bins, num_classes, dtype=torch.float64)
+    for column, column_values in enumerate(values):
+        bins = torch.searchsorted(column_values, inputs[:, column].contiguous())
+        histogram[0, column].index_put_((bins, targets), torch.ones(len(targets), dtype=torch.float64), accumulate=True)
+    return split_scores(histogram, criterion, candidate_tests)[0], values
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    seed=st.integers(0, 2**16), samples=st.integers(2, 60), num_values=st.integers(1, 5),
+    num_classes=st.integers(2, 6), texplore=st.booleans(),
+)
+def test_every_root_split_is_a_best_test_of_the_dense_scores(seed, samples, num_values, num_classes, texplore):
+    """The sparse split search (only occupied cells, only possible tests) picks a best test of
+    the dense histogram's scores, and splits exactly when one gains."""
+    generator = torch.Generator().manual_seed(seed)
+    groups = 4
+    inputs = torch.randint(0, num_values, (groups, samples, 3), generator=generator).float()
+    targets = torch.randint(0, num_classes, (groups, samples), generator=generator)
+    targets[1] = targets[1] % 2  # groups with fewer classes than K, and one pure group
+    targets[2] = 0
+    preset = HardForestConfig.texplore_code if texplore else HardForestConfig
+    config = preset(num_trees=1, split_dropout=0.0, min_gain=0.0)
+    trees = fit_forest(config, inputs, targets, num_classes).trees
+    for group in range(groups):
+        scores, values = dense_root_scores(inputs[group], targets[group], num_classes, config.criterion, config.candidate_tests)
+        best = scores.max().item()
+        split_input = trees.split_input[group, 0, 0].item()
+        if best <= 1e-9:
+            assert split_input == -1
+            continue
+        assert split_input >= 0
+        value_bin = torch.searchsorted(values[split_input], trees.threshold[group, 0, 0]).item()
+        test = int(trees.is_equality[group, 0, 0])
+        assert scores[split_input, value_bin, test].item() == pytest.approx(best, abs=1e-12)
+
+
 # ---------------------------------------------------------------- agreement with sklearn
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_one_tree_matches_sklearn_entropy_tree_on_its_training_set(seed):

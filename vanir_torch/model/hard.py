@@ -803,7 +803,9 @@ class HardForest(Forest):
             occupied = histogram.any(dim=1).nonzero().squeeze(1)
             counts = histogram.index_select(0, occupied)  # [E, K]
             entry_node, entry_cell = occupied // num_cells, occupied % num_cells
-            score = self._entry_scores(counts, class_counts[nodes], entry_node, entry_cell, cells, xlogx)
+            score, entry_node, entry_cell = self._entry_scores(
+                counts, class_counts[nodes], entry_node, entry_cell, cells, xlogx
+            )
             if self.config.split_dropout > 0:
                 dropped = self._dropped(
                     node_tree_key[nodes], node_path[nodes], entry_node, entry_cell, cells, num_tests
@@ -815,27 +817,39 @@ class HardForest(Forest):
 
     def _entry_scores(
         self, counts: Tensor, node_counts: Tensor, entry_node: Tensor, entry_cell: Tensor, cells: "Cells", xlogx: Tensor
-    ) -> Tensor:
-        """The scores [E, T] of the tests at the entries (node, cell) with class counts [E, K]
-        (int64; entries in (node, cell) order); node_counts [C, K]; xlogx: the table of c log c."""
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """The scores [E', T] of the possible tests at the entries (node, cell) with class counts
+        [E, K] (int64; entries in (node, cell) order), with those entries' node and cell [E'];
+        node_counts [C, K]; xlogx: the table of c log c.
+
+        An entry whose tests all send every sample left is left out: the last value of an input
+        at a node for "x <= v", an input with one value at the node for "x == v" too. (About a
+        third of the entries near the root, two thirds deeper down.)"""
         # x <= v_b: the sum of the entries of the same node and input up to this one.
         segment = entry_node * cells.num_inputs + cells.input[entry_cell]
         order = torch.arange(segment.numel(), device=segment.device)
         is_first = torch.ones_like(segment, dtype=torch.bool)
         is_first[1:] = segment[1:] != segment[:-1]
+        is_last = torch.ones_like(is_first)
+        is_last[:-1] = is_first[1:]
         segment_start = torch.cummax(torch.where(is_first, order, 0), dim=0).values
         cumulative = torch.nn.functional.pad(counts.cumsum(dim=0), (0, 0, 1, 0))  # [1 + E, K]
-        left_counts = [cumulative[1:] - cumulative.index_select(0, segment_start)]
-        if self.config.candidate_tests == "threshold_and_equality":
-            left_counts.append(counts)  # x == v_b
+        with_equality = self.config.candidate_tests == "threshold_and_equality"
+        possible = ~(is_last & is_first) if with_equality else ~is_last
+        kept = possible.nonzero().squeeze(1)
+        left_counts = [cumulative.index_select(0, kept + 1) - cumulative.index_select(0, segment_start.index_select(0, kept))]
+        if with_equality:
+            left_counts.append(counts.index_select(0, kept))  # x == v_b
+        entry_node, entry_cell = entry_node.index_select(0, kept), entry_cell.index_select(0, kept)
         xlogx = _table_xlogx(xlogx)
         # The node's own terms once per node, then per entry.
         size, parent = (term.index_select(0, entry_node) for term in node_terms(node_counts, xlogx))
-        node_counts = node_counts.index_select(0, entry_node)  # [E, K]
-        return torch.stack(
+        node_counts = node_counts.index_select(0, entry_node)  # [E', K]
+        scores = torch.stack(
             [test_scores(left_count, node_counts, size, parent, self.config.criterion, xlogx) for left_count in left_counts],
             dim=1,
         )
+        return scores, entry_node, entry_cell
 
     def _dropped(
         self, tree_key: Tensor, path: Tensor, entry_node: Tensor, entry_cell: Tensor, cells: "Cells",
