@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from sklearn.tree import DecisionTreeClassifier
 
-from vanir_torch.model.hard import Binning, HardForest, HardForestConfig, split_scores
+from vanir_torch.model.hard import Binning, HardForest, HardForestConfig, compact_classes, split_scores
 from vanir_torch.model.random_streams import uniform
 
 
@@ -126,6 +126,17 @@ def test_every_root_split_is_a_best_test_of_the_dense_scores(seed, samples, num_
         value_bin = torch.searchsorted(values[split_input], trees.threshold[group, 0, 0]).item()
         test = int(trees.is_equality[group, 0, 0])
         assert scores[split_input, value_bin, test].item() == pytest.approx(best, abs=1e-12)
+
+
+def test_compact_classes_renumbers_each_nodes_classes_in_order():
+    node_counts = torch.tensor([[3, 0, 2, 0], [0, 1, 0, 4]])
+    pair_node = torch.tensor([0, 0, 1, 1, 1])
+    pair_target = torch.tensor([0, 2, 1, 3, 3])
+    compact, local_target = compact_classes(node_counts, pair_node, pair_target)
+    assert compact.tolist() == [[3, 2], [1, 4]]
+    assert local_target.tolist() == [0, 1, 0, 1, 1]
+    full = torch.tensor([[1, 2], [2, 1]])  # every class present somewhere: unchanged
+    assert compact_classes(full, pair_node[:2], pair_target[:2] % 2)[0] is full
 
 
 # ---------------------------------------------------------------- agreement with sklearn

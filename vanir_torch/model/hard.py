@@ -393,31 +393,30 @@ class Cells:
     cells of an input consecutive in value order (an input with few values takes few cells).
 
     input, bin, value_key [cells] int64: the cell's input, its bin, the value's bits (for the
-    dropout hash). row_cell_class [rows, D] int32: the cell of each experience row's value of each
-    input, times K (the first of the cell's K class slots in a flat histogram).
+    dropout hash). row_cell [rows, D] int32: the cell of each experience row's value of each input.
     """
 
     input: Tensor
     bin: Tensor
     value_key: Tensor
-    row_cell_class: Tensor
+    row_cell: Tensor
     num_inputs: int
 
     @classmethod
-    def of(cls, bins: Tensor, bin_values: Tensor, num_classes: int) -> "Cells":
+    def of(cls, bins: Tensor, bin_values: Tensor) -> "Cells":
         num_inputs = bin_values.shape[0]
         device = bin_values.device
         bins_per_input = torch.isfinite(bin_values).sum(dim=1).clamp_min(1)  # [D]
         first_cell = torch.cumsum(bins_per_input, dim=0) - bins_per_input
         cell_input = torch.arange(num_inputs, device=device).repeat_interleave(bins_per_input)
         cell_bin = torch.arange(cell_input.numel(), device=device) - first_cell[cell_input]
-        # int32: a chunk's (node, cell, class) ids stay below histogram_budget (< 2**31).
-        row_cell_class = ((bins + first_cell) * num_classes).int()
+        # int32: a chunk's (node, class, cell) ids stay below histogram_budget (< 2**31).
+        row_cell = (bins + first_cell).int()
         return cls(
             input=cell_input,
             bin=cell_bin,
             value_key=float_bits(bin_values[cell_input, cell_bin]),
-            row_cell_class=row_cell_class,
+            row_cell=row_cell,
             num_inputs=num_inputs,
         )
 
@@ -606,7 +605,7 @@ class HardForest(Forest):
 
         bins, bin_values = binning.bins, binning.bin_values  # [N * r, D], [D, bins]
         num_inputs = bins.shape[1]
-        cells = Cells.of(bins, bin_values, num_classes)
+        cells = Cells.of(bins, bin_values)
         xlogx = torch.arange(samples + 1, dtype=torch.float64, device=device)
         xlogx = torch.special.xlogy(xlogx, xlogx)  # c log c of every possible count
 
@@ -774,16 +773,16 @@ class HardForest(Forest):
         score (-inf when no test is possible), input, bin, is_equality. class_counts [nodes, K]
         int64; xlogx: the table of c log c for the counts 0..N."""
         num_cells = cells.input.numel()
-        num_classes = class_counts.shape[1]
         num_tests = 2 if self.config.candidate_tests == "threshold_and_equality" else 1
-        cells_per_node = num_cells * num_classes * (num_tests + 1)
-        chunk = max(1, self.config.histogram_budget // cells_per_node)
 
         position = torch.full((class_counts.shape[0],), -1, dtype=torch.int64, device=candidates.device)
         position[candidates] = torch.arange(candidates.numel(), device=candidates.device)
         pair_position = position.index_select(0, pair_slot)
         kept = (pair_position >= 0).nonzero().squeeze(1)
         pair_position, pair_row, pair_target = (t.index_select(0, kept) for t in (pair_position, pair_row, pair_target))
+        node_counts, pair_target = compact_classes(class_counts.index_select(0, candidates), pair_position, pair_target)
+        num_classes = node_counts.shape[1]
+        chunk = max(1, self.config.histogram_budget // (num_cells * num_classes * (num_tests + 1)))
 
         results = []
         for start in range(0, candidates.numel(), chunk):  # chunks bound memory, usually one
@@ -794,17 +793,18 @@ class HardForest(Forest):
                 in_chunk = (pair_position >= start) & (pair_position < start + nodes.numel())
                 local, rows, targets = pair_position[in_chunk] - start, pair_row[in_chunk], pair_target[in_chunk]
             # Histogram: the class counts of every (node, cell), from one bincount over the
-            # samples' (node, cell, class) slots. Its entries are the (node, cell) pairs with
-            # samples (deep nodes see few values among few samples), in (node, cell) order.
-            sample_slot = (local * (num_cells * num_classes) + targets).to(cells.row_cell_class.dtype)
-            slot = cells.row_cell_class.index_select(0, rows).add_(sample_slot.unsqueeze(1))  # [P, D]
-            histogram = torch.bincount(slot.view(-1), minlength=nodes.numel() * num_cells * num_classes)
-            histogram = histogram.view(-1, num_classes)  # [nodes * cells, K]
+            # samples' (node, class, cell) slots (class-major, so a sample's D slots are its
+            # cells plus one offset). Its entries are the (node, cell) pairs with samples (deep
+            # nodes see few values among few samples), in (node, cell) order.
+            sample_slot = ((local * num_classes + targets) * num_cells).to(cells.row_cell.dtype)
+            slot = cells.row_cell.index_select(0, rows).add_(sample_slot.unsqueeze(1))  # [P, D]
+            histogram = torch.bincount(slot.view(-1), minlength=nodes.numel() * num_classes * num_cells)
+            histogram = histogram.view(-1, num_classes, num_cells).transpose(1, 2).reshape(-1, num_classes)
             occupied = histogram.any(dim=1).nonzero().squeeze(1)
-            counts = histogram.index_select(0, occupied)  # [E, K]
+            counts = histogram.index_select(0, occupied)  # [E, K']
             entry_node, entry_cell = occupied // num_cells, occupied % num_cells
             score, entry_node, entry_cell = self._entry_scores(
-                counts, class_counts[nodes], entry_node, entry_cell, cells, xlogx
+                counts, node_counts[start : start + chunk], entry_node, entry_cell, cells, xlogx
             )
             if self.config.split_dropout > 0:
                 dropped = self._dropped(
@@ -1070,6 +1070,24 @@ def test_scores(left_count: Tensor, node_counts: Tensor, size: Tensor, parent: T
 def _table_xlogx(table: Tensor):
     """c log c of integer counts by lookup in `table` (exactly the values xlogy would give)."""
     return lambda counts: table.index_select(0, counts.reshape(-1)).view(counts.shape)
+
+
+def compact_classes(node_counts: Tensor, pair_node: Tensor, pair_target: Tensor) -> tuple[Tensor, Tensor]:
+    """Each node's classes renumbered in order among those it has samples of, so that the split
+    search works on K' = the most classes any node has instead of K (deep nodes hold 2 or 3 of
+    a feature's change classes). node_counts [C, K], pair_node [P] (each sample's node),
+    pair_target [P] -> node counts [C, K'], the samples' new class ids [P]. Leaving out empty
+    classes changes no score: they add c log c = 0."""
+    num_classes = node_counts.shape[1]
+    present = node_counts > 0
+    level_classes = int(present.sum(dim=1).max()) if node_counts.numel() > 0 else num_classes
+    if level_classes == num_classes:
+        return node_counts, pair_target
+    local_class = present.cumsum(dim=1) - 1  # [C, K]: a present class's rank at its node
+    pair_target = local_class.view(-1).index_select(0, pair_node * num_classes + pair_target)
+    # An absent class adds its count, 0, to some slot.
+    compact = torch.zeros(node_counts.shape[0], level_classes, dtype=node_counts.dtype, device=node_counts.device)
+    return compact.scatter_add_(1, local_class.clamp_min(0), node_counts), pair_target
 
 
 def first_max_per_node(score: Tensor, entry_node: Tensor, entry_cell: Tensor, num_nodes: int) -> tuple[Tensor, ...]:
