@@ -66,7 +66,7 @@ class StateTable:
             found = pending & (stored == codes)
             slots = torch.where(found, index, slots)
             pending = pending & ~found & (stored != EMPTY)
-            if probe % 4 == 3 and not bool(pending.any()):
+            if not bool(pending.any()):  # most queries end at their first or second probe
                 break
         return slots
 
@@ -114,7 +114,7 @@ class StateTable:
             added_here |= won
             pending = pending & ~won & ~(first & ~won)
             offset = offset + (pending & (stored != EMPTY)).long()
-            if step % 4 == 3 and not bool(pending.any()):
+            if not bool(pending.any()):
                 break
         return slots, added_here
 
