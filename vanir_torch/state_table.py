@@ -17,6 +17,7 @@ import torch
 from torch import Tensor
 
 EMPTY = -1
+_NOBODY = torch.iinfo(torch.int64).max  # no query claims the slot
 _MASK63 = (1 << 63) - 1
 
 
@@ -51,6 +52,9 @@ class StateTable:
         self.capacity = capacity
         self.keys = torch.full((num_trials, capacity), EMPTY, dtype=torch.int64, device=device)
         self.size = torch.zeros(num_trials, dtype=torch.int64, device=device)
+        # insert's claims on empty slots, [B, C], `_NOBODY` between inserts: each probe step resets
+        # the entries it touched, so a call costs its queries, not a fill of the whole table.
+        self._claim: Tensor | None = None
 
     def _home(self, codes: Tensor) -> Tensor:
         return _mix64(codes) & (self.capacity - 1)
@@ -89,8 +93,9 @@ class StateTable:
         query_id = torch.arange(num_queries, device=codes.device).expand(batch, num_queries)
         row = torch.arange(batch, device=codes.device)[:, None].expand(batch, num_queries)
         room = (self.capacity // 2 - self.size).clamp_min(0)  # [B] new states each trial may take
-        nobody = torch.iinfo(torch.int64).max
-        claim = torch.full((batch, self.capacity), nobody, dtype=torch.int64, device=codes.device)
+        if self._claim is None:
+            self._claim = torch.full_like(self.keys, _NOBODY)
+        claim = self._claim
         for step in range(2 * self.capacity):
             index = (home + offset) & (self.capacity - 1)
             stored = self.keys.gather(1, index)
@@ -101,9 +106,9 @@ class StateTable:
             # that loses stays put and sees the winner's code next round: its own (found) or
             # another one (probe on).
             wants = pending & (stored == EMPTY)
-            claim.scatter_reduce_(1, index, torch.where(wants, query_id, nobody), "amin")
+            claim.scatter_reduce_(1, index, torch.where(wants, query_id, _NOBODY), "amin")
             first = wants & (claim.gather(1, index) == query_id)
-            claim.scatter_(1, index, torch.full_like(index, nobody))
+            claim.scatter_(1, index, torch.full_like(index, _NOBODY))
             # Each trial takes new states only while it has room (by query id order).
             won = first & (torch.cumsum(first.long(), dim=1) <= room[:, None])
             self.keys[row[won], index[won]] = codes[won]
