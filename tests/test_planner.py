@@ -30,6 +30,24 @@ def test_state_table_insert_then_lookup_finds_every_code_once(codes):
     assert not added_again.any()
 
 
+@settings(max_examples=30, deadline=None)
+@given(first=st.lists(st.integers(0, 60), min_size=1, max_size=40), second=st.lists(st.integers(0, 60), min_size=1, max_size=40),
+       forgotten=st.lists(st.booleans(), min_size=3, max_size=3))
+def test_state_table_forget_empties_exactly_the_forgotten_trials(first, second, forgotten):
+    table = StateTable(3, 64)  # takes at most 32 codes per trial
+    codes = torch.tensor([first, first[::-1], [7] * len(first)])
+    table.insert(codes)
+    table.insert(torch.tensor([second] * 3))
+    before = table.keys.clone()
+    forgotten = torch.tensor(forgotten)
+    table.forget(forgotten)
+    assert (table.keys[forgotten] == -1).all() and (table.size[forgotten] == 0).all()
+    assert torch.equal(table.keys[~forgotten], before[~forgotten])
+    # A forgotten table fills again from empty: the same slots as a fresh table.
+    fresh = StateTable(3, 64)
+    assert torch.equal(table.insert(codes)[0][forgotten], fresh.insert(codes)[0][forgotten])
+
+
 def test_state_table_stops_at_half_full_and_reports_missing_codes():
     table = StateTable(1, 8)
     slots, _ = table.insert(torch.arange(10)[None])

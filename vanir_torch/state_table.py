@@ -52,6 +52,9 @@ class StateTable:
         self.capacity = capacity
         self.keys = torch.full((num_trials, capacity), EMPTY, dtype=torch.int64, device=device)
         self.size = torch.zeros(num_trials, dtype=torch.int64, device=device)
+        # The slots each trial fills, in order ([B, C/2]: a table takes codes only while under
+        # half full), so that `forget` empties those instead of the whole row.
+        self._used = torch.zeros(num_trials, capacity // 2, dtype=torch.int64, device=device)
         # insert's claims on empty slots, [B, C], `_NOBODY` between inserts: each probe step resets
         # the entries it touched, so a call costs its queries, not a fill of the whole table.
         self._claim: Tensor | None = None
@@ -111,7 +114,9 @@ class StateTable:
             claim.scatter_(1, index, torch.full_like(index, _NOBODY))
             # Each trial takes new states only while it has room (by query id order).
             won = first & (torch.cumsum(first.long(), dim=1) <= room[:, None])
-            self.keys[row[won], index[won]] = codes[won]
+            won_row, won_index = row[won], index[won]
+            self.keys[won_row, won_index] = codes[won]
+            self._used[won_row, (self.size[:, None] + torch.cumsum(won.long(), dim=1) - 1)[won]] = won_index
             added = won.sum(dim=1)
             room = room - added
             self.size += added
@@ -125,5 +130,10 @@ class StateTable:
 
     def forget(self, trials: Tensor) -> None:
         """Empty the tables of the trials [B] bool."""
-        self.keys[trials] = EMPTY
+        rows = trials.nonzero().squeeze(1)
+        if rows.numel() > 0:
+            sizes = self.size.index_select(0, rows)
+            used = self._used[:, : int(sizes.max())].index_select(0, rows)
+            in_use = torch.arange(used.shape[1], device=used.device) < sizes[:, None]
+            self.keys[rows[:, None].expand_as(used)[in_use], used[in_use]] = EMPTY
         self.size[trials] = 0
