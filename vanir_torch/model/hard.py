@@ -813,7 +813,7 @@ class HardForest(Forest):
                 score = score.masked_fill(dropped, -math.inf)
             results.append(first_max_per_node(score, entry_node, entry_cell, nodes.numel()))
         best_score, best_cell, best_test = (torch.cat(parts) for parts in zip(*results))
-        return best_score, cells.input[best_cell], cells.bin[best_cell], best_test == 1
+        return best_score, cells.input.index_select(0, best_cell), cells.bin.index_select(0, best_cell), best_test == 1
 
     def _entry_scores(
         self, counts: Tensor, node_counts: Tensor, entry_node: Tensor, entry_cell: Tensor, cells: "Cells", xlogx: Tensor
@@ -826,7 +826,7 @@ class HardForest(Forest):
         at a node for "x <= v", an input with one value at the node for "x == v" too. (About a
         third of the entries near the root, two thirds deeper down.)"""
         # x <= v_b: the sum of the entries of the same node and input up to this one.
-        segment = entry_node * cells.num_inputs + cells.input[entry_cell]
+        segment = entry_node * cells.num_inputs + cells.input.index_select(0, entry_cell)
         order = torch.arange(segment.numel(), device=segment.device)
         is_first = torch.ones_like(segment, dtype=torch.bool)
         is_first[1:] = segment[1:] != segment[:-1]
@@ -862,8 +862,8 @@ class HardForest(Forest):
         state = splitmix64(tree_key ^ path)  # [C]
         input_ids = torch.arange(cells.num_inputs, device=path.device)
         state = splitmix64(state.unsqueeze(1) ^ input_ids).view(-1)  # [C * D]
-        entry_input = cells.input[entry_cell]
-        state = splitmix64(state.index_select(0, entry_node * cells.num_inputs + entry_input) ^ cells.value_key[entry_cell])
+        entry_input, entry_value = (table.index_select(0, entry_cell) for table in (cells.input, cells.value_key))
+        state = splitmix64(state.index_select(0, entry_node * cells.num_inputs + entry_input) ^ entry_value)
         tests = torch.arange(num_tests, device=path.device)
         state = splitmix64(state.unsqueeze(1) ^ tests)  # [E, T]
         # uniform = (state >>> 11) * 2**-53 < p  <=>  (state >>> 11) < ceil(p * 2**53)
