@@ -987,9 +987,10 @@ class HardForest(Forest):
         address = flat.root.index_select(0, walker_position)
         leaf = flat.walk(outcome, address, base, 1, active_walkers)
         # Scatter walker (query, tree) to [Q, G_r * m]: tree g * m + t is the (g mod G_r)-th group of its row.
+        # The leaves are put in output order first, so the distributions are gathered once, in place.
         column = (flat.position_tree % (groups_in_row * trees_per_group)).index_select(0, walker_position)
-        probs = torch.empty(queries * groups_in_row * trees_per_group, flat.distribution.shape[1], device=self.device)
-        probs.index_copy_(0, walker_query * (groups_in_row * trees_per_group) + column, flat.distribution.index_select(0, leaf))
+        leaf = torch.empty_like(leaf).index_copy_(0, walker_query * (groups_in_row * trees_per_group) + column, leaf)
+        probs = flat.distribution.index_select(0, leaf)
         return probs.view(queries, groups_in_row, trees_per_group, flat.distribution.shape[1])
 
     # ------------------------------------------------------------ checkpointing
