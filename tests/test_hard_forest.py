@@ -128,6 +128,40 @@ def test_every_root_split_is_a_best_test_of_the_dense_scores(seed, samples, num_
         assert scores[split_input, value_bin, test].item() == pytest.approx(best, abs=1e-12)
 
 
+@pytest.mark.parametrize("texplore", [False, True])
+@pytest.mark.parametrize("histogram_budget", [1 << 24, 1])  # 1: every level in chunks of one node
+def test_every_split_of_a_tree_is_a_best_test_of_its_samples(texplore, histogram_budget):
+    """At every node, not only the root: the split is a best test of the dense scores of the
+    node's samples, and a leaf is pure or has no test that gains. Two classes no sample has
+    make every level renumber its classes (`compact_classes`)."""
+    generator = torch.Generator().manual_seed(11)
+    inputs, targets = random_problem(generator, groups=3, samples=150, num_classes=4, noise=0.3)
+    preset = HardForestConfig.texplore_code if texplore else HardForestConfig
+    config = preset(num_trees=1, split_dropout=0.0, min_gain=0.0, histogram_budget=histogram_budget)
+    trees = fit_forest(config, inputs, targets, num_classes=6).trees
+    checked = 0
+    for group in range(3):
+        pending = [(0, torch.arange(150))]
+        while pending:
+            node, samples = pending.pop()
+            scores, values = dense_root_scores(inputs[group, samples], targets[group, samples], 6,
+                                               config.criterion, config.candidate_tests)
+            split_input = trees.split_input[group, 0, node].item()
+            if split_input < 0:
+                assert targets[group, samples].unique().numel() == 1 or scores.max().item() <= 1e-9
+                continue
+            threshold = trees.threshold[group, 0, node]
+            test = int(trees.is_equality[group, 0, node])
+            value_bin = torch.searchsorted(values[split_input], threshold).item()
+            assert scores[split_input, value_bin, test].item() == pytest.approx(scores.max().item(), abs=1e-12)
+            column = inputs[group, samples, split_input]
+            goes_right = column != threshold if test else column > threshold
+            pending += [(trees.left[group, 0, node].item(), samples[~goes_right]),
+                        (trees.right[group, 0, node].item(), samples[goes_right])]
+            checked += 1
+    assert checked > 20  # deep trees: the noise makes the groups hard to separate
+
+
 def test_compact_classes_renumbers_each_nodes_classes_in_order():
     node_counts = torch.tensor([[3, 0, 2, 0], [0, 1, 0, 4]])
     pair_node = torch.tensor([0, 0, 1, 1, 1])

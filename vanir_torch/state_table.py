@@ -52,12 +52,12 @@ class StateTable:
         self.capacity = capacity
         self.keys = torch.full((num_trials, capacity), EMPTY, dtype=torch.int64, device=device)
         self.size = torch.zeros(num_trials, dtype=torch.int64, device=device)
-        # The slots each trial fills, in order ([B, C/2]: a table takes codes only while under
+        # The slots each trial filled, in order ([B, C/2]: a table takes codes only while under
         # half full), so that `forget` empties those instead of the whole row.
-        self._used = torch.zeros(num_trials, capacity // 2, dtype=torch.int64, device=device)
+        self._filled_slots = torch.zeros(num_trials, capacity // 2, dtype=torch.int64, device=device)
         # insert's claims on empty slots, [B, C], `_NOBODY` between inserts: each probe step resets
         # the entries it touched, so a call costs its queries, not a fill of the whole table.
-        self._claim: Tensor | None = None
+        self._claim = torch.full_like(self.keys, _NOBODY)
 
     def _home(self, codes: Tensor) -> Tensor:
         return _mix64(codes) & (self.capacity - 1)
@@ -96,10 +96,8 @@ class StateTable:
         query_id = torch.arange(num_queries, device=codes.device).expand(batch, num_queries)
         row = torch.arange(batch, device=codes.device)[:, None].expand(batch, num_queries)
         room = (self.capacity // 2 - self.size).clamp_min(0)  # [B] new states each trial may take
-        if self._claim is None:
-            self._claim = torch.full_like(self.keys, _NOBODY)
         claim = self._claim
-        for step in range(2 * self.capacity):
+        for _ in range(2 * self.capacity):
             index = (home + offset) & (self.capacity - 1)
             stored = self.keys.gather(1, index)
             found = pending & (stored == codes)
@@ -116,7 +114,8 @@ class StateTable:
             won = first & (torch.cumsum(first.long(), dim=1) <= room[:, None])
             won_row, won_index = row[won], index[won]
             self.keys[won_row, won_index] = codes[won]
-            self._used[won_row, (self.size[:, None] + torch.cumsum(won.long(), dim=1) - 1)[won]] = won_index
+            fill_position = self.size[:, None] + torch.cumsum(won.long(), dim=1) - 1  # its place in _filled_slots
+            self._filled_slots[won_row, fill_position[won]] = won_index
             added = won.sum(dim=1)
             room = room - added
             self.size += added
@@ -130,10 +129,11 @@ class StateTable:
 
     def forget(self, trials: Tensor) -> None:
         """Empty the tables of the trials [B] bool."""
+        trials = trials.to(self.size.device)
         rows = trials.nonzero().squeeze(1)
         if rows.numel() > 0:
             sizes = self.size.index_select(0, rows)
-            used = self._used[:, : int(sizes.max())].index_select(0, rows)
-            in_use = torch.arange(used.shape[1], device=used.device) < sizes[:, None]
-            self.keys[rows[:, None].expand_as(used)[in_use], used[in_use]] = EMPTY
+            filled = self._filled_slots[:, : int(sizes.max())].index_select(0, rows)
+            is_filled = torch.arange(filled.shape[1], device=filled.device) < sizes[:, None]
+            self.keys[rows[:, None].expand_as(filled)[is_filled], filled[is_filled]] = EMPTY
         self.size[trials] = 0

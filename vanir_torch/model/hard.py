@@ -781,8 +781,8 @@ class HardForest(Forest):
         kept = (pair_position >= 0).nonzero().squeeze(1)
         pair_position, pair_row, pair_target = (t.index_select(0, kept) for t in (pair_position, pair_row, pair_target))
         node_counts, pair_target = compact_classes(class_counts.index_select(0, candidates), pair_position, pair_target)
-        num_classes = node_counts.shape[1]
-        chunk = max(1, self.config.histogram_budget // (num_cells * num_classes * (num_tests + 1)))
+        level_classes = node_counts.shape[1]  # K'
+        chunk = max(1, self.config.histogram_budget // (num_cells * level_classes * (num_tests + 1)))
 
         results = []
         for start in range(0, candidates.numel(), chunk):  # chunks bound memory, usually one
@@ -796,10 +796,10 @@ class HardForest(Forest):
             # samples' (node, class, cell) slots (class-major, so a sample's D slots are its
             # cells plus one offset). Its entries are the (node, cell) pairs with samples (deep
             # nodes see few values among few samples), in (node, cell) order.
-            sample_slot = ((local * num_classes + targets) * num_cells).to(cells.row_cell.dtype)
+            sample_slot = ((local * level_classes + targets) * num_cells).to(cells.row_cell.dtype)
             slot = cells.row_cell.index_select(0, rows).add_(sample_slot.unsqueeze(1))  # [P, D]
-            histogram = torch.bincount(slot.view(-1), minlength=nodes.numel() * num_classes * num_cells)
-            histogram = histogram.view(-1, num_classes, num_cells).transpose(1, 2).reshape(-1, num_classes)
+            histogram = torch.bincount(slot.view(-1), minlength=nodes.numel() * level_classes * num_cells)
+            histogram = histogram.view(-1, level_classes, num_cells).transpose(1, 2).reshape(-1, level_classes)
             occupied = histogram.any(dim=1).nonzero().squeeze(1)
             counts = histogram.index_select(0, occupied)  # [E, K']
             entry_node, entry_cell = occupied // num_cells, occupied % num_cells
@@ -987,7 +987,7 @@ class HardForest(Forest):
         address = flat.root.index_select(0, walker_position)
         leaf = flat.walk(outcome, address, base, 1, active_walkers)
         # Scatter walker (query, tree) to [Q, G_r * m]: tree g * m + t is the (g mod G_r)-th group of its row.
-        # The leaves are put in output order first, so the distributions are gathered once, in place.
+        # The leaves are put in output order first, so their distributions are gathered once, in that order.
         column = (flat.position_tree % (groups_in_row * trees_per_group)).index_select(0, walker_position)
         leaf = torch.empty_like(leaf).index_copy_(0, walker_query * (groups_in_row * trees_per_group) + column, leaf)
         probs = flat.distribution.index_select(0, leaf)
@@ -1077,11 +1077,15 @@ def compact_classes(node_counts: Tensor, pair_node: Tensor, pair_target: Tensor)
     """Each node's classes renumbered in order among those it has samples of, so that the split
     search works on K' = the most classes any node has instead of K (deep nodes hold 2 or 3 of
     a feature's change classes). node_counts [C, K], pair_node [P] (each sample's node),
-    pair_target [P] -> node counts [C, K'], the samples' new class ids [P]. Leaving out empty
-    classes changes no score: they add c log c = 0."""
+    pair_target [P] -> node counts [C, K'], the samples' new class ids [P] (C >= 1).
+
+    Leaving out empty classes changes no score mathematically (they add c log c = 0); the float
+    sums over the shorter class axis may group their terms differently, which could only break an
+    exact tie between tests another way (the trees came out bit-identical in the checks of
+    docs/model.md)."""
     num_classes = node_counts.shape[1]
     present = node_counts > 0
-    level_classes = int(present.sum(dim=1).max()) if node_counts.numel() > 0 else num_classes
+    level_classes = int(present.sum(dim=1).max())  # one host sync per level
     if level_classes == num_classes:
         return node_counts, pair_target
     local_class = present.cumsum(dim=1) - 1  # [C, K]: a present class's rank at its node
