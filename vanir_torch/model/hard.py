@@ -799,10 +799,12 @@ class HardForest(Forest):
             sample_slot = ((local * level_classes + targets) * num_cells).to(cells.row_cell.dtype)
             slot = cells.row_cell.index_select(0, rows).add_(sample_slot.unsqueeze(1))  # [P, D]
             histogram = torch.bincount(slot.view(-1), minlength=nodes.numel() * level_classes * num_cells)
-            histogram = histogram.view(-1, level_classes, num_cells).transpose(1, 2).reshape(-1, level_classes)
-            occupied = histogram.any(dim=1).nonzero().squeeze(1)
-            counts = histogram.index_select(0, occupied)  # [E, K']
+            occupied = histogram.view(-1, level_classes, num_cells).any(dim=1).view(-1).nonzero().squeeze(1)
             entry_node, entry_cell = occupied // num_cells, occupied % num_cells
+            # Each entry's K' counts, read in place (a transposed copy would cost the whole histogram).
+            first_class = entry_node * (level_classes * num_cells) + entry_cell
+            class_offsets = torch.arange(level_classes, device=first_class.device) * num_cells
+            counts = histogram.index_select(0, (first_class[:, None] + class_offsets).view(-1)).view(-1, level_classes)
             score, entry_node, entry_cell = self._entry_scores(
                 counts, node_counts[start : start + chunk], entry_node, entry_cell, cells, xlogx
             )
