@@ -821,12 +821,12 @@ class HardForest(Forest):
         self, counts: Tensor, node_counts: Tensor, entry_node: Tensor, entry_cell: Tensor, cells: "Cells", xlogx: Tensor
     ) -> tuple[Tensor, Tensor, Tensor]:
         """The scores [E', T] of the possible tests at the entries (node, cell) with class counts
-        [E, K] (int64; entries in (node, cell) order), with those entries' node and cell [E'];
-        node_counts [C, K]; xlogx: the table of c log c.
+        [E, K'] (int64; entries in (node, cell) order), with those entries' node and cell [E'];
+        node_counts [C, K']; xlogx: the table of c log c.
 
         An entry whose tests all send every sample left is left out: the last value of an input
-        at a node for "x <= v", an input with one value at the node for "x == v" too. (About a
-        third of the entries near the root, two thirds deeper down.)"""
+        at a node for "x <= v", an input with one value at the node for "x == v" too (a quarter
+        of the entries at the root, two thirds at depth 8, in a Light World agent's refits)."""
         # x <= v_b: the sum of the entries of the same node and input up to this one.
         segment = entry_node * cells.num_inputs + cells.input.index_select(0, entry_cell)
         order = torch.arange(segment.numel(), device=segment.device)
