@@ -647,20 +647,15 @@ class HardForest(Forest):
             class_counts = torch.bincount(
                 pair_slot * num_classes + pair_target, minlength=num_level_nodes * num_classes
             ).view(num_level_nodes, num_classes)
-            node_size = class_counts.sum(dim=1)
-            node_group = node_tree // trees_per_group
-            node_prior = prior.index_select(0, node_group)
-            distribution = torch.where(
-                node_size.unsqueeze(1) > 0, class_counts.double() / node_size.clamp_min(1).double().unsqueeze(1), node_prior
-            )
             splittable = ((class_counts > 0).sum(dim=1) > 1) & (depth < config.max_depth)
+            # Where a node's distribution comes from: its class counts, or (a clean node) its old
+            # node's slot; computed for all levels at once after the loop.
+            old_source = torch.full_like(node_tree, -1)
             if incremental:  # a clean node keeps its old split and distribution (elementwise, no masks)
                 splittable &= node_dirty
                 clean = ~node_dirty
                 old_slot = node_tree * old_nodes + node_old.clamp_min(0)
-                old_here = old_distribution.index_select(0, old_slot).double()
-                old_here = torch.nn.functional.pad(old_here, (0, num_classes - old_here.shape[1]))
-                distribution = torch.where(clean.unsqueeze(1), old_here, distribution)
+                old_source = torch.where(clean, old_slot, -1)
                 old_split_here = old_split_input.index_select(0, old_slot)
                 old_equality_here = old_is_equality.index_select(0, old_slot)
                 old_threshold_here = old_threshold.index_select(0, old_slot).double()
@@ -693,7 +688,8 @@ class HardForest(Forest):
             left_local = torch.where(is_split, left_local, node_local)
             right_local = torch.where(is_split, left_local + 1, node_local)
             threshold = torch.where(
-                is_split, bin_values[split_input.clamp_min(0), split_bin], torch.full_like(distribution[:, 0], math.inf)
+                is_split, bin_values[split_input.clamp_min(0), split_bin],
+                torch.full((num_level_nodes,), math.inf, dtype=torch.float64, device=device),
             )
             if incremental:
                 threshold = torch.where(clean, old_threshold_here, threshold)
@@ -708,7 +704,8 @@ class HardForest(Forest):
                 left_old = torch.where(same_split, old_left.index_select(0, old_slot), -1)
                 right_old = torch.where(same_split, old_right.index_select(0, old_slot), -1)
             records.append(
-                (node_tree, node_local, split_input, threshold, split_is_equality, left_local, right_local, distribution)
+                (node_tree, node_local, split_input, threshold, split_is_equality, left_local, right_local, class_counts,
+                 old_source)
             )
 
             # Route the samples of split nodes to their children; samples at leaves are done.
@@ -742,7 +739,20 @@ class HardForest(Forest):
                 )
             if node_tree.numel() > 0:
                 depth += 1
-        return self._assemble(records, groups, num_classes, tree_depth, depth)
+        tree, local, split_input, threshold, is_equality, left, right, class_counts, old_source = (
+            torch.cat(parts) for parts in zip(*records)
+        )
+        node_size = class_counts.sum(dim=1, keepdim=True)
+        distribution = torch.where(
+            node_size > 0, class_counts.double() / node_size.clamp_min(1).double(),
+            prior.index_select(0, tree // trees_per_group),
+        )
+        if incremental:
+            old_here = old_distribution.index_select(0, old_source.clamp_min(0)).double()
+            old_here = torch.nn.functional.pad(old_here, (0, num_classes - old_here.shape[1]))
+            distribution = torch.where((old_source >= 0).unsqueeze(1), old_here, distribution)
+        nodes = (tree, local, split_input, threshold, is_equality, left, right, distribution)
+        return self._assemble(nodes, groups, num_classes, tree_depth, depth)
 
     @staticmethod
     def _prior_distribution(targets: Tensor, used: Tensor, class_mask: Tensor) -> Tensor:
@@ -872,12 +882,11 @@ class HardForest(Forest):
         return shift_right_logical(state, 11) < math.ceil(self.config.split_dropout * 2.0**53)
 
     def _assemble(
-        self, records: list[tuple[Tensor, ...]], groups: int, num_classes: int, tree_depth: Tensor, depth: int
+        self, nodes: tuple[Tensor, ...], groups: int, num_classes: int, tree_depth: Tensor, depth: int
     ) -> HardTrees:
-        """Scatter the per-level node records into the flat [g, m, M] tables."""
-        tree, local, split_input, threshold, is_equality, left, right, distribution = (
-            torch.cat(parts) for parts in zip(*records)
-        )
+        """Scatter the grown nodes (tree, local id, split input, threshold, is_equality, left,
+        right, distribution, one entry per node) into the flat [g, m, M] tables."""
+        tree, local, split_input, threshold, is_equality, left, right, distribution = nodes
         num_trees = groups * self.num_trees
         num_nodes = int(local.max()) + 1
         device = tree.device
