@@ -742,15 +742,10 @@ class HardForest(Forest):
         tree, local, split_input, threshold, is_equality, left, right, class_counts, old_source = (
             torch.cat(parts) for parts in zip(*records)
         )
-        node_size = class_counts.sum(dim=1, keepdim=True)
-        distribution = torch.where(
-            node_size > 0, class_counts.double() / node_size.clamp_min(1).double(),
-            prior.index_select(0, tree // trees_per_group),
+        distribution = _node_distributions(
+            class_counts, prior.index_select(0, tree // trees_per_group), old_source,
+            old_distribution if incremental else None,
         )
-        if incremental:
-            old_here = old_distribution.index_select(0, old_source.clamp_min(0)).double()
-            old_here = torch.nn.functional.pad(old_here, (0, num_classes - old_here.shape[1]))
-            distribution = torch.where((old_source >= 0).unsqueeze(1), old_here, distribution)
         nodes = (tree, local, split_input, threshold, is_equality, left, right, distribution)
         return self._assemble(nodes, groups, num_classes, tree_depth, depth)
 
@@ -1082,6 +1077,21 @@ def test_scores(left_count: Tensor, node_counts: Tensor, size: Tensor, parent: T
 def _table_xlogx(table: Tensor):
     """c log c of integer counts by lookup in `table` (exactly the values xlogy would give)."""
     return lambda counts: table.index_select(0, counts.reshape(-1)).view(counts.shape)
+
+
+def _node_distributions(
+    class_counts: Tensor, node_prior: Tensor, old_source: Tensor, old_distribution: Tensor | None
+) -> Tensor:
+    """Each grown node's class distribution [n, K] float64: that of its samples (class_counts
+    [n, K]), its group's prior [n, K] when it has none, or, where old_source [n] >= 0 (a clean
+    node of an appended refit), its old node's row of old_distribution [old slots, K_old]."""
+    node_size = class_counts.sum(dim=1, keepdim=True)
+    distribution = torch.where(node_size > 0, class_counts.double() / node_size.clamp_min(1).double(), node_prior)
+    if old_distribution is None:
+        return distribution
+    old_here = old_distribution.index_select(0, old_source.clamp_min(0)).double()
+    old_here = torch.nn.functional.pad(old_here, (0, class_counts.shape[1] - old_here.shape[1]))
+    return torch.where((old_source >= 0).unsqueeze(1), old_here, distribution)
 
 
 def compact_classes(node_counts: Tensor, pair_node: Tensor, pair_target: Tensor) -> tuple[Tensor, Tensor]:
