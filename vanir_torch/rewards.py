@@ -54,7 +54,7 @@ def variance_reward(
     rows = tree_probs.reshape(batch * queries * features, num_trees, num_classes)
     row_mask = class_mask[:, None].expand(batch, queries, features, num_classes).reshape(-1, num_classes)
     first, inverse = _distinct_rows(rows, row_mask)
-    pairwise_kl_sum = _pairwise_kl_sum(rows[first], row_mask[first], probability_floor)
+    pairwise_kl_sum = _pairwise_kl_sum(rows.index_select(0, first), row_mask.index_select(0, first), probability_floor)
     pairwise_kl_sum = pairwise_kl_sum.index_select(0, inverse).view(batch, queries, features)
     if scale == "literal":
         return pairwise_kl_sum.sum(dim=2)
@@ -94,7 +94,8 @@ def _distinct_rows(rows: Tensor, row_mask: Tensor) -> tuple[Tensor, Tensor]:
     first = torch.full((keys.numel(),), count, dtype=torch.int64, device=rows.device)
     first = first.scatter_reduce(0, inverse, positions, reduce="amin")
     representative = first.index_select(0, inverse)
-    if not (torch.equal(rows[representative], rows) and torch.equal(row_mask[representative], row_mask)):
+    same = torch.equal(rows.index_select(0, representative), rows)
+    if not (same and torch.equal(row_mask.index_select(0, representative), row_mask)):
         return positions, positions
     return first, inverse
 
