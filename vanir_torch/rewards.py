@@ -94,8 +94,10 @@ def _distinct_rows(rows: Tensor, row_mask: Tensor) -> tuple[Tensor, Tensor]:
     first = torch.full((keys.numel(),), count, dtype=torch.int64, device=rows.device)
     first = first.scatter_reduce(0, inverse, positions, reduce="amin")
     representative = first.index_select(0, inverse)
-    same = torch.equal(rows.index_select(0, representative), rows)
-    if not (same and torch.equal(row_mask.index_select(0, representative), row_mask)):
+    if not (
+        torch.equal(rows.index_select(0, representative), rows)
+        and torch.equal(row_mask.index_select(0, representative), row_mask)
+    ):
         return positions, positions
     return first, inverse
 

@@ -1024,33 +1024,18 @@ def split_scores(histogram: Tensor, criterion: str = "information_gain", candida
     "information_gain": H(node) - n_L/n H(left) - n_R/n H(right); "gain_ratio": that gain divided
     by the split information H(n_L/n, n_R/n).
     """
-    nodes, num_inputs, num_bins, num_classes = histogram.shape
-    cells = histogram.reshape(nodes, num_inputs * num_bins, num_classes)
-    start = torch.arange(num_inputs, device=histogram.device).repeat_interleave(num_bins) * num_bins
-    scores = cell_scores(
-        cells, histogram[:, 0].sum(dim=1), start, criterion, candidate_tests,
-        lambda values: torch.special.xlogy(values, values),
-    )
-    return scores.view(nodes, num_inputs, num_bins, -1)
-
-
-def cell_scores(
-    histogram: Tensor, node_counts: Tensor, start: Tensor, criterion: str, candidate_tests: str, xlogx
-) -> Tensor:
-    """`split_scores` on a flat cell layout: histogram [C, cells, K] where the cells of one
-    input are consecutive (its bins in value order), node_counts [C, K] (the class counts of
-    each node), start [cells] (the first cell of each cell's input), xlogx(counts) = c log c
-    elementwise. Returns [C, cells, T]; -inf where the bin has no sample."""
-    cumulative = torch.nn.functional.pad(histogram.cumsum(dim=1), (0, 0, 1, 0))  # [C, 1 + cells, K]
-    left_counts = [cumulative[:, 1:] - cumulative.index_select(1, start)]  # counts with x <= v_b
+    # The dense reference of the sparse search in `HardForest._entry_scores` (tests compare them).
+    xlogx = lambda values: torch.special.xlogy(values, values)  # noqa: E731
+    left_counts = [histogram.cumsum(dim=2)]  # counts with x <= v_b, per input
     if candidate_tests == "threshold_and_equality":
         left_counts.append(histogram)  # counts with x == v_b
-    empty_bin = (histogram.sum(dim=2) == 0).unsqueeze(2)
-    size, parent = (term.unsqueeze(1) for term in node_terms(node_counts, xlogx))
+    node_counts = histogram[:, 0].sum(dim=1)  # [C, K]
+    size, parent = (term[:, None, None] for term in node_terms(node_counts, xlogx))
     scores = [
-        test_scores(left_count, node_counts.unsqueeze(1), size, parent, criterion, xlogx) for left_count in left_counts
+        test_scores(left_count, node_counts[:, None, None], size, parent, criterion, xlogx) for left_count in left_counts
     ]
-    return torch.stack(scores, dim=2).masked_fill(empty_bin, -math.inf)
+    empty_bin = (histogram.sum(dim=3) == 0).unsqueeze(3)
+    return torch.stack(scores, dim=3).masked_fill(empty_bin, -math.inf)
 
 
 def node_terms(node_counts: Tensor, xlogx) -> tuple[Tensor, Tensor]:
