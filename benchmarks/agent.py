@@ -2,12 +2,17 @@
 
     python benchmarks/agent.py                      # B=1 and B=30, 1000 steps, 32 rollouts x depth 20
     python benchmarks/agent.py --trials 30 --steps 200 --budgets 32x20 8x8
+    python benchmarks/agent.py --trials 30 --processes 1 2    # also the 30 trials as 2 batches of 15 at once
 
-Each (budget, batch size) runs in its own process (so peak memory is its own). Printed per run: the
-planning budget (rollouts x depth per step), total wall time, seconds in planning (UCT + model queries), in the intrinsic rewards (part of
-planning), in the model refit, peak resident memory, and the mean step time in three windows of the
-run (how a step's cost grows with the number of experiences). For comparison: the authors' C++ needs
-about 100 s and 10-17 GB for ONE 1000-step trial at its default 10 Hz.
+Each (budget, batch size) runs in its own process (so peak memory is its own). With P processes, the
+B trials run as P batches in P processes at the same time (`--set trial_batches=P` with
+`--processes P` in `vanir_torch.train`): the wall time is the slowest batch's, the memory the sum of
+their peaks, the other columns a batch's mean. Printed per run: the planning budget (rollouts x
+depth per step), total wall time, seconds in planning (UCT + model queries), in the intrinsic
+rewards (part of planning), in the model refit, peak resident memory, and the mean step time in
+three windows of the run (how a step's cost grows with the number of experiences). For
+comparison: the authors' C++ needs about 100 s and 10-17 GB for ONE 1000-step trial at its default
+10 Hz.
 """
 
 from __future__ import annotations
@@ -76,11 +81,37 @@ def measure(trials: int, steps: int, simulations: int, depth: int, seed: int) ->
     }
 
 
+def run_batches(trials: int, processes: int, steps: int, budget: str, seed: int) -> dict:
+    """The B trials as P near-equal batches (seeds seed, seed + 1, ...), all P child processes at once."""
+    sizes = [trials // processes + (batch < trials % processes) for batch in range(processes)]
+    children = [
+        subprocess.Popen([sys.executable, __file__, "--child", "--trials", str(size), "--steps", str(steps),
+                          "--budgets", budget, "--seed", str(seed + batch)], stdout=subprocess.PIPE, text=True)
+        for batch, size in enumerate(sizes)
+    ]
+    results = []
+    for child in children:
+        output, _ = child.communicate()
+        if child.returncode != 0:
+            raise SystemExit(f"a benchmark child failed with exit code {child.returncode}")
+        results.append(json.loads(output.strip().splitlines()[-1]))
+    mean = lambda key: sum(result[key] for result in results) / processes  # noqa: E731
+    return {
+        "trials": trials, "processes": processes, "steps": steps, "budget": budget,
+        "wall_s": max(result["wall_s"] for result in results),
+        "planning_s": mean("planning_s"), "rewards_s": mean("rewards_s"), "refit_s": mean("refit_s"),
+        "peak_mb": sum(result["peak_mb"] for result in results),
+        "step_ms_by_third": [sum(parts) / processes for parts in zip(*(r["step_ms_by_third"] for r in results))],
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, nargs="+", default=[1, 30])
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--budgets", nargs="+", default=["32x20"], help="planning budgets, rollouts x depth per step")
+    parser.add_argument("--processes", type=int, nargs="+", default=[1],
+                        help="run the B trials as P batches in P processes at once (one row per P)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -97,18 +128,19 @@ def main() -> None:
     rows = []
     for budget in args.budgets:
         for trials in args.trials:
-            command = [sys.executable, __file__, "--child", "--trials", str(trials), "--steps", str(args.steps),
-                       "--budgets", budget, "--seed", str(args.seed)]
-            output = subprocess.run(command, check=True, capture_output=True, text=True).stdout
-            rows.append(json.loads(output.strip().splitlines()[-1]))
-    print("TEXPLORE-VANIR v=1 n=3, hard forests, Light World (paper), 1 thread; budget: rollouts x depth per step")
-    header = (f"{'budget':>7} {'B':>3} {'steps':>6} {'wall s':>8} {'plan s':>8} {'rewards s':>10} {'refit s':>8} "
-              f"{'peak MB':>8}  step ms (1st/2nd/3rd third)")
+            for processes in args.processes:
+                if not 1 <= processes <= trials:
+                    parser.error(f"--processes must be in [1, B={trials}], got {processes}")
+                rows.append(run_batches(trials, processes, args.steps, budget, args.seed))
+    print("TEXPLORE-VANIR v=1 n=3, hard forests, Light World (paper), 1 thread per process; "
+          "budget: rollouts x depth per step")
+    header = (f"{'budget':>7} {'B':>3} {'procs':>5} {'steps':>6} {'wall s':>8} {'plan s':>8} {'rewards s':>10} "
+              f"{'refit s':>8} {'peak MB':>8}  step ms (1st/2nd/3rd third)")
     print(header)
     for row in rows:
         thirds = " / ".join(f"{value:.0f}" for value in row["step_ms_by_third"])
-        print(f"{row['budget']:>7} {row['trials']:>3} {row['steps']:>6} {row['wall_s']:>8.1f} {row['planning_s']:>8.1f} "
-              f"{row['rewards_s']:>10.1f} {row['refit_s']:>8.1f} {row['peak_mb']:>8.0f}  {thirds}")
+        print(f"{row['budget']:>7} {row['trials']:>3} {row['processes']:>5} {row['steps']:>6} {row['wall_s']:>8.1f} "
+              f"{row['planning_s']:>8.1f} {row['rewards_s']:>10.1f} {row['refit_s']:>8.1f} {row['peak_mb']:>8.0f}  {thirds}")
     print("authors' C++ (paper setting): ~100 s and 10-17 GB for one 1000-step trial")
 
 

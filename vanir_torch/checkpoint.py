@@ -63,10 +63,24 @@ def model_payload(model, seen: SeenStateActions | None = None) -> dict:
     return payload
 
 
+def checkpointable_payload(model, seen: SeenStateActions | None = None) -> dict | None:
+    """`model_payload`, or None for no model or one checkpoints do not hold (IAC's region tree)."""
+    if model is None:
+        return None
+    try:
+        return model_payload(model, seen)
+    except CheckpointError:
+        return None
+
+
 def save_model(path: str | Path, model, seen: SeenStateActions | None = None) -> Path:
     """Write the model (and the seen set) to `path` atomically (a temporary file, then a rename)."""
+    return save_payload(path, model_payload(model, seen))
+
+
+def save_payload(path: str | Path, payload: dict) -> Path:
+    """Write a `model_payload` to `path` atomically; `load_model` reads it."""
     path = Path(path)
-    payload = model_payload(model, seen)
     partial = path.with_name(path.name + ".partial")
     torch.save(payload, partial)
     os.replace(partial, path)

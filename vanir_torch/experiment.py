@@ -1,4 +1,8 @@
-"""One experiment: every agent of a config, B trials each in one batch, through the paper's phases.
+"""One experiment: every agent of a config, B trials each, through the paper's phases.
+
+An agent's trials run as one batch (`trial_batches = 1`, the default) or as several batches with
+their own random streams, so that separate processes can run them at once (`vanir_torch.runner`);
+`merge_runs` joins the batches' results along the trial axis.
 
 For each agent (paper section 4):
 1. **exploration**: `exploration_steps` steps with no external reward; the model's accuracy every
@@ -74,6 +78,8 @@ class ExperimentConfig:
     """B, independent trials per agent (the paper: 30)."""
     seed: int = 0
     """the seed of everything: same config + seed = same numbers."""
+    trial_batches: int = 1
+    """split each agent's trials into this many batches, each with its own random streams, to run them in parallel (--processes)."""
     exploration_steps: int = 1000
     """steps of the exploration phase with no external reward (the paper: 1000)."""
     evaluation_interval: int = 25
@@ -105,9 +111,11 @@ class ExperimentConfig:
         check_env_id(self.env)
         if self.preset not in PRESETS:
             raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
-        for name in ("num_trials", "evaluation_interval", "evaluation_samples"):
+        for name in ("num_trials", "trial_batches", "evaluation_interval", "evaluation_samples"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.trial_batches > self.num_trials:
+            raise ValueError(f"trial_batches={self.trial_batches} is more than num_trials={self.num_trials}")
         for name in ("exploration_steps", "task_steps", "combined_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -162,9 +170,9 @@ class AgentRun:
     seconds: dict[str, float] = field(default_factory=dict)
 
 
-def make_agent(spec: AgentSpec, config: ExperimentConfig, env_spec: EnvSpec, seed: int) -> Agent:
-    """Build the agent of a spec for num_trials trials."""
-    trials, device = config.num_trials, config.device
+def make_agent(spec: AgentSpec, config: ExperimentConfig, env_spec: EnvSpec, trials: int, seed: int) -> Agent:
+    """Build the agent of a spec for a batch of `trials` trials."""
+    device = config.device
     if spec.kind == "texplore_vanir":
         vanir = TexploreVanirConfig(
             variance_weight=spec.variance_weight,
@@ -190,32 +198,50 @@ def _generator(seed: int, device: str) -> torch.Generator:
     return torch.Generator(device=device).manual_seed(seed)
 
 
+# Batch k > 0 of an agent offsets its seeds by k * 2**32, past any trial index, so no two batches
+# share a stream; batch 0 keeps the agent's seed (one batch runs as before batches existed).
+_BATCH_SEED_STRIDE = 1 << 32
+
+
+def batch_sizes(config: ExperimentConfig) -> list[int]:
+    """The trials of each batch: num_trials split into trial_batches near-equal parts, larger first."""
+    base, extra = divmod(config.num_trials, config.trial_batches)
+    return [base + (batch < extra) for batch in range(config.trial_batches)]
+
+
 def run_agent(
-    spec: AgentSpec, config: ExperimentConfig, world: LightWorld, probe: AccuracyProbe, show_progress: bool = True
-) -> AgentRun:
-    """Run one agent's B trials through exploration, task and combined phases."""
-    env_spec = EnvSpec.of(world)
+    spec: AgentSpec, config: ExperimentConfig, world: LightWorld, probe: AccuracyProbe, show_progress: bool = True,
+    batch: int = 0,
+) -> tuple[AgentRun, Agent]:
+    """Run one batch of an agent's trials through exploration, task and combined phases; returns
+    the run and the exploring agent (whose model is the learned one)."""
+    sizes = batch_sizes(config)
+    if not 0 <= batch < len(sizes):
+        raise ValueError(f"batch must be in [0, {len(sizes)}) for trial_batches={config.trial_batches}, got {batch}")
+    trials, env_spec = sizes[batch], EnvSpec.of(world)
+    label = spec.name if len(sizes) == 1 else f"{spec.name}[{batch}]"
     run = AgentRun(spec.name)
-    agent_seed = config.seed * 1_000_003 + sum(map(ord, spec.name))  # every agent its own streams
+    agent_seed = config.seed * 1_000_003 + sum(map(ord, spec.name)) + batch * _BATCH_SEED_STRIDE  # every agent its own streams
     generator = _generator(agent_seed, config.device)
-    agent = make_agent(spec, config, env_spec, agent_seed)
+    agent = make_agent(spec, config, env_spec, trials, agent_seed)
 
     started = time.perf_counter()
-    _explore(agent, spec, config, world, probe, generator, run, show_progress)
+    _explore(agent, trials, label, config, world, probe, generator, run, show_progress)
     run.seconds["exploration"] = time.perf_counter() - started
 
     if config.task_steps > 0:
         started = time.perf_counter()
-        run.task_rewards = _task(agent, spec, config, world, generator, run, show_progress)
+        states = world.initial_states(trials, generator) if config.task_reset else run.states[-1]
+        run.task_rewards = run_task(agent.model, config, world, states, generator, f"{label} task", show_progress)
         run.seconds["task"] = time.perf_counter() - started
 
     if config.combined_steps > 0:
         started = time.perf_counter()
-        fresh = make_agent(spec, config, env_spec, agent_seed + 1)
+        fresh = make_agent(spec, config, env_spec, trials, agent_seed + 1)
         fresh.set_task(world.task_reward, intrinsic=True, learn=True)
-        states = world.initial_states(config.num_trials, generator)
+        states = world.initial_states(trials, generator)
         rewards = []
-        for _ in progress(range(config.combined_steps), f"{spec.name} combined", enabled=show_progress):
+        for _ in progress(range(config.combined_steps), f"{label} combined", enabled=show_progress):
             actions = fresh.act(states, generator)
             next_states, reward = world.step(states, actions, generator)
             fresh.observe(states, actions, next_states, reward)
@@ -226,8 +252,33 @@ def run_agent(
     return run, agent
 
 
-def _explore(agent, spec, config, world, probe, generator, run, show_progress) -> None:
-    steps, trials = config.exploration_steps, config.num_trials
+def merge_runs(runs: list[AgentRun]) -> AgentRun:
+    """The batches of one agent as one run: every per-trial table joined along the trial axis, in
+    batch order; seconds summed (the compute the batches took, however many ran at once)."""
+    first = runs[0]
+    if len(runs) == 1:
+        return first
+    joined = lambda name, dim: (  # noqa: E731
+        None if getattr(first, name) is None else torch.cat([getattr(run, name) for run in runs], dim=dim)
+    )
+    seconds: dict[str, float] = {}
+    for run in runs:
+        for phase, value in run.seconds.items():
+            seconds[phase] = seconds.get(phase, 0.0) + value
+    return AgentRun(
+        name=first.name,
+        accuracy_steps=list(first.accuracy_steps),
+        accuracy_joint=[torch.cat(parts) for parts in zip(*(run.accuracy_joint for run in runs))],
+        accuracy_per_feature=[torch.cat(parts) for parts in zip(*(run.accuracy_per_feature for run in runs))],
+        states=joined("states", 1),
+        **{name: joined(name, 1) for name in ("actions", "press_category", "variance_reward", "novelty_reward",
+                                              "task_rewards", "combined_rewards")},
+        seconds=seconds,
+    )
+
+
+def _explore(agent, trials, label, config, world, probe, generator, run, show_progress) -> None:
+    steps = config.exploration_steps
     states = world.initial_states(trials, generator)
     trajectory, actions_taken, press, variance, novelty = [states], [], [], [], []
     zero_reward = torch.zeros(trials, device=states.device)
@@ -241,7 +292,7 @@ def _explore(agent, spec, config, world, probe, generator, run, show_progress) -
         run.accuracy_per_feature.append(scores["per_feature"])
 
     evaluate(0)
-    for step in progress(range(steps), f"{spec.name} explore", enabled=show_progress):
+    for step in progress(range(steps), f"{label} explore", enabled=show_progress):
         actions = agent.act(states, generator)
         category = world.press_category(states)
         press.append(torch.where(actions == world.action_names.index("press"), category, -1))
@@ -259,11 +310,6 @@ def _explore(agent, spec, config, world, probe, generator, run, show_progress) -
     if steps:
         run.actions, run.press_category = torch.stack(actions_taken), torch.stack(press)
         run.variance_reward, run.novelty_reward = torch.stack(variance), torch.stack(novelty)
-
-
-def _task(agent, spec, config, world, generator, run, show_progress) -> Tensor:
-    states = world.initial_states(config.num_trials, generator) if config.task_reset else run.states[-1]
-    return run_task(agent.model, config, world, states, generator, f"{spec.name} task", show_progress)
 
 
 def run_task(model, config: ExperimentConfig, world: LightWorld, states: Tensor, generator: torch.Generator,

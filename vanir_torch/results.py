@@ -9,7 +9,8 @@ timings.json                 wall time per agent and phase (kept apart so metric
 <agent>/exploration.csv      step, trial, action, press_category, variance_reward, novelty_reward
 <agent>/rewards.csv          phase, step, trial, reward, cumulative   (task and combined phases)
 <agent>/run.pt               the whole AgentRun, so a resumed sweep skips this agent
-<agent>/model.pt             the learned model and seen set (`vanir_torch.checkpoint`; not for IAC)
+<agent>/model.pt             the learned model and seen set (`vanir_torch.checkpoint`; not for IAC);
+                             with trial_batches > 1, one per batch: model-batch0.pt, model-batch1.pt, ...
 plots/*.png                  the paper's figures for this run (with matplotlib installed)
 recording.rrd                the rerun recording
 ```
@@ -28,7 +29,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from vanir_torch.checkpoint import CheckpointError, save_model
+from vanir_torch.checkpoint import save_payload
 from vanir_torch.experiment import PRESS_CATEGORY_NAMES, AgentRun, ExperimentReferences
 
 Z_95 = 1.959964  # normal 97.5% quantile: the 95% interval of a mean over trials
@@ -62,9 +63,10 @@ def _long_format(table: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return step, trial, table.reshape(-1)
 
 
-def save_agent_run(run: AgentRun, folder: Path, model=None, seen=None) -> None:
-    """Write one agent's results atomically into `folder` (with the model as a checkpoint when
-    `checkpoint.save_model` supports it)."""
+def save_agent_run(run: AgentRun, folder: Path, models: list[dict | None] = ()) -> None:
+    """Write one agent's results atomically into `folder`. models: each trial batch's model as a
+    `checkpoint.model_payload` (None where there is no checkpoint), written as model.pt for one
+    batch, model-batch<k>.pt for several."""
     partial = folder.with_name(folder.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir(parents=True)
@@ -94,11 +96,9 @@ def save_agent_run(run: AgentRun, folder: Path, model=None, seen=None) -> None:
     if reward_columns[0]:
         _write_csv(partial / "rewards.csv", ["phase", "step", "trial", "reward", "cumulative"], reward_columns)
     torch.save(to_cpu(asdict(run)), partial / "run.pt")
-    if model is not None:
-        try:
-            save_model(partial / "model.pt", model, seen)
-        except CheckpointError:
-            pass  # a model checkpoints do not hold (IAC's region tree)
+    for batch, payload in enumerate(models):
+        if payload is not None:
+            save_payload(partial / ("model.pt" if len(models) == 1 else f"model-batch{batch}.pt"), payload)
     shutil.rmtree(folder, ignore_errors=True)
     partial.rename(folder)
 

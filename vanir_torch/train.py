@@ -1,15 +1,19 @@
 """`python -m vanir_torch.train [CONFIG] [--set key=value ...]`: run an experiment and write its results.
 
 With no arguments it runs `train/default.toml`, a short TEXPLORE-VANIR run on Light World. Every
-agent of the config runs as one batch of `num_trials` trials; each finished agent is saved at once,
-so running the same command again after an interruption skips what finished. Results: see
-`vanir_torch.results`; the recording: `vanir_torch.recording`.
+agent of the config runs its `num_trials` trials as `trial_batches` batches (default one); the
+(agent, batch) units run here one after another, in `--processes` local processes at once, or on
+Ray (`vanir_torch.runner`). Each finished unit is saved at once, so running the same command again
+after an interruption skips what finished. Results: see `vanir_torch.results`; the recording:
+`vanir_torch.recording`.
 
 Examples:
     python -m vanir_torch.train train/figure3_accuracy.toml
     python -m vanir_torch.train --set num_trials=5 --set exploration_steps=200 --out runs/quick
     python -m vanir_torch.train --set planner.max_depth=20 --no-record
-    python -m vanir_torch.train train/figure3_accuracy.toml --ray auto   (one Ray task per agent)
+    python -m vanir_torch.train train/figure3_accuracy.toml --processes 2   (two agents at a time)
+    python -m vanir_torch.train --set num_trials=30 --set trial_batches=2 --processes 2
+    python -m vanir_torch.train train/figure3_accuracy.toml --ray auto   (one Ray task per unit)
 """
 
 from __future__ import annotations
@@ -23,8 +27,9 @@ from pathlib import Path
 import torch
 
 from vanir_torch.config import ConfigError, apply_overrides, from_dict, load_toml, to_dict
-from vanir_torch.experiment import ExperimentConfig, references, run_agent
-from vanir_torch.results import format_summary, load_agent_run, save_agent_run, write_summary
+from vanir_torch.experiment import ExperimentConfig, references
+from vanir_torch.results import format_summary, write_summary
+from vanir_torch.runner import RunnerError, discard_unfinished, run_locally
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "train" / "default.toml"
 
@@ -44,6 +49,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--ray", metavar="ADDRESS",
                         help="run each agent as a Ray task: 'auto' (this machine's cluster, else a local one) "
                              "or a cluster address (needs pip install vanir-torch[ray])")
+    parser.add_argument("--processes", type=int, default=1,
+                        help="run up to this many (agent, trial batch) units at once, each in its own process "
+                             "(default 1: one after another in this process, with progress bars)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (default 1: the tensors are small, one thread is fastest)")
     return parser.parse_args(argv)
@@ -69,11 +77,9 @@ def prepare_folder(out: Path, config: ExperimentConfig, overwrite: bool) -> None
             raise ConfigError(
                 f"results folder {out} holds a run of another config; pass --overwrite or choose another --out"
             )
-        for agent in config.agents:
-            (out / agent.name / "run.pt").unlink(missing_ok=True)
+        discard_unfinished(config, out)
     elif overwrite:
-        for agent in config.agents:
-            (out / agent.name / "run.pt").unlink(missing_ok=True)
+        discard_unfinished(config, out)
     existing.write_text(config_json)
 
 
@@ -81,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     torch.set_num_threads(max(args.threads, 1))
     try:
+        if args.processes < 1:
+            raise ConfigError(f"--processes must be >= 1, got {args.processes}")
         config = load_config(args.config, args.overrides)
         out = Path(args.out) if args.out else Path("runs") / f"{Path(args.config).stem}-seed{config.seed}"
         prepare_folder(out, config, args.overwrite)
@@ -105,25 +113,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {error}", file=sys.stderr)
             return 2
     else:
-        runs = run_locally(config, out, world, probe, show_progress=not args.quiet)
+        try:
+            runs = run_locally(config, out, world, probe, args.processes, max(args.threads, 1), not args.quiet)
+        except RunnerError as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 1
     finish(args, config, out, world, probe, runs, started)
     return 0
-
-
-def run_locally(config: ExperimentConfig, out: Path, world, probe, show_progress: bool) -> list:
-    """Every agent of `config` in this process, one after another; each saved as it finishes, the
-    ones saved earlier loaded instead of rerun. Returns the AgentRuns in config order."""
-    runs = []
-    for spec in config.agents:
-        folder = out / spec.name
-        run = load_agent_run(folder)
-        if run is None:
-            run, agent = run_agent(spec, config, world, probe, show_progress=show_progress)
-            save_agent_run(run, folder, model=agent.model, seen=getattr(agent, "seen", None))
-        elif show_progress:
-            print(f"{spec.name}: finished earlier, loaded from {folder}", file=sys.stderr)
-        runs.append(run)
-    return runs
 
 
 def finish(args: argparse.Namespace, config: ExperimentConfig, out: Path, world, probe, runs: list,

@@ -1,0 +1,107 @@
+"""Trial batches and local worker processes: the numbers depend on the config, not on where units ran."""
+
+import pytest
+import torch
+
+from tiny import TINY_BUDGET, set_args
+from vanir_torch import experiment, train
+from vanir_torch.checkpoint import load_model
+from vanir_torch.experiment import AgentRun, ExperimentConfig, batch_sizes, merge_runs
+from vanir_torch.results import load_agent_run
+
+TINY = TINY_BUDGET + [
+    "num_trials=3", "trial_batches=2", "exploration_steps=20", "evaluation_interval=10", "task_steps=4",
+    "combined_steps=4", 'agents=[{name = "vanir"}, {name = "table", kind = "tabular"}]',
+]
+METRIC_FILES = ["summary.json"] + [
+    f"{agent}/{name}" for agent in ("vanir", "table") for name in ("accuracy.csv", "exploration.csv", "rewards.csv")
+]
+
+
+def _train(out, *extra) -> int:
+    return train.main(["--quiet", "--no-record", "--out", str(out), *set_args(TINY), *extra])
+
+
+def test_trials_split_into_near_equal_batches_larger_first():
+    assert batch_sizes(ExperimentConfig(num_trials=5, trial_batches=2)) == [3, 2]
+    assert batch_sizes(ExperimentConfig(num_trials=30, trial_batches=4)) == [8, 8, 7, 7]
+    assert batch_sizes(ExperimentConfig(num_trials=3, trial_batches=3)) == [1, 1, 1]
+    with pytest.raises(ValueError, match="trial_batches=4 is more than num_trials=3"):
+        ExperimentConfig(num_trials=3, trial_batches=4)
+
+
+def test_merging_joins_every_table_along_the_trial_axis():
+    def run(first_trial, trials):
+        values = torch.arange(first_trial, first_trial + trials, dtype=torch.float32)
+        table = values.expand(4, trials).clone()  # [T, B]: each column is its trial's index
+        return AgentRun(
+            "agent", accuracy_steps=[0, 2], accuracy_joint=[values, values + 10], accuracy_per_feature=[values, values],
+            states=values.view(1, -1, 1).expand(5, trials, 2).clone(), actions=table.long(), press_category=table.long(),
+            variance_reward=table, novelty_reward=table, task_rewards=table, combined_rewards=None,
+            seconds={"exploration": 1.5, "task": 0.25},
+        )
+
+    merged = merge_runs([run(0, 2), run(2, 1)])
+    assert merged.accuracy_steps == [0, 2]
+    assert torch.equal(merged.accuracy_joint[1], torch.tensor([10.0, 11.0, 12.0]))
+    assert torch.equal(merged.states[:, :, 0], torch.arange(3.0).expand(5, 3))
+    for name in ("actions", "press_category", "variance_reward", "novelty_reward", "task_rewards"):
+        assert torch.equal(getattr(merged, name)[3].double(), torch.arange(3.0, dtype=torch.float64)), name
+    assert merged.combined_rewards is None
+    assert merged.seconds == {"exploration": 3.0, "task": 0.5}
+
+
+def test_worker_processes_give_the_same_numbers_as_one_process(tmp_path):
+    assert _train(tmp_path / "here") == 0
+    assert _train(tmp_path / "pool", "--processes", "2") == 0
+    for name in METRIC_FILES:
+        assert (tmp_path / "pool" / name).read_bytes() == (tmp_path / "here" / name).read_bytes(), name
+    run = load_agent_run(tmp_path / "pool" / "vanir")
+    assert run.actions.shape == (20, 3) and run.task_rewards.shape == (4, 3)
+    for batch, trials in enumerate([2, 1]):  # one checkpoint per batch, with that batch's trials
+        model, seen = load_model(tmp_path / "pool" / "vanir" / f"model-batch{batch}.pt")
+        assert model.num_trials == trials and seen is not None
+    assert not list((tmp_path / "pool").glob("*.batches"))
+
+
+def test_the_batches_are_independent_runs_with_their_own_streams(tmp_path):
+    assert _train(tmp_path / "run") == 0
+    exploration = load_agent_run(tmp_path / "run" / "vanir")
+    first, second = exploration.actions[:, :2], exploration.actions[:, 2:]
+    assert not torch.equal(first[:, :1], second)  # trial 0 of batch 1 is not a copy of trial 0 of batch 0
+
+
+def test_an_interrupted_run_keeps_its_finished_batches(tmp_path, monkeypatch, capsys):
+    real_run_agent = experiment.run_agent
+    calls = []
+
+    def failing_second_batch(spec, config, world, probe, show_progress=True, batch=0):
+        calls.append((spec.name, batch))
+        if spec.name == "table" and batch == 1:
+            raise KeyboardInterrupt  # as if the run were stopped here
+        return real_run_agent(spec, config, world, probe, show_progress, batch)
+
+    monkeypatch.setattr("vanir_torch.runner.run_agent", failing_second_batch)
+    with pytest.raises(KeyboardInterrupt):
+        _train(tmp_path / "run")
+    assert (tmp_path / "run" / "vanir" / "run.pt").exists()
+    assert (tmp_path / "run" / "table.batches" / "batch0.pt").exists()
+    assert not (tmp_path / "run" / "table").exists()
+
+    def counted(spec, config, world, probe, show_progress=True, batch=0):
+        calls.append((spec.name, batch))
+        return real_run_agent(spec, config, world, probe, show_progress, batch)
+
+    calls.clear()
+    monkeypatch.setattr("vanir_torch.runner.run_agent", counted)
+    assert _train(tmp_path / "run") == 0
+    assert calls == [("table", 1)]  # only the unfinished batch ran again
+    assert _train(tmp_path / "clean") == 0
+    for name in METRIC_FILES:
+        assert (tmp_path / "run" / name).read_bytes() == (tmp_path / "clean" / name).read_bytes(), name
+    assert not (tmp_path / "run" / "table.batches").exists()
+
+
+def test_bad_process_counts_are_refused(tmp_path, capsys):
+    assert _train(tmp_path / "run", "--processes", "0") == 2
+    assert "--processes must be >= 1, got 0" in capsys.readouterr().err

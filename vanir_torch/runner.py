@@ -1,0 +1,143 @@
+"""Run an experiment's agents as units of work, one batch of one agent's trials each, and save them.
+
+An agent's `num_trials` trials run as `trial_batches` batches (`experiment.run_agent(..., batch=k)`;
+one batch by default, so a unit is usually a whole agent). Units run one after another in this
+process (`processes = 1`, with progress bars), at once in a pool of local processes, or as Ray
+tasks (`vanir_torch.sweep`). A batch's random streams depend only on the config and its index, so
+the numbers do not depend on where or in which order the units ran.
+
+Nothing finished is lost to an interruption: a finished batch of an unfinished agent is kept as
+`<out>/<agent>.batches/batch<k>.pt`; when an agent's last batch is in, the batches are merged
+(`experiment.merge_runs`) and saved as the agent's folder (`results.save_agent_run`, one model
+checkpoint per batch), and the batch files are removed. A rerun skips saved agents and batches.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import shutil
+import sys
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+from vanir_torch.checkpoint import checkpointable_payload
+from vanir_torch.experiment import AgentRun, AgentSpec, ExperimentConfig, merge_runs, run_agent
+from vanir_torch.progress import progress
+from vanir_torch.results import load_agent_run, save_agent_run, to_cpu
+
+
+class RunnerError(RuntimeError):
+    """Some units failed; the ones that finished are saved."""
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One batch of one agent's trials."""
+
+    spec: AgentSpec
+    batch: int
+
+
+def run_unit(unit: Unit, config: ExperimentConfig, threads: int = 1, world=None, probe=None,
+             show_progress: bool = False) -> tuple[AgentRun, dict | None]:
+    """Run one unit: its AgentRun (CPU tensors) and its model's checkpoint payload (None for none).
+    A worker process builds its own Light World and accuracy probe (the same ones: both follow
+    from the config)."""
+    from envs.lightworld import LightWorld
+    from vanir_torch.evaluation import AccuracyProbe
+
+    torch.set_num_threads(threads)
+    world = world if world is not None else LightWorld(config.preset, device=config.device)
+    probe = probe if probe is not None else AccuracyProbe(world, config.evaluation_samples, seed=config.seed)
+    run, agent = run_agent(unit.spec, config, world, probe, show_progress=show_progress, batch=unit.batch)
+    payload = checkpointable_payload(agent.model, getattr(agent, "seen", None))
+    return AgentRun(**to_cpu(vars(run))), payload
+
+
+def _batch_folder(out: Path, spec: AgentSpec) -> Path:
+    return out / f"{spec.name}.batches"
+
+
+def _batch_file(out: Path, unit: Unit) -> Path:
+    return _batch_folder(out, unit.spec) / f"batch{unit.batch}.pt"
+
+
+def pending_units(config: ExperimentConfig, out: Path) -> tuple[dict[str, AgentRun], list[Unit]]:
+    """The agents saved earlier (name -> run) and the units still to run, in config order."""
+    saved, pending = {}, []
+    for spec in config.agents:
+        run = load_agent_run(out / spec.name)
+        if run is not None:
+            saved[spec.name] = run
+            continue
+        pending += [Unit(spec, batch) for batch in range(config.trial_batches) if not _batch_file(out, Unit(spec, batch)).exists()]
+    return saved, pending
+
+
+def save_unit(out: Path, config: ExperimentConfig, unit: Unit, run: AgentRun, payload: dict | None) -> AgentRun | None:
+    """Keep a finished unit; once all batches of its agent are in, save the agent (merged) and
+    return its run, else None."""
+    if config.trial_batches == 1:
+        save_agent_run(run, out / unit.spec.name, [payload])
+        return run
+    path = _batch_file(out, unit)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.name + ".partial")
+    torch.save({"run": to_cpu(asdict(run)), "model": payload}, partial)
+    os.replace(partial, path)
+    files = [_batch_file(out, Unit(unit.spec, batch)) for batch in range(config.trial_batches)]
+    if not all(file.exists() for file in files):
+        return None
+    batches = [torch.load(file, weights_only=True) for file in files]
+    merged = merge_runs([AgentRun(**batch["run"]) for batch in batches])
+    save_agent_run(merged, out / unit.spec.name, [batch["model"] for batch in batches])
+    shutil.rmtree(_batch_folder(out, unit.spec))
+    return merged
+
+
+def discard_unfinished(config: ExperimentConfig, out: Path) -> None:
+    """Forget every agent's saved results and batches (for --overwrite)."""
+    for spec in config.agents:
+        (out / spec.name / "run.pt").unlink(missing_ok=True)
+        shutil.rmtree(_batch_folder(out, spec), ignore_errors=True)
+
+
+def run_locally(config: ExperimentConfig, out: Path, world, probe, processes: int = 1, threads: int = 1,
+                show_progress: bool = True) -> list[AgentRun]:
+    """Every unit not saved earlier, here (processes = 1) or in up to `processes` local worker
+    processes; each saved as it finishes. Returns the agents' runs in config order."""
+    if processes < 1:
+        raise ValueError(f"processes must be >= 1, got {processes}")
+    runs, pending = pending_units(config, out)
+    if show_progress:
+        for name in runs:
+            print(f"{name}: finished earlier, loaded from {out / name}", file=sys.stderr)
+    if processes == 1 or len(pending) <= 1:
+        for unit in pending:
+            run, payload = run_unit(unit, config, threads, world, probe, show_progress=show_progress)
+            merged = save_unit(out, config, unit, run, payload)
+            if merged is not None:
+                runs[unit.spec.name] = merged
+    else:
+        failures = []
+        # spawn, not fork: a forked child would inherit this process's torch thread pools.
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=min(processes, len(pending)), mp_context=context) as pool:
+            futures = {pool.submit(run_unit, unit, config, threads): unit for unit in pending}
+            for future in progress(as_completed(futures), "units", total=len(futures), enabled=show_progress):
+                unit = futures[future]
+                try:
+                    run, payload = future.result()
+                except Exception as error:  # report every failed unit, keep the others
+                    failures.append(f"{unit.spec.name} batch {unit.batch}: {type(error).__name__}: {error}")
+                    continue
+                merged = save_unit(out, config, unit, run, payload)
+                if merged is not None:
+                    runs[unit.spec.name] = merged
+        if failures:
+            raise RunnerError(f"{len(failures)} unit(s) failed, the others are saved: {'; '.join(failures)}")
+    return [runs[spec.name] for spec in config.agents]
