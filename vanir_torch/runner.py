@@ -99,7 +99,7 @@ def save_unit(out: Path, config: ExperimentConfig, unit: Unit, run: AgentRun, pa
     return merged
 
 
-def discard_unfinished(config: ExperimentConfig, out: Path) -> None:
+def discard_saved(config: ExperimentConfig, out: Path) -> None:
     """Forget every agent's saved results and batches (for --overwrite)."""
     for spec in config.agents:
         (out / spec.name / "run.pt").unlink(missing_ok=True)

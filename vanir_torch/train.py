@@ -29,7 +29,7 @@ import torch
 from vanir_torch.config import ConfigError, apply_overrides, from_dict, load_toml, to_dict
 from vanir_torch.experiment import ExperimentConfig, references
 from vanir_torch.results import format_summary, write_summary
-from vanir_torch.runner import RunnerError, discard_unfinished, run_locally
+from vanir_torch.runner import RunnerError, discard_saved, run_locally
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "train" / "default.toml"
 
@@ -77,9 +77,9 @@ def prepare_folder(out: Path, config: ExperimentConfig, overwrite: bool) -> None
             raise ConfigError(
                 f"results folder {out} holds a run of another config; pass --overwrite or choose another --out"
             )
-        discard_unfinished(config, out)
+        discard_saved(config, out)
     elif overwrite:
-        discard_unfinished(config, out)
+        discard_saved(config, out)
     existing.write_text(config_json)
 
 
