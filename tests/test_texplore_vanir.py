@@ -45,3 +45,26 @@ def test_without_the_novelty_reward_only_model_changes_clear_values(world):
     next_states, rewards = world.step(states, actions, generator)
     agent.observe(states, actions, next_states, rewards)
     assert cleared[-1].tolist() == [True, False]
+
+
+def test_every_decision_fits_in_the_prediction_cache(world):
+    """make_room empties each table that could not take a whole decision's queries, so no decision
+    overflows its cache and falls back to asking the model about the whole batch uncached."""
+    planner = PlannerConfig(num_simulations=6, parallel_rollouts=4, max_depth=4)
+    assert planner.queries_per_plan == 2 * 4 * 4  # two waves of 4 rollouts, 4 steps each
+    config = TexploreVanirConfig(planner=planner, prediction_cache=2 * planner.queries_per_plan)
+    agent = TexploreVanirAgent(config, EnvSpec.of(world), num_trials=2, seed=0)
+    fit = agent.model.fit
+    agent.model.fit = lambda: fit() & False  # refit, but keep the caches from step to step
+    uncached = []
+    predict = agent.model.predict
+    agent.model.predict = lambda states, actions: uncached.append(states.shape) or predict(states, actions)
+    generator = torch.Generator().manual_seed(0)
+    states = world.initial_states(2, generator)
+    for _ in range(6):
+        actions = agent.act(states, generator)
+        next_states, rewards = world.step(states, actions, generator)
+        agent.observe(states, actions, next_states, rewards)
+        states = next_states
+    assert uncached == [torch.Size([2, 1, 17])] * 6  # only the taken action's logged rewards, once a step
+    assert int(agent.simulator.cache.table.size.max()) > 0

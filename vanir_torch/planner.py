@@ -86,6 +86,12 @@ class PlannerConfig:
         if self.table_capacity & (self.table_capacity - 1):
             raise ValueError(f"planner table_capacity must be a power of two, got {self.table_capacity}")
 
+    @property
+    def queries_per_plan(self) -> int:
+        """The most state-actions one `plan` call asks the simulator about, per trial."""
+        waves = math.ceil(self.num_simulations / self.parallel_rollouts)
+        return waves * self.parallel_rollouts * self.max_depth
+
 
 class UCTPlanner:
     """Batched UCT over B trials with a persistent per-trial value table."""

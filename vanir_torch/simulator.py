@@ -113,9 +113,11 @@ class PredictionCache:
         """Forget every entry of the trials [B] bool whose model changed."""
         self.table.forget(trials)
 
-    def make_room(self) -> None:
-        """Empty the tables that are full, so the next decision can cache again."""
-        self.invalidate(self.table.size >= self.table.capacity // 2)
+    def make_room(self, entries: int) -> None:
+        """Empty the tables that could not take `entries` more (a decision's queries), so the next
+        decision caches all it asks: a table that filled up mid-decision would send the whole
+        batch's later queries to the model uncached."""
+        self.invalidate(self.table.size > self.table.capacity // 2 - entries)
 
 
 class LearnedModelSimulator:

@@ -43,7 +43,7 @@ class TexploreVanirConfig:
     cap the counts, as the authors' code does; their stale intrinsic values then hold the agent in
     explored places: 19 vs 63 distinct states in 200 steps, measured in docs/algorithm.md)."""
     prediction_cache: int = 4096
-    """slots per trial caching the model's answer per (state, action) between model changes (0: off)."""
+    """slots per trial caching the model's answer per (state, action) between model changes (0: off; half are used, keep >= 2 x planner.queries_per_plan)."""
 
     def __post_init__(self) -> None:
         RewardWeights(self.variance_weight, self.novelty_weight)  # validates both weights
@@ -100,7 +100,7 @@ class TexploreVanirAgent(Agent):
     def plan(self, states: Tensor, generator: torch.Generator) -> None:
         """Spend one planning budget from states [B, F] on the current model."""
         if self.simulator.cache is not None:
-            self.simulator.cache.make_room()
+            self.simulator.cache.make_room(self.config.planner.queries_per_plan)
         self.planner.plan(self.simulator, states, generator)
 
     def act(self, states: Tensor, generator: torch.Generator) -> Tensor:
