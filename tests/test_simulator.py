@@ -10,7 +10,7 @@ from vanir_torch.rewards import RewardWeights
 from vanir_torch.simulator import EnumeratedSimulator, LearnedModelSimulator, SeenStateActions
 
 
-def _simulators(world, seed, trials=2):
+def _simulators(world, seed, trials=2, capacity=256):
     """A model and seen set shared by an uncached and a cached simulator, a generator and start states."""
     spec = EnvSpec.of(world)
     model = FactoredForestModel(FactoredModelConfig(max_experiences=200), trials, 17, 6,
@@ -22,7 +22,7 @@ def _simulators(world, seed, trials=2):
         cache_capacity=capacity,
     )
     generator = torch.Generator().manual_seed(seed)
-    return model, seen, make(0), make(256), generator, world.initial_states(trials, generator)
+    return model, seen, make(0), make(capacity), generator, world.initial_states(trials, generator)
 
 
 def _random_step(world, model, seen, states, generator):
@@ -57,6 +57,21 @@ def test_cached_steps_equal_uncached_steps_through_model_changes(world):
         _assert_steps_agree(plain, cached, queries, query_actions, seed, step)
         states = next_states
     assert int(cached.cache.table.size.sum()) > 0
+
+
+def test_a_full_cache_still_answers_every_query_like_the_model(world):
+    """A table holds 4 of the 8 slots' worth: the misses past them are answered, not kept."""
+    model, seen, plain, cached, generator, states = _simulators(world, seed=2, capacity=8)
+    for _ in range(10):
+        _, states = _random_step(world, model, seen, states, generator)
+    model.fit()
+    for call in range(3):
+        queries = world.sample_valid_states(2 * 8, generator).reshape(2, 8, 17)
+        queries[1, 4:] = queries[1, 0]  # trial 1 repeats one pair: fewer distinct misses than trial 0
+        query_actions = torch.randint(6, (2, 8), generator=generator)
+        query_actions[1, 4:] = query_actions[1, 0]
+        _assert_steps_agree(plain, cached, queries, query_actions, seed=call, label=call)
+    assert cached.cache.table.size.tolist() == [4, 4]
 
 
 def test_a_new_pair_lowers_the_cached_novelty_only_where_it_joined_and_the_cache_is_kept(world):

@@ -239,13 +239,17 @@ class LearnedModelSimulator:
 
     def _cached(self, states: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, IntrinsicRewards]:
         """Mean predictions [B, S, F, K], change values [B, F, K] and rewards from the cache,
-        asking the model only about the pairs it has not seen (padded to the most per trial)."""
+        asking the model only about the pairs it has not seen (padded to the most per trial).
+        A miss that finds its trial's table full is answered all the same, just not kept."""
         cache = self.cache
+        values = self.model.vocabulary.change_values()
+        if values.shape[-1] != cache.mean_probs.shape[-1]:  # the vocabulary grew: start afresh
+            cache.invalidate(torch.ones_like(cache.table.size, dtype=torch.bool))
+            cache.mean_probs = torch.zeros(*cache.mean_probs.shape[:3], values.shape[-1], device=values.device)
         keys = state_action_codes(states, actions)
         slots = cache.table.lookup(keys)
         missing = slots < 0
         most_missing = int(missing.sum(dim=1).max())
-        values = self.model.vocabulary.change_values()
         if most_missing:
             # Each trial's missing queries first, padded to the most any trial misses for the
             # table insert and the novelty search; the model is asked the missing ones only.
@@ -261,10 +265,6 @@ class LearnedModelSimulator:
                 variance = self.variance(prediction)[:, 0]
             if self.weights.novelty > 0:
                 novelty = self.novelty(query_states, query_actions)[is_miss]
-            if mean.shape[-1] != cache.mean_probs.shape[-1]:  # the vocabulary grew: start afresh
-                cache.invalidate(torch.ones_like(cache.table.size, dtype=torch.bool))
-                cache.mean_probs = torch.zeros(*cache.mean_probs.shape[:3], mean.shape[-1], device=mean.device)
-                slots = torch.full_like(slots, -1)
             new_slots, _ = cache.table.insert(keys.gather(1, order), valid=is_miss)
             miss_index = torch.full(is_miss.shape, -1, dtype=torch.int64, device=keys.device)
             miss_index[is_miss] = torch.arange(miss_trial.numel(), device=keys.device)
@@ -276,12 +276,18 @@ class LearnedModelSimulator:
             cache.variance[trial, at], cache.novelty[trial, at] = variance[miss], novelty[miss]
             # The misses' new slots (-1 where the table was full) next to the hits' old ones.
             slots = slots.scatter(1, order, torch.where(is_miss, new_slots, slots.gather(1, order)))
-            if bool((slots < 0).any()):  # the table is full: answer those directly, uncached
-                direct = self.model.predict(states, actions)
-                return direct.mean(), direct.change_values, self.intrinsic_rewards(states, actions, direct)
         trial = torch.arange(keys.shape[0], device=keys.device)[:, None].expand_as(slots)
-        cached = IntrinsicRewards(cache.variance[trial, slots], cache.novelty[trial, slots])
-        return cache.mean_probs[trial, slots], values, cached
+        answer_slots = slots.clamp_min(0)
+        answer = (cache.mean_probs[trial, answer_slots], cache.variance[trial, answer_slots], cache.novelty[trial, answer_slots])
+        if most_missing:
+            unstored = (new_slots < 0) & is_miss  # a full table kept no entry: answer from the misses' results
+            if bool(unstored.any()):
+                trial_of, column = unstored.nonzero(as_tuple=True)
+                query, miss = order[trial_of, column], miss_index[trial_of, column]
+                for table, computed in zip(answer, (mean, variance, novelty)):
+                    table[trial_of, query] = computed[miss]
+        mean_probs, variance, novelty = answer
+        return mean_probs, values, IntrinsicRewards(variance, novelty)
 
 
 def _sample_changes(states: Tensor, mean: Tensor, change_values: Tensor, generator: torch.Generator) -> Tensor:
