@@ -82,17 +82,20 @@ def measure(trials: int, steps: int, simulations: int, depth: int, seed: int) ->
 
 
 def run_batches(trials: int, processes: int, steps: int, budget: str, seed: int) -> dict:
-    """The B trials as P near-equal batches (seeds seed, seed + 1, ...), all P child processes at once."""
+    """The B trials as P near-equal batches, all P child processes at once; batch k's seed is
+    seed + k * 2**32, as in `vanir_torch.experiment`, so no two batches share a trial's seed."""
     sizes = [trials // processes + (batch < trials % processes) for batch in range(processes)]
     children = [
         subprocess.Popen([sys.executable, __file__, "--child", "--trials", str(size), "--steps", str(steps),
-                          "--budgets", budget, "--seed", str(seed + batch)], stdout=subprocess.PIPE, text=True)
+                          "--budgets", budget, "--seed", str(seed + batch * 2**32)], stdout=subprocess.PIPE, text=True)
         for batch, size in enumerate(sizes)
     ]
     results = []
     for child in children:
         output, _ = child.communicate()
         if child.returncode != 0:
+            for other in children:
+                other.kill()
             raise SystemExit(f"a benchmark child failed with exit code {child.returncode}")
         results.append(json.loads(output.strip().splitlines()[-1]))
     mean = lambda key: sum(result[key] for result in results) / processes  # noqa: E731
@@ -125,13 +128,14 @@ def main() -> None:
     if args.child:
         print(json.dumps(measure(args.trials[0], args.steps, *budgets[0], args.seed)))
         return
-    rows = []
-    for budget in args.budgets:
-        for trials in args.trials:
-            for processes in args.processes:
-                if not 1 <= processes <= trials:
-                    parser.error(f"--processes must be in [1, B={trials}], got {processes}")
-                rows.append(run_batches(trials, processes, args.steps, budget, args.seed))
+    for trials in args.trials:
+        for processes in args.processes:
+            if not 1 <= processes <= trials:
+                parser.error(f"--processes must be in [1, B={trials}], got {processes}")
+    rows = [
+        run_batches(trials, processes, args.steps, budget, args.seed)
+        for budget in args.budgets for trials in args.trials for processes in args.processes
+    ]
     print("TEXPLORE-VANIR v=1 n=3, hard forests, Light World (paper), 1 thread per process; "
           "budget: rollouts x depth per step")
     header = (f"{'budget':>7} {'B':>3} {'procs':>5} {'steps':>6} {'wall s':>8} {'plan s':>8} {'rewards s':>10} "

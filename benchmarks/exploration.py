@@ -49,7 +49,7 @@ def main() -> None:
     for name in args.agents:
         spec = AGENTS[name]
         config = ExperimentConfig(agents=(spec,), num_trials=args.trials, planner=planner)
-        agent = make_agent(spec, config, EnvSpec.of(world), seed=0)
+        agent = make_agent(spec, config, EnvSpec.of(world), trials=args.trials, seed=0)
         generator = torch.Generator().manual_seed(1)
         states = world.initial_states(args.trials, generator)
         visited = [states]

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from tiny import TINY_BUDGET, set_args
-from vanir_torch import experiment, train
+from vanir_torch import experiment, runner, train
 from vanir_torch.checkpoint import load_model
 from vanir_torch.experiment import AgentRun, ExperimentConfig, batch_sizes, merge_runs
 from vanir_torch.results import load_agent_run
@@ -65,13 +65,21 @@ def test_worker_processes_give_the_same_numbers_as_one_process(tmp_path):
 
 
 def test_the_batches_are_independent_runs_with_their_own_streams(tmp_path):
-    assert _train(tmp_path / "run") == 0
+    # two batches of one trial each: without their own seeds they would be copies of each other
+    assert _train(tmp_path / "run", "--set", "num_trials=2") == 0
     exploration = load_agent_run(tmp_path / "run" / "vanir")
-    first, second = exploration.actions[:, :2], exploration.actions[:, 2:]
-    assert not torch.equal(first[:, :1], second)  # trial 0 of batch 1 is not a copy of trial 0 of batch 0
+    assert exploration.actions.shape == (20, 2)
+    assert not torch.equal(exploration.actions[:, 0], exploration.actions[:, 1])
 
 
-def test_an_interrupted_run_keeps_its_finished_batches(tmp_path, monkeypatch, capsys):
+def test_merging_refuses_batches_of_different_runs():
+    with pytest.raises(ValueError, match="cannot merge the batches of different runs: 'b'"):
+        merge_runs([AgentRun("a"), AgentRun("b")])
+    with pytest.raises(ValueError, match=r"accuracy steps \[0, 5\]"):
+        merge_runs([AgentRun("a", accuracy_steps=[0, 10]), AgentRun("a", accuracy_steps=[0, 5])])
+
+
+def test_an_interrupted_run_keeps_its_finished_batches(tmp_path, monkeypatch):
     real_run_agent = experiment.run_agent
     calls = []
 
@@ -102,6 +110,25 @@ def test_an_interrupted_run_keeps_its_finished_batches(tmp_path, monkeypatch, ca
     assert not (tmp_path / "run" / "table.batches").exists()
 
 
+def test_a_run_stopped_after_its_last_batch_but_before_the_merge_is_merged_on_the_rerun(tmp_path, monkeypatch):
+    assert _train(tmp_path / "clean") == 0
+
+    def stop(*args):
+        raise KeyboardInterrupt  # the run stops right before merging the first agent's batches
+
+    monkeypatch.setattr(runner, "_merge_batches", stop)
+    with pytest.raises(KeyboardInterrupt):
+        _train(tmp_path / "run")
+    monkeypatch.undo()
+    assert sorted(path.name for path in (tmp_path / "run" / "vanir.batches").iterdir()) == ["batch0.pt", "batch1.pt"]
+    assert _train(tmp_path / "run") == 0
+    for name in METRIC_FILES:
+        assert (tmp_path / "run" / name).read_bytes() == (tmp_path / "clean" / name).read_bytes(), name
+    assert not list((tmp_path / "run").glob("*.batches"))
+
+
 def test_bad_process_counts_are_refused(tmp_path, capsys):
     assert _train(tmp_path / "run", "--processes", "0") == 2
     assert "--processes must be >= 1, got 0" in capsys.readouterr().err
+    assert _train(tmp_path / "run", "--processes", "2", "--ray", "auto") == 2
+    assert "--processes 2 and --ray exclude each other" in capsys.readouterr().err

@@ -48,17 +48,23 @@ def test_without_the_novelty_reward_only_model_changes_clear_values(world):
 
 
 def test_every_decision_fits_in_the_prediction_cache(world):
-    """make_room empties each table that could not take a whole decision's queries, so no decision
-    overflows its cache and falls back to asking the model about the whole batch uncached."""
+    """make_room empties each table that could not take a whole decision's queries, so no miss of
+    a decision finds its table full (it would not be kept, and be asked of the model again)."""
     planner = PlannerConfig(num_simulations=6, parallel_rollouts=4, max_depth=4)
     assert planner.queries_per_plan == 2 * 4 * 4  # two waves of 4 rollouts, 4 steps each
     config = TexploreVanirConfig(planner=planner, prediction_cache=2 * planner.queries_per_plan)
     agent = TexploreVanirAgent(config, EnvSpec.of(world), num_trials=2, seed=0)
     fit = agent.model.fit
     agent.model.fit = lambda: fit() & False  # refit, but keep the caches from step to step
-    uncached = []
-    predict = agent.model.predict
-    agent.model.predict = lambda states, actions: uncached.append(states.shape) or predict(states, actions)
+    table = agent.simulator.cache.table
+    insert, refused = table.insert, []
+
+    def recording_insert(codes, valid=None):
+        slots, added = insert(codes, valid)
+        refused.append(int(((slots < 0) & valid).sum()))
+        return slots, added
+
+    table.insert = recording_insert
     generator = torch.Generator().manual_seed(0)
     states = world.initial_states(2, generator)
     for _ in range(6):
@@ -66,5 +72,14 @@ def test_every_decision_fits_in_the_prediction_cache(world):
         next_states, rewards = world.step(states, actions, generator)
         agent.observe(states, actions, next_states, rewards)
         states = next_states
-    assert uncached == [torch.Size([2, 1, 17])] * 6  # only the taken action's logged rewards, once a step
-    assert int(agent.simulator.cache.table.size.max()) > 0
+    assert len(refused) > 0 and sum(refused) == 0
+    assert int(table.size.max()) > 0
+
+
+def test_the_prediction_cache_grows_to_fit_a_decision(world):
+    planner = PlannerConfig(num_simulations=32, parallel_rollouts=32, max_depth=200)  # 6400 queries a decision
+    agent = TexploreVanirAgent(TexploreVanirConfig(planner=planner), EnvSpec.of(world), num_trials=1, seed=0)
+    assert agent.simulator.cache.table.capacity == 16384  # the first power of two >= 2 * 6400
+    small = TexploreVanirAgent(TexploreVanirConfig(planner=PlannerConfig(num_simulations=4, parallel_rollouts=4,
+                                                                         max_depth=4)), EnvSpec.of(world), 1, 0)
+    assert small.simulator.cache.table.capacity == 4096  # the configured size already fits

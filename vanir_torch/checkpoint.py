@@ -8,8 +8,8 @@ task on it. A checkpoint is a torch file of plain tensors, strings and a format 
 and the model's `state_dict`. A truncated, corrupt or foreign file raises `CheckpointError`
 naming the file.
 
-`model_payload` / `model_from_payload` are the same checkpoint as an in-memory dict (what a Ray
-task hands back to the driver, see `vanir_torch.sweep`).
+`model_payload` / `model_from_payload` are the same checkpoint as an in-memory dict (what a worker
+process or Ray task hands back to the driver, see `vanir_torch.runner`).
 """
 
 from __future__ import annotations

@@ -255,12 +255,21 @@ def run_agent(
 def merge_runs(runs: list[AgentRun]) -> AgentRun:
     """The batches of one agent as one run: every per-trial table joined along the trial axis, in
     batch order; seconds summed (the compute the batches took, however many ran at once)."""
+    if not runs:
+        raise ValueError("merge_runs needs at least one run")
     first = runs[0]
+    for run in runs[1:]:
+        if run.name != first.name or run.accuracy_steps != first.accuracy_steps:
+            raise ValueError(
+                f"cannot merge the batches of different runs: {run.name!r} (accuracy steps {run.accuracy_steps}) "
+                f"and {first.name!r} ({first.accuracy_steps})"
+            )
     if len(runs) == 1:
         return first
-    joined = lambda name, dim: (  # noqa: E731
-        None if getattr(first, name) is None else torch.cat([getattr(run, name) for run in runs], dim=dim)
-    )
+
+    def joined(name: str) -> Tensor | None:  # [T, B] or [T + 1, B, F]: trials are dim 1
+        return None if getattr(first, name) is None else torch.cat([getattr(run, name) for run in runs], dim=1)
+
     seconds: dict[str, float] = {}
     for run in runs:
         for phase, value in run.seconds.items():
@@ -270,9 +279,8 @@ def merge_runs(runs: list[AgentRun]) -> AgentRun:
         accuracy_steps=list(first.accuracy_steps),
         accuracy_joint=[torch.cat(parts) for parts in zip(*(run.accuracy_joint for run in runs))],
         accuracy_per_feature=[torch.cat(parts) for parts in zip(*(run.accuracy_per_feature for run in runs))],
-        states=joined("states", 1),
-        **{name: joined(name, 1) for name in ("actions", "press_category", "variance_reward", "novelty_reward",
-                                              "task_rewards", "combined_rewards")},
+        **{name: joined(name) for name in ("states", "actions", "press_category", "variance_reward", "novelty_reward",
+                                           "task_rewards", "combined_rewards")},
         seconds=seconds,
     )
 

@@ -4,7 +4,7 @@ Layout of `<out>/`:
 ```
 config.json                  the full config of the run
 summary.json                 per agent: final accuracies, task and combined rewards (mean, 95% CI), presses
-timings.json                 wall time per agent and phase (kept apart so metrics stay byte-identical)
+timings.json                 seconds per agent and phase, summed over its trial batches (kept apart so metrics stay byte-identical)
 <agent>/accuracy.csv         step, trial, joint, per_feature
 <agent>/exploration.csv      step, trial, action, press_category, variance_reward, novelty_reward
 <agent>/rewards.csv          phase, step, trial, reward, cumulative   (task and combined phases)

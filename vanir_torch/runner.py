@@ -9,7 +9,8 @@ the numbers do not depend on where or in which order the units ran.
 Nothing finished is lost to an interruption: a finished batch of an unfinished agent is kept as
 `<out>/<agent>.batches/batch<k>.pt`; when an agent's last batch is in, the batches are merged
 (`experiment.merge_runs`) and saved as the agent's folder (`results.save_agent_run`, one model
-checkpoint per batch), and the batch files are removed. A rerun skips saved agents and batches.
+checkpoint per batch), and the batch files are removed. A rerun skips saved agents and batches
+(and merges an agent whose batches are all in, if the run stopped before merging them).
 """
 
 from __future__ import annotations
@@ -41,6 +42,10 @@ class Unit:
     spec: AgentSpec
     batch: int
 
+    def label(self, config: ExperimentConfig) -> str:
+        """How messages name the unit: the agent, and its batch when there are several."""
+        return self.spec.name if config.trial_batches == 1 else f"{self.spec.name} batch {self.batch}"
+
 
 def run_unit(unit: Unit, config: ExperimentConfig, threads: int = 1, world=None, probe=None,
              show_progress: bool = False) -> tuple[AgentRun, dict | None]:
@@ -67,14 +72,22 @@ def _batch_file(out: Path, unit: Unit) -> Path:
 
 
 def pending_units(config: ExperimentConfig, out: Path) -> tuple[dict[str, AgentRun], list[Unit]]:
-    """The agents saved earlier (name -> run) and the units still to run, in config order."""
+    """The agents saved earlier (name -> run) and the units still to run, in config order. An
+    agent whose batches are all saved but not yet merged (a run stopped between the two) is
+    merged here."""
     saved, pending = {}, []
     for spec in config.agents:
         run = load_agent_run(out / spec.name)
-        if run is not None:
-            saved[spec.name] = run
-            continue
-        pending += [Unit(spec, batch) for batch in range(config.trial_batches) if not _batch_file(out, Unit(spec, batch)).exists()]
+        if run is None:
+            units = [Unit(spec, batch) for batch in range(config.trial_batches)]
+            # (a single batch is saved as the agent itself, never as a batch file)
+            missing = [unit for unit in units if config.trial_batches == 1 or not _batch_file(out, unit).exists()]
+            if missing:
+                pending += missing
+                continue
+            run = _merge_batches(out, config, spec)
+        shutil.rmtree(_batch_folder(out, spec), ignore_errors=True)  # left over if a run stopped after saving
+        saved[spec.name] = run
     return saved, pending
 
 
@@ -89,20 +102,23 @@ def save_unit(out: Path, config: ExperimentConfig, unit: Unit, run: AgentRun, pa
     partial = path.with_name(path.name + ".partial")
     torch.save({"run": to_cpu(asdict(run)), "model": payload}, partial)
     os.replace(partial, path)
-    files = [_batch_file(out, Unit(unit.spec, batch)) for batch in range(config.trial_batches)]
-    if not all(file.exists() for file in files):
-        return None
-    batches = [torch.load(file, weights_only=True) for file in files]
+    batches = [_batch_file(out, Unit(unit.spec, batch)) for batch in range(config.trial_batches)]
+    return _merge_batches(out, config, unit.spec) if all(file.exists() for file in batches) else None
+
+
+def _merge_batches(out: Path, config: ExperimentConfig, spec: AgentSpec) -> AgentRun:
+    """Save an agent whose batch files are all in as one agent folder; then drop the batch files."""
+    batches = [torch.load(_batch_file(out, Unit(spec, batch)), weights_only=True) for batch in range(config.trial_batches)]
     merged = merge_runs([AgentRun(**batch["run"]) for batch in batches])
-    save_agent_run(merged, out / unit.spec.name, [batch["model"] for batch in batches])
-    shutil.rmtree(_batch_folder(out, unit.spec))
+    save_agent_run(merged, out / spec.name, [batch["model"] for batch in batches])
+    shutil.rmtree(_batch_folder(out, spec))
     return merged
 
 
 def discard_saved(config: ExperimentConfig, out: Path) -> None:
-    """Forget every agent's saved results and batches (for --overwrite)."""
+    """Delete every agent's saved results and batches (for --overwrite)."""
     for spec in config.agents:
-        (out / spec.name / "run.pt").unlink(missing_ok=True)
+        shutil.rmtree(out / spec.name, ignore_errors=True)
         shutil.rmtree(_batch_folder(out, spec), ignore_errors=True)
 
 
@@ -128,16 +144,20 @@ def run_locally(config: ExperimentConfig, out: Path, world, probe, processes: in
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=min(processes, len(pending)), mp_context=context) as pool:
             futures = {pool.submit(run_unit, unit, config, threads): unit for unit in pending}
-            for future in progress(as_completed(futures), "units", total=len(futures), enabled=show_progress):
-                unit = futures[future]
-                try:
-                    run, payload = future.result()
-                except Exception as error:  # report every failed unit, keep the others
-                    failures.append(f"{unit.spec.name} batch {unit.batch}: {type(error).__name__}: {error}")
-                    continue
-                merged = save_unit(out, config, unit, run, payload)
-                if merged is not None:
-                    runs[unit.spec.name] = merged
+            try:
+                for future in progress(as_completed(futures), "units", total=len(futures), enabled=show_progress):
+                    unit = futures[future]
+                    try:
+                        run, payload = future.result()
+                    except Exception as error:  # report every failed unit, keep the others
+                        failures.append(f"{unit.label(config)}: {type(error).__name__}: {error}")
+                        continue
+                    merged = save_unit(out, config, unit, run, payload)
+                    if merged is not None:
+                        runs[unit.spec.name] = merged
+            except BaseException:  # the driver failed (or was interrupted): do not run the queued units
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
         if failures:
             raise RunnerError(f"{len(failures)} unit(s) failed, the others are saved: {'; '.join(failures)}")
     return [runs[spec.name] for spec in config.agents]

@@ -115,8 +115,8 @@ class PredictionCache:
 
     def make_room(self, entries: int) -> None:
         """Empty the tables that could not take `entries` more (a decision's queries), so the next
-        decision caches all it asks: a table that filled up mid-decision would send the whole
-        batch's later queries to the model uncached."""
+        decision caches all it asks: a table that filled up mid-decision would keep none of its
+        later misses, and the model would be asked about them again at every visit."""
         self.invalidate(self.table.size > self.table.capacity // 2 - entries)
 
 

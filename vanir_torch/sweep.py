@@ -66,7 +66,7 @@ def _run_tasks(ray, pending: list[Unit], config: ExperimentConfig, out: Path, th
     while waiting:
         (done,), waiting = ray.wait(waiting, num_returns=1)
         unit = units[done]
-        name = unit.spec.name if config.trial_batches == 1 else f"{unit.spec.name} batch {unit.batch}"
+        name = unit.label(config)
         try:
             run, payload = ray.get(done)
         except ray.exceptions.RayError as error:

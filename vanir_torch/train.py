@@ -12,7 +12,7 @@ Examples:
     python -m vanir_torch.train --set num_trials=5 --set exploration_steps=200 --out runs/quick
     python -m vanir_torch.train --set planner.max_depth=20 --no-record
     python -m vanir_torch.train train/figure3_accuracy.toml --processes 2   (two agents at a time)
-    python -m vanir_torch.train --set num_trials=30 --set trial_batches=2 --processes 2
+    python -m vanir_torch.train --set trial_batches=2 --processes 2 --out runs/batches   (one agent on two cores)
     python -m vanir_torch.train train/figure3_accuracy.toml --ray auto   (one Ray task per unit)
 """
 
@@ -47,7 +47,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--task-from", metavar="MODEL_PT",
                         help="skip exploration: plan the task phase on a saved model (an <agent>/model.pt)")
     parser.add_argument("--ray", metavar="ADDRESS",
-                        help="run each agent as a Ray task: 'auto' (this machine's cluster, else a local one) "
+                        help="run each (agent, trial batch) unit as a Ray task: 'auto' (this machine's cluster, else a local one) "
                              "or a cluster address (needs pip install vanir-torch[ray])")
     parser.add_argument("--processes", type=int, default=1,
                         help="run up to this many (agent, trial batch) units at once, each in its own process "
@@ -89,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.processes < 1:
             raise ConfigError(f"--processes must be >= 1, got {args.processes}")
+        if args.processes > 1 and args.ray:
+            raise ConfigError(f"--processes {args.processes} and --ray exclude each other: Ray places the units itself")
         config = load_config(args.config, args.overrides)
         out = Path(args.out) if args.out else Path("runs") / f"{Path(args.config).stem}-seed{config.seed}"
         prepare_folder(out, config, args.overwrite)

@@ -43,7 +43,7 @@ class TexploreVanirConfig:
     cap the counts, as the authors' code does; their stale intrinsic values then hold the agent in
     explored places: 19 vs 63 distinct states in 200 steps, measured in docs/algorithm.md)."""
     prediction_cache: int = 4096
-    """slots per trial caching the model's answer per (state, action) between model changes (0: off; half are used, keep >= 2 x planner.queries_per_plan)."""
+    """slots per trial caching the model's answer per (state, action) between model changes (0: off; raised to a power of two >= 2 x planner.queries_per_plan, so a decision fits)."""
 
     def __post_init__(self) -> None:
         RewardWeights(self.variance_weight, self.novelty_weight)  # validates both weights
@@ -92,10 +92,17 @@ class TexploreVanirAgent(Agent):
         self.simulator = LearnedModelSimulator(
             self.model, self.seen, weights, self.spec.feature_low.to(self.device),
             self.spec.feature_high.to(self.device), config.reward_scale, external_reward,
-            cache_capacity=config.prediction_cache,
+            cache_capacity=self._cache_capacity(),
         )
         self.planner = UCTPlanner(config.planner, self.num_trials, self.spec.num_actions, self.device)
         self.learning = learn
+
+    def _cache_capacity(self) -> int:
+        """`prediction_cache`, raised so that one decision's queries fit in the half a table fills."""
+        if self.config.prediction_cache == 0:
+            return 0
+        decision_slots = 2 * self.config.planner.queries_per_plan
+        return max(self.config.prediction_cache, 1 << (decision_slots - 1).bit_length())
 
     def plan(self, states: Tensor, generator: torch.Generator) -> None:
         """Spend one planning budget from states [B, F] on the current model."""
