@@ -53,6 +53,19 @@ def test_rerunning_skips_finished_agents_and_a_changed_config_is_refused(tmp_pat
     assert "holds a run of another config" in capsys.readouterr().err
 
 
+def test_a_folder_written_before_a_config_field_existed_is_the_same_config_at_its_default(tmp_path, capsys):
+    out = tmp_path / "run"
+    arguments = ["--no-record", "--out", str(out), *set_args(TINY)]
+    assert train.main(["--quiet", *arguments]) == 0
+    stored = json.loads((out / "config.json").read_text())
+    del stored["trial_batches"]  # as written before trial batches existed
+    (out / "config.json").write_text(json.dumps(stored))
+    assert train.main(arguments) == 0
+    assert "finished earlier" in capsys.readouterr().err
+    assert "trial_batches" in json.loads((out / "config.json").read_text())
+    assert train.main(["--quiet", *arguments, "--set", "trial_batches=2"]) == 2  # another value is another config
+
+
 def test_bad_config_and_unwritable_folder_fail_before_running(tmp_path, capsys):
     assert train.main(["--quiet", "--no-record", "--out", str(tmp_path / "x"), "--set", "num_trials=0"]) == 2
     assert "num_trials must be >= 1" in capsys.readouterr().err

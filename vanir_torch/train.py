@@ -72,7 +72,7 @@ def prepare_folder(out: Path, config: ExperimentConfig, overwrite: bool) -> None
     except OSError as error:
         raise ConfigError(f"results folder {out} cannot be written: {error.strerror or error}") from None
     existing = out / "config.json"
-    if existing.exists() and existing.read_text() != config_json:
+    if existing.exists() and not _holds_config(existing, config):
         if not overwrite:
             raise ConfigError(
                 f"results folder {out} holds a run of another config; pass --overwrite or choose another --out"
@@ -81,6 +81,16 @@ def prepare_folder(out: Path, config: ExperimentConfig, overwrite: bool) -> None
     elif overwrite:
         discard_saved(config, out)
     existing.write_text(config_json)
+
+
+def _holds_config(path: Path, config: ExperimentConfig) -> bool:
+    """Whether the config.json at `path` is `config`, its missing fields read as their defaults (a
+    folder written before a field existed holds a run of the same config if the field has its
+    default)."""
+    try:
+        return from_dict(ExperimentConfig, json.loads(path.read_text())) == config
+    except ValueError:  # not JSON, or not a config of this version (ConfigError): another config
+        return False
 
 
 def main(argv: list[str] | None = None) -> int:
