@@ -209,6 +209,11 @@ def batch_sizes(config: ExperimentConfig) -> list[int]:
     return [base + (batch < extra) for batch in range(config.trial_batches)]
 
 
+def batch_label(name: str, batch: int, config: ExperimentConfig) -> str:
+    """How progress bars and messages name a batch: the agent, and its batch when there are several."""
+    return name if config.trial_batches == 1 else f"{name} batch {batch}"
+
+
 def run_agent(
     spec: AgentSpec, config: ExperimentConfig, world: LightWorld, probe: AccuracyProbe, show_progress: bool = True,
     batch: int = 0,
@@ -219,7 +224,7 @@ def run_agent(
     if not 0 <= batch < len(sizes):
         raise ValueError(f"batch must be in [0, {len(sizes)}) for trial_batches={config.trial_batches}, got {batch}")
     trials, env_spec = sizes[batch], EnvSpec.of(world)
-    label = spec.name if len(sizes) == 1 else f"{spec.name}[{batch}]"
+    label = batch_label(spec.name, batch, config)
     run = AgentRun(spec.name)
     agent_seed = config.seed * 1_000_003 + sum(map(ord, spec.name)) + batch * _BATCH_SEED_STRIDE  # every agent its own streams
     generator = _generator(agent_seed, config.device)

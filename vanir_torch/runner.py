@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 
 from vanir_torch.checkpoint import checkpointable_payload
-from vanir_torch.experiment import AgentRun, AgentSpec, ExperimentConfig, merge_runs, run_agent
+from vanir_torch.experiment import AgentRun, AgentSpec, ExperimentConfig, batch_label, merge_runs, run_agent
 from vanir_torch.progress import progress
 from vanir_torch.results import load_agent_run, save_agent_run, to_cpu
 
@@ -43,8 +43,8 @@ class Unit:
     batch: int
 
     def label(self, config: ExperimentConfig) -> str:
-        """How messages name the unit: the agent, and its batch when there are several."""
-        return self.spec.name if config.trial_batches == 1 else f"{self.spec.name} batch {self.batch}"
+        """The unit's name in messages (`experiment.batch_label`)."""
+        return batch_label(self.spec.name, self.batch, config)
 
 
 def run_unit(unit: Unit, config: ExperimentConfig, threads: int = 1, world=None, probe=None,
@@ -71,10 +71,10 @@ def _batch_file(out: Path, unit: Unit) -> Path:
     return _batch_folder(out, unit.spec) / f"batch{unit.batch}.pt"
 
 
-def pending_units(config: ExperimentConfig, out: Path) -> tuple[dict[str, AgentRun], list[Unit]]:
-    """The agents saved earlier (name -> run) and the units still to run, in config order. An
-    agent whose batches are all saved but not yet merged (a run stopped between the two) is
-    merged here."""
+def pending_units(config: ExperimentConfig, out: Path, report: bool = False) -> tuple[dict[str, AgentRun], list[Unit]]:
+    """The agents saved earlier (name -> run; each named on stderr with `report`) and the units
+    still to run, in config order. An agent whose batches are all saved but not yet merged (a run
+    stopped between the two) is merged here."""
     saved, pending = {}, []
     for spec in config.agents:
         run = load_agent_run(out / spec.name)
@@ -88,6 +88,8 @@ def pending_units(config: ExperimentConfig, out: Path) -> tuple[dict[str, AgentR
             run = _merge_batches(out, config, spec)
         shutil.rmtree(_batch_folder(out, spec), ignore_errors=True)  # left over if a run stopped after saving
         saved[spec.name] = run
+        if report:
+            print(f"{spec.name}: finished earlier, loaded from {out / spec.name}", file=sys.stderr)
     return saved, pending
 
 
@@ -128,10 +130,7 @@ def run_locally(config: ExperimentConfig, out: Path, world, probe, processes: in
     processes; each saved as it finishes. Returns the agents' runs in config order."""
     if processes < 1:
         raise ValueError(f"processes must be >= 1, got {processes}")
-    runs, pending = pending_units(config, out)
-    if show_progress:
-        for name in runs:
-            print(f"{name}: finished earlier, loaded from {out / name}", file=sys.stderr)
+    runs, pending = pending_units(config, out, report=show_progress)
     if processes == 1 or len(pending) <= 1:
         for unit in pending:
             run, payload = run_unit(unit, config, threads, world, probe, show_progress=show_progress)

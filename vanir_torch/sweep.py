@@ -33,10 +33,7 @@ def run_on_ray(config: ExperimentConfig, out: Path, address: str, threads: int =
     except ImportError:
         raise SweepError("--ray needs Ray: pip install vanir-torch[ray]") from None
 
-    runs, pending = pending_units(config, out)
-    if not quiet:
-        for name in runs:
-            print(f"{name}: finished earlier, loaded from {out / name}", file=sys.stderr)
+    runs, pending = pending_units(config, out, report=not quiet)
     if pending:
         started_ray = not ray.is_initialized()
         if started_ray:

@@ -72,13 +72,9 @@ def prepare_folder(out: Path, config: ExperimentConfig, overwrite: bool) -> None
     except OSError as error:
         raise ConfigError(f"results folder {out} cannot be written: {error.strerror or error}") from None
     existing = out / "config.json"
-    if existing.exists() and not _holds_config(existing, config):
-        if not overwrite:
-            raise ConfigError(
-                f"results folder {out} holds a run of another config; pass --overwrite or choose another --out"
-            )
-        discard_saved(config, out)
-    elif overwrite:
+    if existing.exists() and not overwrite and not _holds_config(existing, config):
+        raise ConfigError(f"results folder {out} holds a run of another config; pass --overwrite or choose another --out")
+    if overwrite:
         discard_saved(config, out)
     existing.write_text(config_json)
 
