@@ -1,13 +1,16 @@
 """Model checkpoints: a round trip predicts bit-identically; damaged or foreign files are refused."""
 
+import json
+
 import pytest
 import torch
 
 from envs.lightworld import LightWorld
 from vanir_torch import train
 from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirConfig
-from vanir_torch.checkpoint import CheckpointError, load_model, save_model
+from vanir_torch.checkpoint import CheckpointError, checkpoint_files, load_model, save_model
 from vanir_torch.environment import EnvSpec
+from vanir_torch.experiment import BATCH_SEED_STRIDE, run_task
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
 from vanir_torch.model.soft import SoftForest, SoftForestConfig
 from vanir_torch.model.tabular import TabularModel
@@ -83,6 +86,51 @@ def test_the_cli_plans_a_task_on_a_saved_model(trained, tmp_path, capsys):
     assert "task reward on" in capsys.readouterr().out
     assert train.main(["--quiet", "--out", str(tmp_path / "bad"), "--task-from", str(tmp_path / "nope.pt")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+TINY_TASK = ["--set", "task_steps=5", "--set", "planner.num_simulations=4", "--set", "planner.parallel_rollouts=4",
+             "--set", "planner.max_depth=4"]
+
+
+def test_a_folder_of_batch_checkpoints_plans_every_batch_with_its_own_seed(trained, tmp_path):
+    world, agent, path = trained
+    folder = tmp_path / "vanir"
+    folder.mkdir()
+    for batch in range(2):  # two batches of the same 2-trial model
+        (folder / f"model-batch{batch}.pt").write_bytes(path.read_bytes())
+
+    def task(source, out):
+        assert train.main(["--quiet", "--no-record", "--out", str(tmp_path / out), "--task-from", str(source), *TINY_TASK]) == 0
+        return json.loads((tmp_path / out / "task_from_model.json").read_text())
+
+    joined, first = task(folder, "joined"), task(folder / "model-batch0.pt", "first")
+    assert joined["trials"] == 4 and joined["checkpoints"] == [str(folder / f"model-batch{k}.pt") for k in range(2)]
+    assert joined["task_reward_per_trial"][:2] == first["task_reward_per_trial"]  # batch 0: the config's seed
+    # batch 1: seed + 2**32, as the run that wrote it seeds its batch
+    config = train.load_config(str(train.DEFAULT_CONFIG), TINY_TASK[1::2])
+    generator = torch.Generator().manual_seed(config.seed + BATCH_SEED_STRIDE)
+    model, _ = load_model(folder / "model-batch1.pt")
+    rewards = run_task(model, config, world, world.initial_states(2, generator), generator, show_progress=False)
+    assert joined["task_reward_per_trial"][2:] == rewards.sum(dim=0).tolist()
+    assert joined["task_reward"]["mean"] == pytest.approx(sum(joined["task_reward_per_trial"]) / 4)
+
+
+def test_checkpoint_files_of_a_folder_and_their_errors(trained, tmp_path):
+    _, _, path = trained
+    assert checkpoint_files(path) == [path]
+    assert checkpoint_files(path.parent) == [path]  # a folder with model.pt
+    folder = tmp_path / "batches"
+    folder.mkdir()
+    with pytest.raises(CheckpointError, match="holds no model checkpoint"):
+        checkpoint_files(folder)
+    for batch in (0, 1, 10, 2):
+        (folder / f"model-batch{batch}.pt").write_bytes(path.read_bytes())
+    with pytest.raises(CheckpointError, match=r"batches \[0, 1, 2, 10\], not 0 to 3"):
+        checkpoint_files(folder)
+    (folder / "model-batch10.pt").unlink()
+    assert [file.name for file in checkpoint_files(folder)] == ["model-batch0.pt", "model-batch1.pt", "model-batch2.pt"]
+    with pytest.raises(CheckpointError, match="model.pt does not exist; .* holds per-batch checkpoints: pass the folder"):
+        checkpoint_files(folder / "model.pt")
 
 
 def _explore_randomly(world, model, steps: int, seed: int) -> None:

@@ -10,6 +10,10 @@ naming the file.
 
 `model_payload` / `model_from_payload` are the same checkpoint as an in-memory dict (what a worker
 process or Ray task hands back to the driver, see `vanir_torch.runner`).
+
+An agent's results folder holds its model as `model.pt`, or, for a run of several trial batches,
+one checkpoint per batch (`model-batch0.pt`, `model-batch1.pt`, ...: `model_file_name`);
+`checkpoint_files` finds them.
 """
 
 from __future__ import annotations
@@ -33,6 +37,39 @@ FOREST_TYPES = {"hard": HardForest, "soft": SoftForest}
 
 class CheckpointError(ValueError):
     """A file that is not a loadable vanir-torch model checkpoint."""
+
+
+def model_file_name(batch: int, num_batches: int) -> str:
+    """The checkpoint file of a trial batch in an agent's results folder."""
+    return "model.pt" if num_batches == 1 else f"model-batch{batch}.pt"
+
+
+def checkpoint_files(path: str | Path) -> list[Path]:
+    """The checkpoints `path` names: a file is itself; an agent's results folder gives its model.pt,
+    or else its per-batch checkpoints in batch order. CheckpointError when there are none (for a
+    missing model.pt beside per-batch checkpoints, the message says to pass the folder)."""
+    path = Path(path)
+    if path.is_file():
+        return [path]
+    if not path.is_dir():
+        beside = path.name == "model.pt" and any(path.parent.glob("model-batch*.pt"))
+        hint = f"; {path.parent} holds per-batch checkpoints: pass the folder to use them all" if beside else ""
+        raise CheckpointError(f"model checkpoint {path} does not exist{hint}")
+    if (path / "model.pt").is_file():
+        return [path / "model.pt"]
+    batches = sorted(path.glob("model-batch*.pt"), key=_batch_number)
+    if not batches:
+        raise CheckpointError(f"{path} holds no model checkpoint (model.pt or model-batch<k>.pt)")
+    numbers = [_batch_number(file) for file in batches]
+    if numbers != list(range(len(batches))):
+        raise CheckpointError(f"{path} holds the checkpoints of batches {numbers}, not 0 to {len(batches) - 1}")
+    return batches
+
+
+def _batch_number(path: Path) -> int:
+    """k of a model-batch<k>.pt (-1 for a name without a number, which `checkpoint_files` refuses)."""
+    digits = path.stem[len("model-batch"):]
+    return int(digits) if digits.isdigit() else -1
 
 
 def model_payload(model, seen: SeenStateActions | None = None) -> dict:

@@ -200,7 +200,7 @@ def _generator(seed: int, device: str) -> torch.Generator:
 
 # Batch k > 0 of an agent offsets its seeds by k * 2**32, past any trial index, so no two batches
 # share a stream; batch 0 keeps the agent's seed (one batch runs as before batches existed).
-_BATCH_SEED_STRIDE = 1 << 32
+BATCH_SEED_STRIDE = 1 << 32
 
 
 def batch_sizes(config: ExperimentConfig) -> list[int]:
@@ -226,7 +226,7 @@ def run_agent(
     trials, env_spec = sizes[batch], EnvSpec.of(world)
     label = batch_label(spec.name, batch, config)
     run = AgentRun(spec.name)
-    agent_seed = config.seed * 1_000_003 + sum(map(ord, spec.name)) + batch * _BATCH_SEED_STRIDE  # every agent its own streams
+    agent_seed = config.seed * 1_000_003 + sum(map(ord, spec.name)) + batch * BATCH_SEED_STRIDE  # every agent its own streams
     generator = _generator(agent_seed, config.device)
     agent = make_agent(spec, config, env_spec, trials, agent_seed)
 

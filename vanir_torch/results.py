@@ -29,7 +29,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from vanir_torch.checkpoint import save_payload
+from vanir_torch.checkpoint import model_file_name, save_payload
 from vanir_torch.experiment import PRESS_CATEGORY_NAMES, AgentRun, ExperimentReferences
 
 Z_95 = 1.959964  # normal 97.5% quantile: the 95% interval of a mean over trials
@@ -98,7 +98,7 @@ def save_agent_run(run: AgentRun, folder: Path, models: list[dict | None] = ()) 
     torch.save(to_cpu(asdict(run)), partial / "run.pt")
     for batch, payload in enumerate(models):
         if payload is not None:
-            save_payload(partial / ("model.pt" if len(models) == 1 else f"model-batch{batch}.pt"), payload)
+            save_payload(partial / model_file_name(batch, len(models)), payload)
     shutil.rmtree(folder, ignore_errors=True)
     partial.rename(folder)
 

@@ -44,8 +44,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--no-record", action="store_true", help="do not write the rerun recording")
     parser.add_argument("--spawn", action="store_true", help="also stream the recording to a rerun viewer")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
-    parser.add_argument("--task-from", metavar="MODEL_PT",
-                        help="skip exploration: plan the task phase on a saved model (an <agent>/model.pt)")
+    parser.add_argument("--task-from", metavar="MODEL",
+                        help="skip exploration: plan the task phase on a saved model (an <agent>/model.pt, or the "
+                             "<agent> folder, which also takes the per-batch checkpoints of a run in trial batches)")
     parser.add_argument("--ray", metavar="ADDRESS",
                         help="run each (agent, trial batch) unit as a Ray task: 'auto' (this machine's cluster, else a local one) "
                              "or a cluster address (needs pip install vanir-torch[ray])")
@@ -152,32 +153,44 @@ def finish(args: argparse.Namespace, config: ExperimentConfig, out: Path, world,
 
 
 def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_progress: bool) -> int:
-    """The paper's second use of a model: plan a task on it. Writes <out>/task_from_model.json."""
+    """The paper's second use of a model: plan a task on it. Writes <out>/task_from_model.json.
+
+    `path` is a model.pt, or an agent's results folder: its model.pt or, for a run in trial
+    batches, every batch's checkpoint, each planned on with its batch's seed (config.seed + k *
+    2**32, so one checkpoint plans as before) and the per-trial rewards joined in batch order."""
     from envs.lightworld import LightWorld
     from envs.optimal import optimal_task_reward
-    from vanir_torch.checkpoint import CheckpointError, load_model
-    from vanir_torch.experiment import run_task
+    from vanir_torch.checkpoint import CheckpointError, checkpoint_files, load_model
+    from vanir_torch.experiment import BATCH_SEED_STRIDE, run_task
     from vanir_torch.results import mean_interval
 
     try:
-        model, _ = load_model(path, device=config.device)
+        files = checkpoint_files(path)
+        models = [load_model(file, device=config.device)[0] for file in files]
     except CheckpointError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     world = LightWorld(config.preset, device=config.device)
-    generator = torch.Generator(device=config.device).manual_seed(config.seed)
-    states = world.initial_states(model.num_trials, generator)
-    rewards = run_task(model, config, world, states, generator, "task", show_progress)
+    rewards = []
+    for batch, (file, model) in enumerate(zip(files, models)):
+        generator = torch.Generator(device=config.device).manual_seed(config.seed + batch * BATCH_SEED_STRIDE)
+        states = world.initial_states(model.num_trials, generator)
+        label = "task" if len(files) == 1 else f"task {file.name}"
+        rewards.append(run_task(model, config, world, states, generator, label, show_progress))
+    rewards = torch.cat(rewards, dim=1)  # [T, trials of all batches]
     result = {
         "model": str(path),
+        "checkpoints": [str(file) for file in files],
+        "trials": rewards.shape[1],
         "task_steps": config.task_steps,
         "task_reward": mean_interval(rewards.sum(dim=0)),
+        "task_reward_per_trial": rewards.sum(dim=0).tolist(),
         "optimal_task_reward": optimal_task_reward(world, config.task_steps),
     }
     (out / "task_from_model.json").write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
     reward = result["task_reward"]
-    print(f"task reward on {path}: {reward['mean']:.2f} ± {reward['ci95']:.2f} over {config.task_steps} steps "
-          f"(optimal {result['optimal_task_reward']:.2f}); written to {out / 'task_from_model.json'}")
+    print(f"task reward on {path} ({rewards.shape[1]} trials): {reward['mean']:.2f} ± {reward['ci95']:.2f} over "
+          f"{config.task_steps} steps (optimal {result['optimal_task_reward']:.2f}); written to {out / 'task_from_model.json'}")
     return 0
 
 
