@@ -7,7 +7,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vanir_torch.rewards import RewardWeights, novelty_reward, planning_reward, variance_reward
+from vanir_torch.rewards import RewardWeights, novelty_reward, novelty_reward_by_action, planning_reward, variance_reward
 
 
 def _one_query(tree_probs):
@@ -146,3 +146,30 @@ def test_planning_reward_combines_the_terms_and_rejects_negative_weights():
         RewardWeights(novelty=-1.0)
     with pytest.raises(ValueError, match="reward scale"):
         variance_reward(*_one_query([[0.5, 0.5], [0.5, 0.5]]), scale="paper")
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    trials=st.integers(1, 3), features=st.integers(1, 4), num_actions=st.integers(1, 4),
+    batches=st.lists(st.integers(0, 12), min_size=1, max_size=3), queries=st.integers(0, 15),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_novelty_by_action_equals_the_masked_search_bit_for_bit(trials, features, num_actions, batches, queries, seed):
+    """The default scale's action-grouped search (the planner's) against `novelty_reward` on the
+    same seen set, filled in several calls with repeats; queries also take actions never seen."""
+    from vanir_torch.simulator import SeenStateActions
+
+    generator = torch.Generator().manual_seed(seed)
+    feature_range = torch.randint(0, 4, (features,), generator=generator).float()  # 0: a constant feature
+    seen = SeenStateActions(trials, features, capacity=sum(batches) + 1)
+    for size in batches:
+        states = torch.randint(0, 4, (trials, size, features), generator=generator).float()
+        seen.add_many(states, torch.randint(0, num_actions, (trials, size), generator=generator))
+    query_states = torch.randint(-1, 6, (trials, queries, features), generator=generator).float()  # some off the range
+    query_actions = torch.randint(0, num_actions + 1, (trials, queries), generator=generator)
+    rows = seen.rows_used
+    expected = novelty_reward(query_states, query_actions, seen.states[:, :rows], seen.actions[:, :rows], seen.counts(),
+                              feature_range, num_actions + 1)
+    grouped = novelty_reward_by_action(query_states, query_actions, seen.by_action, seen.rows_per_action, feature_range)
+    assert torch.equal(grouped, expected)
+    assert bool(((grouped >= 0) & (grouped <= 1)).all())

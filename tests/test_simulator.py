@@ -154,3 +154,26 @@ def test_a_full_seen_set_refuses_a_new_pair_and_records_nothing():
     roomy = SeenStateActions(1, 1, capacity=2)
     added = roomy.add_many(torch.tensor([[[1.0], [1.0], [2.0]]]), torch.zeros(1, 3, dtype=torch.int64))
     assert added.tolist() == [[True, False, True]] and roomy.counts().tolist() == [2]
+
+
+def test_the_seen_set_grouped_by_action_holds_each_actions_states_in_order():
+    seen = SeenStateActions(2, 1, capacity=40)
+    # trial 0: actions 2, 0, 2 (and a repeat); trial 1: action 0 only, then a new action 3
+    seen.add_many(torch.tensor([[[1.0], [2.0], [3.0], [1.0]], [[5.0], [6.0], [7.0], [8.0]]]),
+                  torch.tensor([[2, 0, 2, 2], [0, 0, 0, 0]]))
+    seen.add(torch.tensor([[4.0], [9.0]]), torch.tensor([0, 3]))
+    assert seen.rows_per_action == [4, 0, 2, 1]
+    grouped = seen.by_action[..., 0]  # [B, A', C]
+    assert grouped.shape[:2] == (2, 4)
+    assert grouped[0, 0, :2].tolist() == [2.0, 4.0] and grouped[0, 2, :2].tolist() == [1.0, 3.0]
+    assert grouped[1, 0, :4].tolist() == [5.0, 6.0, 7.0, 8.0] and grouped[1, 3, :1].tolist() == [9.0]
+    used = torch.tensor([[2, 0, 2, 0], [4, 0, 0, 1]])
+    unused = torch.arange(grouped.shape[2])[None, None] >= used[..., None]
+    assert torch.isinf(grouped[unused]).all() and torch.isfinite(grouped[~unused]).all()
+    # rows grow past the first allocation, and a negative action is refused with nothing recorded
+    for value in range(20):
+        seen.add(torch.full((2, 1), 100.0 + value), torch.ones(2, dtype=torch.int64))
+    assert seen.rows_per_action[1] == 20 and seen.by_action[:, 1, :20, 0].tolist() == [[100.0 + v for v in range(20)]] * 2
+    with pytest.raises(ValueError, match="actions must be >= 0, got -1"):
+        seen.add(torch.zeros(2, 1), torch.tensor([0, -1]))
+    assert seen.counts().tolist() == [24, 25]

@@ -125,7 +125,7 @@ def novelty_reward(
     the first num_seen[b] seen rows of trial b count; feature_range [F] (high - low).
     `"literal"` (paper eq. 5): L1 over <s, a> with the action one-hot, so another action adds 2.
     `"texplore_code"`: only seen pairs with the same action, each feature difference divided by its
-    range, the sum divided by the number of features (so delta lies in [0, 1]).
+    range, the sum divided by the number of features, at most 1 (so delta lies in [0, 1]).
     With nothing seen to compare with, delta is the largest distance the scale allows.
     The search over the seen set is one masked `cdist(p=1)` per chunk of queries.
     """
@@ -153,7 +153,53 @@ def novelty_reward(
             usable = usable & (query_actions[:, start:stop, None] == seen_actions[:, None, :])
         distance = torch.where(usable, distance / normaliser, largest)
         pieces.append(distance.amin(dim=2) if distance.shape[2] > 0 else largest.expand(batch, stop - start))
-    return torch.cat(pieces, dim=1) if pieces else query_states.new_zeros(batch, 0)
+    delta = torch.cat(pieces, dim=1) if pieces else query_states.new_zeros(batch, 0)
+    # A state outside the feature ranges could lie farther than the scale's largest distance.
+    return delta.clamp_max(1.0) if scale == "texplore_code" else delta
+
+
+def novelty_reward_by_action(
+    query_states: Tensor,
+    query_actions: Tensor,
+    seen_by_action: Tensor,
+    rows_per_action: list[int],
+    feature_range: Tensor,
+) -> Tensor:
+    """`novelty_reward`'s `"texplore_code"` scale, bit for bit, on a seen set grouped by action:
+    query_states [B, S, F], query_actions [B, S]; seen_by_action [B, A', C, F], trial b's seen
+    states of action a in seen_by_action[b, a] and +inf in its unused rows; rows_per_action [A']:
+    the rows worth reading per action (`SeenStateActions.by_action`) -> delta [B, S].
+
+    A query is only compared with the seen pairs of its own action, so the queries are sorted by
+    action and each action's queries searched against that action's rows alone: one `cdist`
+    per action (a Python loop over the A actions, not over data) instead of one over every seen
+    pair with the other actions masked out (half the time of `novelty_reward` in a 32 x 20
+    planning run, where the seen pairs spread over all actions)."""
+    batch, num_queries, num_features = query_states.shape
+    device = query_states.device
+    range_safe = torch.where(feature_range > 0, feature_range, torch.ones_like(feature_range))
+    num_known = len(rows_per_action)
+    # Queries in action order within each trial; those of an action no trial has seen are last.
+    action_key = torch.where(query_actions < num_known, query_actions, num_known)
+    order = torch.argsort(action_key, dim=1, stable=True)
+    per_action = torch.zeros(batch, num_known + 1, dtype=torch.int64, device=device)
+    per_action.scatter_add_(1, action_key, torch.ones_like(action_key))
+    first = per_action.cumsum(dim=1) - per_action  # [B, A' + 1]: each action's first sorted query
+    points = (query_states / range_safe).gather(1, order[..., None].expand(-1, -1, num_features))
+    most_queries = per_action.amax(dim=0).tolist()
+    # Sorted position -> distance; position num_queries takes the padding's writes.
+    nearest = torch.full((batch, num_queries + 1), math.inf, device=device)
+    for action, (queries, rows) in enumerate(zip(most_queries, rows_per_action)):
+        if queries == 0 or rows == 0:
+            continue
+        rank = torch.arange(queries, device=device)
+        position = torch.where(rank < per_action[:, action, None], first[:, action, None] + rank, num_queries)
+        action_points = points.gather(1, position.clamp_max(num_queries - 1)[..., None].expand(-1, -1, num_features))
+        seen_points = seen_by_action[:, action, :rows] / range_safe
+        nearest.scatter_(1, position, torch.cdist(action_points, seen_points, p=1.0).amin(dim=2))
+    # Back to query order; no seen pair of the action (inf) is the largest distance, 1.
+    delta = torch.empty(batch, num_queries, device=device).scatter_(1, order, nearest[:, :num_queries])
+    return (delta / num_features).clamp_max(1.0)
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,9 @@ import torch
 from torch import Tensor
 
 from vanir_torch.model.base import FactoredPrediction, TransitionModel
-from vanir_torch.rewards import RewardScale, RewardWeights, novelty_reward, planning_reward, variance_reward
+from vanir_torch.rewards import (
+    RewardScale, RewardWeights, novelty_reward, novelty_reward_by_action, planning_reward, variance_reward,
+)
 from vanir_torch.state_table import StateTable, state_codes
 
 ExternalReward = Callable[[Tensor, Tensor, Tensor], Tensor]
@@ -33,6 +35,12 @@ class SeenStateActions:
     `counts()[b]` rows. A repeated (state, action) is stored once: the distance to the nearest
     seen pair does not depend on repeats, and an agent revisits its few hundred distinct pairs
     over and over, so the novelty search stays small as the experiences pile up.
+
+    The same states are also kept grouped by action, for the novelty search of the default scale,
+    which compares a query with its own action's pairs only (`rewards.novelty_reward_by_action`):
+    by_action [B, A', C, F], trial b's states of action a in by_action[b, a] in the order they came,
+    +inf in the unused rows; rows_per_action [A'] the most any trial has of each action. A' (one
+    past the largest action seen) and C grow as needed.
     """
 
     def __init__(self, num_trials: int, num_features: int, capacity: int, device: torch.device | str = "cpu"):
@@ -46,6 +54,9 @@ class SeenStateActions:
         self._table = StateTable(num_trials, 1 << (2 * capacity).bit_length(), device)
         self.rows_used = 0
         """the most distinct pairs any trial has: the rows worth reading, states[:, :rows_used]."""
+        self.by_action = torch.full((num_trials, 0, 0, num_features), math.inf, device=device)
+        self._by_action_counts = torch.zeros(num_trials, 0, dtype=torch.int64, device=device)  # [B, A']
+        self.rows_per_action: list[int] = []
 
     def add(self, states: Tensor, actions: Tensor) -> Tensor:
         """Record one state-action per trial (states [B, F], actions [B]); returns [B] bool, True
@@ -67,14 +78,52 @@ class SeenStateActions:
             if too_many.numel():
                 trial = int(too_many[0])
                 raise ValueError(f"the seen set of trial {trial} is full ({self.capacity} distinct state-actions)")
+        new_actions = actions[unknown].to(torch.int64)
+        if new_actions.numel() and int(new_actions.min()) < 0:
+            raise ValueError(f"actions must be >= 0, got {int(new_actions.min())}")
         _, added = self._table.insert(codes, unknown)
         trial = torch.arange(states.shape[0], device=states.device)[:, None].expand_as(added)[added]
         row = (self._counts[:, None] + added.cumsum(dim=1) - 1)[added]
-        self.states[trial, row] = states[added].to(self.states.dtype)
-        self.actions[trial, row] = actions[added].to(torch.int64)
+        new_states, new_actions = states[added].to(self.states.dtype), actions[added].to(torch.int64)
+        self.states[trial, row] = new_states
+        self.actions[trial, row] = new_actions
         self._counts = self._counts + added.sum(dim=1)
         self.rows_used = int(self._counts.max())
+        if new_actions.numel():
+            self._add_by_action(trial, new_states, new_actions)
         return added
+
+    def _add_by_action(self, trial: Tensor, states: Tensor, actions: Tensor) -> None:
+        """Append new pairs (trial [P], states [P, F], actions [P], in the order they came) to
+        `by_action`, growing it to fit."""
+        num_actions = max(len(self.rows_per_action), int(actions.max()) + 1)
+        if num_actions > self._by_action_counts.shape[1]:
+            self._by_action_counts = torch.nn.functional.pad(
+                self._by_action_counts, (0, num_actions - self._by_action_counts.shape[1])
+            )
+        # A pair's row: its (trial, action)'s count so far plus its rank among this call's pairs of
+        # the same (trial, action).
+        key = trial * num_actions + actions
+        order = torch.argsort(key, stable=True)
+        sorted_key = key.index_select(0, order)
+        rank = torch.empty_like(key)
+        rank[order] = torch.arange(key.numel(), device=key.device) - torch.searchsorted(sorted_key, sorted_key)
+        row = self._by_action_counts[trial, actions] + rank
+        self._grow_by_action(num_actions, int(row.max()) + 1)
+        self.by_action[trial, actions, row] = states
+        self._by_action_counts.index_put_((trial, actions), torch.ones_like(row), accumulate=True)
+        self.rows_per_action = self._by_action_counts.amax(dim=0).tolist()
+
+    def _grow_by_action(self, num_actions: int, rows: int) -> None:
+        """Make `by_action` at least [B, num_actions, rows, F] (rows doubling, up to capacity)."""
+        trials, old_actions, old_rows, features = self.by_action.shape
+        if num_actions <= old_actions and rows <= old_rows:
+            return
+        new_rows = old_rows if rows <= old_rows else min(max(rows, 2 * old_rows, 16), self.capacity)
+        grown = torch.full((trials, max(num_actions, old_actions), new_rows, features), math.inf,
+                           device=self.by_action.device)
+        grown[:, :old_actions, :old_rows] = self.by_action
+        self.by_action = grown
 
     def counts(self) -> Tensor:
         """[B] the number of distinct seen state-actions of each trial."""
@@ -187,6 +236,8 @@ class LearnedModelSimulator:
     def novelty(self, states: Tensor, actions: Tensor) -> Tensor:
         """delta(s, a) against the seen state-actions, [B, S]: states [B, S, F], actions [B, S]."""
         seen = self.seen
+        if self.reward_scale == "texplore_code":  # same-action pairs only: searched action by action
+            return novelty_reward_by_action(states, actions, seen.by_action, seen.rows_per_action, self.feature_range)
         return self._novelty(states, actions, seen.states[:, : seen.rows_used], seen.actions[:, : seen.rows_used],
                              seen.counts())
 
