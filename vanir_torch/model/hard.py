@@ -797,13 +797,10 @@ class HardForest(Forest):
             else:
                 in_chunk = (pair_position >= start) & (pair_position < start + nodes.numel())
                 local, rows, targets = pair_position[in_chunk] - start, pair_row[in_chunk], pair_target[in_chunk]
-            # Histogram: the class counts of every (node, cell), from one bincount over the
-            # samples' (node, class, cell) slots (class-major, so a sample's D slots are its
-            # cells plus one offset). Its entries are the (node, cell) pairs with samples (deep
-            # nodes see few values among few samples), in (node, cell) order.
+            # Histogram: the class counts of every (node, cell). Its entries are the (node, cell)
+            # pairs with samples (deep nodes see few values among few samples), in (node, cell) order.
             sample_slot = ((local * level_classes + targets) * num_cells).to(cells.row_cell.dtype)
-            slot = cells.row_cell.index_select(0, rows).add_(sample_slot.unsqueeze(1))  # [P, D]
-            histogram = torch.bincount(slot.view(-1), minlength=nodes.numel() * level_classes * num_cells)
+            histogram = _slot_counts(cells.row_cell, rows, sample_slot, nodes.numel() * level_classes * num_cells)
             occupied = histogram.view(-1, level_classes, num_cells).any(dim=1).view(-1).nonzero().squeeze(1)
             entry_node, entry_cell = occupied // num_cells, occupied % num_cells
             # Each entry's K' counts, read in place (a transposed copy would cost the whole histogram).
@@ -826,7 +823,7 @@ class HardForest(Forest):
         self, counts: Tensor, node_counts: Tensor, entry_node: Tensor, entry_cell: Tensor, cells: "Cells", xlogx: Tensor
     ) -> tuple[Tensor, Tensor, Tensor]:
         """The scores [E', T] of the possible tests at the entries (node, cell) with class counts
-        [E, K'] (int64; entries in (node, cell) order), with those entries' node and cell [E'];
+        [E, K'] (integers; entries in (node, cell) order), with those entries' node and cell [E'];
         node_counts [C, K']; xlogx: the table of c log c.
 
         An entry whose tests all send every sample left is left out: the last value of an input
@@ -840,7 +837,7 @@ class HardForest(Forest):
         is_last = torch.ones_like(is_first)
         is_last[:-1] = is_first[1:]
         segment_start = torch.cummax(torch.where(is_first, order, 0), dim=0).values
-        cumulative = torch.nn.functional.pad(counts.cumsum(dim=0), (0, 0, 1, 0))  # [1 + E, K]
+        cumulative = torch.nn.functional.pad(counts.cumsum(dim=0, dtype=counts.dtype), (0, 0, 1, 0))  # [1 + E, K]
         with_equality = self.config.candidate_tests == "threshold_and_equality"
         possible = ~(is_last & is_first) if with_equality else ~is_last
         kept = possible.nonzero().squeeze(1)
@@ -1057,6 +1054,27 @@ def test_scores(left_count: Tensor, node_counts: Tensor, size: Tensor, parent: T
         split_information = (xlogx(size) - xlogx(left_size) - xlogx(right_size)) / size / _LN2
         gain = gain / split_information.clamp_min(1e-300)
     return gain.masked_fill(right_size == 0, -math.inf)
+
+
+def _slot_counts(row_cell: Tensor, rows: Tensor, sample_slot: Tensor, num_slots: int, block: int = 65536) -> Tensor:
+    """How many samples fall in each (node, class, cell) slot, [num_slots]: sample p's D slots are
+    row_cell[rows[p]] + sample_slot[p] (class-major slots, so its cells plus one offset).
+
+    Counted by an integer index_add_ (about twice as fast as bincount, which also scans for the
+    largest slot), int32 while the total, P * D, fits (the entries' running sums then fit too), a
+    block of samples at a time so that the [block, D] slots stay in cache (a third faster at the
+    root level of a full fit than one [P, D] array)."""
+    num_samples, num_inputs = rows.numel(), row_cell.shape[1]
+    count_type = torch.int32 if num_samples * num_inputs < 2**31 else torch.int64
+    counts = torch.zeros(num_slots, dtype=count_type, device=row_cell.device)
+    ones = torch.ones(1, dtype=count_type, device=row_cell.device).expand(min(num_samples, block) * num_inputs)
+    slots = torch.empty(min(num_samples, block), num_inputs, dtype=row_cell.dtype, device=row_cell.device)
+    for start in range(0, num_samples, block):  # one block unless the level is big (a full fit's first levels)
+        block_rows = rows[start : start + block]
+        block_slots = torch.index_select(row_cell, 0, block_rows, out=slots[: block_rows.numel()])
+        block_slots.add_(sample_slot[start : start + block].unsqueeze(1))
+        counts.index_add_(0, block_slots.view(-1), ones[: block_slots.numel()])
+    return counts
 
 
 def _table_xlogx(table: Tensor):
