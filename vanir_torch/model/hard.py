@@ -797,16 +797,15 @@ class HardForest(Forest):
             else:
                 in_chunk = (pair_position >= start) & (pair_position < start + nodes.numel())
                 local, rows, targets = pair_position[in_chunk] - start, pair_row[in_chunk], pair_target[in_chunk]
-            # Histogram: the class counts of every (node, cell). Its entries are the (node, cell)
-            # pairs with samples (deep nodes see few values among few samples), in (node, cell) order.
-            sample_slot = ((local * level_classes + targets) * num_cells).to(cells.row_cell.dtype)
-            histogram = _slot_counts(cells.row_cell, rows, sample_slot, nodes.numel() * level_classes * num_cells)
-            occupied = histogram.view(-1, level_classes, num_cells).any(dim=1).view(-1).nonzero().squeeze(1)
+            # Histogram [nodes, cells, K']: the class counts of every (node, cell). Its entries are
+            # the (node, cell) pairs with samples (deep nodes see few values among few samples),
+            # in (node, cell) order, each a row of K' counts.
+            sample_slot = (local * (num_cells * level_classes) + targets).to(cells.row_cell.dtype)
+            histogram = _slot_counts(cells.row_cell, rows, sample_slot, nodes.numel() * num_cells * level_classes,
+                                     level_classes).view(-1, level_classes)
+            occupied = histogram.any(dim=1).nonzero().squeeze(1)
             entry_node, entry_cell = occupied // num_cells, occupied % num_cells
-            # Each entry's K' counts, read in place (a transposed copy would cost the whole histogram).
-            first_class = entry_node * (level_classes * num_cells) + entry_cell
-            class_offsets = torch.arange(level_classes, device=first_class.device) * num_cells
-            counts = histogram.index_select(0, (first_class[:, None] + class_offsets).view(-1)).view(-1, level_classes)
+            counts = histogram.index_select(0, occupied)
             score, entry_node, entry_cell = self._entry_scores(
                 counts, node_counts[start : start + chunk], entry_node, entry_cell, cells, xlogx
             )
@@ -1056,9 +1055,12 @@ def test_scores(left_count: Tensor, node_counts: Tensor, size: Tensor, parent: T
     return gain.masked_fill(right_size == 0, -math.inf)
 
 
-def _slot_counts(row_cell: Tensor, rows: Tensor, sample_slot: Tensor, num_slots: int, block: int = 65536) -> Tensor:
-    """How many samples fall in each (node, class, cell) slot, [num_slots]: sample p's D slots are
-    row_cell[rows[p]] + sample_slot[p] (class-major slots, so its cells plus one offset).
+def _slot_counts(
+    row_cell: Tensor, rows: Tensor, sample_slot: Tensor, num_slots: int, cell_stride: int, block: int = 65536
+) -> Tensor:
+    """How many samples fall in each (node, cell, class) slot, [num_slots]: sample p's D slots are
+    row_cell[rows[p]] * cell_stride + sample_slot[p] (its cells, scaled to the slot layout, plus
+    one offset for its node and class).
 
     Counted by an integer index_add_ (about twice as fast as bincount, which also scans for the
     largest slot), int32 while the total, P * D, fits (the entries' running sums then fit too), a
@@ -1072,7 +1074,7 @@ def _slot_counts(row_cell: Tensor, rows: Tensor, sample_slot: Tensor, num_slots:
     for start in range(0, num_samples, block):  # one block unless the level is big (a full fit's first levels)
         block_rows = rows[start : start + block]
         block_slots = torch.index_select(row_cell, 0, block_rows, out=slots[: block_rows.numel()])
-        block_slots.add_(sample_slot[start : start + block].unsqueeze(1))
+        block_slots.mul_(cell_stride).add_(sample_slot[start : start + block].unsqueeze(1))
         counts.index_add_(0, block_slots.view(-1), ones[: block_slots.numel()])
     return counts
 
