@@ -803,7 +803,7 @@ class HardForest(Forest):
             sample_slot = (local * (num_cells * level_classes) + targets).to(cells.row_cell.dtype)
             histogram = _slot_counts(cells.row_cell, rows, sample_slot, nodes.numel() * num_cells * level_classes,
                                      level_classes).view(-1, level_classes)
-            occupied = histogram.any(dim=1).nonzero().squeeze(1)
+            occupied = (histogram.amax(dim=1) > 0).nonzero().squeeze(1)  # amax: 3x faster than any over K'
             entry_node, entry_cell = occupied // num_cells, occupied % num_cells
             counts = histogram.index_select(0, occupied)
             score, entry_node, entry_cell = self._entry_scores(
