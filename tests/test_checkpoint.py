@@ -6,11 +6,11 @@ import pytest
 import torch
 
 from envs.lightworld import LightWorld
-from vanir_torch import train
+from vanir_torch import experiment, train
 from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirConfig
 from vanir_torch.checkpoint import CheckpointError, checkpoint_files, load_model, save_model
 from vanir_torch.environment import EnvSpec
-from vanir_torch.experiment import BATCH_SEED_STRIDE, run_task
+from vanir_torch.experiment import BATCH_SEED_STRIDE
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
 from vanir_torch.model.soft import SoftForest, SoftForestConfig
 from vanir_torch.model.tabular import TabularModel
@@ -92,27 +92,35 @@ TINY_TASK = ["--set", "task_steps=5", "--set", "planner.num_simulations=4", "--s
              "--set", "planner.max_depth=4"]
 
 
-def test_a_folder_of_batch_checkpoints_plans_every_batch_with_its_own_seed(trained, tmp_path):
-    world, agent, path = trained
+def test_a_folder_of_batch_checkpoints_plans_every_batch_with_its_own_seed(trained, tmp_path, monkeypatch):
+    _, _, path = trained
     folder = tmp_path / "vanir"
     folder.mkdir()
     for batch in range(2):  # two batches of the same 2-trial model
         (folder / f"model-batch{batch}.pt").write_bytes(path.read_bytes())
+    planned = []
+
+    def fake_run_task(model, config, world, states, generator, label="task", show_progress=True):
+        """Rewards [T=2, B] that name the call and the trial; records each call's seed."""
+        planned.append(generator.initial_seed())
+        return (10 * len(planned) + torch.arange(model.num_trials, dtype=torch.float32)).expand(2, -1)
+
+    monkeypatch.setattr(experiment, "run_task", fake_run_task)
 
     def task(source, out):
         assert train.main(["--quiet", "--no-record", "--out", str(tmp_path / out), "--task-from", str(source), *TINY_TASK]) == 0
         return json.loads((tmp_path / out / "task_from_model.json").read_text())
 
-    joined, first = task(folder, "joined"), task(folder / "model-batch0.pt", "first")
+    joined = task(folder, "joined")
+    seed = train.load_config(str(train.DEFAULT_CONFIG), TINY_TASK[1::2]).seed
+    assert planned == [seed, seed + BATCH_SEED_STRIDE]
     assert joined["trials"] == 4 and joined["checkpoints"] == [str(folder / f"model-batch{k}.pt") for k in range(2)]
-    assert joined["task_reward_per_trial"][:2] == first["task_reward_per_trial"]  # batch 0: the config's seed
-    # batch 1: seed + 2**32, as the run that wrote it seeds its batch
-    config = train.load_config(str(train.DEFAULT_CONFIG), TINY_TASK[1::2])
-    generator = torch.Generator().manual_seed(config.seed + BATCH_SEED_STRIDE)
-    model, _ = load_model(folder / "model-batch1.pt")
-    rewards = run_task(model, config, world, world.initial_states(2, generator), generator, show_progress=False)
-    assert joined["task_reward_per_trial"][2:] == rewards.sum(dim=0).tolist()
-    assert joined["task_reward"]["mean"] == pytest.approx(sum(joined["task_reward_per_trial"]) / 4)
+    assert joined["task_reward_per_trial"] == [20.0, 22.0, 40.0, 42.0]  # batch order, trial order
+    assert joined["task_reward"]["mean"] == pytest.approx(31.0)
+    # one batch's checkpoint alone plans with that batch's seed
+    alone = task(folder / "model-batch1.pt", "alone")
+    assert planned[2] == seed + BATCH_SEED_STRIDE
+    assert alone["trials"] == 2
 
 
 def test_checkpoint_files_of_a_folder_and_their_errors(trained, tmp_path):
@@ -129,6 +137,10 @@ def test_checkpoint_files_of_a_folder_and_their_errors(trained, tmp_path):
         checkpoint_files(folder)
     (folder / "model-batch10.pt").unlink()
     assert [file.name for file in checkpoint_files(folder)] == ["model-batch0.pt", "model-batch1.pt", "model-batch2.pt"]
+    (folder / "model-batch-1.pt").write_bytes(path.read_bytes())
+    with pytest.raises(CheckpointError, match="named unlike model-batch<k>.pt: model-batch-1.pt"):
+        checkpoint_files(folder)
+    (folder / "model-batch-1.pt").unlink()
     with pytest.raises(CheckpointError, match="model.pt does not exist; .* holds per-batch checkpoints: pass the folder"):
         checkpoint_files(folder / "model.pt")
 

@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from sklearn.tree import DecisionTreeClassifier
 
+from vanir_torch.model import hard
 from vanir_torch.model.hard import Binning, HardForest, HardForestConfig, compact_classes, split_scores
 from vanir_torch.model.random_streams import uniform
 
@@ -160,6 +161,34 @@ def test_every_split_of_a_tree_is_a_best_test_of_its_samples(texplore, histogram
                         (trees.right[group, 0, node].item(), samples[goes_right])]
             checked += 1
     assert checked > 20  # deep trees: the noise makes the groups hard to separate
+
+
+def test_slot_counts_in_blocks_and_in_int64_equal_a_bincount(monkeypatch):
+    generator = torch.Generator().manual_seed(5)
+    row_cell = torch.randint(0, 6, (9, 4), generator=generator, dtype=torch.int32)
+    rows = torch.randint(0, 9, (50,), generator=generator)
+    sample_slot = torch.randint(0, 10, (50,), generator=generator, dtype=torch.int32) * 18  # 10 (node, class) x 6 cells x 3
+    slots = (row_cell[rows] * 3 + sample_slot[:, None]).view(-1).long()
+    expected = torch.bincount(slots, minlength=180)
+    whole = hard._slot_counts(row_cell, rows, sample_slot, 180, cell_stride=3)
+    assert whole.dtype == torch.int32 and torch.equal(whole.long(), expected)
+    monkeypatch.setattr(hard, "_SLOT_BLOCK", 7)  # 8 blocks, the last one short
+    monkeypatch.setattr(hard, "_INT32_TOTAL_LIMIT", 0)
+    blocks = hard._slot_counts(row_cell, rows, sample_slot, 180, cell_stride=3)
+    assert blocks.dtype == torch.int64 and torch.equal(blocks, expected)
+    assert torch.equal(hard._slot_counts(row_cell, rows[:0], sample_slot[:0], 180, cell_stride=3), torch.zeros(180, dtype=torch.int64))
+
+
+def test_trees_do_not_depend_on_the_histograms_blocks_or_count_type(monkeypatch):
+    generator = torch.Generator().manual_seed(12)
+    inputs, targets = random_problem(generator, groups=3, samples=150, num_classes=4, noise=0.3)
+    config = HardForestConfig(num_trees=3)
+    default = fit_forest(config, inputs, targets, num_classes=4).trees.state_dict()
+    monkeypatch.setattr(hard, "_SLOT_BLOCK", 13)
+    monkeypatch.setattr(hard, "_INT32_TOTAL_LIMIT", 0)
+    small_blocks = fit_forest(config, inputs, targets, num_classes=4).trees.state_dict()
+    assert default.keys() == small_blocks.keys()
+    assert all(torch.equal(default[name], small_blocks[name]) for name in default)
 
 
 def test_compact_classes_renumbers_each_nodes_classes_in_order():

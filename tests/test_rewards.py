@@ -173,3 +173,17 @@ def test_novelty_by_action_equals_the_masked_search_bit_for_bit(trials, features
     grouped = novelty_reward_by_action(query_states, query_actions, seen.by_action, seen.rows_per_action, feature_range)
     assert torch.equal(grouped, expected)
     assert bool(((grouped >= 0) & (grouped <= 1)).all())
+
+
+def test_novelty_by_action_takes_any_float_type_and_calls_a_negative_action_unseen():
+    from vanir_torch.simulator import SeenStateActions
+
+    seen = SeenStateActions(1, 2, capacity=4)
+    seen.add_many(torch.tensor([[[1.0, 0.0], [4.0, 2.0]]]), torch.tensor([[0, 1]]))
+    queries = torch.tensor([[[2.0, 1.0], [2.0, 1.0], [2.0, 1.0]]], dtype=torch.float64)
+    feature_range = torch.tensor([4.0, 2.0], dtype=torch.float64)
+    value = novelty_reward_by_action(queries, torch.tensor([[0, -1, 1]]), seen.by_action.double(), seen.rows_per_action,
+                                     feature_range)
+    assert value.dtype == torch.float64
+    # action 0: (1/4 + 1/2) / 2; no action -1 was seen; action 1: (2/4 + 1/2) / 2
+    assert value.tolist() == [[0.375, 1.0, 0.5]]

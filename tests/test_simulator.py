@@ -177,3 +177,7 @@ def test_the_seen_set_grouped_by_action_holds_each_actions_states_in_order():
     with pytest.raises(ValueError, match="actions must be >= 0, got -1"):
         seen.add(torch.zeros(2, 1), torch.tensor([0, -1]))
     assert seen.counts().tolist() == [24, 25]
+    bounded = SeenStateActions(1, 1, capacity=4, num_actions=3)
+    with pytest.raises(ValueError, match=r"actions must lie in \[0, 3\), got 7"):
+        bounded.add(torch.zeros(1, 1), torch.tensor([7]))
+    assert bounded.counts().tolist() == [0] and bounded.add(torch.zeros(1, 1), torch.tensor([2])).all()

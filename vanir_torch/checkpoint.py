@@ -19,6 +19,7 @@ one checkpoint per batch (`model-batch0.pt`, `model-batch1.pt`, ...: `model_file
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import torch
@@ -57,19 +58,23 @@ def checkpoint_files(path: str | Path) -> list[Path]:
         raise CheckpointError(f"model checkpoint {path} does not exist{hint}")
     if (path / "model.pt").is_file():
         return [path / "model.pt"]
-    batches = sorted(path.glob("model-batch*.pt"), key=_batch_number)
-    if not batches:
+    candidates = sorted(path.glob("model-batch*.pt"))
+    if not candidates:
         raise CheckpointError(f"{path} holds no model checkpoint (model.pt or model-batch<k>.pt)")
-    numbers = [_batch_number(file) for file in batches]
+    unnumbered = [file.name for file in candidates if batch_number(file) is None]
+    if unnumbered:
+        raise CheckpointError(f"{path} holds checkpoints named unlike model-batch<k>.pt: {', '.join(unnumbered)}")
+    batches = sorted(candidates, key=batch_number)
+    numbers = [batch_number(file) for file in batches]
     if numbers != list(range(len(batches))):
         raise CheckpointError(f"{path} holds the checkpoints of batches {numbers}, not 0 to {len(batches) - 1}")
     return batches
 
 
-def _batch_number(path: Path) -> int:
-    """k of a model-batch<k>.pt (-1 for a name without a number, which `checkpoint_files` refuses)."""
-    digits = path.stem[len("model-batch"):]
-    return int(digits) if digits.isdigit() else -1
+def batch_number(path: str | Path) -> int | None:
+    """k of a file named model-batch<k>.pt (None for any other name)."""
+    match = re.fullmatch(r"model-batch([0-9]+)\.pt", Path(path).name)
+    return int(match.group(1)) if match else None
 
 
 def model_payload(model, seen: SeenStateActions | None = None) -> dict:
@@ -155,7 +160,7 @@ def model_from_payload(payload, device: torch.device | str = "cpu", source: str 
         model.load_state_dict({name: tensor.to(device) for name, tensor in payload["model"].items()})
         seen = None
         if "seen" in payload:
-            seen = _seen_set(payload["seen"], trials, features, device)
+            seen = _seen_set(payload["seen"], trials, features, actions, device)
     except CheckpointError:
         raise
     except (KeyError, ValueError, TypeError, RuntimeError, AttributeError, ConfigError) as error:
@@ -163,7 +168,7 @@ def model_from_payload(payload, device: torch.device | str = "cpu", source: str 
     return model, seen
 
 
-def _seen_set(stored: dict, trials: int, features: int, device) -> SeenStateActions:
+def _seen_set(stored: dict, trials: int, features: int, num_actions: int, device) -> SeenStateActions:
     """The seen set of a payload; versions 1-2 stored every experience (repeats too) without counts."""
     states, actions = stored["states"], stored["actions"]
     rows = states.shape[1]
@@ -176,7 +181,7 @@ def _seen_set(stored: dict, trials: int, features: int, device) -> SeenStateActi
         raise ValueError(f"seen counts must be {trials} values in [0, {rows}], got {counts.tolist()}")
     if capacity < rows:
         raise ValueError(f"seen capacity {capacity} is below its {rows} stored rows")
-    seen = SeenStateActions(trials, features, capacity, device)
+    seen = SeenStateActions(trials, features, capacity, device, num_actions=num_actions)
     valid = torch.arange(rows)[None, :] < counts[:, None]
     seen.add_many(states.to(device), actions.to(device), valid.to(device))
     return seen

@@ -174,13 +174,17 @@ def novelty_reward_by_action(
     action and each action's queries searched against that action's rows alone: one `cdist`
     per action (a Python loop over the A actions, not over data) instead of one over every seen
     pair with the other actions masked out (half the time of `novelty_reward` in a 32 x 20
-    planning run, where the seen pairs spread over all actions)."""
+    planning run, where the seen pairs spread over all actions). Unlike `novelty_reward` it does
+    not chunk the queries: an action's search holds B x S_a x C distances, small for the
+    planner's few queries per trial and call."""
     batch, num_queries, num_features = query_states.shape
     device = query_states.device
     range_safe = torch.where(feature_range > 0, feature_range, torch.ones_like(feature_range))
     num_known = len(rows_per_action)
-    # Queries in action order within each trial; those of an action no trial has seen are last.
-    action_key = torch.where(query_actions < num_known, query_actions, num_known)
+    # Queries in action order within each trial; those of an action no trial has seen (or of no
+    # action at all, < 0) are last, as novel as can be.
+    query_actions = query_actions.long()
+    action_key = torch.where((query_actions >= 0) & (query_actions < num_known), query_actions, num_known)
     order = torch.argsort(action_key, dim=1, stable=True)
     per_action = torch.zeros(batch, num_known + 1, dtype=torch.int64, device=device)
     per_action.scatter_add_(1, action_key, torch.ones_like(action_key))
@@ -188,7 +192,7 @@ def novelty_reward_by_action(
     points = (query_states / range_safe).gather(1, order[..., None].expand(-1, -1, num_features))
     most_queries = per_action.amax(dim=0).tolist()
     # Sorted position -> distance; position num_queries takes the padding's writes.
-    nearest = torch.full((batch, num_queries + 1), math.inf, device=device)
+    nearest = query_states.new_full((batch, num_queries + 1), math.inf)
     for action, (queries, rows) in enumerate(zip(most_queries, rows_per_action)):
         if queries == 0 or rows == 0:
             continue
@@ -198,7 +202,7 @@ def novelty_reward_by_action(
         seen_points = seen_by_action[:, action, :rows] / range_safe
         nearest.scatter_(1, position, torch.cdist(action_points, seen_points, p=1.0).amin(dim=2))
     # Back to query order; no seen pair of the action (inf) is the largest distance, 1.
-    delta = torch.empty(batch, num_queries, device=device).scatter_(1, order, nearest[:, :num_queries])
+    delta = query_states.new_empty(batch, num_queries).scatter_(1, order, nearest[:, :num_queries])
     return (delta / num_features).clamp_max(1.0)
 
 

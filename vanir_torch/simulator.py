@@ -40,13 +40,21 @@ class SeenStateActions:
     which compares a query with its own action's pairs only (`rewards.novelty_reward_by_action`):
     by_action [B, A', C, F], trial b's states of action a in by_action[b, a] in the order they came,
     +inf in the unused rows; rows_per_action [A'] the most any trial has of each action. A' (one
-    past the largest action seen) and C grow as needed.
+    past the largest action seen) and C grow as needed; `num_actions`, when given, bounds the
+    actions a pair may have.
     """
 
-    def __init__(self, num_trials: int, num_features: int, capacity: int, device: torch.device | str = "cpu"):
+    def __init__(
+        self, num_trials: int, num_features: int, capacity: int, device: torch.device | str = "cpu",
+        num_actions: int | None = None,
+    ):
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
+        if num_actions is not None and num_actions < 1:
+            raise ValueError(f"num_actions must be >= 1, got {num_actions}")
         self.capacity = capacity
+        self.num_actions = num_actions
+        """the number of actions, when known: a pair with another action is refused."""
         self.states = torch.zeros(num_trials, capacity, num_features, device=device)
         self.actions = torch.zeros(num_trials, capacity, dtype=torch.int64, device=device)
         self._counts = torch.zeros(num_trials, dtype=torch.int64, device=device)
@@ -78,9 +86,13 @@ class SeenStateActions:
             if too_many.numel():
                 trial = int(too_many[0])
                 raise ValueError(f"the seen set of trial {trial} is full ({self.capacity} distinct state-actions)")
-        new_actions = actions[unknown].to(torch.int64)
-        if new_actions.numel() and int(new_actions.min()) < 0:
-            raise ValueError(f"actions must be >= 0, got {int(new_actions.min())}")
+        unknown_actions = actions[unknown].to(torch.int64)
+        if unknown_actions.numel():
+            lowest, highest = torch.stack([unknown_actions.min(), unknown_actions.max()]).tolist()
+            if lowest < 0 or (self.num_actions is not None and highest >= self.num_actions):
+                bad = lowest if lowest < 0 else highest
+                allowed = "be >= 0" if self.num_actions is None else f"lie in [0, {self.num_actions})"
+                raise ValueError(f"actions must {allowed}, got {bad}")
         _, added = self._table.insert(codes, unknown)
         trial = torch.arange(states.shape[0], device=states.device)[:, None].expand_as(added)[added]
         row = (self._counts[:, None] + added.cumsum(dim=1) - 1)[added]

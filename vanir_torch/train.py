@@ -155,12 +155,13 @@ def finish(args: argparse.Namespace, config: ExperimentConfig, out: Path, world,
 def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_progress: bool) -> int:
     """The paper's second use of a model: plan a task on it. Writes <out>/task_from_model.json.
 
-    `path` is a model.pt, or an agent's results folder: its model.pt or, for a run in trial
-    batches, every batch's checkpoint, each planned on with its batch's seed (config.seed + k *
-    2**32, so one checkpoint plans as before) and the per-trial rewards joined in batch order."""
+    `path` is a checkpoint file, or an agent's results folder: its model.pt or, for a run in trial
+    batches, every batch's checkpoint, the per-trial rewards joined in batch order. A checkpoint
+    named model-batch<k>.pt, in a folder or alone, is planned on with the seed config.seed + k *
+    2**32 (any other, with config.seed), so a batch plans the same either way."""
     from envs.lightworld import LightWorld
     from envs.optimal import optimal_task_reward
-    from vanir_torch.checkpoint import CheckpointError, checkpoint_files, load_model
+    from vanir_torch.checkpoint import CheckpointError, batch_number, checkpoint_files, load_model
     from vanir_torch.experiment import BATCH_SEED_STRIDE, run_task
     from vanir_torch.results import mean_interval
 
@@ -172,7 +173,8 @@ def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_pr
         return 2
     world = LightWorld(config.preset, device=config.device)
     rewards = []
-    for batch, (file, model) in enumerate(zip(files, models)):
+    for file, model in zip(files, models):
+        batch = batch_number(file) or 0
         generator = torch.Generator(device=config.device).manual_seed(config.seed + batch * BATCH_SEED_STRIDE)
         states = world.initial_states(model.num_trials, generator)
         label = "task" if len(files) == 1 else f"task {file.name}"

@@ -76,7 +76,8 @@ class TexploreVanirAgent(Agent):
             config.model, num_trials, spec.num_features, spec.num_actions, low, high, seeds=seed, forest=forest,
             device=self.device,
         )
-        self.seen = SeenStateActions(num_trials, spec.num_features, config.model.max_experiences, self.device)
+        self.seen = SeenStateActions(num_trials, spec.num_features, config.model.max_experiences, self.device,
+                                     num_actions=spec.num_actions)
         self.learning = True
         self._last_log: dict[str, Tensor] = {}
         self.set_task(external_reward=None, intrinsic=True, learn=True)

@@ -49,6 +49,10 @@ CANDIDATE_TESTS = ("threshold", "threshold_and_equality")
 # A best score must beat min_gain by this much: a split whose true gain is 0 can come out as
 # 1e-16 in floating point, and "nothing gains" must still stop the tree.
 _GAIN_TOLERANCE = 1e-9
+# A level's histogram counts in int32 while its total (samples x inputs) stays below this, and
+# are counted this many samples at a time (`_slot_counts`).
+_INT32_TOTAL_LIMIT = 2**31
+_SLOT_BLOCK = 65536
 _LN2 = math.log(2.0)
 
 
@@ -410,7 +414,7 @@ class Cells:
         first_cell = torch.cumsum(bins_per_input, dim=0) - bins_per_input
         cell_input = torch.arange(num_inputs, device=device).repeat_interleave(bins_per_input)
         cell_bin = torch.arange(cell_input.numel(), device=device) - first_cell[cell_input]
-        # int32: a chunk's (node, class, cell) ids stay below histogram_budget (< 2**31).
+        # int32: a chunk's (node, cell, class) slots stay below histogram_budget (< 2**31).
         row_cell = (bins + first_cell).int()
         return cls(
             input=cell_input,
@@ -1055,9 +1059,7 @@ def test_scores(left_count: Tensor, node_counts: Tensor, size: Tensor, parent: T
     return gain.masked_fill(right_size == 0, -math.inf)
 
 
-def _slot_counts(
-    row_cell: Tensor, rows: Tensor, sample_slot: Tensor, num_slots: int, cell_stride: int, block: int = 65536
-) -> Tensor:
+def _slot_counts(row_cell: Tensor, rows: Tensor, sample_slot: Tensor, num_slots: int, cell_stride: int) -> Tensor:
     """How many samples fall in each (node, cell, class) slot, [num_slots]: sample p's D slots are
     row_cell[rows[p]] * cell_stride + sample_slot[p] (its cells, scaled to the slot layout, plus
     one offset for its node and class).
@@ -1066,8 +1068,8 @@ def _slot_counts(
     largest slot), int32 while the total, P * D, fits (the entries' running sums then fit too), a
     block of samples at a time so that the [block, D] slots stay in cache (a third faster at the
     root level of a full fit than one [P, D] array)."""
-    num_samples, num_inputs = rows.numel(), row_cell.shape[1]
-    count_type = torch.int32 if num_samples * num_inputs < 2**31 else torch.int64
+    num_samples, num_inputs, block = rows.numel(), row_cell.shape[1], _SLOT_BLOCK
+    count_type = torch.int32 if num_samples * num_inputs < _INT32_TOTAL_LIMIT else torch.int64
     counts = torch.zeros(num_slots, dtype=count_type, device=row_cell.device)
     ones = torch.ones(1, dtype=count_type, device=row_cell.device).expand(min(num_samples, block) * num_inputs)
     slots = torch.empty(min(num_samples, block), num_inputs, dtype=row_cell.dtype, device=row_cell.device)
