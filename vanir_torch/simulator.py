@@ -64,7 +64,7 @@ class SeenStateActions:
         """the most distinct pairs any trial has: the rows worth reading, states[:, :rows_used]."""
         self.by_action = torch.full((num_trials, 0, 0, num_features), math.inf, device=device)
         self._by_action_counts = torch.zeros(num_trials, 0, dtype=torch.int64, device=device)  # [B, A']
-        self.rows_per_action: list[int] = []
+        self.rows_per_action: list[int] = []  # the counts' max per action, kept on the host: no sync per search
 
     def add(self, states: Tensor, actions: Tensor) -> Tensor:
         """Record one state-action per trial (states [B, F], actions [B]); returns [B] bool, True
