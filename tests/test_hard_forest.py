@@ -346,7 +346,10 @@ def reference_predict(trees, inputs):
 
 
 @pytest.mark.parametrize("texplore", [False, True])
-def test_predict_matches_a_node_by_node_walk_and_tree_depths(texplore):
+@pytest.mark.parametrize("walkers_per_block", [None, 1, 50])
+def test_predict_matches_a_node_by_node_walk_and_tree_depths(texplore, walkers_per_block, monkeypatch):
+    if walkers_per_block is not None:  # blocks of 1 query (fewer walkers than trees), and of 4 queries with a short last one
+        monkeypatch.setattr(hard, "_WALKERS_PER_BLOCK", walkers_per_block)
     generator = torch.Generator().manual_seed(7)
     inputs, targets = random_problem(generator, groups=3, samples=60)
     tree_mask = torch.rand(3, 4, 60, generator=generator) < 0.5
@@ -379,6 +382,7 @@ def test_rows_share_one_copy_of_the_inputs():
     shared.fit(trial_inputs, targets, tree_mask, torch.ones(6, 3, dtype=torch.bool), torch.arange(6), rows=rows)
     queries = torch.randint(0, 5, (2, 7, 4), generator=generator).float()
     assert torch.equal(shared.predict(queries, rows=rows), copied.predict(queries[rows]))
+    assert shared.predict(queries[:, :0], rows=rows).shape == (6, 5, 0, 3)
     assert torch.equal(shared.predict(queries[rows]), copied.predict(queries[rows]))
     assert torch.equal(copied.predict(queries[:1].expand(6, -1, -1)), copied.predict(queries[[0] * 6]))
 

@@ -53,6 +53,8 @@ _GAIN_TOLERANCE = 1e-9
 # are counted this many samples at a time (`_slot_counts`).
 _INT32_TOTAL_LIMIT = 2**31
 _SLOT_BLOCK = 65536
+# `predict` walks this many (tree, query) walkers at a time (their int32 arrays: 4 MB each).
+_WALKERS_PER_BLOCK = 2**20
 _LN2 = math.log(2.0)
 
 
@@ -297,6 +299,22 @@ class FlatForest:
         else:
             outcome = tested > self.test_value
         return outcome
+
+    def walk_block(self, outcome: Tensor, tree_row: Tensor) -> Tensor:
+        """Every tree's leaf for a block of queries: outcome [R, q, U] (`test_outcomes`), tree_row
+        [T] (the outcome row each position's tree reads) -> leaf nodes [T, q] in position order."""
+        rows, queries, num_tests = outcome.shape
+        # Layout [R, U, q]: the walkers of one tree at one node read consecutive entries.
+        # Added to addresses, so converted to the address type once, not per step (after the
+        # transpose: the layout copy then moves bools).
+        outcome = outcome.transpose(1, 2).reshape(-1).to(self.table.dtype)
+        # base: offset of each walker's (row, test 0, query) in `outcome`; walkers [T, q] in depth order.
+        base_type = torch.int32 if outcome.numel() < 2**31 else torch.int64
+        query_offset = torch.arange(queries, dtype=base_type, device=outcome.device)
+        base = (tree_row.to(base_type) * (queries * num_tests)).unsqueeze(1).add(query_offset).view(-1)
+        address = self.root.repeat_interleave(queries)
+        active_walkers = [active_trees * queries for active_trees in self.active_trees]
+        return self.walk(outcome, address, base, queries, active_walkers).view(self.root.numel(), queries)
 
     def walk(self, outcome: Tensor, address: Tensor, base: Tensor, test_stride: int, active_walkers: list[int]) -> Tensor:
         """The depth-bounded gather loop: walkers start at `address` (their trees' roots, in
@@ -923,22 +941,17 @@ class HardForest(Forest):
         if inputs.shape[0] > 1 and inputs.stride(0) == 0:  # every group asks the same queries
             inputs, rows = inputs[:1], torch.zeros(groups, dtype=torch.int64, device=self.device)
         queries = inputs.shape[1]
-        num_trees, num_tests = flat.tree_group.numel(), flat.test_input.numel()
-        # Outcome of every distinct test for every query: [R, Q, U]; "right" is True. Layout
-        # [R, U, Q]: the walkers of one tree at one node read consecutive entries.
-        # Added to addresses, so converted to the address type once, not per step (after the
-        # transpose: the layout copy then moves bools).
-        outcome = flat.test_outcomes(inputs).transpose(1, 2).reshape(-1).to(flat.table.dtype)
-        # Walkers [T, Q] in depth order; base: offset of the walker's (row, test 0, query) in `outcome`.
+        num_trees = flat.tree_group.numel()
+        # Outcome of every distinct test for every query: [R, Q, U]; "right" is True.
+        outcome = flat.test_outcomes(inputs)
         tree_row = flat.tree_group if rows is None else rows.to(self.device).index_select(0, flat.tree_group)
-        base_type = torch.int32 if outcome.numel() < 2**31 else torch.int64
-        query_offset = torch.arange(queries, dtype=base_type, device=self.device)
-        base = (tree_row.to(base_type) * (queries * num_tests)).unsqueeze(1).add(query_offset).view(-1)
-        address = flat.root.repeat_interleave(queries)  # [T * Q]
-        active_walkers = [active_trees * queries for active_trees in flat.active_trees]
-        leaf = flat.walk(outcome, address, base, queries, active_walkers)
-        leaf = leaf.view(num_trees, queries).index_select(0, flat.tree_position).view(-1)
-        return flat.distribution.index_select(0, leaf).view(groups, trees_per_group, queries, -1)
+        # The walk goes a block of queries at a time, all trees at once: about _WALKERS_PER_BLOCK
+        # walkers, whose arrays stay in cache (twice as fast at B = 30 as one pass over all).
+        block = max(1, _WALKERS_PER_BLOCK // num_trees)
+        starts = range(0, max(queries, 1), block)  # one empty block when there are no queries
+        leaf = torch.cat([flat.walk_block(outcome[:, start : start + block], tree_row) for start in starts], dim=1)
+        leaf = leaf.index_select(0, flat.tree_position).view(-1)
+        return flat.distribution.index_select(0, leaf).view(groups, trees_per_group, queries, flat.distribution.shape[1])
 
     def predict_pairs(self, inputs: Tensor, query_rows: Tensor, rows: Tensor) -> Tensor:
         """Each query asked of its own row's groups only: inputs [Q, D], query_rows [Q] int64
