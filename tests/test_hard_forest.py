@@ -163,20 +163,80 @@ def test_every_split_of_a_tree_is_a_best_test_of_its_samples(texplore, histogram
     assert checked > 20  # deep trees: the noise makes the groups hard to separate
 
 
-def test_slot_counts_in_blocks_and_in_int64_equal_a_bincount(monkeypatch):
+def test_slot_counts_in_blocks_and_in_int64_equal_a_weighted_bincount(monkeypatch):
     generator = torch.Generator().manual_seed(5)
     row_cell = torch.randint(0, 6, (9, 4), generator=generator, dtype=torch.int32)
     rows = torch.randint(0, 9, (50,), generator=generator)
     sample_slot = torch.randint(0, 10, (50,), generator=generator, dtype=torch.int32) * 18  # 10 (node, class) x 6 cells x 3
+    weights = torch.randint(1, 4, (50,), generator=generator)
+    total = int(weights.sum())
     slots = (row_cell[rows] * 3 + sample_slot[:, None]).view(-1).long()
-    expected = torch.bincount(slots, minlength=180)
-    whole = hard._slot_counts(row_cell, rows, sample_slot, 180, cell_stride=3)
+    expected = torch.bincount(slots, weights=weights.repeat_interleave(4).double(), minlength=180).long()
+    whole = hard._slot_counts(row_cell, rows, sample_slot, weights, total, 180, cell_stride=3)
     assert whole.dtype == torch.int32 and torch.equal(whole.long(), expected)
     monkeypatch.setattr(hard, "_SLOT_BLOCK", 7)  # 8 blocks, the last one short
     monkeypatch.setattr(hard, "_INT32_TOTAL_LIMIT", 0)
-    blocks = hard._slot_counts(row_cell, rows, sample_slot, 180, cell_stride=3)
+    blocks = hard._slot_counts(row_cell, rows, sample_slot, weights, total, 180, cell_stride=3)
     assert blocks.dtype == torch.int64 and torch.equal(blocks, expected)
-    assert torch.equal(hard._slot_counts(row_cell, rows[:0], sample_slot[:0], 180, cell_stride=3), torch.zeros(180, dtype=torch.int64))
+    empty = hard._slot_counts(row_cell, rows[:0], sample_slot[:0], weights[:0], 0, 180, cell_stride=3)
+    assert torch.equal(empty, torch.zeros(180, dtype=torch.int64))
+
+
+@pytest.mark.parametrize("packed", [True, False])
+def test_distinct_row_ids_number_each_rows_distinct_inputs_in_order(packed, monkeypatch):
+    if not packed:
+        monkeypatch.setattr(hard, "_PACKED_KEY_LIMIT", 0)  # compared row by row
+    # Row 0 (ids 0, 2, 4, 6): inputs [1, 0], [0, 2], [1, 0], [0, 0]; row 1: [1, 0] four times.
+    bins = torch.tensor([[1, 0], [1, 0], [0, 2], [1, 0], [1, 0], [1, 0], [0, 0], [1, 0]])
+    ids, most = hard._distinct_row_ids(bins, num_rows=2)
+    assert ids.tolist() == [2, 0, 1, 0, 2, 0, 0, 0] and most == 3  # row 0: [0, 0] < [0, 2] < [1, 0]
+    assert hard._distinct_row_ids(bins[:0], num_rows=2)[1] == 0
+
+
+@given(st.integers(0, 10**6), st.integers(1, 40), st.integers(1, 3))
+@settings(max_examples=40, deadline=None)
+def test_merged_samples_are_the_trees_experiences_with_multiplicity(seed, samples, num_values):
+    generator = torch.Generator().manual_seed(seed)
+    groups, trees, num_classes = 3, 4, 3
+    grown_mask = torch.rand(groups, trees, samples, generator=generator) < 0.6
+    targets = torch.randint(0, num_classes, (groups, samples), generator=generator)
+    row_id = torch.randint(0, num_values, (groups, samples), generator=generator)
+    new_sample = torch.rand(groups, trees, samples, generator=generator) < 0.3
+    pair_tree, pair_sample, weight, pair_new = hard._merged_samples(
+        grown_mask, targets, row_id, num_values, num_classes, new_sample
+    )
+    group = pair_tree // trees
+    merged = {}
+    for tree, sample, count, new in zip(pair_tree.tolist(), pair_sample.tolist(), weight.tolist(), pair_new.tolist()):
+        g = tree // trees
+        key = (tree, row_id[g, sample].item(), targets[g, sample].item())
+        assert key not in merged and count >= 1 and grown_mask.any(dim=1)[g, sample]
+        merged[key] = (count, new, sample)
+    expected = {}
+    for g, t, n in grown_mask.nonzero().tolist():
+        key = (g * trees + t, row_id[g, n].item(), targets[g, n].item())
+        count, new, first = expected.get(key, (0, False, n))
+        expected[key] = (count + 1, new or bool(new_sample[g, t, n]), first)
+    # The routed experience is the group's first with the key (used by some tree).
+    used = grown_mask.any(dim=1)
+    for (tree, row, target), (count, new, _) in expected.items():
+        g = tree // trees
+        first = next(n for n in range(samples) if used[g, n] and row_id[g, n] == row and targets[g, n] == target)
+        expected[tree, row, target] = (count, new, first)
+    assert merged == expected
+    assert torch.equal(group, torch.sort(group).values)  # pairs in tree order
+
+
+def test_merging_equal_experiences_leaves_the_trees_as_they_are(monkeypatch):
+    generator = torch.Generator().manual_seed(15)
+    inputs, targets = random_problem(generator, groups=3, samples=200, num_values=2, noise=0.3)  # many repeats
+    tree_mask = torch.rand(3, 5, 200, generator=generator) < 0.55
+    config = HardForestConfig(split_dropout=0.2)
+    merged = fit_forest(config, inputs, targets, 3, tree_mask).trees.state_dict()
+    # Every experience its own id: nothing is merged.
+    monkeypatch.setattr(hard, "_distinct_row_ids", lambda bins, num_rows: (torch.arange(bins.shape[0]), bins.shape[0]))
+    unmerged = fit_forest(config, inputs, targets, 3, tree_mask).trees.state_dict()
+    assert all(torch.equal(merged[name], unmerged[name]) for name in merged)
 
 
 def test_trees_do_not_depend_on_the_histograms_blocks_or_count_type(monkeypatch):
@@ -398,12 +458,14 @@ def test_refit_reads_only_the_refitted_groups():
 
 
 @pytest.mark.parametrize("texplore", [False, True])
-def test_appended_refit_regrows_the_same_trees_as_a_full_fit(texplore):
+@pytest.mark.parametrize("num_values", [5, 2])  # 2: most experiences repeat an earlier one (merged samples)
+def test_appended_refit_regrows_the_same_trees_as_a_full_fit(texplore, num_values):
     """Refits after appending experiences (reusing the unchanged subtrees) equal fresh full fits."""
     generator = torch.Generator().manual_seed(7)
     config = HardForestConfig.texplore_code() if texplore else HardForestConfig()
     groups, total, num_classes = 4, 200, 3
-    inputs, targets = random_problem(generator, groups=groups, samples=total, num_classes=num_classes)
+    inputs, targets = random_problem(generator, groups=groups, samples=total, num_values=num_values,
+                                     num_classes=num_classes)
     tree_mask = torch.rand(groups, config.num_trees, total, generator=generator) < 0.55
     class_mask = torch.ones(groups, num_classes, dtype=torch.bool)
     seeds = torch.arange(groups)

@@ -56,6 +56,9 @@ _SLOT_BLOCK = 65536
 # `predict` walks this many (tree, query) walkers at a time (their int32 arrays: 4 MB each).
 _WALKERS_PER_BLOCK = 2**20
 _LN2 = math.log(2.0)
+# Experiences' binned inputs are compared as one packed int64 key (mixed radix) while the number
+# of possible keys stays below this, else row by row.
+_PACKED_KEY_LIMIT = 2**62
 
 
 @dataclass(frozen=True)
@@ -357,6 +360,14 @@ class Binning:
     bin_values: Tensor
     num_rows: int
     samples: int
+    _row_ids: tuple[Tensor, int] | None = None
+
+    def distinct_row_ids(self) -> tuple[Tensor, int]:
+        """Each experience's id among the distinct binned inputs of its row, [N * R] int64 (ids
+        0, 1, ... per row), and the most distinct inputs a row has. Computed once per binning."""
+        if self._row_ids is None:
+            self._row_ids = _distinct_row_ids(self.bins, self.num_rows)
+        return self._row_ids
 
     @classmethod
     def of(cls, inputs: Tensor, max_bins: int) -> "Binning":
@@ -391,6 +402,28 @@ class Binning:
         if not bool(found.all()):
             return Binning.of(inputs, max_bins)
         return Binning(torch.cat([self.bins, bin_of_new.T]), self.bin_values, self.num_rows, inputs.shape[1])
+
+
+def _distinct_row_ids(bins: Tensor, num_rows: int) -> tuple[Tensor, int]:
+    """`Binning.distinct_row_ids` of bins [N * R, D] (experience n * R + r is row r's n-th)."""
+    device = bins.device
+    if bins.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.int64, device=device), 0
+    row = torch.arange(bins.shape[0], device=device) % num_rows
+    bins_per_input = (bins.amax(dim=0) + 1).tolist()
+    if math.prod(bins_per_input) * num_rows < _PACKED_KEY_LIMIT:  # one exact int64 key per (row, inputs): mixed radix
+        key = row.clone()
+        for column, base in zip(bins.unbind(1), bins_per_input):
+            key.mul_(base).add_(column)
+        distinct, inverse = torch.unique(key, return_inverse=True)
+        distinct_row = distinct // math.prod(bins_per_input)
+    else:  # too many values to pack: rows compared whole
+        distinct, inverse = torch.unique(torch.cat([row.unsqueeze(1), bins], dim=1), dim=0, return_inverse=True)
+        distinct_row = distinct[:, 0]
+    # Ids are in (row, inputs) order: a row's ids start after the earlier rows'.
+    per_row = torch.bincount(distinct_row, minlength=num_rows)
+    first_id = torch.cumsum(per_row, dim=0) - per_row
+    return inverse - first_id.index_select(0, row), int(per_row.max())
 
 
 def _sample_major_columns(inputs: Tensor) -> Tensor:
@@ -631,9 +664,18 @@ class HardForest(Forest):
         xlogx = torch.arange(samples + 1, dtype=torch.float64, device=device)
         xlogx = torch.special.xlogy(xlogx, xlogx)  # c log c of every possible count
 
-        # Routed samples: one per (tree, experience) with the tree's mask set.
+        # Routed samples: one per (tree, distinct experience) with the tree's mask set, weighted.
         grown_mask = tree_mask if regrow is None else tree_mask & regrow.unsqueeze(2)
-        pair_tree, pair_sample = grown_mask.reshape(num_trees, samples).nonzero(as_tuple=True)
+        sample_row = torch.arange(samples, device=device) * binning.num_rows + group_row.unsqueeze(1)  # [g, N]
+        row_id, num_row_ids = binning.distinct_row_ids()
+        new_sample = None
+        if previous is not None:  # an appended refit: the experiences since each tree was grown
+            new_sample = torch.arange(samples, device=device) >= previous[1].to(device).unsqueeze(2)  # [g, m, N]
+        pair_tree, pair_sample, pair_weight, pair_new = _merged_samples(
+            grown_mask, targets, row_id.index_select(0, sample_row.view(-1)).view(groups, samples), num_row_ids,
+            num_classes, new_sample,
+        )
+        total_weight = int(pair_weight.sum())  # an upper bound of every level's total count
         pair_group = pair_tree // trees_per_group
         pair_row = pair_sample * binning.num_rows + group_row[pair_group]  # row of `bins`
         pair_target = targets.reshape(-1)[pair_group * samples + pair_sample]
@@ -651,7 +693,6 @@ class HardForest(Forest):
             old_left = old_trees.left.reshape(-1).to(device)
             old_right = old_trees.right.reshape(-1).to(device)
             old_distribution = old_trees.distribution.reshape(num_trees * old_nodes, -1).to(device)
-            pair_new = pair_sample >= grown_samples.to(device).reshape(-1)[pair_tree]
             node_old = torch.zeros(num_trees, dtype=torch.int64, device=device)  # old local id, -1: none
             node_dirty = torch.ones(num_trees, dtype=torch.bool, device=device)
 
@@ -666,8 +707,8 @@ class HardForest(Forest):
         depth = 0
         while node_tree.numel() > 0:  # one iteration per tree level
             num_level_nodes = node_tree.numel()
-            class_counts = torch.bincount(
-                pair_slot * num_classes + pair_target, minlength=num_level_nodes * num_classes
+            class_counts = torch.zeros(num_level_nodes * num_classes, dtype=torch.int64, device=device).index_add_(
+                0, pair_slot * num_classes + pair_target, pair_weight
             ).view(num_level_nodes, num_classes)
             splittable = ((class_counts > 0).sum(dim=1) > 1) & (depth < config.max_depth)
             # Where a node's distribution comes from: its class counts, or (a clean node) its old
@@ -688,7 +729,7 @@ class HardForest(Forest):
             candidates = splittable.nonzero().squeeze(1)
             if candidates.numel() > 0:
                 best_score, best_input, best_bin, best_equality = self._best_splits(
-                    candidates, pair_slot, pair_row, pair_target, cells, class_counts,
+                    candidates, pair_slot, pair_row, pair_target, pair_weight, total_weight, cells, class_counts,
                     tree_key.index_select(0, node_tree), node_path, xlogx,
                 )
                 does_split = best_score > config.min_gain + _GAIN_TOLERANCE
@@ -734,7 +775,9 @@ class HardForest(Forest):
             # (One index per compaction, shared by the pair arrays: boolean masks would each
             # recount it.)
             kept = is_split.index_select(0, pair_slot).nonzero().squeeze(1)
-            pair_slot, pair_row, pair_target = (t.index_select(0, kept) for t in (pair_slot, pair_row, pair_target))
+            pair_slot, pair_row, pair_target, pair_weight = (
+                t.index_select(0, kept) for t in (pair_slot, pair_row, pair_target, pair_weight)
+            )
             if incremental:
                 pair_new = pair_new.index_select(0, kept)
             sample_bin = bins.view(-1).index_select(0, pair_row * num_inputs + split_input.index_select(0, pair_slot))
@@ -756,8 +799,8 @@ class HardForest(Forest):
                 node_dirty = (node_old < 0) | (new_samples > 0)
                 # Samples at clean nodes are done: the old subtree below is reused.
                 kept = node_dirty.index_select(0, pair_slot).nonzero().squeeze(1)
-                pair_slot, pair_row, pair_target, pair_new = (
-                    t.index_select(0, kept) for t in (pair_slot, pair_row, pair_target, pair_new)
+                pair_slot, pair_row, pair_target, pair_weight, pair_new = (
+                    t.index_select(0, kept) for t in (pair_slot, pair_row, pair_target, pair_weight, pair_new)
                 )
             if node_tree.numel() > 0:
                 depth += 1
@@ -790,6 +833,8 @@ class HardForest(Forest):
         pair_slot: Tensor,
         pair_row: Tensor,
         pair_target: Tensor,
+        pair_weight: Tensor,
+        total_weight: int,
         cells: "Cells",
         class_counts: Tensor,
         node_tree_key: Tensor,
@@ -806,7 +851,9 @@ class HardForest(Forest):
         position[candidates] = torch.arange(candidates.numel(), device=candidates.device)
         pair_position = position.index_select(0, pair_slot)
         kept = (pair_position >= 0).nonzero().squeeze(1)
-        pair_position, pair_row, pair_target = (t.index_select(0, kept) for t in (pair_position, pair_row, pair_target))
+        pair_position, pair_row, pair_target, pair_weight = (
+            t.index_select(0, kept) for t in (pair_position, pair_row, pair_target, pair_weight)
+        )
         node_counts, pair_target = compact_classes(class_counts.index_select(0, candidates), pair_position, pair_target)
         level_classes = node_counts.shape[1]  # K'
         chunk = max(1, self.config.histogram_budget // (num_cells * level_classes * (num_tests + 1)))
@@ -815,16 +862,18 @@ class HardForest(Forest):
         for start in range(0, candidates.numel(), chunk):  # chunks bound memory, usually one
             nodes = candidates[start : start + chunk]
             if start == 0 and nodes.numel() == candidates.numel():
-                local, rows, targets = pair_position, pair_row, pair_target
+                local, rows, targets, weights = pair_position, pair_row, pair_target, pair_weight
             else:
                 in_chunk = (pair_position >= start) & (pair_position < start + nodes.numel())
-                local, rows, targets = pair_position[in_chunk] - start, pair_row[in_chunk], pair_target[in_chunk]
+                local, rows, targets, weights = (
+                    pair_position[in_chunk] - start, pair_row[in_chunk], pair_target[in_chunk], pair_weight[in_chunk]
+                )
             # Histogram [nodes, cells, K']: the class counts of every (node, cell). Its entries are
             # the (node, cell) pairs with samples (deep nodes see few values among few samples),
             # in (node, cell) order, each a row of K' counts.
             sample_slot = (local * (num_cells * level_classes) + targets).to(cells.row_cell.dtype)
-            histogram = _slot_counts(cells.row_cell, rows, sample_slot, nodes.numel() * num_cells * level_classes,
-                                     level_classes).view(-1, level_classes)
+            histogram = _slot_counts(cells.row_cell, rows, sample_slot, weights, total_weight,
+                                     nodes.numel() * num_cells * level_classes, level_classes).view(-1, level_classes)
             occupied = (histogram.amax(dim=1) > 0).nonzero().squeeze(1)  # amax: 3x faster than any over K'
             entry_node, entry_cell = occupied // num_cells, occupied % num_cells
             counts = histogram.index_select(0, occupied)
@@ -1072,26 +1121,74 @@ def test_scores(left_count: Tensor, node_counts: Tensor, size: Tensor, parent: T
     return gain.masked_fill(right_size == 0, -math.inf)
 
 
-def _slot_counts(row_cell: Tensor, rows: Tensor, sample_slot: Tensor, num_slots: int, cell_stride: int) -> Tensor:
-    """How many samples fall in each (node, cell, class) slot, [num_slots]: sample p's D slots are
-    row_cell[rows[p]] * cell_stride + sample_slot[p] (its cells, scaled to the slot layout, plus
-    one offset for its node and class).
+def _slot_counts(
+    row_cell: Tensor, rows: Tensor, sample_slot: Tensor, weights: Tensor, total_weight: int, num_slots: int,
+    cell_stride: int,
+) -> Tensor:
+    """How many samples fall in each (node, cell, class) slot, [num_slots]: sample p, of weight
+    weights[p], has the D slots row_cell[rows[p]] * cell_stride + sample_slot[p] (its cells,
+    scaled to the slot layout, plus one offset for its node and class). total_weight: at least the
+    weights' sum.
 
     Counted by an integer index_add_ (about twice as fast as bincount, which also scans for the
-    largest slot), int32 while the total, P * D, fits (the entries' running sums then fit too), a
-    block of samples at a time so that the [block, D] slots stay in cache (a third faster at the
-    root level of a full fit than one [P, D] array)."""
+    largest slot), int32 while the total count, total_weight * D, fits (the entries' running sums
+    then fit too), a block of samples at a time so that the [block, D] slots stay in cache (a third
+    faster at the root level of a full fit than one [P, D] array)."""
     num_samples, num_inputs, block = rows.numel(), row_cell.shape[1], _SLOT_BLOCK
-    count_type = torch.int32 if num_samples * num_inputs < _INT32_TOTAL_LIMIT else torch.int64
+    count_type = torch.int32 if total_weight * num_inputs < _INT32_TOTAL_LIMIT else torch.int64
     counts = torch.zeros(num_slots, dtype=count_type, device=row_cell.device)
-    ones = torch.ones(1, dtype=count_type, device=row_cell.device).expand(min(num_samples, block) * num_inputs)
+    weights = weights.to(count_type)
     slots = torch.empty(min(num_samples, block), num_inputs, dtype=row_cell.dtype, device=row_cell.device)
+    slot_weights = torch.empty(min(num_samples, block), num_inputs, dtype=count_type, device=row_cell.device)
     for start in range(0, num_samples, block):  # one block unless the level is big (a full fit's first levels)
         block_rows = rows[start : start + block]
-        block_slots = torch.index_select(row_cell, 0, block_rows, out=slots[: block_rows.numel()])
+        size = block_rows.numel()
+        block_slots = torch.index_select(row_cell, 0, block_rows, out=slots[:size])
         block_slots.mul_(cell_stride).add_(sample_slot[start : start + block].unsqueeze(1))
-        counts.index_add_(0, block_slots.view(-1), ones[: block_slots.numel()])
+        block_weights = slot_weights[:size].copy_(weights[start : start + block].unsqueeze(1).expand(-1, num_inputs))
+        counts.index_add_(0, block_slots.view(-1), block_weights.view(-1))
     return counts
+
+
+def _merged_samples(
+    grown_mask: Tensor, targets: Tensor, row_id: Tensor, num_row_ids: int, num_classes: int, new_sample: Tensor | None
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    """The samples to route, one per (tree, distinct experience): tree, experience, weight [P] each,
+    and (new_sample given) whether one of its experiences is new.
+
+    A group's experiences with the same binned inputs and target take the same path down every
+    tree and add the same counts, so each tree routes one of them, weighted by how many of them
+    the tree has: the trees do not change, the samples to route drop (a Light World agent's 1000
+    experiences hold about 330 distinct inputs). grown_mask [g, m, N]; targets [g, N]; row_id
+    [g, N]: each experience's id among its row's distinct binned inputs (< num_row_ids);
+    new_sample [g, m, N] bool (optional). The experience routed is the group's first one."""
+    groups, trees_per_group, samples = grown_mask.shape
+    device = grown_mask.device
+    used = grown_mask.any(dim=1)  # [g, N]
+    # Each used experience's key: the rank of its (row id, target) among those of its group.
+    spare = num_row_ids * num_classes  # the column of the unused experiences
+    code = torch.where(used, row_id * num_classes + targets, spare)
+    present = torch.zeros(groups, spare + 1, dtype=torch.bool, device=device).scatter_(1, code, True)
+    present[:, spare] = False
+    num_keys = max(int(present.sum(dim=1).max()) if groups else 0, 1)
+    key = torch.where(used, (present.cumsum(dim=1) - 1).gather(1, code), num_keys)  # unused: num_keys
+    sample_ids = torch.arange(samples, device=device).expand(groups, -1)
+    first = torch.full((groups, num_keys + 1), samples, dtype=torch.int64, device=device)
+    first = first.scatter_reduce(1, key, sample_ids, reduce="amin")[:, :num_keys]
+    # Count each tree's experiences per key: slot tree * K + key, K = num_keys (an unused
+    # experience is in no tree: it adds 0, at a slot past its tree's).
+    tree_ids = torch.arange(groups * trees_per_group, device=device).view(groups, trees_per_group, 1)
+    slot = (tree_ids * num_keys + key.unsqueeze(1)).view(-1)
+    weight = torch.zeros(groups * trees_per_group * num_keys + 1, dtype=torch.int64, device=device)
+    weight.index_add_(0, slot, grown_mask.reshape(-1).long())
+    merged = weight[:-1].nonzero().squeeze(1)
+    pair_tree, pair_key = merged // num_keys, merged % num_keys
+    pair_sample = first.reshape(-1).index_select(0, (pair_tree // trees_per_group) * num_keys + pair_key)
+    pair_new = None
+    if new_sample is not None:
+        new_count = torch.zeros_like(weight).index_add_(0, slot, (grown_mask & new_sample).reshape(-1).long())
+        pair_new = new_count.index_select(0, merged) > 0
+    return pair_tree, pair_sample, weight.index_select(0, merged), pair_new
 
 
 def _table_xlogx(table: Tensor):
