@@ -188,9 +188,36 @@ def test_distinct_row_ids_number_each_rows_distinct_inputs_in_order(packed, monk
         monkeypatch.setattr(hard, "_PACKED_KEY_LIMIT", 0)  # compared row by row
     # Row 0 (ids 0, 2, 4, 6): inputs [1, 0], [0, 2], [1, 0], [0, 0]; row 1: [1, 0] four times.
     bins = torch.tensor([[1, 0], [1, 0], [0, 2], [1, 0], [1, 0], [1, 0], [0, 0], [1, 0]])
-    ids, most = hard._distinct_row_ids(bins, num_rows=2)
-    assert ids.tolist() == [2, 0, 1, 0, 2, 0, 0, 0] and most == 3  # row 0: [0, 0] < [0, 2] < [1, 0]
-    assert hard._distinct_row_ids(bins[:0], num_rows=2)[1] == 0
+    distinct = hard.DistinctRows.of(bins, num_rows=2)
+    assert distinct.ids.tolist() == [2, 0, 1, 0, 2, 0, 0, 0] and distinct.most == 3  # row 0: [0, 0] < [0, 2] < [1, 0]
+    assert (distinct.keys is not None) == packed
+    assert hard.DistinctRows.of(bins[:0], num_rows=2).most == 0
+
+
+def same_partition(ids, reference):
+    """Whether two labellings group the same items together."""
+    pairs = set(zip(ids.tolist(), reference.tolist()))
+    return len(pairs) == len(set(ids.tolist())) == len(set(reference.tolist()))
+
+
+@given(st.integers(0, 10**6), st.integers(1, 30), st.integers(0, 30), st.integers(1, 4))
+@settings(max_examples=40, deadline=None)
+def test_extended_distinct_rows_number_the_new_experiences_like_a_fresh_count(seed, old, new, num_values):
+    generator = torch.Generator().manual_seed(seed)
+    num_rows = 3
+    bins = torch.randint(0, num_values, ((old + new) * num_rows, 3), generator=generator)
+    bins[0] = num_values - 1  # every bin value occurs among the old experiences, as in a Binning
+    fresh = hard.DistinctRows.of(bins, num_rows)
+    before = hard.DistinctRows.of(bins[: old * num_rows], num_rows)
+    after = before.extended(bins[old * num_rows :], num_rows)
+    assert torch.equal(after.ids[: old * num_rows], before.ids)  # old experiences keep their ids
+    row = torch.arange(bins.shape[0]) % num_rows
+    for r in range(num_rows):
+        ours = after.ids[row == r]
+        assert same_partition(ours, fresh.ids[row == r])
+        assert sorted(set(ours.tolist())) == list(range(len(set(ours.tolist()))))  # ids 0, 1, ... per row
+    assert after.most == fresh.most
+    assert torch.equal(after.keys, fresh.keys) and torch.equal(after.per_row, fresh.per_row)
 
 
 @given(st.integers(0, 10**6), st.integers(1, 40), st.integers(1, 3))
@@ -234,7 +261,7 @@ def test_merging_equal_experiences_leaves_the_trees_as_they_are(monkeypatch):
     config = HardForestConfig(split_dropout=0.2)
     merged = fit_forest(config, inputs, targets, 3, tree_mask).trees.state_dict()
     # Every experience its own id: nothing is merged.
-    monkeypatch.setattr(hard, "_distinct_row_ids", lambda bins, num_rows: (torch.arange(bins.shape[0]), bins.shape[0]))
+    monkeypatch.setattr(hard.Binning, "distinct_row_ids", lambda binning: (torch.arange(binning.bins.shape[0]), binning.bins.shape[0]))
     unmerged = fit_forest(config, inputs, targets, 3, tree_mask).trees.state_dict()
     assert all(torch.equal(merged[name], unmerged[name]) for name in merged)
 

@@ -360,14 +360,15 @@ class Binning:
     bin_values: Tensor
     num_rows: int
     samples: int
-    _row_ids: tuple[Tensor, int] | None = None
+    _distinct_rows: "DistinctRows | None" = None
 
     def distinct_row_ids(self) -> tuple[Tensor, int]:
         """Each experience's id among the distinct binned inputs of its row, [N * R] int64 (ids
-        0, 1, ... per row), and the most distinct inputs a row has. Computed once per binning."""
-        if self._row_ids is None:
-            self._row_ids = _distinct_row_ids(self.bins, self.num_rows)
-        return self._row_ids
+        0, 1, ... per row), and the most distinct inputs a row has. Computed once per binning,
+        and carried over to an extended binning, which numbers only the new experiences."""
+        if self._distinct_rows is None:
+            self._distinct_rows = DistinctRows.of(self.bins, self.num_rows)
+        return self._distinct_rows.ids, self._distinct_rows.most
 
     @classmethod
     def of(cls, inputs: Tensor, max_bins: int) -> "Binning":
@@ -401,29 +402,88 @@ class Binning:
         found = self.bin_values.gather(1, bin_of_new.clamp_max(self.bin_values.shape[1] - 1)) == new
         if not bool(found.all()):
             return Binning.of(inputs, max_bins)
-        return Binning(torch.cat([self.bins, bin_of_new.T]), self.bin_values, self.num_rows, inputs.shape[1])
+        distinct_rows = None
+        if self._distinct_rows is not None and self._distinct_rows.keys is not None:
+            distinct_rows = self._distinct_rows.extended(bin_of_new.T, self.num_rows)
+        return Binning(torch.cat([self.bins, bin_of_new.T]), self.bin_values, self.num_rows, inputs.shape[1],
+                       distinct_rows)
 
 
-def _distinct_row_ids(bins: Tensor, num_rows: int) -> tuple[Tensor, int]:
-    """`Binning.distinct_row_ids` of bins [N * R, D] (experience n * R + r is row r's n-th)."""
-    device = bins.device
-    if bins.shape[0] == 0:
-        return torch.zeros(0, dtype=torch.int64, device=device), 0
-    row = torch.arange(bins.shape[0], device=device) % num_rows
-    bins_per_input = (bins.amax(dim=0) + 1).tolist()
-    if math.prod(bins_per_input) * num_rows < _PACKED_KEY_LIMIT:  # one exact int64 key per (row, inputs): mixed radix
-        key = row.clone()
-        for column, base in zip(bins.unbind(1), bins_per_input):
-            key.mul_(base).add_(column)
-        distinct, inverse = torch.unique(key, return_inverse=True)
-        distinct_row = distinct // math.prod(bins_per_input)
-    else:  # too many values to pack: rows compared whole
-        distinct, inverse = torch.unique(torch.cat([row.unsqueeze(1), bins], dim=1), dim=0, return_inverse=True)
-        distinct_row = distinct[:, 0]
-    # Ids are in (row, inputs) order: a row's ids start after the earlier rows'.
+@dataclass
+class DistinctRows:
+    """Each experience's id among the distinct binned inputs of its row, kept as experiences are
+    appended (experience n * R + r is row r's n-th).
+
+    ids [N * R] int64: ids 0, 1, ... within each row; most: the most ids a row has. When an
+    experience's bins pack into one int64 key (mixed radix, `radix` = bins per input, the row
+    most significant), the keys seen are kept sorted (keys [U]) with their ids (key_ids [U]) and
+    each row's count of ids (per_row [R]), so that `extended` numbers only the new experiences;
+    otherwise (keys None) rows are compared whole and a new binning starts afresh.
+    """
+
+    ids: Tensor
+    most: int
+    radix: list[int] | None = None
+    keys: Tensor | None = None
+    key_ids: Tensor | None = None
+    per_row: Tensor | None = None
+
+    @classmethod
+    def of(cls, bins: Tensor, num_rows: int) -> "DistinctRows":
+        device = bins.device
+        if bins.shape[0] == 0:
+            return cls(torch.zeros(0, dtype=torch.int64, device=device), 0)
+        row = torch.arange(bins.shape[0], device=device) % num_rows
+        radix = (bins.amax(dim=0) + 1).tolist()
+        if math.prod(radix) * num_rows >= _PACKED_KEY_LIMIT:  # too many values to pack: rows compared whole
+            distinct, inverse = torch.unique(torch.cat([row.unsqueeze(1), bins], dim=1), dim=0, return_inverse=True)
+            ids, _ = _rank_within_rows(inverse, distinct[:, 0], row, num_rows)
+            return cls(ids, int(torch.bincount(distinct[:, 0], minlength=num_rows).max()))
+        keys, inverse = torch.unique(_packed_keys(bins, row, radix), return_inverse=True)
+        key_row = keys // math.prod(radix)
+        ids, key_ids = _rank_within_rows(inverse, key_row, row, num_rows)
+        per_row = torch.bincount(key_row, minlength=num_rows)
+        return cls(ids, int(per_row.max()), radix, keys, key_ids, per_row)
+
+    def extended(self, new_bins: Tensor, num_rows: int) -> "DistinctRows":
+        """The ids after appending experiences with bins new_bins [n * R, D] (the same bins'
+        layout): a key seen before keeps its id, a new one takes its row's next ids."""
+        assert self.keys is not None and self.key_ids is not None and self.per_row is not None and self.radix
+        device = new_bins.device
+        row = (self.ids.numel() + torch.arange(new_bins.shape[0], device=device)) % num_rows
+        key = _packed_keys(new_bins, row, self.radix)
+        at = torch.searchsorted(self.keys, key).clamp_max(self.keys.numel() - 1)  # keys: never empty
+        found = self.keys.index_select(0, at) == key
+        new_ids = self.key_ids.index_select(0, at)
+        keys, key_ids, per_row = self.keys, self.key_ids, self.per_row
+        if not bool(found.all()):
+            unseen = (~found).nonzero().squeeze(1)
+            fresh, inverse = torch.unique(key.index_select(0, unseen), return_inverse=True)
+            fresh_row = fresh // math.prod(self.radix)
+            _, rank = _rank_within_rows(inverse, fresh_row, row.index_select(0, unseen), num_rows)
+            fresh_ids = per_row.index_select(0, fresh_row) + rank
+            new_ids = new_ids.index_copy(0, unseen, fresh_ids.index_select(0, inverse))
+            keys, order = torch.sort(torch.cat([keys, fresh]))
+            key_ids = torch.cat([key_ids, fresh_ids]).index_select(0, order)
+            per_row = per_row + torch.bincount(fresh_row, minlength=num_rows)
+        return DistinctRows(torch.cat([self.ids, new_ids]), int(per_row.max()), self.radix, keys, key_ids, per_row)
+
+
+def _packed_keys(bins: Tensor, row: Tensor, radix: list[int]) -> Tensor:
+    """One int64 key per experience, bins [n, D] of rows row [n]: row, then the bins, in mixed radix."""
+    key = row.clone()
+    for column, base in zip(bins.unbind(1), radix):
+        key.mul_(base).add_(column)
+    return key
+
+
+def _rank_within_rows(inverse: Tensor, distinct_row: Tensor, row: Tensor, num_rows: int) -> tuple[Tensor, Tensor]:
+    """Distinct values sorted by row first (distinct_row [U] nondecreasing), each item's value
+    inverse [n] of row row [n] -> each item's value's rank within its row [n], and each value's [U]."""
     per_row = torch.bincount(distinct_row, minlength=num_rows)
-    first_id = torch.cumsum(per_row, dim=0) - per_row
-    return inverse - first_id.index_select(0, row), int(per_row.max())
+    first = torch.cumsum(per_row, dim=0) - per_row
+    value_rank = torch.arange(distinct_row.numel(), device=row.device) - first.index_select(0, distinct_row)
+    return value_rank.index_select(0, inverse), value_rank
 
 
 def _sample_major_columns(inputs: Tensor) -> Tensor:
@@ -533,7 +593,7 @@ class HardForest(Forest):
                 table.index_select(0, selected.to(table.device))
                 for table in (rows, targets, tree_mask, class_mask, seeds, regrow)
             )
-        used = tree_mask.any(dim=1)  # [g, N]: the experiences in some tree
+        used = _in_some_tree(tree_mask)  # [g, N]: the experiences in some tree
         self._check_fit_values(targets, used, class_mask)
         prior = self._prior_distribution(targets, used, class_mask)
         samples = targets.shape[1]
@@ -1150,6 +1210,12 @@ def _slot_counts(
     return counts
 
 
+def _in_some_tree(tree_mask: Tensor) -> Tensor:
+    """tree_mask [g, m, N] bool -> [g, N]: any over the trees, as the bytes' amax (any over a middle
+    axis is 25x slower)."""
+    return tree_mask.view(torch.uint8).amax(dim=1).bool()
+
+
 def _merged_samples(
     grown_mask: Tensor, targets: Tensor, row_id: Tensor, num_row_ids: int, num_classes: int, new_sample: Tensor | None
 ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
@@ -1164,7 +1230,7 @@ def _merged_samples(
     new_sample [g, m, N] bool (optional). The experience routed is the group's first one."""
     groups, trees_per_group, samples = grown_mask.shape
     device = grown_mask.device
-    used = grown_mask.any(dim=1)  # [g, N]
+    used = _in_some_tree(grown_mask)  # [g, N]
     # Each used experience's key: the rank of its (row id, target) among those of its group.
     spare = num_row_ids * num_classes  # the column of the unused experiences
     code = torch.where(used, row_id * num_classes + targets, spare)
@@ -1186,8 +1252,8 @@ def _merged_samples(
     pair_sample = first.reshape(-1).index_select(0, (pair_tree // trees_per_group) * num_keys + pair_key)
     pair_new = None
     if new_sample is not None:
-        new_count = torch.zeros_like(weight).index_add_(0, slot, (grown_mask & new_sample).reshape(-1).long())
-        pair_new = new_count.index_select(0, merged) > 0
+        is_new = (grown_mask & new_sample).reshape(-1)
+        pair_new = torch.zeros_like(weight, dtype=torch.bool).index_fill_(0, slot[is_new], True).index_select(0, merged)
     return pair_tree, pair_sample, weight.index_select(0, merged), pair_new
 
 
