@@ -976,6 +976,9 @@ class HardForest(Forest):
             left_counts.append(counts.index_select(0, kept))  # x == v_b
         entry_node, entry_cell = entry_node.index_select(0, kept), entry_cell.index_select(0, kept)
         xlogx = _table_xlogx(xlogx)
+        # In the entries' count type (int32 unless the level is huge): the table lookups below
+        # then all take int32 indices, which index_select gathers about 3x faster than int64.
+        node_counts = node_counts.to(counts.dtype)
         # The node's own terms once per node, then per entry.
         size, parent = (term.index_select(0, entry_node) for term in node_terms(node_counts, xlogx))
         node_counts = node_counts.index_select(0, entry_node)  # [E', K]
@@ -1242,19 +1245,22 @@ def _merged_samples(
     first = torch.full((groups, num_keys + 1), samples, dtype=torch.int64, device=device)
     first = first.scatter_reduce(1, key, sample_ids, reduce="amin")[:, :num_keys]
     # Count each tree's experiences per key: slot tree * K + key, K = num_keys (an unused
-    # experience is in no tree: it adds 0, at a slot past its tree's).
-    tree_ids = torch.arange(groups * trees_per_group, device=device).view(groups, trees_per_group, 1)
-    slot = (tree_ids * num_keys + key.unsqueeze(1)).view(-1)
-    weight = torch.zeros(groups * trees_per_group * num_keys + 1, dtype=torch.int64, device=device)
-    weight.index_add_(0, slot, grown_mask.reshape(-1).long())
+    # experience is in no tree: it adds 0, at a slot past its tree's). In int32 when it fits
+    # (six times faster than int64 here).
+    num_slots = groups * trees_per_group * num_keys + 1
+    index_type = torch.int32 if num_slots < 2**31 else torch.int64
+    tree_ids = torch.arange(groups * trees_per_group, dtype=index_type, device=device).view(groups, trees_per_group, 1)
+    slot = (tree_ids * num_keys + key.to(index_type).unsqueeze(1)).view(-1)
+    weight = torch.zeros(num_slots, dtype=index_type, device=device)
+    weight.index_add_(0, slot, grown_mask.reshape(-1).to(index_type))
     merged = weight[:-1].nonzero().squeeze(1)
     pair_tree, pair_key = merged // num_keys, merged % num_keys
     pair_sample = first.reshape(-1).index_select(0, (pair_tree // trees_per_group) * num_keys + pair_key)
     pair_new = None
     if new_sample is not None:
         is_new = (grown_mask & new_sample).reshape(-1)
-        pair_new = torch.zeros_like(weight, dtype=torch.bool).index_fill_(0, slot[is_new], True).index_select(0, merged)
-    return pair_tree, pair_sample, weight.index_select(0, merged), pair_new
+        pair_new = torch.zeros_like(weight, dtype=torch.bool).index_fill_(0, slot[is_new].long(), True).index_select(0, merged)
+    return pair_tree, pair_sample, weight.index_select(0, merged).long(), pair_new
 
 
 def _table_xlogx(table: Tensor):
