@@ -167,18 +167,18 @@ def test_slot_counts_in_blocks_and_in_int64_equal_a_weighted_bincount(monkeypatc
     generator = torch.Generator().manual_seed(5)
     row_cell = torch.randint(0, 6, (9, 4), generator=generator, dtype=torch.int32)
     rows = torch.randint(0, 9, (50,), generator=generator)
-    sample_slot = torch.randint(0, 10, (50,), generator=generator, dtype=torch.int32) * 18  # 10 (node, class) x 6 cells x 3
+    sample_slot = torch.randint(0, 30, (50,), generator=generator, dtype=torch.int32) * 6  # 30 (class, node) x 6 cells
     weights = torch.randint(1, 4, (50,), generator=generator)
     total = int(weights.sum())
-    slots = (row_cell[rows] * 3 + sample_slot[:, None]).view(-1).long()
+    slots = (row_cell[rows] + sample_slot[:, None]).view(-1).long()
     expected = torch.bincount(slots, weights=weights.repeat_interleave(4).double(), minlength=180).long()
-    whole = hard._slot_counts(row_cell, rows, sample_slot, weights, total, 180, cell_stride=3)
+    whole = hard._slot_counts(row_cell, rows, sample_slot, weights, total, 180)
     assert whole.dtype == torch.int32 and torch.equal(whole.long(), expected)
     monkeypatch.setattr(hard, "_SLOT_BLOCK", 7)  # 8 blocks, the last one short
     monkeypatch.setattr(hard, "_INT32_TOTAL_LIMIT", 0)
-    blocks = hard._slot_counts(row_cell, rows, sample_slot, weights, total, 180, cell_stride=3)
+    blocks = hard._slot_counts(row_cell, rows, sample_slot, weights, total, 180)
     assert blocks.dtype == torch.int64 and torch.equal(blocks, expected)
-    empty = hard._slot_counts(row_cell, rows[:0], sample_slot[:0], weights[:0], 0, 180, cell_stride=3)
+    empty = hard._slot_counts(row_cell, rows[:0], sample_slot[:0], weights[:0], 0, 180)
     assert torch.equal(empty, torch.zeros(180, dtype=torch.int64))
 
 

@@ -928,17 +928,20 @@ class HardForest(Forest):
                 local, rows, targets, weights = (
                     pair_position[in_chunk] - start, pair_row[in_chunk], pair_target[in_chunk], pair_weight[in_chunk]
                 )
-            # Histogram [nodes, cells, K']: the class counts of every (node, cell). Its entries are
+            # Histogram [K', nodes, cells]: the class counts of every (node, cell). Its entries are
             # the (node, cell) pairs with samples (deep nodes see few values among few samples),
-            # in (node, cell) order, each a row of K' counts.
-            sample_slot = (local * (num_cells * level_classes) + targets).to(cells.row_cell.dtype)
+            # in (node, cell) order, each a column of K' counts: class-major, so that a sum over
+            # the classes adds K' rows (a sum over a short last axis is several times slower).
+            level_cells = nodes.numel() * num_cells
+            sample_slot = (targets * level_cells + local * num_cells).to(cells.row_cell.dtype)
             histogram = _slot_counts(cells.row_cell, rows, sample_slot, weights, total_weight,
-                                     nodes.numel() * num_cells * level_classes, level_classes).view(-1, level_classes)
-            occupied = (histogram.amax(dim=1) > 0).nonzero().squeeze(1)  # amax: 3x faster than any over K'
-            entry_node, entry_cell = occupied // num_cells, occupied % num_cells
-            counts = histogram.index_select(0, occupied)
+                                     level_classes * level_cells).view(level_classes, level_cells)
+            occupied = (histogram.amax(dim=0) > 0).nonzero().squeeze(1)
+            entry_node = occupied // num_cells
+            entry_cell = occupied - entry_node * num_cells
+            counts = _columns(histogram, occupied)
             score, entry_node, entry_cell = self._entry_scores(
-                counts, node_counts[start : start + chunk], entry_node, entry_cell, cells, xlogx
+                counts, node_counts[start : start + chunk].T.contiguous(), entry_node, entry_cell, cells, xlogx
             )
             if self.config.split_dropout > 0:
                 dropped = self._dropped(
@@ -953,8 +956,8 @@ class HardForest(Forest):
         self, counts: Tensor, node_counts: Tensor, entry_node: Tensor, entry_cell: Tensor, cells: "Cells", xlogx: Tensor
     ) -> tuple[Tensor, Tensor, Tensor]:
         """The scores [E', T] of the possible tests at the entries (node, cell) with class counts
-        [E, K'] (integers; entries in (node, cell) order), with those entries' node and cell [E'];
-        node_counts [C, K']; xlogx: the table of c log c.
+        [K', E] (integers; entries in (node, cell) order), with those entries' node and cell [E'];
+        node_counts [K', C]; xlogx: the table of c log c.
 
         An entry whose tests all send every sample left is left out: the last value of an input
         at a node for "x <= v", an input with one value at the node for "x == v" too (a quarter
@@ -967,25 +970,25 @@ class HardForest(Forest):
         is_last = torch.ones_like(is_first)
         is_last[:-1] = is_first[1:]
         segment_start = torch.cummax(torch.where(is_first, order, 0), dim=0).values
-        cumulative = torch.nn.functional.pad(counts.cumsum(dim=0, dtype=counts.dtype), (0, 0, 1, 0))  # [1 + E, K]
+        cumulative = torch.nn.functional.pad(counts, (1, 0)).cumsum_(dim=1)  # [K, 1 + E]
         with_equality = self.config.candidate_tests == "threshold_and_equality"
         possible = ~(is_last & is_first) if with_equality else ~is_last
         kept = possible.nonzero().squeeze(1)
-        left_counts = [cumulative.index_select(0, kept + 1) - cumulative.index_select(0, segment_start.index_select(0, kept))]
+        left_counts = [_columns(cumulative, kept + 1) - _columns(cumulative, segment_start.index_select(0, kept))]
         if with_equality:
-            left_counts.append(counts.index_select(0, kept))  # x == v_b
+            left_counts.append(_columns(counts, kept))  # x == v_b
         entry_node, entry_cell = entry_node.index_select(0, kept), entry_cell.index_select(0, kept)
         xlogx = _table_xlogx(xlogx)
         # In the entries' count type (int32 unless the level is huge): the table lookups below
         # then all take int32 indices, which index_select gathers about 3x faster than int64.
         node_counts = node_counts.to(counts.dtype)
         # The node's own terms once per node, then per entry.
-        size, parent = (term.index_select(0, entry_node) for term in node_terms(node_counts, xlogx))
-        node_counts = node_counts.index_select(0, entry_node)  # [E', K]
-        scores = torch.stack(
-            [test_scores(left_count, node_counts, size, parent, self.config.criterion, xlogx) for left_count in left_counts],
-            dim=1,
-        )
+        size, parent = (term.index_select(0, entry_node) for term in node_terms(node_counts, xlogx, class_dim=0))
+        node_counts = _columns(node_counts, entry_node)  # [K, E']
+        scores = torch.stack([
+            test_scores(left_count, node_counts, size, parent, self.config.criterion, xlogx, class_dim=0)
+            for left_count in left_counts
+        ], dim=1)
         return scores, entry_node, entry_cell
 
     def _dropped(
@@ -1163,20 +1166,25 @@ def split_scores(histogram: Tensor, criterion: str = "information_gain", candida
     return torch.stack(scores, dim=3).masked_fill(empty_bin, -math.inf)
 
 
-def node_terms(node_counts: Tensor, xlogx) -> tuple[Tensor, Tensor]:
+def node_terms(node_counts: Tensor, xlogx, class_dim: int = -1) -> tuple[Tensor, Tensor]:
     """A node's sample count n and n * H(counts / n) in nats (n log n - sum_k c_k log c_k), from
-    its class counts [..., K]."""
-    size = node_counts.sum(dim=-1)
-    return size, xlogx(size) - xlogx(node_counts).sum(dim=-1)
+    its class counts (the classes along class_dim)."""
+    size = node_counts.sum(dim=class_dim, dtype=node_counts.dtype)  # integer counts keep their type
+    return size, xlogx(size) - xlogx(node_counts).sum(dim=class_dim)
 
 
-def test_scores(left_count: Tensor, node_counts: Tensor, size: Tensor, parent: Tensor, criterion: str, xlogx) -> Tensor:
-    """The score in bits of tests that send `left_count` [..., K] of a node's `node_counts`
-    [..., K] (broadcast) left; size, parent: the node's `node_terms`. -inf for a test that sends
-    every sample left."""
-    left_size = left_count.sum(dim=-1)
+def test_scores(
+    left_count: Tensor, node_counts: Tensor, size: Tensor, parent: Tensor, criterion: str, xlogx, class_dim: int = -1
+) -> Tensor:
+    """The score in bits of tests that send `left_count` of a node's `node_counts` (broadcast;
+    the classes along class_dim) left; size, parent: the node's `node_terms`. -inf for a test
+    that sends every sample left."""
+    left_size = left_count.sum(dim=class_dim, dtype=left_count.dtype)
     right_size = size - left_size
-    children = xlogx(left_size) + xlogx(right_size) - (xlogx(left_count) + xlogx(node_counts - left_count)).sum(dim=-1)
+    children = (
+        xlogx(left_size) + xlogx(right_size)
+        - (xlogx(left_count) + xlogx(node_counts - left_count)).sum(dim=class_dim)
+    )
     gain = (parent - children) / size / _LN2
     if criterion == "gain_ratio":
         split_information = (xlogx(size) - xlogx(left_size) - xlogx(right_size)) / size / _LN2
@@ -1185,13 +1193,11 @@ def test_scores(left_count: Tensor, node_counts: Tensor, size: Tensor, parent: T
 
 
 def _slot_counts(
-    row_cell: Tensor, rows: Tensor, sample_slot: Tensor, weights: Tensor, total_weight: int, num_slots: int,
-    cell_stride: int,
+    row_cell: Tensor, rows: Tensor, sample_slot: Tensor, weights: Tensor, total_weight: int, num_slots: int
 ) -> Tensor:
-    """How many samples fall in each (node, cell, class) slot, [num_slots]: sample p, of weight
-    weights[p], has the D slots row_cell[rows[p]] * cell_stride + sample_slot[p] (its cells,
-    scaled to the slot layout, plus one offset for its node and class). total_weight: at least the
-    weights' sum.
+    """How many samples fall in each (class, node, cell) slot, [num_slots]: sample p, of weight
+    weights[p], has the D slots row_cell[rows[p]] + sample_slot[p] (its cells plus one offset for
+    its class and node). total_weight: at least the weights' sum.
 
     Counted by an integer index_add_ (about twice as fast as bincount, which also scans for the
     largest slot), int32 while the total count, total_weight * D, fits (the entries' running sums
@@ -1207,7 +1213,7 @@ def _slot_counts(
         block_rows = rows[start : start + block]
         size = block_rows.numel()
         block_slots = torch.index_select(row_cell, 0, block_rows, out=slots[:size])
-        block_slots.mul_(cell_stride).add_(sample_slot[start : start + block].unsqueeze(1))
+        block_slots.add_(sample_slot[start : start + block].unsqueeze(1))
         block_weights = slot_weights[:size].copy_(weights[start : start + block].unsqueeze(1).expand(-1, num_inputs))
         counts.index_add_(0, block_slots.view(-1), block_weights.view(-1))
     return counts
@@ -1261,6 +1267,15 @@ def _merged_samples(
         is_new = (grown_mask & new_sample).reshape(-1)
         pair_new = torch.zeros_like(weight, dtype=torch.bool).index_fill_(0, slot[is_new].long(), True).index_select(0, merged)
     return pair_tree, pair_sample, weight.index_select(0, merged).long(), pair_new
+
+
+def _columns(matrix: Tensor, index: Tensor) -> Tensor:
+    """matrix [K, X] (contiguous), index [E] -> matrix[:, index], [K, E], by one flat gather with
+    int32 indices (twice as fast as index_select along dim 1)."""
+    rows, width = matrix.shape
+    index_type = torch.int32 if matrix.numel() < 2**31 else torch.int64
+    flat = torch.arange(0, rows * width, width, dtype=index_type, device=matrix.device).unsqueeze(1) + index.to(index_type)
+    return matrix.reshape(-1).index_select(0, flat.view(-1)).view(rows, index.numel())
 
 
 def _table_xlogx(table: Tensor):
