@@ -2,7 +2,8 @@
 
 Run by hand (1 thread, as the agent runs):
     python benchmarks/forest.py [--experiences 1000] [--queries 5000] [--trials 1 30]
-Prints one table per trial count B (seconds; sklearn / ours ratios), the planner's predict cost
+Prints one table per trial count B (seconds, the best of --repeats runs each, taken in turns so
+that both libraries see the same machine; sklearn / ours ratios), the planner's predict cost
 (S queries per trial through `FactoredForestModel.predict`) and the per-step add + fit cost of
 both refit policies.
 
@@ -15,6 +16,7 @@ descent); it runs only at the smallest B with `--soft-experiences` experiences.
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 import numpy as np
@@ -128,6 +130,7 @@ def main() -> None:
     parser.add_argument("--incremental-steps", type=int, default=1000, help="steps of the on_surprise run")
     parser.add_argument("--always-steps", type=int, default=200, help="steps of the always run (a full fit each)")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=3, help="fits and predicts timed per model (the best is shown)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     env = LightWorld()
@@ -143,11 +146,18 @@ def main() -> None:
         sizes = [(args.experiences, "hard"), (args.experiences, "sklearn")]
         if SoftForest is not None and trials == min(args.trials):
             sizes += [(args.soft_experiences, "soft"), (args.soft_experiences, "sklearn")]
-        results = []
-        for experiences, name in sizes:
-            problem, rows = forest_problem(model, experiences)
-            timer = {"hard": time_hard, "soft": time_soft, "sklearn": time_sklearn}[name]
-            results.append((experiences, name, *timer(problem, rows, queries)))
+        # Each model in turn, `repeats` rounds (the soft forest once: it is slow); the best time of each.
+        best: dict[tuple[int, str], tuple[float, float]] = {}
+        for round_ in range(args.repeats):
+            for experiences, name in sizes:
+                if name == "soft" and round_ > 0:
+                    continue
+                problem, rows = forest_problem(model, experiences)
+                timer = {"hard": time_hard, "soft": time_soft, "sklearn": time_sklearn}[name]
+                fit, predict = timer(problem, rows, queries)
+                previous = best.get((experiences, name), (math.inf, math.inf))
+                best[experiences, name] = (min(fit, previous[0]), min(predict, previous[1]))
+        results = [(experiences, name, *best[experiences, name]) for experiences, name in sizes]
         sklearn_times = {experiences: (fit, predict) for experiences, name, fit, predict in results if name == "sklearn"}
         for experiences, name, fit, predict in results:
             sk_fit, sk_predict = sklearn_times[experiences]

@@ -27,10 +27,19 @@ def shift_right_logical(values: Tensor, bits: int) -> Tensor:
 
 def splitmix64(values: Tensor) -> Tensor:
     """The splitmix64 finaliser of int64 `values` (any shape), int64 out, same shape."""
-    z = values + _GOLDEN_GAMMA
-    z = (z ^ shift_right_logical(z, 30)) * _MIX_1
-    z = (z ^ shift_right_logical(z, 27)) * _MIX_2
-    return z ^ shift_right_logical(z, 31)
+    z = values + _GOLDEN_GAMMA  # a new tensor: the steps below work in place on it (a fifth faster)
+    shifted = torch.empty_like(z)
+
+    def xor_shift(bits: int) -> None:  # z ^= z >>> bits
+        torch.bitwise_right_shift(z, bits, out=shifted).bitwise_and_((1 << (64 - bits)) - 1)
+        z.bitwise_xor_(shifted)
+
+    xor_shift(30)
+    z.mul_(_MIX_1)
+    xor_shift(27)
+    z.mul_(_MIX_2)
+    xor_shift(31)
+    return z
 
 
 def hash_keys(*keys: Tensor | int) -> Tensor:
