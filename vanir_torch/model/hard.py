@@ -737,9 +737,12 @@ class HardForest(Forest):
         )
         total_weight = int(pair_weight.sum())  # an upper bound of every level's total count
         pair_group = pair_tree // trees_per_group
-        pair_row = pair_sample * binning.num_rows + group_row[pair_group]  # row of `bins`
-        pair_target = targets.reshape(-1)[pair_group * samples + pair_sample]
-        pair_slot = pair_tree  # index of the sample's node in the current level
+        # The pair arrays in int32 when they fit (gathers and index_add_ are faster with int32).
+        pair_type = torch.int32 if max(bins.numel(), total_weight) < 2**31 else torch.int64
+        pair_row = (pair_sample * binning.num_rows + group_row[pair_group]).to(pair_type)  # row of `bins`
+        pair_target = targets.reshape(-1)[pair_group * samples + pair_sample].to(pair_type)
+        pair_weight = pair_weight.to(pair_type)
+        pair_slot = pair_tree.to(pair_type)  # index of the sample's node in the current level
         # The split dropout's hash chain starts with (seed, tree): hashed once per tree, not per node.
         tree_ids = torch.arange(num_trees, device=device)
         tree_key = splitmix64(splitmix64(seeds.index_select(0, tree_ids // trees_per_group)) ^ (tree_ids % trees_per_group))
@@ -767,7 +770,7 @@ class HardForest(Forest):
         depth = 0
         while node_tree.numel() > 0:  # one iteration per tree level
             num_level_nodes = node_tree.numel()
-            class_counts = torch.zeros(num_level_nodes * num_classes, dtype=torch.int64, device=device).index_add_(
+            class_counts = torch.zeros(num_level_nodes * num_classes, dtype=pair_type, device=device).index_add_(
                 0, pair_slot * num_classes + pair_target, pair_weight
             ).view(num_level_nodes, num_classes)
             splittable = ((class_counts > 0).sum(dim=1) > 1) & (depth < config.max_depth)
@@ -840,13 +843,13 @@ class HardForest(Forest):
             )
             if incremental:
                 pair_new = pair_new.index_select(0, kept)
-            sample_bin = bins.view(-1).index_select(0, pair_row * num_inputs + split_input.index_select(0, pair_slot))
+            sample_bin = bins.view(-1).index_select(0, pair_row * num_inputs + split_input.to(pair_type).index_select(0, pair_slot))
             pair_split_bin = split_bin.index_select(0, pair_slot)
             goes_left = torch.where(
                 split_is_equality.index_select(0, pair_slot), sample_bin == pair_split_bin, sample_bin <= pair_split_bin
             )
-            split_position = torch.cumsum(is_split.long(), dim=0) - 1  # index among this level's splits
-            pair_slot = 2 * split_position.index_select(0, pair_slot) + (~goes_left).long()
+            split_position = torch.cumsum(is_split, dim=0, dtype=pair_type) - 1  # index among this level's splits
+            pair_slot = 2 * split_position.index_select(0, pair_slot) + (~goes_left).to(pair_type)
             splitting = is_split.nonzero().squeeze(1)
             node_tree = node_tree.index_select(0, splitting).repeat_interleave(2)
             node_local = torch.stack([left_local, right_local], dim=1).index_select(0, splitting).reshape(-1)
@@ -903,12 +906,12 @@ class HardForest(Forest):
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """The best test of each candidate node (the level's impure nodes), [C] each:
         score (-inf when no test is possible), input, bin, is_equality. class_counts [nodes, K]
-        int64; xlogx: the table of c log c for the counts 0..N."""
+        (integers, the pair arrays' type); xlogx: the table of c log c for the counts 0..N."""
         num_cells = cells.input.numel()
         num_tests = 2 if self.config.candidate_tests == "threshold_and_equality" else 1
 
-        position = torch.full((class_counts.shape[0],), -1, dtype=torch.int64, device=candidates.device)
-        position[candidates] = torch.arange(candidates.numel(), device=candidates.device)
+        position = torch.full((class_counts.shape[0],), -1, dtype=pair_slot.dtype, device=candidates.device)
+        position[candidates] = torch.arange(candidates.numel(), dtype=pair_slot.dtype, device=candidates.device)
         pair_position = position.index_select(0, pair_slot)
         kept = (pair_position >= 0).nonzero().squeeze(1)
         pair_position, pair_row, pair_target, pair_weight = (
@@ -1314,7 +1317,7 @@ def compact_classes(node_counts: Tensor, pair_node: Tensor, pair_target: Tensor)
     if level_classes == num_classes:
         return node_counts, pair_target
     local_class = present.cumsum(dim=1) - 1  # [C, K]: a present class's rank at its node
-    pair_target = local_class.view(-1).index_select(0, pair_node * num_classes + pair_target)
+    pair_target = local_class.view(-1).to(pair_target.dtype).index_select(0, pair_node * num_classes + pair_target)
     # An absent class adds its count, 0, to some slot.
     compact = torch.zeros(node_counts.shape[0], level_classes, dtype=node_counts.dtype, device=node_counts.device)
     return compact.scatter_add_(1, local_class.clamp_min(0), node_counts), pair_target
