@@ -180,6 +180,11 @@ def test_slot_counts_in_blocks_and_in_int64_equal_a_weighted_bincount(monkeypatc
     assert blocks.dtype == torch.int64 and torch.equal(blocks, expected)
     empty = hard._slot_counts(row_cell, rows[:0], sample_slot[:0], weights[:0], 0, 180)
     assert torch.equal(empty, torch.zeros(180, dtype=torch.int64))
+    # Reused memory: handed out zeroed again, also after a smaller and a larger use.
+    memory = hard._ReusedMemory()
+    for num_slots in (300, 180, 300, 400):
+        counts = hard._slot_counts(row_cell, rows, sample_slot, weights, total, num_slots, memory)
+        assert counts.shape == (num_slots,) and torch.equal(counts[:180].long(), expected) and not counts[180:].any()
 
 
 @pytest.mark.parametrize("packed", [True, False])

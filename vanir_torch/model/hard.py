@@ -548,6 +548,7 @@ class HardForest(Forest):
         # [G, m] int64: N of the fit that last grew each tree (None: unknown, e.g. after a load).
         self._grown_samples: Tensor | None = None
         self._binning: Binning | None = None  # the last fit's binned inputs, for appended refits
+        self._histogram_memory = _ReusedMemory()  # every level's histogram, in turn
 
     # ------------------------------------------------------------------ fitting
     def fit(
@@ -938,7 +939,7 @@ class HardForest(Forest):
             level_cells = nodes.numel() * num_cells
             sample_slot = (targets * level_cells + local * num_cells).to(cells.row_cell.dtype)
             histogram = _slot_counts(cells.row_cell, rows, sample_slot, weights, total_weight,
-                                     level_classes * level_cells).view(level_classes, level_cells)
+                                     level_classes * level_cells, self._histogram_memory).view(level_classes, level_cells)
             occupied = (histogram.amax(dim=0) > 0).nonzero().squeeze(1)
             entry_node = occupied // num_cells
             entry_cell = occupied - entry_node * num_cells
@@ -1195,12 +1196,29 @@ def test_scores(
     return gain.masked_fill(right_size == 0, -math.inf)
 
 
+class _ReusedMemory:
+    """One flat tensor, grown as needed and handed out zeroed: the histograms of successive levels
+    and fits reuse memory that is still in cache (zeroing it is about 4x faster than a fresh
+    allocation). What it hands out is valid until the next call."""
+
+    def __init__(self) -> None:
+        self._tensor: Tensor | None = None
+
+    def zeros(self, size: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+        tensor = self._tensor
+        if tensor is None or tensor.numel() < size or tensor.dtype != dtype or tensor.device != device:
+            tensor = self._tensor = torch.empty(size, dtype=dtype, device=device)
+        return tensor[:size].zero_()
+
+
 def _slot_counts(
-    row_cell: Tensor, rows: Tensor, sample_slot: Tensor, weights: Tensor, total_weight: int, num_slots: int
+    row_cell: Tensor, rows: Tensor, sample_slot: Tensor, weights: Tensor, total_weight: int, num_slots: int,
+    memory: _ReusedMemory | None = None,
 ) -> Tensor:
     """How many samples fall in each (class, node, cell) slot, [num_slots]: sample p, of weight
     weights[p], has the D slots row_cell[rows[p]] + sample_slot[p] (its cells plus one offset for
-    its class and node). total_weight: at least the weights' sum.
+    its class and node). total_weight: at least the weights' sum. memory (optional): where the
+    counts are written (they are valid until its next use); a new tensor without it.
 
     Counted by an integer index_add_ (about twice as fast as bincount, which also scans for the
     largest slot), int32 while the total count, total_weight * D, fits (the entries' running sums
@@ -1208,7 +1226,10 @@ def _slot_counts(
     faster at the root level of a full fit than one [P, D] array)."""
     num_samples, num_inputs, block = rows.numel(), row_cell.shape[1], _SLOT_BLOCK
     count_type = torch.int32 if total_weight * num_inputs < _INT32_TOTAL_LIMIT else torch.int64
-    counts = torch.zeros(num_slots, dtype=count_type, device=row_cell.device)
+    if memory is None:
+        counts = torch.zeros(num_slots, dtype=count_type, device=row_cell.device)
+    else:
+        counts = memory.zeros(num_slots, count_type, row_cell.device)
     weights = weights.to(count_type)
     slots = torch.empty(min(num_samples, block), num_inputs, dtype=row_cell.dtype, device=row_cell.device)
     slot_weights = torch.empty(min(num_samples, block), num_inputs, dtype=count_type, device=row_cell.device)
