@@ -132,6 +132,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=3, help="fits and predicts timed per model (the best is shown)")
     args = parser.parse_args()
+    if args.repeats < 1:
+        parser.error(f"--repeats must be at least 1, got {args.repeats}")
     torch.set_num_threads(args.threads)
     env = LightWorld()
     print(f"{args.queries} queries/trial, 17 features, m=5, {args.threads} thread(s)")

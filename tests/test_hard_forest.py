@@ -175,7 +175,7 @@ def test_slot_counts_in_blocks_and_in_int64_equal_a_weighted_bincount(monkeypatc
     whole = hard._slot_counts(row_cell, rows, sample_slot, weights, total, 180)
     assert whole.dtype == torch.int32 and torch.equal(whole.long(), expected)
     monkeypatch.setattr(hard, "_SLOT_BLOCK", 7)  # 8 blocks, the last one short
-    monkeypatch.setattr(hard, "_INT32_TOTAL_LIMIT", 0)
+    monkeypatch.setattr(hard, "_INT32_LIMIT", 0)
     blocks = hard._slot_counts(row_cell, rows, sample_slot, weights, total, 180)
     assert blocks.dtype == torch.int64 and torch.equal(blocks, expected)
     empty = hard._slot_counts(row_cell, rows[:0], sample_slot[:0], weights[:0], 0, 180)
@@ -237,7 +237,6 @@ def test_merged_samples_are_the_trees_experiences_with_multiplicity(seed, sample
     pair_tree, pair_sample, weight, pair_new = hard._merged_samples(
         grown_mask, targets, row_id, num_values, num_classes, new_sample
     )
-    group = pair_tree // trees
     merged = {}
     for tree, sample, count, new in zip(pair_tree.tolist(), pair_sample.tolist(), weight.tolist(), pair_new.tolist()):
         g = tree // trees
@@ -256,7 +255,7 @@ def test_merged_samples_are_the_trees_experiences_with_multiplicity(seed, sample
         first = next(n for n in range(samples) if used[g, n] and row_id[g, n] == row and targets[g, n] == target)
         expected[tree, row, target] = (count, new, first)
     assert merged == expected
-    assert torch.equal(group, torch.sort(group).values)  # pairs in tree order
+    assert torch.equal(pair_tree, torch.sort(pair_tree).values)  # pairs in tree order
 
 
 def test_merging_equal_experiences_leaves_the_trees_as_they_are(monkeypatch):
@@ -271,16 +270,26 @@ def test_merging_equal_experiences_leaves_the_trees_as_they_are(monkeypatch):
     assert all(torch.equal(merged[name], unmerged[name]) for name in merged)
 
 
-def test_trees_do_not_depend_on_the_histograms_blocks_or_count_type(monkeypatch):
+def test_trees_and_predictions_do_not_depend_on_blocks_or_integer_types(monkeypatch):
     generator = torch.Generator().manual_seed(12)
     inputs, targets = random_problem(generator, groups=3, samples=150, num_classes=4, noise=0.3)
+    queries = torch.randint(-1, 6, (3, 11, 4), generator=generator).float()
     config = HardForestConfig(num_trees=3)
-    default = fit_forest(config, inputs, targets, num_classes=4).trees.state_dict()
+
+    def fit_and_predict():
+        forest = fit_forest(config, inputs, targets, num_classes=4)
+        pairs = forest.predict_pairs(queries.reshape(-1, 4), torch.arange(3).repeat_interleave(11), torch.arange(3))
+        return forest, forest.trees.state_dict(), forest.predict(queries), pairs
+
+    _, default, default_predict, default_pairs = fit_and_predict()
     monkeypatch.setattr(hard, "_SLOT_BLOCK", 13)
-    monkeypatch.setattr(hard, "_INT32_TOTAL_LIMIT", 0)
-    small_blocks = fit_forest(config, inputs, targets, num_classes=4).trees.state_dict()
+    monkeypatch.setattr(hard, "_WALKERS_PER_BLOCK", 20)
+    monkeypatch.setattr(hard, "_INT32_LIMIT", 0)  # every count and index int64
+    forest, small_blocks, small_predict, small_pairs = fit_and_predict()
+    assert forest._flat.table.dtype == torch.int64
     assert default.keys() == small_blocks.keys()
     assert all(torch.equal(default[name], small_blocks[name]) for name in default)
+    assert torch.equal(default_predict, small_predict) and torch.equal(default_pairs, small_pairs)
 
 
 def test_compact_classes_renumbers_each_nodes_classes_in_order():
@@ -489,10 +498,13 @@ def test_refit_reads_only_the_refitted_groups():
         fit_forest(HardForestConfig(), inputs, targets, 3, refit=torch.tensor([True, False, False]), forest=forest)
 
 
-@pytest.mark.parametrize("texplore", [False, True])
-@pytest.mark.parametrize("num_values", [5, 2])  # 2: most experiences repeat an earlier one (merged samples)
-def test_appended_refit_regrows_the_same_trees_as_a_full_fit(texplore, num_values):
+# num_values 2: most experiences repeat an earlier one (merged samples); all_int64: the int64 paths.
+@pytest.mark.parametrize("texplore, num_values, all_int64",
+                         [(False, 5, False), (True, 5, False), (False, 2, False), (True, 2, False), (True, 2, True)])
+def test_appended_refit_regrows_the_same_trees_as_a_full_fit(texplore, num_values, all_int64, monkeypatch):
     """Refits after appending experiences (reusing the unchanged subtrees) equal fresh full fits."""
+    if all_int64:
+        monkeypatch.setattr(hard, "_INT32_LIMIT", 0)
     generator = torch.Generator().manual_seed(7)
     config = HardForestConfig.texplore_code() if texplore else HardForestConfig()
     groups, total, num_classes = 4, 200, 3

@@ -8,7 +8,8 @@ split finding works on histograms of binned inputs:
    every row once appended refits carry the binning over, binning only the new experiences), so
    an input value becomes a small integer bin and "x <= v" becomes "bin <= b" (`Binning`). Every
    (input, bin) that occurs is a cell; an input's cells are consecutive, in value order.
-2. Samples: every (tree, experience) pair with `tree_mask` set is one routed sample.
+2. Samples: every (tree, experience) pair with `tree_mask` set is routed, a group's experiences
+   with the same binned inputs and target as one sample per tree, weighted by their number.
 3. Level loop (the only Python loop, over depth): count classes per node; a node is a leaf when
    it is pure or at `max_depth`; otherwise its samples build a sparse histogram, the occupied
    (node, cell) entries with their class counts, whose cumulative sum within each (node, input)
@@ -35,7 +36,7 @@ the table, is rare.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 
 import torch
 from torch import Tensor
@@ -49,9 +50,11 @@ CANDIDATE_TESTS = ("threshold", "threshold_and_equality")
 # A best score must beat min_gain by this much: a split whose true gain is 0 can come out as
 # 1e-16 in floating point, and "nothing gains" must still stop the tree.
 _GAIN_TOLERANCE = 1e-9
-# A level's histogram counts in int32 while its total (samples x inputs) stays below this, and
-# are counted this many samples at a time (`_slot_counts`).
-_INT32_TOTAL_LIMIT = 2**31
+# Counts and indices are int32 while the values they can take stay below this (int32 gathers
+# and index_add_ are faster than int64), int64 past it: a level's histogram counts while its
+# total count (sample weights x inputs) does, the routed samples' arrays, the walk's offsets.
+_INT32_LIMIT = 2**31
+# A level's histogram is counted this many samples at a time (`_slot_counts`).
 _SLOT_BLOCK = 65536
 # `predict` walks this many (tree, query) walkers at a time (their int32 arrays: 4 MB each).
 _WALKERS_PER_BLOCK = 2**20
@@ -224,7 +227,7 @@ class FlatForest:
         groups, trees_per_group, num_nodes = trees.split_input.shape
         num_slots = groups * trees_per_group * num_nodes
         device = trees.split_input.device
-        index_type = torch.int32 if 4 * num_slots < 2**31 else torch.int64
+        index_type = torch.int32 if 4 * num_slots < _INT32_LIMIT else torch.int64
         leaf_key = _test_keys(torch.zeros(1, dtype=torch.int64, device=device), torch.tensor([math.inf], device=device),
                               torch.zeros(1, dtype=torch.bool, device=device))
         empty = torch.empty(0, device=device)
@@ -307,43 +310,30 @@ class FlatForest:
         """Every tree's leaf for a block of queries: outcome [R, q, U] (`test_outcomes`), tree_row
         [T] (the outcome row each position's tree reads) -> leaf nodes [T, q] in position order."""
         rows, queries, num_tests = outcome.shape
-        # Layout [R, U, q]: the walkers of one tree at one node read consecutive entries.
-        # Added to addresses, so converted to the address type once, not per step (after the
-        # transpose: the layout copy then moves bools).
-        outcome = outcome.transpose(1, 2).reshape(-1).to(self.table.dtype)
-        # base: offset of each walker's (row, test 0, query) in `outcome`; walkers [T, q] in depth order.
-        base_type = torch.int32 if outcome.numel() < 2**31 else torch.int64
-        query_offset = torch.arange(queries, dtype=base_type, device=outcome.device)
+        # Added to addresses, so converted to the address type once, not per step. A block's
+        # outcomes fit in cache, so their layout [R, q, U] (a test's offset is the test itself)
+        # costs nothing.
+        outcome = outcome.reshape(-1).to(self.table.dtype)
+        # base: offset of each walker's (row, query, test 0) in `outcome`; walkers [T, q] in depth order.
+        base_type = torch.int32 if outcome.numel() < _INT32_LIMIT else torch.int64
+        query_offset = torch.arange(0, queries * num_tests, num_tests, dtype=base_type, device=outcome.device)
         base = (tree_row.to(base_type) * (queries * num_tests)).unsqueeze(1).add(query_offset).view(-1)
         address = self.root.repeat_interleave(queries)
         active_walkers = [active_trees * queries for active_trees in self.active_trees]
-        return self.walk(outcome, address, base, queries, active_walkers).view(self.root.numel(), queries)
+        return self.walk(outcome, address, base, active_walkers).view(self.root.numel(), queries)
 
-    def walk(self, outcome: Tensor, address: Tensor, base: Tensor, test_stride: int, active_walkers: list[int]) -> Tensor:
+    def walk(self, outcome: Tensor, address: Tensor, base: Tensor, active_walkers: list[int]) -> Tensor:
         """The depth-bounded gather loop: walkers start at `address` (their trees' roots, in
         position order, so step k moves the prefix `active_walkers[k]` of the walkers whose trees
-        are deeper than k); a walker at node a goes right where outcome[base + test(a) *
-        test_stride] is 1. Returns each walker's leaf node [W]."""
+        are deeper than k); a walker at node a goes right where outcome[base + test(a)] is 1.
+        Returns each walker's leaf node [W]."""
         children = self.table[1:]  # children[a + r] = table[a + 1 + r]
-        # The tests' offsets in `outcome`: test * test_stride. Scaled in a copy of the table once
-        # per call when the walkers' steps outnumber the table's nodes, else per step.
-        test_offset, step_stride = self.table, 1
-        if test_stride != 1 or self.table.dtype != base.dtype:
-            if sum(active_walkers) >= self.table.numel() // 4:
-                test_offset = self.table.to(base.dtype, copy=True)
-                test_offset[0::4] *= test_stride
-            else:
-                step_stride = test_stride
         for count in active_walkers:
             walkers = address[:count]
-            test = test_offset.index_select(0, walkers).to(base.dtype)
-            if step_stride != 1:
-                test.mul_(step_stride)
-            test.add_(base[:count])
+            test = self.table.index_select(0, walkers).to(base.dtype).add_(base[:count])
             goes_right = outcome.index_select(0, test)
             torch.index_select(children, 0, walkers + goes_right, out=walkers)
         return address >> 2
-
 
 @dataclass
 class Binning:
@@ -360,7 +350,7 @@ class Binning:
     bin_values: Tensor
     num_rows: int
     samples: int
-    _distinct_rows: "DistinctRows | None" = None
+    _distinct_rows: "DistinctRows | None" = field(default=None, repr=False, compare=False)
 
     def distinct_row_ids(self) -> tuple[Tensor, int]:
         """Each experience's id among the distinct binned inputs of its row, [N * R] int64 (ids
@@ -437,11 +427,11 @@ class DistinctRows:
         radix = (bins.amax(dim=0) + 1).tolist()
         if math.prod(radix) * num_rows >= _PACKED_KEY_LIMIT:  # too many values to pack: rows compared whole
             distinct, inverse = torch.unique(torch.cat([row.unsqueeze(1), bins], dim=1), dim=0, return_inverse=True)
-            ids, _ = _rank_within_rows(inverse, distinct[:, 0], row, num_rows)
+            ids, _ = _rank_within_rows(inverse, distinct[:, 0], num_rows)
             return cls(ids, int(torch.bincount(distinct[:, 0], minlength=num_rows).max()))
         keys, inverse = torch.unique(_packed_keys(bins, row, radix), return_inverse=True)
         key_row = keys // math.prod(radix)
-        ids, key_ids = _rank_within_rows(inverse, key_row, row, num_rows)
+        ids, key_ids = _rank_within_rows(inverse, key_row, num_rows)
         per_row = torch.bincount(key_row, minlength=num_rows)
         return cls(ids, int(per_row.max()), radix, keys, key_ids, per_row)
 
@@ -460,7 +450,7 @@ class DistinctRows:
             unseen = (~found).nonzero().squeeze(1)
             fresh, inverse = torch.unique(key.index_select(0, unseen), return_inverse=True)
             fresh_row = fresh // math.prod(self.radix)
-            _, rank = _rank_within_rows(inverse, fresh_row, row.index_select(0, unseen), num_rows)
+            _, rank = _rank_within_rows(inverse, fresh_row, num_rows)
             fresh_ids = per_row.index_select(0, fresh_row) + rank
             new_ids = new_ids.index_copy(0, unseen, fresh_ids.index_select(0, inverse))
             keys, order = torch.sort(torch.cat([keys, fresh]))
@@ -477,12 +467,12 @@ def _packed_keys(bins: Tensor, row: Tensor, radix: list[int]) -> Tensor:
     return key
 
 
-def _rank_within_rows(inverse: Tensor, distinct_row: Tensor, row: Tensor, num_rows: int) -> tuple[Tensor, Tensor]:
-    """Distinct values sorted by row first (distinct_row [U] nondecreasing), each item's value
-    inverse [n] of row row [n] -> each item's value's rank within its row [n], and each value's [U]."""
+def _rank_within_rows(inverse: Tensor, distinct_row: Tensor, num_rows: int) -> tuple[Tensor, Tensor]:
+    """Distinct values sorted by row first (distinct_row [U] nondecreasing: each value's row), each
+    item's value inverse [n] -> each item's value's rank within its row [n], and each value's [U]."""
     per_row = torch.bincount(distinct_row, minlength=num_rows)
     first = torch.cumsum(per_row, dim=0) - per_row
-    value_rank = torch.arange(distinct_row.numel(), device=row.device) - first.index_select(0, distinct_row)
+    value_rank = torch.arange(distinct_row.numel(), device=distinct_row.device) - first.index_select(0, distinct_row)
     return value_rank.index_select(0, inverse), value_rank
 
 
@@ -525,7 +515,7 @@ class Cells:
         first_cell = torch.cumsum(bins_per_input, dim=0) - bins_per_input
         cell_input = torch.arange(num_inputs, device=device).repeat_interleave(bins_per_input)
         cell_bin = torch.arange(cell_input.numel(), device=device) - first_cell[cell_input]
-        # int32: a chunk's (node, cell, class) slots stay below histogram_budget (< 2**31).
+        # int32: a chunk's (class, node, cell) slots stay below histogram_budget (< 2**31).
         row_cell = (bins + first_cell).int()
         return cls(
             input=cell_input,
@@ -738,8 +728,11 @@ class HardForest(Forest):
         )
         total_weight = int(pair_weight.sum())  # an upper bound of every level's total count
         pair_group = pair_tree // trees_per_group
-        # The pair arrays in int32 when they fit (gathers and index_add_ are faster with int32).
-        pair_type = torch.int32 if max(bins.numel(), total_weight) < 2**31 else torch.int64
+        # The pair arrays in int32 when they fit: rows of `bins`, and (node, class) slots, a level
+        # having fewer nodes than num_trees + 2 * total_weight (a split node's children each get
+        # some of its weight; an appended refit's clean nodes are old ones, grown on fewer).
+        largest = max(bins.numel(), (num_trees + 2 * total_weight) * num_classes)
+        pair_type = torch.int32 if largest < _INT32_LIMIT else torch.int64
         pair_row = (pair_sample * binning.num_rows + group_row[pair_group]).to(pair_type)  # row of `bins`
         pair_target = targets.reshape(-1)[pair_group * samples + pair_sample].to(pair_type)
         pair_weight = pair_weight.to(pair_type)
@@ -1066,7 +1059,7 @@ class HardForest(Forest):
         tree_row = flat.tree_group if rows is None else rows.to(self.device).index_select(0, flat.tree_group)
         # The walk goes a block of queries at a time, all trees at once: about _WALKERS_PER_BLOCK
         # walkers, whose arrays stay in cache (twice as fast at B = 30 as one pass over all).
-        block = max(1, _WALKERS_PER_BLOCK // num_trees)
+        block = max(1, _WALKERS_PER_BLOCK // max(num_trees, 1))
         starts = range(0, max(queries, 1), block)  # one empty block when there are no queries
         leaf = torch.cat([flat.walk_block(outcome[:, start : start + block], tree_row) for start in starts], dim=1)
         leaf = leaf.index_select(0, flat.tree_position).view(-1)
@@ -1120,10 +1113,10 @@ class HardForest(Forest):
             - (position_end - walker_count).index_select(0, walker_position)
             + row_start.index_select(0, tree_row).index_select(0, walker_position)
         )
-        base_type = torch.int32 if outcome.numel() < 2**31 else torch.int64
+        base_type = torch.int32 if outcome.numel() < _INT32_LIMIT else torch.int64
         base = walker_query.to(base_type) * num_tests
         address = flat.root.index_select(0, walker_position)
-        leaf = flat.walk(outcome, address, base, 1, active_walkers)
+        leaf = flat.walk(outcome, address, base, active_walkers)
         # Scatter walker (query, tree) to [Q, G_r * m]: tree g * m + t is the (g mod G_r)-th group of its row.
         # The leaves are put in output order first, so their distributions are gathered once, in that order.
         column = (flat.position_tree % (groups_in_row * trees_per_group)).index_select(0, walker_position)
@@ -1225,7 +1218,7 @@ def _slot_counts(
     then fit too), a block of samples at a time so that the [block, D] slots stay in cache (a third
     faster at the root level of a full fit than one [P, D] array)."""
     num_samples, num_inputs, block = rows.numel(), row_cell.shape[1], _SLOT_BLOCK
-    count_type = torch.int32 if total_weight * num_inputs < _INT32_TOTAL_LIMIT else torch.int64
+    count_type = torch.int32 if total_weight * num_inputs < _INT32_LIMIT else torch.int64
     if memory is None:
         counts = torch.zeros(num_slots, dtype=count_type, device=row_cell.device)
     else:
@@ -1278,7 +1271,7 @@ def _merged_samples(
     # experience is in no tree: it adds 0, at a slot past its tree's). In int32 when it fits
     # (six times faster than int64 here).
     num_slots = groups * trees_per_group * num_keys + 1
-    index_type = torch.int32 if num_slots < 2**31 else torch.int64
+    index_type = torch.int32 if num_slots < _INT32_LIMIT else torch.int64
     tree_ids = torch.arange(groups * trees_per_group, dtype=index_type, device=device).view(groups, trees_per_group, 1)
     slot = (tree_ids * num_keys + key.to(index_type).unsqueeze(1)).view(-1)
     weight = torch.zeros(num_slots, dtype=index_type, device=device)
@@ -1297,7 +1290,7 @@ def _columns(matrix: Tensor, index: Tensor) -> Tensor:
     """matrix [K, X] (contiguous), index [E] -> matrix[:, index], [K, E], by one flat gather with
     int32 indices (twice as fast as index_select along dim 1)."""
     rows, width = matrix.shape
-    index_type = torch.int32 if matrix.numel() < 2**31 else torch.int64
+    index_type = torch.int32 if matrix.numel() < _INT32_LIMIT else torch.int64
     flat = torch.arange(0, rows * width, width, dtype=index_type, device=matrix.device).unsqueeze(1) + index.to(index_type)
     return matrix.reshape(-1).index_select(0, flat.view(-1)).view(rows, index.numel())
 
