@@ -34,51 +34,52 @@ def measure(trials: int, steps: int, simulations: int, depth: int, seed: int) ->
     from vanir_torch.environment import EnvSpec
     from vanir_torch.planner import PlannerConfig
 
-    world = LightWorld("paper")
-    planner = PlannerConfig(num_simulations=simulations, parallel_rollouts=simulations, max_depth=depth)
-    agent = TexploreVanirAgent(TexploreVanirConfig(planner=planner), EnvSpec.of(world), trials, seed)
-    seconds = {"rewards": 0.0}
+    with torch.inference_mode():  # as `experiment.run_agent` runs
+        world = LightWorld("paper")
+        planner = PlannerConfig(num_simulations=simulations, parallel_rollouts=simulations, max_depth=depth)
+        agent = TexploreVanirAgent(TexploreVanirConfig(planner=planner), EnvSpec.of(world), trials, seed)
+        seconds = {"rewards": 0.0}
 
-    def timed(method):  # the intrinsic rewards' share of planning
-        def run(*args, **kwargs):
-            started = time.perf_counter()
-            result = method(*args, **kwargs)
-            seconds["rewards"] += time.perf_counter() - started
-            return result
-        return run
+        def timed(method):  # the intrinsic rewards' share of planning
+            def run(*args, **kwargs):
+                started = time.perf_counter()
+                result = method(*args, **kwargs)
+                seconds["rewards"] += time.perf_counter() - started
+                return result
+            return run
 
-    agent.simulator.variance = timed(agent.simulator.variance)
-    agent.simulator.novelty = timed(agent.simulator.novelty)
-    generator = torch.Generator().manual_seed(seed)
-    states = world.initial_states(trials, generator)
-    plan_time = refit_time = 0.0
-    step_times = []
-    started = time.perf_counter()
-    for _ in range(steps):
-        step_start = time.perf_counter()
-        actions = agent.act(states, generator)
-        acted = time.perf_counter()
-        next_states, rewards = world.step(states, actions, generator)
-        observe_start = time.perf_counter()
-        agent.observe(states, actions, next_states, rewards)
-        done = time.perf_counter()
-        plan_time += acted - step_start
-        refit_time += done - observe_start
-        step_times.append(done - step_start)
-        states = next_states
-    total = time.perf_counter() - started
-    thirds = [step_times[i * steps // 3 : (i + 1) * steps // 3] for i in range(3)]
-    return {
-        "trials": trials,
-        "steps": steps,
-        "budget": f"{simulations}x{depth}",
-        "wall_s": total,
-        "planning_s": plan_time,
-        "rewards_s": seconds["rewards"],
-        "refit_s": refit_time,
-        "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-        "step_ms_by_third": [1000 * sum(part) / max(len(part), 1) for part in thirds],
-    }
+        agent.simulator.variance = timed(agent.simulator.variance)
+        agent.simulator.novelty = timed(agent.simulator.novelty)
+        generator = torch.Generator().manual_seed(seed)
+        states = world.initial_states(trials, generator)
+        plan_time = refit_time = 0.0
+        step_times = []
+        started = time.perf_counter()
+        for _ in range(steps):
+            step_start = time.perf_counter()
+            actions = agent.act(states, generator)
+            acted = time.perf_counter()
+            next_states, rewards = world.step(states, actions, generator)
+            observe_start = time.perf_counter()
+            agent.observe(states, actions, next_states, rewards)
+            done = time.perf_counter()
+            plan_time += acted - step_start
+            refit_time += done - observe_start
+            step_times.append(done - step_start)
+            states = next_states
+        total = time.perf_counter() - started
+        thirds = [step_times[i * steps // 3 : (i + 1) * steps // 3] for i in range(3)]
+        return {
+            "trials": trials,
+            "steps": steps,
+            "budget": f"{simulations}x{depth}",
+            "wall_s": total,
+            "planning_s": plan_time,
+            "rewards_s": seconds["rewards"],
+            "refit_s": refit_time,
+            "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "step_ms_by_third": [1000 * sum(part) / max(len(part), 1) for part in thirds],
+        }
 
 
 def run_batches(trials: int, processes: int, steps: int, budget: str, seed: int) -> dict:

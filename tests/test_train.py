@@ -31,6 +31,16 @@ def test_each_agent_runs_through_every_phase(kind, tmp_path, capsys):
     assert "results:" in capsys.readouterr().out
 
 
+def test_the_soft_forest_trains_inside_a_runs_inference_mode(tmp_path):
+    # Runs go in inference mode; the soft forest's gradient training must turn autograd back on.
+    out = tmp_path / "run"
+    budget = TINY_BUDGET + ["exploration_steps=4", "evaluation_interval=4", "task_steps=2", "combined_steps=2"]
+    code = train.main(["--quiet", "--no-record", "--out", str(out), *set_args(budget),
+                       "--set", 'agents=[{name = "soft", kind = "texplore_vanir", forest = "soft"}]'])
+    assert code == 0
+    assert json.loads((out / "summary.json").read_text())["agents"]["soft"]["final_step"] == 4
+
+
 def test_same_seed_gives_identical_metric_files(tmp_path):
     outputs = []
     for name in ("first", "second"):

@@ -214,6 +214,10 @@ def batch_label(name: str, batch: int, config: ExperimentConfig) -> str:
     return name if config.trial_batches == 1 else f"{name} batch {batch}"
 
 
+# Runs go in inference mode: nothing here needs autograd (the soft forest's training turns it back
+# on for itself), and skipping its bookkeeping makes the many small tensor operations of a step
+# cheaper (an 8 x 8, B = 30 run: about 10% less wall time, the same actions).
+@torch.inference_mode()
 def run_agent(
     spec: AgentSpec, config: ExperimentConfig, world: LightWorld, probe: AccuracyProbe, show_progress: bool = True,
     batch: int = 0,
@@ -325,6 +329,7 @@ def _explore(agent, trials, label, config, world, probe, generator, run, show_pr
         run.variance_reward, run.novelty_reward = torch.stack(variance), torch.stack(novelty)
 
 
+@torch.inference_mode()  # as run_agent
 def run_task(model, config: ExperimentConfig, world: LightWorld, states: Tensor, generator: torch.Generator,
              label: str = "task", show_progress: bool = True) -> Tensor:
     """Plan on a learned model for the task reward alone (no intrinsic reward) from states [B, F]

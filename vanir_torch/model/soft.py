@@ -177,14 +177,17 @@ class SoftForest(Forest):
             groups = chosen.nonzero().squeeze(1)
             if groups.numel() == 0:
                 continue
-            trained = self._train(
-                inputs.index_select(0, groups),
-                targets.index_select(0, groups),
-                tree_mask.index_select(0, groups),
-                class_mask.index_select(0, groups),
-                seeds.index_select(0, groups),
-                self._trees.select(groups) if is_warm else None,
-            )
+            # Training needs autograd, also when the caller runs in inference mode (experiments
+            # do): the tensors computed outside it are normal ones, which autograd may save.
+            with torch.inference_mode(False), torch.enable_grad():
+                trained = self._train(
+                    inputs.index_select(0, groups),
+                    targets.index_select(0, groups),
+                    tree_mask.index_select(0, groups),
+                    class_mask.index_select(0, groups),
+                    seeds.index_select(0, groups),
+                    self._trees.select(groups) if is_warm else None,
+                )
             self._trees.assign(groups, trained)
         self._fitted |= refit
 
