@@ -335,6 +335,7 @@ class FlatForest:
             torch.index_select(children, 0, walkers + goes_right, out=walkers)
         return address >> 2
 
+
 @dataclass
 class Binning:
     """The inputs of a fit as value bins: each input's values ranked among its distinct values (over
@@ -461,10 +462,8 @@ class DistinctRows:
 
 def _packed_keys(bins: Tensor, row: Tensor, radix: list[int]) -> Tensor:
     """One int64 key per experience, bins [n, D] of rows row [n]: row, then the bins, in mixed radix."""
-    key = row.clone()
-    for column, base in zip(bins.unbind(1), radix):
-        key.mul_(base).add_(column)
-    return key
+    place_values = torch.tensor([math.prod(radix[d + 1 :]) for d in range(len(radix))], device=bins.device)
+    return row * math.prod(radix) + (bins * place_values).sum(dim=1)
 
 
 def _rank_within_rows(inverse: Tensor, distinct_row: Tensor, num_rows: int) -> tuple[Tensor, Tensor]:
@@ -837,7 +836,8 @@ class HardForest(Forest):
             )
             if incremental:
                 pair_new = pair_new.index_select(0, kept)
-            sample_bin = bins.view(-1).index_select(0, pair_row * num_inputs + split_input.to(pair_type).index_select(0, pair_slot))
+            pair_split_input = split_input.to(pair_type).index_select(0, pair_slot)
+            sample_bin = bins.view(-1).index_select(0, pair_row * num_inputs + pair_split_input)
             pair_split_bin = split_bin.index_select(0, pair_slot)
             goes_left = torch.where(
                 split_is_equality.index_select(0, pair_slot), sample_bin == pair_split_bin, sample_bin <= pair_split_bin
@@ -931,8 +931,10 @@ class HardForest(Forest):
             # the classes adds K' rows (a sum over a short last axis is several times slower).
             level_cells = nodes.numel() * num_cells
             sample_slot = (targets * level_cells + local * num_cells).to(cells.row_cell.dtype)
-            histogram = _slot_counts(cells.row_cell, rows, sample_slot, weights, total_weight,
-                                     level_classes * level_cells, self._histogram_memory).view(level_classes, level_cells)
+            histogram = _slot_counts(
+                cells.row_cell, rows, sample_slot, weights, total_weight, level_classes * level_cells,
+                self._histogram_memory,
+            ).view(level_classes, level_cells)
             occupied = (histogram.amax(dim=0) > 0).nonzero().squeeze(1)
             entry_node = occupied // num_cells
             entry_cell = occupied - entry_node * num_cells
@@ -1063,7 +1065,8 @@ class HardForest(Forest):
         starts = range(0, max(queries, 1), block)  # one empty block when there are no queries
         leaf = torch.cat([flat.walk_block(outcome[:, start : start + block], tree_row) for start in starts], dim=1)
         leaf = leaf.index_select(0, flat.tree_position).view(-1)
-        return flat.distribution.index_select(0, leaf).view(groups, trees_per_group, queries, flat.distribution.shape[1])
+        probs = flat.distribution.index_select(0, leaf)
+        return probs.view(groups, trees_per_group, queries, flat.distribution.shape[1])
 
     def predict_pairs(self, inputs: Tensor, query_rows: Tensor, rows: Tensor) -> Tensor:
         """Each query asked of its own row's groups only: inputs [Q, D], query_rows [Q] int64
@@ -1282,7 +1285,8 @@ def _merged_samples(
     pair_new = None
     if new_sample is not None:
         is_new = (grown_mask & new_sample).reshape(-1)
-        pair_new = torch.zeros_like(weight, dtype=torch.bool).index_fill_(0, slot[is_new].long(), True).index_select(0, merged)
+        has_new = torch.zeros_like(weight, dtype=torch.bool).index_fill_(0, slot[is_new].long(), True)
+        pair_new = has_new.index_select(0, merged)
     return pair_tree, pair_sample, weight.index_select(0, merged).long(), pair_new
 
 
