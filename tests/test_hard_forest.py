@@ -172,13 +172,13 @@ def test_slot_counts_in_blocks_and_in_int64_equal_a_weighted_bincount(monkeypatc
     total = int(weights.sum())
     slots = (row_cell[rows] + sample_slot[:, None]).view(-1).long()
     expected = torch.bincount(slots, weights=weights.repeat_interleave(4).double(), minlength=180).long()
-    whole = hard._slot_counts(row_cell, rows, sample_slot, weights, total, 180)
+    whole = hard._slot_counts(row_cell, rows, sample_slot, weights, total, 180, hard._ReusedMemory())
     assert whole.dtype == torch.int32 and torch.equal(whole.long(), expected)
     monkeypatch.setattr(hard, "_SLOT_BLOCK", 7)  # 8 blocks, the last one short
     monkeypatch.setattr(hard, "_INT32_LIMIT", 0)
-    blocks = hard._slot_counts(row_cell, rows, sample_slot, weights, total, 180)
+    blocks = hard._slot_counts(row_cell, rows, sample_slot, weights, total, 180, hard._ReusedMemory())
     assert blocks.dtype == torch.int64 and torch.equal(blocks, expected)
-    empty = hard._slot_counts(row_cell, rows[:0], sample_slot[:0], weights[:0], 0, 180)
+    empty = hard._slot_counts(row_cell, rows[:0], sample_slot[:0], weights[:0], 0, 180, hard._ReusedMemory())
     assert torch.equal(empty, torch.zeros(180, dtype=torch.int64))
     # Reused memory: handed out zeroed again, also after a smaller and a larger use.
     memory = hard._ReusedMemory()

@@ -1209,12 +1209,12 @@ class _ReusedMemory:
 
 def _slot_counts(
     row_cell: Tensor, rows: Tensor, sample_slot: Tensor, weights: Tensor, total_weight: int, num_slots: int,
-    memory: _ReusedMemory | None = None,
+    memory: _ReusedMemory,
 ) -> Tensor:
     """How many samples fall in each (class, node, cell) slot, [num_slots]: sample p, of weight
     weights[p], has the D slots row_cell[rows[p]] + sample_slot[p] (its cells plus one offset for
-    its class and node). total_weight: at least the weights' sum. memory (optional): where the
-    counts are written (they are valid until its next use); a new tensor without it.
+    its class and node). total_weight: at least the weights' sum. memory: where the counts are
+    written (they are valid until its next use).
 
     Counted by an integer index_add_ (about twice as fast as bincount, which also scans for the
     largest slot), int32 while the total count, total_weight * D, fits (the entries' running sums
@@ -1222,10 +1222,7 @@ def _slot_counts(
     faster at the root level of a full fit than one [P, D] array)."""
     num_samples, num_inputs, block = rows.numel(), row_cell.shape[1], _SLOT_BLOCK
     count_type = torch.int32 if total_weight * num_inputs < _INT32_LIMIT else torch.int64
-    if memory is None:
-        counts = torch.zeros(num_slots, dtype=count_type, device=row_cell.device)
-    else:
-        counts = memory.zeros(num_slots, count_type, row_cell.device)
+    counts = memory.zeros(num_slots, count_type, row_cell.device)
     weights = weights.to(count_type)
     slots = torch.empty(min(num_samples, block), num_inputs, dtype=row_cell.dtype, device=row_cell.device)
     slot_weights = torch.empty(min(num_samples, block), num_inputs, dtype=count_type, device=row_cell.device)

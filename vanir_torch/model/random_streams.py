@@ -20,9 +20,9 @@ _MIX_1 = -4658895280553007687  # 0xBF58476D1CE4E5B9
 _MIX_2 = -7723592293110705685  # 0x94D049BB133111EB
 
 
-def shift_right_logical(values: Tensor, bits: int) -> Tensor:
-    """values >> bits as if values were uint64 (torch's >> on int64 is arithmetic)."""
-    return (values >> bits) & ((1 << (64 - bits)) - 1)
+def shift_right_logical(values: Tensor, bits: int, out: Tensor | None = None) -> Tensor:
+    """values >> bits as if values were uint64 (torch's >> on int64 is arithmetic); into `out` if given."""
+    return torch.bitwise_right_shift(values, bits, out=out).bitwise_and_((1 << (64 - bits)) - 1)
 
 
 def splitmix64(values: Tensor) -> Tensor:
@@ -31,8 +31,7 @@ def splitmix64(values: Tensor) -> Tensor:
     shifted = torch.empty_like(z)
 
     def xor_shift(bits: int) -> None:  # z ^= z >>> bits
-        torch.bitwise_right_shift(z, bits, out=shifted).bitwise_and_((1 << (64 - bits)) - 1)
-        z.bitwise_xor_(shifted)
+        z.bitwise_xor_(shift_right_logical(z, bits, out=shifted))
 
     xor_shift(30)
     z.mul_(_MIX_1)
