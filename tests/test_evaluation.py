@@ -3,7 +3,10 @@
 import pytest
 import torch
 
+from vanir_torch.environment import EnvSpec
 from vanir_torch.evaluation import AccuracyProbe, ExactMarginalModel, NoChangeModel
+from vanir_torch.model.base import FactoredPrediction
+from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
 
 
 class TwoFeatureWorld:
@@ -64,3 +67,47 @@ def test_the_probe_sample_is_fixed_by_its_seed(world):
     assert bool(world.is_valid(first.states).all())
     with pytest.raises(ValueError, match="num_samples"):
         AccuracyProbe(world, 0)
+
+
+def _reference_accuracy(world, probe, model):
+    """The two accuracies from the model's full prediction, query by query: [B] joint, [B] per-feature."""
+    batch, num_features = model.num_trials, world.num_features
+    prediction = model.predict(probe.states.expand(batch, -1, -1), probe.actions.expand(batch, -1))
+    outcomes, probs, mask = world.transition_distribution(probe.states, probe.actions)
+    joint_error = torch.zeros(batch, dtype=torch.float64)
+    feature_error = torch.zeros(batch, dtype=torch.float64)
+    for query in range(probe.num_samples):
+        support, true = outcomes[query][mask[query]], probs[query][mask[query]]  # [K_s, F], [K_s]
+        sub = FactoredPrediction(prediction.tree_probs[:, query : query + 1], prediction.change_values, prediction.class_mask)
+        state = probe.states[query].expand(batch, 1, -1)
+        predicted = torch.stack([sub.probability(state, next_state.expand(batch, 1, -1))[:, 0] for next_state in support], 1)
+        joint_error += 0.5 * ((predicted.double() - true).abs().sum(1) + (1 - predicted.double().sum(1)).clamp_min(0))
+        for feature in range(num_features):
+            values = support[:, feature].unique()
+            true_marginal = torch.stack([true[support[:, feature] == value].sum() for value in values])
+            next_states = probe.states[query].repeat(len(values), 1)
+            next_states[:, feature] = values
+            predicted = torch.stack([sub.feature_probability(state, s.expand(batch, 1, -1))[:, 0, feature] for s in next_states], 1)
+            predicted = predicted.double()
+            feature_error += 0.5 * ((predicted - true_marginal).abs().sum(1) + (1 - predicted.sum(1)).clamp_min(0))
+    return 1 - joint_error / probe.num_samples, 1 - feature_error / (probe.num_samples * num_features)
+
+
+def test_a_forest_models_scores_equal_a_query_by_query_computation(world):
+    spec = EnvSpec.of(world)
+    model = FactoredForestModel(FactoredModelConfig(max_experiences=80), 2, 17, 6, spec.feature_low,
+                                spec.feature_high, seeds=5)
+    generator = torch.Generator().manual_seed(5)
+    states = world.initial_states(2, generator)
+    for _ in range(80):  # a short random walk: some true changes stay unseen (class -1 in the probe)
+        actions = torch.randint(6, (2,), generator=generator)
+        next_states, _ = world.step(states, actions, generator)
+        model.add(states, actions, next_states)
+        states = next_states
+    model.fit()
+    probe = AccuracyProbe(world, num_samples=40, seed=6, chunk_size=15)
+    scores = probe.accuracy(model)
+    joint, per_feature = _reference_accuracy(world, probe, model)
+    assert torch.allclose(scores["joint"].double(), joint, atol=1e-5)
+    assert torch.allclose(scores["per_feature"].double(), per_feature, atol=1e-5)
+    assert 0.0 < float(scores["joint"].min()) and float(scores["per_feature"].max()) < 1.0

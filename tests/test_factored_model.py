@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from envs.lightworld import FEATURE_NAMES, LightWorld
+from vanir_torch.model.base import FactoredPrediction
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
 from vanir_torch.model.soft import SoftForest, SoftForestConfig
 
@@ -233,3 +234,29 @@ def test_predict_pairs_equals_predict_of_each_pair(forest):
         model.predict_pairs(trials + 1, states[trials, queries], actions[trials, queries])
     with pytest.raises(ValueError, match="actions"):
         model.predict_pairs(trials, states[trials, queries], actions[trials, queries] + 2)
+
+
+@pytest.mark.parametrize("forest", ["hard", "soft", "unfitted"])
+def test_predict_mean_is_the_mean_of_predict_without_the_trees(forest):
+    soft = SoftForest(SoftForestConfig(num_trees=5, depth=2, steps=5)) if forest == "soft" else None
+    model = FactoredForestModel(FactoredModelConfig(max_experiences=64, initial_classes=2), 3, 2, 2,
+                                torch.full((2,), -10.0), torch.full((2,), 10.0), seeds=0, forest=soft)
+    generator = torch.Generator().manual_seed(7)
+    if forest != "unfitted":
+        for _ in range(30):
+            states = torch.randint(-3, 3, (3, 2), generator=generator).float()
+            model.add(states, torch.randint(0, 2, (3,), generator=generator), states + torch.randint(-1, 2, (3, 2), generator=generator))
+        model.fit()
+        # A change seen after the fit: a class the trees do not know yet, padded with 0 in both.
+        model.add(torch.zeros(3, 2), torch.zeros(3, dtype=torch.int64), torch.full((3, 2), 5.0))
+    states = torch.randint(-3, 3, (3, 6, 2), generator=generator).float()
+    actions = torch.randint(0, 2, (3, 6), generator=generator)
+    dense, mean_only = model.predict(states, actions), model.predict_mean(states, actions)
+    assert mean_only.tree_probs is None
+    assert mean_only.mean().shape == dense.mean().shape == (3, 6, 2, model.vocabulary.num_classes)
+    # The same average, summed in another order (tree by tree, not torch's mean over a strided axis).
+    assert torch.allclose(mean_only.mean(), dense.mean(), rtol=0, atol=1e-6)
+    assert torch.equal(mean_only.change_values, dense.change_values)
+    assert torch.equal(mean_only.class_mask, dense.class_mask)
+    with pytest.raises(ValueError, match="tree_probs or mean_probs"):
+        FactoredPrediction(None, dense.change_values, dense.class_mask)

@@ -423,6 +423,8 @@ def test_bad_input_raises_value_error():
         forest.fit(inputs, **ok, refit=torch.ones(1, dtype=torch.bool))
     with pytest.raises(ValueError, match="predict"):
         forest.predict(inputs)
+    with pytest.raises(ValueError, match="predict_mean"):
+        forest.predict_mean(inputs)
     with pytest.raises(ValueError, match="split_dropout"):
         HardForestConfig(split_dropout=1.0)
     with pytest.raises(ValueError, match="criterion"):
@@ -457,7 +459,13 @@ def test_predict_matches_a_node_by_node_walk_and_tree_depths(texplore, walkers_p
     config = (HardForestConfig.texplore_code if texplore else HardForestConfig)(num_trees=4, split_dropout=0.3)
     forest = fit_forest(config, inputs, targets, 3, tree_mask)
     queries = torch.randint(-1, 6, (3, 9, 4), generator=generator).float()
-    assert torch.equal(forest.predict(queries), reference_predict(forest.trees, queries))
+    expected = reference_predict(forest.trees, queries)
+    assert torch.equal(forest.predict(queries), expected)
+    # The forest mean: the trees' sum in tree order over m, in every block size.
+    tree_sum = expected[:, 0]
+    for tree in range(1, 4):
+        tree_sum = tree_sum + expected[:, tree]
+    assert torch.equal(forest.predict_mean(queries), tree_sum / 4)
     # A tree's depth is the longest root-to-leaf path; the forest's is the largest.
     trees = forest.trees
     for group in range(3):
@@ -486,6 +494,8 @@ def test_rows_share_one_copy_of_the_inputs():
     assert shared.predict(queries[:, :0], rows=rows).shape == (6, 5, 0, 3)
     assert torch.equal(shared.predict(queries[rows]), copied.predict(queries[rows]))
     assert torch.equal(copied.predict(queries[:1].expand(6, -1, -1)), copied.predict(queries[[0] * 6]))
+    assert torch.equal(shared.predict_mean(queries, rows=rows), copied.predict_mean(queries[rows]))
+    assert shared.predict_mean(queries[:, :0], rows=rows).shape == (6, 0, 3)
 
 
 def test_refit_reads_only_the_refitted_groups():

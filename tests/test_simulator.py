@@ -59,6 +59,14 @@ def test_cached_steps_equal_uncached_steps_through_model_changes(world):
     assert int(cached.cache.table.size.sum()) > 0
 
 
+def test_the_variance_reward_refuses_a_mean_only_prediction(world):
+    model, _, plain, _, generator, states = _simulators(world, seed=4)
+    actions = torch.zeros(2, 1, dtype=torch.int64)
+    assert plain.variance(model.predict(states[:, None], actions)).shape == (2, 1)
+    with pytest.raises(ValueError, match="mean-only"):
+        plain.variance(model.predict_mean(states[:, None], actions))
+
+
 def test_a_full_cache_still_answers_every_query_like_the_model(world):
     """A table holds 4 of the 8 slots' worth: the misses past them are answered, not kept."""
     model, seen, plain, cached, generator, states = _simulators(world, seed=2, capacity=8)

@@ -53,6 +53,7 @@ class AccuracyProbe:
         outcomes, probs, mask = world.transition_distribution(self.states, self.actions)
         self._joint_pairs(outcomes, probs, mask)
         self._marginal_pairs(outcomes, probs, mask)
+        self._change_table()
 
     @property
     def num_samples(self) -> int:
@@ -81,6 +82,28 @@ class AccuracyProbe:
         self.marginal_feature = unique_keys[:, 1]
         self.marginal_value = unique_keys[:, 2].int().view(torch.float32)
 
+    def _change_table(self) -> None:
+        """The distinct (feature, change) pairs [V] of the true outcomes, and which one each joint
+        pair's features [P, F] and each marginal pair [P] has: a model's class ids are looked up
+        per distinct change, not per pair."""
+        num_features = self.states.shape[1]
+        features = torch.arange(num_features, device=self.states.device)
+        feature = torch.cat([features.repeat(self.joint_change.shape[0]), self.marginal_feature])
+        value = torch.cat([self.joint_change.reshape(-1), self.marginal_value])
+        keys = torch.stack([feature, value.view(torch.int32).long()], dim=1)
+        unique_keys, inverse = torch.unique(keys, dim=0, return_inverse=True)
+        self.change_feature = unique_keys[:, 0]
+        self.change_value = unique_keys[:, 1].int().view(torch.float32)
+        joint_size = self.joint_change.numel()
+        self.joint_change_id = inverse[:joint_size].view(-1, num_features)
+        self.marginal_change_id = inverse[joint_size:]
+
+    def _class_ids(self, prediction: FactoredPrediction) -> Tensor:
+        """Each distinct (feature, change)'s class in every trial's vocabulary, [B, V] (-1: absent)."""
+        vocabulary = prediction.change_values[:, self.change_feature]  # [B, V, K]
+        matches = (vocabulary == self.change_value[None, :, None]) & prediction.class_mask[:, self.change_feature]
+        return torch.where(matches.any(dim=2), matches.int().argmax(dim=2), -1)
+
     def accuracy(self, model: TransitionModel) -> dict[str, Tensor]:
         """Score a model on the sample: {"joint": [B], "per_feature": [B]} accuracies in [0, 1]."""
         batch = model.num_trials
@@ -89,40 +112,47 @@ class AccuracyProbe:
         for start in range(0, self.num_samples, self.chunk_size):
             stop = min(start + self.chunk_size, self.num_samples)
             states = self.states[start:stop].expand(batch, -1, -1)
-            prediction = model.predict(states, self.actions[start:stop].expand(batch, -1))
-            joint_error += self._joint_error(prediction, start, stop).sum(dim=1)
-            feature_error += self._feature_error(prediction, start, stop).sum(dim=1)
+            prediction = model.predict_mean(states, self.actions[start:stop].expand(batch, -1))
+            class_ids = self._class_ids(prediction)
+            joint_error += self._joint_error(prediction.mean(), class_ids, start, stop).sum(dim=1)
+            feature_error += self._feature_error(prediction.mean(), class_ids, start, stop).sum(dim=1)
         num_features = self.states.shape[1]
         return {
             "joint": (1.0 - joint_error / self.num_samples).float(),
             "per_feature": (1.0 - feature_error / (self.num_samples * num_features)).float(),
         }
 
-    def _joint_error(self, prediction: FactoredPrediction, start: int, stop: int) -> Tensor:
-        """TV distance of each query's predicted joint distribution, [B, stop - start]."""
+    def _joint_error(self, mean: Tensor, class_ids: Tensor, start: int, stop: int) -> Tensor:
+        """TV distance of each query's predicted joint distribution, [B, stop - start]: mean
+        [B, stop - start, F, K] (the chunk's forest predictions), class_ids [B, V] (`_class_ids`)."""
         in_chunk = (self.joint.query >= start) & (self.joint.query < stop)
         query = self.joint.query[in_chunk] - start
-        change = self.joint_change[in_chunk]  # [P, F]
-        mean = prediction.mean()[:, query]  # [B, P, F, K]
-        matches = (change[None, :, :, None] == prediction.change_values[:, None]) & prediction.class_mask[:, None]
-        predicted = (mean * matches).sum(dim=3).double().prod(dim=2)  # [B, P]
+        classes = class_ids[:, self.joint_change_id[in_chunk]]  # [B, P, F]
+        features = torch.arange(mean.shape[2], device=mean.device)
+        predicted = _probability_of(mean, query[:, None], features, classes).double().prod(dim=2)  # [B, P]
         return _total_variation(predicted, self.joint.probability[in_chunk], query, stop - start)
 
-    def _feature_error(self, prediction: FactoredPrediction, start: int, stop: int) -> Tensor:
-        """Sum over features of each query's per-feature TV distance, [B, stop - start]."""
+    def _feature_error(self, mean: Tensor, class_ids: Tensor, start: int, stop: int) -> Tensor:
+        """Sum over features of each query's per-feature TV distance, [B, stop - start] (arguments
+        as in `_joint_error`)."""
         in_chunk = (self.marginal.query >= start) & (self.marginal.query < stop)
         query = self.marginal.query[in_chunk] - start
         feature = self.marginal_feature[in_chunk]
-        value = self.marginal_value[in_chunk]
-        mean = prediction.mean()[:, query, feature]  # [B, P, K]
-        vocabulary = prediction.change_values[:, feature]  # [B, P, K]
-        matches = (vocabulary == value[None, :, None]) & prediction.class_mask[:, feature]
-        predicted = (mean * matches).sum(dim=2).double()  # [B, P]
+        classes = class_ids[:, self.marginal_change_id[in_chunk]]  # [B, P]
+        predicted = _probability_of(mean, query, feature, classes).double()  # [B, P]
         # Each (query, feature) row is its own distribution; there are F rows per query.
         num_features = self.states.shape[1]
         row = query * num_features + feature
         per_row = _total_variation(predicted, self.marginal.probability[in_chunk], row, (stop - start) * num_features)
         return per_row.reshape(-1, stop - start, num_features).sum(dim=2)
+
+
+def _probability_of(mean: Tensor, query: Tensor, feature: Tensor, classes: Tensor) -> Tensor:
+    """mean[b, query, feature, class] for each class id in classes [B, ...] (query and feature
+    broadcast to its trailing shape), 0 where the class is -1 (a change the model never saw)."""
+    trial = torch.arange(mean.shape[0], device=mean.device).view(-1, *[1] * (classes.dim() - 1))
+    picked = mean[trial, query, feature, classes.clamp_min(0)]
+    return torch.where(classes >= 0, picked, torch.zeros_like(picked))
 
 
 def _total_variation(predicted: Tensor, true: Tensor, row: Tensor, num_rows: int) -> Tensor:

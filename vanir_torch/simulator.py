@@ -243,6 +243,8 @@ class LearnedModelSimulator:
 
     def variance(self, prediction: FactoredPrediction) -> Tensor:
         """D(s, a) of a prediction's queries, [B, S]."""
+        if prediction.tree_probs is None:
+            raise ValueError("the variance reward needs every tree's distribution; this prediction is mean-only")
         return variance_reward(prediction.tree_probs, prediction.class_mask, scale=self.reward_scale)
 
     def novelty(self, states: Tensor, actions: Tensor) -> Tensor:

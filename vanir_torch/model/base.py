@@ -61,23 +61,37 @@ class Forest(ABC):
     def predict(self, inputs: Tensor) -> Tensor:
         """inputs [G, Q, D] -> class distributions [G, m, Q, K] of every tree (rows sum to 1)."""
 
+    def predict_mean(self, inputs: Tensor) -> Tensor:
+        """inputs [G, Q, D] -> each forest's mean distribution [G, Q, K] (a forest may compute it
+        without every tree's distribution)."""
+        return self.predict(inputs).mean(dim=1)
+
 
 @dataclass
 class FactoredPrediction:
     """A model's answer for S state-actions in each of B trials.
 
     tree_probs [B, S, F, m, K]: each tree's distribution over the change classes of feature i
-    (m = 1 for models without an ensemble). change_values [B, F, K]: the change s'_i - s_i each
-    class stands for (0 in padding). class_mask [B, F, K]: the classes that exist.
+    (m = 1 for models without an ensemble), or None in a mean-only prediction
+    (`TransitionModel.predict_mean`). change_values [B, F, K]: the change s'_i - s_i each class
+    stands for (0 in padding). class_mask [B, F, K]: the classes that exist. mean_probs
+    [B, S, F, K]: the forest prediction, computed from tree_probs when first asked for.
     """
 
-    tree_probs: Tensor
+    tree_probs: Tensor | None
     change_values: Tensor
     class_mask: Tensor
+    mean_probs: Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if self.tree_probs is None and self.mean_probs is None:
+            raise ValueError("a FactoredPrediction needs tree_probs or mean_probs")
 
     def mean(self) -> Tensor:
         """The forest prediction: the average of the trees' distributions, [B, S, F, K]."""
-        return self.tree_probs.mean(dim=3)
+        if self.mean_probs is None:  # once: scorers ask for it per metric
+            self.mean_probs = self.tree_probs.mean(dim=3)
+        return self.mean_probs
 
     def sample(self, states: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """Sample next states [B, S, F] from the product of the per-feature mean predictions."""
@@ -124,3 +138,8 @@ class TransitionModel(ABC):
     @abstractmethod
     def predict(self, states: Tensor, actions: Tensor) -> FactoredPrediction:
         """states [B, S, F], actions [B, S] -> the prediction for each state-action."""
+
+    def predict_mean(self, states: Tensor, actions: Tensor) -> FactoredPrediction:
+        """`predict` for what needs only the forest mean (scoring, sampling): its tree_probs may be
+        None. A model may compute it more cheaply than `predict`; by default it is `predict`."""
+        return self.predict(states, actions)

@@ -311,15 +311,29 @@ class FactoredForestModel(TransitionModel):
         Before the first fit every tree predicts class 0 ("no change") with probability 1.
         Between an `add` and the next `fit` the trees are those of the last fit.
         """
+        tree_probs = self._padded(self._forest_predict(self._query_inputs(states, actions)))
+        return FactoredPrediction(tree_probs, self.vocabulary.change_values(), self.vocabulary.class_mask())
+
+    def predict_mean(self, states: Tensor, actions: Tensor) -> FactoredPrediction:
+        """`predict` with the forest mean only (mean_probs [B, S, F, K], tree_probs None), which a
+        hard forest computes without every tree's distribution (m times less memory): for the
+        accuracy metric and sampling, not for the variance reward."""
+        mean = self._padded(self._forest_predict(self._query_inputs(states, actions), mean_only=True))
+        return FactoredPrediction(None, self.vocabulary.change_values(), self.vocabulary.class_mask(), mean_probs=mean)
+
+    def _query_inputs(self, states: Tensor, actions: Tensor) -> Tensor:
+        """Checked states [B, S, F] and actions [B, S] -> model inputs [B, S, D]."""
         check_transition_args(self, states, actions)
         if states.dim() != 3:
             raise ValueError(f"predict takes states [B, S, F], got {tuple(states.shape)}")
-        inputs = self.encode_inputs(states.to(self.device).float(), actions.to(self.device))
-        tree_probs = self._forest_predict(inputs)
+        return self.encode_inputs(states.to(self.device).float(), actions.to(self.device))
+
+    def _padded(self, probs: Tensor) -> Tensor:
+        """Class distributions [..., K_fit] -> [..., K]: the classes seen since the last fit get 0."""
         num_classes = self.vocabulary.num_classes
-        if tree_probs.shape[-1] < num_classes:
-            tree_probs = torch.nn.functional.pad(tree_probs, (0, num_classes - tree_probs.shape[-1]))
-        return FactoredPrediction(tree_probs, self.vocabulary.change_values(), self.vocabulary.class_mask())
+        if probs.shape[-1] < num_classes:
+            probs = torch.nn.functional.pad(probs, (0, num_classes - probs.shape[-1]))
+        return probs
 
     def predict_pairs(self, trials: Tensor, states: Tensor, actions: Tensor) -> FactoredPrediction:
         """The prediction for Q state-actions of given trials: trials [Q] int64 (nondecreasing),
@@ -338,9 +352,8 @@ class FactoredForestModel(TransitionModel):
             if low < 0 or high >= self.num_trials:
                 raise ValueError(f"trials must be in [0, {self.num_trials}), got {low}..{high}")
         inputs = self.encode_inputs(states.to(self.device).float(), actions.to(self.device))
-        num_trees, num_classes = self.config.num_trees, self.vocabulary.num_classes
         if not self._fitted:
-            tree_probs = torch.zeros(trials.numel(), self.num_features, num_trees, 1, device=self.device).fill_(1.0)
+            tree_probs = torch.ones(trials.numel(), self.num_features, self.config.num_trees, 1, device=self.device)
         elif isinstance(self.forest, HardForest):
             tree_probs = self.forest.predict_pairs(inputs, trials, self._group_trial)  # [Q, F, m, K_fit]
         else:  # forests without a ragged predict: pad each trial's queries to the most any trial has
@@ -349,28 +362,28 @@ class FactoredForestModel(TransitionModel):
             padded = inputs.new_zeros(self.num_trials, int(per_trial.max()) if trials.numel() else 0, inputs.shape[1])
             padded[trials, rank] = inputs
             tree_probs = self._forest_predict(padded)[trials, rank]  # [Q, F, m, K_fit]
-        if tree_probs.shape[-1] < num_classes:
-            tree_probs = torch.nn.functional.pad(tree_probs, (0, num_classes - tree_probs.shape[-1]))
+        tree_probs = self._padded(tree_probs)
         return FactoredPrediction(
             tree_probs[:, None], self.vocabulary.change_values()[trials], self.vocabulary.class_mask()[trials]
         )
 
-    def _forest_predict(self, inputs: Tensor) -> Tensor:
-        """inputs [B, S, D] -> tree_probs [B, S, F, m, K_fit] (K_fit: classes at the last fit)."""
+    def _forest_predict(self, inputs: Tensor, mean_only: bool = False) -> Tensor:
+        """inputs [B, S, D] -> tree_probs [B, S, F, m, K_fit] (K_fit: classes at the last fit), or
+        with mean_only the forests' means [B, S, F, K_fit]."""
         batch, queries, _ = inputs.shape
-        num_trees = self.config.num_trees
+        trees = () if mean_only else (self.config.num_trees,)
         if not self._fitted:
-            no_change = torch.zeros(batch, queries, self.num_features, num_trees, 1, device=self.device)
-            return no_change.fill_(1.0)
+            return torch.ones(batch, queries, self.num_features, *trees, 1, device=self.device)
+        forest_predict = self.forest.predict_mean if mean_only else self.forest.predict
         if isinstance(self.forest, HardForest):  # the F forests of a trial read one copy of its queries
-            probs = self.forest.predict(inputs, rows=self._group_trial)  # [G, m, S, K_fit]
+            probs = forest_predict(inputs, rows=self._group_trial)  # [G, (m,) S, K_fit]
         else:
             grouped = inputs.unsqueeze(1).expand(-1, self.num_features, -1, -1).reshape(
                 batch * self.num_features, queries, -1
             )
-            probs = self.forest.predict(grouped)
-        probs = probs.reshape(batch, self.num_features, num_trees, queries, -1)
-        return probs.permute(0, 3, 1, 2, 4)
+            probs = forest_predict(grouped)
+        probs = probs.reshape(batch, self.num_features, *trees, queries, -1)
+        return probs.permute(0, 2, 1, 3) if mean_only else probs.permute(0, 3, 1, 2, 4)
 
     # ----------------------------------------------------------- checkpointing
     def state_dict(self) -> dict[str, Tensor]:

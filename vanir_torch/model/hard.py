@@ -1041,16 +1041,41 @@ class HardForest(Forest):
         rows [G] int64 (optional): group g reads its queries from inputs[rows[g]], so inputs is
         [R, Q, D] for any R; groups that share queries (a trial's features) then share one copy.
         """
-        if self.trees is None:
-            raise ValueError("predict called before fit")
+        flat = self._flat_forest("predict")
         groups, trees_per_group, _ = self.trees.split_input.shape
+        leaf = torch.cat(self._leaf_blocks(flat, inputs, rows), dim=1).view(-1)  # [T * Q], tree g * m + t's leaves first
+        probs = flat.distribution.index_select(0, leaf)
+        return probs.view(groups, trees_per_group, -1, flat.distribution.shape[1])
+
+    def predict_mean(self, inputs: Tensor, rows: Tensor | None = None) -> Tensor:
+        """The forests' mean distributions [G, Q, K] (`predict`'s inputs and rows), without the m
+        times larger tensor of every tree's distribution: each (group, query) averages its m
+        leaves' distributions in one `embedding_bag`. Equal to `predict(inputs, rows).mean(dim=1)`
+        up to float32 rounding (a sum in tree order, whatever the batch)."""
+        flat = self._flat_forest("predict_mean")
+        groups, trees_per_group, _ = self.trees.split_input.shape
+        means = []
+        for leaf in self._leaf_blocks(flat, inputs, rows):  # leaf [G * m, q]
+            bags = leaf.view(groups, trees_per_group, -1).transpose(1, 2).reshape(-1, trees_per_group)
+            mean = torch.nn.functional.embedding_bag(bags, flat.distribution, mode="mean")
+            means.append(mean.view(groups, -1, flat.distribution.shape[1]))
+        return torch.cat(means, dim=1)
+
+    def _flat_forest(self, caller: str) -> FlatForest:
+        if self.trees is None:
+            raise ValueError(f"{caller} called before fit")
+        if self._flat is None:
+            self._flat = FlatForest.of(self.trees)
+        return self._flat
+
+    def _leaf_blocks(self, flat: FlatForest, inputs: Tensor, rows: Tensor | None) -> list[Tensor]:
+        """Every tree's leaf for `predict`'s inputs and rows, a block of queries at a time: a list
+        of leaves [T, q], the trees in id order g * m + t, for consecutive blocks of the queries."""
+        groups = self.trees.split_input.shape[0]
         if inputs.dim() != 3 or (rows is None and inputs.shape[0] != groups):
             raise ValueError(f"inputs must be [G={groups}, Q, D], got shape {tuple(inputs.shape)}")
         if rows is not None and rows.shape != (groups,):
             raise ValueError(f"rows must be [G={groups}], got shape {tuple(rows.shape)}")
-        if self._flat is None:
-            self._flat = FlatForest.of(self.trees)
-        flat = self._flat
         inputs = inputs.to(self.device)
         if inputs.shape[0] > 1 and inputs.stride(0) == 0:  # every group asks the same queries
             inputs, rows = inputs[:1], torch.zeros(groups, dtype=torch.int64, device=self.device)
@@ -1063,10 +1088,10 @@ class HardForest(Forest):
         # walkers, whose arrays stay in cache (twice as fast at B = 30 as one pass over all).
         block = max(1, _WALKERS_PER_BLOCK // max(num_trees, 1))
         starts = range(0, max(queries, 1), block)  # one empty block when there are no queries
-        leaf = torch.cat([flat.walk_block(outcome[:, start : start + block], tree_row) for start in starts], dim=1)
-        leaf = leaf.index_select(0, flat.tree_position).view(-1)
-        probs = flat.distribution.index_select(0, leaf)
-        return probs.view(groups, trees_per_group, queries, flat.distribution.shape[1])
+        return [
+            flat.walk_block(outcome[:, start : start + block], tree_row).index_select(0, flat.tree_position)
+            for start in starts
+        ]
 
     def predict_pairs(self, inputs: Tensor, query_rows: Tensor, rows: Tensor) -> Tensor:
         """Each query asked of its own row's groups only: inputs [Q, D], query_rows [Q] int64
@@ -1075,8 +1100,7 @@ class HardForest(Forest):
 
         This is `predict` for a batch where rows ask different numbers of queries (the planner's
         cache misses), without padding every row to the longest."""
-        if self.trees is None:
-            raise ValueError("predict_pairs called before fit")
+        flat = self._flat_forest("predict_pairs")
         groups, trees_per_group, _ = self.trees.split_input.shape
         if inputs.dim() != 2 or query_rows.shape != inputs.shape[:1]:
             raise ValueError(f"inputs must be [Q, D] with query_rows [Q], got {tuple(inputs.shape)}, {tuple(query_rows.shape)}")
@@ -1094,9 +1118,6 @@ class HardForest(Forest):
             raise ValueError(f"query_rows must be nondecreasing row ids in [0, {num_rows})")
         groups_in_row = groups // num_rows
         queries = inputs.shape[0]
-        if self._flat is None:
-            self._flat = FlatForest.of(self.trees)
-        flat = self._flat
         num_tests = flat.test_input.numel()
         outcome = flat.test_outcomes(inputs.to(self.device)[None])[0].reshape(-1).to(flat.table.dtype)  # [Q * U]
         # Walkers in depth order, position by position: the tree at position p walks the queries
