@@ -3,7 +3,10 @@
 Run by hand (1 thread, as the agent runs):
     python benchmarks/forest.py [--experiences 1000] [--queries 5000] [--trials 1 30]
 Prints one table per trial count B (seconds, the best of --repeats runs each, taken in turns so
-that both libraries see the same machine; sklearn / ours ratios), the planner's predict cost
+that both libraries see the same machine; sklearn / ours ratios). "predict" is every tree's
+distribution (`predict`, what the planner's variance reward needs), "mean" the forest mean only
+(`predict_mean`, what the accuracy metric needs); sklearn's `predict_proba` gives the forest mean,
+so it is the baseline of both columns. Then the planner's predict cost
 (S queries per trial through `FactoredForestModel.predict`) and the per-step add + fit cost of
 both refit policies.
 
@@ -66,7 +69,8 @@ def time_hard(problem, rows, queries):
     forest = HardForest()
     fit = timed(lambda: forest.fit(*problem, rows=rows))
     predict = timed(lambda: forest.predict(queries, rows=rows))  # includes building the node table
-    return fit, predict
+    mean = timed(lambda: forest.predict_mean(queries, rows=rows))
+    return fit, predict, mean
 
 
 def time_soft(problem, rows, queries):
@@ -74,7 +78,8 @@ def time_soft(problem, rows, queries):
     forest = SoftForest()
     fit = timed(lambda: forest.fit(inputs, *problem[1:]))
     predict = timed(lambda: forest.predict(queries[rows]))
-    return fit, predict
+    mean = timed(lambda: forest.predict_mean(queries[rows]))
+    return fit, predict, mean
 
 
 def time_sklearn(problem, rows, queries):
@@ -91,7 +96,8 @@ def time_sklearn(problem, rows, queries):
     start = time.perf_counter()
     for forest, row in zip(forests, rows):
         forest.predict_proba(query_inputs[row])
-    return fit, time.perf_counter() - start
+    predict = time.perf_counter() - start
+    return fit, predict, predict  # predict_proba is the forest mean
 
 
 def time_planner_predict(model, env, planner_queries, repeats=200):
@@ -137,7 +143,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     env = LightWorld()
     print(f"{args.queries} queries/trial, 17 features, m=5, {args.threads} thread(s)")
-    print(f"{'B':>3} {'N':>5} {'model':>8} {'fit s':>8} {'predict s':>10} {'sk/ours fit':>12} {'sk/ours pred':>13}")
+    print(f"{'B':>3} {'N':>5} {'model':>8} {'fit s':>8} {'predict s':>10} {'mean s':>8} "
+          f"{'sk/ours fit':>12} {'sk/ours pred':>13} {'sk/ours mean':>13}")
     planner = {}
     for trials in args.trials:
         model = random_agent_model(env, trials, args.experiences, seed=trials)
@@ -149,22 +156,21 @@ def main() -> None:
         if SoftForest is not None and trials == min(args.trials):
             sizes += [(args.soft_experiences, "soft"), (args.soft_experiences, "sklearn")]
         # Each model in turn, `repeats` rounds (the soft forest once: it is slow); the best time of each.
-        best: dict[tuple[int, str], tuple[float, float]] = {}
+        best: dict[tuple[int, str], tuple[float, ...]] = {}
         for round_ in range(args.repeats):
             for experiences, name in sizes:
                 if name == "soft" and round_ > 0:
                     continue
                 problem, rows = forest_problem(model, experiences)
                 timer = {"hard": time_hard, "soft": time_soft, "sklearn": time_sklearn}[name]
-                fit, predict = timer(problem, rows, queries)
-                previous = best.get((experiences, name), (math.inf, math.inf))
-                best[experiences, name] = (min(fit, previous[0]), min(predict, previous[1]))
-        results = [(experiences, name, *best[experiences, name]) for experiences, name in sizes]
-        sklearn_times = {experiences: (fit, predict) for experiences, name, fit, predict in results if name == "sklearn"}
-        for experiences, name, fit, predict in results:
-            sk_fit, sk_predict = sklearn_times[experiences]
-            print(f"{trials:>3} {experiences:>5} {name:>8} {fit:>8.3f} {predict:>10.3f} "
-                  f"{sk_fit / fit:>12.2f} {sk_predict / predict:>13.2f}", flush=True)
+                seconds = timer(problem, rows, queries)  # fit, predict, mean
+                previous = best.get((experiences, name), (math.inf,) * 3)
+                best[experiences, name] = tuple(map(min, seconds, previous))
+        for experiences, name in sizes:
+            fit, predict, mean = best[experiences, name]
+            sk_fit, sk_predict, _ = best[experiences, "sklearn"]
+            print(f"{trials:>3} {experiences:>5} {name:>8} {fit:>8.3f} {predict:>10.3f} {mean:>8.3f} "
+                  f"{sk_fit / fit:>12.2f} {sk_predict / predict:>13.2f} {sk_predict / mean:>13.2f}", flush=True)
         model.fit()
         planner[trials] = time_planner_predict(model, env, args.planner_queries)
     for trials, seconds in planner.items():
