@@ -230,6 +230,11 @@ def test_predict_pairs_equals_predict_of_each_pair(forest):
     assert torch.equal(pairs.tree_probs[:, 0], dense.tree_probs[trials, queries])
     assert torch.equal(pairs.change_values, dense.change_values[trials])
     assert torch.equal(pairs.class_mask, dense.class_mask[trials])
+    # The hard forest's keys of each (feature, leaves) combination: distinct features never share one.
+    if forest == "hard":
+        assert pairs.row_keys.shape == (5, 1, 2) and bool((pairs.row_keys[:, :, 0] != pairs.row_keys[:, :, 1]).all())
+    else:
+        assert pairs.row_keys is None
     with pytest.raises(ValueError, match="trials"):
         model.predict_pairs(trials + 1, states[trials, queries], actions[trials, queries])
     with pytest.raises(ValueError, match="actions"):

@@ -1,6 +1,7 @@
 """The tensorized hard forest: split scores by hand, agreement with sklearn, batching invariance."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -431,10 +432,10 @@ def test_bad_input_raises_value_error():
         HardForestConfig(criterion="gini")
 
 
-def reference_predict(trees, inputs):
-    """Walk each tree node by node in Python: [G, m, Q, K]."""
+def reference_leaves(trees, inputs):
+    """Walk each tree node by node in Python: each query's leaf node, [G, m, Q]."""
     groups, num_trees, _ = trees.split_input.shape
-    out = torch.zeros(groups, num_trees, inputs.shape[1], trees.distribution.shape[3])
+    out = torch.zeros(groups, num_trees, inputs.shape[1], dtype=torch.int64)
     for group in range(groups):
         for tree in range(num_trees):
             for query in range(inputs.shape[1]):
@@ -444,8 +445,14 @@ def reference_predict(trees, inputs):
                     threshold = trees.threshold[group, tree, node]
                     right = value != threshold if trees.is_equality[group, tree, node] else value > threshold
                     node = (trees.right if right else trees.left)[group, tree, node]
-                out[group, tree, query] = trees.distribution[group, tree, node]
+                out[group, tree, query] = node
     return out
+
+
+def reference_predict(trees, inputs):
+    """The node-by-node walk's leaf distributions: [G, m, Q, K]."""
+    leaves = reference_leaves(trees, inputs)
+    return torch.gather(trees.distribution, 2, leaves[..., None].expand(-1, -1, -1, trees.distribution.shape[3]))
 
 
 @pytest.mark.parametrize("texplore", [False, True])
@@ -623,6 +630,20 @@ def test_predict_pairs_asks_each_row_its_own_queries(texplore):
     for query, row in enumerate(query_rows.tolist()):
         assert torch.equal(probs[query], dense[2 * row : 2 * row + 2, :, query])
     assert forest.predict_pairs(queries[:0], query_rows[:0], rows).shape == (0, 2, 5, 3)
+    # Leaf keys: the group and its trees' leaves as the digits of a base-M number.
+    same_probs, keys = forest.predict_pairs(queries, query_rows, rows, leaf_keys=True)
+    assert torch.equal(same_probs, probs)
+    num_nodes = forest.trees.num_nodes
+    leaves = reference_leaves(forest.trees, queries[None].expand(6, -1, -1))  # [G, m, Q]
+    for query, row in enumerate(query_rows.tolist()):
+        for column in range(2):
+            group = 2 * row + column
+            expected = group * num_nodes**5 + sum(int(leaves[group, tree, query]) * num_nodes**tree for tree in range(5))
+            assert keys[query, column].item() == expected
+    wide = HardForest(replace(forest.config, num_trees=30))  # 6 x M^30 > 2^63: no keys
+    wide.fit(trial_inputs, targets, tree_mask[:, :1].expand(-1, 30, -1), torch.ones(6, 3, dtype=torch.bool),
+             torch.arange(6), rows=rows)
+    assert wide.predict_pairs(queries, query_rows, rows, leaf_keys=True)[1] is None
     with pytest.raises(ValueError, match="query_rows"):
         forest.predict_pairs(queries, query_rows.flip(0), rows)
     with pytest.raises(ValueError, match="rows"):

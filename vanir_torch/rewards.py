@@ -34,6 +34,7 @@ def variance_reward(
     class_mask: Tensor,
     probability_floor: float = 0.01,
     scale: RewardScale = "texplore_code",
+    row_keys: Tensor | None = None,
 ) -> Tensor:
     """D(s, a) for every query: tree_probs [B, S, F, m, K], class_mask [B, F, K] -> [B, S].
 
@@ -45,7 +46,9 @@ def variance_reward(
 
     A (query, feature)'s term depends only on its m tree distributions and class mask, and a
     planner's queries land in few distinct leaf combinations (4% of the rows were distinct in a
-    32 x 20 planning run), so each distinct row is computed once (`_distinct_rows`).
+    32 x 20 planning run), so each distinct row is computed once (`_distinct_rows`). row_keys
+    [B, S, F] int64 (optional, `FactoredPrediction.row_keys`): keys that are equal exactly where
+    the rows are, which find the distinct rows without comparing their values.
     """
     _check_scale(scale)
     if not 0.0 < probability_floor < 1.0:
@@ -53,7 +56,10 @@ def variance_reward(
     batch, queries, features, num_trees, num_classes = tree_probs.shape
     rows = tree_probs.reshape(batch * queries * features, num_trees, num_classes)
     row_mask = class_mask[:, None].expand(batch, queries, features, num_classes).reshape(-1, num_classes)
-    first, inverse = _distinct_rows(rows, row_mask)
+    if row_keys is not None:
+        first, inverse = _first_of_each(*torch.unique(row_keys.reshape(-1), return_inverse=True))
+    else:
+        first, inverse = _distinct_rows(rows, row_mask)
     pairwise_kl_sum = _pairwise_kl_sum(rows.index_select(0, first), row_mask.index_select(0, first), probability_floor)
     pairwise_kl_sum = pairwise_kl_sum.index_select(0, inverse).view(batch, queries, features)
     if scale == "literal":
@@ -89,17 +95,22 @@ def _distinct_rows(rows: Tensor, row_mask: Tensor) -> tuple[Tensor, Tensor]:
     cost the saving: no row is merged with a different one."""
     count = rows.shape[0]
     values = torch.cat([rows.reshape(count, rows.shape[1] * rows.shape[2]), row_mask.to(rows.dtype)], dim=1).double()
-    keys, inverse = torch.unique(values @ _projection(values.shape[1], values.device), return_inverse=True)
-    positions = torch.arange(count, device=rows.device)
-    first = torch.full((keys.numel(),), count, dtype=torch.int64, device=rows.device)
-    first = first.scatter_reduce(0, inverse, positions, reduce="amin")
+    first, inverse = _first_of_each(*torch.unique(values @ _projection(values.shape[1], values.device), return_inverse=True))
     representative = first.index_select(0, inverse)
     if not (
         torch.equal(rows.index_select(0, representative), rows)
         and torch.equal(row_mask.index_select(0, representative), row_mask)
     ):
+        positions = torch.arange(count, device=rows.device)
         return positions, positions
     return first, inverse
+
+
+def _first_of_each(keys: Tensor, inverse: Tensor) -> tuple[Tensor, Tensor]:
+    """`torch.unique`'s (keys [U], inverse [N]) -> (first [U], the first row of each key; inverse)."""
+    positions = torch.arange(inverse.numel(), device=inverse.device)
+    first = torch.full((keys.numel(),), inverse.numel(), dtype=torch.int64, device=inverse.device)
+    return first.scatter_reduce(0, inverse, positions, reduce="amin"), inverse
 
 
 @functools.lru_cache(maxsize=16)

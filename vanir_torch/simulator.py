@@ -245,7 +245,8 @@ class LearnedModelSimulator:
         """D(s, a) of a prediction's queries, [B, S]."""
         if prediction.tree_probs is None:
             raise ValueError("the variance reward needs every tree's distribution; this prediction is mean-only")
-        return variance_reward(prediction.tree_probs, prediction.class_mask, scale=self.reward_scale)
+        return variance_reward(prediction.tree_probs, prediction.class_mask, scale=self.reward_scale,
+                               row_keys=prediction.row_keys)
 
     def novelty(self, states: Tensor, actions: Tensor) -> Tensor:
         """delta(s, a) against the seen state-actions, [B, S]: states [B, S, F], actions [B, S]."""

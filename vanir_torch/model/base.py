@@ -76,12 +76,15 @@ class FactoredPrediction:
     (`TransitionModel.predict_mean`). change_values [B, F, K]: the change s'_i - s_i each class
     stands for (0 in padding). class_mask [B, F, K]: the classes that exist. mean_probs
     [B, S, F, K]: the forest prediction, computed from tree_probs when first asked for.
+    row_keys [B, S, F] int64 or None: equal keys mark equal (tree_probs, class_mask) rows (a
+    forest's leaf ids), so that per-row work is done once per distinct row.
     """
 
     tree_probs: Tensor | None
     change_values: Tensor
     class_mask: Tensor
     mean_probs: Tensor | None = None
+    row_keys: Tensor | None = None
 
     def __post_init__(self) -> None:
         if self.tree_probs is None and self.mean_probs is None:

@@ -352,10 +352,12 @@ class FactoredForestModel(TransitionModel):
             if low < 0 or high >= self.num_trials:
                 raise ValueError(f"trials must be in [0, {self.num_trials}), got {low}..{high}")
         inputs = self.encode_inputs(states.to(self.device).float(), actions.to(self.device))
+        row_keys = None
         if not self._fitted:
             tree_probs = torch.ones(trials.numel(), self.num_features, self.config.num_trees, 1, device=self.device)
         elif isinstance(self.forest, HardForest):
-            tree_probs = self.forest.predict_pairs(inputs, trials, self._group_trial)  # [Q, F, m, K_fit]
+            # [Q, F, m, K_fit], and keys [Q, F] of the (feature, leaves) combinations for the variance reward
+            tree_probs, row_keys = self.forest.predict_pairs(inputs, trials, self._group_trial, leaf_keys=True)
         else:  # forests without a ragged predict: pad each trial's queries to the most any trial has
             per_trial = torch.bincount(trials, minlength=self.num_trials)
             rank = torch.arange(trials.numel(), device=self.device) - (torch.cumsum(per_trial, 0) - per_trial)[trials]
@@ -364,7 +366,8 @@ class FactoredForestModel(TransitionModel):
             tree_probs = self._forest_predict(padded)[trials, rank]  # [Q, F, m, K_fit]
         tree_probs = self._padded(tree_probs)
         return FactoredPrediction(
-            tree_probs[:, None], self.vocabulary.change_values()[trials], self.vocabulary.class_mask()[trials]
+            tree_probs[:, None], self.vocabulary.change_values()[trials], self.vocabulary.class_mask()[trials],
+            row_keys=None if row_keys is None else row_keys[:, None],
         )
 
     def _forest_predict(self, inputs: Tensor, mean_only: bool = False) -> Tensor:

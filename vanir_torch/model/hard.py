@@ -1093,13 +1093,17 @@ class HardForest(Forest):
             for start in starts
         ]
 
-    def predict_pairs(self, inputs: Tensor, query_rows: Tensor, rows: Tensor) -> Tensor:
+    def predict_pairs(
+        self, inputs: Tensor, query_rows: Tensor, rows: Tensor, leaf_keys: bool = False
+    ) -> Tensor | tuple[Tensor, Tensor | None]:
         """Each query asked of its own row's groups only: inputs [Q, D], query_rows [Q] int64
         (nondecreasing), rows [G] int64 (nondecreasing, every row the same number of groups
         G_r) -> leaf distributions [Q, G_r, m, K] (query q, the i-th group of row query_rows[q]).
 
         This is `predict` for a batch where rows ask different numbers of queries (the planner's
-        cache misses), without padding every row to the longest."""
+        cache misses), without padding every row to the longest. With leaf_keys, also keys
+        [Q, G_r] int64: equal exactly where the group and its m leaves are equal (so are the
+        distributions), or None where such keys do not fit in int64 (G x M^m >= 2^63)."""
         flat = self._flat_forest("predict_pairs")
         groups, trees_per_group, _ = self.trees.split_input.shape
         if inputs.dim() != 2 or query_rows.shape != inputs.shape[:1]:
@@ -1146,7 +1150,22 @@ class HardForest(Forest):
         column = (flat.position_tree % (groups_in_row * trees_per_group)).index_select(0, walker_position)
         leaf = torch.empty_like(leaf).index_copy_(0, walker_query * (groups_in_row * trees_per_group) + column, leaf)
         probs = flat.distribution.index_select(0, leaf)
-        return probs.view(queries, groups_in_row, trees_per_group, flat.distribution.shape[1])
+        probs = probs.view(queries, groups_in_row, trees_per_group, flat.distribution.shape[1])
+        if not leaf_keys:
+            return probs
+        return probs, self._leaf_keys(leaf.view(queries, groups_in_row, trees_per_group), query_rows)
+
+    def _leaf_keys(self, leaf: Tensor, query_rows: Tensor) -> Tensor | None:
+        """leaf [Q, G_r, m] (table slots tree * M + node) -> keys [Q, G_r]: the group and its trees'
+        nodes as the digits of one base-M number, or None where it does not fit in int64."""
+        groups, trees_per_group, num_nodes = self.trees.split_input.shape
+        if groups * num_nodes**trees_per_group >= 2**63:
+            return None
+        queries, groups_in_row, _ = leaf.shape
+        digits = torch.tensor([num_nodes**tree for tree in range(trees_per_group)], device=leaf.device)
+        nodes = (leaf.long() % num_nodes).mul_(digits).sum(dim=2)  # [Q, G_r]
+        group = query_rows[:, None] * groups_in_row + torch.arange(groups_in_row, device=leaf.device)
+        return nodes.add_(group * num_nodes**trees_per_group)
 
     # ------------------------------------------------------------ checkpointing
     def state_dict(self) -> dict[str, Tensor]:
