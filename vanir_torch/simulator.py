@@ -313,6 +313,7 @@ class LearnedModelSimulator:
             cache.invalidate(torch.ones_like(cache.table.size, dtype=torch.bool))
             cache.mean_probs = torch.zeros(*cache.mean_probs.shape[:3], values.shape[-1], device=values.device)
         keys = state_action_codes(states, actions)
+        capacity = cache.table.capacity
         slots = cache.table.lookup(keys)
         missing = slots < 0
         most_missing = int(missing.sum(dim=1).max())
@@ -336,15 +337,20 @@ class LearnedModelSimulator:
             miss_index[is_miss] = torch.arange(miss_trial.numel(), device=keys.device)
             stored = new_slots >= 0  # a subset of is_miss
             trial = torch.arange(keys.shape[0], device=keys.device)[:, None].expand_as(new_slots)[stored]
-            at, miss = new_slots[stored], miss_index[stored]
-            cache.states[trial, at], cache.actions[trial, at] = query_states[stored], query_actions[stored]
-            cache.mean_probs[trial, at] = mean[miss]
-            cache.variance[trial, at], cache.novelty[trial, at] = variance[miss], novelty[miss]
+            at, miss = trial * capacity + new_slots[stored], miss_index[stored]  # at: flat [B * C] entries
+            for table, computed in ((cache.states, query_states[stored]), (cache.actions, query_actions[stored]),
+                                    (cache.mean_probs, mean.index_select(0, miss)),
+                                    (cache.variance, variance.index_select(0, miss)),
+                                    (cache.novelty, novelty.index_select(0, miss))):
+                table.view(-1, *table.shape[2:]).index_copy_(0, at, computed)
             # The misses' new slots (-1 where the table was full) next to the hits' old ones.
             slots = slots.scatter(1, order, torch.where(is_miss, new_slots, slots.gather(1, order)))
-        trial = torch.arange(keys.shape[0], device=keys.device)[:, None].expand_as(slots)
-        answer_slots = slots.clamp_min(0)
-        answer = (cache.mean_probs[trial, answer_slots], cache.variance[trial, answer_slots], cache.novelty[trial, answer_slots])
+        # Flat [B * C] entries: index_select is much faster than indexing by (trial, slot).
+        entry = (slots.clamp_min(0) + torch.arange(keys.shape[0], device=keys.device)[:, None] * capacity).view(-1)
+        answer = tuple(
+            table.view(-1, *table.shape[2:]).index_select(0, entry).view(*slots.shape, *table.shape[2:])
+            for table in (cache.mean_probs, cache.variance, cache.novelty)
+        )
         if most_missing:
             unstored = (new_slots < 0) & is_miss  # a full table kept no entry: answer from the misses' results
             if bool(unstored.any()):
