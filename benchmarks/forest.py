@@ -6,7 +6,8 @@ Prints one table per trial count B (seconds, the best of --repeats runs each, ta
 that both libraries see the same machine; sklearn / ours ratios). "predict" is every tree's
 distribution (`predict`, what the planner's variance reward needs), "mean" the forest mean only
 (`predict_mean`, what the accuracy metric needs); sklearn's `predict_proba` gives the forest mean,
-so it is the baseline of both columns. Then the planner's predict cost
+so it is the baseline of both columns. Then the accuracy metric's cost (one `AccuracyProbe` call
+on --queries state-actions, which asks `predict_mean`), the planner's predict cost
 (S queries per trial through `FactoredForestModel.predict`) and the per-step add + fit cost of
 both refit policies.
 
@@ -26,6 +27,7 @@ import numpy as np
 import torch
 
 from envs.lightworld import LightWorld
+from vanir_torch.evaluation import AccuracyProbe
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
 from vanir_torch.model.hard import HardForest
 
@@ -145,7 +147,8 @@ def main() -> None:
     print(f"{args.queries} queries/trial, 17 features, m=5, {args.threads} thread(s)")
     print(f"{'B':>3} {'N':>5} {'model':>8} {'fit s':>8} {'predict s':>10} {'mean s':>8} "
           f"{'sk/ours fit':>12} {'sk/ours pred':>13} {'sk/ours mean':>13}")
-    planner = {}
+    planner, probe_seconds = {}, {}
+    probe = AccuracyProbe(env, args.queries, seed=0)
     for trials in args.trials:
         model = random_agent_model(env, trials, args.experiences, seed=trials)
         generator = torch.Generator().manual_seed(0)
@@ -173,6 +176,9 @@ def main() -> None:
                   f"{sk_fit / fit:>12.2f} {sk_predict / predict:>13.2f} {sk_predict / mean:>13.2f}", flush=True)
         model.fit()
         planner[trials] = time_planner_predict(model, env, args.planner_queries)
+        probe_seconds[trials] = min(timed(lambda: probe.accuracy(model)) for _ in range(args.repeats))
+    for trials, seconds in probe_seconds.items():
+        print(f"accuracy probe, B={trials}, {args.queries} state-actions, N={args.experiences}: {seconds:.3f} s/call")
     for trials, seconds in planner.items():
         print(f"planner predict, B={trials}, S={args.planner_queries}, N={args.experiences}: {seconds * 1e3:.2f} ms/call")
 
