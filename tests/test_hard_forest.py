@@ -631,7 +631,7 @@ def test_predict_pairs_asks_each_row_its_own_queries(texplore):
         assert torch.equal(probs[query], dense[2 * row : 2 * row + 2, :, query])
     assert forest.predict_pairs(queries[:0], query_rows[:0], rows).shape == (0, 2, 5, 3)
     # Leaf keys: the group and its trees' leaves as the digits of a base-M number.
-    same_probs, keys = forest.predict_pairs(queries, query_rows, rows, leaf_keys=True)
+    same_probs, keys = forest.predict_pairs_with_keys(queries, query_rows, rows)
     assert torch.equal(same_probs, probs)
     num_nodes = forest.trees.num_nodes
     leaves = reference_leaves(forest.trees, queries[None].expand(6, -1, -1))  # [G, m, Q]
@@ -643,7 +643,7 @@ def test_predict_pairs_asks_each_row_its_own_queries(texplore):
     wide = HardForest(replace(forest.config, num_trees=30))  # 6 x M^30 > 2^63: no keys
     wide.fit(trial_inputs, targets, tree_mask[:, :1].expand(-1, 30, -1), torch.ones(6, 3, dtype=torch.bool),
              torch.arange(6), rows=rows)
-    assert wide.predict_pairs(queries, query_rows, rows, leaf_keys=True)[1] is None
+    assert wide.predict_pairs_with_keys(queries, query_rows, rows)[1] is None
     with pytest.raises(ValueError, match="query_rows"):
         forest.predict_pairs(queries, query_rows.flip(0), rows)
     with pytest.raises(ValueError, match="rows"):

@@ -84,11 +84,16 @@ def test_variance_of_repeated_rows_equals_each_row_alone():
                 alone = variance_reward(probs[b : b + 1, q : q + 1], mask[b : b + 1], scale=scale)
                 assert torch.equal(batched[b, q], alone[0, 0]), (scale, b, q)
         assert variance_reward(probs[:, :0], mask, scale=scale).shape == (2, 0)  # no queries
-        # Keys that mark the equal rows (a model's leaf ids) give the same values.
-        # (trial, pool row, feature): equal exactly where the rows and masks are
+        # Keys whose equal values mark equal rows (as a model's leaf ids do) give the same values:
+        # (trial, pool row, feature) determines the row and its mask.
         keys = (picks * 2 + torch.tensor([0, 1])) * 2 + torch.tensor([0, 1])[:, None, None]
         assert torch.equal(variance_reward(probs, mask, scale=scale, row_keys=keys), batched)
         assert variance_reward(probs[:, :0], mask, scale=scale, row_keys=keys[:, :0]).shape == (2, 0)
+        # The rows are grouped by the keys, not by value: one key for all gives every query the first's terms.
+        one_key = variance_reward(probs, mask, scale=scale, row_keys=torch.zeros_like(keys))
+        assert torch.equal(one_key, torch.full_like(one_key, one_key[0, 0].item())) and not torch.equal(one_key, batched)
+        with pytest.raises(ValueError, match="row_keys"):
+            variance_reward(probs, mask, scale=scale, row_keys=keys.transpose(1, 2))
 
 
 def _novelty(query_states, query_actions, seen_states, seen_actions, scale, feature_range=(4.0, 2.0)):

@@ -47,8 +47,8 @@ def variance_reward(
     A (query, feature)'s term depends only on its m tree distributions and class mask, and a
     planner's queries land in few distinct leaf combinations (4% of the rows were distinct in a
     32 x 20 planning run), so each distinct row is computed once (`_distinct_rows`). row_keys
-    [B, S, F] int64 (optional, `FactoredPrediction.row_keys`): keys that are equal exactly where
-    the rows are, which find the distinct rows without comparing their values.
+    [B, S, F] int64 (optional, `FactoredPrediction.row_keys`): rows with equal keys must be equal
+    (a forest's leaf ids); rows are then grouped by key, without comparing their values.
     """
     _check_scale(scale)
     if not 0.0 < probability_floor < 1.0:
@@ -57,6 +57,9 @@ def variance_reward(
     rows = tree_probs.reshape(batch * queries * features, num_trees, num_classes)
     row_mask = class_mask[:, None].expand(batch, queries, features, num_classes).reshape(-1, num_classes)
     if row_keys is not None:
+        if row_keys.shape != (batch, queries, features) or row_keys.dtype != torch.int64:
+            raise ValueError(f"row_keys must be int64 [B, S, F] = {(batch, queries, features)}, "
+                             f"got {row_keys.dtype} {tuple(row_keys.shape)}")
         first, inverse = _first_of_each(*torch.unique(row_keys.reshape(-1), return_inverse=True))
     else:
         first, inverse = _distinct_rows(rows, row_mask)

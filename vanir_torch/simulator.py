@@ -332,17 +332,22 @@ class LearnedModelSimulator:
                 variance = self.variance(prediction)[:, 0]
             if self.weights.novelty > 0:
                 novelty = self.novelty(query_states, query_actions)[is_miss]
-            new_slots, _ = cache.table.insert(keys.gather(1, order), valid=is_miss)
+            new_slots, added = cache.table.insert(keys.gather(1, order), valid=is_miss)
             miss_index = torch.full(is_miss.shape, -1, dtype=torch.int64, device=keys.device)
             miss_index[is_miss] = torch.arange(miss_trial.numel(), device=keys.device)
-            stored = new_slots >= 0  # a subset of is_miss
-            trial = torch.arange(keys.shape[0], device=keys.device)[:, None].expand_as(new_slots)[stored]
-            at, miss = trial * capacity + new_slots[stored], miss_index[stored]  # at: flat [B * C] entries
-            for table, computed in ((cache.states, query_states[stored]), (cache.actions, query_actions[stored]),
-                                    (cache.mean_probs, mean.index_select(0, miss)),
-                                    (cache.variance, variance.index_select(0, miss)),
-                                    (cache.novelty, novelty.index_select(0, miss))):
-                table.view(-1, *table.shape[2:]).index_copy_(0, at, computed)
+            # Each new entry is written once, by the query that added it (a repeat of it in the
+            # batch got the same slot); as flat [B * C] entries, which index_copy_ writes fastest.
+            trial = torch.arange(keys.shape[0], device=keys.device)[:, None].expand_as(new_slots)[added]
+            at, miss = trial * capacity + new_slots[added], miss_index[added]
+            new_entries = [
+                (cache.states, query_states[added]),
+                (cache.actions, query_actions[added]),
+                (cache.mean_probs, mean.index_select(0, miss)),
+                (cache.variance, variance.index_select(0, miss)),
+                (cache.novelty, novelty.index_select(0, miss)),
+            ]
+            for table, entries in new_entries:
+                table.view(-1, *table.shape[2:]).index_copy_(0, at, entries)
             # The misses' new slots (-1 where the table was full) next to the hits' old ones.
             slots = slots.scatter(1, order, torch.where(is_miss, new_slots, slots.gather(1, order)))
         # Flat [B * C] entries: index_select is much faster than indexing by (trial, slot).

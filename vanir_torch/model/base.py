@@ -75,7 +75,8 @@ class FactoredPrediction:
     (m = 1 for models without an ensemble), or None in a mean-only prediction
     (`TransitionModel.predict_mean`). change_values [B, F, K]: the change s'_i - s_i each class
     stands for (0 in padding). class_mask [B, F, K]: the classes that exist. mean_probs
-    [B, S, F, K]: the forest prediction, computed from tree_probs when first asked for.
+    [B, S, F, K]: the forest prediction, computed from tree_probs when first asked for (so
+    tree_probs must not change afterwards).
     row_keys [B, S, F] int64 or None: equal keys mark equal (tree_probs, class_mask) rows (a
     forest's leaf ids), so that per-row work is done once per distinct row.
     """

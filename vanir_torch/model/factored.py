@@ -341,7 +341,9 @@ class FactoredForestModel(TransitionModel):
         [Q, 1, F, m, K]; change values and class masks those of each query's trial).
 
         `predict` pads every trial to the same number of queries; this asks each trial's forests
-        only its own queries (the planner's cache misses, which differ widely between trials)."""
+        only its own queries (the planner's cache misses, which differ widely between trials).
+        With a hard forest its row_keys [Q, 1, F] name each (feature, leaves) combination, for the
+        variance reward (None where they do not fit in int64, and for other forests)."""
         if states.dim() != 2 or trials.shape != actions.shape or trials.dtype != torch.int64:
             raise ValueError(f"predict_pairs takes trials [Q] int64, states [Q, F], actions [Q], got "
                              f"{tuple(trials.shape)}, {tuple(states.shape)}, {tuple(actions.shape)}")
@@ -357,7 +359,7 @@ class FactoredForestModel(TransitionModel):
             tree_probs = torch.ones(trials.numel(), self.num_features, self.config.num_trees, 1, device=self.device)
         elif isinstance(self.forest, HardForest):
             # [Q, F, m, K_fit], and keys [Q, F] of the (feature, leaves) combinations for the variance reward
-            tree_probs, row_keys = self.forest.predict_pairs(inputs, trials, self._group_trial, leaf_keys=True)
+            tree_probs, row_keys = self.forest.predict_pairs_with_keys(inputs, trials, self._group_trial)
         else:  # forests without a ragged predict: pad each trial's queries to the most any trial has
             per_trial = torch.bincount(trials, minlength=self.num_trials)
             rank = torch.arange(trials.numel(), device=self.device) - (torch.cumsum(per_trial, 0) - per_trial)[trials]

@@ -1062,6 +1062,8 @@ class HardForest(Forest):
         return torch.cat(means, dim=1)
 
     def _flat_forest(self, caller: str) -> FlatForest:
+        """The prediction table of the fitted trees (built on first use); `caller` names the
+        method in the error raised before any fit."""
         if self.trees is None:
             raise ValueError(f"{caller} called before fit")
         if self._flat is None:
@@ -1093,17 +1095,29 @@ class HardForest(Forest):
             for start in starts
         ]
 
-    def predict_pairs(
-        self, inputs: Tensor, query_rows: Tensor, rows: Tensor, leaf_keys: bool = False
-    ) -> Tensor | tuple[Tensor, Tensor | None]:
+    def predict_pairs(self, inputs: Tensor, query_rows: Tensor, rows: Tensor) -> Tensor:
         """Each query asked of its own row's groups only: inputs [Q, D], query_rows [Q] int64
         (nondecreasing), rows [G] int64 (nondecreasing, every row the same number of groups
         G_r) -> leaf distributions [Q, G_r, m, K] (query q, the i-th group of row query_rows[q]).
 
         This is `predict` for a batch where rows ask different numbers of queries (the planner's
-        cache misses), without padding every row to the longest. With leaf_keys, also keys
-        [Q, G_r] int64: equal exactly where the group and its m leaves are equal (so are the
-        distributions), or None where such keys do not fit in int64 (G x M^m >= 2^63)."""
+        cache misses), without padding every row to the longest."""
+        return self._leaf_distributions(self._pair_leaves(inputs, query_rows, rows))
+
+    def predict_pairs_with_keys(self, inputs: Tensor, query_rows: Tensor, rows: Tensor) -> tuple[Tensor, Tensor | None]:
+        """`predict_pairs`, and keys [Q, G_r] int64 that are equal exactly where the group and its
+        m leaves are (so equal keys mean equal distributions), or None where such keys do not
+        fit in int64 (G x M^m >= 2^63)."""
+        leaf = self._pair_leaves(inputs, query_rows, rows)
+        return self._leaf_distributions(leaf), self._leaf_keys(leaf, query_rows.to(self.device))
+
+    def _leaf_distributions(self, leaf: Tensor) -> Tensor:
+        """leaf [..., m] table slots -> their distributions [..., m, K]."""
+        distribution = self._flat.distribution
+        return distribution.index_select(0, leaf.reshape(-1)).view(*leaf.shape, distribution.shape[1])
+
+    def _pair_leaves(self, inputs: Tensor, query_rows: Tensor, rows: Tensor) -> Tensor:
+        """`predict_pairs`'s leaves [Q, G_r, m] (table slots tree * M + node)."""
         flat = self._flat_forest("predict_pairs")
         groups, trees_per_group, _ = self.trees.split_input.shape
         if inputs.dim() != 2 or query_rows.shape != inputs.shape[:1]:
@@ -1149,11 +1163,7 @@ class HardForest(Forest):
         # The leaves are put in output order first, so their distributions are gathered once, in that order.
         column = (flat.position_tree % (groups_in_row * trees_per_group)).index_select(0, walker_position)
         leaf = torch.empty_like(leaf).index_copy_(0, walker_query * (groups_in_row * trees_per_group) + column, leaf)
-        probs = flat.distribution.index_select(0, leaf)
-        probs = probs.view(queries, groups_in_row, trees_per_group, flat.distribution.shape[1])
-        if not leaf_keys:
-            return probs
-        return probs, self._leaf_keys(leaf.view(queries, groups_in_row, trees_per_group), query_rows)
+        return leaf.view(queries, groups_in_row, trees_per_group)
 
     def _leaf_keys(self, leaf: Tensor, query_rows: Tensor) -> Tensor | None:
         """leaf [Q, G_r, m] (table slots tree * M + node) -> keys [Q, G_r]: the group and its trees'
