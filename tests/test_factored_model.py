@@ -211,17 +211,23 @@ def test_rebuilding_every_step_equals_one_fit_of_the_same_data():
     assert torch.equal(stepwise.predict(queries, query_actions).tree_probs, fresh.predict(queries, query_actions).tree_probs)
 
 
-@pytest.mark.parametrize("forest", ["hard", "soft", "unfitted"])
-def test_predict_pairs_equals_predict_of_each_pair(forest):
+def _three_trial_model(forest, generator, **config):
+    """3 trials, 2 features, 2 actions; a hard or soft forest fitted on 30 random steps, or "unfitted"."""
     soft = SoftForest(SoftForestConfig(num_trees=5, depth=2, steps=5)) if forest == "soft" else None
-    model = FactoredForestModel(FactoredModelConfig(max_experiences=64), 3, 2, 2, torch.full((2,), -10.0),
+    model = FactoredForestModel(FactoredModelConfig(max_experiences=64, **config), 3, 2, 2, torch.full((2,), -10.0),
                                 torch.full((2,), 10.0), seeds=0, forest=soft)
-    generator = torch.Generator().manual_seed(6)
     if forest != "unfitted":
         for _ in range(30):
             states = torch.randint(-3, 3, (3, 2), generator=generator).float()
             model.add(states, torch.randint(0, 2, (3,), generator=generator), states + torch.randint(-1, 2, (3, 2), generator=generator))
         model.fit()
+    return model
+
+
+@pytest.mark.parametrize("forest", ["hard", "soft", "unfitted"])
+def test_predict_pairs_equals_predict_of_each_pair(forest):
+    generator = torch.Generator().manual_seed(6)
+    model = _three_trial_model(forest, generator)
     states = torch.randint(-3, 3, (3, 4, 2), generator=generator).float()
     actions = torch.randint(0, 2, (3, 4), generator=generator)
     dense = model.predict(states, actions)
@@ -243,15 +249,9 @@ def test_predict_pairs_equals_predict_of_each_pair(forest):
 
 @pytest.mark.parametrize("forest", ["hard", "soft", "unfitted"])
 def test_predict_mean_is_the_mean_of_predict_without_the_trees(forest):
-    soft = SoftForest(SoftForestConfig(num_trees=5, depth=2, steps=5)) if forest == "soft" else None
-    model = FactoredForestModel(FactoredModelConfig(max_experiences=64, initial_classes=2), 3, 2, 2,
-                                torch.full((2,), -10.0), torch.full((2,), 10.0), seeds=0, forest=soft)
     generator = torch.Generator().manual_seed(7)
+    model = _three_trial_model(forest, generator, initial_classes=2)
     if forest != "unfitted":
-        for _ in range(30):
-            states = torch.randint(-3, 3, (3, 2), generator=generator).float()
-            model.add(states, torch.randint(0, 2, (3,), generator=generator), states + torch.randint(-1, 2, (3, 2), generator=generator))
-        model.fit()
         # A change seen after the fit: a class the trees do not know yet, padded with 0 in both.
         model.add(torch.zeros(3, 2), torch.zeros(3, dtype=torch.int64), torch.full((3, 2), 5.0))
     states = torch.randint(-3, 3, (3, 6, 2), generator=generator).float()
