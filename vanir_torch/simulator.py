@@ -347,13 +347,13 @@ class LearnedModelSimulator:
                 (cache.novelty, novelty.index_select(0, miss)),
             ]
             for table, entries in new_entries:
-                table.view(-1, *table.shape[2:]).index_copy_(0, at, entries)
+                _entries(table).index_copy_(0, at, entries)
             # The misses' new slots (-1 where the table was full) next to the hits' old ones.
             slots = slots.scatter(1, order, torch.where(is_miss, new_slots, slots.gather(1, order)))
         # Flat [B * C] entries: index_select is much faster than indexing by (trial, slot).
         entry = (slots.clamp_min(0) + torch.arange(keys.shape[0], device=keys.device)[:, None] * capacity).view(-1)
         answer = tuple(
-            table.view(-1, *table.shape[2:]).index_select(0, entry).view(*slots.shape, *table.shape[2:])
+            _entries(table).index_select(0, entry).view(*slots.shape, *table.shape[2:])
             for table in (cache.mean_probs, cache.variance, cache.novelty)
         )
         if most_missing:
@@ -365,6 +365,11 @@ class LearnedModelSimulator:
                     table[trial_of, query] = computed[miss]
         mean_probs, variance, novelty = answer
         return mean_probs, values, IntrinsicRewards(variance, novelty)
+
+
+def _entries(table: Tensor) -> Tensor:
+    """A cache table [B, C, ...] as its flat entries [B * C, ...] (a view: writes reach the table)."""
+    return table.view(-1, *table.shape[2:])
 
 
 def _sample_changes(states: Tensor, mean: Tensor, change_values: Tensor, generator: torch.Generator) -> Tensor:

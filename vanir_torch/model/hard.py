@@ -1043,9 +1043,8 @@ class HardForest(Forest):
         """
         flat = self._flat_forest("predict")
         groups, trees_per_group, _ = self.trees.split_input.shape
-        leaf = torch.cat(self._leaf_blocks(flat, inputs, rows), dim=1).view(-1)  # [T * Q], tree g * m + t's leaves first
-        probs = flat.distribution.index_select(0, leaf)
-        return probs.view(groups, trees_per_group, -1, flat.distribution.shape[1])
+        leaf = torch.cat(self._leaf_blocks(flat, inputs, rows), dim=1)  # [T, Q], trees in id order g * m + t
+        return self._leaf_distributions(leaf.view(groups, trees_per_group, -1))
 
     def predict_mean(self, inputs: Tensor, rows: Tensor | None = None) -> Tensor:
         """The forests' mean distributions [G, Q, K] (`predict`'s inputs and rows), without the m
@@ -1112,7 +1111,7 @@ class HardForest(Forest):
         return self._leaf_distributions(leaf), self._leaf_keys(leaf, query_rows.to(self.device))
 
     def _leaf_distributions(self, leaf: Tensor) -> Tensor:
-        """leaf [..., m] table slots -> their distributions [..., m, K]."""
+        """leaf [...] table slots -> their distributions [..., K]."""
         distribution = self._flat.distribution
         return distribution.index_select(0, leaf.reshape(-1)).view(*leaf.shape, distribution.shape[1])
 
