@@ -37,18 +37,30 @@ except ImportError:
     SoftForest = None
 
 
-def random_agent_model(env, trials, steps, seed, policy="on_surprise"):
-    """A FactoredForestModel filled with `steps` random-agent experiences per trial (not fitted)."""
-    generator = torch.Generator().manual_seed(seed)
-    model = FactoredForestModel(FactoredModelConfig(refit_policy=policy, max_experiences=steps), trials,
+class RandomWalk:
+    """A random agent in each of `trials` trials of `env`; `step()` -> one experience per trial."""
+
+    def __init__(self, env, trials, seed):
+        self.env, self.generator = env, torch.Generator().manual_seed(seed)
+        self.states = env.initial_states(trials, self.generator)
+
+    def step(self):
+        """(states [B, F], actions [B], next states [B, F]), and the walk moves on."""
+        actions = torch.randint(0, self.env.num_actions, (self.states.shape[0],), generator=self.generator)
+        next_states, _ = self.env.step(self.states, actions, self.generator)
+        experience, self.states = (self.states, actions, next_states), next_states
+        return experience
+
+
+def random_agent_model(env, trials, steps, seed, policy="on_surprise", room=0):
+    """A FactoredForestModel filled with `steps` random-agent experiences per trial (not fitted),
+    with room for `room` more, and the walk that made them (to go on with)."""
+    model = FactoredForestModel(FactoredModelConfig(refit_policy=policy, max_experiences=steps + room), trials,
                                 env.num_features, env.num_actions, env.feature_low, env.feature_high, seeds=seed)
-    states = env.initial_states(trials, generator)
+    walk = RandomWalk(env, trials, seed)
     for _ in range(steps):
-        actions = torch.randint(0, env.num_actions, (trials,), generator=generator)
-        next_states, _ = env.step(states, actions, generator)
-        model.add(states, actions, next_states)
-        states = next_states
-    return model
+        model.add(*walk.step())
+    return model, walk
 
 
 def forest_problem(model, experiences=None):
@@ -102,6 +114,25 @@ def time_sklearn(problem, rows, queries):
     return fit, predict, predict  # predict_proba is the forest mean
 
 
+def time_probe_while_learning(env, trials, experiences, queries, probes=4, every=25):
+    """Seconds per probe call as the metric runs: every `every` steps of a learning random agent
+    (add + fit per step), after `experiences` experiences; (the same probe, whose memos keep the
+    leaves of the trees not regrown since its last call; a new probe, which walks every tree)."""
+    model, walk = random_agent_model(env, trials, experiences, seed=trials, room=probes * every)
+    model.fit()
+    probe = AccuracyProbe(env, queries, seed=0)
+    probe.accuracy(model)
+    again, fresh = [], []
+    for _ in range(probes):
+        for _ in range(every):
+            model.add(*walk.step())
+            model.fit()
+        new_probe = AccuracyProbe(env, queries, seed=0)
+        again.append(timed(lambda: probe.accuracy(model)))
+        fresh.append(timed(lambda: new_probe.accuracy(model)))
+    return float(np.mean(again)), float(np.mean(fresh))
+
+
 def time_planner_predict(model, env, planner_queries, repeats=200):
     """Seconds per `model.predict(states [B, S, F], actions [B, S])` on a fitted model."""
     generator = torch.Generator().manual_seed(2)
@@ -115,16 +146,13 @@ def time_planner_predict(model, env, planner_queries, repeats=200):
 
 def time_incremental(env, trials, steps, policy):
     """Seconds of add + fit at each of `steps` random-agent steps."""
-    generator = torch.Generator().manual_seed(1)
     model = FactoredForestModel(FactoredModelConfig(refit_policy=policy, max_experiences=steps), trials,
                                 env.num_features, env.num_actions, env.feature_low, env.feature_high, seeds=1)
-    states = env.initial_states(trials, generator)
+    walk = RandomWalk(env, trials, seed=1)
     per_step = []
     for _ in range(steps):
-        actions = torch.randint(0, env.num_actions, (trials,), generator=generator)
-        next_states, _ = env.step(states, actions, generator)
-        per_step.append(timed(lambda: (model.add(states, actions, next_states), model.fit())))
-        states = next_states
+        experience = walk.step()
+        per_step.append(timed(lambda: (model.add(*experience), model.fit())))
     return np.array(per_step)
 
 
@@ -147,10 +175,10 @@ def main() -> None:
     print(f"{args.queries} queries/trial, 17 features, m=5, {args.threads} thread(s)")
     print(f"{'B':>3} {'N':>5} {'model':>8} {'fit s':>8} {'predict s':>10} {'mean s':>8} "
           f"{'sk/ours fit':>12} {'sk/ours pred':>13} {'sk/ours mean':>13}")
-    planner, probe_seconds = {}, {}
+    planner, probe_seconds, probe_learning = {}, {}, {}
     probe = AccuracyProbe(env, args.queries, seed=0)
     for trials in args.trials:
-        model = random_agent_model(env, trials, args.experiences, seed=trials)
+        model, _ = random_agent_model(env, trials, args.experiences, seed=trials)
         generator = torch.Generator().manual_seed(0)
         states = env.sample_valid_states(args.queries, generator)
         actions = torch.randint(0, env.num_actions, (args.queries,), generator=generator)
@@ -177,8 +205,12 @@ def main() -> None:
         model.fit()
         planner[trials] = time_planner_predict(model, env, args.planner_queries)
         probe_seconds[trials] = min(timed(lambda: probe.accuracy(model)) for _ in range(args.repeats))
+        probe_learning[trials] = time_probe_while_learning(env, trials, args.experiences, args.queries)
     for trials, seconds in probe_seconds.items():
         print(f"accuracy probe, B={trials}, {args.queries} state-actions, N={args.experiences}: {seconds:.3f} s/call")
+    for trials, (again, fresh) in probe_learning.items():
+        print(f"accuracy probe every 25 steps of a learning random agent, B={trials}, N={args.experiences}+: "
+              f"{again:.3f} s/call (its memos), {fresh:.3f} s/call (a new probe)")
     for trials, seconds in planner.items():
         print(f"planner predict, B={trials}, S={args.planner_queries}, N={args.experiences}: {seconds * 1e3:.2f} ms/call")
 

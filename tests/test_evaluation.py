@@ -59,6 +59,29 @@ def test_chunking_does_not_change_the_scores(world):
     model = NoChangeModel(2, 17, 6)
     for key in ("joint", "per_feature"):
         assert torch.allclose(whole.accuracy(model)[key], chunked.accuracy(model)[key])
+    with pytest.raises(ValueError, match="chunk_size must be >= 1, got 0"):
+        AccuracyProbe(world, num_samples=10, chunk_size=0)
+
+
+def test_a_probe_scoring_a_learning_forest_model_again_scores_as_a_new_probe(world):
+    """The probe's memos keep the leaves of the trees a refit did not regrow; the scores are those
+    of a probe that walks every tree."""
+    spec = EnvSpec.of(world)
+    model = FactoredForestModel(FactoredModelConfig(max_experiences=60), 2, 17, 6, spec.feature_low,
+                                spec.feature_high, seeds=3)
+    generator = torch.Generator().manual_seed(3)
+    states = world.initial_states(2, generator)
+    probe = AccuracyProbe(world, num_samples=40, seed=4, chunk_size=15)
+    for step in range(60):
+        actions = torch.randint(6, (2,), generator=generator)
+        next_states, _ = world.step(states, actions, generator)
+        model.add(states, actions, next_states)
+        model.fit()
+        states = next_states
+        if step % 6 == 5:
+            scores, fresh = probe.accuracy(model), AccuracyProbe(world, num_samples=40, seed=4, chunk_size=15).accuracy(model)
+            assert all(torch.equal(scores[name], fresh[name]) for name in fresh), step
+    assert all(memo.contents is not None for memo in probe._memos)
 
 
 def test_the_probe_sample_is_fixed_by_its_seed(world):

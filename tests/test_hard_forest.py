@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from sklearn.tree import DecisionTreeClassifier
 
 from vanir_torch.model import hard
+from vanir_torch.model.base import QueryMemo
 from vanir_torch.model.hard import Binning, HardForest, HardForestConfig, compact_classes, split_scores
 from vanir_torch.model.random_streams import uniform
 
@@ -648,3 +649,52 @@ def test_predict_pairs_asks_each_row_its_own_queries(texplore):
         forest.predict_pairs(queries, query_rows.flip(0), rows)
     with pytest.raises(ValueError, match="rows"):
         forest.predict_pairs(queries, query_rows, torch.tensor([0, 0, 1, 2, 2, 2]))
+
+
+def test_a_memo_walks_only_the_trees_regrown_since_and_answers_as_without_it(monkeypatch):
+    """Refits regrow some trees (and once make room for more nodes); predictions with a memo equal
+    those without, and only the regrown trees are walked again."""
+    generator = torch.Generator().manual_seed(21)
+    config = HardForestConfig()
+    groups, total, num_classes = 4, 260, 3
+    inputs, targets = random_problem(generator, groups=groups, samples=total, num_classes=num_classes)
+    tree_mask = torch.rand(groups, config.num_trees, total, generator=generator) < 0.55
+    class_mask, seeds = torch.ones(groups, num_classes, dtype=torch.bool), torch.arange(groups)
+    forest = HardForest(config)
+    forest.fit(inputs[:, :40], targets[:, :40], tree_mask[..., :40], class_mask, seeds)
+    queries = torch.randint(-1, 6, (1, 30, inputs.shape[2]), generator=generator).float().expand(groups, -1, -1)
+    memo = QueryMemo()
+    walked = []
+    leaf_blocks = HardForest._leaf_blocks
+
+    def recording_leaf_blocks(self, flat, inputs, rows, trees=None):
+        walked.append(None if trees is None else trees.tolist())
+        return leaf_blocks(self, flat, inputs, rows, trees)
+
+    monkeypatch.setattr(HardForest, "_leaf_blocks", recording_leaf_blocks)
+    assert torch.equal(forest.predict_mean(queries, memo=memo), forest.predict_mean(queries))
+    assert walked == [None, None]  # an empty memo: every tree, as without one
+    node_counts = {forest.trees.num_nodes}
+    for count in (41, 42, 60, 61, 130, 260):
+        refit = torch.arange(groups) != count % groups
+        regrow = tree_mask[..., count - 1] | (torch.arange(config.num_trees) == 0)
+        forest.fit(inputs[:, :count], targets[:, :count], tree_mask[..., :count], class_mask, seeds,
+                   refit=refit, regrow=regrow, appended=True)
+        node_counts.add(forest.trees.num_nodes)
+        walked.clear()
+        with_memo = forest.predict(queries, memo=memo)
+        regrown = (refit[:, None] & regrow).reshape(-1).nonzero().squeeze(1).tolist()
+        assert walked == [regrown], count
+        assert torch.equal(with_memo, forest.predict(queries)), count
+        assert torch.equal(forest.predict_mean(queries, memo=memo), forest.predict_mean(queries)), count
+    assert len(node_counts) > 1  # a refit made room for more nodes: the memo's slots moved
+    # Other queries replace the memo's contents; a memo of another forest's leaves is not reused.
+    walked.clear()
+    other_queries = queries + 1
+    assert torch.equal(forest.predict(other_queries, memo=memo), forest.predict(other_queries))
+    assert walked == [None, None]
+    other = HardForest(config)
+    other.fit(inputs[:, :count], targets[:, :count], tree_mask[..., :count], class_mask, seeds + 10)
+    walked.clear()
+    assert torch.equal(other.predict(other_queries, memo=memo), other.predict(other_queries))
+    assert walked == [list(range(groups * config.num_trees)), None]

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from vanir_torch.model.base import FactoredPrediction, TransitionModel, round_to_grid
+from vanir_torch.model.base import FactoredPrediction, QueryMemo, TransitionModel, round_to_grid
 
 
 @dataclass
@@ -41,15 +41,21 @@ class AccuracyProbe:
 
     world: an environment with `sample_valid_states`, `num_actions` and the exact
     `transition_distribution(states [N, F], actions [N]) -> (outcomes [N, K, F], probs [N, K], mask)`.
+    The sample is asked chunk by chunk, each with its own `QueryMemo`, so that a hard forest
+    scored again walks only the trees regrown since (the memos hold the leaves: 4 bytes per
+    tree and state-action, 51 MB for 30 trials x 17 features x 5 trees x 5000 state-actions).
     """
 
     def __init__(self, world, num_samples: int = 5000, seed: int = 0, chunk_size: int = 500) -> None:
         if num_samples < 1:
             raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
         generator = torch.Generator(device="cpu").manual_seed(seed)
         self.states = world.sample_valid_states(num_samples, generator)  # [S, F]
         self.actions = torch.randint(world.num_actions, (num_samples,), generator=generator).to(self.states.device)
         self.chunk_size = chunk_size
+        self._memos = [QueryMemo() for _ in range(0, num_samples, chunk_size)]
         outcomes, probs, mask = world.transition_distribution(self.states, self.actions)
         self._joint_pairs(outcomes, probs, mask)
         self._marginal_pairs(outcomes, probs, mask)
@@ -109,10 +115,10 @@ class AccuracyProbe:
         batch = model.num_trials
         joint_error = torch.zeros(batch, dtype=torch.float64, device=self.states.device)
         feature_error = torch.zeros_like(joint_error)
-        for start in range(0, self.num_samples, self.chunk_size):
+        for start, memo in zip(range(0, self.num_samples, self.chunk_size), self._memos):
             stop = min(start + self.chunk_size, self.num_samples)
             states = self.states[start:stop].expand(batch, -1, -1)
-            prediction = model.predict_mean(states, self.actions[start:stop].expand(batch, -1))
+            prediction = model.predict_mean(states, self.actions[start:stop].expand(batch, -1), memo=memo)
             class_ids = self._class_ids(prediction)
             joint_error += self._joint_error(prediction.mean(), class_ids, start, stop).sum(dim=1)
             feature_error += self._feature_error(prediction.mean(), class_ids, start, stop).sum(dim=1)

@@ -124,6 +124,17 @@ class FactoredPrediction:
         return self.feature_probability(states, next_states).prod(dim=2)
 
 
+@dataclass
+class QueryMemo:
+    """What a model computed for a query set that its caller will ask again (the accuracy probe's
+    fixed sample), kept by the caller between calls: the model reuses the part still valid and
+    recomputes the rest (a hard forest: the leaves of the trees not regrown since). Answers never
+    depend on it, and a model may ignore it. Use one memo per query set: other queries (or another
+    model) just replace its contents."""
+
+    contents: object | None = None
+
+
 class TransitionModel(ABC):
     """A factored model of P(s' | s, a) for B trials, learned from experience."""
 
@@ -143,7 +154,8 @@ class TransitionModel(ABC):
     def predict(self, states: Tensor, actions: Tensor) -> FactoredPrediction:
         """states [B, S, F], actions [B, S] -> the prediction for each state-action."""
 
-    def predict_mean(self, states: Tensor, actions: Tensor) -> FactoredPrediction:
+    def predict_mean(self, states: Tensor, actions: Tensor, memo: QueryMemo | None = None) -> FactoredPrediction:
         """`predict` for what needs only the forest mean (scoring, sampling): its tree_probs may be
-        None. A model may compute it more cheaply than `predict`; by default it is `predict`."""
+        None. A model may compute it more cheaply than `predict`, and reuse work kept in `memo`
+        when the same queries come again; by default it is `predict`."""
         return self.predict(states, actions)

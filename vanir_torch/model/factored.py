@@ -31,7 +31,7 @@ from dataclasses import dataclass, field, replace
 import torch
 from torch import Tensor
 
-from vanir_torch.model.base import FactoredPrediction, Forest, TransitionModel, round_to_grid
+from vanir_torch.model.base import FactoredPrediction, Forest, QueryMemo, TransitionModel, round_to_grid
 from vanir_torch.model.hard import HardForest, HardForestConfig
 from vanir_torch.model.random_streams import hash_keys, uniform
 
@@ -314,11 +314,12 @@ class FactoredForestModel(TransitionModel):
         tree_probs = self._padded(self._forest_predict(self._query_inputs(states, actions)))
         return FactoredPrediction(tree_probs, self.vocabulary.change_values(), self.vocabulary.class_mask())
 
-    def predict_mean(self, states: Tensor, actions: Tensor) -> FactoredPrediction:
+    def predict_mean(self, states: Tensor, actions: Tensor, memo: QueryMemo | None = None) -> FactoredPrediction:
         """`predict` with the forest mean only (mean_probs [B, S, F, K], tree_probs None), which a
         hard forest computes without every tree's distribution (m times less memory): for the
-        accuracy metric and sampling, not for the variance reward."""
-        mean = self._padded(self._forest_predict(self._query_inputs(states, actions), mean_only=True))
+        accuracy metric and sampling, not for the variance reward. With a memo, a hard forest walks
+        only the trees regrown since the memo last saw these queries (`HardForest.predict_mean`)."""
+        mean = self._padded(self._forest_predict(self._query_inputs(states, actions), mean_only=True, memo=memo))
         return FactoredPrediction(None, self.vocabulary.change_values(), self.vocabulary.class_mask(), mean_probs=mean)
 
     def _query_inputs(self, states: Tensor, actions: Tensor) -> Tensor:
@@ -372,16 +373,16 @@ class FactoredForestModel(TransitionModel):
             row_keys=None if row_keys is None else row_keys[:, None],
         )
 
-    def _forest_predict(self, inputs: Tensor, mean_only: bool = False) -> Tensor:
+    def _forest_predict(self, inputs: Tensor, mean_only: bool = False, memo: QueryMemo | None = None) -> Tensor:
         """inputs [B, S, D] -> tree_probs [B, S, F, m, K_fit] (K_fit: classes at the last fit), or
-        with mean_only the forests' means [B, S, F, K_fit]."""
+        with mean_only the forests' means [B, S, F, K_fit]; memo: see `HardForest.predict`."""
         batch, queries, _ = inputs.shape
         trees = () if mean_only else (self.config.num_trees,)
         if not self._fitted:
             return torch.ones(batch, queries, self.num_features, *trees, 1, device=self.device)
         forest_predict = self.forest.predict_mean if mean_only else self.forest.predict
         if isinstance(self.forest, HardForest):  # the F forests of a trial read one copy of its queries
-            probs = forest_predict(inputs, rows=self._group_trial)  # [G, (m,) S, K_fit]
+            probs = forest_predict(inputs, rows=self._group_trial, memo=memo)  # [G, (m,) S, K_fit]
         else:
             grouped = inputs.unsqueeze(1).expand(-1, self.num_features, -1, -1).reshape(
                 batch * self.num_features, queries, -1

@@ -35,13 +35,14 @@ the table, is rare.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field, fields, replace
 
 import torch
 from torch import Tensor
 
-from vanir_torch.model.base import Forest
+from vanir_torch.model.base import Forest, QueryMemo
 from vanir_torch.model.random_streams import float_bits, shift_right_logical, splitmix64
 
 CRITERIA = ("information_gain", "gain_ratio")
@@ -58,6 +59,8 @@ _INT32_LIMIT = 2**31
 _SLOT_BLOCK = 65536
 # `predict` walks this many (tree, query) walkers at a time (their int32 arrays: 4 MB each).
 _WALKERS_PER_BLOCK = 2**20
+# Numbers for grown trees, unique across forests: a tree keeps its number until it is regrown.
+_TREE_VERSIONS = itertools.count(1)
 _LN2 = math.log(2.0)
 # Experiences' binned inputs are compared as one packed int64 key (mixed radix) while the number
 # of possible keys stays below this, else row by row.
@@ -206,7 +209,8 @@ class FlatForest:
     test_input [U] int64, test_value [U] float32, test_is_equality [U] bool: the same, unpacked.
     table [4 * T * M]. root [T]: the roots' addresses in position order. distribution [T * M, K]:
     the trees' distributions (rebound at every update). position_tree [T]: the tree g * m + t at
-    each position, tree_group [T] its group; tree_position [T]: the position of tree g * m + t.
+    each position, tree_group [T] its group, position_depth [T] its depth (nonincreasing);
+    tree_position [T]: the position of tree g * m + t.
     """
 
     test_key: Tensor
@@ -220,6 +224,7 @@ class FlatForest:
     position_tree: Tensor
     tree_group: Tensor
     tree_position: Tensor
+    position_depth: Tensor
     active_trees: list[int]
 
     @classmethod
@@ -234,7 +239,7 @@ class FlatForest:
         flat = cls(
             test_key=empty, test_input=empty, test_value=empty, test_is_equality=empty, has_equality=False,
             table=torch.zeros(4 * num_slots, dtype=index_type, device=device), root=empty, distribution=empty,
-            position_tree=empty, tree_group=empty, tree_position=empty, active_trees=[],
+            position_tree=empty, tree_group=empty, tree_position=empty, position_depth=empty, active_trees=[],
         )
         flat._set_tests(leaf_key)
         flat.update(trees, torch.arange(groups * trees_per_group, device=device))
@@ -272,9 +277,8 @@ class FlatForest:
         self.tree_position = torch.empty_like(order)
         self.tree_position[order] = torch.arange(num_trees, device=device)
         self.root = (4 * num_nodes * order).to(self.table.dtype)
-        # active_trees[k]: trees deeper than k = T - (trees of depth <= k).
-        shallower = torch.cumsum(torch.bincount(tree_depth, minlength=trees.depth + 1), dim=0)
-        self.active_trees = (num_trees - shallower[: trees.depth]).tolist()
+        self.position_depth = tree_depth.index_select(0, order)
+        self.active_trees = _deeper_than_each_step(self.position_depth)
 
     def _set_tests(self, test_key: Tensor) -> None:
         """Number the tests with keys test_key [U] 0 .. U-1 (the unpacked fields follow)."""
@@ -306,9 +310,14 @@ class FlatForest:
             outcome = tested > self.test_value
         return outcome
 
-    def walk_block(self, outcome: Tensor, tree_row: Tensor) -> Tensor:
-        """Every tree's leaf for a block of queries: outcome [R, q, U] (`test_outcomes`), tree_row
-        [T] (the outcome row each position's tree reads) -> leaf nodes [T, q] in position order."""
+    def walk_block(self, outcome: Tensor, tree_row: Tensor, positions: Tensor | None = None) -> Tensor:
+        """The trees' leaves for a block of queries: outcome [R, q, U] (`test_outcomes`), tree_row
+        [T] (the outcome row each position's tree reads), positions [P] (increasing; None: all T)
+        -> leaf nodes [P, q] of the trees at those positions, in position order."""
+        root, active_trees = self.root, self.active_trees
+        if positions is not None:
+            root, tree_row = root.index_select(0, positions), tree_row.index_select(0, positions)
+            active_trees = _deeper_than_each_step(self.position_depth.index_select(0, positions))
         rows, queries, num_tests = outcome.shape
         # Added to addresses, so converted to the address type once, not per step. A block's
         # outcomes fit in cache, so their layout [R, q, U] (a test's offset is the test itself)
@@ -318,9 +327,9 @@ class FlatForest:
         base_type = torch.int32 if outcome.numel() < _INT32_LIMIT else torch.int64
         query_offset = torch.arange(0, queries * num_tests, num_tests, dtype=base_type, device=outcome.device)
         base = (tree_row.to(base_type) * (queries * num_tests)).unsqueeze(1).add(query_offset).view(-1)
-        address = self.root.repeat_interleave(queries)
-        active_walkers = [active_trees * queries for active_trees in self.active_trees]
-        return self.walk(outcome, address, base, active_walkers).view(self.root.numel(), queries)
+        address = root.repeat_interleave(queries)
+        active_walkers = [trees * queries for trees in active_trees]
+        return self.walk(outcome, address, base, active_walkers).view(root.numel(), queries)
 
     def walk(self, outcome: Tensor, address: Tensor, base: Tensor, active_walkers: list[int]) -> Tensor:
         """The depth-bounded gather loop: walkers start at `address` (their trees' roots, in
@@ -334,6 +343,13 @@ class FlatForest:
             goes_right = outcome.index_select(0, test)
             torch.index_select(children, 0, walkers + goes_right, out=walkers)
         return address >> 2
+
+
+def _deeper_than_each_step(depth: Tensor) -> list[int]:
+    """How many of the trees of depths [P] (nonincreasing) are deeper than k, for each step k of
+    the deepest's walk: the prefix of walkers that step k moves."""
+    shallower = torch.cumsum(torch.bincount(depth), dim=0)  # [deepest + 1]: trees of depth <= k
+    return (depth.numel() - shallower[:-1]).tolist()
 
 
 @dataclass
@@ -525,6 +541,36 @@ class Cells:
         )
 
 
+@dataclass
+class _RememberedLeaves:
+    """A hard forest's `QueryMemo` contents: every tree's leaf [T, Q] (table slots tree * M + node,
+    trees in id order) for the queries inputs [R, Q, D] read by rows [G], walked when the trees
+    had the versions tree_version [T] and M = num_nodes node slots each."""
+
+    inputs: Tensor
+    rows: Tensor
+    tree_version: Tensor
+    num_nodes: int
+    leaf: Tensor
+
+    def answers(self, inputs: Tensor, rows: Tensor, tree_version: Tensor) -> bool:
+        """Whether these are leaves for the same queries and trees (some perhaps regrown since)."""
+        return (
+            self.inputs.device == inputs.device and torch.equal(self.inputs, inputs)
+            and torch.equal(self.rows, rows) and self.tree_version.shape == tree_version.shape
+        )
+
+    def slots(self, num_nodes: int, dtype: torch.dtype) -> Tensor:
+        """The leaves as slots of a table with num_nodes slots per tree (a refit may have made
+        room for more nodes; node ids stay)."""
+        leaf = self.leaf.to(dtype)
+        if num_nodes == self.num_nodes:
+            return leaf
+        # Row t holds tree t's slots t * M_old + node: moved by t * (M_new - M_old).
+        tree = torch.arange(leaf.shape[0], dtype=dtype, device=leaf.device)
+        return leaf + tree.mul_(num_nodes - self.num_nodes).unsqueeze(1)
+
+
 class HardForest(Forest):
     """G independent C4.5-style random forests of m trees, fitted and queried as tensors."""
 
@@ -537,6 +583,9 @@ class HardForest(Forest):
         # [G, m] int64: N of the fit that last grew each tree (None: unknown, e.g. after a load).
         self._grown_samples: Tensor | None = None
         self._binning: Binning | None = None  # the last fit's binned inputs, for appended refits
+        # [G * m] int64: each tree's number from _TREE_VERSIONS, new whenever the tree is grown, so
+        # that a QueryMemo's leaves of a tree are valid while its number is the same.
+        self._tree_version: Tensor | None = None
         self._histogram_memory = _ReusedMemory()  # every level's histogram, in turn
 
     # ------------------------------------------------------------------ fitting
@@ -591,6 +640,7 @@ class HardForest(Forest):
             self._flat = None
             self.trees = self._grow(*self._binned(inputs, rows, appended), targets, tree_mask, prior, seeds)
             self._grown_samples = torch.full((groups, self.num_trees), samples, dtype=torch.int64, device=self.device)
+            self._new_versions()
             return
         assert self.trees is not None  # _check_fit_shapes guarantees it
         num_nodes = self.trees.num_nodes
@@ -614,6 +664,7 @@ class HardForest(Forest):
             for name in ("split_input", "threshold", "is_equality", "left", "right", "distribution", "tree_depth"):
                 getattr(kept, name)[kept_group, tree] = getattr(grown, name)[group, tree]
             kept.depth = int(kept.tree_depth.max())
+            self._tree_version[kept_group * self.num_trees + tree] = next(_TREE_VERSIONS)
             if self._grown_samples is not None:
                 self._grown_samples[kept_group, tree] = samples
             if self._flat is not None and kept is self.trees:  # same layout: rewrite the regrown trees only
@@ -621,6 +672,13 @@ class HardForest(Forest):
         if kept is not self.trees:
             self._flat = None  # a new layout (more nodes or classes): rebuilt on the next predict
         self.trees = kept
+
+    def _new_versions(self) -> None:
+        """Number every tree anew (all were grown, or loaded)."""
+        self._tree_version = None if self.trees is None else torch.full(
+            (self.trees.split_input.shape[0] * self.num_trees,), next(_TREE_VERSIONS), dtype=torch.int64,
+            device=self.device,
+        )
 
     def _binned(self, inputs: Tensor, rows: Tensor, appended: bool) -> tuple[Binning, Tensor]:
         """The binned inputs and each grown group's row in them. An appended refit extends the last
@@ -1035,26 +1093,28 @@ class HardForest(Forest):
         )
 
     # ---------------------------------------------------------------- prediction
-    def predict(self, inputs: Tensor, rows: Tensor | None = None) -> Tensor:
+    def predict(self, inputs: Tensor, rows: Tensor | None = None, memo: QueryMemo | None = None) -> Tensor:
         """inputs [G, Q, D] (may be an expanded view) -> leaf distributions [G, m, Q, K].
 
         rows [G] int64 (optional): group g reads its queries from inputs[rows[g]], so inputs is
         [R, Q, D] for any R; groups that share queries (a trial's features) then share one copy.
+        memo (optional): for queries that will be asked again; only the trees regrown since the
+        memo last saw these queries are walked (see `_remembered_leaves`).
         """
         flat = self._flat_forest("predict")
         groups, trees_per_group, _ = self.trees.split_input.shape
-        leaf = torch.cat(self._leaf_blocks(flat, inputs, rows), dim=1)  # [T, Q], trees in id order g * m + t
+        leaf = torch.cat(self._leaves(flat, inputs, rows, memo), dim=1)  # [T, Q], trees in id order g * m + t
         return self._leaf_distributions(leaf.view(groups, trees_per_group, -1))
 
-    def predict_mean(self, inputs: Tensor, rows: Tensor | None = None) -> Tensor:
-        """The forests' mean distributions [G, Q, K] (`predict`'s inputs and rows), without the m
+    def predict_mean(self, inputs: Tensor, rows: Tensor | None = None, memo: QueryMemo | None = None) -> Tensor:
+        """The forests' mean distributions [G, Q, K] (`predict`'s arguments), without the m
         times larger tensor of every tree's distribution: each (group, query) averages its m
         leaves' distributions in one `embedding_bag`. Equal to `predict(inputs, rows).mean(dim=1)`
         up to float32 rounding (a sum in tree order, whatever the batch)."""
         flat = self._flat_forest("predict_mean")
         groups, trees_per_group, _ = self.trees.split_input.shape
         means = []
-        for leaf in self._leaf_blocks(flat, inputs, rows):  # leaf [G * m, q]
+        for leaf in self._leaves(flat, inputs, rows, memo):  # leaf [G * m, q]
             bags = leaf.view(groups, trees_per_group, -1).transpose(1, 2).reshape(-1, trees_per_group)
             mean = torch.nn.functional.embedding_bag(bags, flat.distribution, mode="mean")
             means.append(mean.view(groups, -1, flat.distribution.shape[1]))
@@ -1069,9 +1129,9 @@ class HardForest(Forest):
             self._flat = FlatForest.of(self.trees)
         return self._flat
 
-    def _leaf_blocks(self, flat: FlatForest, inputs: Tensor, rows: Tensor | None) -> list[Tensor]:
-        """Every tree's leaf for `predict`'s inputs and rows, a block of queries at a time: a list
-        of leaves [T, q], the trees in id order g * m + t, for consecutive blocks of the queries."""
+    def _leaves(self, flat: FlatForest, inputs: Tensor, rows: Tensor | None, memo: QueryMemo | None) -> list[Tensor]:
+        """Every tree's leaf for `predict`'s arguments: a list of leaves [T, q] (trees in id order
+        g * m + t) for consecutive blocks of the queries."""
         groups = self.trees.split_input.shape[0]
         if inputs.dim() != 3 or (rows is None and inputs.shape[0] != groups):
             raise ValueError(f"inputs must be [G={groups}, Q, D], got shape {tuple(inputs.shape)}")
@@ -1080,19 +1140,50 @@ class HardForest(Forest):
         inputs = inputs.to(self.device)
         if inputs.shape[0] > 1 and inputs.stride(0) == 0:  # every group asks the same queries
             inputs, rows = inputs[:1], torch.zeros(groups, dtype=torch.int64, device=self.device)
+        rows = torch.arange(groups, device=self.device) if rows is None else rows.to(self.device)
+        if memo is None:
+            return self._leaf_blocks(flat, inputs, rows)
+        return [self._remembered_leaves(flat, inputs, rows, memo)]
+
+    def _leaf_blocks(self, flat: FlatForest, inputs: Tensor, rows: Tensor, trees: Tensor | None = None) -> list[Tensor]:
+        """The leaves of trees [P] (ids g * m + t; None: all, in id order) for inputs [R, Q, D]
+        read by rows [G], a block of queries at a time: a list of leaves [P, q], the trees in the
+        order given, for consecutive blocks of the queries."""
         queries = inputs.shape[1]
-        num_trees = flat.tree_group.numel()
         # Outcome of every distinct test for every query: [R, Q, U]; "right" is True.
         outcome = flat.test_outcomes(inputs)
-        tree_row = flat.tree_group if rows is None else rows.to(self.device).index_select(0, flat.tree_group)
+        tree_row = rows.index_select(0, flat.tree_group)
+        if trees is None:
+            positions, position_of_tree = None, flat.tree_position
+        else:  # walked in position (depth) order, returned in the order asked
+            positions, asked = torch.sort(flat.tree_position.index_select(0, trees))
+            position_of_tree = torch.argsort(asked)
         # The walk goes a block of queries at a time, all trees at once: about _WALKERS_PER_BLOCK
         # walkers, whose arrays stay in cache (twice as fast at B = 30 as one pass over all).
-        block = max(1, _WALKERS_PER_BLOCK // max(num_trees, 1))
+        block = max(1, _WALKERS_PER_BLOCK // max(position_of_tree.numel(), 1))
         starts = range(0, max(queries, 1), block)  # one empty block when there are no queries
         return [
-            flat.walk_block(outcome[:, start : start + block], tree_row).index_select(0, flat.tree_position)
+            flat.walk_block(outcome[:, start : start + block], tree_row, positions).index_select(0, position_of_tree)
             for start in starts
         ]
+
+    def _remembered_leaves(self, flat: FlatForest, inputs: Tensor, rows: Tensor, memo: QueryMemo) -> Tensor:
+        """Every tree's leaf [T, Q] (trees in id order) for inputs [R, Q, D] read by rows [G]:
+        the memo's leaves of the trees not grown since it was filled with the same queries, the
+        others walked. A tree's leaf for a query changes only when the tree is grown again (its
+        `_tree_version` then changes); its leaf distributions are read from the current table.
+        The memo then holds these leaves (T x Q table slots: 51 MB at T = 2550, Q = 5000)."""
+        kept = memo.contents
+        num_nodes = self.trees.num_nodes
+        stale = None  # all trees
+        if isinstance(kept, _RememberedLeaves) and kept.answers(inputs, rows, self._tree_version):
+            leaf = kept.slots(num_nodes, flat.table.dtype)
+            stale = (kept.tree_version != self._tree_version).nonzero().squeeze(1)
+        if stale is None or stale.numel() > 0:
+            walked = torch.cat(self._leaf_blocks(flat, inputs, rows, stale), dim=1)
+            leaf = walked if stale is None else leaf.index_copy_(0, stale, walked)
+        memo.contents = _RememberedLeaves(inputs.clone(), rows.clone(), self._tree_version.clone(), num_nodes, leaf)
+        return leaf
 
     def predict_pairs(self, inputs: Tensor, query_rows: Tensor, rows: Tensor) -> Tensor:
         """Each query asked of its own row's groups only: inputs [Q, D], query_rows [Q] int64
@@ -1189,6 +1280,7 @@ class HardForest(Forest):
         self._flat = None
         self._grown_samples = None
         self._binning = None
+        self._new_versions()
 
 
 def split_scores(histogram: Tensor, criterion: str = "information_gain", candidate_tests: str = "threshold") -> Tensor:
