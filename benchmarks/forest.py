@@ -6,8 +6,10 @@ Prints one table per trial count B (seconds, the best of --repeats runs each, ta
 that both libraries see the same machine; sklearn / ours ratios). "predict" is every tree's
 distribution (`predict`, what the planner's variance reward needs), "mean" the forest mean only
 (`predict_mean`, what the accuracy metric needs); sklearn's `predict_proba` gives the forest mean,
-so it is the baseline of both columns. Then the accuracy metric's cost (one `AccuracyProbe` call
-on --queries state-actions, which asks `predict_mean`), the planner's predict cost
+so it is the baseline of both columns. Then the accuracy metric's cost (one call of a new
+`AccuracyProbe` on --queries state-actions, which asks `predict_mean`; and a call every 25 steps
+of a learning random agent, by the same probe, whose memos keep the leaves of the trees not
+regrown since, against a new probe's), the planner's predict cost
 (S queries per trial through `FactoredForestModel.predict`) and the per-step add + fit cost of
 both refit policies.
 
@@ -176,7 +178,6 @@ def main() -> None:
     print(f"{'B':>3} {'N':>5} {'model':>8} {'fit s':>8} {'predict s':>10} {'mean s':>8} "
           f"{'sk/ours fit':>12} {'sk/ours pred':>13} {'sk/ours mean':>13}")
     planner, probe_seconds, probe_learning = {}, {}, {}
-    probe = AccuracyProbe(env, args.queries, seed=0)
     for trials in args.trials:
         model, _ = random_agent_model(env, trials, args.experiences, seed=trials)
         generator = torch.Generator().manual_seed(0)
@@ -204,10 +205,11 @@ def main() -> None:
                   f"{sk_fit / fit:>12.2f} {sk_predict / predict:>13.2f} {sk_predict / mean:>13.2f}", flush=True)
         model.fit()
         planner[trials] = time_planner_predict(model, env, args.planner_queries)
-        probe_seconds[trials] = min(timed(lambda: probe.accuracy(model)) for _ in range(args.repeats))
+        new_probes = [AccuracyProbe(env, args.queries, seed=0) for _ in range(args.repeats)]  # empty memos: every tree walked
+        probe_seconds[trials] = min(timed(lambda: new_probe.accuracy(model)) for new_probe in new_probes)
         probe_learning[trials] = time_probe_while_learning(env, trials, args.experiences, args.queries)
     for trials, seconds in probe_seconds.items():
-        print(f"accuracy probe, B={trials}, {args.queries} state-actions, N={args.experiences}: {seconds:.3f} s/call")
+        print(f"accuracy probe (a new one), B={trials}, {args.queries} state-actions, N={args.experiences}: {seconds:.3f} s/call")
     for trials, (again, fresh) in probe_learning.items():
         print(f"accuracy probe every 25 steps of a learning random agent, B={trials}, N={args.experiences}+: "
               f"{again:.3f} s/call (its memos), {fresh:.3f} s/call (a new probe)")
