@@ -125,13 +125,14 @@ def time_probe_while_learning(env, trials, experiences, queries, probes=4, every
     probe = AccuracyProbe(env, queries, seed=0)
     probe.accuracy(model)
     again, fresh = [], []
-    for _ in range(probes):
+    for call in range(probes):
         for _ in range(every):
             model.add(*walk.step())
             model.fit()
         new_probe = AccuracyProbe(env, queries, seed=0)
-        again.append(timed(lambda: probe.accuracy(model)))
-        fresh.append(timed(lambda: new_probe.accuracy(model)))
+        timings = [(again, probe), (fresh, new_probe)]
+        for seconds, scorer in timings[:: 1 if call % 2 == 0 else -1]:  # in turns: the first pays any table rebuild
+            seconds.append(timed(lambda: scorer.accuracy(model)))
     return float(np.mean(again)), float(np.mean(fresh))
 
 

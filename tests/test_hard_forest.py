@@ -651,19 +651,31 @@ def test_predict_pairs_asks_each_row_its_own_queries(texplore):
         forest.predict_pairs(queries, query_rows, torch.tensor([0, 0, 1, 2, 2, 2]))
 
 
-def test_a_memo_walks_only_the_trees_regrown_since_and_answers_as_without_it(monkeypatch):
-    """Refits regrow some trees (and once make room for more nodes); predictions with a memo equal
-    those without, and only the regrown trees are walked again."""
+@pytest.mark.parametrize("walkers_per_block, int64_on_growth", [(None, False), (7, True)])
+def test_a_memo_walks_only_the_trees_regrown_since_and_answers_as_without_it(walkers_per_block, int64_on_growth,
+                                                                            monkeypatch):
+    """Refits regrow some trees (and make room for more nodes, once switching the table to int64);
+    predictions with a memo equal those without, and only the regrown trees are walked again. Each
+    way of asking (an expanded view, every group its own queries, groups sharing rows) has a memo."""
+    if walkers_per_block is not None:  # subset walks over several blocks
+        monkeypatch.setattr(hard, "_WALKERS_PER_BLOCK", walkers_per_block)
     generator = torch.Generator().manual_seed(21)
     config = HardForestConfig()
     groups, total, num_classes = 4, 260, 3
+    num_trees = groups * config.num_trees
     inputs, targets = random_problem(generator, groups=groups, samples=total, num_classes=num_classes)
     tree_mask = torch.rand(groups, config.num_trees, total, generator=generator) < 0.55
     class_mask, seeds = torch.ones(groups, num_classes, dtype=torch.bool), torch.arange(groups)
     forest = HardForest(config)
     forest.fit(inputs[:, :40], targets[:, :40], tree_mask[..., :40], class_mask, seeds)
-    queries = torch.randint(-1, 6, (1, 30, inputs.shape[2]), generator=generator).float().expand(groups, -1, -1)
-    memo = QueryMemo()
+    if int64_on_growth:  # int32 table slots for the first layout only
+        monkeypatch.setattr(hard, "_INT32_LIMIT", 4 * num_trees * forest.trees.num_nodes + 1)
+    ways = [  # (inputs, rows) of each way of asking, with its memo
+        (torch.randint(-1, 6, (1, 30, 4), generator=generator).float().expand(groups, -1, -1), None),
+        (torch.randint(-1, 6, (groups, 30, 4), generator=generator).float(), None),
+        (torch.randint(-1, 6, (2, 30, 4), generator=generator).float(), torch.tensor([0, 0, 1, 1])),
+    ]
+    memos = [QueryMemo() for _ in ways]
     walked = []
     leaf_blocks = HardForest._leaf_blocks
 
@@ -672,8 +684,16 @@ def test_a_memo_walks_only_the_trees_regrown_since_and_answers_as_without_it(mon
         return leaf_blocks(self, flat, inputs, rows, trees)
 
     monkeypatch.setattr(HardForest, "_leaf_blocks", recording_leaf_blocks)
-    assert torch.equal(forest.predict_mean(queries, memo=memo), forest.predict_mean(queries))
-    assert walked == [None, None]  # an empty memo: every tree, as without one
+
+    def check(expected_walk):
+        for (queries, rows), memo in zip(ways, memos):
+            walked.clear()
+            with_memo = forest.predict(queries, rows=rows, memo=memo)
+            assert walked == ([] if expected_walk == [] else [expected_walk])  # nothing to walk: no walk
+            assert torch.equal(with_memo, forest.predict(queries, rows=rows))
+            assert torch.equal(forest.predict_mean(queries, rows=rows, memo=memo), forest.predict_mean(queries, rows=rows))
+
+    check(None)  # empty memos: every tree, as without one
     node_counts = {forest.trees.num_nodes}
     for count in (41, 42, 60, 61, 130, 260):
         refit = torch.arange(groups) != count % groups
@@ -681,20 +701,31 @@ def test_a_memo_walks_only_the_trees_regrown_since_and_answers_as_without_it(mon
         forest.fit(inputs[:, :count], targets[:, :count], tree_mask[..., :count], class_mask, seeds,
                    refit=refit, regrow=regrow, appended=True)
         node_counts.add(forest.trees.num_nodes)
-        walked.clear()
-        with_memo = forest.predict(queries, memo=memo)
-        regrown = (refit[:, None] & regrow).reshape(-1).nonzero().squeeze(1).tolist()
-        assert walked == [regrown], count
-        assert torch.equal(with_memo, forest.predict(queries)), count
-        assert torch.equal(forest.predict_mean(queries, memo=memo), forest.predict_mean(queries)), count
-    assert len(node_counts) > 1  # a refit made room for more nodes: the memo's slots moved
-    # Other queries replace the memo's contents; a memo of another forest's leaves is not reused.
-    walked.clear()
-    other_queries = queries + 1
-    assert torch.equal(forest.predict(other_queries, memo=memo), forest.predict(other_queries))
-    assert walked == [None, None]
+        check((refit[:, None] & regrow).reshape(-1).nonzero().squeeze(1).tolist())
+    assert len(node_counts) > 1  # a refit made room for more nodes: the memos' slots moved
+    assert forest._flat.table.dtype == (torch.int64 if int64_on_growth else torch.int32)
+    check([])  # nothing regrown: nothing walked
+    # Loaded trees are all new to a memo, whether another forest's or the forest's own.
     other = HardForest(config)
-    other.fit(inputs[:, :count], targets[:, :count], tree_mask[..., :count], class_mask, seeds + 10)
-    walked.clear()
-    assert torch.equal(other.predict(other_queries, memo=memo), other.predict(other_queries))
-    assert walked == [list(range(groups * config.num_trees)), None]
+    other.fit(inputs, targets, tree_mask, class_mask, seeds + 10)
+    for state in (other.state_dict(), forest.state_dict()):
+        forest.load_state_dict(state)
+        check(list(range(num_trees)))
+    # Other rows, then other queries, refill a memo.
+    queries, rows = ways[2]
+    for changed_queries, changed_rows in ((queries, rows.flip(0)), (queries + 1, rows.flip(0))):
+        walked.clear()
+        assert torch.equal(forest.predict(changed_queries, rows=changed_rows, memo=memos[2]),
+                           forest.predict(changed_queries, rows=changed_rows))
+        assert walked == [None, None]
+
+
+def test_a_memo_works_with_loaded_trees_of_another_forest_size():
+    generator = torch.Generator().manual_seed(22)
+    inputs, targets = random_problem(generator, groups=2, samples=50)
+    three = fit_forest(HardForestConfig(num_trees=3), inputs, targets, 3)
+    five = HardForest(HardForestConfig(num_trees=5))
+    five.load_state_dict(three.state_dict())
+    memo, queries = QueryMemo(), inputs[:, :10]
+    for _ in range(2):  # the second call reuses the memo
+        assert torch.equal(five.predict_mean(queries, memo=memo), three.predict_mean(queries))

@@ -310,14 +310,11 @@ class FlatForest:
             outcome = tested > self.test_value
         return outcome
 
-    def walk_block(self, outcome: Tensor, tree_row: Tensor, positions: Tensor | None = None) -> Tensor:
-        """The trees' leaves for a block of queries: outcome [R, q, U] (`test_outcomes`), tree_row
-        [T] (the outcome row each position's tree reads), positions [P] (increasing; None: all T)
-        -> leaf nodes [P, q] of the trees at those positions, in position order."""
-        root, active_trees = self.root, self.active_trees
-        if positions is not None:
-            root, tree_row = root.index_select(0, positions), tree_row.index_select(0, positions)
-            active_trees = _deeper_than_each_step(self.position_depth.index_select(0, positions))
+    def walk_block(self, outcome: Tensor, root: Tensor, tree_row: Tensor, active_trees: list[int]) -> Tensor:
+        """Some trees' leaves for a block of queries: outcome [R, q, U] (`test_outcomes`); the
+        trees' roots [P] in position order (`root`, or a subsequence of it), the outcome row each
+        reads tree_row [P], and how many are deeper than each step k, active_trees (see
+        `active_trees`) -> leaf nodes [P, q]."""
         rows, queries, num_tests = outcome.shape
         # Added to addresses, so converted to the address type once, not per step. A block's
         # outcomes fit in cache, so their layout [R, q, U] (a test's offset is the test itself)
@@ -553,11 +550,12 @@ class _RememberedLeaves:
     num_nodes: int
     leaf: Tensor
 
-    def answers(self, inputs: Tensor, rows: Tensor, tree_version: Tensor) -> bool:
-        """Whether these are leaves for the same queries and trees (some perhaps regrown since)."""
+    def matches(self, inputs: Tensor, rows: Tensor, num_trees: int) -> bool:
+        """Whether these are leaves of num_trees trees (some perhaps regrown since) for the same
+        queries."""
         return (
             self.inputs.device == inputs.device and torch.equal(self.inputs, inputs)
-            and torch.equal(self.rows, rows) and self.tree_version.shape == tree_version.shape
+            and torch.equal(self.rows, rows) and self.tree_version.numel() == num_trees
         )
 
     def slots(self, num_nodes: int, dtype: torch.dtype) -> Tensor:
@@ -638,9 +636,9 @@ class HardForest(Forest):
         samples = targets.shape[1]
         if selected is None:
             self._flat = None
+            self._new_versions(groups * self.num_trees)  # first: a memo never trusts trees grown after
             self.trees = self._grow(*self._binned(inputs, rows, appended), targets, tree_mask, prior, seeds)
             self._grown_samples = torch.full((groups, self.num_trees), samples, dtype=torch.int64, device=self.device)
-            self._new_versions()
             return
         assert self.trees is not None  # _check_fit_shapes guarantees it
         num_nodes = self.trees.num_nodes
@@ -661,10 +659,10 @@ class HardForest(Forest):
             grown = grown.padded(num_nodes, num_classes)
             group, tree = regrow.nonzero(as_tuple=True)
             kept_group = selected.to(self.device)[group]
+            self._tree_version[kept_group * self.num_trees + tree] = next(_TREE_VERSIONS)  # before the trees change
             for name in ("split_input", "threshold", "is_equality", "left", "right", "distribution", "tree_depth"):
                 getattr(kept, name)[kept_group, tree] = getattr(grown, name)[group, tree]
             kept.depth = int(kept.tree_depth.max())
-            self._tree_version[kept_group * self.num_trees + tree] = next(_TREE_VERSIONS)
             if self._grown_samples is not None:
                 self._grown_samples[kept_group, tree] = samples
             if self._flat is not None and kept is self.trees:  # same layout: rewrite the regrown trees only
@@ -673,12 +671,9 @@ class HardForest(Forest):
             self._flat = None  # a new layout (more nodes or classes): rebuilt on the next predict
         self.trees = kept
 
-    def _new_versions(self) -> None:
-        """Number every tree anew (all were grown, or loaded)."""
-        self._tree_version = None if self.trees is None else torch.full(
-            (self.trees.split_input.shape[0] * self.num_trees,), next(_TREE_VERSIONS), dtype=torch.int64,
-            device=self.device,
-        )
+    def _new_versions(self, num_trees: int) -> None:
+        """Number all num_trees trees anew (they are all being grown, or loaded)."""
+        self._tree_version = torch.full((num_trees,), next(_TREE_VERSIONS), dtype=torch.int64, device=self.device)
 
     def _binned(self, inputs: Tensor, rows: Tensor, appended: bool) -> tuple[Binning, Tensor]:
         """The binned inputs and each grown group's row in them. An appended refit extends the last
@@ -1152,31 +1147,32 @@ class HardForest(Forest):
         queries = inputs.shape[1]
         # Outcome of every distinct test for every query: [R, Q, U]; "right" is True.
         outcome = flat.test_outcomes(inputs)
-        tree_row = rows.index_select(0, flat.tree_group)
+        root, tree_row, active_trees = flat.root, rows.index_select(0, flat.tree_group), flat.active_trees
         if trees is None:
-            positions, position_of_tree = None, flat.tree_position
+            position_of_tree = flat.tree_position
         else:  # walked in position (depth) order, returned in the order asked
             positions, asked = torch.sort(flat.tree_position.index_select(0, trees))
+            root, tree_row = root.index_select(0, positions), tree_row.index_select(0, positions)
+            active_trees = _deeper_than_each_step(flat.position_depth.index_select(0, positions))
             position_of_tree = torch.argsort(asked)
         # The walk goes a block of queries at a time, all trees at once: about _WALKERS_PER_BLOCK
         # walkers, whose arrays stay in cache (twice as fast at B = 30 as one pass over all).
-        block = max(1, _WALKERS_PER_BLOCK // max(position_of_tree.numel(), 1))
+        block = max(1, _WALKERS_PER_BLOCK // max(root.numel(), 1))
         starts = range(0, max(queries, 1), block)  # one empty block when there are no queries
-        return [
-            flat.walk_block(outcome[:, start : start + block], tree_row, positions).index_select(0, position_of_tree)
-            for start in starts
-        ]
+        leaves = (flat.walk_block(outcome[:, start : start + block], root, tree_row, active_trees) for start in starts)
+        return [leaf.index_select(0, position_of_tree) for leaf in leaves]
 
     def _remembered_leaves(self, flat: FlatForest, inputs: Tensor, rows: Tensor, memo: QueryMemo) -> Tensor:
         """Every tree's leaf [T, Q] (trees in id order) for inputs [R, Q, D] read by rows [G]:
         the memo's leaves of the trees not grown since it was filled with the same queries, the
         others walked. A tree's leaf for a query changes only when the tree is grown again (its
         `_tree_version` then changes); its leaf distributions are read from the current table.
-        The memo then holds these leaves (T x Q table slots: 51 MB at T = 2550, Q = 5000)."""
+        The memo then holds these leaves (4 bytes per tree and query, 8 with an int64 table: 51 MB
+        at T = 2550, Q = 5000) and a copy of the inputs."""
         kept = memo.contents
         num_nodes = self.trees.num_nodes
         stale = None  # all trees
-        if isinstance(kept, _RememberedLeaves) and kept.answers(inputs, rows, self._tree_version):
+        if isinstance(kept, _RememberedLeaves) and kept.matches(inputs, rows, self._tree_version.numel()):
             leaf = kept.slots(num_nodes, flat.table.dtype)
             stale = (kept.tree_version != self._tree_version).nonzero().squeeze(1)
         if stale is None or stale.numel() > 0:
@@ -1274,13 +1270,14 @@ class HardForest(Forest):
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
         """Restore trees saved by `state_dict`."""
-        self.trees = None if not state else HardTrees.from_state_dict(
+        trees = None if not state else HardTrees.from_state_dict(
             {name: tensor.to(self.device, copy=True) for name, tensor in state.items()}  # refits write in place
         )
+        self._new_versions(0 if trees is None else trees.split_input.shape[:2].numel())
+        self.trees = trees
         self._flat = None
         self._grown_samples = None
         self._binning = None
-        self._new_versions()
 
 
 def split_scores(histogram: Tensor, criterion: str = "information_gain", candidate_tests: str = "threshold") -> Tensor:
