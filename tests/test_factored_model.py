@@ -248,6 +248,23 @@ def test_predict_pairs_equals_predict_of_each_pair(forest):
 
 
 @pytest.mark.parametrize("forest", ["hard", "soft", "unfitted"])
+def test_queries_every_trial_shares_are_encoded_once_and_answered_as_copies(forest, monkeypatch):
+    """An expanded view of the same queries for every trial (the accuracy probe's) reaches a hard
+    forest as one row of inputs; the predictions equal those of per-trial copies."""
+    generator = torch.Generator().manual_seed(9)
+    model = _three_trial_model(forest, generator)
+    states = torch.randint(-3, 3, (1, 5, 2), generator=generator).float().expand(3, -1, -1)
+    actions = torch.randint(0, 2, (1, 5), generator=generator).expand(3, -1)
+    copies = (states.contiguous(), actions.contiguous())
+    encoded = []
+    encode_inputs = model.encode_inputs
+    monkeypatch.setattr(model, "encode_inputs", lambda *args: encoded.append(args[0].shape[0]) or encode_inputs(*args))
+    assert torch.equal(model.predict(states, actions).tree_probs, model.predict(*copies).tree_probs)
+    assert torch.equal(model.predict_mean(states, actions).mean(), model.predict_mean(*copies).mean())
+    assert encoded == [1, 3, 1, 3]  # the shared queries once, the copies per trial
+
+
+@pytest.mark.parametrize("forest", ["hard", "soft", "unfitted"])
 def test_predict_mean_is_the_mean_of_predict_without_the_trees(forest):
     generator = torch.Generator().manual_seed(7)
     model = _three_trial_model(forest, generator, initial_classes=2)

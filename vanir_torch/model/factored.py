@@ -327,7 +327,12 @@ class FactoredForestModel(TransitionModel):
         check_transition_args(self, states, actions)
         if states.dim() != 3:
             raise ValueError(f"predict takes states [B, S, F], got {tuple(states.shape)}")
-        return self.encode_inputs(states.to(self.device).float(), actions.to(self.device))
+        states, actions = states.to(self.device).float(), actions.to(self.device)
+        if states.shape[0] > 1 and states.stride(0) == 0 and actions.stride(0) == 0:
+            # Every trial asks the same queries (an expanded view, as the accuracy probe's): encoded
+            # once and kept a view, so a hard forest computes their test outcomes once, not B times.
+            return self.encode_inputs(states[:1], actions[:1]).expand(states.shape[0], -1, -1)
+        return self.encode_inputs(states, actions)
 
     def _padded(self, probs: Tensor) -> Tensor:
         """Class distributions [..., K_fit] -> [..., K]: the classes seen since the last fit get 0."""
