@@ -42,9 +42,8 @@ class AccuracyProbe:
     world: an environment with `sample_valid_states`, `num_actions` and the exact
     `transition_distribution(states [N, F], actions [N]) -> (outcomes [N, K, F], probs [N, K], mask)`.
     The sample is asked chunk by chunk, each with its own `QueryMemo`, so that a hard forest
-    scored again walks only the trees regrown since. The memos hold the leaves (4 bytes per tree
-    and state-action) and the encoded queries: about 65 MB for 30 trials x 17 features x 5 trees
-    x 5000 state-actions.
+    scored again walks only the trees regrown since. The memos hold the leaves, 4 bytes per tree
+    and state-action: about 51 MB for 30 trials x 17 features x 5 trees x 5000 state-actions.
     """
 
     def __init__(self, world, num_samples: int = 5000, seed: int = 0, chunk_size: int = 500) -> None:
