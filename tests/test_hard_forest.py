@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from sklearn.tree import DecisionTreeClassifier
 
-from vanir_torch.model import hard
+from vanir_torch.model import hard, routing
 from vanir_torch.model.base import QueryMemo
 from vanir_torch.model.hard import Binning, HardForest, HardForestConfig, compact_classes, split_scores
 from vanir_torch.model.random_streams import uniform
@@ -457,10 +457,12 @@ def reference_predict(trees, inputs):
 
 
 @pytest.mark.parametrize("texplore", [False, True])
-@pytest.mark.parametrize("walkers_per_block", [None, 1, 50])
-def test_predict_matches_a_node_by_node_walk_and_tree_depths(texplore, walkers_per_block, monkeypatch):
+@pytest.mark.parametrize("walkers_per_block, routed", [(None, False), (1, False), (50, False), (None, True)])
+def test_predict_matches_a_node_by_node_walk_and_tree_depths(texplore, walkers_per_block, routed, monkeypatch):
     if walkers_per_block is not None:  # blocks of 1 query (fewer walkers than trees), and of 4 queries with a short last one
         monkeypatch.setattr(hard, "_WALKERS_PER_BLOCK", walkers_per_block)
+    if routed:  # the queries routed as bit sets, not walked
+        monkeypatch.setattr(hard, "_MIN_ROUTED_QUERIES", 1)
     generator = torch.Generator().manual_seed(7)
     inputs, targets = random_problem(generator, groups=3, samples=60)
     tree_mask = torch.rand(3, 4, 60, generator=generator) < 0.5
@@ -651,14 +653,17 @@ def test_predict_pairs_asks_each_row_its_own_queries(texplore):
         forest.predict_pairs(queries, query_rows, torch.tensor([0, 0, 1, 2, 2, 2]))
 
 
-@pytest.mark.parametrize("walkers_per_block, int64_on_growth", [(None, False), (7, True)])
+@pytest.mark.parametrize("walkers_per_block, int64_on_growth, routed", [(None, False, False), (7, True, False),
+                                                                      (None, True, True)])
 def test_a_memo_walks_only_the_trees_regrown_since_and_answers_as_without_it(walkers_per_block, int64_on_growth,
-                                                                            monkeypatch):
+                                                                            routed, monkeypatch):
     """Refits regrow some trees (and make room for more nodes, once switching the table to int64);
     predictions with a memo equal those without, and only the regrown trees are walked again. Each
     way of asking (an expanded view, every group its own queries, groups sharing rows) has a memo."""
     if walkers_per_block is not None:  # subset walks over several blocks
         monkeypatch.setattr(hard, "_WALKERS_PER_BLOCK", walkers_per_block)
+    if routed:  # subsets of trees routed as bit sets
+        monkeypatch.setattr(hard, "_MIN_ROUTED_QUERIES", 1)
     generator = torch.Generator().manual_seed(21)
     config = HardForestConfig()
     groups, total, num_classes = 4, 260, 3
@@ -718,6 +723,47 @@ def test_a_memo_walks_only_the_trees_regrown_since_and_answers_as_without_it(wal
         assert torch.equal(forest.predict(changed_queries, rows=changed_rows, memo=memos[2]),
                            forest.predict(changed_queries, rows=changed_rows))
         assert walked == [None, None]
+
+
+@pytest.mark.parametrize("words_per_block", [1, 16])
+def test_queries_routed_as_bit_sets_reach_the_leaves_the_walk_reaches(words_per_block, monkeypatch):
+    """Threshold and equality tests, every group its own queries or groups sharing rows, 150
+    queries (3 words, the last one short), all trees or a subset in any order, trees of more than
+    256 leaves (two bytes of code): the routed leaves are the walked ones."""
+    monkeypatch.setattr(routing, "WORDS_PER_BLOCK", words_per_block)
+    generator = torch.Generator().manual_seed(23)
+    inputs, targets = random_problem(generator, groups=3, samples=200, num_values=6, noise=0.4)
+    forest = fit_forest(HardForestConfig.texplore_code(num_trees=4), inputs, targets, 3)
+    # One tree grown to purity on 1500 random labels of 2 inputs with 40 values each: ~1000 leaves.
+    many_inputs = torch.randint(0, 40, (1, 1500, 2), generator=generator).float()
+    many_leaves = fit_forest(HardForestConfig(num_trees=1, split_dropout=0.0), many_inputs,
+                             torch.randint(0, 3, (1, 1500), generator=generator), 3, torch.ones(1, 1, 1500, dtype=torch.bool))
+    asked = [
+        (forest, torch.randint(-1, 7, (3, 150, 4), generator=generator).float(), torch.arange(3), None),
+        (forest, torch.randint(-1, 7, (2, 150, 4), generator=generator).float(), torch.tensor([1, 0, 1]), None),
+        (forest, torch.randint(-1, 7, (3, 150, 4), generator=generator).float(), torch.arange(3), torch.tensor([11, 0, 5, 7])),
+        (many_leaves, torch.randint(-1, 41, (1, 150, 2), generator=generator).float(), torch.zeros(1, dtype=torch.int64), None),
+    ]
+    for model, queries, rows, trees in asked:
+        flat = model._flat_forest("test")
+        monkeypatch.setattr(hard, "_MIN_ROUTED_QUERIES", 10**9)
+        walked = torch.cat(model._leaf_blocks(flat, queries, rows, trees), dim=1)
+        monkeypatch.setattr(hard, "_MIN_ROUTED_QUERIES", 1)
+        routed_blocks = model._leaf_blocks(flat, queries, rows, trees)
+        assert len(routed_blocks) == -(-3 // words_per_block)
+        assert torch.equal(torch.cat(routed_blocks, dim=1), walked)
+    assert many_leaves._flat.routing_plan().bits > 8
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 12), st.integers(1, 3), st.integers(0, 200), st.integers(0, 2**31))
+def test_codes_of_planes_reads_each_querys_code_from_the_bit_planes(bits, trees, queries, seed):
+    codes = torch.randint(0, 2**bits, (trees, queries), generator=torch.Generator().manual_seed(seed))
+    planes = routing.pack_bits(((codes.unsqueeze(1) >> torch.arange(bits).view(1, bits, 1)) & 1).bool())
+    read = routing.codes_of_planes(planes)
+    assert read.dtype == (torch.uint8 if bits <= 8 else torch.int32)
+    assert read.shape == (trees, 64 * -(-queries // 64))
+    assert torch.equal(read[:, :queries].long(), codes) and not read[:, queries:].any()
 
 
 def test_a_memo_works_with_loaded_trees_of_another_forest_size():

@@ -28,9 +28,10 @@ same trees as fitting each alone.
 The fitted forest is flat tensors [G, m, M] (M >= the most nodes of any tree): the split input, the
 threshold value, the test kind, the child ids and the leaf class distribution [G, m, M, K]. For
 prediction they are mirrored in a `FlatForest`: one node table of all trees, walked deepest trees
-first by a fixed number of branch-free gather steps (a leaf's children are itself). A refit rewrites
-the table rows of the trees it regrew; M grows with room to spare, so a new layout, which rebuilds
-the table, is rare.
+first by a fixed number of branch-free gather steps (a leaf's children are itself); from a few
+hundred queries on, the queries are routed through it as bit sets instead (`routing`). A refit
+rewrites the table rows of the trees it regrew; M grows with room to spare, so a new layout, which
+rebuilds the table, is rare.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from dataclasses import dataclass, field, fields, replace
 import torch
 from torch import Tensor
 
+from vanir_torch.model import routing
 from vanir_torch.model.base import Forest, QueryMemo
 from vanir_torch.model.random_streams import float_bits, shift_right_logical, splitmix64
 
@@ -59,6 +61,10 @@ _INT32_LIMIT = 2**31
 _SLOT_BLOCK = 65536
 # `predict` walks this many (tree, query) walkers at a time (their int32 arrays: 4 MB each).
 _WALKERS_PER_BLOCK = 2**20
+# From this many queries per row, `predict` routes the queries as bit sets (`routing`) instead of
+# walking them: at B = 30 the walk takes 16 ms for 256 queries, the routing 8 ms (plus 13 ms to
+# plan, once per refit; Light World, 1000 experiences).
+_MIN_ROUTED_QUERIES = 256
 # Numbers for grown trees, unique across forests: a tree keeps its number until it is regrown.
 _TREE_VERSIONS = itertools.count(1)
 _LN2 = math.log(2.0)
@@ -226,6 +232,7 @@ class FlatForest:
     tree_position: Tensor
     position_depth: Tensor
     active_trees: list[int]
+    _routing_plan: routing.RoutingPlan | None = field(default=None, repr=False)  # every tree's, built on first use
 
     @classmethod
     def of(cls, trees: HardTrees) -> "FlatForest":
@@ -279,6 +286,16 @@ class FlatForest:
         self.root = (4 * num_nodes * order).to(self.table.dtype)
         self.position_depth = tree_depth.index_select(0, order)
         self.active_trees = _deeper_than_each_step(self.position_depth)
+        self._routing_plan = None
+
+    def routing_plan(self, trees: Tensor | None = None) -> routing.RoutingPlan:
+        """The bit-set routing plan of trees [P] (ids g * m + t; None: all, in id order, kept
+        until the next update)."""
+        if trees is not None:
+            return routing.RoutingPlan.of(self.table, self.root.index_select(0, self.tree_position.index_select(0, trees)))
+        if self._routing_plan is None:
+            self._routing_plan = routing.RoutingPlan.of(self.table, self.root.index_select(0, self.tree_position))
+        return self._routing_plan
 
     def _set_tests(self, test_key: Tensor) -> None:
         """Number the tests with keys test_key [U] 0 .. U-1 (the unpacked fields follow)."""
@@ -1149,6 +1166,11 @@ class HardForest(Forest):
         queries = inputs.shape[1]
         # Outcome of every distinct test for every query: [R, Q, U]; "right" is True.
         outcome = flat.test_outcomes(inputs)
+        if queries >= _MIN_ROUTED_QUERIES and routing.LITTLE_ENDIAN:
+            groups, trees_per_group, _ = self.trees.split_input.shape
+            tree_ids = torch.arange(groups * trees_per_group, device=self.device) if trees is None else trees
+            outcome_row = rows.index_select(0, tree_ids // trees_per_group) * outcome.shape[2]
+            return routing.leaf_slot_blocks(flat.routing_plan(trees), routing.pack_outcomes(outcome), outcome_row, queries)
         root, tree_row, active_trees = flat.root, rows.index_select(0, flat.tree_group), flat.active_trees
         if trees is None:
             position_of_tree = flat.tree_position

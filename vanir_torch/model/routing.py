@@ -1,0 +1,218 @@
+"""Many queries through many trees at once, as bit sets: the hard forest's leaves for a large batch.
+
+The walk of `FlatForest.walk` moves each (tree, query) walker one node per gather step. Here the
+queries at a node are a bit set, 64 queries to an int64 word, and each level of every tree is
+routed by a few word-wise operations: a split's right child gets `queries & outcome(test)`, its
+left child the rest. A node costs W = ceil(Q / 64) words however many queries reach it, so one
+word operation does the work of up to 64 walker steps.
+
+Every leaf has a code, and the queries reaching it are added into the bit planes of its tree's
+code (one W-word addition per set bit; a tree's leaves share no query, so the additions never
+carry). Each tree's planes are then turned into one code per query by an 8 x 8 bit-matrix
+transpose per 64-bit word, and the codes into leaf slots. Leaves take the codes with the fewest
+set bits first: that makes the additions, the largest cost, ~1.8 rows per leaf instead of ~3.5.
+
+The node table is `FlatForest`'s: node a = 4 * slot holds `[test, left, right, 0]`, the children
+as addresses; a leaf's children are itself. Query bits are packed in memory order (query q is bit
+q % 8 of byte q // 8), so the word-wise ANDs and additions do not depend on byte order; the
+transpose reads a word's bytes as its value's bytes in little-endian order (`LITTLE_ENDIAN`).
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+# The transpose in `_codes_of_planes` reads memory byte j of an int64 as its bits 8j .. 8j + 7.
+LITTLE_ENDIAN = sys.byteorder == "little"
+# Queries are routed 64 * WORDS_PER_BLOCK at a time, so that a block's bit sets stay in cache
+# (16: 106 ms for 5000 queries at B = 30, against 193 ms in one block and 164 ms in blocks of 4).
+WORDS_PER_BLOCK = 16
+_BYTE_BITS = torch.arange(8, dtype=torch.uint8)
+
+
+@dataclass
+class Level:
+    """One depth of a `RoutingPlan`: its split nodes (the frontier) and what their children do.
+
+    tree [n]: each split's tree (an index into the plan's trees); test [n]: its test number.
+    The children are numbered left children first, then right: child i < n is split i's left.
+    leaf_child [l], leaf_plane [l]: the children that are leaves, once per set bit of their code,
+    and the plane (tree * bits + bit) each adds its queries to. next_split [n']: the children that
+    are splits, in the next level's order.
+    """
+
+    tree: Tensor
+    test: Tensor
+    leaf_child: Tensor
+    leaf_plane: Tensor
+    next_split: Tensor
+
+
+@dataclass
+class RoutingPlan:
+    """How P trees' queries are routed level by level, and how codes map back to leaf slots.
+
+    levels: one per depth that has splits. bits: code bits (planes per tree). code_slot
+    [P * 2**bits]: the leaf slot (table slot) of code c of tree p at p * 2**bits + c (0 where no
+    leaf has the code). widest, most_leaf_rows: the most children, and leaf rows, of any level
+    (the sizes of the routing's working rows).
+    """
+
+    levels: list[Level]
+    bits: int
+    code_slot: Tensor
+    widest: int
+    most_leaf_rows: int
+
+    @classmethod
+    def of(cls, table: Tensor, roots: Tensor) -> "RoutingPlan":
+        """The plan for the trees whose roots are at addresses roots [P] of the node table."""
+        device = roots.device
+        num_trees = roots.numel()
+        address, tree = roots.long(), torch.arange(num_trees, device=device)
+        is_split = _is_split(table, address)
+        splits = []  # per level: (tree, test, index of the leaves among the children, next splits)
+        leaf_tree, leaf_address = [tree[~is_split]], [address[~is_split]]
+        address, tree = address[is_split], tree[is_split]
+        while address.numel() > 0:
+            test = table.index_select(0, address).long()
+            child = torch.cat([table.index_select(0, address + 1), table.index_select(0, address + 2)]).long()
+            child_tree = torch.cat([tree, tree])
+            child_is_split = _is_split(table, child)
+            leaves, next_split = (~child_is_split).nonzero().squeeze(1), child_is_split.nonzero().squeeze(1)
+            splits.append((tree, test, leaves, next_split))
+            leaf_tree.append(child_tree.index_select(0, leaves))
+            leaf_address.append(child.index_select(0, leaves))
+            address, tree = child.index_select(0, next_split), child_tree.index_select(0, next_split)
+
+        # Each tree's leaves, in the order found, take the codes of fewest set bits first.
+        leaf_tree, leaf_address = torch.cat(leaf_tree), torch.cat(leaf_address)
+        leaves_per_tree = torch.bincount(leaf_tree, minlength=num_trees)
+        bits = max(1, (int(leaves_per_tree.max()) - 1).bit_length())
+        order = torch.sort(leaf_tree, stable=True).indices
+        first_leaf = torch.cumsum(leaves_per_tree, dim=0) - leaves_per_tree
+        rank = torch.empty_like(leaf_tree)
+        rank[order] = torch.arange(leaf_tree.numel(), device=device) - first_leaf.index_select(0, leaf_tree[order])
+        code = _codes_by_set_bits(bits, device).index_select(0, rank)
+        code_slot = torch.zeros(num_trees << bits, dtype=table.dtype, device=device)
+        code_slot[(leaf_tree << bits) + code] = (leaf_address >> 2).to(table.dtype)
+
+        # The leaves were found roots first, then level by level: each level's codes follow.
+        levels, bit = [], 1 << torch.arange(bits, device=device)
+        done = leaf_tree.numel() - sum(leaves.numel() for _, _, leaves, _ in splits)
+        for tree, test, leaves, next_split in splits:
+            level_code = code[done : done + leaves.numel()]
+            done += leaves.numel()
+            leaf, set_bit = ((level_code.unsqueeze(1) & bit) != 0).nonzero(as_tuple=True)
+            child = leaves.index_select(0, leaf)
+            child_tree = torch.cat([tree, tree]).index_select(0, child)
+            levels.append(Level(tree, test, child, child_tree * bits + set_bit, next_split))
+        widest = max((2 * level.tree.numel() for level in levels), default=0)
+        most_leaf_rows = max((level.leaf_child.numel() for level in levels), default=0)
+        return cls(levels, bits, code_slot, widest, most_leaf_rows)
+
+    @property
+    def num_trees(self) -> int:
+        return self.code_slot.numel() >> self.bits
+
+
+def _is_split(table: Tensor, address: Tensor) -> Tensor:
+    """Whether the nodes at `address` are splits (a leaf's left child is itself)."""
+    return table.index_select(0, address + 1).long() != address
+
+
+def _codes_by_set_bits(bits: int, device: torch.device) -> Tensor:
+    """All codes of `bits` bits, fewest set bits first (ties in value order)."""
+    code = torch.arange(1 << bits, device=device)
+    set_bits = ((code.unsqueeze(1) >> torch.arange(bits, device=device)) & 1).sum(dim=1)
+    return code.index_select(0, torch.sort(set_bits, stable=True).indices)
+
+
+def pack_bits(mask: Tensor) -> Tensor:
+    """mask [..., n] bool -> [..., ceil(n / 64)] int64 words, element i at bit i % 8 of byte i // 8."""
+    words = -(-mask.shape[-1] // 64)
+    if words == 0:  # (a byte view of nothing has no strides to check)
+        return torch.zeros(*mask.shape[:-1], 0, dtype=torch.int64, device=mask.device)
+    padded = torch.nn.functional.pad(mask, (0, 64 * words - mask.shape[-1]))
+    bytes_ = padded.view(*mask.shape[:-1], 8 * words, 8).to(torch.uint8).bitwise_left_shift_(_BYTE_BITS.to(mask.device))
+    return bytes_.sum(dim=-1, dtype=torch.uint8).view(torch.int64)
+
+
+def route(plan: RoutingPlan, outcome: Tensor, outcome_row: Tensor, num_queries: int) -> Tensor:
+    """Every tree's leaf code for every query: outcome [R * U, W] int64 (the packed outcomes of
+    the U tests, row r * U + u: test u on the queries of row r), outcome_row [P] (the r * U each
+    tree reads) -> planes [P, bits, W] int64 (bit q of tree p's plane j: bit j of q's code)."""
+    words, device = outcome.shape[1], outcome.device
+    planes = torch.zeros(plan.num_trees * plan.bits, words, dtype=torch.int64, device=device)
+    if plan.levels:
+        # The working rows are allocated once: a fresh tensor this size costs more than the
+        # operation that fills it (the allocator maps new pages each time).
+        children = torch.empty(plan.widest, words, dtype=torch.int64, device=device)
+        frontier = torch.empty(plan.widest // 2, words, dtype=torch.int64, device=device)
+        leaf_rows = torch.empty(plan.most_leaf_rows, words, dtype=torch.int64, device=device)
+        queries = pack_bits(torch.ones(num_queries, dtype=torch.bool, device=device)).expand(plan.levels[0].tree.numel(), words)
+        for level in plan.levels:
+            splits = level.tree.numel()
+            left, right = children[:splits], children[splits : 2 * splits]
+            torch.index_select(outcome, 0, outcome_row.index_select(0, level.tree).add_(level.test), out=right)
+            right.bitwise_and_(queries)
+            torch.bitwise_xor(queries, right, out=left)
+            level_children = children[: 2 * splits]
+            added = leaf_rows[: level.leaf_child.numel()]
+            torch.index_select(level_children, 0, level.leaf_child, out=added)
+            planes.index_put_((level.leaf_plane,), added, accumulate=True)
+            queries = torch.index_select(level_children, 0, level.next_split, out=frontier[: level.next_split.numel()])
+    return planes.view(plan.num_trees, plan.bits, words)
+
+
+# An 8 x 8 bit matrix in an int64 (row j = byte j, column i = bit i) transposed by three
+# delta swaps (Warren, "Hacker's Delight", 7-3): each swaps the off-diagonal 2x2, 4x4 blocks.
+_TRANSPOSE_STEPS = ((7, 0x00AA00AA00AA00AA), (14, 0x0000CCCC0000CCCC), (28, 0x00000000F0F0F0F0))
+
+
+def codes_of_planes(planes: Tensor) -> Tensor:
+    """planes [P, bits, W] int64 -> codes [P, 64 * W] (uint8 for bits <= 8, else int32): bit j of
+    codes[p, q] is bit q of planes[p, j]."""
+    trees, bits, words = planes.shape
+    lanes = -(-bits // 8)  # 8 planes per transposed byte
+    if words == 0:
+        return torch.zeros(trees, 0, dtype=torch.uint8 if lanes == 1 else torch.int32, device=planes.device)
+    planes = torch.nn.functional.pad(planes, (0, 0, 0, 8 * lanes - bits))
+    # bytes [P, lanes, 8 planes, 8W] -> [P, lanes, 8W, 8 planes]: the 8 planes' bytes of 8 queries as one word.
+    words_of_bytes = planes.view(torch.uint8).view(trees, lanes, 8, 8 * words).transpose(2, 3).contiguous()
+    matrix = words_of_bytes.view(torch.int64)  # [P, lanes, 8W, 1]
+    swap = torch.empty_like(matrix)
+    for shift, mask in _TRANSPOSE_STEPS:  # in place: see `route`
+        torch.bitwise_right_shift(matrix, shift, out=swap)
+        swap.bitwise_xor_(matrix).bitwise_and_(mask)
+        matrix.bitwise_xor_(swap)
+        matrix.bitwise_xor_(swap.bitwise_left_shift_(shift))
+    codes = matrix.view(torch.uint8).view(trees, lanes, 64 * words)
+    if lanes == 1:
+        return codes[:, 0]
+    lane_shift = 8 * torch.arange(lanes, dtype=torch.int32, device=planes.device)
+    return (codes.int() << lane_shift.view(1, lanes, 1)).sum(dim=1, dtype=torch.int32)
+
+
+def pack_outcomes(outcome: Tensor) -> Tensor:
+    """Test outcomes [R, Q, U] bool -> the packed rows [R * U, W] int64 `route` reads."""
+    rows, _, num_tests = outcome.shape
+    return pack_bits(outcome.transpose(1, 2)).view(rows * num_tests, -1)
+
+
+def leaf_slot_blocks(plan: RoutingPlan, outcome: Tensor, outcome_row: Tensor, num_queries: int) -> list[Tensor]:
+    """Every tree's leaf slot for every query, `route`'s arguments: a list of slots [P, q] (the
+    table's dtype) for consecutive blocks of WORDS_PER_BLOCK * 64 queries."""
+    blocks = []
+    for word in range(0, max(outcome.shape[1], 1), WORDS_PER_BLOCK):  # one empty block when there are no queries
+        queries = min(64 * WORDS_PER_BLOCK, num_queries - 64 * word)
+        block = outcome[:, word : word + WORDS_PER_BLOCK].contiguous()
+        codes = codes_of_planes(route(plan, block, outcome_row, queries))[:, :queries]
+        tree_offset = torch.arange(plan.num_trees, dtype=torch.int32, device=codes.device).unsqueeze(1) << plan.bits
+        index = torch.add(codes, tree_offset)  # int32
+        blocks.append(plan.code_slot.index_select(0, index.view(-1)).view(plan.num_trees, queries))
+    return blocks
