@@ -36,6 +36,21 @@ class _Pairs:
     probability: Tensor  # [P] float64
 
 
+@dataclass
+class _ChunkPairs:
+    """The pairs of one chunk of the sample (queries counted from the chunk's start): the joint
+    pairs' queries, change ids [P, F] and probabilities; the marginal pairs' queries, features,
+    change ids and probabilities."""
+
+    joint_query: Tensor
+    joint_change_id: Tensor
+    joint_probability: Tensor
+    marginal_query: Tensor
+    marginal_feature: Tensor
+    marginal_change_id: Tensor
+    marginal_probability: Tensor
+
+
 class AccuracyProbe:
     """A fixed sample of state-actions with their exact next-state distributions, to score models.
 
@@ -60,6 +75,8 @@ class AccuracyProbe:
         self._joint_pairs(outcomes, probs, mask)
         self._marginal_pairs(outcomes, probs, mask)
         self._change_table()
+        self._chunks = [self._chunk_pairs(start, min(start + chunk_size, num_samples))
+                        for start in range(0, num_samples, chunk_size)]
 
     @property
     def num_samples(self) -> int:
@@ -104,6 +121,20 @@ class AccuracyProbe:
         self.joint_change_id = inverse[:joint_size].view(-1, num_features)
         self.marginal_change_id = inverse[joint_size:]
 
+    def _chunk_pairs(self, start: int, stop: int) -> _ChunkPairs:
+        """The pairs whose queries are in [start, stop), found once: every call asks the same chunks."""
+        joint = ((self.joint.query >= start) & (self.joint.query < stop)).nonzero().squeeze(1)
+        marginal = ((self.marginal.query >= start) & (self.marginal.query < stop)).nonzero().squeeze(1)
+        return _ChunkPairs(
+            joint_query=self.joint.query[joint] - start,
+            joint_change_id=self.joint_change_id[joint],
+            joint_probability=self.joint.probability[joint],
+            marginal_query=self.marginal.query[marginal] - start,
+            marginal_feature=self.marginal_feature[marginal],
+            marginal_change_id=self.marginal_change_id[marginal],
+            marginal_probability=self.marginal.probability[marginal],
+        )
+
     def _class_ids(self, prediction: FactoredPrediction) -> Tensor:
         """Each distinct (feature, change)'s class in every trial's vocabulary, [B, V] (-1: absent)."""
         vocabulary = prediction.change_values[:, self.change_feature]  # [B, V, K]
@@ -115,49 +146,48 @@ class AccuracyProbe:
         batch = model.num_trials
         joint_error = torch.zeros(batch, dtype=torch.float64, device=self.states.device)
         feature_error = torch.zeros_like(joint_error)
-        for start, memo in zip(range(0, self.num_samples, self.chunk_size), self._memos):
+        for start, memo, pairs in zip(range(0, self.num_samples, self.chunk_size), self._memos, self._chunks):
             stop = min(start + self.chunk_size, self.num_samples)
             states = self.states[start:stop].expand(batch, -1, -1)
             prediction = model.predict_mean(states, self.actions[start:stop].expand(batch, -1), memo=memo)
             class_ids = self._class_ids(prediction)
-            joint_error += self._joint_error(prediction.mean(), class_ids, start, stop).sum(dim=1)
-            feature_error += self._feature_error(prediction.mean(), class_ids, start, stop).sum(dim=1)
+            mean = prediction.mean().contiguous()  # once: each error gathers from it as flat rows
+            joint_error += self._joint_error(mean, class_ids, pairs).sum(dim=1)
+            feature_error += self._feature_error(mean, class_ids, pairs).sum(dim=1)
         num_features = self.states.shape[1]
         return {
             "joint": (1.0 - joint_error / self.num_samples).float(),
             "per_feature": (1.0 - feature_error / (self.num_samples * num_features)).float(),
         }
 
-    def _joint_error(self, mean: Tensor, class_ids: Tensor, start: int, stop: int) -> Tensor:
-        """TV distance of each query's predicted joint distribution, [B, stop - start]: mean
-        [B, stop - start, F, K] (the chunk's forest predictions), class_ids [B, V] (`_class_ids`)."""
-        in_chunk = (self.joint.query >= start) & (self.joint.query < stop)
-        query = self.joint.query[in_chunk] - start
-        classes = class_ids[:, self.joint_change_id[in_chunk]]  # [B, P, F]
+    def _joint_error(self, mean: Tensor, class_ids: Tensor, pairs: _ChunkPairs) -> Tensor:
+        """TV distance of each query's predicted joint distribution, [B, Q]: mean [B, Q, F, K]
+        (the chunk's forest predictions), class_ids [B, V] (`_class_ids`), the chunk's pairs."""
+        classes = class_ids[:, pairs.joint_change_id]  # [B, P, F]
         features = torch.arange(mean.shape[2], device=mean.device)
-        predicted = _probability_of(mean, query[:, None], features, classes).double().prod(dim=2)  # [B, P]
-        return _total_variation(predicted, self.joint.probability[in_chunk], query, stop - start)
+        predicted = _probability_of(mean, pairs.joint_query[:, None], features, classes).double().prod(dim=2)  # [B, P]
+        return _total_variation(predicted, pairs.joint_probability, pairs.joint_query, mean.shape[1])
 
-    def _feature_error(self, mean: Tensor, class_ids: Tensor, start: int, stop: int) -> Tensor:
-        """Sum over features of each query's per-feature TV distance, [B, stop - start] (arguments
-        as in `_joint_error`)."""
-        in_chunk = (self.marginal.query >= start) & (self.marginal.query < stop)
-        query = self.marginal.query[in_chunk] - start
-        feature = self.marginal_feature[in_chunk]
-        classes = class_ids[:, self.marginal_change_id[in_chunk]]  # [B, P]
-        predicted = _probability_of(mean, query, feature, classes).double()  # [B, P]
+    def _feature_error(self, mean: Tensor, class_ids: Tensor, pairs: _ChunkPairs) -> Tensor:
+        """Sum over features of each query's per-feature TV distance, [B, Q] (arguments as in
+        `_joint_error`)."""
+        classes = class_ids[:, pairs.marginal_change_id]  # [B, P]
+        predicted = _probability_of(mean, pairs.marginal_query, pairs.marginal_feature, classes).double()  # [B, P]
         # Each (query, feature) row is its own distribution; there are F rows per query.
-        num_features = self.states.shape[1]
-        row = query * num_features + feature
-        per_row = _total_variation(predicted, self.marginal.probability[in_chunk], row, (stop - start) * num_features)
-        return per_row.reshape(-1, stop - start, num_features).sum(dim=2)
+        queries, num_features = mean.shape[1], mean.shape[2]
+        row = pairs.marginal_query * num_features + pairs.marginal_feature
+        per_row = _total_variation(predicted, pairs.marginal_probability, row, queries * num_features)
+        return per_row.reshape(-1, queries, num_features).sum(dim=2)
 
 
 def _probability_of(mean: Tensor, query: Tensor, feature: Tensor, classes: Tensor) -> Tensor:
     """mean[b, query, feature, class] for each class id in classes [B, ...] (query and feature
     broadcast to its trailing shape), 0 where the class is -1 (a change the model never saw)."""
-    trial = torch.arange(mean.shape[0], device=mean.device).view(-1, *[1] * (classes.dim() - 1))
-    picked = mean[trial, query, feature, classes.clamp_min(0)]
+    batch, queries, num_features, num_classes = mean.shape
+    # One gather from each trial's contiguous [Q * F * K] (advanced indexing is ~5x slower).
+    offset = (query * num_features + feature) * num_classes
+    index = (offset + classes.clamp_min(0)).reshape(batch, -1)
+    picked = torch.gather(mean.reshape(batch, -1), 1, index).view(classes.shape)
     return torch.where(classes >= 0, picked, torch.zeros_like(picked))
 
 

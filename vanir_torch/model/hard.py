@@ -232,7 +232,9 @@ class FlatForest:
     tree_position: Tensor
     position_depth: Tensor
     active_trees: list[int]
-    _routing_plan: routing.RoutingPlan | None = field(default=None, repr=False)  # every tree's, built on first use
+    # Routing plans, built on first use until the next update: every tree's, and the last subset's.
+    _routing_plan: routing.RoutingPlan | None = field(default=None, repr=False)
+    _subset_plan: tuple[Tensor, routing.RoutingPlan] | None = field(default=None, repr=False)
 
     @classmethod
     def of(cls, trees: HardTrees) -> "FlatForest":
@@ -286,13 +288,16 @@ class FlatForest:
         self.root = (4 * num_nodes * order).to(self.table.dtype)
         self.position_depth = tree_depth.index_select(0, order)
         self.active_trees = _deeper_than_each_step(self.position_depth)
-        self._routing_plan = None
+        self._routing_plan = self._subset_plan = None
 
     def routing_plan(self, trees: Tensor | None = None) -> routing.RoutingPlan:
-        """The bit-set routing plan of trees [P] (ids g * m + t; None: all, in id order, kept
-        until the next update)."""
+        """The bit-set routing plan of trees [P] (ids g * m + t; None: all, in id order). The last
+        one of each kind is kept until the next update (a probe asks chunk after chunk)."""
         if trees is not None:
-            return routing.RoutingPlan.of(self.table, self.root.index_select(0, self.tree_position.index_select(0, trees)))
+            if self._subset_plan is None or not torch.equal(self._subset_plan[0], trees):
+                roots = self.root.index_select(0, self.tree_position.index_select(0, trees))
+                self._subset_plan = (trees.clone(), routing.RoutingPlan.of(self.table, roots))
+            return self._subset_plan[1]
         if self._routing_plan is None:
             self._routing_plan = routing.RoutingPlan.of(self.table, self.root.index_select(0, self.tree_position))
         return self._routing_plan
@@ -1132,7 +1137,7 @@ class HardForest(Forest):
             # "sum", then a division: twice as fast as mode="mean" on CPU (torch 2.13, B = 30).
             mean = torch.nn.functional.embedding_bag(bags, flat.distribution, mode="sum").div_(trees_per_group)
             means.append(mean.view(groups, -1, flat.distribution.shape[1]))
-        return torch.cat(means, dim=1)
+        return means[0] if len(means) == 1 else torch.cat(means, dim=1)
 
     def _flat_forest(self, caller: str) -> FlatForest:
         """The prediction table of the fitted trees (built on first use); `caller` names the
