@@ -1131,13 +1131,18 @@ class HardForest(Forest):
         the batch)."""
         flat = self._flat_forest("predict_mean")
         groups, trees_per_group, _ = self.trees.split_input.shape
-        means = []
-        for leaf in self._leaves(flat, inputs, rows, memo):  # leaf [G * m, q]
-            bags = leaf.view(groups, trees_per_group, -1).transpose(1, 2).reshape(-1, trees_per_group)
-            # "sum", then a division: twice as fast as mode="mean" on CPU (torch 2.13, B = 30).
-            mean = torch.nn.functional.embedding_bag(bags, flat.distribution, mode="sum").div_(trees_per_group)
-            means.append(mean.view(groups, -1, flat.distribution.shape[1]))
-        return means[0] if len(means) == 1 else torch.cat(means, dim=1)
+        leaves = self._leaves(flat, inputs, rows, memo)  # blocks [G * m, q]
+        # The blocks' leaves are gathered into one bag per (group, query), then summed at once
+        # (one output, no concatenation of per-block means).
+        bags = torch.empty(groups, sum(leaf.shape[1] for leaf in leaves), trees_per_group, dtype=leaves[0].dtype,
+                           device=self.device)
+        start = 0
+        for leaf in leaves:
+            bags[:, start : start + leaf.shape[1]] = leaf.view(groups, trees_per_group, -1).transpose(1, 2)
+            start += leaf.shape[1]
+        # "sum", then a division: twice as fast as mode="mean" on CPU (torch 2.13, B = 30).
+        mean = torch.nn.functional.embedding_bag(bags.view(-1, trees_per_group), flat.distribution, mode="sum")
+        return mean.div_(trees_per_group).view(groups, -1, flat.distribution.shape[1])
 
     def _flat_forest(self, caller: str) -> FlatForest:
         """The prediction table of the fitted trees (built on first use); `caller` names the
