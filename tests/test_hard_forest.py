@@ -738,10 +738,14 @@ def test_queries_routed_as_bit_sets_reach_the_leaves_the_walk_reaches(words_per_
     many_inputs = torch.randint(0, 40, (1, 1500, 2), generator=generator).float()
     many_leaves = fit_forest(HardForestConfig(num_trees=1, split_dropout=0.0), many_inputs,
                              torch.randint(0, 3, (1, 1500), generator=generator), 3, torch.ones(1, 1, 1500, dtype=torch.bool))
+    queries = torch.randint(-1, 7, (3, 150, 4), generator=generator).float()
+    subset, other_subset = torch.tensor([11, 0, 5, 7]), torch.tensor([3, 4])
     asked = [
-        (forest, torch.randint(-1, 7, (3, 150, 4), generator=generator).float(), torch.arange(3), None),
+        (forest, queries, torch.arange(3), None),
         (forest, torch.randint(-1, 7, (2, 150, 4), generator=generator).float(), torch.tensor([1, 0, 1]), None),
-        (forest, torch.randint(-1, 7, (3, 150, 4), generator=generator).float(), torch.arange(3), torch.tensor([11, 0, 5, 7])),
+        (forest, queries, torch.arange(3), subset),
+        (forest, queries, torch.arange(3), other_subset),  # the kept plan is the last subset's only
+        (forest, queries, torch.arange(3), subset),
         (many_leaves, torch.randint(-1, 41, (1, 150, 2), generator=generator).float(), torch.zeros(1, dtype=torch.int64), None),
     ]
     for model, queries, rows, trees in asked:
@@ -753,6 +757,48 @@ def test_queries_routed_as_bit_sets_reach_the_leaves_the_walk_reaches(words_per_
         assert len(routed_blocks) == -(-3 // words_per_block)
         assert torch.equal(torch.cat(routed_blocks, dim=1), walked)
     assert many_leaves._flat.routing_plan().bits > 8
+
+
+def chain_forest(num_leaves):
+    """One tree that tests input 0 <= k + 0.5 for k = 0 .. n - 2, going right each time it fails:
+    split k is node 2k, its left child the leaf 2k + 1, and the last right child the leaf 2(n - 1)."""
+    splits = num_leaves - 1
+    num_nodes = 2 * splits + 1
+    node = torch.arange(num_nodes)
+    is_split = (node % 2 == 0) & (node < 2 * splits)
+    state = {
+        "split_input": torch.where(is_split, 0, -1).view(1, 1, -1),
+        "threshold": torch.where(is_split, node / 2 + 0.5, math.inf).float().view(1, 1, -1),
+        "is_equality": torch.zeros(1, 1, num_nodes, dtype=torch.bool),
+        "left": torch.where(is_split, node + 1, node).view(1, 1, -1),
+        "right": torch.where(is_split, node + 2, node).view(1, 1, -1),
+        "distribution": torch.ones(1, 1, num_nodes, 1),
+        "tree_depth": torch.tensor([[splits]]),
+        "depth": torch.tensor(splits),
+    }
+    forest = HardForest(HardForestConfig(num_trees=1))
+    forest.load_state_dict(state)
+    return forest
+
+
+@pytest.mark.parametrize("num_leaves", [1, 2, 3, 5, 9, 256, 257])
+def test_routing_a_chain_of_splits_reaches_each_querys_leaf(num_leaves, monkeypatch):
+    """Hand-made trees of 2^k and 2^k + 1 leaves (one more code bit; 257: a second byte): query x
+    reaches leaf 2x + 1 for 0 <= x < n - 1 (leaf 1 below 0) and the last leaf 2(n - 1) after. 300 queries are routed by
+    default (>= 256 per row), 255 walked."""
+    forest = chain_forest(num_leaves)
+    routed_calls = []
+    leaf_slot_blocks = routing.leaf_slot_blocks
+    monkeypatch.setattr(routing, "leaf_slot_blocks", lambda *args: routed_calls.append(1) or leaf_slot_blocks(*args))
+    value = torch.arange(-2, 298)
+    reached = value.clamp_min(0)  # the split that x fails first (below 0: the first)
+    expected = torch.where(reached < num_leaves - 1, 2 * reached + 1, 2 * (num_leaves - 1))
+    flat = forest._flat_forest("test")
+    leaves = torch.cat(forest._leaf_blocks(flat, value.float().view(1, -1, 1), torch.zeros(1, dtype=torch.int64)), dim=1)
+    assert routed_calls == [1] and torch.equal(leaves[0].long(), expected)
+    assert flat.routing_plan().bits == max(1, (num_leaves - 1).bit_length())
+    walked = torch.cat(forest._leaf_blocks(flat, value[:255].float().view(1, -1, 1), torch.zeros(1, dtype=torch.int64)), dim=1)
+    assert routed_calls == [1] and torch.equal(walked[0].long(), expected[:255])
 
 
 @settings(max_examples=40, deadline=None)

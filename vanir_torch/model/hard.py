@@ -62,8 +62,10 @@ _SLOT_BLOCK = 65536
 # `predict` walks this many (tree, query) walkers at a time (their int32 arrays: 4 MB each).
 _WALKERS_PER_BLOCK = 2**20
 # From this many queries per row, `predict` routes the queries as bit sets (`routing`) instead of
-# walking them: at B = 30 the walk takes 16 ms for 256 queries, the routing 8 ms (plus 13 ms to
-# plan, once per refit; Light World, 1000 experiences).
+# walking them. At B = 30 (Light World, 1000 experiences) the routing overtakes the walk at ~64
+# queries (3.7 against 4.4 ms) once planned, and is twice as fast at 256 (8 against 16 ms); the
+# plan (13 ms, built again after a refit) is shared by the calls until the next refit, and at
+# 512 queries routing wins even with a plan per call (14 + 13 against 40 ms).
 _MIN_ROUTED_QUERIES = 256
 # Numbers for grown trees, unique across forests: a tree keeps its number until it is regrown.
 _TREE_VERSIONS = itertools.count(1)
@@ -233,8 +235,8 @@ class FlatForest:
     position_depth: Tensor
     active_trees: list[int]
     # Routing plans, built on first use until the next update: every tree's, and the last subset's.
-    _routing_plan: routing.RoutingPlan | None = field(default=None, repr=False)
-    _subset_plan: tuple[Tensor, routing.RoutingPlan] | None = field(default=None, repr=False)
+    _routing_plan: routing.RoutingPlan | None = field(default=None, repr=False, compare=False)
+    _subset_plan: tuple[Tensor, routing.RoutingPlan] | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def of(cls, trees: HardTrees) -> "FlatForest":

@@ -26,12 +26,14 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-# The transpose in `_codes_of_planes` reads memory byte j of an int64 as its bits 8j .. 8j + 7.
+# The transpose in `codes_of_planes` reads memory byte j of an int64 as its bits 8j .. 8j + 7.
 LITTLE_ENDIAN = sys.byteorder == "little"
 # Queries are routed 64 * WORDS_PER_BLOCK at a time, so that a block's bit sets stay in cache
-# (16: 106 ms for 5000 queries at B = 30, against 193 ms in one block and 164 ms in blocks of 4).
+# at Light World sizes (16: 106 ms for 5000 queries at B = 30, against 193 ms in one block and
+# 164 ms in blocks of 4).
 WORDS_PER_BLOCK = 16
-_BYTE_BITS = torch.arange(8, dtype=torch.uint8)
+# Code indices p * 2**bits + code are int32 below this, int64 from it.
+_INT32_LIMIT = 2**31
 
 
 @dataclass
@@ -138,8 +140,9 @@ def pack_bits(mask: Tensor) -> Tensor:
     if words == 0:  # (a byte view of nothing has no strides to check)
         return torch.zeros(*mask.shape[:-1], 0, dtype=torch.int64, device=mask.device)
     padded = torch.nn.functional.pad(mask, (0, 64 * words - mask.shape[-1]))
-    bytes_ = padded.view(*mask.shape[:-1], 8 * words, 8).to(torch.uint8).bitwise_left_shift_(_BYTE_BITS.to(mask.device))
-    return bytes_.sum(dim=-1, dtype=torch.uint8).view(torch.int64)
+    bit = torch.arange(8, dtype=torch.uint8, device=mask.device)
+    bytes_ = padded.view(*mask.shape[:-1], 8 * words, 8).to(torch.uint8).bitwise_left_shift_(bit)
+    return bytes_.sum(dim=-1, dtype=torch.uint8).contiguous().view(torch.int64)
 
 
 def route(plan: RoutingPlan, outcome: Tensor, outcome_row: Tensor, num_queries: int) -> Tensor:
@@ -212,7 +215,8 @@ def leaf_slot_blocks(plan: RoutingPlan, outcome: Tensor, outcome_row: Tensor, nu
         queries = min(64 * WORDS_PER_BLOCK, num_queries - 64 * word)
         block = outcome[:, word : word + WORDS_PER_BLOCK].contiguous()
         codes = codes_of_planes(route(plan, block, outcome_row, queries))[:, :queries]
-        tree_offset = torch.arange(plan.num_trees, dtype=torch.int32, device=codes.device).unsqueeze(1) << plan.bits
-        index = torch.add(codes, tree_offset)  # int32
+        index_type = torch.int32 if plan.code_slot.numel() < _INT32_LIMIT else torch.int64
+        tree_offset = torch.arange(plan.num_trees, dtype=index_type, device=codes.device).unsqueeze(1) << plan.bits
+        index = torch.add(codes, tree_offset)
         blocks.append(plan.code_slot.index_select(0, index.view(-1)).view(plan.num_trees, queries))
     return blocks
