@@ -10,7 +10,8 @@ Every leaf has a code, and the queries reaching it are added into the bit planes
 code (one W-word addition per set bit; a tree's leaves share no query, so the additions never
 carry). Each tree's planes are then turned into one code per query by an 8 x 8 bit-matrix
 transpose per 64-bit word, and the codes into leaf slots. Leaves take the codes with the fewest
-set bits first: that makes the additions, the largest cost, ~1.8 rows per leaf instead of ~3.5.
+set bits first: that makes the additions, the largest cost, ~2.2 rows per leaf instead of ~3.5
+for its node id (Light World, B = 30).
 
 The node table is `FlatForest`'s: node a = 4 * slot holds `[test, left, right, 0]`, the children
 as addresses; a leaf's children are itself. Query bits are packed in memory order (query q is bit
