@@ -78,7 +78,7 @@ class RoutingPlan:
         num_trees = roots.numel()
         address, tree = roots.long(), torch.arange(num_trees, device=device)
         is_split = _is_split(table, address)
-        splits = []  # per level: (tree, test, index of the leaves among the children, next splits)
+        splits = []  # per level: (tree, test, children's trees, index of the leaves among the children, next splits)
         leaf_tree, leaf_address = [tree[~is_split]], [address[~is_split]]
         address, tree = address[is_split], tree[is_split]
         while address.numel() > 0:
@@ -87,7 +87,7 @@ class RoutingPlan:
             child_tree = torch.cat([tree, tree])
             child_is_split = _is_split(table, child)
             leaves, next_split = (~child_is_split).nonzero().squeeze(1), child_is_split.nonzero().squeeze(1)
-            splits.append((tree, test, leaves, next_split))
+            splits.append((tree, test, child_tree, leaves, next_split))
             leaf_tree.append(child_tree.index_select(0, leaves))
             leaf_address.append(child.index_select(0, leaves))
             address, tree = child.index_select(0, next_split), child_tree.index_select(0, next_split)
@@ -106,14 +106,13 @@ class RoutingPlan:
 
         # The leaves were found roots first, then level by level: each level's codes follow.
         levels, bit = [], 1 << torch.arange(bits, device=device)
-        done = leaf_tree.numel() - sum(leaves.numel() for _, _, leaves, _ in splits)
-        for tree, test, leaves, next_split in splits:
+        done = leaf_tree.numel() - sum(leaves.numel() for *_, leaves, _ in splits)
+        for tree, test, child_tree, leaves, next_split in splits:
             level_code = code[done : done + leaves.numel()]
             done += leaves.numel()
             leaf, set_bit = ((level_code.unsqueeze(1) & bit) != 0).nonzero(as_tuple=True)
             child = leaves.index_select(0, leaf)
-            child_tree = torch.cat([tree, tree]).index_select(0, child)
-            levels.append(Level(tree, test, child, child_tree * bits + set_bit, next_split))
+            levels.append(Level(tree, test, child, child_tree.index_select(0, child) * bits + set_bit, next_split))
         widest = max((2 * level.tree.numel() for level in levels), default=0)
         most_leaf_rows = max((level.leaf_child.numel() for level in levels), default=0)
         return cls(levels, bits, code_slot, widest, most_leaf_rows)
@@ -211,13 +210,13 @@ def pack_outcomes(outcome: Tensor) -> Tensor:
 def leaf_slot_blocks(plan: RoutingPlan, outcome: Tensor, outcome_row: Tensor, num_queries: int) -> list[Tensor]:
     """Every tree's leaf slot for every query, `route`'s arguments: a list of slots [P, q] (the
     table's dtype) for consecutive blocks of WORDS_PER_BLOCK * 64 queries."""
+    index_type = torch.int32 if plan.code_slot.numel() < _INT32_LIMIT else torch.int64
+    tree_offset = torch.arange(plan.num_trees, dtype=index_type, device=outcome.device).unsqueeze(1) << plan.bits
     blocks = []
     for word in range(0, max(outcome.shape[1], 1), WORDS_PER_BLOCK):  # one empty block when there are no queries
         queries = min(64 * WORDS_PER_BLOCK, num_queries - 64 * word)
         block = outcome[:, word : word + WORDS_PER_BLOCK].contiguous()
         codes = codes_of_planes(route(plan, block, outcome_row, queries))[:, :queries]
-        index_type = torch.int32 if plan.code_slot.numel() < _INT32_LIMIT else torch.int64
-        tree_offset = torch.arange(plan.num_trees, dtype=index_type, device=codes.device).unsqueeze(1) << plan.bits
-        index = torch.add(codes, tree_offset)
+        index = torch.add(codes, tree_offset)  # p * 2**bits + code
         blocks.append(plan.code_slot.index_select(0, index.view(-1)).view(plan.num_trees, queries))
     return blocks
