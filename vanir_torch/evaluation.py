@@ -39,16 +39,13 @@ class _Pairs:
 @dataclass
 class _ChunkPairs:
     """The pairs of one chunk of the sample (queries counted from the chunk's start): the joint
-    pairs' queries, change ids [P, F] and probabilities; the marginal pairs' queries, features,
-    change ids and probabilities."""
+    pairs with their change ids [P, F]; the marginal pairs with their features and change ids [P]."""
 
-    joint_query: Tensor
+    joint: _Pairs
     joint_change_id: Tensor
-    joint_probability: Tensor
-    marginal_query: Tensor
+    marginal: _Pairs
     marginal_feature: Tensor
     marginal_change_id: Tensor
-    marginal_probability: Tensor
 
 
 class AccuracyProbe:
@@ -126,13 +123,11 @@ class AccuracyProbe:
         joint = ((self.joint.query >= start) & (self.joint.query < stop)).nonzero().squeeze(1)
         marginal = ((self.marginal.query >= start) & (self.marginal.query < stop)).nonzero().squeeze(1)
         return _ChunkPairs(
-            joint_query=self.joint.query[joint] - start,
+            joint=_Pairs(self.joint.query[joint] - start, self.joint.probability[joint]),
             joint_change_id=self.joint_change_id[joint],
-            joint_probability=self.joint.probability[joint],
-            marginal_query=self.marginal.query[marginal] - start,
+            marginal=_Pairs(self.marginal.query[marginal] - start, self.marginal.probability[marginal]),
             marginal_feature=self.marginal_feature[marginal],
             marginal_change_id=self.marginal_change_id[marginal],
-            marginal_probability=self.marginal.probability[marginal],
         )
 
     def _class_ids(self, prediction: FactoredPrediction) -> Tensor:
@@ -165,18 +160,20 @@ class AccuracyProbe:
         (the chunk's forest predictions), class_ids [B, V] (`_class_ids`), the chunk's pairs."""
         classes = class_ids[:, pairs.joint_change_id]  # [B, P, F]
         features = torch.arange(mean.shape[2], device=mean.device)
-        predicted = _probability_of(mean, pairs.joint_query[:, None], features, classes).double().prod(dim=2)  # [B, P]
-        return _total_variation(predicted, pairs.joint_probability, pairs.joint_query, mean.shape[1])
+        joint = pairs.joint
+        predicted = _probability_of(mean, joint.query[:, None], features, classes).double().prod(dim=2)  # [B, P]
+        return _total_variation(predicted, joint.probability, joint.query, mean.shape[1])
 
     def _feature_error(self, mean: Tensor, class_ids: Tensor, pairs: _ChunkPairs) -> Tensor:
         """Sum over features of each query's per-feature TV distance, [B, Q] (arguments as in
         `_joint_error`)."""
         classes = class_ids[:, pairs.marginal_change_id]  # [B, P]
-        predicted = _probability_of(mean, pairs.marginal_query, pairs.marginal_feature, classes).double()  # [B, P]
+        marginal = pairs.marginal
+        predicted = _probability_of(mean, marginal.query, pairs.marginal_feature, classes).double()  # [B, P]
         # Each (query, feature) row is its own distribution; there are F rows per query.
         queries, num_features = mean.shape[1], mean.shape[2]
-        row = pairs.marginal_query * num_features + pairs.marginal_feature
-        per_row = _total_variation(predicted, pairs.marginal_probability, row, queries * num_features)
+        row = marginal.query * num_features + pairs.marginal_feature
+        per_row = _total_variation(predicted, marginal.probability, row, queries * num_features)
         return per_row.reshape(-1, queries, num_features).sum(dim=2)
 
 

@@ -61,15 +61,12 @@ class RoutingPlan:
 
     levels: one per depth that has splits. bits: code bits (planes per tree). code_slot
     [P * 2**bits]: the leaf slot (table slot) of code c of tree p at p * 2**bits + c (0 where no
-    leaf has the code). widest, most_leaf_rows: the most children, and leaf rows, of any level
-    (the sizes of the routing's working rows).
+    leaf has the code).
     """
 
     levels: list[Level]
     bits: int
     code_slot: Tensor
-    widest: int
-    most_leaf_rows: int
 
     @classmethod
     def of(cls, table: Tensor, roots: Tensor) -> "RoutingPlan":
@@ -113,13 +110,21 @@ class RoutingPlan:
             leaf, set_bit = ((level_code.unsqueeze(1) & bit) != 0).nonzero(as_tuple=True)
             child = leaves.index_select(0, leaf)
             levels.append(Level(tree, test, child, child_tree.index_select(0, child) * bits + set_bit, next_split))
-        widest = max((2 * level.tree.numel() for level in levels), default=0)
-        most_leaf_rows = max((level.leaf_child.numel() for level in levels), default=0)
-        return cls(levels, bits, code_slot, widest, most_leaf_rows)
+        return cls(levels, bits, code_slot)
 
     @property
     def num_trees(self) -> int:
         return self.code_slot.numel() >> self.bits
+
+    @property
+    def widest(self) -> int:
+        """The most children of any level (the routing's working rows)."""
+        return max((2 * level.tree.numel() for level in self.levels), default=0)
+
+    @property
+    def most_leaf_rows(self) -> int:
+        """The most leaf rows (leaves once per set bit of their code) of any level."""
+        return max((level.leaf_child.numel() for level in self.levels), default=0)
 
 
 def _is_split(table: Tensor, address: Tensor) -> Tensor:
