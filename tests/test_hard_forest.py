@@ -751,11 +751,15 @@ def test_queries_routed_as_bit_sets_reach_the_leaves_the_walk_reaches(words_per_
     for model, queries, rows, trees in asked:
         flat = model._flat_forest("test")
         monkeypatch.setattr(hard, "_MIN_ROUTED_QUERIES", 10**9)
-        walked = torch.cat(model._leaf_blocks(flat, queries, rows, trees), dim=1)
+        walked = torch.cat(list(model._leaf_blocks(flat, queries, rows, trees)), dim=1)
         monkeypatch.setattr(hard, "_MIN_ROUTED_QUERIES", 1)
-        routed_blocks = model._leaf_blocks(flat, queries, rows, trees)
+        routed_blocks = list(model._leaf_blocks(flat, queries, rows, trees))
         assert len(routed_blocks) == -(-3 // words_per_block)
         assert torch.equal(torch.cat(routed_blocks, dim=1), walked)
+        if trees is None:  # the forest mean, each block averaged as soon as it is routed
+            every_tree = model.predict(queries, rows=rows)  # [G, m, Q, K]
+            tree_sum = sum(every_tree.unbind(1)[1:], every_tree[:, 0])  # in tree order
+            assert torch.equal(model.predict_mean(queries, rows=rows), tree_sum / every_tree.shape[1])
     assert many_leaves._flat.routing_plan().bits > 8
 
 
@@ -794,10 +798,10 @@ def test_routing_a_chain_of_splits_reaches_each_querys_leaf(num_leaves, monkeypa
     reached = value.clamp_min(0)  # the split that x fails first (below 0: the first)
     expected = torch.where(reached < num_leaves - 1, 2 * reached + 1, 2 * (num_leaves - 1))
     flat = forest._flat_forest("test")
-    leaves = torch.cat(forest._leaf_blocks(flat, value.float().view(1, -1, 1), torch.zeros(1, dtype=torch.int64)), dim=1)
+    leaves = torch.cat(list(forest._leaf_blocks(flat, value.float().view(1, -1, 1), torch.zeros(1, dtype=torch.int64))), dim=1)
     assert routed_calls == [1] and torch.equal(leaves[0].long(), expected)
     assert flat.routing_plan().bits == max(1, (num_leaves - 1).bit_length())
-    walked = torch.cat(forest._leaf_blocks(flat, value[:255].float().view(1, -1, 1), torch.zeros(1, dtype=torch.int64)), dim=1)
+    walked = torch.cat(list(forest._leaf_blocks(flat, value[:255].float().view(1, -1, 1), torch.zeros(1, dtype=torch.int64))), dim=1)
     assert routed_calls == [1] and torch.equal(walked[0].long(), expected[:255])
 
 

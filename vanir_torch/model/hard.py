@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field, fields, replace
 
 import torch
@@ -1122,7 +1123,7 @@ class HardForest(Forest):
         """
         flat = self._flat_forest("predict")
         groups, trees_per_group, _ = self.trees.split_input.shape
-        leaf = torch.cat(self._leaves(flat, inputs, rows, memo), dim=1)  # [T, Q], trees in id order g * m + t
+        leaf = torch.cat(list(self._leaves(flat, inputs, rows, memo)), dim=1)  # [T, Q], trees in id order g * m + t
         return self._leaf_distributions(leaf.view(groups, trees_per_group, -1))
 
     def predict_mean(self, inputs: Tensor, rows: Tensor | None = None, memo: QueryMemo | None = None) -> Tensor:
@@ -1133,18 +1134,21 @@ class HardForest(Forest):
         the batch)."""
         flat = self._flat_forest("predict_mean")
         groups, trees_per_group, _ = self.trees.split_input.shape
-        leaves = self._leaves(flat, inputs, rows, memo)  # blocks [G * m, q]
-        # The blocks' leaves are gathered into one bag per (group, query), then summed at once
-        # (one output, no concatenation of per-block means).
-        bags = torch.empty(groups, sum(leaf.shape[1] for leaf in leaves), trees_per_group, dtype=leaves[0].dtype,
-                           device=self.device)
+        blocks = self._leaves(flat, inputs, rows, memo)  # leaves [G * m, q]
+        distribution = flat.distribution
+        mean = torch.empty(groups, inputs.shape[1], distribution.shape[1], dtype=distribution.dtype, device=self.device)
         start = 0
-        for leaf in leaves:
-            bags[:, start : start + leaf.shape[1]] = leaf.view(groups, trees_per_group, -1).transpose(1, 2)
-            start += leaf.shape[1]
-        # "sum", then a division: twice as fast as mode="mean" on CPU (torch 2.13, B = 30).
-        mean = torch.nn.functional.embedding_bag(bags.view(-1, trees_per_group), flat.distribution, mode="sum")
-        return mean.div_(trees_per_group).view(groups, -1, flat.distribution.shape[1])
+        # Each block of leaves is averaged as soon as it is found, while it is in cache (B = 30,
+        # Q = 5000: 0.175 against 0.186 s for all blocks' leaves first, in alternating runs).
+        for leaf in blocks:
+            queries = leaf.shape[1]
+            bags = leaf.view(groups, trees_per_group, queries).transpose(1, 2).reshape(-1, trees_per_group)
+            # "sum", then a division: twice as fast as mode="mean" on CPU (torch 2.13, B = 30).
+            block_sum = torch.nn.functional.embedding_bag(bags, distribution, mode="sum")
+            block_mean = mean[:, start : start + queries]
+            torch.div(block_sum.view(block_mean.shape), trees_per_group, out=block_mean)
+            start += queries
+        return mean
 
     def _flat_forest(self, caller: str) -> FlatForest:
         """The prediction table of the fitted trees (built on first use); `caller` names the
@@ -1155,9 +1159,9 @@ class HardForest(Forest):
             self._flat = FlatForest.of(self.trees)
         return self._flat
 
-    def _leaves(self, flat: FlatForest, inputs: Tensor, rows: Tensor | None, memo: QueryMemo | None) -> list[Tensor]:
-        """Every tree's leaf for `predict`'s arguments: a list of leaves [T, q] (trees in id order
-        g * m + t) for consecutive blocks of the queries."""
+    def _leaves(self, flat: FlatForest, inputs: Tensor, rows: Tensor | None, memo: QueryMemo | None) -> Iterator[Tensor]:
+        """Every tree's leaf for `predict`'s arguments: leaves [T, q] (trees in id order g * m + t)
+        for consecutive blocks of the queries, each found when asked for."""
         groups = self.trees.split_input.shape[0]
         if inputs.dim() != 3 or (rows is None and inputs.shape[0] != groups):
             raise ValueError(f"inputs must be [G={groups}, Q, D], got shape {tuple(inputs.shape)}")
@@ -1169,12 +1173,12 @@ class HardForest(Forest):
         rows = torch.arange(groups, device=self.device) if rows is None else rows.to(self.device)
         if memo is None:
             return self._leaf_blocks(flat, inputs, rows)
-        return [self._remembered_leaves(flat, inputs, rows, memo)]
+        return iter([self._remembered_leaves(flat, inputs, rows, memo)])
 
-    def _leaf_blocks(self, flat: FlatForest, inputs: Tensor, rows: Tensor, trees: Tensor | None = None) -> list[Tensor]:
+    def _leaf_blocks(self, flat: FlatForest, inputs: Tensor, rows: Tensor, trees: Tensor | None = None) -> Iterator[Tensor]:
         """The leaves of trees [P] (ids g * m + t; None: all, in id order) for inputs [R, Q, D]
-        read by rows [G], a block of queries at a time: a list of leaves [P, q], the trees in the
-        order given, for consecutive blocks of the queries."""
+        read by rows [G], a block of queries at a time: leaves [P, q], the trees in the order
+        given, for consecutive blocks of the queries, each found when asked for."""
         queries = inputs.shape[1]
         # Outcome of every distinct test for every query: [R, Q, U]; "right" is True.
         outcome = flat.test_outcomes(inputs)
@@ -1196,7 +1200,7 @@ class HardForest(Forest):
         block = max(1, _WALKERS_PER_BLOCK // max(root.numel(), 1))
         starts = range(0, max(queries, 1), block)  # one empty block when there are no queries
         leaves = (flat.walk_block(outcome[:, start : start + block], root, tree_row, active_trees) for start in starts)
-        return [leaf.index_select(0, position_of_tree) for leaf in leaves]
+        return (leaf.index_select(0, position_of_tree) for leaf in leaves)
 
     def _remembered_leaves(self, flat: FlatForest, inputs: Tensor, rows: Tensor, memo: QueryMemo) -> Tensor:
         """Every tree's leaf [T, Q] (trees in id order) for inputs [R, Q, D] read by rows [G]:
@@ -1212,7 +1216,7 @@ class HardForest(Forest):
             leaf = kept.slots(num_nodes, flat.table.dtype)
             stale = (kept.tree_version != self._tree_version).nonzero().squeeze(1)
         if stale is None or stale.numel() > 0:
-            walked = torch.cat(self._leaf_blocks(flat, inputs, rows, stale), dim=1)
+            walked = torch.cat(list(self._leaf_blocks(flat, inputs, rows, stale)), dim=1)
             leaf = walked if stale is None else leaf.index_copy_(0, stale, walked)
         memo.contents = _RememberedLeaves(inputs.clone(), rows.clone(), self._tree_version.clone(), num_nodes, leaf)
         return leaf

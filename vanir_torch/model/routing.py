@@ -22,6 +22,7 @@ transpose reads a word's bytes as its value's bytes in little-endian order (`LIT
 from __future__ import annotations
 
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
@@ -212,16 +213,15 @@ def pack_outcomes(outcome: Tensor) -> Tensor:
     return pack_bits(outcome.transpose(1, 2)).view(rows * num_tests, -1)
 
 
-def leaf_slot_blocks(plan: RoutingPlan, outcome: Tensor, outcome_row: Tensor, num_queries: int) -> list[Tensor]:
-    """Every tree's leaf slot for every query, `route`'s arguments: a list of slots [P, q] (the
-    table's dtype) for consecutive blocks of WORDS_PER_BLOCK * 64 queries."""
+def leaf_slot_blocks(plan: RoutingPlan, outcome: Tensor, outcome_row: Tensor, num_queries: int) -> Iterator[Tensor]:
+    """Every tree's leaf slot for every query, `route`'s arguments: slots [P, q] (the table's
+    dtype) for consecutive blocks of WORDS_PER_BLOCK * 64 queries, each routed when asked for (so
+    that a caller can use a block while it is in cache)."""
     index_type = torch.int32 if plan.code_slot.numel() < _INT32_LIMIT else torch.int64
     tree_offset = torch.arange(plan.num_trees, dtype=index_type, device=outcome.device).unsqueeze(1) << plan.bits
-    blocks = []
     for word in range(0, max(outcome.shape[1], 1), WORDS_PER_BLOCK):  # one empty block when there are no queries
         queries = min(64 * WORDS_PER_BLOCK, num_queries - 64 * word)
         block = outcome[:, word : word + WORDS_PER_BLOCK].contiguous()
         codes = codes_of_planes(route(plan, block, outcome_row, queries))[:, :queries]
         index = torch.add(codes, tree_offset)  # p * 2**bits + code
-        blocks.append(plan.code_slot.index_select(0, index.view(-1)).view(plan.num_trees, queries))
-    return blocks
+        yield plan.code_slot.index_select(0, index.view(-1)).view(plan.num_trees, queries)
