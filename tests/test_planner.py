@@ -129,8 +129,67 @@ def test_model_change_caps_the_counts_of_changed_trials_only():
     assert torch.equal(planner.q_values, q_before)
 
 
+class FreshStates:
+    """Every step leads each rollout to a state never seen before (one counter per simulator); it
+    records the actions taken in states other than the root."""
+
+    reward_range = 1.0
+
+    def __init__(self):
+        self.next_state, self.actions_below_root = 1, []
+
+    def step(self, states, actions, generator):
+        self.actions_below_root.append(actions[states[..., 0] > 0])
+        count = states[..., 0].numel()
+        fresh = torch.arange(self.next_state, self.next_state + count, dtype=torch.float32).view(states.shape)
+        self.next_state += count
+        return fresh, torch.zeros(actions.shape)
+
+
+def test_a_new_states_untried_actions_come_in_a_random_order():
+    """A rollout alone in a state it just reached takes the argmax of that state's random initial
+    Q: uniform over the 6 actions (chi-square against uniform over 4 x 16 x 9 x 3 choices)."""
+    from scipy.stats import chisquare
+
+    simulator = FreshStates()
+    planner = UCTPlanner(PlannerConfig(num_simulations=16, parallel_rollouts=16, max_depth=10), 4, 6)
+    generator = torch.Generator().manual_seed(3)
+    for _ in range(3):
+        planner.plan(simulator, torch.zeros(4, 1), generator)
+    actions = torch.cat(simulator.actions_below_root)
+    assert actions.numel() == 4 * 16 * 9 * 3
+    assert chisquare(torch.bincount(actions, minlength=6).numpy()).pvalue > 1e-3
+
+
+def test_select_takes_untried_actions_by_q_then_tried_ones_by_ucb():
+    """Six rollouts in one state take its actions in order: the untried (0, 2, 4) by Q, then the
+    tried by Q + c * bonus_scale * sqrt(ln N(s) / N(s, a)), here led by the bonus (scale 100)."""
+    planner = UCTPlanner(PlannerConfig(num_simulations=6, parallel_rollouts=6), 1, 6)
+    codes = torch.full((1, 6), 12345)
+    slot = planner._insert(codes[:, :1])[0, 0]
+    planner.q_values[0, slot] = torch.tensor([0.3, 0.1, 0.5, 0.2, 0.9, 0.4])
+    planner.action_visits[0, slot] = torch.tensor([0.0, 2.0, 0.0, 1.0, 0.0, 3.0])
+    planner.state_visits[0, slot] = 6.0
+    # UCB of the tried: 1: 0.1 + 200 sqrt(ln 6 / 2), 3: 0.2 + 200 sqrt(ln 6), 5: 0.4 + 200 sqrt(ln 6 / 3).
+    assert planner._select(codes, bonus_scale=100.0).tolist() == [[4, 2, 0, 3, 1, 5]]
+
+
+@pytest.mark.parametrize("num_simulations, parallel_rollouts", [(5, 2), (16, 16), (1, 16)])
+def test_a_plan_runs_exactly_num_simulations_rollouts(num_simulations, parallel_rollouts):
+    planner = UCTPlanner(PlannerConfig(num_simulations=num_simulations, parallel_rollouts=parallel_rollouts,
+                                       max_depth=3), 2, 3)
+    simulator = FreshStates()
+    planner.plan(simulator, torch.zeros(2, 1), torch.Generator().manual_seed(0))
+    assert simulator.next_state - 1 == 2 * num_simulations * 3  # states made: trials x rollouts x depth
+    root = planner.table.lookup(state_codes(torch.zeros(2, 1, 1)))[:, 0]
+    assert planner.state_visits[torch.arange(2), root].tolist() == [num_simulations] * 2
+
+
 @pytest.mark.parametrize(
-    "field, value", [("discount", 1.0), ("max_depth", 0), ("table_capacity", 1000), ("lambda_return", -0.1)]
+    "field, value",
+    [("discount", 1.0), ("max_depth", 0), ("table_capacity", 1000), ("lambda_return", -0.1),
+     ("exploration_constant", -1.0), ("learning_rate_offset", 0.0), ("initial_value_spread", -0.01),
+     ("state_visit_cap", 0), ("action_visit_cap", 0), ("learning_rate_offset", float("nan"))],
 )
 def test_planner_config_rejects_bad_values(field, value):
     with pytest.raises(ValueError, match=field):

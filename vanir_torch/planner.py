@@ -9,13 +9,16 @@ rollouts already learned, and a short rollout depth plans a long horizon.
 Each planning call runs `num_simulations` rollouts per trial, `parallel_rollouts` at a time: a
 *wave* is a `[B, R]` batch of rollouts that step through the model in lockstep.
 
-* `select`: UCB1, `Q + c * bonus_scale * sqrt(ln N(s) / N(s, a))`, untried actions first, with the
-  bonus scaled to the reward range and the horizon, `bonus_scale = max(reward range, 1) / (1 - gamma)`.
-  Rollouts of one wave that stand in the same state take the best, second best, ... action, so a
-  wave spreads over the actions instead of repeating one.
+* `select`: UCB1, `Q + c * bonus_scale * sqrt(ln N(s) / N(s, a))`, untried actions first (in the
+  order of their Q), with the bonus scaled to the reward range and the horizon,
+  `bonus_scale = max(reward range, 1) / (1 - gamma)`. Rollouts of one wave that stand in the same
+  state take the best, second best, ... action, so a wave spreads over the actions instead of
+  repeating one.
 * `simulate`: the model samples the next states and gives the rewards for the whole wave at once.
-* `expand`: at the end of the wave every state it visited enters the table (Q uniform in
-  [0, initial_value_spread), counts 0), in one batched insert.
+* `expand`: at the end of the wave every state it visited enters the table (counts 0), in one
+  batched insert. A new state's Q is uniform in [0, initial_value_spread), the random tie-break
+  of its untried actions: a hash of (the trial's salt for this plan call, state, action), so a
+  state the wave reaches before it is in the table is ordered by the same Q it then gets.
 * `backward`: from the leaf up, `q = r + gamma * value_below`; Q moves toward q with the rate
   `10 / (N(s, a) + 10)`, and the value passed up is the lambda-return
   `lambda * q + (1 - lambda) * max_a Q(s)`.
@@ -33,6 +36,7 @@ from typing import Protocol
 import torch
 from torch import Tensor
 
+from vanir_torch.model.random_streams import uniform
 from vanir_torch.state_table import StateTable, state_codes
 
 
@@ -54,7 +58,7 @@ class PlannerConfig:
     num_simulations: int = 32
     """rollouts per trial per decision (the lockstep planning budget)."""
     parallel_rollouts: int = 16
-    """rollouts per trial run side by side in one wave."""
+    """rollouts per trial run side by side in one wave (the last wave of a plan runs the rest)."""
     max_depth: int = 40
     """model steps per rollout; the persistent table carries values beyond it (authors: 200)."""
     discount: float = 0.99
@@ -85,12 +89,26 @@ class PlannerConfig:
             raise ValueError(f"planner lambda_return must be in [0, 1], got {self.lambda_return}")
         if self.table_capacity & (self.table_capacity - 1):
             raise ValueError(f"planner table_capacity must be a power of two, got {self.table_capacity}")
+        if not self.exploration_constant >= 0.0:
+            raise ValueError(f"planner exploration_constant must be >= 0, got {self.exploration_constant}")
+        if not self.learning_rate_offset > 0.0:
+            raise ValueError(f"planner learning_rate_offset must be > 0, got {self.learning_rate_offset}")
+        if not self.initial_value_spread >= 0.0:
+            raise ValueError(f"planner initial_value_spread must be >= 0, got {self.initial_value_spread}")
+        for name in ("state_visit_cap", "action_visit_cap"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"planner {name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def wave_sizes(self) -> list[int]:
+        """The rollouts of each wave of one `plan` call: parallel_rollouts each, the rest last."""
+        full, rest = divmod(self.num_simulations, self.parallel_rollouts)
+        return [self.parallel_rollouts] * full + ([rest] if rest else [])
 
     @property
     def queries_per_plan(self) -> int:
         """The most state-actions one `plan` call asks the simulator about, per trial."""
-        waves = math.ceil(self.num_simulations / self.parallel_rollouts)
-        return waves * self.parallel_rollouts * self.max_depth
+        return self.num_simulations * self.max_depth
 
 
 class UCTPlanner:
@@ -109,15 +127,18 @@ class UCTPlanner:
         # [R, R] rollout r' < r: which rollouts of a wave come before another (for ranking duplicates)
         rollouts = config.parallel_rollouts
         self._earlier = torch.ones(rollouts, rollouts, dtype=torch.bool, device=self.device).tril(-1)
+        # Each trial's salt for the initial Q of new states, drawn by every `plan` call.
+        self._salt = torch.zeros(num_trials, dtype=torch.int64, device=self.device)
 
     # ---- public API -------------------------------------------------------------------------
 
     def plan(self, simulator: Simulator, root_states: Tensor, generator: torch.Generator) -> None:
         """Run the simulation budget from root_states [B, F], updating the value table."""
-        self._insert(state_codes(root_states)[:, None], generator)
-        waves = math.ceil(self.config.num_simulations / self.config.parallel_rollouts)
-        for _ in range(waves):
-            self._wave(simulator, root_states, generator)
+        self._salt = torch.randint(-(2**63), 2**63 - 1, (self.num_trials,), generator=generator,
+                                   dtype=torch.int64).to(self.device)
+        self._insert(state_codes(root_states)[:, None])
+        for rollouts in self.config.wave_sizes:
+            self._wave(simulator, root_states, generator, rollouts)
 
     def greedy_actions(self, root_states: Tensor) -> Tensor:
         """argmax_a Q(s, a) at root_states [B, F] -> actions [B] (random-initialised ties)."""
@@ -143,9 +164,9 @@ class UCTPlanner:
 
     # ---- one wave: select / simulate, expand, backward --------------------------------------
 
-    def _wave(self, simulator: Simulator, root_states: Tensor, generator: torch.Generator) -> None:
+    def _wave(self, simulator: Simulator, root_states: Tensor, generator: torch.Generator, rollouts: int) -> None:
         config = self.config
-        batch, rollouts, depth = self.num_trials, config.parallel_rollouts, config.max_depth
+        batch, depth = self.num_trials, config.max_depth
         states = root_states[:, None, :].expand(batch, rollouts, root_states.shape[-1]).contiguous()
         bonus_scale = max(float(simulator.reward_range), 1.0) / (1.0 - config.discount)
         path_codes = torch.empty(depth + 1, batch, rollouts, dtype=torch.int64, device=self.device)
@@ -159,24 +180,32 @@ class UCTPlanner:
             path_actions[level] = actions
             path_rewards[level] = rewards
         path_codes[depth] = state_codes(states)
-        slots = self._insert(path_codes.permute(1, 0, 2).reshape(batch, -1), generator)
+        slots = self._insert(path_codes.permute(1, 0, 2).reshape(batch, -1))
         slots = slots.reshape(batch, depth + 1, rollouts).permute(1, 0, 2)
         self._backward(slots, path_actions, path_rewards)
 
     def _select(self, codes: Tensor, bonus_scale: float) -> Tensor:
         """UCB1 actions [B, R] for the states with codes [B, R]."""
         slots = self.table.lookup(codes)
-        q = self._gather_q(slots)
+        # A state not yet in the table (reached earlier in this wave) has its initial Q already.
+        q = torch.where((slots >= 0)[..., None], self._gather_q(slots), self._initial_q(self._salt[:, None], codes))
         state_visits = self._gather(self.state_visits, slots, 0.0)
         action_visits = self._gather(self.action_visits, slots, 0.0)
         bonus = self.config.exploration_constant * bonus_scale * torch.sqrt(
             torch.log(state_visits.clamp_min(1.0))[..., None] / action_visits.clamp_min(1e-9)
         )
-        ucb = torch.where(action_visits > 0, q + bonus, math.inf)  # untried actions first
-        # Rollouts of the wave that share a state take its 1st, 2nd, ... best action, so one wave
-        # spreads over the actions. Untried actions tie at inf; Q's random start orders them.
-        order = torch.argsort(torch.where(torch.isinf(ucb), 1e30 + q, ucb), dim=-1, descending=True)
-        rank = ((codes[:, :, None] == codes[:, None, :]) & self._earlier).sum(dim=2) % self.num_actions
+        untried = action_visits == 0
+        # Untried actions first, in the order of their Q (its random start breaks the ties), then
+        # the tried ones by UCB: two stable sorts, since no float offset keeps Q's digits (1e30 + Q
+        # is 1e30).
+        by_value = torch.argsort(torch.where(untried, q, q + bonus), dim=-1, descending=True, stable=True)
+        untried_first = torch.argsort(untried.gather(2, by_value).to(torch.int8), dim=-1, descending=True, stable=True)
+        order = by_value.gather(2, untried_first)
+        # Rollouts of the wave that share a state take its 1st, 2nd, ... action in that order, so
+        # one wave spreads over the actions.
+        rollouts = codes.shape[1]
+        earlier = self._earlier[:rollouts, :rollouts]
+        rank = ((codes[:, :, None] == codes[:, None, :]) & earlier).sum(dim=2) % self.num_actions
         return order.gather(2, rank[..., None]).squeeze(2)
 
     def _backward(self, slots: Tensor, actions: Tensor, rewards: Tensor) -> None:
@@ -211,16 +240,22 @@ class UCTPlanner:
 
     # ---- table helpers ----------------------------------------------------------------------
 
-    def _insert(self, codes: Tensor, generator: torch.Generator) -> Tensor:
-        """Insert codes [B, Q]; new states get a fresh Q and zero counts. Returns slots [B, Q]."""
+    def _insert(self, codes: Tensor) -> Tensor:
+        """Insert codes [B, Q]; new states get their initial Q and zero counts. Returns slots [B, Q]."""
         slots, added = self.table.insert(codes)
         trials = torch.arange(self.num_trials, device=self.device)[:, None].expand_as(slots)[added]
         new_slots = slots[added]
-        fresh = torch.rand(new_slots.shape[0], self.num_actions, generator=generator, device=self.device)
-        self.q_values[trials, new_slots] = fresh * self.config.initial_value_spread
+        self.q_values[trials, new_slots] = self._initial_q(self._salt.index_select(0, trials), codes[added])
         self.state_visits[trials, new_slots] = 0.0
         self.action_visits[trials, new_slots] = 0.0
         return slots
+
+    def _initial_q(self, salt: Tensor, codes: Tensor) -> Tensor:
+        """The initial Q [..., A] of the states with codes [...] in the trials whose salts are
+        `salt` (broadcast with codes): uniform in [0, spread), a hash of (salt, state, action)."""
+        actions = torch.arange(self.num_actions, device=self.device)
+        uniforms = uniform(salt[..., None], codes[..., None], actions)
+        return (uniforms * self.config.initial_value_spread).to(self.q_values.dtype)
 
     def _gather_q(self, slots: Tensor) -> Tensor:
         """Q [B, S, A] at slots [B, S]; zeros where the slot is -1."""
