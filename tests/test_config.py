@@ -27,10 +27,15 @@ BAD_CONFIGS = [
     ({"model": {"num_trees": 1}}, "needs model.num_trees >= 2"),
     ({"model": {"refit_policy": "sometimes"}}, "refit_policy must be one of"),
     ({"planner": {"discount": 1.0}}, "discount must be in (0, 1)"),
+    ({"planner": {"learning_rate_offset": 0.0}}, "learning_rate_offset must be > 0, got 0.0"),
     ({"planner": {"max_depth": 0}}, "max_depth must be >= 1"),
     ({"planner": {"table_capacity": 1000}}, "table_capacity must be a power of two"),
     ({"planner": {"depth": 3}}, "unknown config key planner.'depth'"),
-    ({"model": {"max_experiences": 100}, "exploration_steps": 500}, "max_experiences=100 is below"),
+    ({"model": {"max_experiences": 100}, "exploration_steps": 500}, "max_experiences=100 is below exploration_steps=500"),
+    ({"model": {"max_experiences": 100}, "exploration_steps": 0, "combined_steps": 101},
+     "max_experiences=100 is below combined_steps=101"),
+    ({"model": {"max_experiences": 100}, "exploration_steps": 60, "task_steps": 41, "task_keep_learning": True},
+     "max_experiences=100 is below exploration_steps + task_steps=101"),
     ({"env": "vanir/LightWorld-v9"}, "unknown env id 'vanir/LightWorld-v9'"),
     ({"env": "CartPole-v1"}, "the Box observation space needs finite bounds"),
     ({"env": "FrozenLake-v1"}, "the observation space must be a flat Box or MultiDiscrete"),
@@ -56,6 +61,12 @@ def test_a_good_config_round_trips_through_plain_data():
     assert config.agents[1] == AgentSpec(name="rand", kind="random")
     assert config.planner.max_depth == 7 and isinstance(config.agents[0].novelty_weight, float)
     assert from_dict(ExperimentConfig, to_dict(config)) == config
+
+
+def test_a_model_may_be_filled_exactly():
+    config = from_dict(ExperimentConfig, {"model": {"max_experiences": 100}, "exploration_steps": 100,
+                                          "combined_steps": 100})
+    assert config.exploration_steps == config.combined_steps == config.model.max_experiences
 
 
 def test_overrides_reach_nested_fields_and_every_agent():

@@ -6,7 +6,9 @@ import torch
 from tiny import TINY_BUDGET, set_args
 from vanir_torch import experiment, runner, train
 from vanir_torch.checkpoint import load_model
-from vanir_torch.experiment import AgentRun, ExperimentConfig, batch_sizes, merge_runs
+from vanir_torch.experiment import (
+    BATCH_SEED_STRIDE, COMBINED_PHASE, EXPLORATION_PHASE, AgentRun, ExperimentConfig, agent_seed, batch_sizes, merge_runs,
+)
 from vanir_torch.results import load_agent_run
 
 TINY = TINY_BUDGET + [
@@ -28,6 +30,19 @@ def test_trials_split_into_near_equal_batches_larger_first():
     assert batch_sizes(ExperimentConfig(num_trials=3, trial_batches=3)) == [1, 1, 1]
     with pytest.raises(ValueError, match="trial_batches=4 is more than num_trials=3"):
         ExperimentConfig(num_trials=3, trial_batches=4)
+
+
+def test_every_agent_phase_and_batch_has_its_own_streams():
+    """Names with equal character sums (v1_n3 / v3_n1, v1_n0 / v0_n1) and the two phases get seeds
+    whose trials (seed + b, b < 1000) never overlap; batch k is k strides on; the derivation is
+    pinned, so a config and seed give the same numbers in every version."""
+    names = ["vanir_v1_n3", "vanir_v3_n1", "vanir_v1_n0", "vanir_v0_n1", "vanir_v1_n1", "random"]
+    seeds = sorted(agent_seed(0, name, phase, batch) for name in names
+                   for phase in (EXPLORATION_PHASE, COMBINED_PHASE) for batch in range(3))
+    assert all(later - earlier >= 1000 for earlier, later in zip(seeds, seeds[1:]))
+    assert agent_seed(0, "random", EXPLORATION_PHASE, 2) == agent_seed(0, "random", EXPLORATION_PHASE) + 2 * BATCH_SEED_STRIDE
+    assert agent_seed(1, "random", EXPLORATION_PHASE) != agent_seed(0, "random", EXPLORATION_PHASE)
+    assert agent_seed(0, "random", EXPLORATION_PHASE) == 3124577646586564285
 
 
 def test_merging_joins_every_table_along_the_trial_axis():

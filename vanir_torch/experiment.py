@@ -20,6 +20,7 @@ For each agent (paper section 4):
 from __future__ import annotations
 
 import time
+import zlib
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -35,6 +36,7 @@ from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirC
 from vanir_torch.environment import EnvSpec
 from vanir_torch.evaluation import AccuracyProbe, ExactMarginalModel
 from vanir_torch.model.factored import FactoredModelConfig
+from vanir_torch.model.random_streams import hash_keys
 from vanir_torch.planner import PlannerConfig, UCTPlanner
 from vanir_torch.progress import progress
 from vanir_torch.rewards import RewardWeights
@@ -125,10 +127,14 @@ class ExperimentConfig:
                     f"agent {agent.name!r} uses the variance reward, which needs model.num_trees >= 2, "
                     f"got {self.model.num_trees}"
                 )
-        if self.exploration_steps + 1 > self.model.max_experiences and self.exploration_steps > 0:
-            raise ValueError(
-                f"model.max_experiences={self.model.max_experiences} is below exploration_steps={self.exploration_steps}"
-            )
+        # The experiences each model must hold: the exploring agent's (and its task's, when the
+        # model keeps learning), and the combined phase's fresh agent's.
+        learned = {"exploration_steps": self.exploration_steps}
+        if self.task_keep_learning:
+            learned = {"exploration_steps + task_steps": self.exploration_steps + self.task_steps}
+        for name, steps in (*learned.items(), ("combined_steps", self.combined_steps)):
+            if steps > self.model.max_experiences:
+                raise ValueError(f"model.max_experiences={self.model.max_experiences} is below {name}={steps}")
 
 
 EXPERIMENT_ENVS = ("vanir/LightWorld-v0",)
@@ -201,6 +207,17 @@ def _generator(seed: int, device: str) -> torch.Generator:
 # Batch k > 0 of an agent offsets its seeds by k * 2**32, past any trial index, so no two batches
 # share a stream; batch 0 keeps the agent's seed (one batch runs as before batches existed).
 BATCH_SEED_STRIDE = 1 << 32
+EXPLORATION_PHASE, COMBINED_PHASE = 0, 1
+
+
+def agent_seed(seed: int, name: str, phase: int, batch: int = 0) -> int:
+    """The seed of a batch of an agent in a phase (EXPLORATION_PHASE, whose task phase goes on
+    with its generator, or COMBINED_PHASE): a 62-bit hash of (the experiment's seed, the name's
+    CRC-32, the phase), plus batch * BATCH_SEED_STRIDE. Trial b of the batch gets the seed + b,
+    so two agents or phases share a stream only if their hashes fall within a batch size of each
+    other (probability ~B / 2^62)."""
+    base = int(hash_keys(seed, zlib.crc32(name.encode()), phase)) & ((1 << 62) - 1)
+    return base + batch * BATCH_SEED_STRIDE
 
 
 def batch_sizes(config: ExperimentConfig) -> list[int]:
@@ -230,9 +247,9 @@ def run_agent(
     trials, env_spec = sizes[batch], EnvSpec.of(world)
     label = batch_label(spec.name, batch, config)
     run = AgentRun(spec.name)
-    agent_seed = config.seed * 1_000_003 + sum(map(ord, spec.name)) + batch * BATCH_SEED_STRIDE  # every agent its own streams
-    generator = _generator(agent_seed, config.device)
-    agent = make_agent(spec, config, env_spec, trials, agent_seed)
+    exploring_seed = agent_seed(config.seed, spec.name, EXPLORATION_PHASE, batch)
+    generator = _generator(exploring_seed, config.device)
+    agent = make_agent(spec, config, env_spec, trials, exploring_seed)
 
     started = time.perf_counter()
     _explore(agent, trials, label, config, world, probe, generator, run, show_progress)
@@ -246,7 +263,7 @@ def run_agent(
 
     if config.combined_steps > 0:
         started = time.perf_counter()
-        fresh = make_agent(spec, config, env_spec, trials, agent_seed + 1)
+        fresh = make_agent(spec, config, env_spec, trials, agent_seed(config.seed, spec.name, COMBINED_PHASE, batch))
         fresh.set_task(world.task_reward, intrinsic=True, learn=True)
         states = world.initial_states(trials, generator)
         rewards = []
