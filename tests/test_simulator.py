@@ -7,7 +7,7 @@ import torch
 from vanir_torch.environment import EnvSpec
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
 from vanir_torch.rewards import RewardWeights
-from vanir_torch.simulator import EnumeratedSimulator, LearnedModelSimulator, SeenStateActions
+from vanir_torch.simulator import EnumeratedSimulator, ExactSimulator, LearnedModelSimulator, SeenStateActions
 
 
 def _simulators(world, seed, trials=2, capacity=256):
@@ -91,12 +91,15 @@ def test_a_new_pair_lowers_the_cached_novelty_only_where_it_joined_and_the_cache
     query_actions = torch.randint(6, (2, 8), generator=generator)
     cached.step(queries, query_actions, torch.Generator().manual_seed(0))  # fills both trials' caches
     cached.on_model_change(torch.tensor([False, True]))  # trial 1's cache is emptied
+    kept = int(cached.cache.table.size[0])
+    assert kept > 0 and cached.cache.table.size[1] == 0
     # A new pair (one of the queries, so its novelty drops to 0) joins trial 0's seen set only.
     new_states = torch.stack([queries[0, 3], states[1]])
     new_actions = torch.stack([query_actions[0, 3], torch.tensor(0)])
     is_new = seen.add_many(new_states[:, None], new_actions[:, None], valid=torch.tensor([[True], [False]]))[:, 0]
     assert is_new.tolist() == [True, False]
     cached.on_experience(new_states, new_actions, is_new)
+    assert cached.cache.table.size[0] == kept  # the entries stay, their novelty lowered in place
     _assert_steps_agree(plain, cached, queries, query_actions, seed=5)
 
 
@@ -112,6 +115,17 @@ def test_enumerated_simulator_matches_the_exact_distribution(world):
             frequency = (next_states[0] == outcome).all(dim=1).double().mean().item()
             # 5 standard errors of a binomial frequency
             assert abs(frequency - probability.item()) < 5 * (probability.item() * (1 - probability.item()) / draws) ** 0.5 + 1e-9
+
+
+def test_exact_simulator_steps_the_world_and_rewards_with_its_reward_function(world):
+    simulator = ExactSimulator(world, world.task_reward)
+    generator = torch.Generator().manual_seed(0)
+    states = world.sample_valid_states(2 * 5, generator).view(2, 5, 17)
+    actions = torch.randint(6, (2, 5), generator=generator)
+    next_states, rewards = simulator.step(states, actions, torch.Generator().manual_seed(1))
+    expected, _ = world.step(states.view(10, 17), actions.view(10), torch.Generator().manual_seed(1))
+    assert torch.equal(next_states, expected.view(2, 5, 17))
+    assert torch.equal(rewards, world.task_reward(states, actions, next_states))
 
 
 def test_the_seen_set_keeps_each_pair_once_and_the_novelty_is_that_of_every_experience(world):

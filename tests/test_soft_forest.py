@@ -222,9 +222,11 @@ def test_bad_input_raises_value_error_naming_the_value():
 def lightworld_transitions(num_train: int, num_test: int, seed: int):
     """Random-agent transitions of Light World (uniform valid states, uniform actions).
 
-    Returns inputs [n, 23] (state, one-hot action), change-class targets [17, n], the held-out
-    exact classes [17, T] (the first outcome's change), deterministic [T, 17] (the feature's
-    change is the same in every outcome) and class_mask [17, K]; n = num_train, T = num_test.
+    Returns inputs [n, 23] (state, one-hot action) and change-class targets [17, n] to train on;
+    the held-out inputs [T, 23], their modal changes' classes [17, T] (the change of each query's
+    most likely outcome), likely_effect [T, 17] (that outcome has probability >= 0.5 and changes
+    the feature: a model that predicts "no change" is wrong on every one), the class of change 0
+    per feature [17] and class_mask [17, K]; n = num_train, T = num_test.
     """
     from envs.lightworld import LightWorld
     from vanir_torch.model.base import round_to_grid
@@ -236,31 +238,41 @@ def lightworld_transitions(num_train: int, num_test: int, seed: int):
     next_states, _ = env.step(states, actions, generator)
     inputs = torch.cat([states, torch.nn.functional.one_hot(actions, 6).float()], dim=1)
     train_changes = round_to_grid(next_states[:num_train] - states[:num_train])  # [N, 17]
-    outcomes, _, outcome_mask = env.transition_distribution(states[num_train:], actions[num_train:])
-    exact_changes = round_to_grid(outcomes - states[num_train:, None])  # [T, outcomes, 17]
-    deterministic = ((exact_changes == exact_changes[:, :1]) | ~outcome_mask[..., None]).all(dim=1)
-    # The vocabulary of feature i: every change value seen in training or held out.
-    all_changes = torch.cat([train_changes, exact_changes[:, 0]], dim=0).T  # [17, N + T]
+    outcomes, probs, outcome_mask = env.transition_distribution(states[num_train:], actions[num_train:])
+    query = torch.arange(num_test)
+    modal = probs.masked_fill(~outcome_mask, -1.0).argmax(dim=1)  # [T]
+    modal_changes = round_to_grid(outcomes[query, modal] - states[num_train:])  # [T, 17]
+    likely_effect = (probs[query, modal] >= 0.5)[:, None] & (modal_changes != 0)
+    # The vocabulary of feature i: every change value seen in training or as a modal change.
+    all_changes = torch.cat([train_changes, modal_changes], dim=0).T  # [17, N + T]
     vocabularies = [torch.unique(row, return_inverse=True) for row in all_changes]
     num_classes = max(len(values) for values, _ in vocabularies)
     class_mask = torch.stack([torch.arange(num_classes) < len(values) for values, _ in vocabularies])
     classes = torch.stack([index for _, index in vocabularies])  # [17, N + T]
-    return inputs[:num_train], classes[:, :num_train], classes[:, num_train:], inputs[num_train:], deterministic, class_mask
+    no_change = torch.stack([(values == 0).nonzero()[0, 0] for values, _ in vocabularies])  # [17]
+    return (inputs[:num_train], classes[:, :num_train], inputs[num_train:], classes[:, num_train:], likely_effect,
+            no_change, class_mask)
 
 
-def test_lightworld_deterministic_changes_are_predicted_accurately():
-    # Measured: 0.979 of the held-out deterministic (state-action, feature) changes at depth 5,
-    # 100 steps, N = 400 (docs/soft_trees.md); the bound leaves room for other seeds.
+def test_lightworld_likely_effects_are_learned_beyond_predicting_no_change():
+    """Measured at depth 5, 100 steps, N = 400 (docs/soft_trees.md): the forest mean's argmax is
+    the modal change on 0.417 of the 905 held-out likely effects (moves' position and room
+    changes; the hard forest: 0.830), and on 0.922 of all (query, feature) pairs, against 0.894
+    for "no change". The bounds leave room for other seeds (seed 1: 0.237 and 0.914 / 0.898)."""
     config = SoftForestConfig(depth=5, steps=100)
-    inputs, targets, held_out_classes, held_out_inputs, deterministic, class_mask = lightworld_transitions(400, 500, 0)
+    inputs, targets, held_out_inputs, modal_classes, likely_effect, no_change, class_mask = lightworld_transitions(400, 500, 0)
     num_features = targets.shape[0]
     tree_mask = torch.rand(num_features, config.num_trees, 400, generator=torch.Generator().manual_seed(1)) < 0.55
     forest = SoftForest(config)
     forest.fit(inputs.expand(num_features, -1, -1), targets, tree_mask, class_mask, torch.arange(num_features))
     predicted = forest.predict(held_out_inputs.expand(num_features, -1, -1), hard=True).mean(dim=1).argmax(-1)
-    correct = (predicted == held_out_classes).T  # [T, 17]
-    accuracy = correct[deterministic].float().mean()
-    assert accuracy > 0.96, f"deterministic-change accuracy {accuracy:.4f}"
+    correct = (predicted == modal_classes).T  # [T, 17]
+    no_change_correct = (no_change[:, None] == modal_classes).T
+    effect_accuracy = correct[likely_effect].float().mean()
+    assert likely_effect.sum() > 500 and not no_change_correct[likely_effect].any()
+    assert effect_accuracy > 0.3, f"likely-effect accuracy {effect_accuracy:.4f}"
+    gain = correct.float().mean() - no_change_correct.float().mean()
+    assert gain > 0.015, f"accuracy above no change {gain:.4f}"
 
 
 def test_groups_without_experience_predict_uniform_over_their_classes():
