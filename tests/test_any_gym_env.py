@@ -49,15 +49,17 @@ def test_the_agent_explores_a_custom_env_and_learns_its_dynamics():
     agent = TexploreVanirAgent(config, spec, num_trials=2, seed=0)
     generator = torch.Generator().manual_seed(0)
     states = env.initial_states(2, generator)
-    visited = set()
-    for _ in range(60):
+    toggled_by = torch.full((2,), -1)  # the step after which each trial had turned the switch on
+    for step in range(60):
         actions = agent.act(states, generator)
         next_states, rewards = env.step(states, actions, generator)
         agent.observe(states, actions, next_states, rewards)
-        visited.update(map(tuple, states.tolist()))
+        toggled_by = torch.where((toggled_by < 0) & (next_states[:, 1] == 1), step + 1, toggled_by)
         states = next_states
-    # the novelty reward draws it down the whole corridor to the switch
-    assert any(position == 5.0 for position, _ in visited)
+    # The novelty reward draws both trials down the whole corridor to the switch within 20 steps
+    # (measured: 15 and 12). Uniform random actions do it in both trials with probability 0.03
+    # (100 seeds).
+    assert ((toggled_by > 0) & (toggled_by <= 20)).all(), toggled_by
     # and its model knows that "right" moves right in the middle of the corridor
     prediction = agent.model.predict(torch.tensor([[[2.0, 0.0]]]).expand(2, 1, 2), torch.ones(2, 1, dtype=torch.long))
     next_states = prediction.sample(torch.tensor([[[2.0, 0.0]]]).expand(2, 1, 2), generator)

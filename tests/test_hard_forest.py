@@ -358,10 +358,17 @@ def test_split_dropout_makes_trees_depend_on_the_seed():
 
 
 def test_counter_based_uniforms_are_uniform():
+    from scipy.stats import kstest
+
     draws = uniform(torch.tensor(7), torch.arange(20000))
     assert 0.0 <= draws.min() and draws.max() < 1.0
-    # Fraction below 0.2 within 5 standard deviations of a Binomial(20000, 0.2) / 20000.
-    assert abs((draws < 0.2).double().mean().item() - 0.2) < 5 * math.sqrt(0.2 * 0.8 / 20000)
+    # Kolmogorov-Smirnov against U(0, 1): the whole distribution, not one quantile.
+    assert kstest(draws.numpy(), "uniform").pvalue > 1e-3
+    # Neighbouring counters are independent: pairs (u_i, u_i+1) fill the unit square's 10 x 10 cells evenly.
+    from scipy.stats import chisquare
+
+    cells = (draws[0::2] * 10).long() * 10 + (draws[1::2] * 10).long()
+    assert chisquare(torch.bincount(cells, minlength=100).numpy()).pvalue > 1e-3
 
 
 def test_refit_keeps_the_other_groups_trees():

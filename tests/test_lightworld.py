@@ -330,6 +330,9 @@ def test_step_is_batched_over_leading_dims_and_reproducible(world):
     assert first.shape == (2, 3, 4, 17) and rewards.shape == (2, 3, 4)
     assert torch.equal(first, second)
     assert world.is_valid(first).all()
+    # Each element is stepped with its own action: the same as the flat batch on the same stream.
+    flat, flat_rewards = world.step(states.view(24, 17), actions.view(24), torch.Generator().manual_seed(9))
+    assert torch.equal(first.view(24, 17), flat) and torch.equal(rewards.view(24), flat_rewards)
 
 
 # ---------------------------------------------------------------- validation

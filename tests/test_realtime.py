@@ -18,8 +18,12 @@ def test_real_time_mode_acts_at_10_hz_and_every_experience_reaches_the_model():
     )
     agent = TexploreVanirAgent(config, EnvSpec.of(world), num_trials=1, seed=0)
     result = RealTimeRunner(agent, world, hz=10.0, seed=0).run(steps=100)
-    # the one timed assertion of the suite, with the generous tolerance the issue allows
+    # the one timed assertion of the suite, with the generous tolerance the issue allows; and no
+    # action late by 3 ticks or more (a stall caught up later leaves the mean interval at 0.1 s;
+    # measured with both cores busy: at most 0.15 s late)
     assert abs(result.mean_action_interval - 0.1) <= 0.01, result.mean_action_interval
+    lateness = result.action_times - 0.1 * torch.arange(100, dtype=torch.float64)
+    assert lateness.max() < 0.3, lateness.max()
     assert result.experiences_learned == 100 and agent.model.num_experiences == 100
     assert result.planner_waves > 0
     # the model learned exactly the transitions the actor saw

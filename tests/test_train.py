@@ -28,6 +28,10 @@ def test_each_agent_runs_through_every_phase(kind, tmp_path, capsys):
     lines = (out / kind / "accuracy.csv").read_text().splitlines()
     assert lines[0] == "step,trial,joint,per_feature" and len(lines) == 1 + 4 * 2  # steps 0, 10, 20, 30
     assert (out / kind / "exploration.csv").read_text().count("\n") == 1 + 30 * 2
+    # The task and combined phases ran: 5 steps of 2 trials each, and their summaries.
+    phases = [line.split(",")[0] for line in (out / kind / "rewards.csv").read_text().splitlines()[1:]]
+    assert phases == ["task"] * 5 * 2 + ["combined"] * 5 * 2
+    assert {"task_reward", "combined_reward"} <= summary.keys()
     assert "results:" in capsys.readouterr().out
 
 
@@ -86,7 +90,17 @@ def test_bad_config_and_unwritable_folder_fail_before_running(tmp_path, capsys):
 
 
 def test_the_saved_model_loads_back(tmp_path):
+    """The checkpoint holds the explored model: the 30 experiences of each trial, with the actions
+    exploration.csv records, fitted (its predictions are distributions)."""
+    from vanir_torch.checkpoint import load_model
+
     out = tmp_path / "run"
-    train.main(["--quiet", "--no-record", "--out", str(out), *set_args(TINY)])
-    state = torch.load(out / "vanir_v1_n3" / "model.pt", weights_only=True)
-    assert isinstance(state, dict) and state
+    assert train.main(["--quiet", "--no-record", "--out", str(out), *set_args(TINY)]) == 0
+    model, seen = load_model(out / "vanir_v1_n3" / "model.pt")
+    assert model.num_trials == 2 and model.num_experiences == 30 and seen is not None
+    rows = [line.split(",") for line in (out / "vanir_v1_n3" / "exploration.csv").read_text().splitlines()[1:]]
+    logged = torch.tensor([[int(row[2]) for row in rows if int(row[1]) == trial] for trial in range(2)])  # [B, 30]
+    inputs = model.inputs()  # [B, 30, F + A]: the state, then the one-hot action
+    assert torch.equal(inputs[..., model.num_features:].argmax(dim=2), logged)
+    mean = model.predict_mean(inputs[:, :5, : model.num_features], logged[:, :5]).mean()  # [B, 5, F, K]
+    assert torch.allclose(mean.sum(dim=-1), torch.ones(2, 5, model.num_features))
