@@ -21,6 +21,16 @@ def entropy_bits(counts):
     return -sum(c / total * math.log2(c / total) for c in counts if c > 0)
 
 
+def split_gain(targets, goes_left):
+    """Information gain in bits of sending targets[goes_left] left and the rest right."""
+    def entropy_of(labels):
+        return entropy_bits(torch.bincount(labels).tolist()) if labels.numel() else 0.0
+
+    left, right = targets[goes_left], targets[~goes_left]
+    size = targets.numel()
+    return entropy_of(targets) - (left.numel() * entropy_of(left) + right.numel() * entropy_of(right)) / size
+
+
 def fit_forest(config, inputs, targets, num_classes, tree_mask=None, seeds=None, refit=None, forest=None):
     groups, samples, _ = inputs.shape
     if tree_mask is None:
@@ -318,6 +328,11 @@ def test_one_tree_matches_sklearn_entropy_tree_on_its_training_set(seed):
         theirs = np.zeros_like(ours[group])
         theirs[:, tree.classes_] = tree.predict_proba(inputs[group].numpy())
         np.testing.assert_allclose(ours[group], theirs, atol=1e-6)
+        # Any tree grown to purity does that; the split choice shows at the root: ours gains as
+        # much as sklearn's (which one wins a tie may differ).
+        ours_left = inputs[group, :, forest.trees.split_input[group, 0, 0]] <= forest.trees.threshold[group, 0, 0]
+        theirs_left = inputs[group, :, int(tree.tree_.feature[0])] <= float(tree.tree_.threshold[0])
+        assert split_gain(targets[group], ours_left) == pytest.approx(split_gain(targets[group], theirs_left), abs=1e-12)
 
 
 def test_tree_grown_to_purity_predicts_its_training_set_exactly():
