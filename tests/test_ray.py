@@ -2,10 +2,8 @@
 
 import pytest
 
-ray = pytest.importorskip("ray", reason="Ray is an optional extra: pip install -e '.[ray]' runs this test")
-
-from tiny import TINY_BUDGET, set_args  # noqa: E402
-from vanir_torch import train  # noqa: E402
+from tiny import TINY_BUDGET, set_args
+from vanir_torch import train
 
 TINY = TINY_BUDGET + [
     "exploration_steps=30", "evaluation_interval=10", "task_steps=5", "combined_steps=5",
@@ -22,6 +20,7 @@ def _train(out, *extra) -> int:
 
 @pytest.fixture(scope="module")
 def local_ray():
+    ray = pytest.importorskip("ray", reason="Ray is an optional extra: pip install -e '.[ray]' runs this test")
     ray.init(num_cpus=2, include_dashboard=False, logging_level="warning")
     yield
     ray.shutdown()
