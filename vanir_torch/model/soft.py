@@ -49,7 +49,7 @@ class SoftForestConfig:
     """Hyperparameters of `SoftForest`."""
 
     num_trees: int = 5
-X
+    """Trees per forest (m); 5, DESIGN.md section 4's default, as for the hard forests."""
     depth: int = 6
     """Depth of every complete binary tree: 2^depth leaves; 64 leaves cover Light World's cases."""
     temperature_start: float = 1.0
