@@ -245,3 +245,15 @@ def test_iac_random_action_probability_one_is_uniform(world):
 def test_iac_config_rejects_bad_values(field, value):
     with pytest.raises(ValueError, match=field):
         IACConfig(**{field: value})
+
+
+@pytest.mark.parametrize("kind", ["texplore_vanir", "random", "least_taken"])
+def test_every_agent_with_a_forest_model_grows_the_forest_its_spec_names(kind, world):
+    from vanir_torch.experiment import AgentSpec, ExperimentConfig, make_agent
+    from vanir_torch.model.hard import HardForest
+    from vanir_torch.model.soft import SoftForest
+
+    config = ExperimentConfig(model=SMALL_MODEL, exploration_steps=64, task_steps=0, combined_steps=0)
+    for forest, trees in (("hard", HardForest), ("soft", SoftForest)):
+        agent = make_agent(AgentSpec(kind, kind=kind, forest=forest), config, EnvSpec.of(world), trials=2, seed=0)
+        assert type(agent.model.forest) is trees

@@ -19,6 +19,8 @@ BAD_CONFIGS = [
     ({"agents": [{"name": "a", "variance_weight": -2}]}, "variance must be a finite number >= 0"),
     ({"agents": [{"name": "a", "kind": "curious"}]}, "agents[0].kind must be one of"),
     ({"agents": [{"name": "a", "forest": "fuzzy"}]}, "agents[0].forest must be one of 'hard', 'soft'"),
+    ({"agents": [{"name": "t", "kind": "tabular", "forest": "soft"}]}, "kind 'tabular' has no forest model"),
+    ({"agents": [{"name": "r", "kind": "random", "novelty_weight": 1.0}]}, "novelty_weight applies to texplore_vanir"),
     ({"agents": [{"name": "a"}, {"name": "a"}]}, "agent names must be unique"),
     ({"agents": [{"name": "a b"}]}, "agent name must be letters"),
     ({"agents": [{"name": "a", "colour": "red"}]}, "unknown config key agents[0].'colour'"),

@@ -51,7 +51,7 @@ def test_every_decision_fits_in_the_prediction_cache(world):
     """make_room empties each table that could not take a whole decision's queries, so no miss of
     a decision finds its table full (it would not be kept, and be asked of the model again)."""
     planner = PlannerConfig(num_simulations=6, parallel_rollouts=4, max_depth=4)
-    assert planner.queries_per_plan == 2 * 4 * 4  # two waves of 4 rollouts, 4 steps each
+    assert planner.queries_per_plan == (4 + 2) * 4  # waves of 4 and 2 rollouts, 4 steps each
     config = TexploreVanirConfig(planner=planner, prediction_cache=2 * planner.queries_per_plan)
     agent = TexploreVanirAgent(config, EnvSpec.of(world), num_trials=2, seed=0)
     fit = agent.model.fit

@@ -58,12 +58,21 @@ class AgentSpec:
     novelty_weight: float = 3.0
     """n (texplore_vanir only)."""
     forest: Literal["hard", "soft"] = "hard"
-    """the trees of the forest model (texplore_vanir only)."""
+    """the trees of the forest model (texplore_vanir, random and least_taken: the agents with one)."""
 
     def __post_init__(self) -> None:
         if not self.name or not self.name.replace("_", "").replace("-", "").isalnum():
             raise ValueError(f"agent name must be letters, digits, '_' or '-', got {self.name!r}")
         RewardWeights(self.variance_weight, self.novelty_weight)
+        # A field an agent kind does not use must keep its default: a changed one would be ignored.
+        if self.kind != "texplore_vanir":
+            for name in ("variance_weight", "novelty_weight"):
+                if getattr(self, name) != AgentSpec.__dataclass_fields__[name].default:
+                    raise ValueError(f"agent {self.name!r}: {name} applies to texplore_vanir agents only, "
+                                     f"got {getattr(self, name)} for kind {self.kind!r}")
+        if self.kind in ("tabular", "iac") and self.forest != "hard":
+            raise ValueError(f"agent {self.name!r}: kind {self.kind!r} has no forest model, so forest={self.forest!r} "
+                             "does not apply")
 
 
 @dataclass(frozen=True)
@@ -190,9 +199,10 @@ def make_agent(spec: AgentSpec, config: ExperimentConfig, env_spec: EnvSpec, tri
         return TexploreVanirAgent(vanir, env_spec, trials, seed, device)
     if spec.kind in ("random", "tabular"):
         model_type = "forest" if spec.kind == "random" else "tabular"
-        return RandomAgent(RandomAgentConfig(model_type=model_type, model=config.model), env_spec, trials, seed, device)
+        random_config = RandomAgentConfig(model_type=model_type, model=config.model, forest=spec.forest)
+        return RandomAgent(random_config, env_spec, trials, seed, device)
     if spec.kind == "least_taken":
-        return LeastTakenAgent(LeastTakenConfig(model=config.model), env_spec, trials, seed, device)
+        return LeastTakenAgent(LeastTakenConfig(model=config.model, forest=spec.forest), env_spec, trials, seed, device)
     if spec.kind == "iac":
         from vanir_torch.agents.iac import IACAgent, IACConfig
 

@@ -4,12 +4,42 @@ agent they measure (TEXPLORE-VANIR, random, least-taken, tabular, IAC)."""
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from dataclasses import replace
+from typing import Literal
 
 import torch
 from torch import Tensor
 
+from vanir_torch.environment import EnvSpec
 from vanir_torch.model.base import TransitionModel
+from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
+from vanir_torch.model.soft import SoftForest, SoftForestConfig
 from vanir_torch.simulator import ExternalReward
+
+FOREST_TYPES = ("hard", "soft")
+ForestType = Literal["hard", "soft"]
+
+
+def check_forest_type(forest: str) -> None:
+    if forest not in FOREST_TYPES:
+        raise ValueError(f"forest must be one of {', '.join(FOREST_TYPES)}, got {forest!r}")
+
+
+def make_forest_model(
+    config: FactoredModelConfig, spec: EnvSpec, num_trials: int, seed: int, device: torch.device,
+    forest: ForestType = "hard", soft_forest: SoftForestConfig | None = None,
+) -> FactoredForestModel:
+    """The factored forest model of B trials over the spec's features, trial b with seed `seed + b`:
+    hard trees (config.forest's), or soft trees trained with `soft_forest`'s schedule (its
+    num_trees taken from config)."""
+    check_forest_type(forest)
+    trees = None
+    if forest == "soft":
+        trees = SoftForest(replace(soft_forest or SoftForestConfig(), num_trees=config.num_trees), device=device)
+    return FactoredForestModel(
+        config, num_trials, spec.num_features, spec.num_actions, spec.feature_low.to(device),
+        spec.feature_high.to(device), seeds=seed, forest=trees, device=device,
+    )
 
 
 class Agent(ABC):

@@ -15,10 +15,10 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from vanir_torch.agents.base import Agent
-from vanir_torch.agents.random_agent import make_forest_model
+from vanir_torch.agents.base import Agent, ForestType, check_forest_type, make_forest_model
 from vanir_torch.environment import EnvSpec
 from vanir_torch.model.factored import FactoredModelConfig
+from vanir_torch.model.soft import SoftForestConfig
 from vanir_torch.state_table import StateTable, state_codes
 
 
@@ -28,6 +28,13 @@ class LeastTakenConfig:
 
     model: FactoredModelConfig = field(default_factory=FactoredModelConfig)
     """the factored forest model that learns from the experience (as TEXPLORE-VANIR's)."""
+    forest: ForestType = "hard"
+    """the forest model's trees: "hard" (C4.5-style, paper) or "soft" (differentiable)."""
+    soft_forest: SoftForestConfig = field(default_factory=SoftForestConfig)
+    """the soft trees' training schedule, used when forest = "soft"."""
+
+    def __post_init__(self) -> None:
+        check_forest_type(self.forest)
 
 
 def least_taken_actions(counts: Tensor, generator: torch.Generator) -> Tensor:
@@ -53,7 +60,8 @@ class LeastTakenAgent(Agent):
             raise ValueError(f"num_trials must be >= 1, got {num_trials}")
         self.config, self.spec, self.num_trials = config, spec, num_trials
         self.device = torch.device(device)
-        self.model = make_forest_model(config.model, spec, num_trials, seed, self.device)
+        self.model = make_forest_model(config.model, spec, num_trials, seed, self.device, config.forest,
+                                       config.soft_forest)
         capacity = 2
         while capacity < 2 * config.model.max_experiences:
             capacity *= 2

@@ -10,10 +10,11 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from vanir_torch.agents.base import Agent
+from vanir_torch.agents.base import Agent, ForestType, check_forest_type, make_forest_model
 from vanir_torch.environment import EnvSpec
 from vanir_torch.model.base import TransitionModel
-from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
+from vanir_torch.model.factored import FactoredModelConfig
+from vanir_torch.model.soft import SoftForestConfig
 from vanir_torch.model.tabular import TabularModel
 
 MODEL_TYPES = ("forest", "tabular")
@@ -27,10 +28,17 @@ class RandomAgentConfig:
     """"forest": the factored forest model (paper agent 1); "tabular": the ML tabular model (agent 3)."""
     model: FactoredModelConfig = field(default_factory=FactoredModelConfig)
     """the forest model's hyperparameters; for "tabular" only `max_experiences` is used."""
+    forest: ForestType = "hard"
+    """the forest model's trees: "hard" (C4.5-style, paper) or "soft" (differentiable)."""
+    soft_forest: SoftForestConfig = field(default_factory=SoftForestConfig)
+    """the soft trees' training schedule, used when forest = "soft"."""
 
     def __post_init__(self) -> None:
         if self.model_type not in MODEL_TYPES:
             raise ValueError(f"model_type must be one of {', '.join(MODEL_TYPES)}, got {self.model_type!r}")
+        check_forest_type(self.forest)
+        if self.model_type == "tabular" and self.forest != "hard":
+            raise ValueError(f"the tabular model has no forest: forest={self.forest!r} does not apply")
 
 
 def uniform_actions(num_trials: int, num_actions: int, generator: torch.Generator, device: torch.device) -> Tensor:
@@ -38,16 +46,6 @@ def uniform_actions(num_trials: int, num_actions: int, generator: torch.Generato
     device, then moved to `device`)."""
     drawn = torch.randint(0, num_actions, (num_trials,), generator=generator, device=generator.device)
     return drawn.to(device)
-
-
-def make_forest_model(
-    config: FactoredModelConfig, spec: EnvSpec, num_trials: int, seed: int, device: torch.device
-) -> FactoredForestModel:
-    """The factored forest model of B trials over the spec's features; trial b has seed `seed + b`."""
-    return FactoredForestModel(
-        config, num_trials, spec.num_features, spec.num_actions, spec.feature_low.to(device),
-        spec.feature_high.to(device), seeds=seed, device=device,
-    )
 
 
 class RandomAgent(Agent):
@@ -62,7 +60,8 @@ class RandomAgent(Agent):
         self.device = torch.device(device)
         self.model: TransitionModel
         if config.model_type == "forest":
-            self.model = make_forest_model(config.model, spec, num_trials, seed, self.device)
+            self.model = make_forest_model(config.model, spec, num_trials, seed, self.device, config.forest,
+                                           config.soft_forest)
         else:
             self.model = TabularModel(
                 num_trials, spec.num_features, spec.num_actions, config.model.max_experiences, device=self.device

@@ -3,21 +3,18 @@ variance and novelty rewards (plus any task reward), act, add the experience, re
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
-from typing import Literal
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
 
-from vanir_torch.agents.base import Agent
+from vanir_torch.agents.base import Agent, ForestType, check_forest_type, make_forest_model
 from vanir_torch.environment import EnvSpec
-from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
-from vanir_torch.model.soft import SoftForest, SoftForestConfig
+from vanir_torch.model.factored import FactoredModelConfig
+from vanir_torch.model.soft import SoftForestConfig
 from vanir_torch.planner import PlannerConfig, UCTPlanner
 from vanir_torch.rewards import REWARD_SCALES, RewardScale, RewardWeights
 from vanir_torch.simulator import ExternalReward, LearnedModelSimulator, SeenStateActions
-
-FOREST_TYPES = ("hard", "soft")
 
 
 @dataclass(frozen=True)
@@ -28,7 +25,7 @@ class TexploreVanirConfig:
     """v, the coefficient of the variance reward D(s, a)."""
     novelty_weight: float = 3.0
     """n, the coefficient of the novelty reward delta(s, a); (v, n) = (1, 3) is the paper's best."""
-    forest: Literal["hard", "soft"] = "hard"
+    forest: ForestType = "hard"
     """the trees of every feature's forest: "hard" (C4.5-style, paper) or "soft" (differentiable)."""
     reward_scale: RewardScale = "texplore_code"
     """"texplore_code" (authors' scaling, both rewards in [0, 1]) or "literal" (paper eqs. 3, 5)."""
@@ -47,8 +44,7 @@ class TexploreVanirConfig:
 
     def __post_init__(self) -> None:
         RewardWeights(self.variance_weight, self.novelty_weight)  # validates both weights
-        if self.forest not in FOREST_TYPES:
-            raise ValueError(f"forest must be one of {', '.join(FOREST_TYPES)}, got {self.forest!r}")
+        check_forest_type(self.forest)
         if self.reward_scale not in REWARD_SCALES:
             raise ValueError(f"reward_scale must be one of {', '.join(REWARD_SCALES)}, got {self.reward_scale!r}")
         if self.variance_weight > 0 and self.model.num_trees < 2:
@@ -68,14 +64,8 @@ class TexploreVanirAgent(Agent):
     ) -> None:
         self.config, self.spec, self.num_trials = config, spec, num_trials
         self.device = torch.device(device)
-        forest = None
-        if config.forest == "soft":
-            forest = SoftForest(replace(config.soft_forest, num_trees=config.model.num_trees), device=self.device)
-        low, high = spec.feature_low.to(self.device), spec.feature_high.to(self.device)
-        self.model = FactoredForestModel(
-            config.model, num_trials, spec.num_features, spec.num_actions, low, high, seeds=seed, forest=forest,
-            device=self.device,
-        )
+        self.model = make_forest_model(config.model, spec, num_trials, seed, self.device, config.forest,
+                                       config.soft_forest)
         self.seen = SeenStateActions(num_trials, spec.num_features, config.model.max_experiences, self.device,
                                      num_actions=spec.num_actions)
         self.learning = True
