@@ -21,6 +21,9 @@ BAD_CONFIGS = [
     ({"agents": [{"name": "a", "forest": "fuzzy"}]}, "agents[0].forest must be one of 'hard', 'soft'"),
     ({"agents": [{"name": "t", "kind": "tabular", "forest": "soft"}]}, "kind 'tabular' has no forest model"),
     ({"agents": [{"name": "r", "kind": "random", "novelty_weight": 1.0}]}, "novelty_weight applies to texplore_vanir"),
+    ({"agents": [{"name": "r", "kind": "iac", "replan_on_change": False}]}, "replan_on_change applies to texplore_vanir"),
+    ({"agents": [{"name": "a", "reward_scale": "log"}]}, "agents[0].reward_scale must be one of"),
+    ({"iac": {"split_threshold": 0}}, "split_threshold must be >= 1"),
     ({"agents": [{"name": "a"}, {"name": "a"}]}, "agent names must be unique"),
     ({"agents": [{"name": "a b"}]}, "agent name must be letters"),
     ({"agents": [{"name": "a", "colour": "red"}]}, "unknown config key agents[0].'colour'"),
@@ -63,6 +66,22 @@ def test_a_good_config_round_trips_through_plain_data():
     assert config.agents[1] == AgentSpec(name="rand", kind="random")
     assert config.planner.max_depth == 7 and isinstance(config.agents[0].novelty_weight, float)
     assert from_dict(ExperimentConfig, to_dict(config)) == config
+
+
+def test_every_agent_setting_reaches_its_agent():
+    from envs.lightworld import LightWorld
+    from vanir_torch.environment import EnvSpec
+    from vanir_torch.experiment import make_agent
+
+    config = from_dict(ExperimentConfig, {
+        "exploration_steps": 50, "combined_steps": 50, "model": {"max_experiences": 64}, "soft_forest": {"depth": 3}, "iac": {"split_threshold": 20},
+        "agents": [{"name": "v", "reward_scale": "literal", "replan_on_change": False, "forest": "soft"},
+                   {"name": "i", "kind": "iac"}, {"name": "r", "kind": "random", "forest": "soft"}],
+    })
+    vanir, iac, random = (make_agent(spec, config, EnvSpec.of(LightWorld()), 2, 0) for spec in config.agents)
+    assert vanir.config.reward_scale == "literal" and vanir.config.replan_on_change is False
+    assert vanir.model.forest.config.depth == 3 and random.model.forest.config.depth == 3
+    assert iac.config.split_threshold == 20
 
 
 def test_a_model_may_be_filled_exactly():

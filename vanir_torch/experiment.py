@@ -30,12 +30,14 @@ from torch import Tensor
 from envs.lightworld import PRESETS, LightWorld, PressCategory
 from envs.optimal import optimal_task_reward
 from vanir_torch.agents.base import Agent
+from vanir_torch.agents.iac import IACAgent, IACConfig
 from vanir_torch.agents.least_taken import LeastTakenAgent, LeastTakenConfig
 from vanir_torch.agents.random_agent import RandomAgent, RandomAgentConfig
 from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirConfig
 from vanir_torch.environment import EnvSpec
 from vanir_torch.evaluation import AccuracyProbe, ExactMarginalModel
 from vanir_torch.model.factored import FactoredModelConfig
+from vanir_torch.model.soft import SoftForestConfig
 from vanir_torch.model.random_streams import hash_keys
 from vanir_torch.planner import PlannerConfig, UCTPlanner
 from vanir_torch.progress import progress
@@ -59,6 +61,11 @@ class AgentSpec:
     """n (texplore_vanir only)."""
     forest: Literal["hard", "soft"] = "hard"
     """the trees of the forest model (texplore_vanir, random and least_taken: the agents with one)."""
+    reward_scale: Literal["texplore_code", "literal"] = "texplore_code"
+    """the intrinsic rewards' scale (texplore_vanir only): the authors' code or the paper's eqs. 3 and 5."""
+    replan_on_change: bool = True
+    """clear a trial's UCT values when its model or reward changes (texplore_vanir only; False: the
+    authors' count capping)."""
 
     def __post_init__(self) -> None:
         if not self.name or not self.name.replace("_", "").replace("-", "").isalnum():
@@ -66,7 +73,7 @@ class AgentSpec:
         RewardWeights(self.variance_weight, self.novelty_weight)
         # A field an agent kind does not use must keep its default: a changed one would be ignored.
         if self.kind != "texplore_vanir":
-            for name in ("variance_weight", "novelty_weight"):
+            for name in ("variance_weight", "novelty_weight", "reward_scale", "replan_on_change"):
                 if getattr(self, name) != AgentSpec.__dataclass_fields__[name].default:
                     raise ValueError(f"agent {self.name!r}: {name} applies to texplore_vanir agents only, "
                                      f"got {getattr(self, name)} for kind {self.kind!r}")
@@ -107,8 +114,12 @@ class ExperimentConfig:
     """steps of the intrinsic + external phase from scratch (the paper: 1000; 0 skips it)."""
     model: FactoredModelConfig = field(default_factory=FactoredModelConfig)
     """the forest model of every agent that learns one."""
+    soft_forest: SoftForestConfig = field(default_factory=SoftForestConfig)
+    """the soft trees' training schedule, for the agents whose forest is "soft"."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     """the UCT planner of every planning phase."""
+    iac: IACConfig = field(default_factory=IACConfig)
+    """the IAC baseline's hyperparameters."""
     device: str = "cpu"
     """torch device of every tensor ("cpu", "cuda", ...)."""
 
@@ -193,20 +204,23 @@ def make_agent(spec: AgentSpec, config: ExperimentConfig, env_spec: EnvSpec, tri
             variance_weight=spec.variance_weight,
             novelty_weight=spec.novelty_weight,
             forest=spec.forest,
+            reward_scale=spec.reward_scale,
             model=config.model,
+            soft_forest=config.soft_forest,
             planner=config.planner,
+            replan_on_change=spec.replan_on_change,
         )
         return TexploreVanirAgent(vanir, env_spec, trials, seed, device)
     if spec.kind in ("random", "tabular"):
         model_type = "forest" if spec.kind == "random" else "tabular"
-        random_config = RandomAgentConfig(model_type=model_type, model=config.model, forest=spec.forest)
+        random_config = RandomAgentConfig(model_type=model_type, model=config.model, forest=spec.forest,
+                                          soft_forest=config.soft_forest)
         return RandomAgent(random_config, env_spec, trials, seed, device)
     if spec.kind == "least_taken":
-        return LeastTakenAgent(LeastTakenConfig(model=config.model, forest=spec.forest), env_spec, trials, seed, device)
+        least_taken = LeastTakenConfig(model=config.model, forest=spec.forest, soft_forest=config.soft_forest)
+        return LeastTakenAgent(least_taken, env_spec, trials, seed, device)
     if spec.kind == "iac":
-        from vanir_torch.agents.iac import IACAgent, IACConfig
-
-        return IACAgent(IACConfig(), env_spec, trials, seed, device)
+        return IACAgent(config.iac, env_spec, trials, seed, device)
     raise ValueError(f"unknown agent kind {spec.kind!r}; allowed: {', '.join(AGENT_KINDS)}")
 
 
