@@ -13,7 +13,7 @@ BUDGET = PlannerConfig(num_simulations=32, parallel_rollouts=32, max_depth=20)
 
 
 def test_uct_on_the_exact_model_earns_70_percent_of_the_optimum():
-    """Measured: 76.3% (this seed), 82.0, 82.8 and 80.6% (seeds 1-3); a planner that cannot plan
+    """Measured: 80.6% (this seed), 83.0, 82.4 and 78.7% (seeds 1-3); a planner that cannot plan
     the task's chain earns next to nothing."""
     world = LightWorld("paper")
     steps, trials = 1000, 10

@@ -196,11 +196,11 @@ class UCTPlanner:
         )
         untried = action_visits == 0
         # Untried actions first, in the order of their Q (its random start breaks the ties), then
-        # the tried ones by UCB: two stable sorts, since no float offset keeps Q's digits (1e30 + Q
-        # is 1e30).
-        by_value = torch.argsort(torch.where(untried, q, q + bonus), dim=-1, descending=True, stable=True)
-        untried_first = torch.argsort(untried.gather(2, by_value).to(torch.int8), dim=-1, descending=True, stable=True)
-        order = by_value.gather(2, untried_first)
+        # the tried ones by UCB: an untried action's key is its Q lifted above the best tried
+        # UCB, in float64 so that the lift keeps Q's digits (in float32, 1e30 + Q is 1e30).
+        value = torch.where(untried, q, q + bonus).double()
+        best_tried = torch.where(untried, -math.inf, value).amax(dim=-1, keepdim=True).clamp_min(0.0)
+        order = torch.argsort(torch.where(untried, best_tried + 1.0 + value, value), dim=-1, descending=True)
         # Rollouts of the wave that share a state take its 1st, 2nd, ... action in that order, so
         # one wave spreads over the actions.
         rollouts = codes.shape[1]
@@ -252,9 +252,9 @@ class UCTPlanner:
 
     def _initial_q(self, salt: Tensor, codes: Tensor) -> Tensor:
         """The initial Q [..., A] of the states with codes [...] in the trials whose salts are
-        `salt` (broadcast with codes): uniform in [0, spread), a hash of (salt, state, action)."""
+        `salt` (broadcast with codes): uniform in [0, spread), a hash of (salt ^ state, action)."""
         actions = torch.arange(self.num_actions, device=self.device)
-        uniforms = uniform(salt[..., None], codes[..., None], actions)
+        uniforms = uniform(salt[..., None] ^ codes[..., None], actions)
         return (uniforms * self.config.initial_value_spread).to(self.q_values.dtype)
 
     def _gather_q(self, slots: Tensor) -> Tensor:
