@@ -29,7 +29,7 @@ def test_a_sweep_killed_mid_way_resumes_to_the_same_results(tmp_path):
     interrupted = tmp_path / "interrupted"
     process = subprocess.Popen(_command(interrupted), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 600
-    # kill it while the second agent is running: the first is saved, the second is not
+    # kill it soon after the first agent is saved (the second may be saved too; the third is not)
     while not (interrupted / "first" / "run.pt").exists() and time.monotonic() < deadline:
         time.sleep(0.05)
     time.sleep(0.5)
