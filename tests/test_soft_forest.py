@@ -258,7 +258,7 @@ def test_lightworld_likely_effects_are_learned_beyond_predicting_no_change():
     """Measured at depth 5, 100 steps, N = 400 (docs/soft_trees.md): the forest mean's argmax is
     the modal change on 0.417 of the 905 held-out likely effects (moves' position and room
     changes; the hard forest: 0.830), and on 0.922 of all (query, feature) pairs, against 0.894
-    for "no change". The bounds leave room for other seeds (seed 1: 0.237 and 0.914 / 0.898)."""
+    for "no change" (seed 1: 0.237, and 0.914 against 0.898). The bounds are this seed's, with some room."""
     config = SoftForestConfig(depth=5, steps=100)
     inputs, targets, held_out_inputs, modal_classes, likely_effect, no_change, class_mask = lightworld_transitions(400, 500, 0)
     num_features = targets.shape[0]

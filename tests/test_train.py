@@ -80,6 +80,21 @@ def test_a_folder_written_before_a_config_field_existed_is_the_same_config_at_it
     assert train.main(["--quiet", *arguments, "--set", "trial_batches=2"]) == 2  # another value is another config
 
 
+def test_a_folder_of_another_results_version_is_not_resumed(tmp_path, capsys):
+    """A folder written before results versions existed (version 1: other seeds, another planner)
+    is refused by name, and its finished runs are kept."""
+    out = tmp_path / "run"
+    arguments = ["--quiet", "--no-record", "--out", str(out), *set_args(TINY)]
+    assert train.main(arguments) == 0
+    stored = json.loads((out / "config.json").read_text())
+    assert stored.pop("results_version") == train.RESULTS_VERSION
+    (out / "config.json").write_text(json.dumps(stored))
+    saved = (out / "vanir_v1_n3" / "run.pt").read_bytes()
+    assert train.main(arguments) == 2
+    assert "written by another version of vanir-torch (results version 1" in capsys.readouterr().err
+    assert (out / "vanir_v1_n3" / "run.pt").read_bytes() == saved
+
+
 def test_bad_config_and_unwritable_folder_fail_before_running(tmp_path, capsys):
     assert train.main(["--quiet", "--no-record", "--out", str(tmp_path / "x"), "--set", "num_trials=0"]) == 2
     assert "num_trials must be >= 1" in capsys.readouterr().err

@@ -76,10 +76,12 @@ class AgentSpec:
             for name in ("variance_weight", "novelty_weight", "reward_scale", "replan_on_change"):
                 if getattr(self, name) != AgentSpec.__dataclass_fields__[name].default:
                     raise ValueError(f"agent {self.name!r}: {name} applies to texplore_vanir agents only, "
-                                     f"got {getattr(self, name)} for kind {self.kind!r}")
+                                     f"got {getattr(self, name)} for kind {self.kind!r} (set it in the agents' "
+                                     "own [[agents]] tables, not with --set agents.* for all)")
         if self.kind in ("tabular", "iac") and self.forest != "hard":
             raise ValueError(f"agent {self.name!r}: kind {self.kind!r} has no forest model, so forest={self.forest!r} "
-                             "does not apply")
+                             "does not apply (set it in the agents' own [[agents]] tables, not with --set agents.* "
+                             "for all)")
 
 
 @dataclass(frozen=True)
@@ -152,9 +154,16 @@ class ExperimentConfig:
         learned = {"exploration_steps": self.exploration_steps}
         if self.task_keep_learning:
             learned = {"exploration_steps + task_steps": self.exploration_steps + self.task_steps}
-        for name, steps in (*learned.items(), ("combined_steps", self.combined_steps)):
-            if steps > self.model.max_experiences:
-                raise ValueError(f"model.max_experiences={self.model.max_experiences} is below {name}={steps}")
+        capacities = {"model.max_experiences": self.model.max_experiences}
+        if any(agent.kind == "iac" for agent in self.agents):
+            capacities["iac.max_experiences"] = self.iac.max_experiences
+        for capacity_name, capacity in capacities.items():
+            for name, steps in (*learned.items(), ("combined_steps", self.combined_steps)):
+                if steps > capacity:
+                    raise ValueError(f"{capacity_name}={capacity} is below {name}={steps}")
+        if self.soft_forest.num_trees != SoftForestConfig().num_trees:
+            raise ValueError(f"soft_forest.num_trees={self.soft_forest.num_trees} is not used: a soft forest has "
+                             f"model.num_trees={self.model.num_trees} trees; set model.num_trees instead")
 
 
 EXPERIMENT_ENVS = ("vanir/LightWorld-v0",)
@@ -238,8 +247,8 @@ def agent_seed(seed: int, name: str, phase: int, batch: int = 0) -> int:
     """The seed of a batch of an agent in a phase (EXPLORATION_PHASE, whose task phase goes on
     with its generator, or COMBINED_PHASE): a 62-bit hash of (the experiment's seed, the name's
     CRC-32, the phase), plus batch * BATCH_SEED_STRIDE. Trial b of the batch gets the seed + b,
-    so two agents or phases share a stream only if their hashes fall within a batch size of each
-    other (probability ~B / 2^62)."""
+    so two agents or phases share a stream only if their hashes fall within a batch's reach of
+    each other (probability about K * 2^32 / 2^62 per pair, for K batches)."""
     base = int(hash_keys(seed, zlib.crc32(name.encode()), phase)) & ((1 << 62) - 1)
     return base + batch * BATCH_SEED_STRIDE
 

@@ -135,7 +135,7 @@ class UCTPlanner:
     def plan(self, simulator: Simulator, root_states: Tensor, generator: torch.Generator) -> None:
         """Run the simulation budget from root_states [B, F], updating the value table."""
         self._salt = torch.randint(-(2**63), 2**63 - 1, (self.num_trials,), generator=generator,
-                                   dtype=torch.int64).to(self.device)
+                                   device=generator.device, dtype=torch.int64).to(self.device)
         self._insert(state_codes(root_states)[:, None])
         for rollouts in self.config.wave_sizes:
             self._wave(simulator, root_states, generator, rollouts)

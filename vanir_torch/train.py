@@ -62,9 +62,16 @@ def load_config(path: str, overrides: list[str]) -> ExperimentConfig:
     return from_dict(ExperimentConfig, apply_overrides(load_toml(path), overrides))
 
 
+# The numbers a config gives change with some versions of this code (2: the planner's random
+# tie-break and the seeds hashed from agent names, `a0f61d3`-`39095f8`). A results folder of
+# another version is not resumed: its finished units would be merged with new ones.
+RESULTS_VERSION = 2
+
+
 def prepare_folder(out: Path, config: ExperimentConfig, overwrite: bool) -> None:
     """Create the results folder, check it is writable and belongs to this config (before any work)."""
-    config_json = json.dumps(to_dict(config), indent=2, sort_keys=True) + "\n"
+    stored = {"results_version": RESULTS_VERSION, **to_dict(config)}
+    config_json = json.dumps(stored, indent=2, sort_keys=True) + "\n"
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / ".write-test"
@@ -73,20 +80,47 @@ def prepare_folder(out: Path, config: ExperimentConfig, overwrite: bool) -> None
     except OSError as error:
         raise ConfigError(f"results folder {out} cannot be written: {error.strerror or error}") from None
     existing = out / "config.json"
-    if existing.exists() and not overwrite and not _holds_config(existing, config):
-        raise ConfigError(f"results folder {out} holds a run of another config; pass --overwrite or choose another --out")
+    if existing.exists() and not overwrite:
+        version = _results_version(existing)
+        if version is not None and version != RESULTS_VERSION:
+            raise ConfigError(
+                f"results folder {out} was written by another version of vanir-torch (results version {version}, "
+                f"this is {RESULTS_VERSION}), whose runs give other numbers; choose another --out (--overwrite "
+                "discards its finished runs)"
+            )
+        if not _holds_config(existing, config):
+            raise ConfigError(f"results folder {out} holds a run of another config; pass --overwrite or choose another --out")
     if overwrite:
         discard_saved(config, out)
     existing.write_text(config_json)
+
+
+def _stored_config(path: Path) -> dict | None:
+    """The data of the config.json at `path`, None if it is not a JSON table."""
+    try:
+        data = json.loads(path.read_text())
+    except ValueError:
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def _results_version(path: Path) -> int | None:
+    """The results version of the config.json at `path` (1: written before versions were)."""
+    data = _stored_config(path)
+    return None if data is None else data.get("results_version", 1)
 
 
 def _holds_config(path: Path, config: ExperimentConfig) -> bool:
     """Whether the config.json at `path` is `config`, its missing fields read as their defaults (a
     folder written before a field existed holds a run of the same config if the field has its
     default)."""
+    data = _stored_config(path)
+    if data is None:
+        return False
+    data.pop("results_version", None)
     try:
-        return from_dict(ExperimentConfig, json.loads(path.read_text())) == config
-    except ValueError:  # not JSON, or not a config of this version (ConfigError): another config
+        return from_dict(ExperimentConfig, data) == config
+    except ValueError:  # not a config of this version (ConfigError): another config
         return False
 
 
