@@ -62,9 +62,10 @@ def test_variance_is_non_negative_and_zero_iff_identical(trees, classes, feature
     logits = torch.randn(2, 3, features, trees, classes, generator=generator)
     probs = logits.softmax(-1)
     mask = torch.ones(2, features, classes, dtype=torch.bool)
-    # Trees with different (random) distributions disagree: strictly positive in both scales.
-    assert (variance_reward(probs, mask, scale="literal") > 1e-6).all()
-    assert (variance_reward(probs, mask) > 1e-6).all()
+    # Trees with different (random) distributions disagree: strictly positive in both scales (two
+    # random trees can be close: 3.7e-7 at trees=2, classes=2, seed=915).
+    assert (variance_reward(probs, mask, scale="literal") > 0).all()
+    assert (variance_reward(probs, mask) > 0).all()
     identical = probs[:, :, :, :1].expand_as(probs)
     assert variance_reward(identical, mask, scale="literal").abs().max().item() < 1e-5
     assert variance_reward(identical, mask).abs().max().item() < 1e-5
