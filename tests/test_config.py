@@ -19,7 +19,8 @@ BAD_CONFIGS = [
     ({"agents": [{"name": "a", "variance_weight": -2}]}, "variance must be a finite number >= 0"),
     ({"agents": [{"name": "a", "kind": "curious"}]}, "agents[0].kind must be one of"),
     ({"agents": [{"name": "a", "forest": "fuzzy"}]}, "agents[0].forest must be one of 'hard', 'soft'"),
-    ({"agents": [{"name": "t", "kind": "tabular", "forest": "soft"}]}, "kind 'tabular' has no forest model"),
+    ({"agents": [{"name": "t", "kind": "tabular", "forest": "soft"}]},
+     "forest applies to texplore_vanir, random, least_taken agents only, got 'soft' for kind 'tabular'"),
     ({"agents": [{"name": "r", "kind": "random", "novelty_weight": 1.0}]}, "novelty_weight applies to texplore_vanir"),
     ({"agents": [{"name": "r", "kind": "iac", "replan_on_change": False}]}, "replan_on_change applies to texplore_vanir"),
     ({"agents": [{"name": "a", "reward_scale": "log"}]}, "agents[0].reward_scale must be one of"),
@@ -85,6 +86,19 @@ def test_every_agent_setting_reaches_its_agent():
     assert vanir.config.reward_scale == "literal" and vanir.config.replan_on_change is False
     assert vanir.model.forest.config.depth == 3 and random.model.forest.config.depth == 3
     assert iac.config.split_threshold == 20
+
+
+def test_an_agents_override_reaches_the_agents_that_use_the_field():
+    from vanir_torch.experiment import agent_takes
+
+    data = {"agents": [{"name": "v"}, {"name": "r", "kind": "random"}, {"name": "t", "kind": "tabular"}]}
+    updated = apply_overrides(data, ["agents.forest=soft", "agents.novelty_weight=1.0", "agents.name=x"],
+                              takes=agent_takes)
+    assert [agent.get("forest") for agent in updated["agents"]] == ["soft", "soft", None]
+    assert [agent.get("novelty_weight") for agent in updated["agents"]] == [1.0, None, None]
+    assert [agent["name"] for agent in updated["agents"]] == ["x"] * 3  # a field of every kind
+    with pytest.raises(ConfigError, match="no entry of agents takes reward_scale"):
+        apply_overrides({"agents": [{"name": "r", "kind": "random"}]}, ["agents.reward_scale=literal"], takes=agent_takes)
 
 
 def test_a_model_may_be_filled_exactly():

@@ -11,6 +11,7 @@ import dataclasses
 import tomllib
 import types
 import typing
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 
@@ -112,21 +113,31 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return key.strip().split("."), value
 
 
-def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    """Apply `key=value` overrides to nested config data (a copy). `agents.x=...` sets x of every agent."""
+def apply_overrides(
+    data: dict[str, Any], overrides: list[str], takes: Callable[[list[str], dict[str, Any]], bool] | None = None
+) -> dict[str, Any]:
+    """Apply `key=value` overrides to nested config data (a copy). `agents.x=...` sets x of every
+    agent; takes(keys, table) (optional) says whether a table of a list takes the override (an
+    override that no table of its list takes is an error)."""
     data = _deep_copy(data)
     for text in overrides:
         keys, value = parse_override(text)
-        targets = [data]
+        targets, in_list = [data], False
         for key in keys[:-1]:
             next_targets = []
             for target in targets:
                 child = target.setdefault(key, {})
-                next_targets.extend(child if isinstance(child, list) else [child])
+                in_list = isinstance(child, list)
+                next_targets.extend(child if in_list else [child])
             targets = next_targets
         for target in targets:
             if not isinstance(target, dict):
                 raise ConfigError(f"override {text!r}: {'.'.join(keys[:-1])} is not a table")
+        if in_list and takes is not None:
+            targets = [target for target in targets if takes(keys, target)]
+            if not targets:
+                raise ConfigError(f"override {text!r}: no entry of {'.'.join(keys[:-1])} takes {keys[-1]}")
+        for target in targets:
             target[keys[-1]] = value
     return data
 

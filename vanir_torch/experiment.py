@@ -45,6 +45,23 @@ from vanir_torch.rewards import RewardWeights
 from vanir_torch.simulator import LearnedModelSimulator
 
 AGENT_KINDS = ("texplore_vanir", "random", "least_taken", "tabular", "iac")
+# The AgentSpec fields only some kinds use, and those kinds; another kind must leave them at
+# their defaults, and `--set agents.x=...` sets x of the agents that use it.
+KIND_FIELDS = {
+    "variance_weight": ("texplore_vanir",),
+    "novelty_weight": ("texplore_vanir",),
+    "reward_scale": ("texplore_vanir",),
+    "replan_on_change": ("texplore_vanir",),
+    "forest": ("texplore_vanir", "random", "least_taken"),
+}
+
+
+def agent_takes(keys: list[str], agent: dict) -> bool:
+    """Whether the override `agents.<field>=...` (keys) reaches this agent table: every agent
+    unless the field is one its kind does not use (`KIND_FIELDS`). For `config.apply_overrides`."""
+    if keys[0] != "agents" or len(keys) != 2:
+        return True
+    return agent.get("kind", "texplore_vanir") in KIND_FIELDS.get(keys[1], AGENT_KINDS)
 
 
 @dataclass(frozen=True)
@@ -72,16 +89,10 @@ class AgentSpec:
             raise ValueError(f"agent name must be letters, digits, '_' or '-', got {self.name!r}")
         RewardWeights(self.variance_weight, self.novelty_weight)
         # A field an agent kind does not use must keep its default: a changed one would be ignored.
-        if self.kind != "texplore_vanir":
-            for name in ("variance_weight", "novelty_weight", "reward_scale", "replan_on_change"):
-                if getattr(self, name) != AgentSpec.__dataclass_fields__[name].default:
-                    raise ValueError(f"agent {self.name!r}: {name} applies to texplore_vanir agents only, "
-                                     f"got {getattr(self, name)} for kind {self.kind!r} (set it in the agents' "
-                                     "own [[agents]] tables, not with --set agents.* for all)")
-        if self.kind in ("tabular", "iac") and self.forest != "hard":
-            raise ValueError(f"agent {self.name!r}: kind {self.kind!r} has no forest model, so forest={self.forest!r} "
-                             "does not apply (set it in the agents' own [[agents]] tables, not with --set agents.* "
-                             "for all)")
+        for name, kinds in KIND_FIELDS.items():
+            if self.kind not in kinds and getattr(self, name) != AgentSpec.__dataclass_fields__[name].default:
+                raise ValueError(f"agent {self.name!r}: {name} applies to {', '.join(kinds)} agents only, "
+                                 f"got {getattr(self, name)!r} for kind {self.kind!r}")
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from pathlib import Path
 import torch
 
 from vanir_torch.config import ConfigError, apply_overrides, from_dict, load_toml, to_dict
-from vanir_torch.experiment import ExperimentConfig, references
+from vanir_torch.experiment import ExperimentConfig, agent_takes, references
 from vanir_torch.results import format_summary, write_summary
 from vanir_torch.runner import RunnerError, discard_saved, run_locally
 
@@ -59,7 +59,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def load_config(path: str, overrides: list[str]) -> ExperimentConfig:
-    return from_dict(ExperimentConfig, apply_overrides(load_toml(path), overrides))
+    return from_dict(ExperimentConfig, apply_overrides(load_toml(path), overrides, takes=agent_takes))
 
 
 # The numbers a config gives change with some versions of this code (2: the planner's random
