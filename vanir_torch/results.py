@@ -2,7 +2,7 @@
 
 Layout of `<out>/`:
 ```
-config.json                  the full config of the run
+config.json                  the full config of the run, and the results version of the code that wrote it
 summary.json                 per agent: final accuracies, task and combined rewards (mean, 95% CI), presses
 timings.json                 seconds per agent and phase, summed over its trial batches (kept apart so metrics stay byte-identical)
 <agent>/accuracy.csv         step, trial, joint, per_feature
