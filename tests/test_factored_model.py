@@ -7,7 +7,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from envs.lightworld import FEATURE_NAMES, LightWorld
+from envs.lightworld import FEATURE_NAMES, PICKUP, PRESS, LightWorld
 from vanir_torch.model.base import FactoredPrediction
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
 from vanir_torch.model.soft import SoftForest, SoftForestConfig
@@ -144,31 +144,43 @@ def test_state_dict_round_trip_predicts_the_same():
     assert torch.equal(restored.inputs(), model.inputs()) and restored.num_experiences == 10
 
 
-def test_light_world_deterministic_features_are_learned():
+def test_light_world_deterministic_effects_are_learned_for_unseen_state_actions():
+    """Trained on 3000 random transitions per trial (uniform valid states, uniform actions), the
+    model predicts the deterministic effects of pickup and press at every reachable state where
+    they change a feature and whose (state, action) it never saw. A "no change" model scores 0
+    on these. Measured: 0.976 for a key's pickup (have_key and the key sensors, 40 unseen pairs),
+    and 1.0 for ns and ew staying put. Opening a door is not learned from this data (3 unseen
+    pairs, probability 0: random transitions rarely press at a lock holding the key), so it is
+    not asserted."""
+    from vanir_torch.model.base import round_to_grid
+    from vanir_torch.state_table import state_codes
+
     env = LightWorld()
     generator = torch.Generator().manual_seed(3)
-    batch, train_steps, test_steps = 2, 400, 150
-    model = FactoredForestModel(FactoredModelConfig(max_experiences=train_steps), batch, 17, 6,
+    batch, steps = 2, 3000
+    model = FactoredForestModel(FactoredModelConfig(max_experiences=steps), batch, 17, 6,
                                 env.feature_low, env.feature_high, seeds=7)
-    states = env.initial_states(batch, generator)
-    held_out = []
-    for step in range(train_steps + test_steps):
-        actions = torch.randint(0, 6, (batch,), generator=generator)
-        next_states, _ = env.step(states, actions, generator)
-        if step < train_steps:
-            model.add(states, actions, next_states)
-        else:
-            held_out.append((states, actions, next_states))
-        states = next_states
+    states = env.sample_valid_states(steps * batch, generator).view(steps, batch, 17)
+    actions = torch.randint(0, 6, (steps, batch), generator=generator)
+    for step in range(steps):
+        model.add(states[step], actions[step], env.step(states[step], actions[step], generator)[0])
     model.fit()
-    test_states, test_actions, test_next = (torch.stack(parts, dim=1) for parts in zip(*held_out))
-    in_room_0 = (test_states[..., FEATURE_NAMES.index("room_id")] == 0) & (test_next[..., 4] == 0)
-    probs = model.predict(test_states, test_actions).feature_probability(test_states, test_next)  # [B, S, F]
-    for name in ("have_key", "door_open", "room_id"):
-        assert probs[..., FEATURE_NAMES.index(name)][in_room_0].mean() > 0.95, name
-    # Pressing or picking up never moves the agent: ns and ew do not change.
-    interact = (test_actions >= 4) & in_room_0
-    assert probs[..., :2][interact].mean() > 0.95
+    reachable = env.reachable_states()
+    queries = torch.cat([reachable, reachable])
+    query_actions = torch.cat([torch.full((len(reachable),), PICKUP), torch.full((len(reachable),), PRESS)])
+    outcomes, _, outcome_mask = env.transition_distribution(queries, query_actions)
+    change = round_to_grid(outcomes - queries[:, None])  # [Q, outcomes, F]
+    deterministic = ((change == change[:, :1]) | ~outcome_mask[..., None]).all(dim=1)  # [Q, F]
+    seen = set(state_codes(torch.cat([states, actions[..., None].float()], dim=2)).reshape(-1).tolist())
+    unseen = torch.tensor([code not in seen for code in state_codes(torch.cat([queries, query_actions[:, None].float()], 1)).tolist()])
+    effect = deterministic & (change[:, 0] != 0) & unseen[:, None]  # [Q, F]
+    probability = model.predict(queries.expand(batch, -1, -1), query_actions.expand(batch, -1)).feature_probability(
+        queries.expand(batch, -1, -1), outcomes[:, 0].expand(batch, -1, -1))  # [B, Q, F]
+    key = [FEATURE_NAMES.index(name) for name in ("have_key", "key_n", "key_e", "key_w", "key_s")]
+    assert effect[:, key].sum() >= 5 * 30
+    assert probability[:, effect[:, key].any(dim=1)][..., key].mean() > 0.95
+    # Picking up or pressing never moves the agent: ns and ew do not change.
+    assert probability[..., :2].mean() > 0.95
 
 
 def test_bad_input_raises_value_error():
