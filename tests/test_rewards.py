@@ -33,6 +33,22 @@ def test_variance_matches_a_hand_computation_for_two_trees_and_two_classes():
     assert scaled == pytest.approx((kl_pq + kl_qp) / 2 / math.log(100.0), rel=1e-5)
 
 
+def test_variance_of_three_trees_and_two_features_sums_or_averages_the_ordered_pairs():
+    """m = 3 trees, F = 2 features: "literal" sums KL over the 6 ordered pairs and both features;
+    the default divides each feature's sum by m(m-1) log 100 and averages the features."""
+    features = [[[0.2, 0.8], [0.6, 0.4], [0.5, 0.5]], [[0.9, 0.1], [0.9, 0.1], [0.3, 0.7]]]
+    probs = torch.tensor(features)[None, None]  # [B=1, S=1, F=2, m=3, K=2]
+    mask = torch.ones(1, 2, 2, dtype=torch.bool)
+
+    def kl(p, q):
+        return sum(a * math.log(a / b) for a, b in zip(p, q))
+
+    pair_sums = [sum(kl(p, q) for i, p in enumerate(trees) for j, q in enumerate(trees) if i != j) for trees in features]
+    assert variance_reward(probs, mask, scale="literal").item() == pytest.approx(sum(pair_sums), rel=1e-5)
+    expected = sum(pair_sum / (3 * 2 * math.log(100.0)) for pair_sum in pair_sums) / 2
+    assert variance_reward(probs, mask).item() == pytest.approx(expected, rel=1e-5)
+
+
 def test_variance_floors_zero_probabilities_instead_of_returning_inf():
     probs, mask = _one_query([[1.0, 0.0], [0.0, 1.0]])
     value = variance_reward(probs, mask, scale="literal").item()
@@ -66,6 +82,7 @@ def test_variance_is_non_negative_and_zero_iff_identical(trees, classes, feature
     # random trees can be close: 3.7e-7 at trees=2, classes=2, seed=915).
     assert (variance_reward(probs, mask, scale="literal") > 0).all()
     assert (variance_reward(probs, mask) > 0).all()
+    assert (variance_reward(probs, mask) <= 1.0).all()  # the default's scale: at most the floor's largest KL
     identical = probs[:, :, :, :1].expand_as(probs)
     assert variance_reward(identical, mask, scale="literal").abs().max().item() < 1e-5
     assert variance_reward(identical, mask).abs().max().item() < 1e-5
@@ -152,9 +169,9 @@ def test_novelty_ignores_rows_beyond_num_seen_and_chunks_consistently():
 
 
 def test_planning_reward_combines_the_terms_and_rejects_negative_weights():
-    weights = RewardWeights(variance=1.0, novelty=3.0, external=1.0)
-    total = planning_reward(weights, torch.tensor([0.5]), torch.tensor([0.25]), torch.tensor([1.0]))
-    assert total.tolist() == [pytest.approx(0.5 + 0.75 + 1.0)]
+    weights = RewardWeights(variance=2.0, novelty=3.0, external=5.0)  # distinct, so a swap shows
+    total = planning_reward(weights, torch.tensor([0.5]), torch.tensor([0.25]), torch.tensor([0.125]))
+    assert total.tolist() == [pytest.approx(2.0 * 0.5 + 3.0 * 0.25 + 5.0 * 0.125)]
     with pytest.raises(ValueError, match="novelty"):
         RewardWeights(novelty=-1.0)
     with pytest.raises(ValueError, match="reward scale"):
