@@ -77,6 +77,8 @@ def test_on_surprise_regrows_only_the_trees_that_got_a_surprising_experience():
         outcome_prob = (before.tree_probs[0, query, 0] * outcome).sum(dim=-1)  # [m]
         bag = model._draw_bag(model.num_experiences)[0, 0]
         model.add(state, action, state + change)
+        if step > 0:  # the trees marked for regrowth are exactly those (the first fit grows all)
+            assert torch.equal(model._stale[0, 0], bag & (outcome_prob < 0.75)), step
         model.fit()
         if step == 0:
             continue
@@ -101,6 +103,9 @@ def test_bagging_rate_is_w_and_every_experience_reaches_a_tree(seed, sample_prob
     rate = sample_prob + (1 - sample_prob) ** num_trees / num_trees
     trials = bags.numel()
     assert abs(bags.float().mean().item() - rate) < 5 * math.sqrt(rate * (1 - rate) / trials)
+    # Every tree has that rate: the fallback tree is drawn uniformly.
+    per_tree = bags.transpose(2, 3).reshape(-1, num_trees).float()
+    assert (per_tree.mean(dim=0) - rate).abs().max() < 5 * math.sqrt(rate * (1 - rate) / per_tree.shape[0])
 
 
 def test_batched_trials_equal_each_trial_alone():
