@@ -27,7 +27,9 @@ def test_stochastic_pair_gets_maximum_likelihood_frequencies():
     outcomes = [[1.0, 0.0]] * 3 + [[0.0, 1.0]] * 1  # 3/4 then 1/4; the features are correlated
     for outcome in outcomes:
         model.add(state, action, torch.tensor([outcome]))
-    model.add(torch.tensor([[5.0, 5.0]]), action, torch.tensor([[5.0, 5.0]]))  # another pair
+    other = torch.tensor([[5.0, 5.0]])
+    for _ in range(2):  # another pair, with the same next state as the first's most likely one
+        model.add(other, action, torch.tensor([[1.0, 0.0]]))
     model.fit()
     query, query_action = state.unsqueeze(1), action.unsqueeze(1)
     prediction = model.predict(query, query_action)
@@ -38,6 +40,8 @@ def test_stochastic_pair_gets_maximum_likelihood_frequencies():
     joint = model.joint_probability(query, query_action, torch.tensor([[[1.0, 0.0]]]))
     assert torch.allclose(joint, torch.tensor([[0.75]]))
     assert torch.equal(model.joint_probability(query, query_action, torch.tensor([[[1.0, 1.0]]])), torch.zeros(1, 1))
+    # Outcomes are counted per (state, action): the other pair's shared next state is its own.
+    assert torch.allclose(model.joint_probability(other[None], query_action, torch.tensor([[[1.0, 0.0]]])), torch.ones(1, 1))
 
 
 def test_trials_are_independent():
