@@ -362,14 +362,50 @@ def test_fitting_groups_together_equals_fitting_each_alone():
 
 
 def test_split_dropout_makes_trees_depend_on_the_seed():
+    """The same data in 16 groups: the trees differ with the seed, and only with it (a seed
+    repeated at another group position grows the same tree)."""
     generator = torch.Generator().manual_seed(5)
     inputs, targets = random_problem(generator, groups=1, samples=150)
     inputs, targets = inputs.expand(16, -1, -1), targets.expand(16, -1)
-    forest = fit_forest(HardForestConfig(num_trees=1, split_dropout=0.5), inputs, targets, 3)
+    seeds = torch.tensor([1000 + group // 2 for group in range(16)])  # each seed twice, at positions 2k and 2k + 1
+    forest = fit_forest(HardForestConfig(num_trees=1, split_dropout=0.5), inputs, targets, 3, seeds=seeds)
     roots = forest.trees.split_input[:, 0, 0] * 100 + forest.trees.threshold[:, 0, 0]
     assert roots.unique().numel() > 1
-    again = fit_forest(HardForestConfig(num_trees=1, split_dropout=0.5), inputs, targets, 3)
+    assert torch.equal(forest.trees.split_input[0::2], forest.trees.split_input[1::2])
+    again = fit_forest(HardForestConfig(num_trees=1, split_dropout=0.5), inputs, targets, 3, seeds=seeds)
     assert torch.equal(forest.trees.split_input, again.trees.split_input)
+
+
+def test_max_depth_bounds_every_tree_and_min_gain_stops_weak_splits():
+    """Noisy data grows trees deeper than 2; max_depth = 2 stops every path there. A root whose
+    best test gains g bits (computed by hand) splits at min_gain just below g, not just above."""
+    generator = torch.Generator().manual_seed(11)
+    inputs, targets = random_problem(generator, groups=3, samples=150, noise=0.4)
+    deep = fit_forest(HardForestConfig(num_trees=2, split_dropout=0.0), inputs, targets, 3)
+    assert (deep.trees.tree_depth > 2).any()
+    bounded = fit_forest(HardForestConfig(num_trees=2, split_dropout=0.0, max_depth=2), inputs, targets, 3)
+    assert bounded.trees.tree_depth.max() == 2
+    goes_left = inputs[0, :, deep.trees.split_input[0, 0, 0]] <= deep.trees.threshold[0, 0, 0]
+    gain = split_gain(targets[0], goes_left)
+    for min_gain, splits in ((gain - 1e-3, True), (gain + 1e-3, False)):
+        forest = fit_forest(HardForestConfig(num_trees=1, split_dropout=0.0, min_gain=min_gain), inputs[:1], targets[:1], 3)
+        assert bool(forest.trees.split_input[0, 0, 0] >= 0) == splits, min_gain
+
+
+@pytest.mark.parametrize("split_dropout", [0.2, 0.5])
+def test_split_dropout_leaves_out_its_fraction_of_the_candidate_tests(split_dropout):
+    """At a root whose best test is unique (x0 <= 2 separates the classes), a tree picks another
+    test exactly when the dropout leaves the best one out: in a fraction split_dropout of 600
+    groups with their own seeds (5 sigma of a binomial)."""
+    generator = torch.Generator().manual_seed(0)
+    values = torch.randint(0, 6, (1, 80, 2), generator=generator).float()
+    groups = 600
+    inputs, targets = values.expand(groups, -1, -1), (values[..., 0] > 2).long().expand(groups, -1)
+    forest = fit_forest(HardForestConfig(num_trees=1, split_dropout=split_dropout), inputs, targets, 2,
+                        seeds=1000 + torch.arange(groups))
+    best = (forest.trees.split_input[:, 0, 0] == 0) & (forest.trees.threshold[:, 0, 0] == 2.0)
+    dropped = (~best).float().mean().item()
+    assert abs(dropped - split_dropout) < 5 * math.sqrt(split_dropout * (1 - split_dropout) / groups), dropped
 
 
 def test_counter_based_uniforms_are_uniform():
