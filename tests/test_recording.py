@@ -197,9 +197,13 @@ def test_events_mark_presses_and_pickups_by_category(results, entities):
             if actions[t, trial] in (PICKUP, PRESS)
         }  # fmt: skip
         assert marked == expected
-    steps, presses = scalars(entities, f"/presses/{AGENT}/other")
-    assert steps == list(range(EXPLORATION_STEPS + 1))
-    assert presses[-1] == pytest.approx((categories == PRESS_CATEGORY_NAMES.index("other")).sum() / TRIALS)
+    # Each event kind's series: the events per trial (mean over trials) after 0 .. T steps.
+    for name in (*PRESS_CATEGORY_NAMES, "pickup"):
+        happened = actions == PICKUP if name == "pickup" else (actions == PRESS) & (categories == PRESS_CATEGORY_NAMES.index(name))
+        steps, counts = scalars(entities, f"/presses/{AGENT}/{name}")
+        assert steps == list(range(EXPLORATION_STEPS + 1))
+        expected = np.concatenate([[0.0], happened[:EXPLORATION_STEPS].sum(axis=1).cumsum() / TRIALS])
+        np.testing.assert_allclose(counts, expected, err_msg=name)
 
 
 def test_trail_window_keeps_the_last_steps_of_the_visit(monkeypatch):
