@@ -54,11 +54,22 @@ def test_exact_marginal_model_is_exact_per_feature_on_world(world):
 
 
 def test_chunking_does_not_change_the_scores(world):
+    """A learned model, whose predictions differ from query to query, so a chunk that read
+    another chunk's queries would score otherwise."""
     whole = AccuracyProbe(world, num_samples=300, seed=2, chunk_size=300)
     chunked = AccuracyProbe(world, num_samples=300, seed=2, chunk_size=70)
-    model = NoChangeModel(2, 17, 6)
+    spec = EnvSpec.of(world)
+    model = FactoredForestModel(FactoredModelConfig(max_experiences=80), 2, 17, 6, spec.feature_low,
+                                spec.feature_high, seeds=5)
+    generator = torch.Generator().manual_seed(5)
+    states = world.sample_valid_states(2 * 80, generator).view(80, 2, 17)
+    actions = torch.randint(6, (80, 2), generator=generator)
+    for step in range(80):
+        model.add(states[step], actions[step], world.step(states[step], actions[step], generator)[0])
+    model.fit()
     for key in ("joint", "per_feature"):
         assert torch.allclose(whole.accuracy(model)[key], chunked.accuracy(model)[key])
+    assert not torch.allclose(whole.accuracy(model)["per_feature"], whole.accuracy(NoChangeModel(2, 17, 6))["per_feature"])
     with pytest.raises(ValueError, match="chunk_size must be >= 1, got 0"):
         AccuracyProbe(world, num_samples=10, chunk_size=0)
 
