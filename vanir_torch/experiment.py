@@ -162,14 +162,14 @@ class ExperimentConfig:
                 )
         # The experiences each model must hold: the exploring agent's (and its task's, when the
         # model keeps learning), and the combined phase's fresh agent's.
-        learned = {"exploration_steps": self.exploration_steps}
+        explored = ("exploration_steps", self.exploration_steps)
         if self.task_keep_learning:
-            learned = {"exploration_steps + task_steps": self.exploration_steps + self.task_steps}
-        capacities = {"model.max_experiences": self.model.max_experiences}
+            explored = ("exploration_steps + task_steps", self.exploration_steps + self.task_steps)
+        capacities = [("model.max_experiences", self.model.max_experiences)]
         if any(agent.kind == "iac" for agent in self.agents):
-            capacities["iac.max_experiences"] = self.iac.max_experiences
-        for capacity_name, capacity in capacities.items():
-            for name, steps in (*learned.items(), ("combined_steps", self.combined_steps)):
+            capacities.append(("iac.max_experiences", self.iac.max_experiences))
+        for capacity_name, capacity in capacities:
+            for name, steps in (explored, ("combined_steps", self.combined_steps)):
                 if steps > capacity:
                     raise ValueError(f"{capacity_name}={capacity} is below {name}={steps}")
         if self.soft_forest.num_trees != SoftForestConfig().num_trees:
