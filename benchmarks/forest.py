@@ -5,11 +5,12 @@ Run by hand (1 thread, as the agent runs):
 Prints one table per trial count B (seconds, the best of --repeats runs each, taken in turns so
 that both libraries see the same machine; sklearn / ours ratios). "predict" is every tree's
 distribution (`predict`, what the planner's variance reward needs), "mean" the forest mean only
-(`predict_mean`, what the accuracy metric needs); sklearn's `predict_proba` gives the forest mean,
-so it is the baseline of both columns. Then the accuracy metric's cost (one call of a new
-`AccuracyProbe` on --queries state-actions, which asks `predict_mean`; and a call every 25 steps
-of a learning random agent, by the same probe, whose memos keep the leaves of the trees not
-regrown since, against a new probe's), the planner's predict cost
+(`predict_mean`, what the accuracy metric needs). Their sklearn baselines give the same outputs:
+each tree's `predict_proba` for "predict", the forest's `predict_proba` (the forest mean) for
+"mean". Then the accuracy metric's cost (one call of a new `AccuracyProbe` on --queries
+state-actions, which asks `predict_mean`; and a call every 25 steps of a learning random agent,
+by the same probe, whose memos keep the leaves of the trees not regrown since, against a new
+probe's), the planner's predict cost
 (S queries per trial through `FactoredForestModel.predict`) and the per-step add + fit cost of
 both refit policies.
 
@@ -110,10 +111,15 @@ def time_sklearn(problem, rows, queries):
         forests.append(forest.fit(inputs[row], targets[group]))
     fit = time.perf_counter() - start
     start = time.perf_counter()
+    for forest, row in zip(forests, rows):  # every tree's distribution, as `predict` gives
+        for tree in forest.estimators_:
+            tree.predict_proba(query_inputs[row])
+    predict = time.perf_counter() - start
+    start = time.perf_counter()
     for forest, row in zip(forests, rows):
         forest.predict_proba(query_inputs[row])
-    predict = time.perf_counter() - start
-    return fit, predict, predict  # predict_proba is the forest mean
+    mean = time.perf_counter() - start
+    return fit, predict, mean  # predict_proba is the forest mean
 
 
 def time_probe_while_learning(env, trials, experiences, queries, probes=4, every=25):
@@ -201,9 +207,9 @@ def main() -> None:
                 best[experiences, name] = tuple(map(min, seconds, previous))
         for experiences, name in sizes:
             fit, predict, mean = best[experiences, name]
-            sk_fit, sk_predict, _ = best[experiences, "sklearn"]
+            sk_fit, sk_predict, sk_mean = best[experiences, "sklearn"]
             print(f"{trials:>3} {experiences:>5} {name:>8} {fit:>8.3f} {predict:>10.3f} {mean:>8.3f} "
-                  f"{sk_fit / fit:>12.2f} {sk_predict / predict:>13.2f} {sk_predict / mean:>13.2f}", flush=True)
+                  f"{sk_fit / fit:>12.2f} {sk_predict / predict:>13.2f} {sk_mean / mean:>13.2f}", flush=True)
         model.fit()
         planner[trials] = time_planner_predict(model, env, args.planner_queries)
         new_probes = [AccuracyProbe(env, args.queries, seed=0) for _ in range(args.repeats)]  # empty memos: every tree walked
