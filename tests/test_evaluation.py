@@ -44,12 +44,31 @@ def test_exact_marginals_are_perfect_per_feature_and_lose_the_correlation_jointl
     assert scores["joint"].tolist() == [pytest.approx(0.625)] * 2
 
 
+class ExactModeModel(ExactMarginalModel):
+    """Each feature's most likely change with probability 1: a factored model too."""
+
+    def predict(self, states, actions):
+        marginals = super().predict(states, actions)
+        mode = marginals.tree_probs.argmax(dim=-1)
+        one_hot = torch.nn.functional.one_hot(mode, marginals.tree_probs.shape[-1]).to(marginals.tree_probs.dtype)
+        return FactoredPrediction(one_hot, marginals.change_values, marginals.class_mask)
+
+
+def test_the_exact_marginals_are_a_reference_not_a_bound_on_factored_models():
+    # TV is not what the marginals minimise: all mass on (1, 0), each feature's mode, is off by
+    # .25 jointly (.625 for the marginals' product) and by .25 on each feature.
+    world = TwoFeatureWorld()
+    scores = AccuracyProbe(world, num_samples=3).accuracy(ExactModeModel(world, 2))
+    assert scores["joint"].tolist() == [pytest.approx(0.75)] * 2
+    assert scores["per_feature"].tolist() == [pytest.approx(0.75)] * 2
+
+
 def test_exact_marginal_model_is_exact_per_feature_on_world(world):
     probe = AccuracyProbe(world, num_samples=400, seed=1)
     scores = probe.accuracy(ExactMarginalModel(world, 1))
     assert scores["per_feature"].item() == pytest.approx(1.0, abs=1e-6)
-    # moves correlate the position and sensor features, so the joint ceiling is well below 1,
-    # yet above a model that predicts no change
+    # moves correlate the position and sensor features, so the exact marginals' joint score is
+    # well below 1, yet above a model that predicts no change
     assert probe.accuracy(NoChangeModel(1, 17, 6))["joint"].item() < scores["joint"].item() < 0.9
 
 

@@ -81,7 +81,7 @@ def read_csv(path: Path) -> list[dict]:
 
 
 def test_expected_entities_and_blueprint(results, entities):
-    expected = {"/log/config", f"/log/{AGENT}", "/accuracy/joint/ceiling", "/rewards/task/optimal",
+    expected = {"/log/config", f"/log/{AGENT}", "/accuracy/joint/exact_marginals", "/rewards/task/optimal",
                 "/rewards/combined/optimal"}  # fmt: skip
     for group in ("accuracy/joint", "accuracy/per_feature", "intrinsic/variance", "intrinsic/novelty",
                   "rewards/task", "rewards/combined"):  # fmt: skip
@@ -121,8 +121,8 @@ def test_accuracy_series_equal_accuracy_csv(results, entities):
         assert steps == evaluations
         per_step = [np.mean([float(row[name]) for row in rows if int(row["step"]) == step]) for step in evaluations]
         assert means == pytest.approx(per_step, abs=1e-8)
-    ceiling = json.loads((results / "summary.json").read_text())["references"]["joint_accuracy_ceiling"]
-    assert scalars(entities, "/accuracy/joint/ceiling") == ([0, EXPLORATION_STEPS], [ceiling, ceiling])
+    reference = json.loads((results / "summary.json").read_text())["references"]["exact_marginals_joint_accuracy"]
+    assert scalars(entities, "/accuracy/joint/exact_marginals") == ([0, EXPLORATION_STEPS], [reference, reference])
 
 
 def test_reward_series_equal_csvs(results, entities):

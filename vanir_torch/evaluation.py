@@ -10,9 +10,11 @@ versions:
 * **joint**: the TV distance between the predicted joint distribution of the next state (the product
   of the per-feature predictions, as the planner samples it) and the true joint distribution.
 
-A factored model cannot be better on the joint version than the product of the true marginals,
-because Light World's moves correlate the two position features; `ExactMarginalModel` is that model,
-so its joint accuracy is the ceiling drawn beside the curves.
+`ExactMarginalModel`, the product of the true marginals, scores 1 per feature but well below 1 on
+the joint version (Light World's moves correlate the position and sensor features); its joint
+accuracy is the reference line drawn beside the curves. It is not a bound on factored models: the
+joint score is a TV distance, and a product that puts each feature's mass on its most likely
+change is closer to the true joint than the product of the marginals (docs/algorithm.md).
 
 The sample is drawn once per run (from `seed`) and shared by all trials, so differences between trials
 are differences between their models, not between their test sets.
@@ -214,7 +216,8 @@ class _FixedModel(TransitionModel):
 class ExactMarginalModel(_FixedModel):
     """The true per-feature marginals of an exact world as a factored model (m = 1 tree).
 
-    Its per-feature accuracy is 1 and its joint accuracy is the ceiling of every factored model.
+    Its per-feature accuracy is 1; its joint accuracy is the runs' reference line (not the best a
+    factored model can score: see the module docstring).
     """
 
     def __init__(self, world, num_trials: int = 1) -> None:

@@ -425,14 +425,14 @@ class ExperimentReferences:
     """the exact optimal expected task reward over task_steps steps from the start (value iteration)."""
     optimal_combined_reward: float
     """the same over combined_steps steps."""
-    joint_accuracy_ceiling: float
-    """the joint accuracy of the true per-feature marginals, the best any factored model can do."""
+    exact_marginals_joint_accuracy: float
+    """the joint accuracy of the true per-feature marginals (`ExactMarginalModel`), a reference."""
 
 
 def references(config: ExperimentConfig, world: LightWorld, probe: AccuracyProbe) -> ExperimentReferences:
-    ceiling = probe.accuracy(ExactMarginalModel(world, 1))["joint"][0].item()
+    exact_marginals = probe.accuracy(ExactMarginalModel(world, 1))["joint"][0].item()
     optimum = lambda steps: optimal_task_reward(world, steps) if steps > 0 else 0.0  # noqa: E731
-    return ExperimentReferences(optimum(config.task_steps), optimum(config.combined_steps), ceiling)
+    return ExperimentReferences(optimum(config.task_steps), optimum(config.combined_steps), exact_marginals)
 
 
 PRESS_CATEGORY_NAMES = tuple(category.name.lower() for category in PressCategory)

@@ -1,7 +1,7 @@
 """The paper's figures for one run, as PNG files (needs matplotlib: `pip install vanir-torch[plots]`).
 
-* `accuracy.png` (Fig. 3): model accuracy vs steps, per-feature and joint (with the ceiling of a
-  factored model), mean and 95% interval over trials.
+* `accuracy.png` (Fig. 3): model accuracy vs steps, per-feature and joint (with the joint accuracy
+  of the exact marginals for reference), mean and 95% interval over trials.
 * `task.png` (Fig. 4): cumulative task reward on the learned model, with the exact optimum.
 * `press.png` (Fig. 5): cumulative press actions by category during exploration, one panel per agent.
 * `combined.png` (Fig. 6): cumulative external reward with intrinsic + external rewards.
@@ -51,7 +51,7 @@ def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences) 
         for run in with_accuracy:
             _band(per_feature, run.accuracy_steps, torch.stack(run.accuracy_per_feature), run.name)
             _band(joint, run.accuracy_steps, torch.stack(run.accuracy_joint), run.name)
-        joint.axhline(refs.joint_accuracy_ceiling, color="black", linestyle="--", label="factored ceiling")
+        joint.axhline(refs.exact_marginals_joint_accuracy, color="black", linestyle="--", label="exact marginals")
         per_feature.set(title="Model accuracy (per feature)", xlabel="steps", ylabel="1 - mean TV error")
         joint.set(title="Model accuracy (joint next state)", xlabel="steps", ylabel="1 - mean TV error")
         per_feature.legend(fontsize=8)

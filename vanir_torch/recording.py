@@ -4,7 +4,7 @@ Play it back with `rerun <out>/recording.rrd`. Layout (docs/recording.md has the
 ```
 accuracy/{joint,per_feature}/<agent>/mean        model accuracy at each evaluation, mean over trials
 accuracy/{joint,per_feature}/<agent>/trial_<b>   ... of one trial
-accuracy/joint/ceiling                            the joint accuracy of the exact factored marginals
+accuracy/joint/exact_marginals                    the joint accuracy of the exact marginals (a reference)
 intrinsic/{variance,novelty}/<agent>/mean|trial_<b>  the intrinsic reward of each action taken
 rewards/{task,combined}/<agent>/mean|trial_<b>   cumulative external reward of the phase
 rewards/{task,combined}/optimal                   the exact optimum, scaled by step / steps
@@ -113,8 +113,8 @@ def write_recording(
     _send_text(rec, "log/config", [0], [0], [f"config\n{config_json}"])
     if any(run.accuracy_steps for run in runs):
         last = max(config.exploration_steps, 1)
-        rec.log("accuracy/joint/ceiling", rr.SeriesLines(names="factored ceiling", widths=2), static=True)
-        _send_scalars(rec, "accuracy/joint/ceiling", [0, last], [refs.joint_accuracy_ceiling] * 2)
+        rec.log("accuracy/joint/exact_marginals", rr.SeriesLines(names="exact marginals", widths=2), static=True)
+        _send_scalars(rec, "accuracy/joint/exact_marginals", [0, last], [refs.exact_marginals_joint_accuracy] * 2)
     for phase, steps, optimum in (
         ("task", config.task_steps, refs.optimal_task_reward),
         ("combined", config.combined_steps, refs.optimal_combined_reward),
@@ -187,7 +187,7 @@ def _log_agent(
             _send_table(rec, f"accuracy/{name}/{run.name}", steps, table)
         final = run.accuracy_joint[-1].double().mean().item()
         note("exploration", config.exploration_steps,
-             f"done; joint accuracy {final:.3f} at step {steps[-1]} (ceiling {refs.joint_accuracy_ceiling:.3f})")
+             f"done; joint accuracy {final:.3f} at step {steps[-1]} (exact marginals {refs.exact_marginals_joint_accuracy:.3f})")
     if run.actions is not None:
         steps = np.arange(run.actions.shape[0])
         _send_table(rec, f"intrinsic/variance/{run.name}", steps, run.variance_reward.cpu().double().numpy())
@@ -339,7 +339,7 @@ def make_blueprint(config: ExperimentConfig, runs: list[AgentRun]) -> rrb.Bluepr
         )
 
     charts = [
-        series("accuracy (joint)", "accuracy/joint", ["accuracy/joint/ceiling"]),
+        series("accuracy (joint)", "accuracy/joint", ["accuracy/joint/exact_marginals"]),
         series("accuracy (per feature)", "accuracy/per_feature"),
         rrb.Tabs(series("variance reward", "intrinsic/variance"), series("novelty reward", "intrinsic/novelty")),
         rrb.Tabs(

@@ -163,6 +163,6 @@ def format_summary(summary: dict) -> str:
         )
     lines.append(
         f"optimal reward: task {refs['optimal_task_reward']:.2f}, combined {refs['optimal_combined_reward']:.2f}; "
-        f"joint-accuracy ceiling of a factored model {refs['joint_accuracy_ceiling']:.3f}"
+        f"joint accuracy of the exact marginals {refs['exact_marginals_joint_accuracy']:.3f}"
     )
     return "\n".join(lines)
