@@ -52,11 +52,29 @@ def test_variance_of_three_trees_and_two_features_sums_or_averages_the_ordered_p
 def test_variance_floors_zero_probabilities_instead_of_returning_inf():
     probs, mask = _one_query([[1.0, 0.0], [0.0, 1.0]])
     value = variance_reward(probs, mask, scale="literal").item()
-    floored = (1 / 1.01, 0.01 / 1.01)  # floor 0.01 then renormalise
-    expected = 2 * sum(a * math.log(a / b) for a, b in zip(floored, floored[::-1]))
-    assert math.isfinite(value) and value == pytest.approx(expected, rel=1e-5)
-    # the scaled version of total disagreement is close to its maximum, 1
-    assert 0.95 < variance_reward(probs, mask).item() <= 1.0
+    # each direction: 1 * log(1 / 0.01), the other tree's 0 taken as 0.01 (the authors' rule)
+    assert math.isfinite(value) and value == pytest.approx(2 * math.log(100.0), rel=1e-5)
+    # the scaled version of total disagreement is 1
+    assert variance_reward(probs, mask).item() == pytest.approx(1.0, rel=1e-5)
+
+
+def test_variance_floors_only_zeros_and_does_not_renormalise():
+    """The authors' rule: KL(P || Q) sums over P's classes, a Q of 0 counts as 0.01; a probability
+    below the floor (0.005) is used as it is. Three trees give every case of a pair."""
+    trees = [(0.5, 0.5, 0.0), (1.0, 0.0, 0.0), (0.995, 0.005, 0.0)]
+    probs, mask = _one_query([list(tree) for tree in trees])
+
+    def kl(p, q):
+        return sum(a * math.log(a / (b if b > 0 else 0.01)) for a, b in zip(p, q) if a > 0)
+
+    pair_sum = sum(kl(p, q) for i, p in enumerate(trees) for j, q in enumerate(trees) if i != j)
+    assert variance_reward(probs, mask, scale="literal").item() == pytest.approx(pair_sum, rel=1e-5)
+    assert variance_reward(probs, mask).item() == pytest.approx(pair_sum / (6 * math.log(100.0)), rel=1e-5)
+    # Tree 3 from tree 2 by the rule alone is below 0 (0.005 log(0.005 / 0.01) outweighs the rest);
+    # a total below 0 counts as 0.
+    assert kl(trees[2], trees[1]) + kl(trees[1], trees[2]) < 0
+    two_trees, two_mask = _one_query([list(trees[1]), list(trees[2])])
+    assert variance_reward(two_trees, two_mask, scale="literal").item() == 0.0
 
 
 def test_variance_ignores_padding_classes():
@@ -82,7 +100,9 @@ def test_variance_is_non_negative_and_zero_iff_identical(trees, classes, feature
     # random trees can be close: 3.7e-7 at trees=2, classes=2, seed=915).
     assert (variance_reward(probs, mask, scale="literal") > 0).all()
     assert (variance_reward(probs, mask) > 0).all()
-    assert (variance_reward(probs, mask) <= 1.0).all()  # the default's scale: at most the floor's largest KL
+    # the default's scale: at most 1 (a certain prediction against a tree that gives it no mass)
+    # while no probability is far below the floor, as here
+    assert (variance_reward(probs, mask) <= 1.0).all()
     identical = probs[:, :, :, :1].expand_as(probs)
     assert variance_reward(identical, mask, scale="literal").abs().max().item() < 1e-5
     assert variance_reward(identical, mask).abs().max().item() < 1e-5

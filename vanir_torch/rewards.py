@@ -38,11 +38,14 @@ def variance_reward(
 ) -> Tensor:
     """D(s, a) for every query: tree_probs [B, S, F, m, K], class_mask [B, F, K] -> [B, S].
 
-    Probabilities of the existing classes are floored at `probability_floor` and renormalised, so
-    every KL term is finite and D is exactly 0 when all trees predict the same distribution (even a
-    stochastic one). `"literal"`: sum over features and ordered tree pairs (paper eq. 3).
-    `"texplore_code"`: per feature the mean over the m(m-1) ordered pairs divided by
-    log(1 / probability_floor) (the largest KL the floor allows), then the mean over features.
+    Zeros are floored as in the authors' code: in KL(P_j || P_k), a class that P_j gives mass and
+    P_k gives none counts with P_k = `probability_floor` (other probabilities are used as they are,
+    nothing is renormalised), so every term is finite and D is exactly 0 when all trees predict the
+    same distribution (even a stochastic one). With probabilities below the floor that sum can
+    dip under 0 (the authors' code would return it); D is then 0. `"literal"`: sum over features
+    and ordered tree pairs (paper eq. 3). `"texplore_code"`: per feature the mean over the m(m-1)
+    ordered pairs divided by log(1 / probability_floor) (the KL of a certain prediction from a tree
+    that gives it no mass), then the mean over features.
 
     A (query, feature)'s term depends only on its m tree distributions and class mask, and a
     planner's queries land in few distinct leaf combinations (4% of the rows were distinct in a
@@ -73,15 +76,15 @@ def variance_reward(
 
 
 def _pairwise_kl_sum(tree_probs: Tensor, class_mask: Tensor, probability_floor: float) -> Tensor:
-    """sum_j sum_k KL(P_j || P_k) of each row: tree_probs [N, m, K], class_mask [N, K] -> [N]."""
-    mask = class_mask[:, None, :]  # [N, 1, K]
-    probs = tree_probs.clamp_min(probability_floor).mul_(mask)  # padding classes stay 0
-    probs = probs.div_(probs.sum(dim=-1, keepdim=True))
-    # KL(P_j || P_k) = sum_c P_j(c) (l_j(c) - l_k(c)) with l_j = log P_j - log P_1 (any common
-    # reference cancels), so for all ordered pairs at once
-    # sum_j sum_k KL = sum_c [m sum_j P_j l_j - (sum_j P_j)(sum_k l_k)]. Relative to the first tree
-    # the terms are small where trees nearly agree, and exactly 0 where they agree.
-    relative = probs.add((~mask).to(probs.dtype)).log_()  # log 1 = 0 on padding classes
+    """sum_j sum_k KL(P_j || P_k) of each row, zeros floored (see `variance_reward`): tree_probs
+    [N, m, K], class_mask [N, K] -> [N]."""
+    probs = tree_probs * class_mask[:, None, :]  # padding classes: no mass in any tree
+    # With L_k = log P_k, or log floor where P_k = 0: KL(P_j || P_k) = sum_c P_j(c) (L_j(c) - L_k(c))
+    # (P_j's own zeros add nothing), and any common reference cancels, so with l_j = L_j - L_1,
+    # for all ordered pairs at once sum_j sum_k KL = sum_c [m sum_j P_j l_j - (sum_j P_j)(sum_k l_k)].
+    # Relative to the first tree the terms are small where trees nearly agree, and exactly 0 where
+    # they agree.
+    relative = torch.where(probs > 0, probs, probability_floor).log_()
     relative = relative.sub_(relative[:, :1].clone())
     num_trees = tree_probs.shape[1]
     self_term = torch.linalg.vecdot(probs, relative).sum(dim=1)  # [N]
