@@ -1,5 +1,10 @@
 """Trial batches and local worker processes: the numbers depend on the config, not on where units ran."""
 
+import subprocess
+import sys
+import time
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -77,6 +82,56 @@ def test_worker_processes_give_the_same_numbers_as_one_process(tmp_path):
         model, seen = load_model(tmp_path / "pool" / "vanir" / f"model-batch{batch}.pt")
         assert model.num_trials == trials and seen is not None
     assert not list((tmp_path / "pool").glob("*.batches"))
+
+
+# A driver with one pool worker set up as `run_locally` sets its workers up: the worker reports
+# its pid, then runs a long unit; the driver waits.
+_DRIVER = """
+import multiprocessing, os, sys, time
+from concurrent.futures import ProcessPoolExecutor
+from vanir_torch.runner import exit_with_parent
+
+if __name__ == "__main__":
+    context = multiprocessing.get_context("spawn")
+    pool = ProcessPoolExecutor(1, context, initializer=exit_with_parent, initargs=(os.getpid(), 0.05))
+    worker = pool.submit(os.getpid).result()
+    pool.submit(time.sleep, 120)
+    open(sys.argv[1], "w").write(str(worker))
+    time.sleep(120)
+"""
+
+
+def _running(pid: int) -> bool:
+    """Whether process pid exists and has not exited (a zombie has; its reaper may be slow)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the process table in /proc")
+def test_a_local_worker_ends_when_its_driver_is_killed(tmp_path):
+    """A driver killed outright (SIGKILL; SIGTERM is not caught either) leaves no worker running
+    its unit for nobody."""
+    pid_file = tmp_path / "worker.pid"
+    driver = subprocess.Popen([sys.executable, "-c", _DRIVER, str(pid_file)], cwd=Path(__file__).parents[1])
+    worker = None
+    try:
+        deadline = time.monotonic() + 60
+        while not pid_file.exists() and driver.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        worker = int(pid_file.read_text())
+        assert _running(worker)
+        driver.kill()
+        driver.wait()
+        deadline = time.monotonic() + 10
+        while _running(worker) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _running(worker)
+    finally:
+        driver.kill()
+        if worker is not None and _running(worker):
+            subprocess.run(["kill", "-9", str(worker)])
 
 
 def test_the_batches_are_independent_runs_with_their_own_streams(tmp_path):

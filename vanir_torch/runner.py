@@ -19,6 +19,8 @@ import multiprocessing
 import os
 import shutil
 import sys
+import threading
+import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -124,6 +126,22 @@ def discard_saved(config: ExperimentConfig, out: Path) -> None:
         shutil.rmtree(_batch_folder(out, spec), ignore_errors=True)
 
 
+def exit_with_parent(parent: int, interval: float = 1.0) -> None:
+    """A local worker's initializer: end this process once its parent `parent` (the pid) is gone.
+
+    A driver killed by a signal it cannot catch (SIGTERM from `kill` or `timeout`, SIGKILL) does
+    not stop its pool, and the workers would run their units to the end for nobody: the driver
+    saves what they return. A daemon thread checks every `interval` seconds that this process
+    still has that parent."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(interval)
+        os._exit(1)  # no cleanup to wait for: nothing of this unit is saved by the worker
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def run_locally(config: ExperimentConfig, out: Path, world, probe, processes: int = 1, threads: int = 1,
                 show_progress: bool = True) -> list[AgentRun]:
     """Every unit not saved earlier, here (processes = 1) or in up to `processes` local worker
@@ -141,7 +159,8 @@ def run_locally(config: ExperimentConfig, out: Path, world, probe, processes: in
         failures = []
         # spawn, not fork: a forked child would inherit this process's torch thread pools.
         context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(processes, len(pending)), mp_context=context) as pool:
+        workers = min(processes, len(pending))
+        with ProcessPoolExecutor(workers, context, initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
             futures = {pool.submit(run_unit, unit, config, threads): unit for unit in pending}
             try:
                 for future in progress(as_completed(futures), "units", total=len(futures), enabled=show_progress):
