@@ -6,8 +6,9 @@ Prints one table per trial count B (seconds, the best of --repeats runs each, ta
 that both libraries see the same machine; sklearn / ours ratios). "predict" is every tree's
 distribution (`predict`, what the planner's variance reward needs), "mean" the forest mean only
 (`predict_mean`, what the accuracy metric needs). Their sklearn baselines give the same outputs:
-each tree's `predict_proba` for "predict", the forest's `predict_proba` (the forest mean) for
-"mean". Then the accuracy metric's cost (one call of a new `AccuracyProbe` on --queries
+each tree's `predict_proba` (inputs checked once per forest) for "predict", the forest's
+`predict_proba` (the forest mean) for "mean"; before `3381d48` both columns were measured
+against the forest's `predict_proba`. Then the accuracy metric's cost (one call of a new `AccuracyProbe` on --queries
 state-actions, which asks `predict_mean`; and a call every 25 steps of a learning random agent,
 by the same probe, whose memos keep the leaves of the trees not regrown since, against a new
 probe's), the planner's predict cost
@@ -110,10 +111,13 @@ def time_sklearn(problem, rows, queries):
         forest = RandomForestClassifier(criterion="entropy", n_estimators=5, random_state=group)
         forests.append(forest.fit(inputs[row], targets[group]))
     fit = time.perf_counter() - start
+    # Every tree's distribution, as `predict` gives: sklearn's fastest way, each tree's
+    # predict_proba on inputs checked and converted once (not once per tree).
     start = time.perf_counter()
-    for forest, row in zip(forests, rows):  # every tree's distribution, as `predict` gives
+    for forest, row in zip(forests, rows):
+        checked = np.ascontiguousarray(query_inputs[row], dtype=np.float32)
         for tree in forest.estimators_:
-            tree.predict_proba(query_inputs[row])
+            tree.predict_proba(checked, check_input=False)
     predict = time.perf_counter() - start
     start = time.perf_counter()
     for forest, row in zip(forests, rows):

@@ -55,8 +55,8 @@ class ExactModeModel(ExactMarginalModel):
 
 
 def test_the_exact_marginals_are_a_reference_not_a_bound_on_factored_models():
-    # TV is not what the marginals minimise: all mass on (1, 0), each feature's mode, is off by
-    # .25 jointly (.625 for the marginals' product) and by .25 on each feature.
+    # TV is not what the marginals minimise: all mass on (1, 0), each feature's mode, scores .75
+    # jointly against the marginals' product's .625, and .75 per feature.
     world = TwoFeatureWorld()
     scores = AccuracyProbe(world, num_samples=3).accuracy(ExactModeModel(world, 2))
     assert scores["joint"].tolist() == [pytest.approx(0.75)] * 2

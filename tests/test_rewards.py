@@ -77,8 +77,18 @@ def test_variance_floors_only_zeros_and_does_not_renormalise():
     assert variance_reward(two_trees, two_mask, scale="literal").item() == 0.0
 
 
+def test_variance_can_exceed_its_nominal_range_below_the_floor():
+    """A positive probability below the floor is not raised (as in the authors' code): a certain
+    prediction against 0.005 costs log 200, so the default scale goes above 1."""
+    probs, mask = _one_query([[1.0, 0.0], [0.005, 0.995]])
+    expected = math.log(1 / 0.005) + 0.005 * math.log(0.005) + 0.995 * math.log(0.995 / 0.01)
+    assert variance_reward(probs, mask, scale="literal").item() == pytest.approx(expected, rel=1e-5)
+    assert variance_reward(probs, mask).item() == pytest.approx(expected / (2 * math.log(100.0)), rel=1e-5)
+    assert variance_reward(probs, mask).item() > 1.05
+
+
 def test_variance_ignores_padding_classes():
-    probs, _ = _one_query([[0.2, 0.8, 0.0], [0.6, 0.4, 0.0]])
+    probs, _ = _one_query([[0.2, 0.8, 0.3], [0.6, 0.4, 0.0]])  # mass on the padding class is ignored
     mask = torch.tensor([[[True, True, False]]])
     unpadded, unpadded_mask = _one_query([[0.2, 0.8], [0.6, 0.4]])
     assert variance_reward(probs, mask).item() == pytest.approx(variance_reward(unpadded, unpadded_mask).item())
@@ -101,7 +111,8 @@ def test_variance_is_non_negative_and_zero_iff_identical(trees, classes, feature
     assert (variance_reward(probs, mask, scale="literal") > 0).all()
     assert (variance_reward(probs, mask) > 0).all()
     # the default's scale: at most 1 (a certain prediction against a tree that gives it no mass)
-    # while no probability is far below the floor, as here
+    # while every positive probability is >= 0.01; these softmax draws can go below it, but their
+    # KLs stay far below log 100
     assert (variance_reward(probs, mask) <= 1.0).all()
     identical = probs[:, :, :, :1].expand_as(probs)
     assert variance_reward(identical, mask, scale="literal").abs().max().item() < 1e-5

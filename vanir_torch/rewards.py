@@ -7,7 +7,10 @@
 
 Both come in two scales (`RewardScale`): `"literal"` is the paper's formula as printed; `"texplore_code"`
 (the default, DESIGN.md section 5) is the scaling of the authors' code that produced the figures, which
-keeps both rewards in [0, 1] so that the coefficients v and n mean the same thing in every domain.
+keeps both rewards in [0, 1] so that the coefficients v and n mean the same thing in every domain
+(the variance reward while every positive tree probability is at least the KL floor, 0.01: always
+for hard-forest leaves of up to 100 samples; below it a KL can exceed log 100, in the authors'
+code too).
 """
 
 from __future__ import annotations
@@ -41,8 +44,9 @@ def variance_reward(
     Zeros are floored as in the authors' code: in KL(P_j || P_k), a class that P_j gives mass and
     P_k gives none counts with P_k = `probability_floor` (other probabilities are used as they are,
     nothing is renormalised), so every term is finite and D is exactly 0 when all trees predict the
-    same distribution (even a stochastic one). With probabilities below the floor that sum can
-    dip under 0 (the authors' code would return it); D is then 0. `"literal"`: sum over features
+    same distribution (even a stochastic one). With probabilities below the floor a feature's sum
+    can dip under 0 (the authors' code would return it); that feature's term is then 0, and a KL
+    can exceed log(1 / probability_floor) (e.g. a soft forest's, whose probabilities are never 0). `"literal"`: sum over features
     and ordered tree pairs (paper eq. 3). `"texplore_code"`: per feature the mean over the m(m-1)
     ordered pairs divided by log(1 / probability_floor) (the KL of a certain prediction from a tree
     that gives it no mass), then the mean over features.

@@ -219,7 +219,10 @@ class LearnedModelSimulator:
 
     @property
     def reward_range(self) -> float:
-        """The largest one-step reward: each intrinsic term is at most 1 under the default scale."""
+        """The one-step reward's range, the planner's bonus scale: each intrinsic term at most 1 under
+        the default scale, D as a sum of KLs of at most log 100 under "literal". Those are D's bounds
+        while every positive tree probability is at least the KL floor (0.01, `variance_reward`);
+        below it D can be larger (in the authors' code too), and this stays the nominal range."""
         if self.reward_scale == "literal":
             features = self.model.num_features
             trees = getattr(getattr(self.model, "config", None), "num_trees", 1)
