@@ -6,7 +6,8 @@ Prints one table per trial count B (seconds, the best of --repeats runs each, ta
 that both libraries see the same machine; sklearn / ours ratios). "predict" is every tree's
 distribution (`predict`, what the planner's variance reward needs), "mean" the forest mean only
 (`predict_mean`, what the accuracy metric needs). Their sklearn baselines give the same outputs:
-each tree's `predict_proba` (inputs checked once per forest) for "predict", the forest's
+each tree's `predict_proba` (inputs checked once per forest; every result kept, as `predict`
+returns them all) for "predict", the forest's
 `predict_proba` (the forest mean) for "mean"; before `3381d48` both columns were measured
 against the forest's `predict_proba`. Then the accuracy metric's cost (one call of a new `AccuracyProbe` on --queries
 state-actions, which asks `predict_mean`; and a call every 25 steps of a learning random agent,
@@ -111,14 +112,15 @@ def time_sklearn(problem, rows, queries):
         forest = RandomForestClassifier(criterion="entropy", n_estimators=5, random_state=group)
         forests.append(forest.fit(inputs[row], targets[group]))
     fit = time.perf_counter() - start
-    # Every tree's distribution, as `predict` gives: sklearn's fastest way, each tree's
+    # Every tree's distribution, kept, as `predict` gives them: sklearn's fastest way, each tree's
     # predict_proba on inputs checked and converted once (not once per tree).
     start = time.perf_counter()
+    every_tree = []
     for forest, row in zip(forests, rows):
         checked = np.ascontiguousarray(query_inputs[row], dtype=np.float32)
-        for tree in forest.estimators_:
-            tree.predict_proba(checked, check_input=False)
+        every_tree.extend(tree.predict_proba(checked, check_input=False) for tree in forest.estimators_)
     predict = time.perf_counter() - start
+    del every_tree
     start = time.perf_counter()
     for forest, row in zip(forests, rows):
         forest.predict_proba(query_inputs[row])
