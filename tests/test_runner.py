@@ -1,5 +1,6 @@
 """Trial batches and local worker processes: the numbers depend on the config, not on where units ran."""
 
+import os
 import subprocess
 import sys
 import time
@@ -71,9 +72,19 @@ def test_merging_joins_every_table_along_the_trial_axis():
     assert merged.seconds == {"exploration": 3.0, "task": 0.5}
 
 
-def test_worker_processes_give_the_same_numbers_as_one_process(tmp_path):
+def test_worker_processes_give_the_same_numbers_as_one_process(tmp_path, monkeypatch):
+    pool_settings = {}
+
+    class RecordedPool(runner.ProcessPoolExecutor):
+        def __init__(self, *args, **kwargs):
+            pool_settings.update(kwargs)
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(runner, "ProcessPoolExecutor", RecordedPool)
     assert _train(tmp_path / "here") == 0
     assert _train(tmp_path / "pool", "--processes", "2") == 0
+    # its workers end with it (test_a_local_worker_ends_when_its_driver_is_killed)
+    assert pool_settings["initializer"] is runner.exit_with_parent and pool_settings["initargs"] == (os.getpid(),)
     for name in METRIC_FILES:
         assert (tmp_path / "pool" / name).read_bytes() == (tmp_path / "here" / name).read_bytes(), name
     run = load_agent_run(tmp_path / "pool" / "vanir")

@@ -2,7 +2,8 @@
 `python -m vanir_torch.report RESULTS [RESULTS ...]`.
 
 For the finished agents of each folder (a `python -m vanir_torch.train` output), one table per
-kind of data the agents have, best first by the table's first column:
+kind of data the agents have, best first (by per-feature accuracy in the first two, by reward in
+the others):
 * model accuracy at the last evaluation (per feature and joint), with what the exploration
   reached: distinct states and room changes per trial, and the exploration (+ task) seconds;
 * presses per trial by category during exploration (paper Figure 5);

@@ -45,11 +45,11 @@ def variance_reward(
     P_k gives none counts with P_k = `probability_floor` (other probabilities are used as they are,
     nothing is renormalised), so every term is finite and D is exactly 0 when all trees predict the
     same distribution (even a stochastic one). With probabilities below the floor a feature's sum
-    can dip under 0 (the authors' code would return it); that feature's term is then 0, and a KL
-    can exceed log(1 / probability_floor) (e.g. a soft forest's, whose probabilities are never 0). `"literal"`: sum over features
-    and ordered tree pairs (paper eq. 3). `"texplore_code"`: per feature the mean over the m(m-1)
-    ordered pairs divided by log(1 / probability_floor) (the KL of a certain prediction from a tree
-    that gives it no mass), then the mean over features.
+    can dip under 0 (the authors' code would return it; that feature's term is then 0), and a KL
+    can exceed log(1 / probability_floor) (e.g. a soft forest's, whose probabilities are never 0).
+    `"literal"`: sum over features and ordered tree pairs (paper eq. 3). `"texplore_code"`: per
+    feature the mean over the m(m-1) ordered pairs divided by log(1 / probability_floor) (the KL
+    of a certain prediction from a tree that gives it no mass), then the mean over features.
 
     A (query, feature)'s term depends only on its m tree distributions and class mask, and a
     planner's queries land in few distinct leaf combinations (4% of the rows were distinct in a

@@ -129,8 +129,8 @@ def discard_saved(config: ExperimentConfig, out: Path) -> None:
 def exit_with_parent(parent: int, interval: float = 1.0) -> None:
     """A local worker's initializer: end this process once its parent `parent` (the pid) is gone.
 
-    A driver killed by a signal it cannot catch (SIGTERM from `kill` or `timeout`, SIGKILL) does
-    not stop its pool, and the workers would run their units to the end for nobody: the driver
+    A driver killed by a signal it does not handle (SIGTERM from `kill` or `timeout`) or cannot
+    (SIGKILL) does not stop its pool, and the workers would run their units to the end for nobody: the driver
     saves what they return. A daemon thread checks every `interval` seconds that this process
     still has that parent."""
 
