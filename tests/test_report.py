@@ -22,58 +22,63 @@ def _states(trajectories):
     return states
 
 
-def _explorer(name, accuracy, presses):
-    """Two trials, three steps: trial 0 visits 2 states and changes rooms once, trial 1 stays put."""
+TRAJECTORIES = [[(0, 0), (1, 0), (0, 0), (1, 1)], [(2, 0)] * 4]  # trial 0 comes back to (0, 0)
+
+
+def _explorer(name, accuracy, presses, task_rewards):
+    """Two trials, three steps: trial 0 visits 3 states and changes rooms once, trial 1 stays put."""
     return AgentRun(
         name,
         accuracy_steps=[0, 3],
         accuracy_joint=[torch.tensor([0.5, 0.5]), torch.tensor([0.25, 0.75])],
         accuracy_per_feature=[torch.tensor([0.9, 0.9]), torch.tensor(accuracy)],
-        states=_states([[(0, 0), (1, 0), (1, 1), (0, 1)], [(2, 0)] * 4]),
+        states=_states(TRAJECTORIES),
         actions=torch.zeros(3, 2, dtype=torch.int64),
         press_category=torch.tensor(presses),
         variance_reward=torch.zeros(3, 2),
         novelty_reward=torch.zeros(3, 2),
-        task_rewards=torch.tensor([[0.0, 0.0], [1.0, 0.0]]),
+        task_rewards=torch.tensor(task_rewards),
         seconds={"exploration": 12.4, "task": 3.6},
     )
 
 
 def test_the_exploration_measures_count_per_trial():
-    states = _states([[(0, 0), (1, 0), (1, 1), (0, 1)], [(2, 0)] * 4])
-    # trial 0: (0, 0), (1, 0), (1, 1), (0, 1) are 4 states (the room is a feature); trial 1: 1
-    assert report.distinct_states(states).tolist() == [4, 1]
+    states = _states(TRAJECTORIES)
+    # trial 0: (0, 0), (1, 0), (1, 1) are 3 states (the room is a feature; (0, 0) twice); trial 1: 1
+    assert report.distinct_states(states).tolist() == [3, 1]
     assert report.room_changes(states).tolist() == [1, 0]
     lock, other = PressCategory.LOCK_CORRECT, -1  # -1: not a press
     press_category = torch.tensor([[lock, other], [other, other], [lock, PressCategory.DOOR]])
     assert report.presses_per_trial(press_category).tolist() == [1.0, 0.0, 0.0, 0.5, 0.0]
 
 
-def test_the_tables_hold_each_agents_numbers_best_first(tmp_path):
+def test_the_tables_hold_each_agents_numbers_best_first(tmp_path, capsys):
     door, other = int(PressCategory.DOOR), int(PressCategory.OTHER)
     runs = [
-        _explorer("worse", [0.80, 0.90], [[door, -1], [-1, -1], [-1, -1]]),
-        _explorer("better", [0.95, 0.95], [[other, other], [other, -1], [-1, -1]]),
+        _explorer("worse", [0.80, 0.90], [[door, -1], [-1, -1], [-1, -1]], [[0.0, 0.0], [1.0, 0.0]]),
+        _explorer("better", [0.95, 0.95], [[other, other], [other, -1], [-1, -1]], [[1.0, 0.0], [1.0, 1.0]]),
     ]
     for run in runs:
         save_agent_run(run, tmp_path / run.name)
     (tmp_path / "config.json").write_text(json.dumps({"agents": [{"name": "worse"}, {"name": "better"}, {"name": "unfinished"}]}))
     loaded = report.finished_runs(tmp_path)
     assert [run.name for run in loaded] == ["worse", "better"]  # config order, finished agents only
+    assert report.main([str(tmp_path)]) == 0
+    assert capsys.readouterr().out.endswith("\nnot finished: unfinished\n\n")
     lines = report.tables(loaded).splitlines()
-    # accuracy: "better" first; 1.96 * std / sqrt(2) of (0.8, 0.9) is 0.098; 2.5 distinct states, 0.5 room changes
+    # accuracy: "better" first; 1.96 * std / sqrt(2) of (0.8, 0.9) is 0.098; 2 distinct states, 0.5 room changes
     assert lines[2] == "| better | 0.950 ± 0.000 | 0.500 ± 0.490 | 2 | 0.50 | 12 + 4 |"
     assert lines[3] == "| worse | 0.850 ± 0.098 | 0.500 ± 0.490 | 2 | 0.50 | 12 + 4 |"
     assert lines[7] == "| better | 0.0 | 0.0 | 0.0 | 0.0 | 1.5 | 1.5 |"  # presses per trial, same order
     assert lines[8] == "| worse | 0.0 | 0.0 | 0.0 | 0.5 | 0.0 | 0.5 |"
-    # task reward: each agent's trial 0 earned 1 in the phase, trial 1 nothing
-    assert lines[12] == "| worse | 0.50 ± 0.98 | 1 / 2 | 4 |"
+    # task reward, more first: "better" earned 2 and 1 in its trials, "worse" 1 and 0
+    assert lines[12:14] == ["| better | 1.50 ± 0.98 | 2 / 2 | 4 |", "| worse | 0.50 ± 0.98 | 1 / 2 | 4 |"]
     assert len(lines) == 14 and "combined" not in report.tables(loaded)
 
 
 def test_the_command_prints_each_folder_and_refuses_a_folder_that_is_not_one(tmp_path, capsys):
     (tmp_path / "config.json").write_text(json.dumps({"agents": [{"name": "missing"}]}))
     assert report.main([str(tmp_path)]) == 0
-    assert capsys.readouterr().out == f"## {tmp_path}\n\nno finished agent\n\n"
+    assert capsys.readouterr().out == f"## {tmp_path}\n\nno finished agent\n\nnot finished: missing\n\n"
     assert report.main([str(tmp_path / "nothing")]) == 2
     assert "nothing is not a results folder: it has no config.json" in capsys.readouterr().err

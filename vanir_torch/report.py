@@ -28,13 +28,17 @@ from vanir_torch.results import load_agent_run, mean_interval
 from vanir_torch.state_table import state_codes
 
 
-def finished_runs(folder: Path) -> list[AgentRun]:
-    """The finished agents of a results folder, in the order of its config."""
+def agent_names(folder: Path) -> list[str]:
+    """The agents of a results folder's config, in its order."""
     config_path = folder / "config.json"
     if not config_path.exists():
         raise FileNotFoundError(f"{folder} is not a results folder: it has no config.json")
-    names = [agent["name"] for agent in json.loads(config_path.read_text())["agents"]]
-    runs = (load_agent_run(folder / name) for name in names)
+    return [agent["name"] for agent in json.loads(config_path.read_text())["agents"]]
+
+
+def finished_runs(folder: Path) -> list[AgentRun]:
+    """The finished agents of a results folder, in the order of its config."""
+    runs = (load_agent_run(folder / name) for name in agent_names(folder))
     return [run for run in runs if run is not None]
 
 
@@ -118,12 +122,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     for folder in args.folders:
         try:
-            runs = finished_runs(folder)
+            names, runs = agent_names(folder), finished_runs(folder)
         except FileNotFoundError as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
         print(f"## {folder}\n")
         print((tables(runs) or "no finished agent") + "\n")
+        unfinished = [name for name in names if name not in {run.name for run in runs}]
+        if unfinished:
+            print(f"not finished: {', '.join(unfinished)}\n")
     return 0
 
 

@@ -132,7 +132,8 @@ def exit_with_parent(parent: int, interval: float = 1.0) -> None:
     A driver killed by a signal it does not handle (SIGTERM from `kill` or `timeout`) or cannot
     (SIGKILL) does not stop its pool, and the workers would run their units to the end for nobody: the driver
     saves what they return. A daemon thread checks every `interval` seconds that this process
-    still has that parent."""
+    still has that parent (so the workers must be the driver's own children: spawn or fork, not
+    forkserver)."""
 
     def watch() -> None:
         while os.getppid() == parent:
