@@ -516,11 +516,15 @@ def reference_predict(trees, inputs):
 
 @pytest.mark.parametrize("texplore", [False, True])
 @pytest.mark.parametrize("walkers_per_block, routed", [(None, False), (1, False), (50, False), (None, True)])
-def test_predict_matches_a_node_by_node_walk_and_tree_depths(texplore, walkers_per_block, routed, monkeypatch):
+@pytest.mark.parametrize("groups_per_sum", [None, 2])
+def test_predict_matches_a_node_by_node_walk_and_tree_depths(texplore, walkers_per_block, routed, groups_per_sum,
+                                                             monkeypatch):
     if walkers_per_block is not None:  # blocks of 1 query (fewer walkers than trees), and of 4 queries with a short last one
         monkeypatch.setattr(hard, "_WALKERS_PER_BLOCK", walkers_per_block)
     if routed:  # the queries routed as bit sets, not walked
         monkeypatch.setattr(hard, "_MIN_ROUTED_QUERIES", 1)
+    if groups_per_sum is not None:  # the mean summed 2 groups at a time (9 queries, 3 classes), a short last one
+        monkeypatch.setattr(hard, "_SUMMED_FLOATS_PER_CALL", groups_per_sum * 9 * 3)
     generator = torch.Generator().manual_seed(7)
     inputs, targets = random_problem(generator, groups=3, samples=60)
     tree_mask = torch.rand(3, 4, 60, generator=generator) < 0.5

@@ -68,6 +68,9 @@ _WALKERS_PER_BLOCK = 2**20
 # plan (13 ms, built again after a refit) is shared by the calls until the next refit, and at
 # 512 queries routing wins even with a plan per call (14 + 13 against 40 ms).
 _MIN_ROUTED_QUERIES = 256
+# `predict_mean` sums about this many floats (bags x classes) per `embedding_bag` call: 1 MB,
+# which stays in cache until divided into the output (32 groups of 1024 queries at K = 7).
+_SUMMED_FLOATS_PER_CALL = 2**18
 # Numbers for grown trees, unique across forests: a tree keeps its number until it is regrown.
 _TREE_VERSIONS = itertools.count(1)
 _LN2 = math.log(2.0)
@@ -1139,14 +1142,20 @@ class HardForest(Forest):
         mean = torch.empty(groups, inputs.shape[1], distribution.shape[1], dtype=distribution.dtype, device=self.device)
         start = 0
         # Each block of leaves is averaged as soon as it is found, while it is in cache (B = 30,
-        # Q = 5000: 0.175 against 0.186 s for all blocks' leaves first, in alternating runs).
+        # Q = 5000: 0.175 against 0.186 s for all blocks' leaves first, in alternating runs),
+        # a few groups at a time, so that their sums stay in cache until divided into `mean`
+        # (0.067 against 0.094 s for whole blocks, leaves given).
         for leaf in blocks:
             queries = leaf.shape[1]
-            bags = leaf.view(groups, trees_per_group, queries).transpose(1, 2).reshape(-1, trees_per_group)
-            # "sum", then a division: twice as fast as mode="mean" on CPU (torch 2.13, B = 30).
-            block_sum = torch.nn.functional.embedding_bag(bags, distribution, mode="sum")
-            block_mean = mean[:, start : start + queries]
-            torch.div(block_sum.view(block_mean.shape), trees_per_group, out=block_mean)
+            bags = leaf.view(groups, trees_per_group, queries).transpose(1, 2)  # [G, q, m]
+            groups_per_sum = max(1, _SUMMED_FLOATS_PER_CALL // max(queries * distribution.shape[1], 1))
+            for first in range(0, groups, groups_per_sum):
+                group_bags = bags[first : first + groups_per_sum]
+                # "sum", then a division: twice as fast as mode="mean" on CPU (torch 2.13, B = 30).
+                block_sum = torch.nn.functional.embedding_bag(group_bags.reshape(-1, trees_per_group), distribution,
+                                                              mode="sum")
+                block_mean = mean[first : first + groups_per_sum, start : start + queries]
+                torch.div(block_sum.view(block_mean.shape), trees_per_group, out=block_mean)
             start += queries
         return mean
 
