@@ -28,6 +28,9 @@ import time
 def measure(trials: int, steps: int, simulations: int, depth: int, seed: int) -> dict:
     import torch
 
+    from vanir_torch.allocator import keep_freed_memory
+
+    keep_freed_memory()  # as a training unit runs (`runner.run_unit`)
     torch.set_num_threads(1)
     from envs.lightworld import LightWorld
     from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirConfig

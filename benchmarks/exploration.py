@@ -16,6 +16,7 @@ import time
 import torch
 
 from envs.lightworld import LightWorld
+from vanir_torch.allocator import keep_freed_memory
 from vanir_torch.evaluation import AccuracyProbe
 from vanir_torch.experiment import AgentSpec, ExperimentConfig, make_agent
 from vanir_torch.environment import EnvSpec
@@ -40,6 +41,7 @@ def main() -> None:
     parser.add_argument("--simulations", type=int, default=32)
     parser.add_argument("--depth", type=int, default=20)
     args = parser.parse_args()
+    keep_freed_memory()  # as a training unit runs (`runner.run_unit`)
     torch.set_num_threads(1)
     world = LightWorld("paper")
     probe = AccuracyProbe(world, args.samples, seed=0)

@@ -16,6 +16,10 @@ probe's), the planner's predict cost
 (S queries per trial through `FactoredForestModel.predict`) and the per-step add + fit cost of
 both refit policies.
 
+Freed memory is kept in the process (`vanir_torch.allocator.keep_freed_memory`, as the training
+entry point does; for both libraries, which run in this one process); `--system-allocator` leaves
+glibc's default, which hands large freed blocks back to the system.
+
 The hard forest is fitted and queried the way `FactoredForestModel` calls it: one copy of a
 trial's inputs serves its F forests (`rows`). sklearn fits one RandomForestClassifier(entropy,
 5 trees) per trial and feature, in a loop (it has no batch). The soft forest is slow (gradient
@@ -32,6 +36,7 @@ import numpy as np
 import torch
 
 from envs.lightworld import LightWorld
+from vanir_torch.allocator import keep_freed_memory
 from vanir_torch.evaluation import AccuracyProbe
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
 from vanir_torch.model.hard import HardForest
@@ -182,12 +187,16 @@ def main() -> None:
     parser.add_argument("--always-steps", type=int, default=200, help="steps of the always run (a full fit each)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=3, help="fits and predicts timed per model (the best is shown)")
+    parser.add_argument("--system-allocator", action="store_true",
+                        help="leave malloc's default (freed memory handed back to the system)")
     args = parser.parse_args()
     if args.repeats < 1:
         parser.error(f"--repeats must be at least 1, got {args.repeats}")
+    kept = not args.system_allocator and keep_freed_memory()
     torch.set_num_threads(args.threads)
     env = LightWorld()
-    print(f"{args.queries} queries/trial, 17 features, m=5, {args.threads} thread(s)")
+    print(f"{args.queries} queries/trial, 17 features, m=5, {args.threads} thread(s), "
+          f"freed memory {'kept' if kept else 'returned (the system default)'}")
     print(f"{'B':>3} {'N':>5} {'model':>8} {'fit s':>8} {'predict s':>10} {'mean s':>8} "
           f"{'sk/ours fit':>12} {'sk/ours pred':>13} {'sk/ours mean':>13}")
     planner, probe_seconds, probe_learning = {}, {}, {}

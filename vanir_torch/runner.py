@@ -27,6 +27,7 @@ from pathlib import Path
 
 import torch
 
+from vanir_torch.allocator import keep_freed_memory
 from vanir_torch.checkpoint import checkpointable_payload
 from vanir_torch.experiment import AgentRun, AgentSpec, ExperimentConfig, batch_label, merge_runs, run_agent
 from vanir_torch.progress import progress
@@ -53,10 +54,12 @@ def run_unit(unit: Unit, config: ExperimentConfig, threads: int = 1, world=None,
              show_progress: bool = False) -> tuple[AgentRun, dict | None]:
     """Run one unit: its AgentRun (CPU tensors) and its model's checkpoint payload (None for none).
     A worker process builds its own Light World and accuracy probe (the same ones: both follow
-    from the config)."""
+    from the config). The process keeps its freed memory from here on (`vanir_torch.allocator`:
+    fewer page faults, the same numbers), wherever the unit runs."""
     from envs.lightworld import LightWorld
     from vanir_torch.evaluation import AccuracyProbe
 
+    keep_freed_memory()
     torch.set_num_threads(threads)
     world = world if world is not None else LightWorld(config.preset, device=config.device)
     probe = probe if probe is not None else AccuracyProbe(world, config.evaluation_samples, seed=config.seed)
