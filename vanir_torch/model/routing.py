@@ -10,8 +10,10 @@ Every leaf has a code, and the queries reaching it are added into the bit planes
 code (one W-word addition per set bit; a tree's leaves share no query, so the additions never
 carry). Each tree's planes are then turned into one code per query by an 8 x 8 bit-matrix
 transpose per 64-bit word, and the codes into leaf slots. Leaves take the codes with the fewest
-set bits first: that makes the additions, the largest cost, ~2.2 rows per leaf instead of ~3.5
-for its node id (Light World, B = 30).
+set bits first, codes of 8 bits at least (the transpose works on whole bytes, so bits up to 8
+cost it nothing): that makes the additions, the largest cost, 2.25 rows per leaf, against 2.55
+with the 7 bits that would number the leaves and ~3.5 for the node ids (Light World, B = 30).
+Each level's additions go in plane order (5% faster than in leaf order).
 
 The node table is `FlatForest`'s: node a = 4 * slot holds `[test, left, right, 0]`, the children
 as addresses; a leaf's children are itself. Query bits are packed in memory order (query q is bit
@@ -45,8 +47,8 @@ class Level:
     tree [n]: each split's tree (an index into the plan's trees); test [n]: its test number.
     The children are numbered left children first, then right: child i < n is split i's left.
     leaf_child [l], leaf_plane [l]: the children that are leaves, once per set bit of their code,
-    and the plane (tree * bits + bit) each adds its queries to. next_split [n']: the children that
-    are splits, in the next level's order.
+    and the plane (tree * bits + bit) each adds its queries to, in plane order. next_split [n']:
+    the children that are splits, in the next level's order.
     """
 
     tree: Tensor
@@ -93,7 +95,7 @@ class RoutingPlan:
         # Each tree's leaves, in the order found, take the codes of fewest set bits first.
         leaf_tree, leaf_address = torch.cat(leaf_tree), torch.cat(leaf_address)
         leaves_per_tree = torch.bincount(leaf_tree, minlength=num_trees)
-        bits = max(1, (int(leaves_per_tree.max()) - 1).bit_length())
+        bits = max(8, (int(leaves_per_tree.max()) - 1).bit_length())  # a whole byte at least: see above
         order = torch.sort(leaf_tree, stable=True).indices
         first_leaf = torch.cumsum(leaves_per_tree, dim=0) - leaves_per_tree
         rank = torch.empty_like(leaf_tree)
@@ -110,7 +112,9 @@ class RoutingPlan:
             done += leaves.numel()
             leaf, set_bit = ((level_code.unsqueeze(1) & bit) != 0).nonzero(as_tuple=True)
             child = leaves.index_select(0, leaf)
-            levels.append(Level(tree, test, child, child_tree.index_select(0, child) * bits + set_bit, next_split))
+            plane = child_tree.index_select(0, child) * bits + set_bit
+            plane, order = torch.sort(plane, stable=True)
+            levels.append(Level(tree, test, child.index_select(0, order), plane, next_split))
         return cls(levels, bits, code_slot)
 
     @property
