@@ -46,6 +46,7 @@ from torch import Tensor
 
 from vanir_torch.model import routing
 from vanir_torch.model.base import Forest, QueryMemo
+from vanir_torch.model.indices import flatnonzero
 from vanir_torch.model.random_streams import float_bits, shift_right_logical, splitmix64
 
 CRITERIA = ("information_gain", "gain_ratio")
@@ -489,7 +490,7 @@ class DistinctRows:
         new_ids = self.key_ids.index_select(0, at)
         keys, key_ids, per_row = self.keys, self.key_ids, self.per_row
         if not bool(found.all()):
-            unseen = (~found).nonzero().squeeze(1)
+            unseen = flatnonzero(~found)
             fresh, inverse = torch.unique(key.index_select(0, unseen), return_inverse=True)
             fresh_row = fresh // math.prod(self.radix)
             _, rank = _rank_within_rows(inverse, fresh_row, num_rows)
@@ -863,7 +864,7 @@ class HardForest(Forest):
             split_input = torch.full((num_level_nodes,), -1, dtype=torch.int64, device=device)
             split_bin = torch.zeros(num_level_nodes, dtype=torch.int64, device=device)
             split_is_equality = torch.zeros(num_level_nodes, dtype=torch.bool, device=device)
-            candidates = splittable.nonzero().squeeze(1)
+            candidates = flatnonzero(splittable)
             if candidates.numel() > 0:
                 best_score, best_input, best_bin, best_equality = self._best_splits(
                     candidates, pair_slot, pair_row, pair_target, pair_weight, total_weight, cells, class_counts,
@@ -911,7 +912,7 @@ class HardForest(Forest):
             # Route the samples of split nodes to their children; samples at leaves are done.
             # (One index per compaction, shared by the pair arrays: boolean masks would each
             # recount it.)
-            kept = is_split.index_select(0, pair_slot).nonzero().squeeze(1)
+            kept = flatnonzero(is_split.index_select(0, pair_slot))
             pair_slot, pair_row, pair_target, pair_weight = (
                 t.index_select(0, kept) for t in (pair_slot, pair_row, pair_target, pair_weight)
             )
@@ -925,7 +926,7 @@ class HardForest(Forest):
             )
             split_position = torch.cumsum(is_split, dim=0, dtype=pair_type) - 1  # index among this level's splits
             pair_slot = 2 * split_position.index_select(0, pair_slot) + (~goes_left).to(pair_type)
-            splitting = is_split.nonzero().squeeze(1)
+            splitting = flatnonzero(is_split)
             node_tree = node_tree.index_select(0, splitting).repeat_interleave(2)
             node_local = torch.stack([left_local, right_local], dim=1).index_select(0, splitting).reshape(-1)
             parent_path = node_path.index_select(0, splitting)
@@ -936,7 +937,7 @@ class HardForest(Forest):
                 new_samples = torch.bincount(pair_slot[pair_new], minlength=node_old.numel())  # few are new
                 node_dirty = (node_old < 0) | (new_samples > 0)
                 # Samples at clean nodes are done: the old subtree below is reused.
-                kept = node_dirty.index_select(0, pair_slot).nonzero().squeeze(1)
+                kept = flatnonzero(node_dirty.index_select(0, pair_slot))
                 pair_slot, pair_row, pair_target, pair_weight, pair_new = (
                     t.index_select(0, kept) for t in (pair_slot, pair_row, pair_target, pair_weight, pair_new)
                 )
@@ -988,7 +989,7 @@ class HardForest(Forest):
         position = torch.full((class_counts.shape[0],), -1, dtype=pair_slot.dtype, device=candidates.device)
         position[candidates] = torch.arange(candidates.numel(), dtype=pair_slot.dtype, device=candidates.device)
         pair_position = position.index_select(0, pair_slot)
-        kept = (pair_position >= 0).nonzero().squeeze(1)
+        kept = flatnonzero(pair_position >= 0)
         pair_position, pair_row, pair_target, pair_weight = (
             t.index_select(0, kept) for t in (pair_position, pair_row, pair_target, pair_weight)
         )
@@ -1016,7 +1017,7 @@ class HardForest(Forest):
                 cells.row_cell, rows, sample_slot, weights, total_weight, level_classes * level_cells,
                 self._histogram_memory,
             ).view(level_classes, level_cells)
-            occupied = (histogram.amax(dim=0) > 0).nonzero().squeeze(1)
+            occupied = flatnonzero(histogram.amax(dim=0) > 0)
             entry_node = occupied // num_cells
             entry_cell = occupied - entry_node * num_cells
             counts = _columns(histogram, occupied)
@@ -1053,7 +1054,7 @@ class HardForest(Forest):
         cumulative = torch.nn.functional.pad(counts, (1, 0)).cumsum_(dim=1)  # [K, 1 + E]
         with_equality = self.config.candidate_tests == "threshold_and_equality"
         possible = ~(is_last & is_first) if with_equality else ~is_last
-        kept = possible.nonzero().squeeze(1)
+        kept = flatnonzero(possible)
         left_counts = [_columns(cumulative, kept + 1) - _columns(cumulative, segment_start.index_select(0, kept))]
         if with_equality:
             left_counts.append(_columns(counts, kept))  # x == v_b
@@ -1463,7 +1464,7 @@ def _merged_samples(
     slot = (tree_ids * num_keys + key.to(index_type).unsqueeze(1)).view(-1)
     weight = torch.zeros(num_slots, dtype=index_type, device=device)
     weight.index_add_(0, slot, grown_mask.reshape(-1).to(index_type))
-    merged = weight[:-1].nonzero().squeeze(1)
+    merged = flatnonzero(weight[:-1] != 0)
     pair_tree, pair_key = merged // num_keys, merged % num_keys
     pair_sample = first.reshape(-1).index_select(0, (pair_tree // trees_per_group) * num_keys + pair_key)
     pair_new = None

@@ -1,0 +1,21 @@
+"""`flatnonzero`: the indices of a 1-d mask's true elements, by NumPy on the CPU.
+
+torch's CPU `nonzero` takes 1.7-4.6 ns per element on the masks the hard forest's level loop
+compacts with (0.6-0.9 M elements, 10-90% set: 0.9-4.0 ms), NumPy's `flatnonzero` 0.3-0.45 ns
+(0.26-0.38 ms), with the same result; a B = 30 fit makes ~160 such calls. Other devices use torch.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+
+def flatnonzero(mask: Tensor) -> Tensor:
+    """mask [n] bool -> the positions of its true elements, ascending, [count] int64."""
+    if mask.dim() != 1 or mask.dtype != torch.bool:
+        raise ValueError(f"mask must be 1-d bool, got {mask.dtype} of shape {tuple(mask.shape)}")
+    if mask.device.type != "cpu":
+        return mask.nonzero().squeeze(1)
+    return torch.from_numpy(np.flatnonzero(mask.numpy())).to(torch.int64)
