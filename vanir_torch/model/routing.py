@@ -194,7 +194,8 @@ def codes_of_planes(planes: Tensor) -> Tensor:
     lanes = -(-bits // 8)  # 8 planes per transposed byte
     if words == 0:
         return torch.zeros(trees, 0, dtype=torch.uint8 if lanes == 1 else torch.int32, device=planes.device)
-    planes = torch.nn.functional.pad(planes, (0, 0, 0, 8 * lanes - bits))
+    if bits < 8 * lanes:  # (a pad of nothing would still copy)
+        planes = torch.nn.functional.pad(planes, (0, 0, 0, 8 * lanes - bits))
     # bytes [P, lanes, 8 planes, 8W] -> [P, lanes, 8W, 8 planes]: the 8 planes' bytes of 8 queries as one word.
     words_of_bytes = planes.view(torch.uint8).view(trees, lanes, 8, 8 * words).transpose(2, 3).contiguous()
     matrix = words_of_bytes.view(torch.int64)  # [P, lanes, 8W, 1]
