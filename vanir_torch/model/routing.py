@@ -9,11 +9,16 @@ word operation does the work of up to 64 walker steps.
 Every leaf has a code, and the queries reaching it are added into the bit planes of its tree's
 code (one W-word addition per set bit; a tree's leaves share no query, so the additions never
 carry). Each tree's planes are then turned into one code per query by an 8 x 8 bit-matrix
-transpose per 64-bit word, and the codes into leaf slots. Leaves take the codes with the fewest
-set bits first, codes of 8 bits at least (the transpose works on whole bytes, so bits up to 8
-cost it nothing): that makes the additions, the largest cost, 2.25 rows per leaf, against 2.55
-with the 7 bits that would number the leaves and ~3.5 for the node ids (Light World, B = 30).
-Each level's additions go in plane order (5% faster than in leaf order).
+transpose per 64-bit word, and the codes into leaf slots. The additions are the largest cost,
+so codes are chosen to need few:
+- A tree's first k code bits (k <= 3, chosen per tree) are the sides taken at its splits of
+  depth < k: such a split adds its right child's queries once, for every leaf below it.
+- The other bits number the leaves of each depth-k subtree, fewest set bits first.
+- Codes have 8 bits at least: the transpose works on whole bytes, so bits up to 8 cost it
+  nothing.
+That makes 1.84 additions per leaf, against 2.25 with no path bits, 2.55 with the 7 bits that
+would number the leaves, and ~3.5 for the node ids (Light World, B = 30; 177 k rows for 96 k
+leaves). Each level's additions go in plane order (5% faster than in leaf order).
 
 The node table is `FlatForest`'s: node a = 4 * slot holds `[test, left, right, 0]`, the children
 as addresses; a leaf's children are itself. Query bits are packed in memory order (query q is bit
@@ -30,6 +35,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from vanir_torch.model.indices import flatnonzero
+
 # The transpose in `codes_of_planes` reads memory byte j of an int64 as its bits 8j .. 8j + 7.
 LITTLE_ENDIAN = sys.byteorder == "little"
 # Queries are routed 64 * WORDS_PER_BLOCK at a time, so that a block's bit sets stay in cache
@@ -38,6 +45,9 @@ LITTLE_ENDIAN = sys.byteorder == "little"
 WORDS_PER_BLOCK = 16
 # Code indices p * 2**bits + code are int32 below this, int64 from it.
 _INT32_LIMIT = 2**31
+# The most code bits a tree gives to its leaves' paths (`_path_bits`): 18% fewer additions than
+# none at Light World sizes (B = 30), within 2% of what up to 7 would give.
+_MAX_PATH_BITS = 3
 
 
 @dataclass
@@ -46,15 +56,16 @@ class Level:
 
     tree [n]: each split's tree (an index into the plan's trees); test [n]: its test number.
     The children are numbered left children first, then right: child i < n is split i's left.
-    leaf_child [l], leaf_plane [l]: the children that are leaves, once per set bit of their code,
-    and the plane (tree * bits + bit) each adds its queries to, in plane order. next_split [n']:
+    added_child [a], added_plane [a]: the children whose queries are added to a plane (tree *
+    bits + bit), in plane order: the leaves, once per set bit of their code's local part, and
+    the right children of the splits whose side is a bit of their tree's codes. next_split [n']:
     the children that are splits, in the next level's order.
     """
 
     tree: Tensor
     test: Tensor
-    leaf_child: Tensor
-    leaf_plane: Tensor
+    added_child: Tensor
+    added_plane: Tensor
     next_split: Tensor
 
 
@@ -77,42 +88,51 @@ class RoutingPlan:
         device = roots.device
         num_trees = roots.numel()
         address, tree = roots.long(), torch.arange(num_trees, device=device)
+        path = torch.zeros(num_trees, dtype=torch.int64, device=device)  # bit d < _MAX_PATH_BITS: right at depth d
         is_split = _is_split(table, address)
-        splits = []  # per level: (tree, test, children's trees, index of the leaves among the children, next splits)
-        leaf_tree, leaf_address = [tree[~is_split]], [address[~is_split]]
-        address, tree = address[is_split], tree[is_split]
+        # Per level: (tree, test, children's trees, index of the leaves among the children, next splits).
+        splits: list[tuple[Tensor, ...]] = []
+        leaf_tree, leaf_address, leaf_path = [tree[~is_split]], [address[~is_split]], [path[~is_split]]
+        address, tree, path = address[is_split], tree[is_split], path[is_split]
         while address.numel() > 0:
             test = table.index_select(0, address).long()
             child = torch.cat([table.index_select(0, address + 1), table.index_select(0, address + 2)]).long()
             child_tree = torch.cat([tree, tree])
+            right_bit = 1 << len(splits) if len(splits) < _MAX_PATH_BITS else 0  # only these bits can be code bits
+            child_path = torch.cat([path, path | right_bit])
             child_is_split = _is_split(table, child)
-            leaves, next_split = (~child_is_split).nonzero().squeeze(1), child_is_split.nonzero().squeeze(1)
+            leaves, next_split = flatnonzero(~child_is_split), flatnonzero(child_is_split)
             splits.append((tree, test, child_tree, leaves, next_split))
             leaf_tree.append(child_tree.index_select(0, leaves))
             leaf_address.append(child.index_select(0, leaves))
-            address, tree = child.index_select(0, next_split), child_tree.index_select(0, next_split)
+            leaf_path.append(child_path.index_select(0, leaves))
+            address, tree, path = (t.index_select(0, next_split) for t in (child, child_tree, child_path))
 
-        # Each tree's leaves, in the order found, take the codes of fewest set bits first.
-        leaf_tree, leaf_address = torch.cat(leaf_tree), torch.cat(leaf_address)
+        leaf_tree, leaf_address, leaf_path = torch.cat(leaf_tree), torch.cat(leaf_address), torch.cat(leaf_path)
         leaves_per_tree = torch.bincount(leaf_tree, minlength=num_trees)
         bits = max(8, (int(leaves_per_tree.max()) - 1).bit_length())  # a whole byte at least: see above
-        order = torch.sort(leaf_tree, stable=True).indices
-        first_leaf = torch.cumsum(leaves_per_tree, dim=0) - leaves_per_tree
-        rank = torch.empty_like(leaf_tree)
-        rank[order] = torch.arange(leaf_tree.numel(), device=device) - first_leaf.index_select(0, leaf_tree[order])
-        code = _codes_by_set_bits(bits, device).index_select(0, rank)
+        local_codes = _local_code_tables(bits, device)
+        order, sorted_key = _subtree_order(leaf_tree, leaf_path)
+        path_bits = _path_bits(sorted_key, [level[0] for level in splits], local_codes, num_trees)
+        code, local_code = _leaf_codes(leaf_tree, leaf_path, order, sorted_key, path_bits, local_codes)
         code_slot = torch.zeros(num_trees << bits, dtype=table.dtype, device=device)
         code_slot[(leaf_tree << bits) + code] = (leaf_address >> 2).to(table.dtype)
 
-        # The leaves were found roots first, then level by level: each level's codes follow.
+        # The leaves were found roots first, then level by level: each level's codes follow. A
+        # level adds the queries of its leaves to the planes of their local codes' set bits, and
+        # those of the right children of its splits to plane d (depth d) of trees with d < k.
         levels, bit = [], 1 << torch.arange(bits, device=device)
         done = leaf_tree.numel() - sum(leaves.numel() for *_, leaves, _ in splits)
-        for tree, test, child_tree, leaves, next_split in splits:
-            level_code = code[done : done + leaves.numel()]
+        for depth, (tree, test, child_tree, leaves, next_split) in enumerate(splits):
+            level_code = local_code[done : done + leaves.numel()]
             done += leaves.numel()
             leaf, set_bit = ((level_code.unsqueeze(1) & bit) != 0).nonzero(as_tuple=True)
             child = leaves.index_select(0, leaf)
             plane = child_tree.index_select(0, child) * bits + set_bit
+            if depth < _MAX_PATH_BITS:
+                right = flatnonzero(path_bits.index_select(0, tree) > depth)  # the splits whose side is a code bit
+                child = torch.cat([child, tree.numel() + right])
+                plane = torch.cat([plane, tree.index_select(0, right) * bits + depth])
             plane, order = torch.sort(plane, stable=True)
             levels.append(Level(tree, test, child.index_select(0, order), plane, next_split))
         return cls(levels, bits, code_slot)
@@ -127,9 +147,9 @@ class RoutingPlan:
         return max((2 * level.tree.numel() for level in self.levels), default=0)
 
     @property
-    def most_leaf_rows(self) -> int:
-        """The most leaf rows (leaves once per set bit of their code) of any level."""
-        return max((level.leaf_child.numel() for level in self.levels), default=0)
+    def most_added_rows(self) -> int:
+        """The most rows any level adds to the planes."""
+        return max((level.added_child.numel() for level in self.levels), default=0)
 
 
 def _is_split(table: Tensor, address: Tensor) -> Tensor:
@@ -137,11 +157,90 @@ def _is_split(table: Tensor, address: Tensor) -> Tensor:
     return table.index_select(0, address + 1).long() != address
 
 
+def _subtree_order(leaf_tree: Tensor, leaf_path: Tensor) -> tuple[Tensor, Tensor]:
+    """The leaves [L] in an order where, for every k, the leaves of a tree that share their first
+    k path bits (its depth-k subtree) are consecutive: by tree, then by path read from depth 0
+    down, then as found. Returns that order and the leaves' key in it, (tree, first path bits,
+    depth 0 the most significant) packed as tree * 2**_MAX_PATH_BITS + reversed path bits."""
+    reversed_bits = torch.tensor([int(f"{value:0{_MAX_PATH_BITS}b}"[::-1], 2) for value in range(1 << _MAX_PATH_BITS)],
+                                 device=leaf_tree.device)
+    key = (leaf_tree << _MAX_PATH_BITS) | reversed_bits.index_select(0, leaf_path)
+    order = torch.sort(key * key.numel() + torch.arange(key.numel(), device=key.device)).indices
+    return order, key.index_select(0, order)
+
+
+def _ranks_in_runs(group: Tensor) -> Tensor:
+    """Each element's position within its run of equal values of group [n]."""
+    is_first = torch.ones_like(group, dtype=torch.bool)
+    is_first[1:] = group[1:] != group[:-1]
+    position = torch.arange(group.numel(), device=group.device)
+    return position - torch.cummax(torch.where(is_first, position, 0), dim=0).values
+
+
+def _subtree_ranks(sorted_key: Tensor, leaf_path_bits: Tensor) -> Tensor:
+    """In `_subtree_order`'s order (sorted_key), each leaf's rank among the leaves of its tree's
+    depth-k subtree (k = leaf_path_bits, in the same order; a leaf shallower than k is alone)."""
+    tree_part = sorted_key >> _MAX_PATH_BITS << _MAX_PATH_BITS
+    return _ranks_in_runs(tree_part | ((sorted_key - tree_part) >> (_MAX_PATH_BITS - leaf_path_bits)))
+
+
+def _local_code_tables(bits: int, device: torch.device) -> Tensor:
+    """[_MAX_PATH_BITS + 1, 2**bits]: row k holds the codes of bits - k bits, fewest set bits
+    first (then 0 past the 2**(bits - k) of them)."""
+    tables = torch.zeros(_MAX_PATH_BITS + 1, 1 << bits, dtype=torch.int64, device=device)
+    for k in range(min(_MAX_PATH_BITS, bits - 1) + 1):
+        tables[k, : 1 << (bits - k)] = _codes_by_set_bits(bits - k, device)
+    return tables
+
+
+def _path_bits(sorted_key: Tensor, level_split_tree: list[Tensor], local_codes: Tensor,
+               num_trees: int) -> Tensor:
+    """How many, k [P], of each tree's code bits are the first bits of a leaf's path: the side
+    taken at each split of depth < k, added once per such split (its right child), while the
+    other bits - k number the leaves of each depth-k subtree, fewest set bits first. Each tree
+    takes the k in 0 .. _MAX_PATH_BITS that makes the fewest additions and gives no subtree more
+    leaves than codes. sorted_key: `_subtree_order`'s; level_split_tree: each depth's splits'
+    trees; local_codes: `_local_code_tables`."""
+    device = sorted_key.device
+    bits = local_codes.shape[1].bit_length() - 1
+    set_bits = _set_bits(local_codes, bits)
+    tree = sorted_key >> _MAX_PATH_BITS
+    splits_above = torch.zeros(num_trees, dtype=torch.int64, device=device)  # of depth < k
+    best_rows = torch.full((num_trees,), torch.iinfo(torch.int64).max, device=device)
+    best_k = torch.zeros(num_trees, dtype=torch.int64, device=device)
+    for k in range(min(_MAX_PATH_BITS, bits - 1, len(level_split_tree)) + 1):
+        if k > 0:
+            splits_above += torch.bincount(level_split_tree[k - 1], minlength=num_trees)
+        rank = _subtree_ranks(sorted_key, torch.full_like(sorted_key, k))
+        most = torch.zeros(num_trees, dtype=torch.int64, device=device).scatter_reduce_(0, tree, rank, "amax")
+        leaf_rows = set_bits[k].index_select(0, rank.clamp_max((1 << bits) - 1))
+        rows = torch.zeros(num_trees, dtype=torch.int64, device=device).index_add_(0, tree, leaf_rows) + splits_above
+        better = (most < 1 << (bits - k)) & (rows < best_rows)  # k = 0 always fits
+        best_rows, best_k = torch.where(better, rows, best_rows), torch.where(better, k, best_k)
+    return best_k
+
+
+def _leaf_codes(leaf_tree: Tensor, leaf_path: Tensor, order: Tensor, sorted_key: Tensor, path_bits: Tensor,
+                local_codes: Tensor) -> tuple[Tensor, Tensor]:
+    """Each leaf's code [L]: its first k path bits, then its local code (k = path_bits [P] of its
+    tree), and the local part alone, in place (the code's bits from k on). order, sorted_key:
+    `_subtree_order`; local_codes: `_local_code_tables`."""
+    sorted_rank = _subtree_ranks(sorted_key, path_bits.index_select(0, sorted_key >> _MAX_PATH_BITS))
+    rank = torch.empty_like(sorted_rank).index_copy_(0, order, sorted_rank)  # below 2**(bits - k): `_path_bits`
+    k = path_bits.index_select(0, leaf_tree)
+    local = local_codes.view(-1).index_select(0, k * local_codes.shape[1] + rank) << k
+    return (leaf_path & ((1 << k) - 1)) | local, local
+
+
+def _set_bits(codes: Tensor, bits: int) -> Tensor:
+    """The number of set bits of each of codes [...] (below 2**bits)."""
+    return ((codes.unsqueeze(-1) >> torch.arange(bits, device=codes.device)) & 1).sum(dim=-1)
+
+
 def _codes_by_set_bits(bits: int, device: torch.device) -> Tensor:
     """All codes of `bits` bits, fewest set bits first (ties in value order)."""
     code = torch.arange(1 << bits, device=device)
-    set_bits = ((code.unsqueeze(1) >> torch.arange(bits, device=device)) & 1).sum(dim=1)
-    return code.index_select(0, torch.sort(set_bits, stable=True).indices)
+    return code.index_select(0, torch.sort(_set_bits(code, bits), stable=True).indices)
 
 
 def pack_bits(mask: Tensor) -> Tensor:
@@ -166,7 +265,7 @@ def route(plan: RoutingPlan, outcome: Tensor, outcome_row: Tensor, num_queries: 
         # operation that fills it (the allocator maps new pages each time).
         children = torch.empty(plan.widest, words, dtype=torch.int64, device=device)
         frontier = torch.empty(plan.widest // 2, words, dtype=torch.int64, device=device)
-        leaf_rows = torch.empty(plan.most_leaf_rows, words, dtype=torch.int64, device=device)
+        added_rows = torch.empty(plan.most_added_rows, words, dtype=torch.int64, device=device)
         queries = pack_bits(torch.ones(num_queries, dtype=torch.bool, device=device)).expand(plan.levels[0].tree.numel(), words)
         for level in plan.levels:
             splits = level.tree.numel()
@@ -175,9 +274,9 @@ def route(plan: RoutingPlan, outcome: Tensor, outcome_row: Tensor, num_queries: 
             right.bitwise_and_(queries)
             torch.bitwise_xor(queries, right, out=left)
             level_children = children[: 2 * splits]
-            added = leaf_rows[: level.leaf_child.numel()]
-            torch.index_select(level_children, 0, level.leaf_child, out=added)
-            planes.index_put_((level.leaf_plane,), added, accumulate=True)
+            added = added_rows[: level.added_child.numel()]
+            torch.index_select(level_children, 0, level.added_child, out=added)
+            planes.index_put_((level.added_plane,), added, accumulate=True)
             queries = torch.index_select(level_children, 0, level.next_split, out=frontier[: level.next_split.numel()])
     return planes.view(plan.num_trees, plan.bits, words)
 
