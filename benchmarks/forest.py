@@ -196,7 +196,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     env = LightWorld()
     print(f"{args.queries} queries/trial, 17 features, m=5, {args.threads} thread(s), "
-          f"freed memory {'kept' if kept else 'returned (the system default)'}")
+          f"freed memory {f'kept (blocks below {kept >> 20} MB)' if kept else 'returned (the system default)'}")
     print(f"{'B':>3} {'N':>5} {'model':>8} {'fit s':>8} {'predict s':>10} {'mean s':>8} "
           f"{'sk/ours fit':>12} {'sk/ours pred':>13} {'sk/ours mean':>13}")
     planner, probe_seconds, probe_learning = {}, {}, {}

@@ -867,6 +867,69 @@ def test_routing_a_chain_of_splits_reaches_each_querys_leaf(num_leaves, monkeypa
     assert routed_calls == [1] and torch.equal(walked[0].long(), expected[:255])
 
 
+def hand_made_forest(subtree_leaves):
+    """One tree: x0 picks one of the 2^d subtrees by a balanced tree of depth d (x0 <= i - 0.5),
+    then subtree s tests x1 <= j + 0.5 for j = 0 .. n_s - 2, its j-th leaf on the left each time
+    (n_s = subtree_leaves[s]; x1 = j reaches leaf j, from n_s - 1 on the last one). Nodes are
+    numbered breadth first, each split's children taking the next pair."""
+
+    def chain(j, leaves):
+        return ("split", 1, j + 0.5, ("leaf",), chain(j + 1, leaves)) if j < leaves - 1 else ("leaf",)
+
+    def balanced(first, count):
+        if count == 1:
+            return chain(0, subtree_leaves[first])
+        half = count // 2
+        return ("split", 0, first + half - 0.5, balanced(first, half), balanced(first + half, half))
+
+    def depth(node):
+        return 0 if node[0] == "leaf" else 1 + max(depth(node[3]), depth(node[4]))
+
+    nodes, left, right = [balanced(0, len(subtree_leaves))], [], []
+    for index, node in enumerate(nodes):  # (the list grows as the splits' children are numbered)
+        children = (len(nodes), len(nodes) + 1) if node[0] == "split" else (index, index)
+        left.append(children[0]), right.append(children[1])
+        nodes += list(node[3:])
+    is_split = [node[0] == "split" for node in nodes]
+    tree_depth = depth(nodes[0])
+    state = {
+        "split_input": torch.tensor([node[1] if split else -1 for node, split in zip(nodes, is_split)]).view(1, 1, -1),
+        "threshold": torch.tensor([node[2] if split else math.inf for node, split in zip(nodes, is_split)],
+                                  dtype=torch.float32).view(1, 1, -1),
+        "is_equality": torch.zeros(1, 1, len(nodes), dtype=torch.bool),
+        "left": torch.tensor(left).view(1, 1, -1),
+        "right": torch.tensor(right).view(1, 1, -1),
+        "distribution": torch.ones(1, 1, len(nodes), 1),
+        "tree_depth": torch.tensor([[tree_depth]]),
+        "depth": torch.tensor(tree_depth),
+    }
+    forest = HardForest(HardForestConfig(num_trees=1))
+    forest.load_state_dict(state)
+    return forest
+
+
+@pytest.mark.parametrize("subtree_leaves, additions", [
+    ([8] * 8, 79),  # balanced, 64 leaves: 3 path bits (7 splits + 8 subtrees x 9), against 145 with none
+    ([33] + [31] * 7, None),  # 250 leaves: 33 do not fit the 32 codes that 3 path bits leave
+    ([1, 2, 3, 40], None),  # shallow leaves beside a deep subtree
+])
+def test_routing_hand_made_trees_reaches_each_querys_leaf(subtree_leaves, additions, monkeypatch):
+    """Every (subtree, position) query reaches its leaf when routed, the additions are as few as
+    the codes allow, and each level adds in plane order."""
+    monkeypatch.setattr(hard, "_MIN_ROUTED_QUERIES", 1)
+    forest = hand_made_forest(subtree_leaves)
+    queries = torch.tensor([[s, j] for s, leaves in enumerate(subtree_leaves) for j in range(leaves)]).float()
+    expected = reference_leaves(forest.trees, queries.view(1, -1, 2))[0, 0]
+    assert torch.unique(expected).numel() == sum(subtree_leaves)  # every leaf reached once
+    flat = forest._flat_forest("test")
+    routed = torch.cat(list(forest._leaf_blocks(flat, queries.view(1, -1, 2), torch.zeros(1, dtype=torch.int64))), dim=1)
+    assert torch.equal(routed[0].long(), expected)
+    plan = flat.routing_plan()
+    if additions is not None:
+        assert sum(level.added_child.numel() for level in plan.levels) == additions
+    assert all(torch.equal(level.added_plane, level.added_plane.sort().values) for level in plan.levels)
+
+
 @settings(max_examples=40, deadline=None)
 @given(st.integers(1, 12), st.integers(1, 3), st.integers(0, 200), st.integers(0, 2**31))
 def test_codes_of_planes_reads_each_querys_code_from_the_bit_planes(bits, trees, queries, seed):

@@ -8,9 +8,11 @@ docs/model.md's tables a first touch costs about 0.4 ms per MB: a B = 30 fit tou
 fresh pages (64 k faults) and the forest mean's 71 MB output 31 ms of its ~150 ms. With freed
 memory kept, the same fit faults 10-13 k times.
 
-`keep_freed_memory()` is what `python -m vanir_torch.train`, its local workers and the benchmarks
-call at start; the library itself never changes the process's allocator. The price is memory: the
-process keeps its peak, which it would reach anyway on the next big tensor.
+`keep_freed_memory()` is called by every training unit (`runner.run_unit`: in the process that
+runs it, a local worker or a Ray task, which all keep the setting from then on) and by the
+benchmarks; the models themselves never change the process's allocator. The price is memory:
+freed blocks stay with the process, which keeps its peak (a 32 x 20, B = 30 agent peaked at
+486 MB either way in `benchmarks/agent.py`).
 """
 
 from __future__ import annotations
@@ -21,19 +23,22 @@ import sys
 # mallopt parameters (glibc's malloc.h).
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
-# Blocks below this come from the heap, whose freed memory is kept (glibc's own dynamic
-# threshold stops at 32 MB, below the forest mean's output at B = 30).
-_MMAP_THRESHOLD = 1 << 30
+# Blocks below this come from the heap, whose freed memory is kept: 1 GB (above the forest mean's
+# output at B = 30), or glibc's own dynamic limit, 32 MB, where glibc refuses more (before 2.35).
+_MMAP_THRESHOLDS = (1 << 30, 32 << 20)
 _NO_TRIM = 2**31 - 1  # the largest value mallopt's int takes: trim only past 2 GB free
 
 
-def keep_freed_memory() -> bool:
-    """On glibc, keep freed memory for reuse: allocations below 1 GB come from the heap and the
-    heap is not trimmed. Returns whether it took effect (False on other C libraries, where it
-    does nothing)."""
+def keep_freed_memory() -> int:
+    """On glibc, keep freed memory for reuse: the heap is not trimmed, and blocks below the
+    returned size (1 GB, or 32 MB on glibc before 2.35) come from it. Returns 0 where nothing
+    was changed (another C library, or glibc refusing)."""
     if not sys.platform.startswith("linux"):
-        return False
+        return 0
     libc = ctypes.CDLL(None)  # the C library this process already uses
     if not hasattr(libc, "gnu_get_libc_version"):  # not glibc: its mallopt may do nothing
-        return False
-    return bool(libc.mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD)) and bool(libc.mallopt(_M_TRIM_THRESHOLD, _NO_TRIM))
+        return 0
+    libc.mallopt.argtypes, libc.mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    if not libc.mallopt(_M_TRIM_THRESHOLD, _NO_TRIM):
+        return 0
+    return next((threshold for threshold in _MMAP_THRESHOLDS if libc.mallopt(_M_MMAP_THRESHOLD, threshold)), 0)

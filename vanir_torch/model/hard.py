@@ -65,12 +65,12 @@ _SLOT_BLOCK = 65536
 _WALKERS_PER_BLOCK = 2**20
 # From this many queries per row, `predict` routes the queries as bit sets (`routing`) instead of
 # walking them. At B = 30 (Light World, 1000 experiences) the routing overtakes the walk at ~64
-# queries (3.7 against 4.4 ms) once planned, and is twice as fast at 256 (8 against 16 ms); the
-# plan (13 ms, built again after a refit) is shared by the calls until the next refit, and at
-# 512 queries routing wins even with a plan per call (14 + 13 against 40 ms).
+# queries (4.8 against 6.0 ms) once planned, and is over twice as fast at 256 (9 against 22 ms);
+# the plan (26 ms, built again after a refit) is shared by the calls until the next refit, and
+# at 512 queries routing wins even with a plan per call (9 + 26 against 38 ms).
 _MIN_ROUTED_QUERIES = 256
 # `predict_mean` sums about this many floats (bags x classes) per `embedding_bag` call: 1 MB,
-# which stays in cache until divided into the output (32 groups of 1024 queries at K = 7).
+# which stays in cache until divided into the output (18 groups of 2048 queries at K = 7).
 _SUMMED_FLOATS_PER_CALL = 2**18
 # Numbers for grown trees, unique across forests: a tree keeps its number until it is regrown.
 _TREE_VERSIONS = itertools.count(1)
@@ -1145,7 +1145,8 @@ class HardForest(Forest):
         # Each block of leaves is averaged as soon as it is found, while it is in cache (B = 30,
         # Q = 5000: 0.175 against 0.186 s for all blocks' leaves first, in alternating runs),
         # a few groups at a time, so that their sums stay in cache until divided into `mean`
-        # (0.067 against 0.094 s for whole blocks, leaves given).
+        # (0.067 against 0.094 s for whole blocks, leaves given, with glibc's default; the same
+        # once freed memory is kept, `vanir_torch.allocator`).
         for leaf in blocks:
             queries = leaf.shape[1]
             bags = leaf.view(groups, trees_per_group, queries).transpose(1, 2)  # [G, q, m]

@@ -40,14 +40,17 @@ from vanir_torch.model.indices import flatnonzero
 # The transpose in `codes_of_planes` reads memory byte j of an int64 as its bits 8j .. 8j + 7.
 LITTLE_ENDIAN = sys.byteorder == "little"
 # Queries are routed 64 * WORDS_PER_BLOCK at a time, so that a block's bit sets stay in cache
-# at Light World sizes (16: 106 ms for 5000 queries at B = 30, against 193 ms in one block and
-# 164 ms in blocks of 4).
-WORDS_PER_BLOCK = 16
+# at Light World sizes (32: 57 ms for 5000 queries at B = 30, against 62 ms in blocks of 16, 82
+# in blocks of 8 and 72 in one block).
+WORDS_PER_BLOCK = 32
 # Code indices p * 2**bits + code are int32 below this, int64 from it.
 _INT32_LIMIT = 2**31
 # The most code bits a tree gives to its leaves' paths (`_path_bits`): 18% fewer additions than
 # none at Light World sizes (B = 30), within 2% of what up to 7 would give.
 _MAX_PATH_BITS = 3
+# Path bits read from depth 0 down: the bit of depth d of a path p < 2**_MAX_PATH_BITS moved to
+# bit _MAX_PATH_BITS - 1 - d (`_subtree_order`).
+_REVERSED_PATH_BITS = [int(f"{path:0{_MAX_PATH_BITS}b}"[::-1], 2) for path in range(1 << _MAX_PATH_BITS)]
 
 
 @dataclass
@@ -133,8 +136,8 @@ class RoutingPlan:
                 right = flatnonzero(path_bits.index_select(0, tree) > depth)  # the splits whose side is a code bit
                 child = torch.cat([child, tree.numel() + right])
                 plane = torch.cat([plane, tree.index_select(0, right) * bits + depth])
-            plane, order = torch.sort(plane, stable=True)
-            levels.append(Level(tree, test, child.index_select(0, order), plane, next_split))
+            plane, by_plane = torch.sort(plane, stable=True)
+            levels.append(Level(tree, test, child.index_select(0, by_plane), plane, next_split))
         return cls(levels, bits, code_slot)
 
     @property
@@ -162,10 +165,9 @@ def _subtree_order(leaf_tree: Tensor, leaf_path: Tensor) -> tuple[Tensor, Tensor
     k path bits (its depth-k subtree) are consecutive: by tree, then by path read from depth 0
     down, then as found. Returns that order and the leaves' key in it, (tree, first path bits,
     depth 0 the most significant) packed as tree * 2**_MAX_PATH_BITS + reversed path bits."""
-    reversed_bits = torch.tensor([int(f"{value:0{_MAX_PATH_BITS}b}"[::-1], 2) for value in range(1 << _MAX_PATH_BITS)],
-                                 device=leaf_tree.device)
+    reversed_bits = torch.tensor(_REVERSED_PATH_BITS, device=leaf_tree.device)
     key = (leaf_tree << _MAX_PATH_BITS) | reversed_bits.index_select(0, leaf_path)
-    order = torch.sort(key * key.numel() + torch.arange(key.numel(), device=key.device)).indices
+    order = torch.sort(key, stable=True).indices
     return order, key.index_select(0, order)
 
 
@@ -188,7 +190,7 @@ def _local_code_tables(bits: int, device: torch.device) -> Tensor:
     """[_MAX_PATH_BITS + 1, 2**bits]: row k holds the codes of bits - k bits, fewest set bits
     first (then 0 past the 2**(bits - k) of them)."""
     tables = torch.zeros(_MAX_PATH_BITS + 1, 1 << bits, dtype=torch.int64, device=device)
-    for k in range(min(_MAX_PATH_BITS, bits - 1) + 1):
+    for k in range(_MAX_PATH_BITS + 1):  # (bits >= 8)
         tables[k, : 1 << (bits - k)] = _codes_by_set_bits(bits - k, device)
     return tables
 
@@ -208,7 +210,7 @@ def _path_bits(sorted_key: Tensor, level_split_tree: list[Tensor], local_codes: 
     splits_above = torch.zeros(num_trees, dtype=torch.int64, device=device)  # of depth < k
     best_rows = torch.full((num_trees,), torch.iinfo(torch.int64).max, device=device)
     best_k = torch.zeros(num_trees, dtype=torch.int64, device=device)
-    for k in range(min(_MAX_PATH_BITS, bits - 1, len(level_split_tree)) + 1):
+    for k in range(min(_MAX_PATH_BITS, len(level_split_tree)) + 1):
         if k > 0:
             splits_above += torch.bincount(level_split_tree[k - 1], minlength=num_trees)
         rank = _subtree_ranks(sorted_key, torch.full_like(sorted_key, k))
