@@ -41,7 +41,9 @@ from vanir_torch.model.indices import flatnonzero
 LITTLE_ENDIAN = sys.byteorder == "little"
 # Queries are routed 64 * WORDS_PER_BLOCK at a time, so that a block's bit sets stay in cache
 # at Light World sizes (32: 57 ms for 5000 queries at B = 30, against 62 ms in blocks of 16, 82
-# in blocks of 8 and 72 in one block).
+# in blocks of 8 and 72 in one block, with freed memory kept, `vanir_torch.allocator`; with
+# glibc's default, whose fresh pages cost more for larger blocks, 16 is faster: `predict_mean`
+# 160 against 181 ms).
 WORDS_PER_BLOCK = 32
 # Code indices p * 2**bits + code are int32 below this, int64 from it.
 _INT32_LIMIT = 2**31
@@ -256,18 +258,23 @@ def pack_bits(mask: Tensor) -> Tensor:
     return bytes_.sum(dim=-1, dtype=torch.uint8).contiguous().view(torch.int64)
 
 
-def route(plan: RoutingPlan, outcome: Tensor, outcome_row: Tensor, num_queries: int) -> Tensor:
+def route(plan: RoutingPlan, outcome: Tensor, outcome_row: Tensor, num_queries: int,
+          workspace: Tensor | None = None) -> Tensor:
     """Every tree's leaf code for every query: outcome [R * U, W] int64 (the packed outcomes of
     the U tests, row r * U + u: test u on the queries of row r), outcome_row [P] (the r * U each
-    tree reads) -> planes [P, bits, W] int64 (bit q of tree p's plane j: bit j of q's code)."""
+    tree reads) -> planes [P, bits, W] int64 (bit q of tree p's plane j: bit j of q's code).
+    workspace (optional): `route_workspace(plan, W)` or larger, for the planes and the working
+    rows, so that successive blocks reuse them (the planes returned are a view of it)."""
     words, device = outcome.shape[1], outcome.device
-    planes = torch.zeros(plan.num_trees * plan.bits, words, dtype=torch.int64, device=device)
+    if workspace is None:
+        workspace = route_workspace(plan, words, device)
+    # Fresh tensors this size cost more than the operations that fill them (the allocator maps new
+    # pages each time), so every block's rows are views of one workspace.
+    sizes = [plan.num_trees * plan.bits, plan.widest, plan.widest // 2, plan.most_added_rows]
+    rows = workspace[: sum(sizes) * words].view(sum(sizes), words)
+    planes, children, frontier, added_rows = rows.split(sizes)
+    planes.zero_()
     if plan.levels:
-        # The working rows are allocated once: a fresh tensor this size costs more than the
-        # operation that fills it (the allocator maps new pages each time).
-        children = torch.empty(plan.widest, words, dtype=torch.int64, device=device)
-        frontier = torch.empty(plan.widest // 2, words, dtype=torch.int64, device=device)
-        added_rows = torch.empty(plan.most_added_rows, words, dtype=torch.int64, device=device)
         queries = pack_bits(torch.ones(num_queries, dtype=torch.bool, device=device)).expand(plan.levels[0].tree.numel(), words)
         for level in plan.levels:
             splits = level.tree.numel()
@@ -281,6 +288,12 @@ def route(plan: RoutingPlan, outcome: Tensor, outcome_row: Tensor, num_queries: 
             planes.index_put_((level.added_plane,), added, accumulate=True)
             queries = torch.index_select(level_children, 0, level.next_split, out=frontier[: level.next_split.numel()])
     return planes.view(plan.num_trees, plan.bits, words)
+
+
+def route_workspace(plan: RoutingPlan, words: int, device: torch.device) -> Tensor:
+    """The flat int64 memory `route` works in for blocks of up to `words` words."""
+    return torch.empty((plan.num_trees * plan.bits + plan.widest + plan.widest // 2 + plan.most_added_rows) * words,
+                       dtype=torch.int64, device=device)
 
 
 # An 8 x 8 bit matrix in an int64 (row j = byte j, column i = bit i) transposed by three
@@ -325,9 +338,10 @@ def leaf_slot_blocks(plan: RoutingPlan, outcome: Tensor, outcome_row: Tensor, nu
     that a caller can use a block while it is in cache)."""
     index_type = torch.int32 if plan.code_slot.numel() < _INT32_LIMIT else torch.int64
     tree_offset = torch.arange(plan.num_trees, dtype=index_type, device=outcome.device).unsqueeze(1) << plan.bits
+    workspace = route_workspace(plan, min(outcome.shape[1], WORDS_PER_BLOCK), outcome.device)
     for word in range(0, max(outcome.shape[1], 1), WORDS_PER_BLOCK):  # one empty block when there are no queries
         queries = min(64 * WORDS_PER_BLOCK, num_queries - 64 * word)
         block = outcome[:, word : word + WORDS_PER_BLOCK].contiguous()
-        codes = codes_of_planes(route(plan, block, outcome_row, queries))[:, :queries]
+        codes = codes_of_planes(route(plan, block, outcome_row, queries, workspace))[:, :queries]
         index = torch.add(codes, tree_offset)  # p * 2**bits + code
         yield plan.code_slot.index_select(0, index.view(-1)).view(plan.num_trees, queries)
