@@ -61,26 +61,31 @@ def test_other_platforms_and_c_libraries_are_left_alone(monkeypatch):
     assert allocator.keep_freed_memory() == 0
 
 
-class OldGlibc:
-    """A glibc before 2.35, as `keep_freed_memory` sees it: mallopt refuses a heap-block limit above 32 MB."""
+class FakeGlibc:
+    """glibc as `keep_freed_memory` sees it, refusing heap-block limits above `largest`; `calls`
+    records each mallopt call (parameter, value, result) in order."""
 
-    def __init__(self):
-        self.settings = {}
+    def __init__(self, largest):
+        self.largest, self.calls = largest, []
         self.mallopt = lambda parameter, value: self._mallopt(parameter, value)  # takes argtypes, like ctypes
 
     def gnu_get_libc_version(self):
         return b"2.31"
 
     def _mallopt(self, parameter, value):
-        if parameter == allocator._M_MMAP_THRESHOLD and value > 32 << 20:
-            return 0
-        self.settings[parameter] = value
-        return 1
+        result = int(parameter != allocator._M_MMAP_THRESHOLD or value <= self.largest)
+        self.calls.append((parameter, value, result))
+        return result
 
 
-def test_an_older_glibc_keeps_blocks_below_32_mb(monkeypatch):
-    libc = OldGlibc()
+@pytest.mark.parametrize("largest, kept", [(2**31 - 1, 1 << 30), (32 << 20, 32 << 20), (512 << 10, 0)])
+def test_the_largest_heap_block_limit_glibc_takes_then_no_trimming(largest, kept, monkeypatch):
+    """glibc 2.35 on takes 1 GB, 2.31-2.34 only 32 MB (64-bit); where neither is taken (32-bit
+    glibc before 2.35) nothing is set, so that glibc's dynamic threshold stays on."""
+    libc = FakeGlibc(largest)
     monkeypatch.setattr(allocator.sys, "platform", "linux")
     monkeypatch.setattr(allocator.ctypes, "CDLL", lambda name: libc)
-    assert allocator.keep_freed_memory() == 32 << 20
-    assert libc.settings == {allocator._M_TRIM_THRESHOLD: 2**31 - 1, allocator._M_MMAP_THRESHOLD: 32 << 20}
+    assert allocator.keep_freed_memory() == kept
+    mmap, trim = allocator._M_MMAP_THRESHOLD, allocator._M_TRIM_THRESHOLD
+    tried = [(mmap, 1 << 30, int(largest >= 1 << 30))] + ([] if largest >= 1 << 30 else [(mmap, 32 << 20, int(kept > 0))])
+    assert libc.calls == tried + ([(trim, 2**31 - 1, 1)] if kept else [])

@@ -787,7 +787,7 @@ def test_a_memo_walks_only_the_trees_regrown_since_and_answers_as_without_it(wal
         assert walked == [None, None]
 
 
-@pytest.mark.parametrize("words_per_block", [1, 16])
+@pytest.mark.parametrize("words_per_block", [1, 2, 16])  # 2: a short last block in the first block's workspace
 def test_queries_routed_as_bit_sets_reach_the_leaves_the_walk_reaches(words_per_block, monkeypatch):
     """Threshold and equality tests, every group its own queries or groups sharing rows, 150
     queries (3 words, the last one short), all trees or a subset in any order, trees of more than
@@ -867,25 +867,37 @@ def test_routing_a_chain_of_splits_reaches_each_querys_leaf(num_leaves, monkeypa
     assert routed_calls == [1] and torch.equal(walked[0].long(), expected[:255])
 
 
-def hand_made_forest(subtree_leaves):
-    """One tree: x0 picks one of the 2^d subtrees by a balanced tree of depth d (x0 <= i - 0.5),
-    then subtree s tests x1 <= j + 0.5 for j = 0 .. n_s - 2, its j-th leaf on the left each time
-    (n_s = subtree_leaves[s]; x1 = j reaches leaf j, from n_s - 1 on the last one). Nodes are
-    numbered breadth first, each split's children taking the next pair."""
+def balanced(shapes):
+    """A balanced tree over the given subtree shapes (a power of two of them)."""
+    return shapes[0] if len(shapes) == 1 else (balanced(shapes[: len(shapes) // 2]), balanced(shapes[len(shapes) // 2 :]))
 
-    def chain(j, leaves):
-        return ("split", 1, j + 0.5, ("leaf",), chain(j + 1, leaves)) if j < leaves - 1 else ("leaf",)
 
-    def balanced(first, count):
-        if count == 1:
-            return chain(0, subtree_leaves[first])
-        half = count // 2
-        return ("split", 0, first + half - 0.5, balanced(first, half), balanced(first + half, half))
+def chain_sizes(shape):
+    """The chains of a `hand_made_forest` shape, left to right."""
+    return [shape] if isinstance(shape, int) else chain_sizes(shape[0]) + chain_sizes(shape[1])
+
+
+def hand_made_forest(shape):
+    """One tree of the given shape: an int n is a chain of n leaves, testing x1 <= j + 0.5 for
+    j = 0 .. n - 2 with its j-th leaf on the left each time (x1 = j reaches leaf j, from n - 1
+    on the last one); a pair (left, right) is a split on x0 between the chains on either side,
+    which are numbered left to right (x0 = s reaches chain s). Nodes are numbered breadth first,
+    each split's children taking the next pair."""
+
+    def build(shape, first):  # (node, the number of chains in it); node: ("leaf",) or ("split", input, value, left, right)
+        if isinstance(shape, int):
+            chain = ("leaf",)
+            for j in reversed(range(shape - 1)):
+                chain = ("split", 1, j + 0.5, ("leaf",), chain)
+            return chain, 1
+        left, left_chains = build(shape[0], first)
+        right, right_chains = build(shape[1], first + left_chains)
+        return ("split", 0, first + left_chains - 0.5, left, right), left_chains + right_chains
 
     def depth(node):
         return 0 if node[0] == "leaf" else 1 + max(depth(node[3]), depth(node[4]))
 
-    nodes, left, right = [balanced(0, len(subtree_leaves))], [], []
+    nodes, left, right = [build(shape, 0)[0]], [], []
     for index, node in enumerate(nodes):  # (the list grows as the splits' children are numbered)
         children = (len(nodes), len(nodes) + 1) if node[0] == "split" else (index, index)
         left.append(children[0]), right.append(children[1])
@@ -908,25 +920,30 @@ def hand_made_forest(subtree_leaves):
     return forest
 
 
-@pytest.mark.parametrize("subtree_leaves, additions", [
-    ([8] * 8, 79),  # balanced, 64 leaves: 3 path bits (7 splits + 8 subtrees x 9), against 145 with none
-    ([33] + [31] * 7, None),  # 250 leaves: 33 do not fit the 32 codes that 3 path bits leave
-    ([1, 2, 3, 40], None),  # shallow leaves beside a deep subtree
+@pytest.mark.parametrize("shape, path_bits, additions", [
+    (balanced([8] * 8), 3, 79),  # 64 leaves: 7 splits + 8 subtrees x 9 set bits, against 145 with none
+    (balanced([33] + [31] * 7), 2, 738),  # 33 leaves do not fit the 32 codes that 3 path bits leave
+    ((1, balanced([16] * 4)), 3, 104),  # a leaf at depth 1, shallower than the 3 path bits
+    (balanced([1, 2, 3, 40]), 0, 91),  # chains, whose splits each part one leaf: no path bits
 ])
-def test_routing_hand_made_trees_reaches_each_querys_leaf(subtree_leaves, additions, monkeypatch):
-    """Every (subtree, position) query reaches its leaf when routed, the additions are as few as
-    the codes allow, and each level adds in plane order."""
+def test_routing_hand_made_trees_reaches_each_querys_leaf(shape, path_bits, additions, monkeypatch):
+    """Every (chain, position) query reaches its leaf when routed, the tree takes the path bits
+    that make the fewest additions that fit, and each level adds in plane order."""
     monkeypatch.setattr(hard, "_MIN_ROUTED_QUERIES", 1)
-    forest = hand_made_forest(subtree_leaves)
-    queries = torch.tensor([[s, j] for s, leaves in enumerate(subtree_leaves) for j in range(leaves)]).float()
-    expected = reference_leaves(forest.trees, queries.view(1, -1, 2))[0, 0]
-    assert torch.unique(expected).numel() == sum(subtree_leaves)  # every leaf reached once
+    chosen = []
+    path_bits_of = routing._path_bits
+    monkeypatch.setattr(routing, "_path_bits", lambda *args: chosen.append(path_bits_of(*args)) or chosen[-1])
+    forest = hand_made_forest(shape)
+    sizes = chain_sizes(shape)
+    queries = torch.tensor([[s, j] for s, leaves in enumerate(sizes) for j in range(leaves)]).float().view(1, -1, 2)
+    expected = reference_leaves(forest.trees, queries)[0, 0]
+    assert torch.unique(expected).numel() == sum(sizes)  # every leaf reached once
     flat = forest._flat_forest("test")
-    routed = torch.cat(list(forest._leaf_blocks(flat, queries.view(1, -1, 2), torch.zeros(1, dtype=torch.int64))), dim=1)
+    routed = torch.cat(list(forest._leaf_blocks(flat, queries, torch.zeros(1, dtype=torch.int64))), dim=1)
     assert torch.equal(routed[0].long(), expected)
     plan = flat.routing_plan()
-    if additions is not None:
-        assert sum(level.added_child.numel() for level in plan.levels) == additions
+    assert chosen[-1].tolist() == [path_bits]
+    assert sum(level.added_child.numel() for level in plan.levels) == additions
     assert all(torch.equal(level.added_plane, level.added_plane.sort().values) for level in plan.levels)
 
 

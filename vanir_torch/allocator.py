@@ -30,15 +30,17 @@ _NO_TRIM = 2**31 - 1  # the largest value mallopt's int takes: trim only past 2 
 
 
 def keep_freed_memory() -> int:
-    """On glibc, keep freed memory for reuse: the heap is not trimmed, and blocks below the
-    returned size (1 GB, or 32 MB on glibc before 2.35) come from it. Returns 0 where nothing
-    was changed (another C library, or glibc refusing)."""
+    """On glibc, keep freed memory for reuse: blocks below the returned size (1 GB, or 32 MB on
+    glibc before 2.35) come from the heap, and the heap is not trimmed. That holds for the main
+    thread's heap; other threads' heaps hold blocks below 64 MB. Returns 0 where nothing was
+    changed (another C library, or glibc refusing both sizes)."""
     if not sys.platform.startswith("linux"):
         return 0
     libc = ctypes.CDLL(None)  # the C library this process already uses
     if not hasattr(libc, "gnu_get_libc_version"):  # not glibc: its mallopt may do nothing
         return 0
     libc.mallopt.argtypes, libc.mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-    if not libc.mallopt(_M_TRIM_THRESHOLD, _NO_TRIM):
-        return 0
-    return next((threshold for threshold in _MMAP_THRESHOLDS if libc.mallopt(_M_MMAP_THRESHOLD, threshold)), 0)
+    threshold = next((size for size in _MMAP_THRESHOLDS if libc.mallopt(_M_MMAP_THRESHOLD, size)), 0)
+    if threshold:  # (setting either turns glibc's dynamic threshold off: only once one is taken)
+        libc.mallopt(_M_TRIM_THRESHOLD, _NO_TRIM)
+    return threshold

@@ -39,11 +39,11 @@ from vanir_torch.model.indices import flatnonzero
 
 # The transpose in `codes_of_planes` reads memory byte j of an int64 as its bits 8j .. 8j + 7.
 LITTLE_ENDIAN = sys.byteorder == "little"
-# Queries are routed 64 * WORDS_PER_BLOCK at a time, so that a block's bit sets stay in cache
-# at Light World sizes (32: 57 ms for 5000 queries at B = 30, against 62 ms in blocks of 16, 82
-# in blocks of 8 and 72 in one block, with freed memory kept, `vanir_torch.allocator`; with
-# glibc's default, whose fresh pages cost more for larger blocks, 16 is faster: `predict_mean`
-# 160 against 181 ms).
+# Queries are routed 64 * WORDS_PER_BLOCK at a time, so that a block's working rows (18 MB at
+# B = 30) stay in the last-level cache. With freed memory kept (`vanir_torch.allocator`), 32 is
+# the fastest: `predict_mean` at B = 30 in 97 ms against 107 for 16 (`a3a6ad0`, medians of 6 in
+# turns); with glibc's default, whose fresh pages cost more for larger blocks, 16 is faster
+# there (160 against 181 ms, the same run).
 WORDS_PER_BLOCK = 32
 # Code indices p * 2**bits + code are int32 below this, int64 from it.
 _INT32_LIMIT = 2**31
@@ -263,8 +263,9 @@ def route(plan: RoutingPlan, outcome: Tensor, outcome_row: Tensor, num_queries: 
     """Every tree's leaf code for every query: outcome [R * U, W] int64 (the packed outcomes of
     the U tests, row r * U + u: test u on the queries of row r), outcome_row [P] (the r * U each
     tree reads) -> planes [P, bits, W] int64 (bit q of tree p's plane j: bit j of q's code).
-    workspace (optional): `route_workspace(plan, W)` or larger, for the planes and the working
-    rows, so that successive blocks reuse them (the planes returned are a view of it)."""
+    workspace (optional): `route_workspace(plan, W', device)` for some W' >= W (flat int64), for
+    the planes and the working rows, so that successive blocks reuse them. The planes returned
+    are a view of it, valid until its next use (`codes_of_planes` copies them)."""
     words, device = outcome.shape[1], outcome.device
     if workspace is None:
         workspace = route_workspace(plan, words, device)
