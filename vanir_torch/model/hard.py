@@ -1145,7 +1145,7 @@ class HardForest(Forest):
         # Each block of leaves is averaged as soon as it is found, while it is in cache (B = 30,
         # Q = 5000: 0.175 against 0.186 s for all blocks' leaves first, in alternating runs),
         # a few groups at a time, so that their sums stay in cache until divided into `mean`
-        # (0.067 against 0.094 s for whole blocks, leaves given, with glibc's default; the same
+        # (0.067 against 0.094 s for whole blocks, leaves given, with glibc's default; no gain
         # once freed memory is kept, `vanir_torch.allocator`).
         for leaf in blocks:
             queries = leaf.shape[1]
