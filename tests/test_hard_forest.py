@@ -922,9 +922,11 @@ def hand_made_forest(shape):
 
 @pytest.mark.parametrize("shape, path_bits, additions", [
     (balanced([8] * 8), 3, 79),  # 64 leaves: 7 splits + 8 subtrees x 9 set bits, against 145 with none
-    (balanced([33] + [31] * 7), 2, 738),  # 33 leaves do not fit the 32 codes that 3 path bits leave
-    ((1, balanced([16] * 4)), 3, 104),  # a leaf at depth 1, shallower than the 3 path bits
-    (balanced([1, 2, 3, 40]), 0, 91),  # chains, whose splits each part one leaf: no path bits
+    # 33 leaves do not fit the 32 codes that 3 path bits leave; 2: 3 splits + 192 set bits for 64
+    # leaves (all 6-bit codes) + 3 x 181 for 62
+    (balanced([33] + [31] * 7), 2, 738),
+    ((1, balanced([16] * 4)), 3, 104),  # a leaf at depth 1, shallower than the 3 path bits: 4 + 4 x 25
+    (balanced([1, 2, 3, 40]), 0, 91),  # chains, whose splits each part one leaf: no path bits; 8 + 56 + 27
 ])
 def test_routing_hand_made_trees_reaches_each_querys_leaf(shape, path_bits, additions, monkeypatch):
     """Every (chain, position) query reaches its leaf when routed, the tree takes the path bits

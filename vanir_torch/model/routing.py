@@ -271,7 +271,7 @@ def route(plan: RoutingPlan, outcome: Tensor, outcome_row: Tensor, num_queries: 
         workspace = route_workspace(plan, words, device)
     # Fresh tensors this size cost more than the operations that fill them (the allocator maps new
     # pages each time), so every block's rows are views of one workspace.
-    sizes = [plan.num_trees * plan.bits, plan.widest, plan.widest // 2, plan.most_added_rows]
+    sizes = _workspace_rows(plan)
     rows = workspace[: sum(sizes) * words].view(sum(sizes), words)
     planes, children, frontier, added_rows = rows.split(sizes)
     planes.zero_()
@@ -293,8 +293,12 @@ def route(plan: RoutingPlan, outcome: Tensor, outcome_row: Tensor, num_queries: 
 
 def route_workspace(plan: RoutingPlan, words: int, device: torch.device) -> Tensor:
     """The flat int64 memory `route` works in for blocks of up to `words` words."""
-    return torch.empty((plan.num_trees * plan.bits + plan.widest + plan.widest // 2 + plan.most_added_rows) * words,
-                       dtype=torch.int64, device=device)
+    return torch.empty(sum(_workspace_rows(plan)) * words, dtype=torch.int64, device=device)
+
+
+def _workspace_rows(plan: RoutingPlan) -> list[int]:
+    """The rows of `route`'s workspace: the planes, the children, the frontier, the added rows."""
+    return [plan.num_trees * plan.bits, plan.widest, plan.widest // 2, plan.most_added_rows]
 
 
 # An 8 x 8 bit matrix in an int64 (row j = byte j, column i = bit i) transposed by three
