@@ -5,6 +5,7 @@ import json
 import pytest
 import torch
 
+from tiny import TINY_BUDGET, set_args
 from envs.lightworld import LightWorld
 from vanir_torch import experiment, train
 from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirConfig
@@ -238,3 +239,19 @@ def test_seen_counts_that_do_not_fit_the_stored_rows_are_refused(trained, tmp_pa
     torch.save(payload, bad)
     with pytest.raises(CheckpointError, match=message):
         load_model(bad)
+
+
+def test_task_from_a_model_inside_the_folder_that_overwrite_would_delete_is_refused(tmp_path, capsys):
+    out = tmp_path / "run"
+    budget = ["exploration_steps=6", "evaluation_interval=6", "task_steps=2", "combined_steps=0"]
+    assert train.main(["--quiet", "--no-record", "--out", str(out), *set_args(TINY_BUDGET + budget)]) == 0
+    saved = {path: path.read_bytes() for path in out.rglob("*") if path.is_file()}
+    assert out / "vanir_v1_n3" / "model.pt" in saved
+    for source in (out / "vanir_v1_n3", out / "vanir_v1_n3" / "model.pt", out):
+        code = train.main(["--quiet", "--no-record", "--out", str(out), "--task-from", str(source), "--overwrite",
+                           *set_args(TINY_BUDGET + budget)])
+        assert code == 2
+        error = capsys.readouterr().err
+        assert error.count("\n") == 1 and str(source) in error and "--overwrite" in error
+    # nothing was deleted or rewritten
+    assert {path: path.read_bytes() for path in out.rglob("*") if path.is_file()} == saved

@@ -96,6 +96,11 @@ def prepare_folder(out: Path, config: ExperimentConfig, overwrite: bool) -> None
     existing.write_text(config_json)
 
 
+def _lies_within(path: Path, folder: Path) -> bool:
+    """Whether `path` is `folder` or inside it, links resolved."""
+    return path.resolve().is_relative_to(folder.resolve())
+
+
 def _stored_config(path: Path) -> dict | None:
     """The data of the config.json at `path`, None if it is not a JSON table."""
     try:
@@ -135,6 +140,9 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--processes {args.processes} and --ray exclude each other: Ray places the units itself")
         config = load_config(args.config, args.overrides)
         out = Path(args.out) if args.out else Path("runs") / f"{Path(args.config).stem}-seed{config.seed}"
+        if args.task_from and args.overwrite and _lies_within(Path(args.task_from), out):
+            raise ConfigError(f"--task-from {args.task_from} lies in the results folder {out}, which --overwrite "
+                              "would delete before the model is read; choose another --out or drop --overwrite")
         prepare_folder(out, config, args.overwrite)
     except ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
