@@ -3,6 +3,7 @@
     python benchmarks/agent.py                      # B=1 and B=30, 1000 steps, 32 rollouts x depth 20
     python benchmarks/agent.py --trials 30 --steps 200 --budgets 32x20 8x8
     python benchmarks/agent.py --trials 30 --processes 1 2    # also the 30 trials as 2 batches of 15 at once
+    python benchmarks/agent.py --trials 30 --steps 150 --models independent dependent
 
 Each (budget, batch size) runs in its own process (so peak memory is its own). With P processes, the
 B trials run as P batches in P processes at the same time (`--set trial_batches=P` with
@@ -10,7 +11,8 @@ B trials run as P batches in P processes at the same time (`--set trial_batches=
 their peaks, the other columns a batch's mean. Printed per run: the planning budget (rollouts x
 depth per step), total wall time, seconds in planning (UCT + model queries), in the intrinsic
 rewards (part of planning), in the model refit, peak resident memory, and the mean step time in
-three windows of the run (how a step's cost grows with the number of experiences). For
+three windows of the run (how a step's cost grows with the number of experiences), and a hash
+of the actions taken (equal hashes: the same run, so a pure speed-up keeps it). For
 comparison: the authors' C++ needs about 100 s and 10-17 GB for ONE 1000-step trial at its default
 10 Hz.
 """
@@ -18,6 +20,7 @@ comparison: the authors' C++ needs about 100 s and 10-17 GB for ONE 1000-step tr
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import resource
 import subprocess
@@ -25,7 +28,7 @@ import sys
 import time
 
 
-def measure(trials: int, steps: int, simulations: int, depth: int, seed: int) -> dict:
+def measure(trials: int, steps: int, simulations: int, depth: int, seed: int, dependent: bool = False) -> dict:
     import torch
 
     from vanir_torch.allocator import keep_freed_memory
@@ -35,12 +38,14 @@ def measure(trials: int, steps: int, simulations: int, depth: int, seed: int) ->
     from envs.lightworld import LightWorld
     from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirConfig
     from vanir_torch.environment import EnvSpec
+    from vanir_torch.model.factored import FactoredModelConfig
     from vanir_torch.planner import PlannerConfig
 
     with torch.inference_mode():  # as `experiment.run_agent` runs
         world = LightWorld("paper")
         planner = PlannerConfig(num_simulations=simulations, parallel_rollouts=simulations, max_depth=depth)
-        agent = TexploreVanirAgent(TexploreVanirConfig(planner=planner), EnvSpec.of(world), trials, seed)
+        config = TexploreVanirConfig(planner=planner, model=FactoredModelConfig(dependent=dependent))
+        agent = TexploreVanirAgent(config, EnvSpec.of(world), trials, seed)
         seconds = {"rewards": 0.0}
 
         def timed(method):  # the intrinsic rewards' share of planning
@@ -57,6 +62,7 @@ def measure(trials: int, steps: int, simulations: int, depth: int, seed: int) ->
         states = world.initial_states(trials, generator)
         plan_time = refit_time = 0.0
         step_times = []
+        actions_taken = hashlib.sha256()
         started = time.perf_counter()
         for _ in range(steps):
             step_start = time.perf_counter()
@@ -69,6 +75,7 @@ def measure(trials: int, steps: int, simulations: int, depth: int, seed: int) ->
             plan_time += acted - step_start
             refit_time += done - observe_start
             step_times.append(done - step_start)
+            actions_taken.update(actions.cpu().numpy().astype("int64").tobytes())
             states = next_states
         total = time.perf_counter() - started
         thirds = [step_times[i * steps // 3 : (i + 1) * steps // 3] for i in range(3)]
@@ -76,22 +83,25 @@ def measure(trials: int, steps: int, simulations: int, depth: int, seed: int) ->
             "trials": trials,
             "steps": steps,
             "budget": f"{simulations}x{depth}",
+            "model": "dependent" if dependent else "independent",
             "wall_s": total,
             "planning_s": plan_time,
             "rewards_s": seconds["rewards"],
             "refit_s": refit_time,
             "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "step_ms_by_third": [1000 * sum(part) / max(len(part), 1) for part in thirds],
+            "actions": actions_taken.hexdigest()[:12],
         }
 
 
-def run_batches(trials: int, processes: int, steps: int, budget: str, seed: int) -> dict:
+def run_batches(trials: int, processes: int, steps: int, budget: str, seed: int, model: str = "independent") -> dict:
     """The B trials as P near-equal batches, all P child processes at once; batch k's seed is
     seed + k * 2**32, as in `vanir_torch.experiment`, so no two batches share a trial's seed."""
     sizes = [trials // processes + (batch < trials % processes) for batch in range(processes)]
     children = [
         subprocess.Popen([sys.executable, __file__, "--child", "--trials", str(size), "--steps", str(steps),
-                          "--budgets", budget, "--seed", str(seed + batch * 2**32)], stdout=subprocess.PIPE, text=True)
+                          "--budgets", budget, "--seed", str(seed + batch * 2**32), "--models", model],
+                         stdout=subprocess.PIPE, text=True)
         for batch, size in enumerate(sizes)
     ]
     results = []
@@ -104,11 +114,12 @@ def run_batches(trials: int, processes: int, steps: int, budget: str, seed: int)
         results.append(json.loads(output.strip().splitlines()[-1]))
     mean = lambda key: sum(result[key] for result in results) / processes  # noqa: E731
     return {
-        "trials": trials, "processes": processes, "steps": steps, "budget": budget,
+        "trials": trials, "processes": processes, "steps": steps, "budget": budget, "model": model,
         "wall_s": max(result["wall_s"] for result in results),
         "planning_s": mean("planning_s"), "rewards_s": mean("rewards_s"), "refit_s": mean("refit_s"),
         "peak_mb": sum(result["peak_mb"] for result in results),
         "step_ms_by_third": [sum(parts) / processes for parts in zip(*(r["step_ms_by_third"] for r in results))],
+        "actions": "+".join(result["actions"] for result in results),
     }
 
 
@@ -119,6 +130,8 @@ def main() -> None:
     parser.add_argument("--budgets", nargs="+", default=["32x20"], help="planning budgets, rollouts x depth per step")
     parser.add_argument("--processes", type=int, nargs="+", default=[1],
                         help="run the B trials as P batches in P processes at once (one row per P)")
+    parser.add_argument("--models", nargs="+", default=["independent"], choices=["independent", "dependent"],
+                        help="the forest model's features: independent (paper) or dependent (chained)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -130,25 +143,26 @@ def main() -> None:
             parser.error(f"a budget is ROLLOUTSxDEPTH, e.g. 32x20; got {budget!r}")
         budgets.append((simulations, depth))
     if args.child:
-        print(json.dumps(measure(args.trials[0], args.steps, *budgets[0], args.seed)))
+        print(json.dumps(measure(args.trials[0], args.steps, *budgets[0], args.seed, args.models[0] == "dependent")))
         return
     for trials in args.trials:
         for processes in args.processes:
             if not 1 <= processes <= trials:
                 parser.error(f"--processes must be in [1, B={trials}], got {processes}")
     rows = [
-        run_batches(trials, processes, args.steps, budget, args.seed)
-        for budget in args.budgets for trials in args.trials for processes in args.processes
+        run_batches(trials, processes, args.steps, budget, args.seed, model)
+        for model in args.models for budget in args.budgets for trials in args.trials for processes in args.processes
     ]
     print("TEXPLORE-VANIR v=1 n=3, hard forests, Light World (paper), 1 thread per process; "
           "budget: rollouts x depth per step")
-    header = (f"{'budget':>7} {'B':>3} {'procs':>5} {'steps':>6} {'wall s':>8} {'plan s':>8} {'rewards s':>10} "
-              f"{'refit s':>8} {'peak MB':>8}  step ms (1st/2nd/3rd third)")
+    header = (f"{'model':>11} {'budget':>7} {'B':>3} {'procs':>5} {'steps':>6} {'wall s':>8} {'plan s':>8} {'rewards s':>10} "
+              f"{'refit s':>8} {'peak MB':>8}  {'actions':>12}  step ms (1st/2nd/3rd third)")
     print(header)
     for row in rows:
         thirds = " / ".join(f"{value:.0f}" for value in row["step_ms_by_third"])
-        print(f"{row['budget']:>7} {row['trials']:>3} {row['processes']:>5} {row['steps']:>6} {row['wall_s']:>8.1f} "
-              f"{row['planning_s']:>8.1f} {row['rewards_s']:>10.1f} {row['refit_s']:>8.1f} {row['peak_mb']:>8.0f}  {thirds}")
+        print(f"{row['model']:>11} {row['budget']:>7} {row['trials']:>3} {row['processes']:>5} {row['steps']:>6} {row['wall_s']:>8.1f} "
+              f"{row['planning_s']:>8.1f} {row['rewards_s']:>10.1f} {row['refit_s']:>8.1f} {row['peak_mb']:>8.0f}  "
+              f"{row['actions']:>12}  {thirds}")
     print("authors' C++ (paper setting): ~100 s and 10-17 GB for one 1000-step trial")
 
 

@@ -3,6 +3,7 @@ per-feature accuracy of its model, side by side (run by hand; prints a table).
 
     python benchmarks/exploration.py                          # B=5, 1000 steps
     python benchmarks/exploration.py --trials 3 --steps 300 --agents vanir_v1_n3 random
+    python benchmarks/exploration.py --trials 10 --agents vanir_v1_n3 --dependent   # the chained model
 
 This tracks the paper's claim that TEXPLORE-VANIR learns a more accurate model than a random
 agent (Figure 3); docs/reproduction.md reports where we stand.
@@ -20,6 +21,7 @@ from vanir_torch.allocator import keep_freed_memory
 from vanir_torch.evaluation import AccuracyProbe
 from vanir_torch.experiment import AgentSpec, ExperimentConfig, make_agent
 from vanir_torch.environment import EnvSpec
+from vanir_torch.model.factored import FactoredModelConfig
 from vanir_torch.planner import PlannerConfig
 from vanir_torch.state_table import state_codes
 
@@ -40,17 +42,20 @@ def main() -> None:
     parser.add_argument("--agents", nargs="+", default=list(AGENTS), choices=list(AGENTS))
     parser.add_argument("--simulations", type=int, default=32)
     parser.add_argument("--depth", type=int, default=20)
+    parser.add_argument("--dependent", action="store_true", help="the dependent (chained) forest model")
     args = parser.parse_args()
     keep_freed_memory()  # as a training unit runs (`runner.run_unit`)
     torch.set_num_threads(1)
     world = LightWorld("paper")
     probe = AccuracyProbe(world, args.samples, seed=0)
     planner = PlannerConfig(num_simulations=args.simulations, parallel_rollouts=args.simulations, max_depth=args.depth)
-    print(f"Light World (paper), B={args.trials}, {args.steps} steps, planner {args.simulations} x depth {args.depth}")
-    print(f"{'agent':<14} {'distinct states':>16} {'max room':>9} {'accuracy/feature':>17} {'seconds':>8}")
+    model = FactoredModelConfig(dependent=args.dependent)
+    print(f"Light World (paper), B={args.trials}, {args.steps} steps, planner {args.simulations} x depth {args.depth}, "
+          f"{'dependent' if args.dependent else 'independent'} features")
+    print(f"{'agent':<14} {'distinct states':>16} {'room changes':>13} {'accuracy/feature':>17} {'joint':>15} {'seconds':>8}")
     for name in args.agents:
         spec = AGENTS[name]
-        config = ExperimentConfig(agents=(spec,), num_trials=args.trials, planner=planner)
+        config = ExperimentConfig(agents=(spec,), num_trials=args.trials, planner=planner, model=model)
         agent = make_agent(spec, config, EnvSpec.of(world), trials=args.trials, seed=0)
         generator = torch.Generator().manual_seed(1)
         states = world.initial_states(args.trials, generator)
@@ -65,9 +70,11 @@ def main() -> None:
         seconds = time.perf_counter() - started
         trajectory = torch.stack(visited, dim=1)  # [B, T + 1, F]
         distinct = sum(len(set(state_codes(trajectory[b]).tolist())) for b in range(args.trials)) / args.trials
-        furthest = trajectory[..., 4].amax().item()
-        accuracy = probe.accuracy(agent.model)["per_feature"]
-        print(f"{name:<14} {distinct:>16.1f} {furthest:>9.0f} {accuracy.mean():>11.4f} ± {accuracy.std():.3f} {seconds:>8.0f}")
+        room_changes = (trajectory[:, 1:, 4] != trajectory[:, :-1, 4]).sum().item() / args.trials
+        accuracy = probe.accuracy(agent.model)
+        per_feature, joint = accuracy["per_feature"], accuracy["joint"]
+        print(f"{name:<14} {distinct:>16.1f} {room_changes:>13.2f} {per_feature.mean():>11.4f} ± {per_feature.std():.3f} "
+              f"{joint.mean():>7.3f} ± {joint.std():.3f} {seconds:>8.0f}")
 
 
 if __name__ == "__main__":

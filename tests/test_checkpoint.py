@@ -101,12 +101,12 @@ def test_a_folder_of_batch_checkpoints_plans_every_batch_with_its_own_seed(train
         (folder / f"model-batch{batch}.pt").write_bytes(path.read_bytes())
     planned = []
 
-    def fake_run_task(model, config, world, states, generator, label="task", show_progress=True):
+    def fake_run_phase(agent, world, states, steps, generator, label="phase", show_progress=True, **_):
         """Rewards [T=2, B] that name the call and the trial; records each call's seed."""
         planned.append(generator.initial_seed())
-        return (10 * len(planned) + torch.arange(model.num_trials, dtype=torch.float32)).expand(2, -1)
+        return (10 * len(planned) + torch.arange(states.shape[0], dtype=torch.float32)).expand(2, -1)
 
-    monkeypatch.setattr(experiment, "run_task", fake_run_task)
+    monkeypatch.setattr(experiment, "run_phase", fake_run_phase)
 
     def task(source, out):
         assert train.main(["--quiet", "--no-record", "--out", str(tmp_path / out), "--task-from", str(source), *TINY_TASK]) == 0

@@ -40,6 +40,11 @@ BAD_CONFIGS = [
     ({"planner": {"max_depth": 0}}, "max_depth must be >= 1"),
     ({"planner": {"table_capacity": 1000}}, "table_capacity must be a power of two"),
     ({"planner": {"depth": 3}}, "unknown config key planner.'depth'"),
+    ({"task_planner": {"max_depth": 0}}, "task_planner: planner max_depth must be >= 1"),
+    ({"task_planner": {"num_simulations": 4000, "max_depth": 20}}, "cannot hold one decision's 84001 states"),
+    ({"model": {"feature_order": [0, 0, 1]}}, "feature_order must be a permutation of 0..F-1"),
+    ({"model": {"max_outcomes": 0}}, "max_outcomes must be >= 1"),
+    ({"model": {"feature_order": [1, 0]}}, "model.feature_order must order Light World's 17 features, got 2"),
     ({"model": {"max_experiences": 100}, "exploration_steps": 500}, "max_experiences=100 is below exploration_steps=500"),
     ({"model": {"max_experiences": 100}, "exploration_steps": 0, "combined_steps": 101},
      "max_experiences=100 is below combined_steps=101"),
@@ -68,6 +73,7 @@ def test_a_good_config_round_trips_through_plain_data():
          "planner": {"max_depth": 7}},
     )
     assert config.agents[1] == AgentSpec(name="rand", kind="random")
+    assert config.task_planner is None  # the task phases plan with `planner`
     assert config.planner.max_depth == 7 and isinstance(config.agents[0].novelty_weight, float)
     assert from_dict(ExperimentConfig, to_dict(config)) == config
 

@@ -20,6 +20,9 @@ class TwoFeatureWorld:
     def reachable_states(self):
         return torch.zeros(1, 2)
 
+    def is_valid(self, states):
+        return (states == 0).all(dim=-1)
+
     def transition_distribution(self, states, actions):
         count = states.shape[0]
         outcomes = states[:, None, :] + torch.tensor([[1.0, 0.0], [0.0, 1.0]])[None]

@@ -297,5 +297,5 @@ def test_predict_mean_is_the_mean_of_predict_without_the_trees(forest):
     assert torch.allclose(mean_only.mean(), dense.mean(), rtol=0, atol=1e-6)
     assert torch.equal(mean_only.change_values, dense.change_values)
     assert torch.equal(mean_only.class_mask, dense.class_mask)
-    with pytest.raises(ValueError, match="tree_probs or mean_probs"):
+    with pytest.raises(ValueError, match="tree_probs, mean_probs or outcomes"):
         FactoredPrediction(None, dense.change_values, dense.class_mask)

@@ -194,3 +194,16 @@ def test_a_plan_runs_exactly_num_simulations_rollouts(num_simulations, parallel_
 def test_planner_config_rejects_bad_values(field, value):
     with pytest.raises(ValueError, match=field):
         PlannerConfig(**{field: value})
+
+
+def test_a_table_that_could_not_take_a_decisions_states_is_emptied_before_it():
+    config = PlannerConfig(num_simulations=2, parallel_rollouts=2, max_depth=3, table_capacity=32)
+    assert config.states_per_plan == 9  # the root and 2 paths of 4 states
+    planner = UCTPlanner(config, 2, 2)
+    # 7 states in trial 0, 8 in trial 1; a table takes 16 (half its slots)
+    planner._insert(torch.stack([torch.cat([torch.arange(7), torch.zeros(1, dtype=torch.int64)]), torch.arange(8)]))
+    assert planner.table.size.tolist() == [7, 8]
+    planner.make_room()  # trial 0 has room for 9 more, trial 1 for 8 only
+    assert planner.table.size.tolist() == [7, 0]
+    with pytest.raises(ValueError, match="table_capacity=16 cannot hold one decision"):
+        PlannerConfig(num_simulations=2, parallel_rollouts=2, max_depth=3, table_capacity=16)

@@ -83,3 +83,36 @@ def test_the_prediction_cache_grows_to_fit_a_decision(world):
     small = TexploreVanirAgent(TexploreVanirConfig(planner=PlannerConfig(num_simulations=4, parallel_rollouts=4,
                                                                          max_depth=4)), EnvSpec.of(world), 1, 0)
     assert small.simulator.cache.table.capacity == 4096  # the configured size already fits
+
+
+def test_the_task_phase_runs_through_the_agent_and_updates_its_seen_set_when_learning(world):
+    explore = PlannerConfig(num_simulations=4, parallel_rollouts=4, max_depth=3)
+    task = PlannerConfig(num_simulations=6, parallel_rollouts=3, max_depth=2)
+    agent = TexploreVanirAgent(TexploreVanirConfig(planner=explore), EnvSpec.of(world), num_trials=2, seed=0)
+    generator = torch.Generator().manual_seed(3)
+    states = world.initial_states(2, generator)
+    for learn in (False, True):
+        performer = agent.task_agent(world.task_reward, learn=learn, planner=task)
+        assert performer is agent and agent.planner.config == task
+        assert agent.simulator.weights.variance == agent.simulator.weights.novelty == 0.0
+        seen_before, experiences_before = agent.seen.counts().clone(), agent.model.num_experiences
+        actions = performer.act(states, generator)
+        next_states, rewards = world.step(states, actions, generator)
+        performer.observe(states, actions, next_states, rewards)
+        assert agent.model.num_experiences == experiences_before + learn
+        assert agent.seen.counts().tolist() == (seen_before + learn).tolist()  # each pair was new
+        states = next_states
+
+
+def test_a_task_on_another_agents_model_is_planned_without_touching_that_agents_planner(world):
+    from vanir_torch.agents.random_agent import RandomAgent, RandomAgentConfig
+
+    explorer = RandomAgent(RandomAgentConfig(), EnvSpec.of(world), num_trials=2, seed=0)
+    task = PlannerConfig(num_simulations=4, parallel_rollouts=4, max_depth=3)
+    performer = explorer.task_agent(world.task_reward, learn=True, planner=task)
+    assert performer.model is explorer.model and performer.planner.config == task
+    generator = torch.Generator().manual_seed(4)
+    states = world.initial_states(2, generator)
+    actions = performer.act(states, generator)
+    performer.observe(states, actions, *world.step(states, actions, generator))
+    assert explorer.model.num_experiences == 1  # the explorer's own model learned on

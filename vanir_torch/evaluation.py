@@ -8,7 +8,9 @@ versions:
 * **per-feature**: the mean over features of the TV distance between the predicted and the true
   marginal distribution of the feature's next value;
 * **joint**: the TV distance between the predicted joint distribution of the next state (the product
-  of the per-feature predictions, as the planner samples it) and the true joint distribution.
+  of the per-feature predictions, or a dependent model's chain-rule joint, as the planner samples
+  it) and the true joint distribution: 1/2 (the sum over the true outcomes of |predicted - true|
+  plus the mass the model puts outside them).
 
 `ExactMarginalModel`, the product of the true marginals, scores 1 per feature but well below 1 on
 the joint version (Light World's moves correlate the position and sensor features); its joint
@@ -28,6 +30,7 @@ import torch
 from torch import Tensor
 
 from vanir_torch.model.base import FactoredPrediction, QueryMemo, TransitionModel, round_to_grid
+from vanir_torch.model.chain import JointOutcomes, enumerate_chain
 
 
 @dataclass
@@ -149,7 +152,10 @@ class AccuracyProbe:
             prediction = model.predict_mean(states, self.actions[start:stop].expand(batch, -1), memo=memo)
             class_ids = self._class_ids(prediction)
             mean = prediction.mean().contiguous()  # once: each error gathers from it as flat rows
-            joint_error += self._joint_error(mean, class_ids, pairs).sum(dim=1)
+            if prediction.outcomes is not None:  # a dependent model's joint: its outcome table
+                joint_error += self._joint_error_of_outcomes(prediction.outcomes, class_ids, pairs).sum(dim=1)
+            else:
+                joint_error += self._joint_error(mean, class_ids, pairs).sum(dim=1)
             feature_error += self._feature_error(mean, class_ids, pairs).sum(dim=1)
         num_features = self.states.shape[1]
         return {
@@ -165,6 +171,19 @@ class AccuracyProbe:
         joint = pairs.joint
         predicted = _probability_of(mean, joint.query[:, None], features, classes).double().prod(dim=2)  # [B, P]
         return _total_variation(predicted, joint.probability, joint.query, mean.shape[1])
+
+    def _joint_error_of_outcomes(self, outcomes: JointOutcomes, class_ids: Tensor, pairs: _ChunkPairs) -> Tensor:
+        """`_joint_error` of a dependent prediction, [B, Q]: the probability of each true next
+        state is that of the outcome with its classes (0 if none has them)."""
+        classes = class_ids[:, pairs.joint_change_id]  # [B, P, F], -1 for a change the model never saw
+        joint = pairs.joint
+        predicted = torch.zeros(classes.shape[:2], dtype=torch.float64, device=classes.device)
+        for start in range(0, classes.shape[1], self.chunk_size):  # bounds the [B, p, O, F] comparison
+            stop = min(start + self.chunk_size, classes.shape[1])
+            query = joint.query[start:stop]
+            same = (outcomes.classes[:, query] == classes[:, start:stop, None, :]).all(dim=3)  # [B, p, O]
+            predicted[:, start:stop] = (outcomes.probs[:, query] * same).sum(dim=2).double()
+        return _total_variation(predicted, joint.probability, joint.query, outcomes.probs.shape[1])
 
     def _feature_error(self, mean: Tensor, class_ids: Tensor, pairs: _ChunkPairs) -> Tensor:
         """Sum over features of each query's per-feature TV distance, [B, Q] (arguments as in
@@ -217,7 +236,10 @@ class ExactMarginalModel(_FixedModel):
     """The true per-feature marginals of an exact world as a factored model (m = 1 tree).
 
     Its per-feature accuracy is 1; its joint accuracy is the runs' reference line (not the best a
-    factored model can score: see the module docstring).
+    factored model can score: see the module docstring). A query at a state the world cannot be
+    in (a planner's rollout on this model drifts into them) is answered for the nearest reachable
+    state (L1 over the features). world: `reachable_states`, `is_valid`, `transition_distribution`
+    and `num_features`, `num_actions` (as `LightWorld`).
     """
 
     def __init__(self, world, num_trials: int = 1) -> None:
@@ -238,14 +260,66 @@ class ExactMarginalModel(_FixedModel):
 
     def predict(self, states: Tensor, actions: Tensor) -> FactoredPrediction:
         batch, queries, num_features = states.shape
-        outcomes, probs, mask = self.world.transition_distribution(states.reshape(-1, num_features), actions.reshape(-1))
-        change = round_to_grid(outcomes - states.reshape(-1, 1, num_features))  # [N, K_o, F]
-        matches = change[..., None] == self.change_values[None, None]  # [N, K_o, F, K]
+        reachable = nearest_reachable(self.world, states.reshape(-1, num_features))
+        outcomes, probs, mask = self.world.transition_distribution(reachable, actions.reshape(-1))
+        change = round_to_grid(outcomes - reachable[:, None, :])  # [N, K_o, F]
+        matches = (change[..., None] == self.change_values[None, None]) & self.class_mask  # [N, K_o, F, K]
         weights = (probs * mask).float()[:, :, None, None]
         marginals = (matches.float() * weights).sum(dim=1)  # [N, F, K]
         tree_probs = marginals.reshape(batch, queries, num_features, 1, -1)
         expand = lambda table: table[None].expand(batch, -1, -1)  # noqa: E731
         return FactoredPrediction(tree_probs, expand(self.change_values), expand(self.class_mask))
+
+
+class ExactConditionalModel(ExactMarginalModel):
+    """The true next-state distribution of an exact world as a dependent model: each feature's
+    exact conditional given the changes of the features before it (in `feature_order`), chained
+    by `chain.enumerate_chain` as a dependent forest model's are. The chain rule of exact
+    conditionals is the exact joint, so planning on it is planning on the world (up to the
+    chain's `max_outcomes`, more than any Light World state-action has): the dependent model's
+    oracle. The chain is enumerated once for every reachable state-action, at construction, and
+    predictions look it up (without the chain's levels: it has no variance reward)."""
+
+    def __init__(self, world, num_trials: int = 1, feature_order: tuple[int, ...] = (), max_outcomes: int = 64) -> None:
+        super().__init__(world, num_trials)
+        self.feature_order = list(feature_order or range(self.num_features))
+        states = world.reachable_states().repeat_interleave(world.num_actions, dim=0)
+        actions = torch.arange(world.num_actions, device=states.device).repeat(world.reachable_states().shape[0])
+        outcomes, probs, mask = world.transition_distribution(states, actions)
+        change = round_to_grid(outcomes - states[:, None, :])  # [M * A, K_o, F]
+        probs = (probs * mask).float()
+        num_features, order = self.num_features, self.feature_order
+
+        def conditional(position: int, rows: Tensor, query: Tensor) -> Tensor:
+            prefix = rows[:, num_features : num_features + position]  # the rows hold the states, then the prefix
+            consistent = (change[query][:, :, order[:position]] == prefix[:, None, :]).all(dim=2)  # [N, K_o]
+            feature = order[position]
+            is_class = (change[query][:, :, feature, None] == self.change_values[feature]) & self.class_mask[feature]
+            mass = ((probs[query] * consistent)[:, :, None] * is_class).sum(dim=1)  # [N, K]
+            return (mass / mass.sum(dim=1, keepdim=True).clamp_min(1e-30))[:, None, :]
+
+        change_values = self.change_values[None].expand(states.shape[0], -1, -1)
+        self.joint = enumerate_chain(conditional, order, states, change_values,
+                                     self.class_mask[None].expand_as(change_values), max_outcomes)
+
+    def predict(self, states: Tensor, actions: Tensor) -> FactoredPrediction:
+        batch, queries, num_features = states.shape
+        reachable = nearest_reachable(self.world, states.reshape(-1, num_features))
+        row = self.world.state_index(reachable) * self.num_actions + actions.reshape(-1)
+        joint = JointOutcomes(self.joint.classes[row], self.joint.probs[row]).reshape(batch, queries)
+        expand = lambda table: table[None].expand(batch, -1, -1)  # noqa: E731
+        return FactoredPrediction(None, expand(self.change_values), expand(self.class_mask), outcomes=joint)
+
+
+def nearest_reachable(world, states: Tensor) -> Tensor:
+    """states [N, F] with the unreachable ones replaced by their nearest reachable state (L1)."""
+    valid = world.is_valid(states)
+    if bool(valid.all()):
+        return states
+    reachable = world.reachable_states()
+    snapped = states.clone()
+    snapped[~valid] = reachable[torch.cdist(states[~valid], reachable, p=1.0).argmin(dim=1)]
+    return snapped
 
 
 class NoChangeModel(_FixedModel):

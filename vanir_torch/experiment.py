@@ -27,7 +27,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from envs.lightworld import PRESETS, LightWorld, PressCategory
+from envs.lightworld import NUM_FEATURES, PRESETS, LightWorld, PressCategory
 from envs.optimal import optimal_task_reward
 from vanir_torch.agents.base import Agent
 from vanir_torch.agents.iac import IACAgent, IACConfig
@@ -39,10 +39,9 @@ from vanir_torch.evaluation import AccuracyProbe, ExactMarginalModel
 from vanir_torch.model.factored import FactoredModelConfig
 from vanir_torch.model.soft import SoftForestConfig
 from vanir_torch.model.random_streams import hash_keys
-from vanir_torch.planner import PlannerConfig, UCTPlanner
+from vanir_torch.planner import PlannerConfig
 from vanir_torch.progress import progress
 from vanir_torch.rewards import RewardWeights
-from vanir_torch.simulator import LearnedModelSimulator
 
 AGENT_KINDS = ("texplore_vanir", "random", "least_taken", "tabular", "iac")
 # The AgentSpec fields only some kinds use, and those kinds; another kind must leave them at
@@ -130,7 +129,10 @@ class ExperimentConfig:
     soft_forest: SoftForestConfig = field(default_factory=SoftForestConfig)
     """the soft trees' training schedule, for the agents whose forest is "soft"."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
-    """the UCT planner of every planning phase."""
+    """the UCT planner of the exploration phase (and of the others without a task_planner)."""
+    task_planner: PlannerConfig | None = None
+    """the UCT planner of the task and combined phases (a full table: unset fields take
+    PlannerConfig's defaults); None: `planner`."""
     iac: IACConfig = field(default_factory=IACConfig)
     """the IAC baseline's hyperparameters."""
     device: str = "cpu"
@@ -154,6 +156,9 @@ class ExperimentConfig:
         for name in ("exploration_steps", "task_steps", "combined_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.model.feature_order and len(self.model.feature_order) != NUM_FEATURES:
+            raise ValueError(f"model.feature_order must order Light World's {NUM_FEATURES} features, got "
+                             f"{len(self.model.feature_order)}")
         for agent in self.agents:
             if agent.kind == "texplore_vanir" and agent.variance_weight > 0 and self.model.num_trees < 2:
                 raise ValueError(
@@ -295,6 +300,7 @@ def run_agent(
     generator = _generator(exploring_seed, config.device)
     agent = make_agent(spec, config, env_spec, trials, exploring_seed)
 
+    task_planner = config.task_planner or config.planner
     started = time.perf_counter()
     _explore(agent, trials, label, config, world, probe, generator, run, show_progress)
     run.seconds["exploration"] = time.perf_counter() - started
@@ -302,24 +308,39 @@ def run_agent(
     if config.task_steps > 0:
         started = time.perf_counter()
         states = world.initial_states(trials, generator) if config.task_reset else run.states[-1]
-        run.task_rewards = run_task(agent.model, config, world, states, generator, f"{label} task", show_progress)
+        performer = agent.task_agent(world.task_reward, config.task_keep_learning, task_planner)
+        run.task_rewards = run_phase(performer, world, states, config.task_steps, generator, f"{label} task",
+                                     show_progress)
         run.seconds["task"] = time.perf_counter() - started
 
     if config.combined_steps > 0:
         started = time.perf_counter()
         fresh = make_agent(spec, config, env_spec, trials, agent_seed(config.seed, spec.name, COMBINED_PHASE, batch))
-        fresh.set_task(world.task_reward, intrinsic=True, learn=True)
+        fresh.set_task(world.task_reward, intrinsic=True, learn=True, planner=task_planner)
         states = world.initial_states(trials, generator)
-        rewards = []
-        for _ in progress(range(config.combined_steps), f"{label} combined", enabled=show_progress):
-            actions = fresh.act(states, generator)
-            next_states, reward = world.step(states, actions, generator)
-            fresh.observe(states, actions, next_states, reward)
-            rewards.append(reward)
-            states = next_states
-        run.combined_rewards = torch.stack(rewards)
+        run.combined_rewards = run_phase(fresh, world, states, config.combined_steps, generator, f"{label} combined",
+                                         show_progress)
         run.seconds["combined"] = time.perf_counter() - started
     return run, agent
+
+
+@torch.inference_mode()  # as run_agent
+def run_phase(agent: Agent, world, states: Tensor, steps: int, generator: torch.Generator, label: str = "phase",
+              show_progress: bool = True, rewarded: bool = True, on_step=None) -> Tensor:
+    """One phase of the paper's protocol: for `steps` steps from states [B, F], the agent acts,
+    the world steps, the agent observes (with the world's reward, or 0 where not `rewarded`: the
+    exploration phase has no external reward). on_step(step, states, actions, next_states), if
+    given, sees every step. Returns the world's rewards [T, B]."""
+    rewards = []
+    for step in progress(range(steps), label, enabled=show_progress):
+        actions = agent.act(states, generator)
+        next_states, reward = world.step(states, actions, generator)
+        agent.observe(states, actions, next_states, reward if rewarded else torch.zeros_like(reward))
+        if on_step is not None:
+            on_step(step, states, actions, next_states)
+        rewards.append(reward)
+        states = next_states
+    return torch.stack(rewards) if rewards else torch.zeros(0, states.shape[0], device=states.device)
 
 
 def merge_runs(runs: list[AgentRun]) -> AgentRun:
@@ -356,7 +377,8 @@ def merge_runs(runs: list[AgentRun]) -> AgentRun:
 
 
 def _explore(agent, trials, label, config, world, probe, generator, run, show_progress) -> None:
-    steps = config.exploration_steps
+    """The exploration phase with no external reward: the trajectory, every press by category, the
+    intrinsic rewards of the actions taken, and the model's accuracy every evaluation_interval."""
     states = world.initial_states(trials, generator)
     trajectory, actions_taken, press, variance, novelty = [states], [], [], [], []
     zero_reward = torch.zeros(trials, device=states.device)
@@ -369,52 +391,23 @@ def _explore(agent, trials, label, config, world, probe, generator, run, show_pr
         run.accuracy_joint.append(scores["joint"])
         run.accuracy_per_feature.append(scores["per_feature"])
 
-    evaluate(0)
-    for step in progress(range(steps), f"{label} explore", enabled=show_progress):
-        actions = agent.act(states, generator)
-        category = world.press_category(states)
-        press.append(torch.where(actions == world.action_names.index("press"), category, -1))
+    def record(step: int, states: Tensor, actions: Tensor, next_states: Tensor) -> None:
+        press.append(torch.where(actions == world.action_names.index("press"), world.press_category(states), -1))
         log = agent.step_log()
         variance.append(log.get("variance_reward", zero_reward))
         novelty.append(log.get("novelty_reward", zero_reward))
-        next_states, _ = world.step(states, actions, generator)
-        agent.observe(states, actions, next_states, zero_reward)  # no external reward while exploring
         trajectory.append(next_states)
         actions_taken.append(actions)
-        states = next_states
         if (step + 1) % config.evaluation_interval == 0:
             evaluate(step + 1)
+
+    evaluate(0)
+    run_phase(agent, world, states, config.exploration_steps, generator, f"{label} explore", show_progress,
+              rewarded=False, on_step=record)
     run.states = torch.stack(trajectory)
-    if steps:
+    if actions_taken:
         run.actions, run.press_category = torch.stack(actions_taken), torch.stack(press)
         run.variance_reward, run.novelty_reward = torch.stack(variance), torch.stack(novelty)
-
-
-@torch.inference_mode()  # as run_agent
-def run_task(model, config: ExperimentConfig, world: LightWorld, states: Tensor, generator: torch.Generator,
-             label: str = "task", show_progress: bool = True) -> Tensor:
-    """Plan on a learned model for the task reward alone (no intrinsic reward) from states [B, F]
-    for config.task_steps steps; returns the rewards [T, B]."""
-    trials, env_spec = states.shape[0], EnvSpec.of(world)
-    simulator = LearnedModelSimulator(
-        model,
-        None,  # no novelty reward, so no seen set
-        RewardWeights(variance=0.0, novelty=0.0, external=1.0),
-        env_spec.feature_low,
-        env_spec.feature_high,
-        external_reward=world.task_reward,
-    )
-    planner = UCTPlanner(config.planner, trials, env_spec.num_actions, config.device)
-    rewards = []
-    for _ in progress(range(config.task_steps), label, enabled=show_progress):
-        actions = planner.act(simulator, states, generator)
-        next_states, reward = world.step(states, actions, generator)
-        if config.task_keep_learning:
-            model.add(states, actions, next_states)
-            planner.on_model_change(model.fit())
-        rewards.append(reward)
-        states = next_states
-    return torch.stack(rewards)
 
 
 @dataclass

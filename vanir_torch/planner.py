@@ -75,8 +75,9 @@ class PlannerConfig:
     """N(s) is capped to this when the model changes, so UCB explores again (authors: 60)."""
     action_visit_cap: int = 10
     """N(s, a) is capped to this when the model changes (authors: 10)."""
-    table_capacity: int = 1 << 15
-    """slots per trial in the value table (a power of two; at most half are used)."""
+    table_capacity: int = 1 << 16
+    """slots per trial in the value table (a power of two; at most half are used; a trial's table
+    that could not take a decision's states is emptied before it)."""
 
     def __post_init__(self) -> None:
         positive = ("num_simulations", "parallel_rollouts", "max_depth", "table_capacity")
@@ -89,6 +90,9 @@ class PlannerConfig:
             raise ValueError(f"planner lambda_return must be in [0, 1], got {self.lambda_return}")
         if self.table_capacity & (self.table_capacity - 1):
             raise ValueError(f"planner table_capacity must be a power of two, got {self.table_capacity}")
+        if self.table_capacity // 2 < self.states_per_plan:
+            raise ValueError(f"planner table_capacity={self.table_capacity} cannot hold one decision's "
+                             f"{self.states_per_plan} states in the half of it a table fills; raise it")
         if not self.exploration_constant >= 0.0:
             raise ValueError(f"planner exploration_constant must be >= 0, got {self.exploration_constant}")
         if not self.learning_rate_offset > 0.0:
@@ -104,6 +108,12 @@ class PlannerConfig:
         """The rollouts of each wave of one `plan` call: parallel_rollouts each, the rest last."""
         full, rest = divmod(self.num_simulations, self.parallel_rollouts)
         return [self.parallel_rollouts] * full + ([rest] if rest else [])
+
+    @property
+    def states_per_plan(self) -> int:
+        """The most states one `plan` call adds to a trial's value table (its root and every
+        rollout's path)."""
+        return self.num_simulations * (self.max_depth + 1) + 1
 
     @property
     def queries_per_plan(self) -> int:
@@ -161,6 +171,12 @@ class UCTPlanner:
     def reset(self, trials: Tensor) -> None:
         """Forget the values and counts of the trials [B] bool (their reward function changed)."""
         self.table.forget(trials)
+
+    def make_room(self) -> None:
+        """Forget the values of the trials whose table could not take one more decision's states,
+        so that a long run never fills a table (a full table takes no new states, and the values
+        of the states it cannot take are never learned); those trials plan afresh."""
+        self.table.forget(self.table.size > self.table.capacity // 2 - self.config.states_per_plan)
 
     # ---- one wave: select / simulate, expand, backward --------------------------------------
 

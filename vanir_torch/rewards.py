@@ -23,6 +23,8 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from vanir_torch.model.chain import ChainLevel
+
 RewardScale = Literal["texplore_code", "literal"]
 REWARD_SCALES: tuple[str, ...] = ("texplore_code", "literal")
 
@@ -77,6 +79,42 @@ def variance_reward(
     num_pairs = max(num_trees * (num_trees - 1), 1)
     per_feature = pairwise_kl_sum / (num_pairs * math.log(1.0 / probability_floor))
     return per_feature.mean(dim=2)
+
+
+def chain_variance_reward(
+    levels: list[ChainLevel],
+    class_mask: Tensor,
+    probability_floor: float = 0.01,
+    scale: RewardScale = "texplore_code",
+) -> Tensor:
+    """D(s, a) of a dependent prediction (`chain.JointOutcomes.levels`): class_mask [Q, F, K]
+    (each query's classes) -> [Q].
+
+    A feature's trees there predict its change given the changes before it, so its term is the
+    expected disagreement over those prefixes: each prefix's pairwise KL sum (floored as in
+    `variance_reward`) weighted by the prefix's probability, as the authors' FactoredModel
+    weighs each conditional's confidence by the probability of the path to it. The terms are
+    then scaled and combined over features as in `variance_reward`."""
+    _check_scale(scale)
+    if not 0.0 < probability_floor < 1.0:
+        raise ValueError(f"probability_floor must be in (0, 1), got {probability_floor}")
+    num_queries, num_features, num_classes = class_mask.shape
+    per_feature = torch.zeros(num_features * num_queries, device=class_mask.device)
+    num_trees = levels[0].tree_probs.shape[1] if levels else 1
+    if levels:  # every level's prefixes at once: rows [N, m, K] of all levels, and their feature's row
+        known = max(level.tree_probs.shape[2] for level in levels)
+        tree_probs = torch.cat([torch.nn.functional.pad(level.tree_probs, (0, known - level.tree_probs.shape[2]))
+                                for level in levels])
+        row = torch.cat([level.feature * num_queries + level.query for level in levels])
+        row_mask = class_mask.transpose(0, 1).reshape(-1, num_classes).index_select(0, row)
+        row_mask = torch.nn.functional.pad(row_mask, (0, max(known - num_classes, 0)))[:, :known]
+        kl_sum = _pairwise_kl_sum(tree_probs, row_mask, probability_floor)
+        per_feature.index_add_(0, row, torch.cat([level.prefix_probs for level in levels]) * kl_sum)
+    per_feature = per_feature.view(num_features, num_queries)
+    if scale == "literal":
+        return per_feature.sum(dim=0)
+    num_pairs = max(num_trees * (num_trees - 1), 1)
+    return (per_feature / (num_pairs * math.log(1.0 / probability_floor))).mean(dim=0)
 
 
 def _pairwise_kl_sum(tree_probs: Tensor, class_mask: Tensor, probability_floor: float) -> Tensor:

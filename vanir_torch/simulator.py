@@ -14,8 +14,10 @@ import torch
 from torch import Tensor
 
 from vanir_torch.model.base import FactoredPrediction, TransitionModel
+from vanir_torch.model.chain import JointOutcomes
 from vanir_torch.rewards import (
-    RewardScale, RewardWeights, novelty_reward, novelty_reward_by_action, planning_reward, variance_reward,
+    RewardScale, RewardWeights, chain_variance_reward, novelty_reward, novelty_reward_by_action, planning_reward,
+    variance_reward,
 )
 from vanir_torch.state_table import StateTable, state_codes
 
@@ -154,11 +156,13 @@ class PredictionCache:
     """What the learned model says about each (state, action) a planner visits, computed once.
 
     Rollouts revisit the same state-actions constantly (DESIGN.md section 11), so the simulator
-    keeps, per trial, the model's mean next-feature distributions and the two intrinsic rewards of
-    every (state, action) it has evaluated: `mean_probs [B, C, F, K]`, `variance [B, C]`,
-    `novelty [B, C]`, found by a `StateTable` keyed on (state, action). Entries stay valid until the
-    trial's model changes (`invalidate`); a new experience only lowers novelty, which `on_experience`
-    updates in place.
+    keeps, per trial, what sampling a next state needs and the two intrinsic rewards of every
+    (state, action) it has evaluated: `variance [B, C]`, `novelty [B, C]` and the `sampling`
+    tables [B, C, ...] (an independent model's mean next-feature distributions "mean_probs"
+    [B, C, F, K]; a dependent model's outcome table, "outcome_classes" [B, C, O, F] and
+    "outcome_probs" [B, C, O]), found by a `StateTable` keyed on (state, action). Entries stay
+    valid until the trial's model changes (`invalidate`); a new experience only lowers novelty,
+    which `on_experience` updates in place.
     """
 
     def __init__(self, num_trials: int, num_features: int, capacity: int, device: torch.device) -> None:
@@ -168,7 +172,24 @@ class PredictionCache:
         self.actions = torch.zeros(num_trials, capacity, dtype=torch.int64, device=device)
         self.variance = torch.zeros(num_trials, capacity, device=device)
         self.novelty = torch.zeros(num_trials, capacity, device=device)
-        self.mean_probs = torch.zeros(num_trials, capacity, num_features, 0, device=device)
+        self.sampling: dict[str, Tensor] = {}
+        self.num_classes = 0
+        """the vocabulary size (K) the entries were computed with."""
+
+    def fit_sampling(self, name: str, entries: Tensor) -> Tensor:
+        """The sampling table `name`, made or widened (zero-padded, entries kept) so that entries
+        [M, ...] of its kind fit."""
+        table = self.sampling.get(name)
+        trials, capacity = self.states.shape[:2]
+        if table is None or table.dim() != entries.dim() + 1 or table.dtype != entries.dtype:
+            table = torch.zeros(trials, capacity, *entries.shape[1:], dtype=entries.dtype, device=self.device)
+        elif any(have < need for have, need in zip(table.shape[2:], entries.shape[1:])):
+            grown = torch.zeros(trials, capacity, *map(max, zip(table.shape[2:], entries.shape[1:])),
+                                dtype=table.dtype, device=self.device)
+            grown[(slice(None), slice(None), *map(slice, table.shape[2:]))] = table
+            table = grown
+        self.sampling[name] = table
+        return table
 
     def invalidate(self, trials: Tensor) -> None:
         """Forget every entry of the trials [B] bool whose model changed."""
@@ -213,8 +234,8 @@ class LearnedModelSimulator:
         self.external_reward_range = external_reward_range
         self.cache = None
         if cache_capacity:
-            if not hasattr(model, "vocabulary"):
-                raise ValueError(f"the prediction cache needs a model with a change vocabulary, got {type(model).__name__}")
+            if not model.caches_predictions:
+                raise ValueError(f"the prediction cache needs a model that caches its predictions, got {type(model).__name__}")
             self.cache = PredictionCache(model.num_trials, model.num_features, cache_capacity, feature_low.device)
 
     @property
@@ -246,6 +267,11 @@ class LearnedModelSimulator:
 
     def variance(self, prediction: FactoredPrediction) -> Tensor:
         """D(s, a) of a prediction's queries, [B, S]."""
+        outcomes = prediction.outcomes
+        if outcomes is not None and outcomes.levels is not None:  # a dependent model's chain
+            batch, queries = outcomes.probs.shape[:2]
+            class_mask = prediction.class_mask.repeat_interleave(queries, dim=0)
+            return chain_variance_reward(outcomes.levels, class_mask, scale=self.reward_scale).view(batch, queries)
         if prediction.tree_probs is None:
             raise ValueError("the variance reward needs every tree's distribution; this prediction is mean-only")
         return variance_reward(prediction.tree_probs, prediction.class_mask, scale=self.reward_scale,
@@ -295,26 +321,26 @@ class LearnedModelSimulator:
     def step(self, states: Tensor, actions: Tensor, generator: torch.Generator) -> tuple[Tensor, Tensor]:
         if self.cache is None:
             prediction = self.model.predict(states, actions)
-            mean, values = prediction.mean(), prediction.change_values
             intrinsic = self.intrinsic_rewards(states, actions, prediction)
         else:
-            mean, values, intrinsic = self._cached(states, actions)
-        next_states = _sample_changes(states, mean, values, generator)
+            prediction, intrinsic = self._cached(states, actions)
+        next_states = _sample(prediction, states, generator)
         next_states = torch.maximum(torch.minimum(next_states, self.feature_high), self.feature_low)
         external = torch.zeros_like(intrinsic.variance)
         if self.external_reward is not None and self.weights.external > 0:
             external = self.external_reward(states, actions, next_states)
         return next_states, planning_reward(self.weights, intrinsic.variance, intrinsic.novelty, external)
 
-    def _cached(self, states: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, IntrinsicRewards]:
-        """Mean predictions [B, S, F, K], change values [B, F, K] and rewards from the cache,
-        asking the model only about the pairs it has not seen (padded to the most per trial).
-        A miss that finds its trial's table full is answered all the same, just not kept."""
+    def _cached(self, states: Tensor, actions: Tensor) -> tuple[FactoredPrediction, IntrinsicRewards]:
+        """The prediction (what sampling needs: mean_probs or outcomes) and rewards of states
+        [B, S, F], actions [B, S] from the cache, asking the model only about the pairs it has not
+        seen (padded to the most per trial). A miss that finds its trial's table full is answered
+        all the same, just not kept."""
         cache = self.cache
         values = self.model.vocabulary.change_values()
-        if values.shape[-1] != cache.mean_probs.shape[-1]:  # the vocabulary grew: start afresh
+        if values.shape[-1] != cache.num_classes:  # the vocabulary grew: start afresh
             cache.invalidate(torch.ones_like(cache.table.size, dtype=torch.bool))
-            cache.mean_probs = torch.zeros(*cache.mean_probs.shape[:3], values.shape[-1], device=values.device)
+            cache.num_classes = values.shape[-1]
         keys = state_action_codes(states, actions)
         capacity = cache.table.capacity
         slots = cache.table.lookup(keys)
@@ -329,7 +355,7 @@ class LearnedModelSimulator:
             is_miss = missing.gather(1, order)  # [B, most_missing]
             miss_trial = is_miss.nonzero()[:, 0]  # [M], nondecreasing
             prediction = self.model.predict_pairs(miss_trial, query_states[is_miss], query_actions[is_miss])
-            mean = prediction.mean()[:, 0]  # [M, F, K]
+            computed = _sampling_tables(prediction)  # name -> [M, ...]
             variance = novelty = torch.zeros(miss_trial.shape, device=states.device)
             if self.weights.variance > 0:
                 variance = self.variance(prediction)[:, 0]
@@ -345,29 +371,36 @@ class LearnedModelSimulator:
             new_entries = [
                 (cache.states, query_states[added]),
                 (cache.actions, query_actions[added]),
-                (cache.mean_probs, mean.index_select(0, miss)),
                 (cache.variance, variance.index_select(0, miss)),
                 (cache.novelty, novelty.index_select(0, miss)),
-            ]
+            ] + [(cache.fit_sampling(name, entries), entries.index_select(0, miss)) for name, entries in computed.items()]
             for table, entries in new_entries:
-                _entries(table).index_copy_(0, at, entries)
+                _entries(table).index_copy_(0, at, _padded_to(entries, table.shape[2:]))
             # The misses' new slots (-1 where the table was full) next to the hits' old ones.
             slots = slots.scatter(1, order, torch.where(is_miss, new_slots, slots.gather(1, order)))
         # Flat [B * C] entries: index_select is much faster than indexing by (trial, slot).
         entry = (slots.clamp_min(0) + torch.arange(keys.shape[0], device=keys.device)[:, None] * capacity).view(-1)
-        answer = tuple(
-            _entries(table).index_select(0, entry).view(*slots.shape, *table.shape[2:])
-            for table in (cache.mean_probs, cache.variance, cache.novelty)
-        )
+        names = ["variance", "novelty", *cache.sampling]
+        tables = [cache.variance, cache.novelty, *cache.sampling.values()]
+        answer = {
+            name: _entries(table).index_select(0, entry).view(*slots.shape, *table.shape[2:])
+            for name, table in zip(names, tables)
+        }
         if most_missing:
             unstored = (new_slots < 0) & is_miss  # a full table kept no entry: answer from the misses' results
             if bool(unstored.any()):
                 trial_of, column = unstored.nonzero(as_tuple=True)
                 query, miss = order[trial_of, column], miss_index[trial_of, column]
-                for table, computed in zip(answer, (mean, variance, novelty)):
-                    table[trial_of, query] = computed[miss]
-        mean_probs, variance, novelty = answer
-        return mean_probs, values, IntrinsicRewards(variance, novelty)
+                computed.update(variance=variance, novelty=novelty)
+                for name, table in answer.items():
+                    table[trial_of, query] = _padded_to(computed[name][miss], table.shape[2:])
+        class_mask = self.model.vocabulary.class_mask()
+        if "outcome_probs" in answer:
+            joint = JointOutcomes(answer["outcome_classes"].long(), answer["outcome_probs"])
+            prediction = FactoredPrediction(None, values, class_mask, outcomes=joint)
+        else:
+            prediction = FactoredPrediction(None, values, class_mask, mean_probs=answer["mean_probs"])
+        return prediction, IntrinsicRewards(answer["variance"], answer["novelty"])
 
 
 def _entries(table: Tensor) -> Tensor:
@@ -375,9 +408,32 @@ def _entries(table: Tensor) -> Tensor:
     return table.view(-1, *table.shape[2:])
 
 
-def _sample_changes(states: Tensor, mean: Tensor, change_values: Tensor, generator: torch.Generator) -> Tensor:
-    """Next states [B, S, F]: each feature's change drawn from mean [B, S, F, K]."""
-    return FactoredPrediction(mean.unsqueeze(3), change_values, change_values == change_values).sample(states, generator)
+def _padded_to(entries: Tensor, trailing: tuple[int, ...]) -> Tensor:
+    """entries [M, ...] zero-padded at the end of each trailing dimension to `trailing`."""
+    padding = [pad for have, want in zip(reversed(entries.shape[1:]), reversed(trailing)) for pad in (0, want - have)]
+    return torch.nn.functional.pad(entries, padding) if any(padding) else entries
+
+
+def _sampling_tables(prediction: FactoredPrediction) -> dict[str, Tensor]:
+    """What sampling a next state needs of each query of a one-query-per-row prediction [M, 1]:
+    the mean distributions [M, F, K], or the outcome table (classes [M, O, F] stored in int16
+    where the vocabulary allows, probabilities [M, O])."""
+    if prediction.outcomes is None:
+        return {"mean_probs": prediction.mean()[:, 0]}
+    classes = prediction.outcomes.classes[:, 0]
+    small = prediction.change_values.shape[-1] <= torch.iinfo(torch.int16).max
+    return {"outcome_classes": classes.to(torch.int16) if small else classes,
+            "outcome_probs": prediction.outcomes.probs[:, 0]}
+
+
+def _sample(prediction: FactoredPrediction, states: Tensor, generator: torch.Generator) -> Tensor:
+    """Next states [B, S, F] of a prediction: one of a dependent prediction's outcomes, or each
+    feature's change drawn from the mean [B, S, F, K] (with every class counted as possible,
+    the padding's mass being 0)."""
+    if prediction.outcomes is not None:
+        return prediction.sample(states, generator)
+    values = prediction.change_values
+    return FactoredPrediction(prediction.mean().unsqueeze(3), values, values == values).sample(states, generator)
 
 
 class ExactSimulator:

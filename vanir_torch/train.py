@@ -204,24 +204,29 @@ def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_pr
     2**32 (any other, with config.seed), so a batch plans the same either way."""
     from envs.lightworld import LightWorld
     from envs.optimal import optimal_task_reward
+    from vanir_torch.agents.texplore_vanir import planning_agent
     from vanir_torch.checkpoint import CheckpointError, batch_number, checkpoint_files, load_model
-    from vanir_torch.experiment import BATCH_SEED_STRIDE, run_task
+    from vanir_torch.environment import EnvSpec
+    from vanir_torch.experiment import BATCH_SEED_STRIDE, run_phase
     from vanir_torch.results import mean_interval
 
     try:
         files = checkpoint_files(path)
-        models = [load_model(file, device=config.device)[0] for file in files]
+        models = [load_model(file, device=config.device) for file in files]
     except CheckpointError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     world = LightWorld(config.preset, device=config.device)
+    planner = config.task_planner or config.planner
     rewards = []
-    for file, model in zip(files, models):
+    for file, (model, seen) in zip(files, models):
         batch = batch_number(file) or 0
         generator = torch.Generator(device=config.device).manual_seed(config.seed + batch * BATCH_SEED_STRIDE)
         states = world.initial_states(model.num_trials, generator)
         label = "task" if len(files) == 1 else f"task {file.name}"
-        rewards.append(run_task(model, config, world, states, generator, label, show_progress))
+        agent = planning_agent(model, EnvSpec.of(world), planner, config.device, seen)
+        performer = agent.task_agent(world.task_reward, config.task_keep_learning, planner)
+        rewards.append(run_phase(performer, world, states, config.task_steps, generator, label, show_progress))
     rewards = torch.cat(rewards, dim=1)  # [T, trials of all batches]
     result = {
         "model": str(path),

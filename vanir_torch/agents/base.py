@@ -14,6 +14,7 @@ from vanir_torch.environment import EnvSpec
 from vanir_torch.model.base import TransitionModel
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
 from vanir_torch.model.soft import SoftForest, SoftForestConfig
+from vanir_torch.planner import PlannerConfig
 from vanir_torch.simulator import ExternalReward
 
 FOREST_TYPES = ("hard", "soft")
@@ -47,6 +48,9 @@ class Agent(ABC):
 
     model: TransitionModel | None
     """The learned transition model the evaluation measures (None for agents without one)."""
+    spec: EnvSpec
+    """The environment's features and actions."""
+    device: torch.device
 
     @abstractmethod
     def act(self, states: Tensor, generator: torch.Generator) -> Tensor:
@@ -57,9 +61,22 @@ class Agent(ABC):
         """Learn from one transition per trial (states [B, F], actions [B], next_states [B, F],
         rewards [B] the environment's external reward)."""
 
-    def set_task(self, external_reward: ExternalReward | None, intrinsic: bool, learn: bool) -> None:
+    def set_task(self, external_reward: ExternalReward | None, intrinsic: bool, learn: bool,
+                 planner: PlannerConfig | None = None) -> None:
         """Switch phase: plan for `external_reward` (None: none), with or without the intrinsic
-        rewards, and keep learning the model or freeze it. Agents that do not plan ignore it."""
+        rewards, with `planner`'s budget (None: the agent's own), and keep learning the model or
+        freeze it. Agents that do not plan ignore all but `learn`."""
+
+    def task_agent(self, external_reward: ExternalReward, learn: bool, planner: PlannerConfig) -> Agent:
+        """The agent that performs a task with what this one learned (paper section 4: every
+        agent is tested "using their learned transition models"): UCT with `planner`'s budget on
+        this agent's model for `external_reward` alone, the model learning on if `learn`. By
+        default a planning agent on this agent's model (TEXPLORE-VANIR switches itself)."""
+        from vanir_torch.agents.texplore_vanir import planning_agent
+
+        if self.model is None:
+            raise ValueError(f"{type(self).__name__} has no model to plan a task on")
+        return planning_agent(self.model, self.spec, planner, self.device).task_agent(external_reward, learn, planner)
 
     def step_log(self) -> dict[str, Tensor]:
         """Per-trial values [B] of the last decision worth logging (e.g. the intrinsic rewards)."""

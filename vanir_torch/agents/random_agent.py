@@ -68,7 +68,7 @@ class RandomAgent(Agent):
             )
         self.learning = True
 
-    def set_task(self, external_reward, intrinsic: bool, learn: bool) -> None:
+    def set_task(self, external_reward, intrinsic: bool, learn: bool, planner=None) -> None:
         """Random agents ignore rewards; `learn=False` freezes the model."""
         self.learning = learn
 

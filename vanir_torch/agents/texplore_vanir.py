@@ -10,6 +10,7 @@ from torch import Tensor
 
 from vanir_torch.agents.base import Agent, ForestType, check_forest_type, make_forest_model
 from vanir_torch.environment import EnvSpec
+from vanir_torch.model.base import TransitionModel
 from vanir_torch.model.factored import FactoredModelConfig
 from vanir_torch.model.soft import SoftForestConfig
 from vanir_torch.planner import PlannerConfig, UCTPlanner
@@ -52,7 +53,11 @@ class TexploreVanirConfig:
 
 
 class TexploreVanirAgent(Agent):
-    """B TEXPLORE-VANIR agents: one forest model, seen set and UCT value table per trial."""
+    """B TEXPLORE-VANIR agents: one forest model, seen set and UCT value table per trial.
+
+    Given a `model` (and its `seen` set: None keeps none, for an agent without the novelty
+    reward), the agent plans on it instead of making its own: how any learned model is planned on
+    for a task (`planning_agent`)."""
 
     def __init__(
         self,
@@ -61,20 +66,28 @@ class TexploreVanirAgent(Agent):
         num_trials: int,
         seed: int,
         device: torch.device | str = "cpu",
+        model: TransitionModel | None = None,
+        seen: SeenStateActions | None = None,
     ) -> None:
         self.config, self.spec, self.num_trials = config, spec, num_trials
         self.device = torch.device(device)
-        self.model = make_forest_model(config.model, spec, num_trials, seed, self.device, config.forest,
-                                       config.soft_forest)
-        self.seen = SeenStateActions(num_trials, spec.num_features, config.model.max_experiences, self.device,
-                                     num_actions=spec.num_actions)
+        if model is None:
+            model = make_forest_model(config.model, spec, num_trials, seed, self.device, config.forest,
+                                      config.soft_forest)
+            seen = SeenStateActions(num_trials, spec.num_features, config.model.max_experiences, self.device,
+                                    num_actions=spec.num_actions)
+        self.model, self.seen = model, seen
         self.learning = True
         self._last_log: dict[str, Tensor] = {}
         self.set_task(external_reward=None, intrinsic=True, learn=True)
 
-    def set_task(self, external_reward: ExternalReward | None, intrinsic: bool, learn: bool) -> None:
-        """Plan for v * D + n * delta (if intrinsic) + external; a new reward starts a new value table."""
+    def set_task(self, external_reward: ExternalReward | None, intrinsic: bool, learn: bool,
+                 planner: PlannerConfig | None = None) -> None:
+        """Plan for v * D + n * delta (if intrinsic) + external with `planner`'s budget (default
+        config.planner); a new reward starts a new value table."""
         config = self.config
+        self.intrinsic = intrinsic
+        self.planner_config = planner if planner is not None else config.planner
         weights = RewardWeights(
             variance=config.variance_weight if intrinsic else 0.0,
             novelty=config.novelty_weight if intrinsic else 0.0,
@@ -85,20 +98,27 @@ class TexploreVanirAgent(Agent):
             self.spec.feature_high.to(self.device), config.reward_scale, external_reward,
             cache_capacity=self._cache_capacity(),
         )
-        self.planner = UCTPlanner(config.planner, self.num_trials, self.spec.num_actions, self.device)
+        self.planner = UCTPlanner(self.planner_config, self.num_trials, self.spec.num_actions, self.device)
         self.learning = learn
 
+    def task_agent(self, external_reward: ExternalReward, learn: bool, planner: PlannerConfig) -> Agent:
+        """This agent, planning for the task reward alone."""
+        self.set_task(external_reward, intrinsic=False, learn=learn, planner=planner)
+        return self
+
     def _cache_capacity(self) -> int:
-        """`prediction_cache`, raised so that one decision's queries fit in the half a table fills."""
-        if self.config.prediction_cache == 0:
+        """`prediction_cache`, raised so that one decision's queries fit in the half a table fills
+        (0 for a model that does not cache its predictions)."""
+        if self.config.prediction_cache == 0 or not self.model.caches_predictions:
             return 0
-        decision_slots = 2 * self.config.planner.queries_per_plan
+        decision_slots = 2 * self.planner_config.queries_per_plan
         return max(self.config.prediction_cache, 1 << (decision_slots - 1).bit_length())
 
     def plan(self, states: Tensor, generator: torch.Generator) -> None:
         """Spend one planning budget from states [B, F] on the current model."""
         if self.simulator.cache is not None:
-            self.simulator.cache.make_room(self.config.planner.queries_per_plan)
+            self.simulator.cache.make_room(self.planner_config.queries_per_plan)
+        self.planner.make_room()
         self.planner.plan(self.simulator, states, generator)
 
     def act(self, states: Tensor, generator: torch.Generator) -> Tensor:
@@ -112,16 +132,26 @@ class TexploreVanirAgent(Agent):
         if not self.learning:
             return
         self.model.add(states, actions, next_states)
-        new_pair = self.seen.add(states, actions)
+        new_pair = self.seen.add(states, actions) if self.seen is not None else torch.zeros_like(actions, dtype=torch.bool)
         changed = self.model.fit()
         self.simulator.on_model_change(changed)
         self.simulator.on_experience(states, actions, new_pair)  # the caches that are still valid
         # The novelty reward changes with every new state-action even when no tree does.
         reward_changed = changed | (new_pair & (self.simulator.weights.novelty > 0))
-        if self.config.replan_on_change:
+        # Stale intrinsic values hold an agent in explored places (replan_on_change); a task's
+        # fixed reward keeps its values, the counts capped so that UCB looks again (the authors').
+        if self.config.replan_on_change and self.intrinsic:
             self.planner.reset(reward_changed)
         else:
             self.planner.on_model_change(reward_changed)
 
     def step_log(self) -> dict[str, Tensor]:
         return self._last_log
+
+
+def planning_agent(model: TransitionModel, spec: EnvSpec, planner: PlannerConfig, device: torch.device | str = "cpu",
+                   seen: SeenStateActions | None = None) -> TexploreVanirAgent:
+    """An agent that plans on a learned `model` with UCT and no intrinsic reward (set its task
+    with `task_agent`): how a model of any agent is used for a task (paper section 4)."""
+    config = TexploreVanirConfig(variance_weight=0.0, novelty_weight=0.0, planner=planner)
+    return TexploreVanirAgent(config, spec, model.num_trials, seed=0, device=device, model=model, seen=seen)

@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from vanir_torch.model.chain import JointOutcomes, outcome_changes, outcome_marginals, sample_outcomes
+
 VALUE_DECIMALS = 6
 
 
@@ -47,6 +49,7 @@ class Forest(ABC):
         class_mask: Tensor,
         seeds: Tensor,
         refit: Tensor | None = None,
+        input_mask: Tensor | None = None,
     ) -> None:
         """Fit every tree of the selected groups on its own subset of the experiences.
 
@@ -54,12 +57,32 @@ class Forest(ABC):
         tree_mask [G, m, N] bool (experience n is in tree t's sample), class_mask [G, K] bool
         (classes that exist; targets only use these), seeds [G] int64 (each group's own random
         stream, so a group's trees do not depend on which other groups are fitted with it),
-        refit [G] bool or None (None: all groups; otherwise the other groups keep their trees).
+        refit [G] bool or None (None: all groups; otherwise the other groups keep their trees),
+        input_mask [G, D] bool or None: the inputs each group's trees may use (None: all); a
+        prediction then ignores the others' values.
         """
 
     @abstractmethod
     def predict(self, inputs: Tensor) -> Tensor:
         """inputs [G, Q, D] -> class distributions [G, m, Q, K] of every tree (rows sum to 1)."""
+
+    def predict_in_groups(self, inputs: Tensor, groups: Tensor) -> Tensor:
+        """Each query asked of one group: inputs [Q, D], groups [Q] int64 -> every tree's class
+        distribution [Q, m, K]. By default each group's queries are padded to the most any group
+        has and sent to `predict`."""
+        num_groups = self.num_groups
+        per_group = torch.bincount(groups, minlength=num_groups)
+        order = torch.argsort(groups, stable=True)
+        rank = torch.empty_like(order)
+        rank[order] = torch.arange(groups.numel(), device=groups.device) - (torch.cumsum(per_group, 0) - per_group)[groups[order]]
+        padded = inputs.new_zeros(num_groups, int(per_group.max()) if groups.numel() else 0, inputs.shape[1])
+        padded[groups, rank] = inputs
+        return self.predict(padded).permute(0, 2, 1, 3)[groups, rank]
+
+    @property
+    @abstractmethod
+    def num_groups(self) -> int:
+        """G, the number of forests fitted (0 before the first fit)."""
 
     def predict_mean(self, inputs: Tensor) -> Tensor:
         """inputs [G, Q, D] -> each forest's mean distribution [G, Q, K] (a forest may compute it
@@ -79,6 +102,10 @@ class FactoredPrediction:
     tree_probs must not change afterwards).
     row_keys [B, S, F] int64 or None: equal keys mark equal (tree_probs, class_mask) rows (a
     forest's leaf ids), so that per-row work is done once per distinct row.
+    outcomes (a dependent model's prediction, `chain.JointOutcomes` [B, S, O, F]): the joint
+    distribution over next states, which is then not the product of the features' marginals;
+    tree_probs is None (each feature's trees are conditioned on the features before it: the
+    chain's levels hold them), and mean() gives the marginals.
     """
 
     tree_probs: Tensor | None
@@ -86,19 +113,29 @@ class FactoredPrediction:
     class_mask: Tensor
     mean_probs: Tensor | None = None
     row_keys: Tensor | None = None
+    outcomes: JointOutcomes | None = None
 
     def __post_init__(self) -> None:
-        if self.tree_probs is None and self.mean_probs is None:
-            raise ValueError("a FactoredPrediction needs tree_probs or mean_probs")
+        if self.tree_probs is None and self.mean_probs is None and self.outcomes is None:
+            raise ValueError("a FactoredPrediction needs tree_probs, mean_probs or outcomes")
 
     def mean(self) -> Tensor:
-        """The forest prediction: the average of the trees' distributions, [B, S, F, K]."""
+        """The forest prediction of each feature: the average of the trees' distributions (or a
+        dependent prediction's marginals), [B, S, F, K]."""
         if self.mean_probs is None:  # once: scorers ask for it per metric
-            self.mean_probs = self.tree_probs.mean(dim=3)
+            if self.outcomes is not None:
+                self.mean_probs = outcome_marginals(self.outcomes, self.change_values.shape[-1])
+            else:
+                self.mean_probs = self.tree_probs.mean(dim=3)
         return self.mean_probs
 
     def sample(self, states: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        """Sample next states [B, S, F] from the product of the per-feature mean predictions."""
+        """Sample next states [B, S, F]: from the product of the per-feature mean predictions, or
+        one of a dependent prediction's outcomes."""
+        if self.outcomes is not None:
+            classes = sample_outcomes(self.outcomes, generator)  # [B, S, F]
+            change = self.change_values.unsqueeze(1).expand(*classes.shape, -1).gather(3, classes.unsqueeze(3))
+            return round_to_grid(states + change.squeeze(3))
         probs = self.mean()
         # Inverse-CDF sampling: one uniform per feature, the first class whose cumulative mass
         # passes it (cheaper than multinomial on many small rows). The last existing class takes
@@ -120,8 +157,13 @@ class FactoredPrediction:
         return (self.mean() * matches).sum(dim=3)
 
     def probability(self, states: Tensor, next_states: Tensor) -> Tensor:
-        """P(s' | s, a) as the product over features of the mean predictions, [B, S]."""
-        return self.feature_probability(states, next_states).prod(dim=2)
+        """P(s' | s, a), [B, S]: the product over features of the mean predictions, or a dependent
+        prediction's probability of the outcome."""
+        if self.outcomes is None:
+            return self.feature_probability(states, next_states).prod(dim=2)
+        change = round_to_grid(next_states - states)  # [B, S, F]
+        matches = (outcome_changes(self.outcomes, self.change_values.unsqueeze(1)) == change.unsqueeze(2)).all(dim=3)
+        return (self.outcomes.probs * matches).sum(dim=2)
 
 
 @dataclass
@@ -141,6 +183,9 @@ class TransitionModel(ABC):
     num_trials: int
     num_features: int
     num_actions: int
+    caches_predictions: bool = False
+    """whether a planner may cache its answers per (state, action) between fits: the model has a
+    change `vocabulary` (values and class masks that only grow) and a ragged `predict_pairs`."""
 
     @abstractmethod
     def add(self, states: Tensor, actions: Tensor, next_states: Tensor) -> None:

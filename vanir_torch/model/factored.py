@@ -22,6 +22,15 @@ Refit policies (`fit()` after each `add`):
   added an experience: one full fit per step.
 A regrown tree is grown from all of its current samples; trees whose samples did not change
 would come out identical, tree growth being deterministic given the seed and data.
+
+Independent or dependent features (`dependent`). The paper's model assumes "that each of the
+state variables transitions independently" (section 3.1): every forest sees (s, a) and a next
+state is sampled feature by feature from the product of the forests' predictions. A dependent
+model (the authors' FactoredModel `dep` option) chains the features in `feature_order`: feature
+order[p]'s forest also sees the changes of order[0], ..., order[p-1] (the true ones when it is
+fitted), and a prediction is the joint distribution by the chain rule (`chain.enumerate_chain`).
+Its inputs are then (state, one-hot action, the F changes in chain order); a group's trees may
+split only on the changes before its own feature.
 """
 
 from __future__ import annotations
@@ -32,6 +41,7 @@ import torch
 from torch import Tensor
 
 from vanir_torch.model.base import FactoredPrediction, Forest, QueryMemo, TransitionModel, round_to_grid
+from vanir_torch.model.chain import JointOutcomes, enumerate_chain
 from vanir_torch.model.hard import HardForest, HardForestConfig
 from vanir_torch.model.random_streams import hash_keys, uniform
 
@@ -59,6 +69,13 @@ class FactoredModelConfig:
     """Experiences stored per trial (preallocated); adding more raises ValueError."""
     initial_classes: int = 8
     """Initial capacity of each feature's change vocabulary (grows by reallocation when needed)."""
+    dependent: bool = False
+    """chain the features: each forest also sees the changes of the features before it in
+    `feature_order`, and predictions are joint (the authors' `dep`); False: independent (paper)."""
+    feature_order: tuple[int, ...] = ()
+    """the chain's order as feature indices (a permutation; empty: the state order, as the authors')."""
+    max_outcomes: int = 16
+    """a dependent prediction keeps each query's most likely next states, at most this many."""
     forest: HardForestConfig = field(default_factory=HardForestConfig)
     """The hard forest's hyperparameters (used when no forest object is given)."""
 
@@ -75,6 +92,10 @@ class FactoredModelConfig:
             raise ValueError(f"max_experiences must be >= 1, got {self.max_experiences}")
         if self.initial_classes < 1:
             raise ValueError(f"initial_classes must be >= 1, got {self.initial_classes}")
+        if self.max_outcomes < 1:
+            raise ValueError(f"max_outcomes must be >= 1, got {self.max_outcomes}")
+        if sorted(self.feature_order) != list(range(len(self.feature_order))):
+            raise ValueError(f"feature_order must be a permutation of 0..F-1 (or empty), got {list(self.feature_order)}")
 
     @classmethod
     def texplore_code(cls, **overrides) -> "FactoredModelConfig":
@@ -156,6 +177,8 @@ def check_transition_args(
 class FactoredForestModel(TransitionModel):
     """Per-trial, per-feature random forests over relative changes, for B trials at once."""
 
+    caches_predictions = True
+
     def __init__(
         self,
         config: FactoredModelConfig | None,
@@ -198,9 +221,22 @@ class FactoredForestModel(TransitionModel):
         self.forest_seeds = hash_keys(self.seeds.unsqueeze(1), features, _FOREST_STREAM).reshape(-1)  # [G]
         self._group_trial = torch.arange(num_trials, device=self.device).repeat_interleave(num_features)  # [G]
         self._action_ids = torch.arange(num_actions, device=self.device)
+        order = list(self.config.feature_order or range(num_features))
+        if sorted(order) != list(range(num_features)):
+            raise ValueError(f"feature_order must be a permutation of 0..{num_features - 1}, got {order}")
+        self.feature_order = order
+        """the chain's order of the features (a dependent model's): the config's, or the state order."""
 
         capacity = self.config.max_experiences
         num_inputs = num_features + num_actions
+        self._input_mask = None  # [G, D] bool: the inputs each forest may split on (None: all)
+        if self.config.dependent:
+            # Group (trial, feature i) may read the changes of the features before i in the chain.
+            position = torch.empty(num_features, dtype=torch.int64)
+            position[torch.tensor(order)] = torch.arange(num_features)
+            visible = torch.arange(num_inputs + num_features) < num_inputs + position[:, None]  # [F, D]
+            self._input_mask = visible.repeat(num_trials, 1).to(self.device)
+            num_inputs += num_features
         self._inputs = torch.zeros(num_trials, capacity, num_inputs, device=self.device)
         self._targets = torch.zeros(num_trials, num_features, capacity, dtype=torch.int64, device=self.device)
         self._tree_mask = torch.zeros(
@@ -215,7 +251,8 @@ class FactoredForestModel(TransitionModel):
 
     # -------------------------------------------------------------- experience
     def inputs(self) -> Tensor:
-        """The seen state-action inputs [B, N, D] (state features, then the one-hot action)."""
+        """The seen state-action inputs [B, N, D] (state features, then the one-hot action; a
+        dependent model's then the changes in chain order)."""
         return self._inputs[:, : self.num_experiences]
 
     def encode_inputs(self, states: Tensor, actions: Tensor) -> Tensor:
@@ -235,8 +272,11 @@ class FactoredForestModel(TransitionModel):
         index = self.num_experiences
         if index >= self.config.max_experiences:
             raise ValueError(f"model is full: max_experiences={self.config.max_experiences} reached")
-        class_ids = self.vocabulary.encode(round_to_grid(next_states.float() - states.float()))  # [B, F]
+        changes = round_to_grid(next_states.float() - states.float())
+        class_ids = self.vocabulary.encode(changes)  # [B, F]
         new_input = self.encode_inputs(states.float(), actions)  # [B, D]
+        if self.config.dependent:  # each forest's trees see the true changes before their feature's
+            new_input = torch.cat([new_input, changes[:, self.feature_order]], dim=1)
         bag = self._draw_bag(index)  # [B, F, m]
         if self.config.refit_policy == "always" or not self._fitted:
             self._stale |= bag
@@ -295,11 +335,12 @@ class FactoredForestModel(TransitionModel):
                     regrow = regrow | empty
             # Experiences are only ever appended, so a regrown tree reuses its unchanged subtrees.
             self.forest.fit(
-                self.inputs(), *problem, refit=refit, rows=self._group_trial, regrow=regrow, appended=refit is not None
+                self.inputs(), *problem, refit=refit, rows=self._group_trial, regrow=regrow, appended=refit is not None,
+                input_mask=self._input_mask,
             )
         else:  # the forest's refit unit is the forest: all m trees of a stale forest are retrained
             inputs = self.inputs().unsqueeze(1).expand(-1, self.num_features, -1, -1).reshape(groups, count, -1)
-            self.forest.fit(inputs, *problem, refit=refit)
+            self.forest.fit(inputs, *problem, refit=refit, input_mask=self._input_mask)
         self._fitted = True
         self._stale.zero_()
         return changed
@@ -310,7 +351,11 @@ class FactoredForestModel(TransitionModel):
 
         Before the first fit every tree predicts class 0 ("no change") with probability 1.
         Between an `add` and the next `fit` the trees are those of the last fit.
+        A dependent model answers with the joint outcomes and the chain's levels instead
+        (tree_probs None; see `FactoredPrediction`).
         """
+        if self.config.dependent:
+            return self._joint_prediction(states, actions, keep_levels=True)
         tree_probs = self._padded(self._forest_predict(self._query_inputs(states, actions)))
         return FactoredPrediction(tree_probs, self.vocabulary.change_values(), self.vocabulary.class_mask())
 
@@ -318,7 +363,10 @@ class FactoredForestModel(TransitionModel):
         """`predict` with the forest mean only (mean_probs [B, S, F, K], tree_probs None), which a
         hard forest computes without every tree's distribution (m times less memory): for the
         accuracy metric and sampling, not for the variance reward. With a memo, a hard forest walks
-        only the trees regrown since the memo last saw these queries (`HardForest.predict_mean`)."""
+        only the trees regrown since the memo last saw these queries (`HardForest.predict_mean`).
+        A dependent model answers with the joint outcomes (and ignores the memo)."""
+        if self.config.dependent:
+            return self._joint_prediction(states, actions, keep_levels=False)
         mean = self._padded(self._forest_predict(self._query_inputs(states, actions), mean_only=True, memo=memo))
         return FactoredPrediction(None, self.vocabulary.change_values(), self.vocabulary.class_mask(), mean_probs=mean)
 
@@ -360,6 +408,10 @@ class FactoredForestModel(TransitionModel):
             if low < 0 or high >= self.num_trials:
                 raise ValueError(f"trials must be in [0, {self.num_trials}), got {low}..{high}")
         inputs = self.encode_inputs(states.to(self.device).float(), actions.to(self.device))
+        if self.config.dependent:
+            outcomes = self._outcomes(inputs, trials, keep_levels=True)
+            return FactoredPrediction(None, self.vocabulary.change_values()[trials], self.vocabulary.class_mask()[trials],
+                                      outcomes=outcomes.reshape(trials.numel(), 1))
         row_keys = None
         if not self._fitted:
             tree_probs = torch.ones(trials.numel(), self.num_features, self.config.num_trees, 1, device=self.device)
@@ -377,6 +429,34 @@ class FactoredForestModel(TransitionModel):
             tree_probs[:, None], self.vocabulary.change_values()[trials], self.vocabulary.class_mask()[trials],
             row_keys=None if row_keys is None else row_keys[:, None],
         )
+
+    def _joint_prediction(self, states: Tensor, actions: Tensor, keep_levels: bool) -> FactoredPrediction:
+        """A dependent model's prediction for states [B, S, F], actions [B, S]: the joint outcomes."""
+        check_transition_args(self, states, actions)
+        if states.dim() != 3:
+            raise ValueError(f"predict takes states [B, S, F], got {tuple(states.shape)}")
+        batch, queries = actions.shape
+        inputs = self.encode_inputs(states.to(self.device).float(), actions.to(self.device)).reshape(batch * queries, -1)
+        trials = torch.arange(batch, device=self.device).repeat_interleave(queries)
+        outcomes = self._outcomes(inputs, trials, keep_levels).reshape(batch, queries)
+        return FactoredPrediction(None, self.vocabulary.change_values(), self.vocabulary.class_mask(), outcomes=outcomes)
+
+    def _outcomes(self, inputs: Tensor, trials: Tensor, keep_levels: bool) -> JointOutcomes:
+        """The joint outcome table of Q queries by the chain rule: inputs [Q, F + A] (state,
+        one-hot action), trials [Q]. Before the first fit: one outcome, no change."""
+        change_values = self.vocabulary.change_values().index_select(0, trials)  # [Q, F, K]
+        class_mask = self.vocabulary.class_mask().index_select(0, trials)
+        num_trees, order = self.config.num_trees, self.feature_order
+
+        def conditional(position: int, rows: Tensor, query: Tensor) -> Tensor:
+            # A row's changes past the prefix are 0, and this feature's trees never read them.
+            if not self._fitted:
+                return torch.ones(query.numel(), num_trees, 1, device=self.device)
+            groups = trials.index_select(0, query) * self.num_features + order[position]
+            return self.forest.predict_in_groups(rows, groups)
+
+        return enumerate_chain(conditional, order, inputs, change_values, class_mask, self.config.max_outcomes,
+                               keep_levels)
 
     def _forest_predict(self, inputs: Tensor, mean_only: bool = False, memo: QueryMemo | None = None) -> Tensor:
         """inputs [B, S, D] -> tree_probs [B, S, F, m, K_fit] (K_fit: classes at the last fit), or

@@ -607,6 +607,7 @@ class HardForest(Forest):
         self.device = torch.device(device)
         self.trees: HardTrees | None = None
         self._flat: FlatForest | None = None  # the prediction table of `trees`, built on first use
+        self._node_records: Tensor | None = None  # `predict_in_groups`' node table, built on first use
         # [G, m] int64: N of the fit that last grew each tree (None: unknown, e.g. after a load).
         self._grown_samples: Tensor | None = None
         self._binning: Binning | None = None  # the last fit's binned inputs, for appended refits
@@ -614,6 +615,10 @@ class HardForest(Forest):
         # that a QueryMemo's leaves of a tree are valid while its number is the same.
         self._tree_version: Tensor | None = None
         self._histogram_memory = _ReusedMemory()  # every level's histogram, in turn
+
+    @property
+    def num_groups(self) -> int:
+        return 0 if self.trees is None else self.trees.split_input.shape[0]
 
     # ------------------------------------------------------------------ fitting
     def fit(
@@ -627,8 +632,10 @@ class HardForest(Forest):
         rows: Tensor | None = None,
         regrow: Tensor | None = None,
         appended: bool = False,
+        input_mask: Tensor | None = None,
     ) -> None:
-        """Grow every tree of the selected groups (see `Forest.fit` for the shapes).
+        """Grow every tree of the selected groups (see `Forest.fit` for the shapes, and for
+        input_mask [G, D] bool, the inputs each group's trees may split on).
 
         rows [G] int64 (optional): group g's experiences are inputs[rows[g]], so inputs is
         [R, N, D] for any R (a trial's features share one copy). Only the selected groups' data
@@ -646,6 +653,7 @@ class HardForest(Forest):
         classes when the group has none.
         """
         groups, num_classes = self._check_fit_shapes(inputs, targets, tree_mask, class_mask, seeds, refit, rows)
+        self._node_records = None
         if rows is None and groups > 1 and inputs.stride(0) == 0:  # an expanded view: one shared copy
             inputs, rows = inputs[:1], torch.zeros(groups, dtype=torch.int64, device=inputs.device)
         if rows is None:
@@ -653,12 +661,17 @@ class HardForest(Forest):
         selected = None if refit is None else refit.nonzero().squeeze(1)
         if regrow is not None and (refit is None or regrow.shape != (groups, self.num_trees) or regrow.dtype != torch.bool):
             raise ValueError(f"regrow must be bool [G, m] = ({groups}, {self.num_trees}) and come with refit")
+        if input_mask is not None and (input_mask.shape != (groups, inputs.shape[2]) or input_mask.dtype != torch.bool):
+            raise ValueError(f"input_mask must be bool [G, D] = ({groups}, {inputs.shape[2]}), got "
+                             f"{input_mask.dtype} {tuple(input_mask.shape)}")
         if selected is not None:
             regrow = torch.ones(groups, self.num_trees, dtype=torch.bool) if regrow is None else regrow
             rows, targets, tree_mask, class_mask, seeds, regrow = (
                 table.index_select(0, selected.to(table.device))
                 for table in (rows, targets, tree_mask, class_mask, seeds, regrow)
             )
+            if input_mask is not None:
+                input_mask = input_mask.index_select(0, selected.to(input_mask.device))
         used = _in_some_tree(tree_mask)  # [g, N]: the experiences in some tree
         self._check_fit_values(targets, used, class_mask)
         prior = self._prior_distribution(targets, used, class_mask)
@@ -666,7 +679,8 @@ class HardForest(Forest):
         if selected is None:
             self._flat = None
             self._new_versions(groups * self.num_trees)  # first: a memo never trusts trees grown after
-            self.trees = self._grow(*self._binned(inputs, rows, appended), targets, tree_mask, prior, seeds)
+            self.trees = self._grow(*self._binned(inputs, rows, appended), targets, tree_mask, prior, seeds,
+                                    input_mask=input_mask)
             self._grown_samples = torch.full((groups, self.num_trees), samples, dtype=torch.int64, device=self.device)
             return
         assert self.trees is not None  # _check_fit_shapes guarantees it
@@ -680,7 +694,7 @@ class HardForest(Forest):
                     self.trees.index_select(selected_here), self._grown_samples.index_select(0, selected_here)
                 )
             binning, group_row = self._binned(inputs, rows, appended)
-            grown = self._grow(binning, group_row, targets, tree_mask, prior, seeds, regrow, previous)
+            grown = self._grow(binning, group_row, targets, tree_mask, prior, seeds, regrow, previous, input_mask)
             if grown.num_nodes > num_nodes:  # with room to spare: a new layout rebuilds the prediction table
                 num_nodes = grown.num_nodes + grown.num_nodes // 4
         kept = self.trees.padded(num_nodes, num_classes)
@@ -768,6 +782,7 @@ class HardForest(Forest):
         self, binning: Binning, group_row: Tensor, targets: Tensor, tree_mask: Tensor, prior: Tensor, seeds: Tensor,
         regrow: Tensor | None = None,
         previous: tuple[HardTrees, Tensor] | None = None,
+        input_mask: Tensor | None = None,
     ) -> HardTrees:
         """Grow all m trees of the g given groups. binning: the binned inputs [r, N, D], group_row
         [g] (group i's experiences are input row group_row[i]), targets [g, N], tree_mask [g, m, N],
@@ -777,7 +792,8 @@ class HardForest(Forest):
         [g, m], the N of the fit that grew each; experiences before it are unchanged. A node whose samples are
         those it had then (no sample at or after grown_samples) is clean: its split and distribution are
         copied from the old tree and its samples are not routed further; only dirty nodes are histogrammed. A
-        dirty node that picks its old split keeps its old children (dirty if a new sample reaches them)."""
+        dirty node that picks its old split keeps its old children (dirty if a new sample reaches them).
+        input_mask [g, D] bool (optional): the inputs each group's trees may split on."""
         config = self.config
         device = self.device
         group_row = group_row.to(device)
@@ -785,6 +801,7 @@ class HardForest(Forest):
         tree_mask = tree_mask.to(device)
         prior = prior.to(device)
         seeds = seeds.to(device)
+        input_mask = None if input_mask is None else input_mask.to(device)
         groups, samples = targets.shape
         trees_per_group = self.num_trees
         num_classes = prior.shape[1]
@@ -869,6 +886,7 @@ class HardForest(Forest):
                 best_score, best_input, best_bin, best_equality = self._best_splits(
                     candidates, pair_slot, pair_row, pair_target, pair_weight, total_weight, cells, class_counts,
                     tree_key.index_select(0, node_tree), node_path, xlogx,
+                    None if input_mask is None else input_mask.index_select(0, node_tree // trees_per_group),
                 )
                 does_split = best_score > config.min_gain + _GAIN_TOLERANCE
                 split_input[candidates] = torch.where(does_split, best_input, -1)
@@ -979,10 +997,12 @@ class HardForest(Forest):
         node_tree_key: Tensor,
         node_path: Tensor,
         xlogx: Tensor,
+        node_inputs: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """The best test of each candidate node (the level's impure nodes), [C] each:
         score (-inf when no test is possible), input, bin, is_equality. class_counts [nodes, K]
-        (integers, the pair arrays' type); xlogx: the table of c log c for the counts 0..N."""
+        (integers, the pair arrays' type); xlogx: the table of c log c for the counts 0..N;
+        node_inputs [nodes, D] bool (optional): the inputs each node may test."""
         num_cells = cells.input.numel()
         num_tests = 2 if self.config.candidate_tests == "threshold_and_equality" else 1
 
@@ -1024,6 +1044,9 @@ class HardForest(Forest):
             score, entry_node, entry_cell = self._entry_scores(
                 counts, node_counts[start : start + chunk].T.contiguous(), entry_node, entry_cell, cells, xlogx
             )
+            if node_inputs is not None:  # a test of an input the node's group may not use scores nothing
+                usable = node_inputs[nodes.index_select(0, entry_node), cells.input.index_select(0, entry_cell)]
+                score = score.masked_fill(~usable[:, None], -math.inf)
             if self.config.split_dropout > 0:
                 dropped = self._dropped(
                     node_tree_key[nodes], node_path[nodes], entry_node, entry_cell, cells, num_tests
@@ -1248,6 +1271,63 @@ class HardForest(Forest):
         leaf = self._pair_leaves(inputs, query_rows, rows)
         return self._leaf_distributions(leaf), self._leaf_keys(leaf, query_rows.to(self.device))
 
+    def predict_in_groups(self, inputs: Tensor, groups: Tensor) -> Tensor:
+        """Each query asked of one group's trees: inputs [Q, D], groups [Q] int64 -> leaf
+        distributions [Q, m, K]. The m walkers of a query compare its inputs at every node they
+        pass (no table of test outcomes: a query meets only its group's few tests), for as many
+        steps as the deepest of the asked groups' trees."""
+        if self.trees is None:
+            raise ValueError("predict_in_groups called before fit")
+        trees = self.trees
+        num_groups, trees_per_group, num_nodes = trees.split_input.shape
+        if inputs.dim() != 2 or groups.shape != inputs.shape[:1]:
+            raise ValueError(f"inputs must be [Q, D] with groups [Q], got {tuple(inputs.shape)}, {tuple(groups.shape)}")
+        inputs, groups = inputs.to(self.device).float().contiguous(), groups.to(self.device)
+        records, has_equality = self._walk_records()
+        # Walker (query, tree t of its group) starts at the root, slot (g * m + t) * M.
+        first_slot = (groups * (trees_per_group * num_nodes)).to(records.dtype)
+        slot = (first_slot[:, None] + torch.arange(0, trees_per_group * num_nodes, num_nodes, device=self.device,
+                                                   dtype=records.dtype)).view(-1)
+        checks = torch.stack([groups.amin(), groups.amax(), trees.tree_depth.index_select(0, groups).amax()]) \
+            if groups.numel() else torch.zeros(3, dtype=torch.int64)
+        lowest, highest, depth = checks.tolist()  # one host sync: the groups' range and the steps to walk
+        if lowest < 0 or highest >= num_groups:
+            raise ValueError(f"groups must be in [0, {num_groups})")
+        for _ in range(depth):  # a leaf's children are itself, so walkers that arrived stay
+            record = records.index_select(0, slot)  # [W, 4]: test input (+ D for x == v), value bits, left, right
+            test_input = record[:, 0].view(-1, trees_per_group)
+            limit = record[:, 1].view(torch.float32)
+            if has_equality:  # an equality test's input is stored as -1 - input
+                is_equality = test_input < 0
+                value = inputs.gather(1, torch.where(is_equality, -1 - test_input, test_input).long()).view(-1)
+                goes_right = torch.where(is_equality.view(-1), value != limit, value > limit)
+            else:
+                goes_right = inputs.gather(1, test_input.long()).view(-1) > limit
+            slot = torch.where(goes_right, record[:, 3], record[:, 2])
+        distribution = trees.distribution.reshape(-1, trees.distribution.shape[3])
+        return distribution.index_select(0, slot).view(inputs.shape[0], trees_per_group, distribution.shape[1])
+
+    def _walk_records(self) -> tuple[Tensor, bool]:
+        """The trees' nodes as int32 records [G * m * M, 4] for `predict_in_groups`: the tested
+        input (-1 - input for an equality test; 0 at a leaf), the threshold's float bits (+inf at a
+        leaf: every query goes left, to itself), the left and right children's slots (tree *
+        M + node); and whether any test is an equality."""
+        if self._node_records is None:
+            trees = self.trees
+            groups, trees_per_group, num_nodes = trees.split_input.shape
+            if groups * trees_per_group * num_nodes >= _INT32_LIMIT:
+                raise ValueError("the forest is too large for predict_in_groups' int32 node records")
+            test_input = trees.split_input.clamp_min(0)
+            test_input = torch.where(trees.is_equality, -1 - test_input, test_input)
+            tree_start = torch.arange(0, groups * trees_per_group * num_nodes, num_nodes, device=self.device)
+            tree_start = tree_start.view(groups, trees_per_group, 1)
+            self._node_records = torch.stack([
+                test_input.to(torch.int32), trees.threshold.contiguous().view(torch.int32),
+                (tree_start + trees.left).to(torch.int32), (tree_start + trees.right).to(torch.int32),
+            ], dim=-1).view(-1, 4)
+            self._records_have_equality = bool(trees.is_equality.any())
+        return self._node_records, self._records_have_equality
+
     def _leaf_distributions(self, leaf: Tensor) -> Tensor:
         """leaf [...] table slots -> their distributions [..., K]."""
         distribution = self._flat.distribution
@@ -1327,6 +1407,7 @@ class HardForest(Forest):
         self._new_versions(0 if trees is None else trees.split_input.shape[:2].numel())
         self.trees = trees
         self._flat = None
+        self._node_records = None
         self._grown_samples = None
         self._binning = None
 

@@ -144,6 +144,11 @@ class SoftForest(Forest):
         self.num_leaves = 2**self.depth
         self._trees: _SoftTrees | None = None
         self._fitted: Tensor | None = None  # [G] bool: the group has been trained at least once
+        self._input_mask: Tensor | None = None  # [G, D] bool: the inputs each group uses (None: all)
+
+    @property
+    def num_groups(self) -> int:
+        return 0 if self._trees is None else self._trees.selector_logits.shape[0]
 
     # ------------------------------------------------------------------ fitting
 
@@ -155,8 +160,10 @@ class SoftForest(Forest):
         class_mask: Tensor,
         seeds: Tensor,
         refit: Tensor | None = None,
+        input_mask: Tensor | None = None,
     ) -> None:
         """Train every tree of the selected groups on its own bag; see `Forest.fit` for shapes.
+        An input a group may not use (input_mask) reads as 0, in training and in prediction.
 
         A group that is refitted after an earlier fit starts, with `warm_start`, from its old
         splits (thresholds carried over to the new input range) with fresh leaves, and runs the
@@ -169,6 +176,12 @@ class SoftForest(Forest):
         num_groups, _, num_inputs = inputs.shape
         self._prepare_storage(num_groups, num_inputs, class_mask, seeds)
         assert self._trees is not None and self._fitted is not None
+        if input_mask is not None:
+            if input_mask.shape != (num_groups, num_inputs) or input_mask.dtype != torch.bool:
+                raise ValueError(f"input_mask must be bool [G, D] = ({num_groups}, {num_inputs}), got "
+                                 f"{input_mask.dtype} {tuple(input_mask.shape)}")
+            self._input_mask = input_mask.to(self.device)
+            inputs = inputs * self._input_mask.unsqueeze(1)
 
         # The host sync of nonzero() happens once per fit, outside the optimiser loop.
         warm = refit & self._fitted & self.config.warm_start
@@ -380,6 +393,8 @@ class SoftForest(Forest):
             raise ValueError(f"temperature must be > 0 (use hard=True for the limit), got {temperature}")
         trees = self._trees
         inputs = inputs.to(device=self.device, dtype=torch.float32)
+        if self._input_mask is not None:
+            inputs = inputs * self._input_mask.unsqueeze(1)
         normalised = (inputs - trees.input_lower.unsqueeze(1)) * trees.input_scale.unsqueeze(1)
         if hard:
             leaves = _hard_leaf_indices(normalised, trees.selector_logits, trees.thresholds)
@@ -395,12 +410,14 @@ class SoftForest(Forest):
             return {}
         state = {name: getattr(self._trees, name).clone() for name in _SoftTrees.__dataclass_fields__}
         state["fitted"] = self._fitted.clone()
+        if self._input_mask is not None:
+            state["input_mask"] = self._input_mask.clone()
         return state
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
         """Restore trees saved by `state_dict` (into a forest built with the same config)."""
         if not state:
-            self._trees, self._fitted = None, None
+            self._trees, self._fitted, self._input_mask = None, None, None
             return
         trees = _SoftTrees(**{name: state[name].to(self.device).clone() for name in _SoftTrees.__dataclass_fields__})
         _, num_trees, num_internal, _ = trees.selector_logits.shape
@@ -410,6 +427,7 @@ class SoftForest(Forest):
                 f"{self.num_trees} of {self.num_internal}"
             )
         self._trees, self._fitted = trees, state["fitted"].to(self.device).clone()
+        self._input_mask = state["input_mask"].to(self.device).clone() if "input_mask" in state else None
 
 
 # ---------------------------------------------------------------------- tensor kernels
