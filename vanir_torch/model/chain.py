@@ -77,30 +77,30 @@ def enumerate_chain(
     Prefixes with probability 0 are not asked about, so a query whose features are all certain
     costs one conditional per feature."""
     num_queries, num_features, _ = change_values.shape
-    num_inputs, device = inputs.shape[1], inputs.device
-    # The frontier, P prefixes per query: the rows the conditionals read [Q, P, D + F], each
-    # prefix's parent in the previous frontier and its class of the feature just added, and the
+    device = inputs.device
+    # The frontier, P prefixes per query: their changes in chain order [Q, P, p], each prefix's
+    # parent in the previous frontier and its class of the feature just added, and the
     # probabilities [Q, P]. The outcomes' classes are read back through the parents at the end.
-    rows = torch.cat([inputs, inputs.new_zeros(num_queries, num_features)], dim=1)[:, None]
+    prefix = inputs.new_zeros(num_queries, 1, 0)
     prefix_probs = torch.ones(num_queries, 1, device=device)
     parents, classes, levels = [], [], []
     for position, feature in enumerate(order):
         width = prefix_probs.shape[1]
         live = (prefix_probs > 0).view(-1).nonzero().squeeze(1)  # query-major: query ids nondecreasing
         query = live // width
-        tree_probs = conditional(position, rows.view(num_queries * width, rows.shape[2]).index_select(0, live), query)
+        rows = torch.cat([inputs.index_select(0, query), prefix.reshape(num_queries * width, position).index_select(0, live),
+                          inputs.new_zeros(live.numel(), num_features - position)], dim=1)
+        tree_probs = conditional(position, rows, query)
         known = tree_probs.shape[2]
         live_probs = prefix_probs.view(-1).index_select(0, live)
         mass = tree_probs.mean(dim=1).mul_(class_mask[:, feature, :known].index_select(0, query)).mul_(live_probs[:, None])
         candidates = mass.new_zeros(num_queries * width, known).index_copy_(0, live, mass)
-        # Most likely first; a stable sort keeps equal candidates in (prefix, class) order.
-        top_probs, top = candidates.view(num_queries, width * known).sort(dim=1, descending=True, stable=True)
-        top_probs, top = top_probs[:, :max_outcomes], top[:, :max_outcomes]
+        top_probs, top = _most_likely(candidates.view(num_queries, width * known), max_outcomes)
         most = max(int((top_probs > 0).sum(dim=1).max()), 1) if num_queries else 1
         top_probs, top = top_probs[:, :most].contiguous(), top[:, :most]
         parent, new_class = top.div(known, rounding_mode="floor"), torch.where(top_probs > 0, top % known, 0)
-        rows = rows.gather(1, parent[..., None].expand(-1, -1, rows.shape[2])).clone()
-        rows[:, :, num_inputs + position] = change_values[:, feature].gather(1, new_class)
+        prefix = torch.cat([prefix.gather(1, parent[..., None].expand(-1, -1, position)),
+                            change_values[:, feature].gather(1, new_class)[..., None]], dim=2)
         parents.append(parent)
         classes.append(new_class)
         if keep_levels:
@@ -114,6 +114,17 @@ def enumerate_chain(
         lineage = parents[position].gather(1, lineage)
     total = prefix_probs.sum(dim=1, keepdim=True)
     return JointOutcomes(outcome_classes, prefix_probs / total.clamp_min(1e-30), levels if keep_levels else None)
+
+
+def _most_likely(candidates: Tensor, count: int) -> tuple[Tensor, Tensor]:
+    """The `count` largest of each row of candidates [Q, C] (probabilities >= 0), largest first,
+    equal ones in column order: (values [Q, count'], columns [Q, count']). A top-k of int64 keys
+    (the float's bits, which order as the floats do, above the inverted column), not a sort."""
+    columns = candidates.shape[1]
+    keys = (candidates.view(torch.int32).to(torch.int64) << 32) | (columns - 1 - torch.arange(columns, device=candidates.device))
+    top_keys = keys.topk(min(count, columns), dim=1).values
+    top = columns - 1 - (top_keys & 0xFFFFFFFF)
+    return candidates.gather(1, top), top
 
 
 def outcome_changes(outcomes: JointOutcomes, change_values: Tensor) -> Tensor:
