@@ -167,3 +167,26 @@ def test_a_forest_models_scores_equal_a_query_by_query_computation(world):
     assert torch.allclose(scores["joint"].double(), joint, atol=1e-5)
     assert torch.allclose(scores["per_feature"].double(), per_feature, atol=1e-5)
     assert 0.0 < float(scores["joint"].min()) and float(scores["per_feature"].max()) < 1.0
+
+
+def test_a_probe_of_given_state_actions_scores_them_as_the_sampled_probe_scores_the_same_sample(world):
+    """`AccuracyProbe.at` is the probe without the sampling: on the sampled probe's own
+    state-actions it gives its scores exactly, and on one part of the domain that part's."""
+    probe = AccuracyProbe(world, num_samples=300, seed=2, chunk_size=64)
+    model = ExactMarginalModel(world, 1)
+    given = AccuracyProbe.at(world, probe.states, probe.actions, chunk_size=64)
+    for key, score in probe.accuracy(model).items():
+        assert torch.equal(given.accuracy(model)[key], score)
+    # a pickup or press that changes nothing is predicted exactly, jointly too
+    no_op = (probe.actions >= 4) & (world.press_category(probe.states) == 4)
+    outcomes, probs, mask = world.transition_distribution(probe.states, probe.actions)
+    unchanged = ((outcomes == probe.states[:, None]).all(dim=2) | ~mask).all(dim=1)
+    part = no_op & unchanged
+    assert 0 < int(part.sum()) < part.numel()
+    scores = AccuracyProbe.at(world, probe.states[part], probe.actions[part]).accuracy(model)
+    assert scores["joint"].item() == pytest.approx(1.0) and scores["per_feature"].item() == pytest.approx(1.0)
+
+
+def test_a_probe_of_given_state_actions_refuses_mismatched_lengths_in_one_line(world):
+    with pytest.raises(ValueError, match="got 3 and 2"):
+        AccuracyProbe.at(world, world.sample_valid_states(3), torch.zeros(2, dtype=torch.long))

@@ -69,9 +69,25 @@ class AccuracyProbe:
         if chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
         generator = torch.Generator(device="cpu").manual_seed(seed)
-        self.states = world.sample_valid_states(num_samples, generator)  # [S, F]
-        self.actions = torch.randint(world.num_actions, (num_samples,), generator=generator).to(self.states.device)
-        self.chunk_size = chunk_size
+        states = world.sample_valid_states(num_samples, generator)  # [S, F]
+        actions = torch.randint(world.num_actions, (num_samples,), generator=generator).to(states.device)
+        self._build(world, states, actions, chunk_size)
+
+    @classmethod
+    def at(cls, world, states: Tensor, actions: Tensor, chunk_size: int = 500) -> "AccuracyProbe":
+        """A probe of the given state-actions (states [S, F] valid, actions [S]) instead of a
+        uniform sample: the accuracy of a model on one part of a domain."""
+        if states.shape[0] < 1 or states.shape[0] != actions.shape[0]:
+            raise ValueError(f"need S >= 1 states and as many actions, got {states.shape[0]} and {actions.shape[0]}")
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+        probe = cls.__new__(cls)
+        probe._build(world, states, actions, chunk_size)
+        return probe
+
+    def _build(self, world, states: Tensor, actions: Tensor, chunk_size: int) -> None:
+        num_samples = states.shape[0]
+        self.states, self.actions, self.chunk_size = states, actions, chunk_size
         self._memos = [QueryMemo() for _ in range(0, num_samples, chunk_size)]
         outcomes, probs, mask = world.transition_distribution(self.states, self.actions)
         self._joint_pairs(outcomes, probs, mask)

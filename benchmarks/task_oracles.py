@@ -1,0 +1,91 @@
+"""Figure 4's task planned on exact models: the oracle rows of the task ablation (docs/reproduction.md).
+
+    python benchmarks/task_oracles.py                                  # B=10, 1000 task steps, 32 x 20
+    python benchmarks/task_oracles.py --trials 30 --models joint conditionals_position_first
+
+Each row plans Light World's task (a reward of 1 per room change) from the start distribution on
+one exact model, with the project's UCT planner at the figures' budget:
+- joint: the world's exact next-state distribution (`EnumeratedSimulator`), planned by the bare
+  planner: the ceiling of every row;
+- marginals: the exact per-feature marginals, a next state sampled feature by feature as the
+  paper's independent forests sample it (`ExactMarginalModel`);
+- conditionals_*: each feature's exact conditional given the changes of the features before it,
+  chained as the dependent forests chain them (`ExactConditionalModel`), in the state order (the
+  authors') or with the position first. The chain rule makes them the joint again.
+The three model rows plan through the same agent a learned model is planned with
+(`planning_agent`, model frozen). Same seeds in every row. Prints mean and 95% interval of the
+task reward, the trials with any reward, and the wall time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from envs.lightworld import LightWorld
+from vanir_torch.agents.texplore_vanir import planning_agent
+from vanir_torch.environment import EnvSpec
+from vanir_torch.evaluation import ExactConditionalModel, ExactMarginalModel
+from vanir_torch.experiment import run_phase
+from vanir_torch.planner import PlannerConfig, UCTPlanner
+from vanir_torch.results import mean_interval
+from vanir_torch.simulator import EnumeratedSimulator
+
+POSITION_FIRST = (0, 1, 4, 2, 3) + tuple(range(5, 17))  # ns, ew, room, then the state order
+MODELS = ("joint", "marginals", "conditionals_state_order", "conditionals_position_first")
+
+
+class _BarePlanner:
+    """The planner on the exact joint, as an agent of `run_phase` (it learns nothing)."""
+
+    def __init__(self, planner: UCTPlanner, simulator: EnumeratedSimulator) -> None:
+        self.planner, self.simulator = planner, simulator
+
+    def act(self, states, generator):
+        return self.planner.act(self.simulator, states, generator)
+
+    def observe(self, states, actions, next_states, rewards) -> None:
+        pass
+
+
+def make_performer(name: str, world: LightWorld, trials: int, planner: PlannerConfig):
+    if name == "joint":
+        return _BarePlanner(UCTPlanner(planner, trials, world.num_actions), EnumeratedSimulator(world, world.task_reward))
+    if name == "marginals":
+        model = ExactMarginalModel(world, trials)
+    else:
+        order = POSITION_FIRST if name == "conditionals_position_first" else ()
+        model = ExactConditionalModel(world, trials, feature_order=order)
+    return planning_agent(model, EnvSpec.of(world), planner).task_agent(world.task_reward, learn=False, planner=planner)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--trials", type=int, default=10)
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--simulations", type=int, default=32)
+    parser.add_argument("--depth", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    world = LightWorld("paper")
+    planner = PlannerConfig(num_simulations=args.simulations, parallel_rollouts=args.simulations, max_depth=args.depth)
+    print(f"Light World (paper): the task on exact models, B={args.trials}, {args.steps} steps from the start, "
+          f"planner {args.simulations} x depth {args.depth}, seed {args.seed}")
+    print(f"{'model':<28} {'task reward':>15} {'trials with reward':>19} {'seconds':>8}")
+    for name in args.models:
+        started = time.perf_counter()
+        performer = make_performer(name, world, args.trials, planner)
+        generator = torch.Generator().manual_seed(args.seed)
+        states = world.initial_states(args.trials, generator)
+        total = run_phase(performer, world, states, args.steps, generator, name).sum(dim=0)
+        interval = mean_interval(total)
+        print(f"{name:<28} {interval['mean']:>7.2f} ± {interval['ci95']:<5.2f} {int((total > 0).sum()):>12d} / "
+              f"{args.trials:<4d} {time.perf_counter() - started:>8.0f}")
+
+
+if __name__ == "__main__":
+    main()
