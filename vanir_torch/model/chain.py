@@ -68,6 +68,7 @@ def enumerate_chain(
     class_mask: Tensor,
     max_outcomes: int,
     keep_levels: bool = False,
+    tree_chains: int = 0,
 ) -> JointOutcomes:
     """The joint outcome table of Q queries: inputs [Q, D] (what the conditionals read besides
     the prefix), change_values and class_mask [Q, F, K] (each query's vocabulary), conditional:
@@ -75,14 +76,21 @@ def enumerate_chain(
     the lower prefix, then the lower class), renormalised.
 
     Prefixes with probability 0 are not asked about, so a query whose features are all certain
-    costs one conditional per feature."""
+    costs one conditional per feature.
+
+    tree_chains = 0: one chain of the trees' mean conditionals. tree_chains = m (the trees per
+    forest): m chains, the t-th reading tree t of every feature alone, mixed with weight 1 / m;
+    the frontier then starts with one prefix per tree, a prefix follows its tree's conditionals,
+    and an outcome two trees' chains reach is listed once per tree (each with its share)."""
     num_queries, num_features, _ = change_values.shape
     device = inputs.device
     # The frontier, P prefixes per query: their changes in chain order [Q, P, p], each prefix's
     # parent in the previous frontier and its class of the feature just added, and the
     # probabilities [Q, P]. The outcomes' classes are read back through the parents at the end.
-    prefix = inputs.new_zeros(num_queries, 1, 0)
-    prefix_probs = torch.ones(num_queries, 1, device=device)
+    chains = max(tree_chains, 1)
+    prefix = inputs.new_zeros(num_queries, chains, 0)
+    prefix_probs = torch.full((num_queries, chains), 1.0 / chains, device=device)
+    tree = torch.arange(chains, device=device).expand(num_queries, -1)  # the tree each prefix follows
     parents, classes, levels = [], [], []
     for position, feature in enumerate(order):
         width = prefix_probs.shape[1]
@@ -93,7 +101,12 @@ def enumerate_chain(
         tree_probs = conditional(position, rows, query)
         known = tree_probs.shape[2]
         live_probs = prefix_probs.view(-1).index_select(0, live)
-        mass = tree_probs.mean(dim=1).mul_(class_mask[:, feature, :known].index_select(0, query)).mul_(live_probs[:, None])
+        if tree_chains:
+            own = tree.reshape(-1).index_select(0, live)
+            followed = tree_probs.gather(1, own[:, None, None].expand(-1, 1, known)).squeeze(1)
+        else:
+            followed = tree_probs.mean(dim=1)
+        mass = followed.mul_(class_mask[:, feature, :known].index_select(0, query)).mul_(live_probs[:, None])
         candidates = mass.new_zeros(num_queries * width, known).index_copy_(0, live, mass)
         top_probs, top = _most_likely(candidates.view(num_queries, width * known), max_outcomes)
         most = max(int((top_probs > 0).sum(dim=1).max()), 1) if num_queries else 1
@@ -101,6 +114,7 @@ def enumerate_chain(
         parent, new_class = top.div(known, rounding_mode="floor"), torch.where(top_probs > 0, top % known, 0)
         prefix = torch.cat([prefix.gather(1, parent[..., None].expand(-1, -1, position)),
                             change_values[:, feature].gather(1, new_class)[..., None]], dim=2)
+        tree = tree.gather(1, parent)
         parents.append(parent)
         classes.append(new_class)
         if keep_levels:

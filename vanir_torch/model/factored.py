@@ -76,6 +76,10 @@ class FactoredModelConfig:
     """the chain's order as feature indices (a permutation; empty: the state order, as the authors')."""
     max_outcomes: int = 16
     """a dependent prediction keeps each query's most likely next states, at most this many."""
+    tree_chains: bool = False
+    """a dependent model's joint: the mean over t of the chain of every feature's tree t (the
+    t-th trees share their bags, so the changes of an experience come together in the trees that
+    got it); False: the chain of the forests' mean conditionals (the authors' dep)."""
     forest: HardForestConfig = field(default_factory=HardForestConfig)
     """The hard forest's hyperparameters (used when no forest object is given)."""
 
@@ -94,6 +98,8 @@ class FactoredModelConfig:
             raise ValueError(f"initial_classes must be >= 1, got {self.initial_classes}")
         if self.max_outcomes < 1:
             raise ValueError(f"max_outcomes must be >= 1, got {self.max_outcomes}")
+        if self.tree_chains and not self.dependent:
+            raise ValueError("tree_chains chains a dependent model's trees; it needs dependent=True")
         if sorted(self.feature_order) != list(range(len(self.feature_order))):
             raise ValueError(f"feature_order must be a permutation of 0..F-1 (or empty), got {list(self.feature_order)}")
 
@@ -294,6 +300,8 @@ class FactoredForestModel(TransitionModel):
         seeds = self.seeds.view(-1, 1, 1)
         features = torch.arange(self.num_features, device=self.device).view(1, -1, 1)
         trees = torch.arange(num_trees, device=self.device).view(1, 1, -1)
+        if self.config.tree_chains:  # the t-th trees of all features form one model: one bag
+            features = torch.zeros_like(features)
         bag = uniform(seeds, features, trees, index, _BAG_STREAM) < self.config.sample_prob
         fallback_tree = (uniform(seeds, features, index, _FALLBACK_STREAM) * num_trees).long()  # [B, F, 1]
         return bag | ((trees == fallback_tree) & ~bag.any(dim=2, keepdim=True))
@@ -456,7 +464,7 @@ class FactoredForestModel(TransitionModel):
             return self.forest.predict_in_groups(rows, groups)
 
         return enumerate_chain(conditional, order, inputs, change_values, class_mask, self.config.max_outcomes,
-                               keep_levels)
+                               keep_levels, tree_chains=num_trees if self.config.tree_chains else 0)
 
     def _forest_predict(self, inputs: Tensor, mean_only: bool = False, memo: QueryMemo | None = None) -> Tensor:
         """inputs [B, S, D] -> tree_probs [B, S, F, m, K_fit] (K_fit: classes at the last fit), or
