@@ -92,11 +92,12 @@ def test_queries_enumerated_together_equal_each_alone():
             assert torch.equal(alone.probs[0, 0][live], together.probs[trial, query][: int(live.sum())])
 
 
-def trained_model(dependent, steps, generator, forest=None, sample_prob=0.55):
+def trained_model(dependent, steps, generator, forest=None, sample_prob=0.55, tree_chains=False):
     """Two trials of a 2-feature world: action 1 moves both features +1 together w.p. 0.5 (else
     neither), action 0 moves neither."""
     model = FactoredForestModel(
-        FactoredModelConfig(dependent=dependent, max_experiences=steps, sample_prob=sample_prob), 2, 2, 2,
+        FactoredModelConfig(dependent=dependent, max_experiences=steps, sample_prob=sample_prob, tree_chains=tree_chains),
+        2, 2, 2,
         torch.full((2,), -10.0), torch.full((2,), 10.0), seeds=0, forest=forest,
     )
     for _ in range(steps):
@@ -186,8 +187,9 @@ def test_the_variance_reward_of_a_chain_weighs_each_prefix_by_its_probability():
     assert chain_variance_reward(levels, mask).item() == pytest.approx(0.7 * pair_sum / (2 * math.log(100.0)) / 2)
 
 
-def test_a_dependent_checkpoint_predicts_as_the_model_it_saved(tmp_path):
-    model = trained_model(dependent=True, steps=40, generator=torch.Generator().manual_seed(2))
+@pytest.mark.parametrize("tree_chains", [False, True])
+def test_a_dependent_checkpoint_predicts_as_the_model_it_saved(tmp_path, tree_chains):
+    model = trained_model(dependent=True, steps=40, generator=torch.Generator().manual_seed(2), tree_chains=tree_chains)
     path = save_model(tmp_path / "model.pt", model)
     loaded, _ = load_model(path)
     states = torch.randint(-2, 3, (2, 6, 2), generator=torch.Generator().manual_seed(4)).float()
@@ -195,6 +197,7 @@ def test_a_dependent_checkpoint_predicts_as_the_model_it_saved(tmp_path):
     for left, right in zip((model.predict(states, actions).outcomes,), (loaded.predict(states, actions).outcomes,)):
         assert torch.equal(left.classes, right.classes) and torch.equal(left.probs, right.probs)
     assert loaded.config.dependent and loaded.feature_order == model.feature_order
+    assert loaded.config.tree_chains == tree_chains
 
 
 def test_planning_on_the_exact_conditionals_in_chain_order_earns_what_the_exact_joint_earns(world):
@@ -222,3 +225,86 @@ def test_planning_on_the_exact_conditionals_in_chain_order_earns_what_the_exact_
         earned[name] = total.mean().item()
     assert earned["joint"] > 2.0  # the task is planned: about one room per 35 steps
     assert abs(earned["chain"] - earned["joint"]) <= 1.0, earned
+
+
+def joint_as_dict(outcomes, query):
+    """{classes tuple: total probability} of one query's outcome table (duplicates summed)."""
+    joint = {}
+    for classes_of, prob in zip(outcomes.classes[query].tolist(), outcomes.probs[query].tolist()):
+        if prob > 0:
+            joint[tuple(classes_of)] = joint.get(tuple(classes_of), 0.0) + prob
+    return joint
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(1, 3), st.integers(2, 3), st.integers(1, 3), st.integers(2, 4), st.integers(0, 10**6))
+def test_tree_chains_are_the_mean_of_each_trees_chain_computed_alone(features, classes, queries, trees, seed):
+    generator = torch.Generator().manual_seed(seed)
+    # Every tree's own table of conditionals P_t(c_i | c_{i-1}), each with zeros.
+    table = torch.rand(trees, features, classes, classes, generator=generator) ** 3
+    table = table * (torch.rand(table.shape, generator=generator) < 0.6)
+    table[..., -1] += table.sum(dim=-1) == 0
+    table = table / table.sum(dim=-1, keepdim=True)
+    values = torch.arange(classes, dtype=torch.float32).expand(queries, features, -1)
+    mask = torch.ones_like(values, dtype=torch.bool)
+
+    def conditional_of(chosen):  # chosen: the trees the conditional answers with
+        def conditional(position, rows, query):
+            previous = rows[:, position].long() if position else torch.zeros(len(query), dtype=torch.int64)
+            return table[chosen, position][:, previous].transpose(0, 1)  # [N, len(chosen), K]
+        return conditional
+
+    everything = classes**features * trees
+    mixed = enumerate_chain(conditional_of(list(range(trees))), list(range(features)), torch.zeros(queries, 1), values,
+                            mask, max_outcomes=everything, tree_chains=trees)
+    alone = [enumerate_chain(conditional_of([t]), list(range(features)), torch.zeros(queries, 1), values, mask,
+                             max_outcomes=everything) for t in range(trees)]
+    assert torch.allclose(mixed.probs.sum(dim=1), torch.ones(queries))
+    for query in range(queries):
+        expected = {}
+        for outcomes in alone:
+            for key, prob in joint_as_dict(outcomes, query).items():
+                expected[key] = expected.get(key, 0.0) + prob / trees
+        got = joint_as_dict(mixed, query)
+        assert got.keys() == expected.keys()
+        for key in got:
+            assert got[key] == pytest.approx(expected[key], rel=1e-5)
+
+
+def test_with_tree_chains_a_trees_bag_is_the_same_in_every_features_forest():
+    model = FactoredForestModel(FactoredModelConfig(dependent=True, tree_chains=True, max_experiences=50), 4, 3, 2,
+                                torch.full((3,), -10.0), torch.full((3,), 10.0), seeds=7)
+    bags = torch.stack([model._draw_bag(index) for index in range(50)])  # [N, B, F, m]
+    assert torch.equal(bags, bags[:, :, :1].expand_as(bags))
+    assert 0 < bags.float().mean() < 1  # yet a bag is a draw: not every tree gets every experience
+    independent = FactoredForestModel(FactoredModelConfig(dependent=True, max_experiences=50), 4, 3, 2,
+                                      torch.full((3,), -10.0), torch.full((3,), 10.0), seeds=7)
+    other = torch.stack([independent._draw_bag(index) for index in range(50)])
+    assert not torch.equal(other, other[:, :, :1].expand_as(other))
+
+
+def test_an_experience_seen_once_comes_out_whole_in_the_trees_that_got_it():
+    """Two features that change together once: the forests' mean chain multiplies each feature's
+    share of trees that got it, the tree chains give that share itself (trees without split
+    dropout, so that each tree that got the experience isolates it)."""
+    forest = HardForestConfig(split_dropout=0.0)
+    for tree_chains in (False, True):
+        config = FactoredModelConfig(dependent=True, tree_chains=tree_chains, max_experiences=40, forest=forest)
+        model = FactoredForestModel(config, 4, 2, 1, torch.full((2,), -10.0), torch.full((2,), 10.0), seeds=1)
+        for step in range(40):  # state (0, 0) never changes; once, at (1, 1), both features jump +5
+            jump = step == 20
+            state = torch.tensor([[1.0, 1.0]] if jump else [[0.0, 0.0]]).expand(4, -1)
+            model.add(state, torch.zeros(4, dtype=torch.int64), state + 5.0 * jump)
+        model.fit()
+        outcomes = model.predict(torch.ones(4, 1, 2), torch.zeros(4, 1, dtype=torch.int64)).outcomes
+        both = outcomes.classes[:, 0].ne(0).all(dim=2)  # [B, O]: the outcomes where both features jump
+        joint = (outcomes.probs[:, 0] * both).sum(dim=1)
+        shares = model._tree_mask[:, :, :, 20].float().mean(dim=2)  # [B, F]: each forest's share that got it
+        expected = shares[:, 0] if tree_chains else shares.prod(dim=1)
+        assert torch.allclose(joint, expected), (tree_chains, joint, shares)
+        assert (shares < 1).any()  # some forest left it out in some trial: the two rules differ
+
+
+def test_tree_chains_are_refused_for_an_independent_model():
+    with pytest.raises(ValueError, match="tree_chains .* needs dependent=True"):
+        FactoredModelConfig(tree_chains=True)
