@@ -13,8 +13,9 @@ Every reachable Light World state-action is put in one part of the task by its e
 For each part and each checkpoint's trials: the joint accuracy (1 - TV of the predicted next-state
 distribution, as Figure 3's), the probability the model gives the part's event where it happens
 (room change, door opening, key pickup; the world's is 0.8 for an exit, 1 for the others in the
-paper preset), and the phantom room changes: state-actions where the room cannot change but the
-model says it does with probability > 0.2. Means over trials with 95% intervals.
+paper preset), and the phantoms: state-actions where the room cannot change (the door cannot
+open) but the model says it does with probability > 0.2. A frozen model's phantom is where a task
+agent stays for good, pressing or walking into a wall. Means over trials with 95% intervals.
 """
 
 from __future__ import annotations
@@ -73,7 +74,7 @@ def main() -> None:
     states, actions, parts = task_parts(world)
     print("parts (state-actions): " + ", ".join(f"{part} {int(mask.sum())}" for part, mask in parts.items()))
     header = " ".join(f"{part + ' acc':>13}" for part in PARTS) + " " + " ".join(
-        f"{'P(' + part + ')':>13}" for part in EVENT_FEATURE) + f" {'phantom exits':>14}"
+        f"{'P(' + part + ')':>13}" for part in EVENT_FEATURE) + f" {'phantom exits':>14} {'phantom doors':>14}"
     print(f"{'model':<34} {header}")
     probes = {part: AccuracyProbe.at(world, states[mask], actions[mask]) for part, mask in parts.items()}
     for folder in agent_folders(args.paths):
@@ -85,11 +86,12 @@ def main() -> None:
             for part, feature in EVENT_FEATURE.items():
                 mask = parts[part]
                 cells.append(mean_interval(event_probability(model, states[mask], actions[mask], feature).mean(dim=1)))
-            room_fixed = ~parts["exit"]
-            phantom = event_probability(model, states[room_fixed], actions[room_fixed], ROOM) > 0.2
-            cells.append(mean_interval(phantom.sum(dim=1).float()))
-        text = " ".join(f"{c['mean']:>6.3f} ± {c['ci95']:<4.3f}" for c in cells[:-1])
-        print(f"{str(folder)[-34:]:<34} {text} {cells[-1]['mean']:>7.1f} ± {cells[-1]['ci95']:<4.1f}")
+            for feature, possible in ((ROOM, parts["exit"]), (DOOR_OPEN, parts["lock"] | parts["exit"])):
+                phantom = event_probability(model, states[~possible], actions[~possible], feature) > 0.2
+                cells.append(mean_interval(phantom.sum(dim=1).float()))
+        text = " ".join(f"{c['mean']:>6.3f} ± {c['ci95']:<4.3f}" for c in cells[:-2])
+        counts = " ".join(f"{c['mean']:>7.1f} ± {c['ci95']:<4.1f}" for c in cells[-2:])
+        print(f"{str(folder)[-34:]:<34} {text} {counts}")
 
 
 if __name__ == "__main__":
