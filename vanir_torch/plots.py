@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import torch
@@ -41,7 +42,9 @@ def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences) 
 
     def save(figure, name: str) -> None:
         figure.tight_layout()
-        figure.savefig(folder / name, dpi=110)
+        partial = folder / f".{name}.partial"  # renamed over the old plot once whole, as every results file
+        figure.savefig(partial, dpi=110, format="png")
+        os.replace(partial, folder / name)
         plt.close(figure)
         written.append(folder / name)
 

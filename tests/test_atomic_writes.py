@@ -1,0 +1,52 @@
+"""Every results file is written whole or not at all: a kill during a write leaves the old file."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from vanir_torch.experiment import ExperimentConfig
+from vanir_torch.results import write_text_atomic
+from vanir_torch.train import prepare_folder
+
+
+def test_a_process_killed_while_writing_leaves_the_old_file_whole(tmp_path):
+    """A real process, slowed at the disk flush so the kill lands mid-write, then SIGKILLed."""
+    target = tmp_path / "config.json"
+    target.write_text("old\n")
+    child = subprocess.Popen([sys.executable, "-c", (
+        "import os, sys, time\n"
+        "from pathlib import Path\n"
+        "from vanir_torch.results import write_text_atomic\n"
+        "os.fsync = lambda fd: time.sleep(60)\n"
+        "write_text_atomic(Path(sys.argv[1]), 'new ' * 100000)\n"
+    ), str(target)])
+    partial = tmp_path / ".config.json.partial"
+    deadline = time.monotonic() + 60
+    while not (partial.exists() and partial.stat().st_size > 0) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert partial.exists(), "the child never started writing"
+    child.send_signal(signal.SIGKILL)
+    child.wait(timeout=30)
+    assert target.read_text() == "old\n"
+    write_text_atomic(target, "new\n")  # the next write replaces it and the leftover partial
+    assert target.read_text() == "new\n" and not partial.exists()
+
+
+def test_a_results_folder_whose_config_write_failed_resumes_without_overwrite(tmp_path, monkeypatch):
+    config = ExperimentConfig(num_trials=2)
+    prepare_folder(tmp_path, config, overwrite=False)
+    written = (tmp_path / "config.json").read_text()
+
+    def crash(fd):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", crash)
+    with pytest.raises(OSError):
+        prepare_folder(tmp_path, config, overwrite=False)  # the rerun's rewrite dies mid-way
+    monkeypatch.undo()
+    assert (tmp_path / "config.json").read_text() == written
+    prepare_folder(tmp_path, config, overwrite=False)  # and the folder still belongs to its config
