@@ -44,3 +44,21 @@ def test_a_sweep_killed_mid_way_resumes_to_the_same_results(tmp_path):
     for name in RESULT_FILES:
         assert (interrupted / name).read_bytes() == (reference / name).read_bytes(), name
     assert not list(interrupted.glob("*.partial"))
+
+
+def test_a_damaged_saved_run_stops_the_rerun_in_one_line_naming_it_and_deleting_it_reruns_that_agent(tmp_path):
+    out = tmp_path / "run"
+    subprocess.run(_command(out), check=True, capture_output=True, timeout=600)
+    reference = {name: (out / name).read_bytes() for name in RESULT_FILES}
+    damaged = out / "second" / "run.pt"
+    damaged.write_bytes(damaged.read_bytes()[:100])  # truncated, as by a full disk or a bad copy
+    rerun = subprocess.run(_command(out), capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 2
+    assert "Traceback" not in rerun.stderr
+    errors = [line for line in rerun.stderr.splitlines() if line.startswith("error")]
+    assert len(errors) == 1 and str(damaged) in errors[0] and "delete it" in errors[0], rerun.stderr
+    assert (out / "first" / "run.pt").exists()  # nothing finished was touched
+    damaged.unlink()
+    subprocess.run(_command(out), check=True, capture_output=True, timeout=600)
+    for name, content in reference.items():
+        assert (out / name).read_bytes() == content, name

@@ -128,12 +128,35 @@ def to_cpu(value):
     return value
 
 
+class SavedFileError(ValueError):
+    """A file of a results folder that cannot be read back (truncated, damaged, not this code's)."""
+
+
+def load_saved(path: Path) -> dict:
+    """The tensors and values saved in `path` (`torch.load`, weights only), or a SavedFileError
+    naming the file and what to do about it."""
+    try:
+        saved = torch.load(path, weights_only=True)
+    except Exception as error:  # a damaged file fails in torch's zip or unpickling layers, variously
+        raise SavedFileError(f"{path} cannot be read ({type(error).__name__}: {str(error)[:120]}); delete it to "
+                             "rerun what it held, or pass --overwrite") from None
+    if not isinstance(saved, dict):
+        raise SavedFileError(f"{path} holds a {type(saved).__name__}, not saved results; delete it to rerun what it "
+                             "held, or pass --overwrite")
+    return saved
+
+
 def load_agent_run(folder: Path) -> AgentRun | None:
     """The AgentRun saved in `folder`, or None when that agent has not finished."""
     path = folder / "run.pt"
     if not path.exists():
         return None
-    return AgentRun(**torch.load(path, weights_only=True))
+    saved = load_saved(path)
+    try:
+        return AgentRun(**saved)
+    except TypeError:
+        raise SavedFileError(f"{path} does not hold an agent's run (fields {sorted(saved)[:6]}...); delete it to "
+                             "rerun that agent, or pass --overwrite") from None
 
 
 def summarise(run: AgentRun) -> dict:

@@ -31,7 +31,7 @@ from vanir_torch.allocator import keep_freed_memory
 from vanir_torch.checkpoint import checkpointable_payload
 from vanir_torch.experiment import AgentRun, AgentSpec, ExperimentConfig, batch_label, merge_runs, run_agent
 from vanir_torch.progress import progress
-from vanir_torch.results import load_agent_run, save_agent_run, to_cpu
+from vanir_torch.results import load_agent_run, load_saved, save_agent_run, to_cpu
 
 
 class RunnerError(RuntimeError):
@@ -115,7 +115,7 @@ def save_unit(out: Path, config: ExperimentConfig, unit: Unit, run: AgentRun, pa
 
 def _merge_batches(out: Path, config: ExperimentConfig, spec: AgentSpec) -> AgentRun:
     """Save an agent whose batch files are all in as one agent folder; then drop the batch files."""
-    batches = [torch.load(_batch_file(out, Unit(spec, batch)), weights_only=True) for batch in range(config.trial_batches)]
+    batches = [load_saved(_batch_file(out, Unit(spec, batch))) for batch in range(config.trial_batches)]
     merged = merge_runs([AgentRun(**batch["run"]) for batch in batches])
     save_agent_run(merged, out / spec.name, [batch["model"] for batch in batches])
     shutil.rmtree(_batch_folder(out, spec))

@@ -28,7 +28,7 @@ import torch
 
 from vanir_torch.config import ConfigError, apply_overrides, from_dict, load_toml, to_dict
 from vanir_torch.experiment import ExperimentConfig, agent_takes, references
-from vanir_torch.results import format_summary, write_summary, write_text_atomic
+from vanir_torch.results import SavedFileError, format_summary, write_summary, write_text_atomic
 from vanir_torch.runner import RunnerError, discard_saved, run_locally
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "train" / "default.toml"
@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
 
         try:
             runs = run_on_ray(config, out, args.ray, threads=max(args.threads, 1), quiet=args.quiet)
-        except SweepError as error:
+        except (SweepError, SavedFileError) as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
     else:
@@ -170,6 +170,9 @@ def main(argv: list[str] | None = None) -> int:
         except RunnerError as error:
             print(f"error: {error}", file=sys.stderr)
             return 1
+        except SavedFileError as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
     finish(args, config, out, world, probe, runs, started)
     return 0
 
