@@ -62,3 +62,25 @@ def test_a_damaged_saved_run_stops_the_rerun_in_one_line_naming_it_and_deleting_
     subprocess.run(_command(out), check=True, capture_output=True, timeout=600)
     for name, content in reference.items():
         assert (out / name).read_bytes() == content, name
+
+
+def test_ctrl_c_says_so_in_one_line_exits_130_and_the_rerun_finishes_the_same(tmp_path):
+    """SIGINT to the terminal's whole process group, driver and workers, as Ctrl-C sends it."""
+    reference, interrupted = tmp_path / "reference", tmp_path / "interrupted"
+    subprocess.run(_command(reference), check=True, capture_output=True, timeout=600)
+    command = _command(interrupted) + ["--processes", "2"]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                               start_new_session=True)
+    deadline = time.monotonic() + 600
+    while not (interrupted / "config.json").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(3.0)  # the workers are running their units
+    os.killpg(process.pid, signal.SIGINT)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    assert [line for line in stderr.splitlines() if line.strip()] == [
+        "interrupted; rerun the same command to resume (finished agents are kept)"]
+    subprocess.run(command, check=True, capture_output=True, timeout=600)
+    for name in RESULT_FILES:
+        assert (interrupted / name).read_bytes() == (reference / name).read_bytes(), name

@@ -171,8 +171,7 @@ def test_an_interrupted_run_keeps_its_finished_batches(tmp_path, monkeypatch):
         return real_run_agent(spec, config, world, probe, show_progress, batch)
 
     monkeypatch.setattr("vanir_torch.runner.run_agent", failing_second_batch)
-    with pytest.raises(KeyboardInterrupt):
-        _train(tmp_path / "run")
+    assert _train(tmp_path / "run") == 130  # interrupted: said in one line, the exit code of SIGINT
     assert (tmp_path / "run" / "vanir" / "run.pt").exists()
     assert (tmp_path / "run" / "table.batches" / "batch0.pt").exists()
     assert not (tmp_path / "run" / "table").exists()
@@ -198,8 +197,7 @@ def test_a_run_stopped_after_its_last_batch_but_before_the_merge_is_merged_on_th
         raise KeyboardInterrupt  # the run stops right before merging the first agent's batches
 
     monkeypatch.setattr(runner, "_merge_batches", stop)
-    with pytest.raises(KeyboardInterrupt):
-        _train(tmp_path / "run")
+    assert _train(tmp_path / "run") == 130  # interrupted: said in one line, the exit code of SIGINT
     monkeypatch.undo()
     assert sorted(path.name for path in (tmp_path / "run" / "vanir.batches").iterdir()) == ["batch0.pt", "batch1.pt"]
     assert _train(tmp_path / "run") == 0

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 import shutil
 import sys
 import threading
@@ -130,7 +131,8 @@ def discard_saved(config: ExperimentConfig, out: Path) -> None:
 
 
 def exit_with_parent(parent: int, interval: float = 1.0) -> None:
-    """A local worker's initializer: end this process once its parent `parent` (the pid) is gone.
+    """A local worker's initializer: end this process once its parent `parent` (the pid) is gone,
+    and quietly on Ctrl-C.
 
     A driver killed by a signal it does not handle (SIGTERM from `kill` or `timeout`) or cannot
     (SIGKILL) does not stop its pool, and the workers would run their units to the end for nobody: the driver
@@ -144,6 +146,9 @@ def exit_with_parent(parent: int, interval: float = 1.0) -> None:
         os._exit(1)  # no cleanup to wait for: nothing of this unit is saved by the worker
 
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+    # Ctrl-C reaches every process of the terminal's group: the driver says it in one line, a
+    # worker ends without a traceback of its own (its unit was not saved, and reruns).
+    signal.signal(signal.SIGINT, lambda number, frame: os._exit(130))
 
 
 def run_locally(config: ExperimentConfig, out: Path, world, probe, processes: int = 1, threads: int = 1,
@@ -164,8 +169,15 @@ def run_locally(config: ExperimentConfig, out: Path, world, probe, processes: in
         # spawn, not fork: a forked child would inherit this process's torch thread pools.
         context = multiprocessing.get_context("spawn")
         workers = min(processes, len(pending))
-        with ProcessPoolExecutor(workers, context, initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
+        # The workers are born ignoring Ctrl-C (an ignored signal stays ignored across exec), so one
+        # that is still starting prints no traceback; each then ends quietly on it (`exit_with_parent`).
+        driver_handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            pool = ProcessPoolExecutor(workers, context, initializer=exit_with_parent, initargs=(os.getpid(),))
             futures = {pool.submit(run_unit, unit, config, threads): unit for unit in pending}
+        finally:
+            signal.signal(signal.SIGINT, driver_handler)
+        with pool:
             try:
                 for future in progress(as_completed(futures), "units", total=len(futures), enabled=show_progress):
                     unit = futures[future]
@@ -177,8 +189,10 @@ def run_locally(config: ExperimentConfig, out: Path, world, probe, processes: in
                     merged = save_unit(out, config, unit, run, payload)
                     if merged is not None:
                         runs[unit.spec.name] = merged
-            except BaseException:  # the driver failed (or was interrupted): do not run the queued units
+            except BaseException:  # the driver failed (or was interrupted): stop the workers, run nothing queued
                 pool.shutdown(wait=False, cancel_futures=True)
+                for worker in multiprocessing.active_children():
+                    worker.terminate()
                 raise
         if failures:
             raise RunnerError(f"{len(failures)} unit(s) failed, the others are saved: {'; '.join(failures)}")

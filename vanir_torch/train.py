@@ -131,6 +131,14 @@ def _holds_config(path: Path, config: ExperimentConfig) -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("interrupted; rerun the same command to resume (finished agents are kept)", file=sys.stderr)
+        return 130
+
+
+def _main(argv: list[str] | None) -> int:
     args = parse_args(argv)
     torch.set_num_threads(max(args.threads, 1))
     try:
