@@ -1,11 +1,14 @@
 """A run killed with SIGKILL and started again with the same command ends with the same results."""
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+import pytest
 
 from tiny import TINY_BUDGET, set_args
 
@@ -22,9 +25,15 @@ def _command(out: Path) -> list[str]:
     return [sys.executable, "-m", "vanir_torch.train", "--quiet", "--no-record", "--out", str(out), *set_args(TINY)]
 
 
-def test_a_sweep_killed_mid_way_resumes_to_the_same_results(tmp_path):
-    reference = tmp_path / "reference"
-    subprocess.run(_command(reference), check=True, capture_output=True, timeout=600)
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> Path:
+    """The tiny sweep run once, uninterrupted: what every interrupted run must end with."""
+    folder = tmp_path_factory.mktemp("resume") / "reference"
+    subprocess.run(_command(folder), check=True, capture_output=True, timeout=600)
+    return folder
+
+
+def test_a_sweep_killed_mid_way_resumes_to_the_same_results(tmp_path, reference):
 
     interrupted = tmp_path / "interrupted"
     process = subprocess.Popen(_command(interrupted), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -46,10 +55,11 @@ def test_a_sweep_killed_mid_way_resumes_to_the_same_results(tmp_path):
     assert not list(interrupted.glob("*.partial"))
 
 
-def test_a_damaged_saved_run_stops_the_rerun_in_one_line_naming_it_and_deleting_it_reruns_that_agent(tmp_path):
+def test_a_damaged_saved_run_stops_the_rerun_in_one_line_naming_it_and_deleting_it_reruns_that_agent(
+        tmp_path, reference):
     out = tmp_path / "run"
-    subprocess.run(_command(out), check=True, capture_output=True, timeout=600)
-    reference = {name: (out / name).read_bytes() for name in RESULT_FILES}
+    shutil.copytree(reference, out)
+    finished = {name: (out / name).read_bytes() for name in RESULT_FILES}
     damaged = out / "second" / "run.pt"
     damaged.write_bytes(damaged.read_bytes()[:100])  # truncated, as by a full disk or a bad copy
     rerun = subprocess.run(_command(out), capture_output=True, text=True, timeout=600)
@@ -60,14 +70,13 @@ def test_a_damaged_saved_run_stops_the_rerun_in_one_line_naming_it_and_deleting_
     assert (out / "first" / "run.pt").exists()  # nothing finished was touched
     damaged.unlink()
     subprocess.run(_command(out), check=True, capture_output=True, timeout=600)
-    for name, content in reference.items():
+    for name, content in finished.items():
         assert (out / name).read_bytes() == content, name
 
 
-def test_ctrl_c_says_so_in_one_line_exits_130_and_the_rerun_finishes_the_same(tmp_path):
+def test_ctrl_c_says_so_in_one_line_exits_130_and_the_rerun_finishes_the_same(tmp_path, reference):
     """SIGINT to the terminal's whole process group, driver and workers, as Ctrl-C sends it."""
-    reference, interrupted = tmp_path / "reference", tmp_path / "interrupted"
-    subprocess.run(_command(reference), check=True, capture_output=True, timeout=600)
+    interrupted = tmp_path / "interrupted"
     command = _command(interrupted) + ["--processes", "2"]
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                                start_new_session=True)
