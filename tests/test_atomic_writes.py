@@ -9,7 +9,7 @@ import time
 import pytest
 
 from vanir_torch.experiment import ExperimentConfig
-from vanir_torch.results import write_text_atomic
+from vanir_torch.files import write_text_atomically
 from vanir_torch.train import prepare_folder
 
 
@@ -20,11 +20,11 @@ def test_a_process_killed_while_writing_leaves_the_old_file_whole(tmp_path):
     child = subprocess.Popen([sys.executable, "-c", (
         "import os, sys, time\n"
         "from pathlib import Path\n"
-        "from vanir_torch.results import write_text_atomic\n"
+        "from vanir_torch.files import write_text_atomically\n"
         "os.fsync = lambda fd: time.sleep(60)\n"
-        "write_text_atomic(Path(sys.argv[1]), 'new ' * 100000)\n"
+        "write_text_atomically(Path(sys.argv[1]), 'new ' * 100000)\n"
     ), str(target)])
-    partial = tmp_path / ".config.json.partial"
+    partial = tmp_path / "config.json.partial"
     deadline = time.monotonic() + 60
     while not (partial.exists() and partial.stat().st_size > 0) and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -32,7 +32,7 @@ def test_a_process_killed_while_writing_leaves_the_old_file_whole(tmp_path):
     child.send_signal(signal.SIGKILL)
     child.wait(timeout=30)
     assert target.read_text() == "old\n"
-    write_text_atomic(target, "new\n")  # the next write replaces it and the leftover partial
+    write_text_atomically(target, "new\n")  # the next write replaces it and the leftover partial
     assert target.read_text() == "new\n" and not partial.exists()
 
 

@@ -18,13 +18,13 @@ one checkpoint per batch (`model-batch0.pt`, `model-batch1.pt`, ...: `model_file
 
 from __future__ import annotations
 
-import os
 import re
 from pathlib import Path
 
 import torch
 
 from vanir_torch.config import ConfigError, from_dict, to_dict
+from vanir_torch.files import write_atomically
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
 from vanir_torch.model.hard import HardForest
 from vanir_torch.model.soft import SoftForest, SoftForestConfig
@@ -122,11 +122,7 @@ def save_model(path: str | Path, model, seen: SeenStateActions | None = None) ->
 
 def save_payload(path: str | Path, payload: dict) -> Path:
     """Write a `model_payload` to `path` atomically; `load_model` reads it."""
-    path = Path(path)
-    partial = path.with_name(path.name + ".partial")
-    torch.save(payload, partial)
-    os.replace(partial, path)
-    return path
+    return write_atomically(path, lambda partial: torch.save(payload, partial))
 
 
 def load_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[object, SeenStateActions | None]:

@@ -66,8 +66,6 @@ class AccuracyProbe:
     def __init__(self, world, num_samples: int = 5000, seed: int = 0, chunk_size: int = 500) -> None:
         if num_samples < 1:
             raise ValueError(f"num_samples must be >= 1, got {num_samples}")
-        if chunk_size < 1:
-            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
         generator = torch.Generator(device="cpu").manual_seed(seed)
         states = world.sample_valid_states(num_samples, generator)  # [S, F]
         actions = torch.randint(world.num_actions, (num_samples,), generator=generator).to(states.device)
@@ -79,13 +77,13 @@ class AccuracyProbe:
         uniform sample: the accuracy of a model on one part of a domain."""
         if states.shape[0] < 1 or states.shape[0] != actions.shape[0]:
             raise ValueError(f"need S >= 1 states and as many actions, got {states.shape[0]} and {actions.shape[0]}")
-        if chunk_size < 1:
-            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
         probe = cls.__new__(cls)
         probe._build(world, states, actions, chunk_size)
         return probe
 
     def _build(self, world, states: Tensor, actions: Tensor, chunk_size: int) -> None:
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
         num_samples = states.shape[0]
         self.states, self.actions, self.chunk_size = states, actions, chunk_size
         self._memos = [QueryMemo() for _ in range(0, num_samples, chunk_size)]

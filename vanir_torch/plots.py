@@ -9,13 +9,13 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
 from vanir_torch.experiment import PRESS_CATEGORY_NAMES, AgentRun, ExperimentReferences
+from vanir_torch.files import write_atomically
 from vanir_torch.results import Z_95
 
 
@@ -42,9 +42,7 @@ def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences) 
 
     def save(figure, name: str) -> None:
         figure.tight_layout()
-        partial = folder / f".{name}.partial"  # renamed over the old plot once whole, as every results file
-        figure.savefig(partial, dpi=110, format="png")
-        os.replace(partial, folder / name)
+        write_atomically(folder / name, lambda partial: figure.savefig(partial, dpi=110, format="png"))
         plt.close(figure)
         written.append(folder / name)
 

@@ -15,7 +15,7 @@ plots/*.png                  the paper's figures for this run (with matplotlib i
 recording.rrd                the rerun recording
 ```
 Each agent folder is written to a temporary name and renamed when complete, and every other file
-is written beside its place and renamed over it (`write_text_atomic`), so an interrupted run never
+is written beside its place and renamed over it (`files.write_atomically`), so an interrupted run never
 leaves a half-written agent or file behind.
 """
 
@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
 from dataclasses import asdict
 from pathlib import Path
@@ -33,20 +32,9 @@ from torch import Tensor
 
 from vanir_torch.checkpoint import model_file_name, save_payload
 from vanir_torch.experiment import PRESS_CATEGORY_NAMES, AgentRun, ExperimentReferences
+from vanir_torch.files import write_text_atomically
 
 Z_95 = 1.959964  # normal 97.5% quantile: the 95% interval of a mean over trials
-
-
-def write_text_atomic(path: Path, text: str) -> Path:
-    """Write text to path so that whoever reads it, or resumes after a kill, finds the old file or
-    the new one, never a part: a temporary file beside it, flushed to disk, renamed over it."""
-    partial = path.with_name(f".{path.name}.partial")
-    with open(partial, "w", encoding="utf-8") as file:
-        file.write(text)
-        file.flush()
-        os.fsync(file.fileno())
-    os.replace(partial, path)
-    return path
 
 
 def mean_interval(values: Tensor) -> dict[str, float]:
@@ -180,9 +168,9 @@ def summarise(run: AgentRun) -> dict:
 
 def write_summary(out: Path, runs: list[AgentRun], refs: ExperimentReferences) -> dict:
     summary = {"references": asdict(refs), "agents": {run.name: summarise(run) for run in runs}}
-    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    write_text_atomically(out / "summary.json", json.dumps(summary, indent=2, sort_keys=True) + "\n")
     timings = {run.name: run.seconds for run in runs}
-    write_text_atomic(out / "timings.json", json.dumps(timings, indent=2, sort_keys=True) + "\n")
+    write_text_atomically(out / "timings.json", json.dumps(timings, indent=2, sort_keys=True) + "\n")
     return summary
 
 

@@ -31,6 +31,7 @@ import torch
 from vanir_torch.allocator import keep_freed_memory
 from vanir_torch.checkpoint import checkpointable_payload
 from vanir_torch.experiment import AgentRun, AgentSpec, ExperimentConfig, batch_label, merge_runs, run_agent
+from vanir_torch.files import write_atomically
 from vanir_torch.progress import progress
 from vanir_torch.results import load_agent_run, load_saved, save_agent_run, to_cpu
 
@@ -107,9 +108,7 @@ def save_unit(out: Path, config: ExperimentConfig, unit: Unit, run: AgentRun, pa
         return run
     path = _batch_file(out, unit)
     path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(path.name + ".partial")
-    torch.save({"run": to_cpu(asdict(run)), "model": payload}, partial)
-    os.replace(partial, path)
+    write_atomically(path, lambda partial: torch.save({"run": to_cpu(asdict(run)), "model": payload}, partial))
     batches = [_batch_file(out, Unit(unit.spec, batch)) for batch in range(config.trial_batches)]
     return _merge_batches(out, config, unit.spec) if all(file.exists() for file in batches) else None
 

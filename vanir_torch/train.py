@@ -28,7 +28,8 @@ import torch
 
 from vanir_torch.config import ConfigError, apply_overrides, from_dict, load_toml, to_dict
 from vanir_torch.experiment import ExperimentConfig, agent_takes, references
-from vanir_torch.results import SavedFileError, format_summary, write_summary, write_text_atomic
+from vanir_torch.files import write_text_atomically
+from vanir_torch.results import SavedFileError, format_summary, write_summary
 from vanir_torch.runner import RunnerError, discard_saved, run_locally
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "train" / "default.toml"
@@ -93,7 +94,7 @@ def prepare_folder(out: Path, config: ExperimentConfig, overwrite: bool) -> None
             raise ConfigError(f"results folder {out} holds a run of another config; pass --overwrite or choose another --out")
     if overwrite:
         discard_saved(config, out)
-    write_text_atomic(existing, config_json)
+    write_text_atomically(existing, config_json)
 
 
 def _lies_within(path: Path, folder: Path) -> bool:
@@ -248,7 +249,7 @@ def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_pr
         "task_reward_per_trial": rewards.sum(dim=0).tolist(),
         "optimal_task_reward": optimal_task_reward(world, config.task_steps),
     }
-    write_text_atomic(out / "task_from_model.json", json.dumps(result, indent=2, sort_keys=True) + "\n")
+    write_text_atomically(out / "task_from_model.json", json.dumps(result, indent=2, sort_keys=True) + "\n")
     reward = result["task_reward"]
     print(f"task reward on {path} ({rewards.shape[1]} trials): {reward['mean']:.2f} ± {reward['ci95']:.2f} over "
           f"{config.task_steps} steps (optimal {result['optimal_task_reward']:.2f}); written to {out / 'task_from_model.json'}")
