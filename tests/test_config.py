@@ -1,6 +1,7 @@
 """Config loading: every bad field is a one-line error naming it; overrides and TOML round trips."""
 
 import pytest
+import torch
 
 from vanir_torch.config import ConfigError, apply_overrides, from_dict, parse_override, to_dict
 from vanir_torch.experiment import AgentSpec, ExperimentConfig
@@ -15,8 +16,8 @@ BAD_CONFIGS = [
     ({"exploration_steps": -1}, "exploration_steps must be >= 0"),
     ({"evaluation_interval": 0}, "evaluation_interval must be >= 1"),
     ({"agents": []}, "agents must list at least one agent"),
-    ({"agents": [{"name": "a", "novelty_weight": -1.0}]}, "novelty must be a finite number >= 0"),
-    ({"agents": [{"name": "a", "variance_weight": -2}]}, "variance must be a finite number >= 0"),
+    ({"agents": [{"name": "a", "novelty_weight": -1.0}]}, "reward weight novelty must be in [0, 1e+06], got -1.0"),
+    ({"agents": [{"name": "a", "variance_weight": -2}]}, "reward weight variance must be in [0, 1e+06]"),
     ({"agents": [{"name": "a", "kind": "curious"}]}, "agents[0].kind must be one of"),
     ({"agents": [{"name": "a", "forest": "fuzzy"}]}, "agents[0].forest must be one of 'hard', 'soft'"),
     ({"agents": [{"name": "t", "kind": "tabular", "forest": "soft"}]},
@@ -55,6 +56,26 @@ BAD_CONFIGS = [
     ({"env": "FrozenLake-v1"}, "the observation space must be a flat Box or MultiDiscrete"),
     ({"env": "Acrobot-v1"}, "the paper's protocol needs the exact model"),
     ({"env": "MountainCarContinuous-v0"}, "the action space must be gymnasium.spaces.Discrete"),
+    # Values that would pass the types and crash only after the run started (issue: values that
+    # crash after work starts; non-finite floats).
+    ({"planner": {"table_capacity": 2**62}}, "planner table_capacity must be <= 2**24"),
+    ({"planner": {"num_simulations": 10**18}}, "cannot hold one decision's"),
+    ({"num_trials": 10**12}, "num_trials must be <= 10000"),
+    ({"evaluation_samples": 10**9}, "evaluation_samples must be <= 1000000"),
+    ({"model": {"num_trees": 10**12}}, "num_trees must be in [1, 256]"),
+    ({"model": {"max_experiences": 4194304}}, "max_experiences must be in [1, 2**20]"),
+    ({"seed": 2**63}, "seed must be in [0, 2**63)"),
+    ({"seed": -1}, "seed must be in [0, 2**63)"),
+    ({"device": "bogus"}, "device 'bogus' is not a torch device"),
+    ({"agents": [{"name": "a" * 250}]}, "agent name must be at most 64 characters, got 250"),
+    ({"agents": [{"name": "a", "novelty_weight": 1e308}]}, "reward weight novelty must be in [0, 1e+06]"),
+    ({"planner": {"initial_value_spread": float("inf")}}, "planner.initial_value_spread must be a finite number, got inf"),
+    ({"planner": {"learning_rate_offset": float("inf")}}, "planner.learning_rate_offset must be a finite number"),
+    ({"planner": {"exploration_constant": float("inf")}}, "planner.exploration_constant must be a finite number"),
+    ({"model": {"forest": {"min_gain": float("nan")}}}, "model.forest.min_gain must be a finite number, got nan"),
+    ({"soft_forest": {"learning_rate": float("inf")}}, "soft_forest.learning_rate must be a finite number"),
+    ({"soft_forest": {"selector_init_scale": float("nan")}}, "soft_forest.selector_init_scale must be a finite"),
+    ({"soft_forest": {"temperature_start": float("inf")}}, "soft_forest.temperature_start must be a finite"),
 ]
 
 
@@ -64,6 +85,12 @@ def test_bad_config_is_a_one_line_error_naming_the_field(data, message):
         from_dict(ExperimentConfig, data)
     text = str(caught.value)
     assert message in text and "\n" not in text
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a torch without CUDA")
+def test_cuda_on_a_torch_without_cuda_is_refused_at_load():
+    with pytest.raises(ConfigError, match=r"^ExperimentConfig: device 'cuda' is not available on this machine"):
+        from_dict(ExperimentConfig, {"device": "cuda"})
 
 
 def test_a_good_config_round_trips_through_plain_data():

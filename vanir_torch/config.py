@@ -1,13 +1,14 @@
 """Typed experiment configs: TOML files and `--set key=value` overrides into frozen dataclasses.
 
-Every field is checked at load time: an unknown key, a value of the wrong type or a value the
-dataclass's own checks refuse is a one-line `ConfigError` naming the field (with its dotted path,
+Every field is checked at load time: an unknown key, a value of the wrong type, a float that is
+not finite (TOML's inf and nan) or a value the dataclass's own checks refuse is a one-line `ConfigError` naming the field (with its dotted path,
 e.g. `agents[2].novelty_weight`) and what is allowed.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -84,6 +85,8 @@ def _convert(hint: Any, value: Any, path: str) -> Any:
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{path} must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{path} must be a finite number, got {value!r}")
         return float(value)
     if hint is str:
         if not isinstance(value, str):

@@ -44,6 +44,10 @@ from vanir_torch.progress import progress
 from vanir_torch.rewards import RewardWeights
 
 AGENT_KINDS = ("texplore_vanir", "random", "least_taken", "tabular", "iac")
+# Bounds checked at load, so that a run cannot fail for memory or a file name after it started.
+MAX_AGENT_NAME = 64
+MAX_TRIALS = 10_000
+MAX_EVALUATION_SAMPLES = 1_000_000
 # The AgentSpec fields only some kinds use, and those kinds; another kind must leave them at
 # their defaults, and `--set agents.x=...` sets x of the agents that use it.
 KIND_FIELDS = {
@@ -86,6 +90,9 @@ class AgentSpec:
     def __post_init__(self) -> None:
         if not self.name or not self.name.replace("_", "").replace("-", "").isalnum():
             raise ValueError(f"agent name must be letters, digits, '_' or '-', got {self.name!r}")
+        if len(self.name) > MAX_AGENT_NAME:  # it names the agent's results folder and files
+            raise ValueError(f"agent name must be at most {MAX_AGENT_NAME} characters, got {len(self.name)}: "
+                             f"{self.name[:20]!r}...")
         RewardWeights(self.variance_weight, self.novelty_weight)
         # A field an agent kind does not use must keep its default: a changed one would be ignored.
         for name, kinds in KIND_FIELDS.items():
@@ -151,6 +158,12 @@ class ExperimentConfig:
         for name in ("num_trials", "trial_batches", "evaluation_interval", "evaluation_samples"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name, bound in (("num_trials", MAX_TRIALS), ("evaluation_samples", MAX_EVALUATION_SAMPLES)):
+            if getattr(self, name) > bound:
+                raise ValueError(f"{name} must be <= {bound}, got {getattr(self, name)}")
+        if not 0 <= self.seed < 2**63:
+            raise ValueError(f"seed must be in [0, 2**63), got {self.seed}")
+        check_device(self.device)
         if self.trial_batches > self.num_trials:
             raise ValueError(f"trial_batches={self.trial_batches} is more than num_trials={self.num_trials}")
         for name in ("exploration_steps", "task_steps", "combined_steps"):
@@ -183,6 +196,17 @@ class ExperimentConfig:
 
 
 EXPERIMENT_ENVS = ("vanir/LightWorld-v0",)
+
+
+def check_device(device: str) -> None:
+    """Refuse a torch device that this machine's torch cannot use."""
+    try:
+        kind = torch.device(device).type
+    except RuntimeError:
+        raise ValueError(f"device {device!r} is not a torch device (e.g. 'cpu', 'cuda', 'cuda:1')") from None
+    available = {"cpu": lambda: True, "cuda": torch.cuda.is_available, "mps": torch.backends.mps.is_available}
+    if not available.get(kind, lambda: False)():
+        raise ValueError(f"device {device!r} is not available on this machine (torch {torch.__version__})")
 
 
 def check_env_id(env_id: str) -> None:

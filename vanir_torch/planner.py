@@ -51,6 +51,11 @@ class Simulator(Protocol):
         ...
 
 
+# One trial's value table at this capacity takes over 1 GB (6 actions); it also bounds a decision's states
+# (num_simulations x max_depth must fit in half of it).
+MAX_TABLE_CAPACITY = 1 << 24
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
     """UCT hyperparameters; the defaults marked 'authors' are TEXPLORE's."""
@@ -88,6 +93,9 @@ class PlannerConfig:
             raise ValueError(f"planner discount must be in (0, 1), got {self.discount}")
         if not 0.0 <= self.lambda_return <= 1.0:
             raise ValueError(f"planner lambda_return must be in [0, 1], got {self.lambda_return}")
+        if self.table_capacity > MAX_TABLE_CAPACITY:
+            raise ValueError(f"planner table_capacity must be <= 2**24 (a trial's table of that size takes "
+                             f"over 1 GB), got {self.table_capacity}")
         if self.table_capacity & (self.table_capacity - 1):
             raise ValueError(f"planner table_capacity must be a power of two, got {self.table_capacity}")
         if self.table_capacity // 2 < self.states_per_plan:

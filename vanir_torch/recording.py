@@ -96,7 +96,7 @@ def write_recording(
 ) -> Path:
     """Write the recording of `runs` to `path` (and stream it to a viewer with spawn=True); returns path."""
     path = Path(path)
-    config_json = json.dumps(to_dict(config), indent=2, sort_keys=True)
+    config_json = json.dumps(to_dict(config), indent=2, sort_keys=True, allow_nan=False)
     run_id = f"{path.parent.name}-{hashlib.sha1(config_json.encode()).hexdigest()[:8]}"
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
     blueprint = make_blueprint(config, runs)

@@ -168,9 +168,9 @@ def summarise(run: AgentRun) -> dict:
 
 def write_summary(out: Path, runs: list[AgentRun], refs: ExperimentReferences) -> dict:
     summary = {"references": asdict(refs), "agents": {run.name: summarise(run) for run in runs}}
-    write_text_atomically(out / "summary.json", json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    write_text_atomically(out / "summary.json", json.dumps(summary, indent=2, sort_keys=True, allow_nan=False) + "\n")
     timings = {run.name: run.seconds for run in runs}
-    write_text_atomically(out / "timings.json", json.dumps(timings, indent=2, sort_keys=True) + "\n")
+    write_text_atomically(out / "timings.json", json.dumps(timings, indent=2, sort_keys=True, allow_nan=False) + "\n")
     return summary
 
 

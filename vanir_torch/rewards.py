@@ -265,6 +265,9 @@ def novelty_reward_by_action(
     return (delta / num_features).clamp_max(1.0)
 
 
+MAX_REWARD_WEIGHT = 1e6
+
+
 @dataclass(frozen=True)
 class RewardWeights:
     """The coefficients of the planning reward v * D + n * delta + external (paper eqs. 4 and 6)."""
@@ -279,8 +282,9 @@ class RewardWeights:
     def __post_init__(self) -> None:
         for name in ("variance", "novelty", "external"):
             value = getattr(self, name)
-            if not (value >= 0.0 and math.isfinite(value)):
-                raise ValueError(f"reward weight {name} must be a finite number >= 0, got {value}")
+            # The planner's values are float32 sums over a horizon of 1 / (1 - gamma) steps.
+            if not 0.0 <= value <= MAX_REWARD_WEIGHT:
+                raise ValueError(f"reward weight {name} must be in [0, {MAX_REWARD_WEIGHT:g}], got {value}")
 
 
 def planning_reward(weights: RewardWeights, variance: Tensor, novelty: Tensor, external: Tensor) -> Tensor:

@@ -73,7 +73,7 @@ RESULTS_VERSION = 3
 def prepare_folder(out: Path, config: ExperimentConfig, overwrite: bool) -> None:
     """Create the results folder, check it is writable and belongs to this config (before any work)."""
     stored = {"results_version": RESULTS_VERSION, **to_dict(config)}
-    config_json = json.dumps(stored, indent=2, sort_keys=True) + "\n"
+    config_json = json.dumps(stored, indent=2, sort_keys=True, allow_nan=False) + "\n"
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / ".write-test"
@@ -249,7 +249,7 @@ def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_pr
         "task_reward_per_trial": rewards.sum(dim=0).tolist(),
         "optimal_task_reward": optimal_task_reward(world, config.task_steps),
     }
-    write_text_atomically(out / "task_from_model.json", json.dumps(result, indent=2, sort_keys=True) + "\n")
+    write_text_atomically(out / "task_from_model.json", json.dumps(result, indent=2, sort_keys=True, allow_nan=False) + "\n")
     reward = result["task_reward"]
     print(f"task reward on {path} ({rewards.shape[1]} trials): {reward['mean']:.2f} ± {reward['ci95']:.2f} over "
           f"{config.task_steps} steps (optimal {result['optimal_task_reward']:.2f}); written to {out / 'task_from_model.json'}")

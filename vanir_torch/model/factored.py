@@ -53,6 +53,12 @@ _FALLBACK_STREAM = 2
 _FOREST_STREAM = 3
 
 
+# Bounds on what one trial preallocates (experiences, trees): beyond them a run fails for memory
+# only after its config is written.
+MAX_TREES = 256
+MAX_EXPERIENCES = 1 << 20
+
+
 @dataclass(frozen=True)
 class FactoredModelConfig:
     """Hyperparameters of the factored forest model."""
@@ -84,16 +90,16 @@ class FactoredModelConfig:
     """The hard forest's hyperparameters (used when no forest object is given)."""
 
     def __post_init__(self) -> None:
-        if self.num_trees < 1:
-            raise ValueError(f"num_trees must be >= 1, got {self.num_trees}")
+        if not 1 <= self.num_trees <= MAX_TREES:
+            raise ValueError(f"num_trees must be in [1, {MAX_TREES}], got {self.num_trees}")
         if not 0.0 < self.sample_prob <= 1.0:
             raise ValueError(f"sample_prob must be in (0, 1], got {self.sample_prob}")
         if self.refit_policy not in REFIT_POLICIES:
             raise ValueError(f"refit_policy must be one of {REFIT_POLICIES}, got {self.refit_policy!r}")
         if not 0.0 < self.surprise_threshold <= 1.0:
             raise ValueError(f"surprise_threshold must be in (0, 1], got {self.surprise_threshold}")
-        if self.max_experiences < 1:
-            raise ValueError(f"max_experiences must be >= 1, got {self.max_experiences}")
+        if not 1 <= self.max_experiences <= MAX_EXPERIENCES:
+            raise ValueError(f"max_experiences must be in [1, 2**20], got {self.max_experiences}")
         if self.initial_classes < 1:
             raise ValueError(f"initial_classes must be >= 1, got {self.initial_classes}")
         if self.max_outcomes < 1:
