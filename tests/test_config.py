@@ -1,9 +1,12 @@
 """Config loading: every bad field is a one-line error naming it; overrides and TOML round trips."""
 
+import os
+from pathlib import Path
+
 import pytest
 import torch
 
-from vanir_torch.config import ConfigError, apply_overrides, from_dict, parse_override, to_dict
+from vanir_torch.config import ConfigError, apply_overrides, from_dict, load_toml, parse_override, to_dict
 from vanir_torch.experiment import AgentSpec, ExperimentConfig
 
 BAD_CONFIGS = [
@@ -150,3 +153,38 @@ def test_overrides_reach_nested_fields_and_every_agent():
     assert parse_override("task_reset=false") == (["task_reset"], False)
     with pytest.raises(ConfigError, match="key=value"):
         parse_override("num_trials")
+
+
+def _config_file_cases(tmp_path):
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    plain = tmp_path / "plain.toml"
+    plain.write_text("num_trials = 2\n")
+    latin = tmp_path / "latin.toml"
+    latin.write_bytes("# caf\xe9\nnum_trials = 2\n".encode("latin-1"))
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)
+    return [
+        (folder, "is a folder; name a .toml file"),
+        ("", "is a folder; name a .toml file"),
+        (plain / "under.toml", "does not exist"),
+        (latin, "is not UTF-8 text (byte 5)"),
+        (fifo, "is not a regular file"),  # a FIFO with no writer would block an open() forever
+    ]
+
+
+def test_a_config_file_that_cannot_be_read_is_one_line_naming_it(tmp_path):
+    for path, message in _config_file_cases(tmp_path):
+        with pytest.raises(ConfigError) as caught:
+            load_toml(path)
+        text = str(caught.value)
+        assert text.startswith(f"config file {Path(path)} ") and message in text and "\n" not in text, text
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root reads a file whatever its mode")
+def test_an_unreadable_config_file_is_one_line_naming_it(tmp_path):
+    path = tmp_path / "secret.toml"
+    path.write_text("num_trials = 2\n")
+    path.chmod(0)
+    with pytest.raises(ConfigError, match=r"^config file .*secret.toml cannot be read: Permission denied$"):
+        load_toml(path)

@@ -102,6 +102,11 @@ def test_bad_config_and_unwritable_folder_fail_before_running(tmp_path, capsys):
     blocker.write_text("not a folder")
     assert train.main(["--quiet", "--no-record", "--out", str(blocker / "run")]) == 2
     assert "cannot be written" in capsys.readouterr().err
+    taken = tmp_path / "taken"
+    (taken / "config.json").mkdir(parents=True)
+    assert train.main(["--quiet", "--no-record", "--out", str(taken)]) == 2
+    assert capsys.readouterr().err == f"error: {taken / 'config.json'} is not a file; remove it or choose another --out\n"
+    assert [path.name for path in taken.iterdir()] == ["config.json"]
 
 
 def test_the_saved_model_loads_back(tmp_path):

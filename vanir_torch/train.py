@@ -82,6 +82,8 @@ def prepare_folder(out: Path, config: ExperimentConfig, overwrite: bool) -> None
     except OSError as error:
         raise ConfigError(f"results folder {out} cannot be written: {error.strerror or error}") from None
     existing = out / "config.json"
+    if existing.exists() and not existing.is_file():
+        raise ConfigError(f"{existing} is not a file; remove it or choose another --out")
     if existing.exists() and not overwrite:
         version = _results_version(existing)
         if version is not None and version != RESULTS_VERSION:
