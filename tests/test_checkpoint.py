@@ -89,6 +89,26 @@ def test_the_cli_plans_a_task_on_a_saved_model(trained, tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
 
 
+def test_a_model_of_another_domain_is_refused_by_the_task_in_one_line(trained, tmp_path, capsys):
+    """A model of the texplore_code preset (sensors up to 10, not 1), a 9-action tabular model and a
+    10-feature forest are each refused naming the file, before any planning."""
+    _, _, path = trained
+    code_world = LightWorld("texplore_code")
+    other_preset = save_model(tmp_path / "code.pt", FactoredForestModel(
+        FactoredModelConfig(max_experiences=8), 2, 17, 6, code_world.feature_low, code_world.feature_high, seeds=0))
+    nine_actions = save_model(tmp_path / "nine.pt", TabularModel(2, 17, 9, 8))
+    ten_features = save_model(tmp_path / "ten.pt", FactoredForestModel(
+        FactoredModelConfig(max_experiences=8), 2, 10, 6, torch.zeros(10), torch.ones(10), seeds=0))
+    expected = {other_preset: "plan it on the preset it was learned on", nine_actions: "17 features and 9 actions",
+                ten_features: "10 features and 6 actions; this world has 17 features and 6 actions"}
+    for bad, message in expected.items():
+        code = train.main(["--quiet", "--no-record", "--out", str(tmp_path / bad.stem), "--task-from", str(bad), *TINY_TASK])
+        error = capsys.readouterr().err
+        assert code == 2 and error.count("\n") == 1 and str(bad) in error and message in error, error
+        assert not (tmp_path / bad.stem / "task_from_model.json").exists()
+    assert load_model(path, spec=EnvSpec.of(trained[0]))[0].num_actions == 6  # its own world's model loads
+
+
 TINY_TASK = ["--set", "task_steps=5", "--set", "planner.num_simulations=4", "--set", "planner.parallel_rollouts=4",
              "--set", "planner.max_depth=4"]
 

@@ -24,6 +24,7 @@ from pathlib import Path
 import torch
 
 from vanir_torch.config import ConfigError, from_dict, to_dict
+from vanir_torch.environment import EnvSpec
 from vanir_torch.files import write_atomically
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
 from vanir_torch.model.hard import HardForest
@@ -125,8 +126,11 @@ def save_payload(path: str | Path, payload: dict) -> Path:
     return write_atomically(path, lambda partial: torch.save(payload, partial))
 
 
-def load_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[object, SeenStateActions | None]:
-    """Read a checkpoint written by `save_model`; any problem is a CheckpointError naming the file."""
+def load_model(path: str | Path, device: torch.device | str = "cpu",
+               spec: EnvSpec | None = None) -> tuple[object, SeenStateActions | None]:
+    """Read a checkpoint written by `save_model`; any problem is a CheckpointError naming the file,
+    and so is a model of another domain than `spec`'s (if given: the features, their ranges, the
+    actions)."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"model checkpoint {path} does not exist")
@@ -134,11 +138,13 @@ def load_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[ob
         payload = torch.load(path, map_location=device, weights_only=True)
     except Exception as error:  # torch raises many kinds for truncated or foreign files
         raise CheckpointError(f"{path} is not a readable vanir-torch checkpoint ({type(error).__name__})") from None
-    return model_from_payload(payload, device, source=str(path))
+    return model_from_payload(payload, device, source=str(path), spec=spec)
 
 
-def model_from_payload(payload, device: torch.device | str = "cpu", source: str = "checkpoint") -> tuple[object, SeenStateActions | None]:
-    """Rebuild the model (and seen set) of a `model_payload`; problems name `source`."""
+def model_from_payload(payload, device: torch.device | str = "cpu", source: str = "checkpoint",
+                       spec: EnvSpec | None = None) -> tuple[object, SeenStateActions | None]:
+    """Rebuild the model (and seen set) of a `model_payload`; problems name `source`; with a
+    `spec`, a model of another domain is refused before anything is allocated."""
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{source} is not a vanir-torch model checkpoint (no {FORMAT!r} format tag)")
     version = payload.get("version")
@@ -147,6 +153,8 @@ def model_from_payload(payload, device: torch.device | str = "cpu", source: str 
     model_class = payload.get("model_class", "FactoredForestModel")
     try:
         trials, features, actions = payload["shape"].tolist()
+        if spec is not None:
+            _check_domain(payload, features, actions, spec, source)
         if model_class == "FactoredForestModel":
             model = _factored_model(payload, trials, features, actions, device)
         elif model_class == "TabularModel":
@@ -162,6 +170,20 @@ def model_from_payload(payload, device: torch.device | str = "cpu", source: str 
     except (KeyError, ValueError, TypeError, RuntimeError, AttributeError, ConfigError) as error:
         raise CheckpointError(f"{source} is a damaged vanir-torch checkpoint: {error}") from None
     return model, seen
+
+
+def _check_domain(payload: dict, features: int, actions: int, spec: EnvSpec, source: str) -> None:
+    """A model learned on another domain (feature or action count, or, where the checkpoint
+    records them, feature ranges: a `texplore_code` Light World model on the `paper` world) would
+    plan garbage or fail deep in the planner."""
+    if (features, actions) != (spec.num_features, spec.num_actions):
+        raise CheckpointError(f"{source} is a model of {features} features and {actions} actions; this world has "
+                              f"{spec.num_features} features and {spec.num_actions} actions")
+    if "feature_low" in payload:
+        low, high = payload["feature_low"].cpu().float(), payload["feature_high"].cpu().float()
+        if not (torch.equal(low, spec.feature_low.cpu().float()) and torch.equal(high, spec.feature_high.cpu().float())):
+            raise CheckpointError(f"{source} is a model of features ranging up to {high.tolist()}, this world's range up "
+                                  f"to {spec.feature_high.tolist()}: plan it on the preset it was learned on")
 
 
 def _seen_set(stored: dict, trials: int, features: int, num_actions: int, device) -> SeenStateActions:

@@ -224,13 +224,13 @@ def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_pr
     from vanir_torch.experiment import BATCH_SEED_STRIDE, run_phase
     from vanir_torch.results import mean_interval
 
+    world = LightWorld(config.preset, device=config.device)
     try:
         files = checkpoint_files(path)
-        models = [load_model(file, device=config.device) for file in files]
+        models = [load_model(file, device=config.device, spec=EnvSpec.of(world)) for file in files]
     except CheckpointError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    world = LightWorld(config.preset, device=config.device)
     planner = config.task_planner or config.planner
     rewards = []
     for file, (model, seen) in zip(files, models):
