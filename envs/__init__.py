@@ -1,6 +1,8 @@
-"""Environments for vanir-torch, registered with gymnasium on import."""
+"""Environments for vanir-torch, registered with gymnasium on import (also on `import vanir_torch`)."""
 
 from gymnasium.envs.registration import register, registry
 
-if "vanir/LightWorld-v0" not in registry:
-    register(id="vanir/LightWorld-v0", entry_point="envs.lightworld:LightWorldEnv")
+LIGHT_WORLD_ID = "vanir/LightWorld-v0"
+
+if LIGHT_WORLD_ID not in registry:
+    register(id=LIGHT_WORLD_ID, entry_point="envs.lightworld:LightWorldEnv")

@@ -1,6 +1,9 @@
 """Light World: hand-made exact transitions, exact distributions against sampling, validation,
 and the gymnasium wrapper."""
 
+import subprocess
+import sys
+
 import gymnasium
 import numpy as np
 import pytest
@@ -467,3 +470,23 @@ def test_render_draws_the_room():
     open_door = env.world.render_ansi(env.world.make_state(0, 1, 1, have_key=True, door_open=True))
     grid = open_door.splitlines()[:8]
     assert grid[2] == "#.....D" and grid[6] == "#A....#" and not any("k" in row for row in grid)
+
+
+def _python(code: str, cwd) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True, timeout=120)
+
+
+def test_importing_vanir_torch_registers_light_world(tmp_path):
+    """In a fresh interpreter, `import vanir_torch` alone makes the env id known to gymnasium."""
+    done = _python("import gymnasium, vanir_torch; print(gymnasium.make('vanir/LightWorld-v0').reset(seed=0)[0][:5])", tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[1. 4. 0. 0. 0.]"
+
+
+def test_a_folder_named_envs_that_shadows_the_package_is_one_clear_error(tmp_path):
+    (tmp_path / "envs").mkdir()
+    done = _python("import vanir_torch", tmp_path)
+    assert done.returncode == 1
+    assert done.stderr.strip().splitlines()[-1] == (
+        f"ImportError: {tmp_path / 'envs'} is not vanir-torch's envs package but shadows it: rename that envs folder "
+        "or module, or run from another folder")

@@ -124,3 +124,21 @@ def test_the_saved_model_loads_back(tmp_path):
     assert torch.equal(inputs[..., model.num_features:].argmax(dim=2), logged)
     mean = model.predict_mean(inputs[:, :5, : model.num_features], logged[:, :5]).mean()  # [B, 5, F, K]
     assert torch.allclose(mean.sum(dim=-1), torch.ones(2, 5, model.num_features))
+
+
+def test_a_packaged_config_is_named_like_a_file_of_train(tmp_path, monkeypatch):
+    """The configs of train/ ship with the package: by name (with or without .toml or train/) they
+    load from any folder, as the files do from the checkout; a name that is neither is one line."""
+    from pathlib import Path
+
+    shipped = sorted(path.stem for path in (Path(__file__).parent.parent / "train").glob("*.toml"))
+    assert train.packaged_configs() == shipped
+    expected = train.load_config(str(Path(__file__).parent.parent / "train" / "figure3_accuracy.toml"), [])
+    monkeypatch.chdir(tmp_path)  # no train/ folder here
+    for name in ("figure3_accuracy", "figure3_accuracy.toml", "train/figure3_accuracy.toml"):
+        assert train.load_config(name, []) == expected
+    with pytest.raises(train.ConfigError) as caught:
+        train.load_config("figure9", [])
+    assert str(caught.value) == f"config file figure9 does not exist, nor is it a packaged config ({', '.join(shipped)})"
+    with pytest.raises(train.ConfigError, match="config file elsewhere/paper.toml does not exist$"):
+        train.load_config("elsewhere/paper.toml", [])  # a path elsewhere is never replaced by a packaged config

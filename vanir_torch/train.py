@@ -1,6 +1,8 @@
 """`python -m vanir_torch.train [CONFIG] [--set key=value ...]`: run an experiment and write its results.
 
-With no arguments it runs `train/default.toml`, a short TEXPLORE-VANIR run on Light World. Every
+With no arguments it runs `train/default.toml`, a short TEXPLORE-VANIR run on Light World. CONFIG
+is a TOML file or the name of one of the configs in `train/`, which ship with the package
+(`figure3_accuracy`, `paper`, ...), so an installed copy runs them from any folder. Every
 agent of the config runs its `num_trials` trials as `trial_batches` batches (default one); the
 (agent, batch) units run here one after another, in `--processes` local processes at once, or on
 Ray (`vanir_torch.runner`). Each finished unit is saved at once, so running the same command again
@@ -9,6 +11,7 @@ after an interruption skips what finished. Results: see `vanir_torch.results`; t
 
 Examples:
     python -m vanir_torch.train train/figure3_accuracy.toml
+    python -m vanir_torch.train figure3_accuracy   (the same config, by name)
     python -m vanir_torch.train --set num_trials=5 --set exploration_steps=200 --out runs/quick
     python -m vanir_torch.train --set planner.max_depth=20 --no-record
     python -m vanir_torch.train train/figure3_accuracy.toml --processes 2   (two agents at a time)
@@ -19,6 +22,7 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import importlib.resources
 import json
 import sys
 import time
@@ -32,12 +36,32 @@ from vanir_torch.files import write_text_atomically
 from vanir_torch.results import SavedFileError, format_summary, write_summary
 from vanir_torch.runner import RunnerError, discard_saved, run_locally
 
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "train" / "default.toml"
+DEFAULT_CONFIG = "default"
+
+
+def packaged_configs() -> list[str]:
+    """The names of the configs that ship with the package (the files of train/)."""
+    folder = importlib.resources.files("vanir_torch.configs")
+    return sorted(entry.name.removesuffix(".toml") for entry in folder.iterdir() if entry.name.endswith(".toml"))
+
+
+def config_path(name: str) -> Path:
+    """The TOML file CONFIG names: an existing file as given; else a packaged config by its name,
+    with or without `.toml` or `train/` (so train/paper.toml works outside the checkout too)."""
+    path = Path(name)
+    if path.exists() or path.parent not in (Path("."), Path("train")):
+        return path
+    packaged = importlib.resources.files("vanir_torch.configs") / f"{path.name.removesuffix('.toml')}.toml"
+    if not packaged.is_file():
+        raise ConfigError(f"config file {name} does not exist, nor is it a packaged config "
+                          f"({', '.join(packaged_configs())})")
+    return Path(str(packaged))  # setuptools installs package data as plain files
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m vanir_torch.train", description=__doc__.splitlines()[0])
-    parser.add_argument("config", nargs="?", default=str(DEFAULT_CONFIG), help="TOML config (default: train/default.toml)")
+    parser.add_argument("config", nargs="?", default=DEFAULT_CONFIG,
+                        help="a TOML file, or a packaged config's name (default: default, train/default.toml)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config field, e.g. --set num_trials=5 --set planner.max_depth=20")
     parser.add_argument("--out", help="results folder (default: runs/<config name>-seed<seed>)")
@@ -59,8 +83,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def load_config(path: str, overrides: list[str]) -> ExperimentConfig:
-    return from_dict(ExperimentConfig, apply_overrides(load_toml(path), overrides, takes=agent_takes))
+def load_config(name: str, overrides: list[str]) -> ExperimentConfig:
+    """The config CONFIG names (`config_path`), with the overrides applied, checked."""
+    return from_dict(ExperimentConfig, apply_overrides(load_toml(config_path(name)), overrides, takes=agent_takes))
 
 
 # The numbers a config gives change with some versions of this code (2: the planner's random
