@@ -6,6 +6,8 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
+import warnings
 from collections import defaultdict
 from pathlib import Path
 
@@ -253,14 +255,41 @@ def test_read_only_results_folder_fails_before_the_run(tmp_path, capsys):
 
 
 def test_spawn_without_viewer_warns_and_still_writes(results, tmp_path, monkeypatch):
-    def no_viewer(**kwargs):
+    """A spawn that raises (no viewer executable) is one warning, and the file is written."""
+    def no_viewer(self, **kwargs):
         raise RuntimeError("no viewer here")
 
-    monkeypatch.setattr(rr, "spawn", no_viewer)
+    monkeypatch.setenv("DISPLAY", ":0")
+    monkeypatch.setattr(rr.RecordingStream, "spawn", no_viewer)
     config = train.load_config(str(train.DEFAULT_CONFIG), TINY)
     run = load_agent_run(results / AGENT)
     refs = ExperimentReferences(0.0, 0.0, 0.5)
-    with pytest.warns(UserWarning, match="no rerun viewer"):
+    with pytest.warns(UserWarning, match=r"no rerun viewer: it could not be started \(no viewer here\)"):
         path = recording.write_recording(tmp_path / "recording.rrd", config, LightWorld("paper"), [run], refs, spawn=True)
     assert path == tmp_path / "recording.rrd"
+    assert f"/scene/{AGENT}/trial_1/room_0/agent" in read_entities(path)
+
+
+@pytest.mark.parametrize("display", [None, ":97"], ids=["no display", "a display with no server"])
+def test_the_real_spawn_with_no_viewer_warns_once_and_never_hangs(results, tmp_path, monkeypatch, display):
+    """The real `--spawn` path on a machine whose viewer cannot open a window: one warning line,
+    the file written, and the run returns (it used to block in the final flush forever)."""
+    if shutil.which("rerun") is None:
+        pytest.skip("the rerun viewer executable is not installed")
+    if display is None:
+        monkeypatch.delenv("DISPLAY", raising=False)
+        monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    else:
+        monkeypatch.setenv("DISPLAY", display)
+        monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(recording, "VIEWER_PORT", 9000 + os.getpid() % 500)  # not a viewer the user has open
+    config = train.load_config(str(train.DEFAULT_CONFIG), TINY)
+    run = load_agent_run(results / AGENT)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        path = recording.write_recording(tmp_path / "recording.rrd", config, LightWorld("paper"), [run],
+                                         ExperimentReferences(0.0, 0.0, 0.5), spawn=True)
+    messages = [str(warning.message) for warning in caught if "rerun viewer" in str(warning.message)]
+    assert len(messages) == 1 and "\n" not in messages[0], messages
+    assert ("no display" in messages[0]) == (display is None)
     assert f"/scene/{AGENT}/trial_1/room_0/agent" in read_entities(path)

@@ -27,6 +27,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import socket
+import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -86,6 +90,34 @@ def key_cells(states: np.ndarray, world: LightWorld) -> tuple[np.ndarray, np.nda
     return key_ns, key_ew, shown
 
 
+VIEWER_PORT = 9876  # rerun's default
+VIEWER_START_SECONDS = 10.0
+
+
+class NoViewerError(RuntimeError):
+    """No rerun viewer could be started for a recording (the message says why)."""
+
+
+def viewer_sink(rec: rr.RecordingStream, blueprint) -> rr.GrpcSink:
+    """A sink streaming `rec` to a rerun viewer spawned for it (NoViewerError where none starts).
+    The sink is only made once the viewer listens: a gRPC sink with no viewer behind it buffers
+    everything and makes the final flush wait forever."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise NoViewerError("no display (DISPLAY and WAYLAND_DISPLAY are unset)")
+    try:
+        rec.spawn(port=VIEWER_PORT, connect=False, default_blueprint=blueprint)
+    except Exception as error:  # no viewer executable, ...
+        raise NoViewerError(f"it could not be started ({error})") from None
+    deadline = time.monotonic() + VIEWER_START_SECONDS
+    while time.monotonic() < deadline:
+        try:
+            socket.create_connection(("127.0.0.1", VIEWER_PORT), timeout=0.5).close()
+            return rr.GrpcSink(f"rerun+http://127.0.0.1:{VIEWER_PORT}/proxy")
+        except OSError:
+            time.sleep(0.2)
+    raise NoViewerError(f"it did not listen on port {VIEWER_PORT} within {VIEWER_START_SECONDS:.0f} s")
+
+
 def write_recording(
     path: Path,
     config: ExperimentConfig,
@@ -103,10 +135,9 @@ def write_recording(
     sinks = [rr.FileSink(str(path))]
     if spawn:
         try:
-            rr.spawn(connect=False, default_blueprint=blueprint)
-            sinks.append(rr.GrpcSink())
-        except Exception as error:  # no viewer binary, no display, ...: the file is still written
-            warnings.warn(f"no rerun viewer could be started ({error}); writing {path} only", stacklevel=2)
+            sinks.append(viewer_sink(rec, blueprint))
+        except NoViewerError as error:  # the file is still written
+            warnings.warn(f"no rerun viewer: {error}; writing {path} only", stacklevel=2)
     rec.set_sinks(*sinks, default_blueprint=blueprint)
     rec.send_recording_name(path.parent.name)
 
