@@ -70,6 +70,7 @@ BAD_CONFIGS = [
     ({"seed": 2**63}, "seed must be in [0, 2**63)"),
     ({"seed": -1}, "seed must be in [0, 2**63)"),
     ({"device": "bogus"}, "device 'bogus' is not a torch device"),
+    ({"agents": [{"name": "plots"}]}, "agent name 'plots' is the name of a results folder's own plots folder"),
     ({"agents": [{"name": "a" * 250}]}, "agent name must be at most 64 characters, got 250"),
     ({"agents": [{"name": "a", "novelty_weight": 1e308}]}, "reward weight novelty must be in [0, 1e+06]"),
     ({"planner": {"initial_value_spread": float("inf")}}, "planner.initial_value_spread must be a finite number, got inf"),

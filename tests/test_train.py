@@ -142,3 +142,27 @@ def test_a_packaged_config_is_named_like_a_file_of_train(tmp_path, monkeypatch):
     assert str(caught.value) == f"config file figure9 does not exist, nor is it a packaged config ({', '.join(shipped)})"
     with pytest.raises(train.ConfigError, match="config file elsewhere/paper.toml does not exist$"):
         train.load_config("elsewhere/paper.toml", [])  # a path elsewhere is never replaced by a packaged config
+
+
+def test_overwrite_discards_the_agents_of_the_old_config_and_a_rerun_drops_unfinished_writes(tmp_path, capsys):
+    out = tmp_path / "run"
+    tiny = ["--quiet", "--no-record", "--out", str(out), *set_args(TINY)]
+    random_only = ["--set", 'agents=[{name = "rand", kind = "random"}]']
+    assert train.main([*tiny, *random_only]) == 0
+    # what a kill leaves: an agent folder and a batch file half written, a half summary
+    (out / "ghost.partial").mkdir()
+    (out / "rand" / "notes.partial").write_text("half")
+    (out / "summary.json.partial").write_text("{")
+    finished = {path: path.read_bytes() for path in (out / "rand").iterdir() if not path.name.endswith(".partial")}
+    assert train.main([*tiny, *random_only]) == 0  # resumes: nothing to run
+    assert not list(out.rglob("*.partial"))
+    assert {path: path.read_bytes() for path in (out / "rand").iterdir()} == finished
+    assert train.main([*tiny, "--overwrite"]) == 0  # another agent list
+    assert {path.name for path in out.iterdir() if path.is_dir()} - {"plots"} == {"vanir_v1_n3"}
+    assert list(json.loads((out / "summary.json").read_text())["agents"]) == ["vanir_v1_n3"]
+
+
+def test_a_bad_thread_count_is_refused_before_anything_runs(tmp_path, capsys):
+    assert train.main(["--quiet", "--no-record", "--out", str(tmp_path / "t"), "--threads", "-5"]) == 2
+    assert capsys.readouterr().err == "error: --threads must be >= 1, got -5\n"
+    assert not (tmp_path / "t").exists()

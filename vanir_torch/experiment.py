@@ -46,6 +46,8 @@ from vanir_torch.rewards import RewardWeights
 AGENT_KINDS = ("texplore_vanir", "random", "least_taken", "tabular", "iac")
 # Bounds checked at load, so that a run cannot fail for memory or a file name after it started.
 MAX_AGENT_NAME = 64
+# An agent's results are the folder <out>/<name>: these names are the folder's own.
+RESERVED_NAMES = {"plots": "plots folder"}
 MAX_TRIALS = 10_000
 MAX_EVALUATION_SAMPLES = 1_000_000
 # The AgentSpec fields only some kinds use, and those kinds; another kind must leave them at
@@ -90,6 +92,9 @@ class AgentSpec:
     def __post_init__(self) -> None:
         if not self.name or not self.name.replace("_", "").replace("-", "").isalnum():
             raise ValueError(f"agent name must be letters, digits, '_' or '-', got {self.name!r}")
+        if self.name in RESERVED_NAMES:
+            raise ValueError(f"agent name {self.name!r} is the name of a results folder's own "
+                             f"{RESERVED_NAMES[self.name]}; choose another")
         if len(self.name) > MAX_AGENT_NAME:  # it names the agent's results folder and files
             raise ValueError(f"agent name must be at most {MAX_AGENT_NAME} characters, got {len(self.name)}: "
                              f"{self.name[:20]!r}...")

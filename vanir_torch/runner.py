@@ -122,11 +122,20 @@ def _merge_batches(out: Path, config: ExperimentConfig, spec: AgentSpec) -> Agen
     return merged
 
 
-def discard_saved(config: ExperimentConfig, out: Path) -> None:
-    """Delete every agent's saved results and batches (for --overwrite)."""
-    for spec in config.agents:
-        shutil.rmtree(out / spec.name, ignore_errors=True)
-        shutil.rmtree(_batch_folder(out, spec), ignore_errors=True)
+def discard_saved(out: Path) -> None:
+    """Delete every agent's saved results in the results folder `out` (for --overwrite): the
+    folders of the agents of whatever config wrote it, their batch files, unfinished writes."""
+    for path in out.iterdir():
+        agent_folder = (path / "run.pt").exists() or any(path.glob("model*.pt"))
+        if path.is_dir() and (agent_folder or path.name.endswith((".batches", ".partial"))):
+            shutil.rmtree(path)
+
+
+def discard_unfinished(out: Path) -> None:
+    """Delete the `.partial` writes an interrupted run left in `out` (never finished work; a save
+    of the same name would replace them, but an agent no longer in the config never saves again)."""
+    for path in [*out.glob("*.partial"), *out.glob("*/*.partial")]:
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
 
 
 def exit_with_parent(parent: int, interval: float = 1.0) -> None:

@@ -34,7 +34,7 @@ from vanir_torch.config import ConfigError, apply_overrides, from_dict, load_tom
 from vanir_torch.experiment import ExperimentConfig, agent_takes, references
 from vanir_torch.files import write_text_atomically
 from vanir_torch.results import SavedFileError, format_summary, write_summary
-from vanir_torch.runner import RunnerError, discard_saved, run_locally
+from vanir_torch.runner import RunnerError, discard_saved, discard_unfinished, run_locally
 
 DEFAULT_CONFIG = "default"
 
@@ -120,7 +120,8 @@ def prepare_folder(out: Path, config: ExperimentConfig, overwrite: bool) -> None
         if not _holds_config(existing, config):
             raise ConfigError(f"results folder {out} holds a run of another config; pass --overwrite or choose another --out")
     if overwrite:
-        discard_saved(config, out)
+        discard_saved(out)
+    discard_unfinished(out)
     write_text_atomically(existing, config_json)
 
 
@@ -168,10 +169,11 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None) -> int:
     args = parse_args(argv)
-    torch.set_num_threads(max(args.threads, 1))
     try:
         if args.processes < 1:
             raise ConfigError(f"--processes must be >= 1, got {args.processes}")
+        if args.threads < 1:
+            raise ConfigError(f"--threads must be >= 1, got {args.threads}")
         if args.processes > 1 and args.ray:
             raise ConfigError(f"--processes {args.processes} and --ray exclude each other: Ray places the units itself")
         config = load_config(args.config, args.overrides)
@@ -183,6 +185,7 @@ def _main(argv: list[str] | None) -> int:
     except ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    torch.set_num_threads(args.threads)
 
     from envs.lightworld import LightWorld
     from vanir_torch.evaluation import AccuracyProbe
@@ -196,13 +199,13 @@ def _main(argv: list[str] | None) -> int:
         from vanir_torch.sweep import SweepError, run_on_ray
 
         try:
-            runs = run_on_ray(config, out, args.ray, threads=max(args.threads, 1), quiet=args.quiet)
+            runs = run_on_ray(config, out, args.ray, threads=args.threads, quiet=args.quiet)
         except (SweepError, SavedFileError) as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
     else:
         try:
-            runs = run_locally(config, out, world, probe, args.processes, max(args.threads, 1), not args.quiet)
+            runs = run_locally(config, out, world, probe, args.processes, args.threads, not args.quiet)
         except RunnerError as error:
             print(f"error: {error}", file=sys.stderr)
             return 1
