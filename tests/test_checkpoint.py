@@ -275,3 +275,21 @@ def test_task_from_a_model_inside_the_folder_that_overwrite_would_delete_is_refu
         assert error.count("\n") == 1 and str(source) in error and "--overwrite" in error
     # nothing was deleted or rewritten
     assert {path: path.read_bytes() for path in out.rglob("*") if path.is_file()} == saved
+
+
+def test_a_flipped_bit_in_a_saved_model_is_refused_by_the_task_in_one_line(tmp_path, capsys):
+    """torch's zip reader checks no CRC, so a flipped bit in a tensor used to load and plan on
+    changed trees; the agent folder's checksums.json catches it."""
+    out = tmp_path / "run"
+    budget = ["exploration_steps=6", "evaluation_interval=6", "task_steps=2", "combined_steps=0"]
+    assert train.main(["--quiet", "--no-record", "--out", str(out), *set_args(TINY_BUDGET + budget)]) == 0
+    model = out / "vanir_v1_n3" / "model.pt"
+    content = bytearray(model.read_bytes())
+    content[len(content) * 3 // 4] ^= 0x01
+    model.write_bytes(bytes(content))
+    for source in (out / "vanir_v1_n3", model):
+        code = train.main(["--quiet", "--no-record", "--out", str(tmp_path / "task"), "--task-from", str(source),
+                           *set_args(TINY_BUDGET + budget)])
+        error = capsys.readouterr().err
+        assert code == 2 and error == (f"error: {model} does not match the SHA-256 recorded when it was saved "
+                                       "(damaged or replaced)\n")

@@ -55,20 +55,38 @@ def test_a_sweep_killed_mid_way_resumes_to_the_same_results(tmp_path, reference)
     assert not list(interrupted.glob("*.partial"))
 
 
+def _truncate(out):
+    damaged = out / "second" / "run.pt"
+    damaged.write_bytes(damaged.read_bytes()[:100])  # as by a full disk or a bad copy
+
+
+def _flip_a_bit(out):
+    damaged = out / "second" / "run.pt"
+    content = bytearray(damaged.read_bytes())
+    content[len(content) // 2] ^= 0x10  # torch's zip reader checks no CRC: this loaded silently once
+    damaged.write_bytes(bytes(content))
+
+
+def _copy_another_agent(out):
+    shutil.rmtree(out / "second")
+    shutil.copytree(out / "first", out / "second")  # consistent checksums, the wrong agent
+
+
+@pytest.mark.parametrize("damage", [_truncate, _flip_a_bit, _copy_another_agent],
+                         ids=["truncated", "one bit flipped", "another agent's folder"])
 def test_a_damaged_saved_run_stops_the_rerun_in_one_line_naming_it_and_deleting_it_reruns_that_agent(
-        tmp_path, reference):
+        tmp_path, reference, damage):
     out = tmp_path / "run"
     shutil.copytree(reference, out)
     finished = {name: (out / name).read_bytes() for name in RESULT_FILES}
-    damaged = out / "second" / "run.pt"
-    damaged.write_bytes(damaged.read_bytes()[:100])  # truncated, as by a full disk or a bad copy
+    damage(out)
     rerun = subprocess.run(_command(out), capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 2
     assert "Traceback" not in rerun.stderr
     errors = [line for line in rerun.stderr.splitlines() if line.startswith("error")]
-    assert len(errors) == 1 and str(damaged) in errors[0] and "delete it" in errors[0], rerun.stderr
+    assert len(errors) == 1 and str(out / "second") in errors[0] and "delete" in errors[0], rerun.stderr
     assert (out / "first" / "run.pt").exists()  # nothing finished was touched
-    damaged.unlink()
+    shutil.rmtree(out / "second")
     subprocess.run(_command(out), check=True, capture_output=True, timeout=600)
     for name, content in finished.items():
         assert (out / name).read_bytes() == content, name

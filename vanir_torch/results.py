@@ -11,6 +11,7 @@ timings.json                 seconds per agent and phase, summed over its trial 
 <agent>/run.pt               the whole AgentRun, so a resumed sweep skips this agent
 <agent>/model.pt             the learned model and seen set (`vanir_torch.checkpoint`; not for IAC);
                              with trial_batches > 1, one per batch: model-batch0.pt, model-batch1.pt, ...
+<agent>/checksums.json       the SHA-256 of each file of the agent folder, checked when run.pt or a model is read
 plots/*.png                  the paper's figures for this run (with matplotlib installed)
 recording.rrd                the rerun recording
 ```
@@ -32,7 +33,7 @@ from torch import Tensor
 
 from vanir_torch.checkpoint import model_file_name, save_payload
 from vanir_torch.experiment import PRESS_CATEGORY_NAMES, AgentRun, ExperimentReferences
-from vanir_torch.files import write_text_atomically
+from vanir_torch.files import checksum_problem, write_checksums, write_text_atomically
 
 Z_95 = 1.959964  # normal 97.5% quantile: the 95% interval of a mean over trials
 
@@ -101,6 +102,7 @@ def save_agent_run(run: AgentRun, folder: Path, models: list[dict | None] = ()) 
     for batch, payload in enumerate(models):
         if payload is not None:
             save_payload(partial / model_file_name(batch, len(models)), payload)
+    write_checksums(partial)
     shutil.rmtree(folder, ignore_errors=True)
     partial.rename(folder)
 
@@ -139,6 +141,9 @@ def load_agent_run(folder: Path) -> AgentRun | None:
     path = folder / "run.pt"
     if not path.exists():
         return None
+    problem = checksum_problem(path)
+    if problem is not None:
+        raise SavedFileError(f"{problem}; delete {folder} to rerun that agent, or pass --overwrite")
     saved = load_saved(path)
     try:
         return AgentRun(**saved)

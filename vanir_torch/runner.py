@@ -33,7 +33,7 @@ from vanir_torch.checkpoint import checkpointable_payload
 from vanir_torch.experiment import AgentRun, AgentSpec, ExperimentConfig, batch_label, merge_runs, run_agent
 from vanir_torch.files import write_atomically
 from vanir_torch.progress import progress
-from vanir_torch.results import load_agent_run, load_saved, save_agent_run, to_cpu
+from vanir_torch.results import SavedFileError, load_agent_run, load_saved, save_agent_run, to_cpu
 
 
 class RunnerError(RuntimeError):
@@ -94,6 +94,7 @@ def pending_units(config: ExperimentConfig, out: Path, report: bool = False) -> 
                 continue
             run = _merge_batches(out, config, spec)
         shutil.rmtree(_batch_folder(out, spec), ignore_errors=True)  # left over if a run stopped after saving
+        check_claims(run, spec, config, out / spec.name)
         saved[spec.name] = run
         if report:
             print(f"{spec.name}: finished earlier, loaded from {out / spec.name}", file=sys.stderr)
@@ -120,6 +121,21 @@ def _merge_batches(out: Path, config: ExperimentConfig, spec: AgentSpec) -> Agen
     save_agent_run(merged, out / spec.name, [batch["model"] for batch in batches])
     shutil.rmtree(_batch_folder(out, spec))
     return merged
+
+
+def check_claims(run: AgentRun, spec: AgentSpec, config: ExperimentConfig, folder: Path) -> None:
+    """Refuse a saved run that is not this config's agent: another agent's folder copied over it,
+    or a run of another trial count or phase length (SavedFileError naming the folder)."""
+    trials = next(table.shape[1] for table in (run.states, run.task_rewards, run.combined_rewards) if table is not None)
+    claims = {"agent": (run.name, spec.name), "trials": (trials, config.num_trials)}
+    for phase, table, steps, offset in (("exploration steps", run.states, config.exploration_steps, 1),
+                                        ("task steps", run.task_rewards, config.task_steps, 0),
+                                        ("combined steps", run.combined_rewards, config.combined_steps, 0)):
+        claims[phase] = (0 if table is None else table.shape[0] - offset, steps)
+    for what, (held, expected) in claims.items():
+        if held != expected:
+            raise SavedFileError(f"{folder} holds a run of {what} {held!r}, but the config's is {expected!r}; delete "
+                                 "that folder to rerun the agent, or pass --overwrite")
 
 
 def discard_saved(out: Path) -> None:

@@ -32,7 +32,7 @@ import torch
 
 from vanir_torch.config import ConfigError, apply_overrides, from_dict, load_toml, to_dict
 from vanir_torch.experiment import ExperimentConfig, agent_takes, references
-from vanir_torch.files import write_text_atomically
+from vanir_torch.files import checksum_problem, write_text_atomically
 from vanir_torch.results import SavedFileError, format_summary, write_summary
 from vanir_torch.runner import RunnerError, discard_saved, discard_unfinished, run_locally
 
@@ -255,6 +255,10 @@ def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_pr
     world = LightWorld(config.preset, device=config.device)
     try:
         files = checkpoint_files(path)
+        for file in files:
+            problem = checksum_problem(file, required=False)
+            if problem is not None:
+                raise CheckpointError(problem)
         models = [load_model(file, device=config.device, spec=EnvSpec.of(world)) for file in files]
     except CheckpointError as error:
         print(f"error: {error}", file=sys.stderr)
