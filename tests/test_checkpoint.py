@@ -293,3 +293,21 @@ def test_a_flipped_bit_in_a_saved_model_is_refused_by_the_task_in_one_line(tmp_p
         error = capsys.readouterr().err
         assert code == 2 and error == (f"error: {model} does not match the SHA-256 recorded when it was saved "
                                        "(damaged or replaced)\n")
+
+
+def test_a_checkpoint_whose_sizes_are_not_its_tensors_is_refused_before_allocating(trained, tmp_path):
+    """A small crafted file that claims many trials (or a huge tabular capacity) would make
+    loading allocate gigabytes; the claims are checked against the tensors it holds."""
+    _, _, path = trained
+    payload = torch.load(path, weights_only=True)
+    payload["shape"] = torch.tensor([10**6, 17, 6])
+    many = tmp_path / "many.pt"
+    torch.save(payload, many)
+    with pytest.raises(CheckpointError, match=r"many.pt is a damaged .*its shape claims 1000000 trials, its tensors hold 2"):
+        load_model(many)
+    tabular = save_model(tmp_path / "tabular.pt", TabularModel(2, 17, 6, 8))
+    payload = torch.load(tabular, weights_only=True)
+    payload["max_experiences"] = torch.tensor(4194304)
+    torch.save(payload, tabular)
+    with pytest.raises(CheckpointError, match=r"max_experiences must be in \[1, 2\*\*20\], got 4194304"):
+        load_model(tabular)

@@ -26,7 +26,7 @@ import torch
 from vanir_torch.config import ConfigError, from_dict, to_dict
 from vanir_torch.environment import EnvSpec
 from vanir_torch.files import write_atomically
-from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
+from vanir_torch.model.factored import MAX_EXPERIENCES, FactoredForestModel, FactoredModelConfig
 from vanir_torch.model.hard import HardForest
 from vanir_torch.model.soft import SoftForest, SoftForestConfig
 from vanir_torch.model.tabular import TabularModel
@@ -153,12 +153,19 @@ def model_from_payload(payload, device: torch.device | str = "cpu", source: str 
     model_class = payload.get("model_class", "FactoredForestModel")
     try:
         trials, features, actions = payload["shape"].tolist()
+        # The sizes allocate memory: they must be those of the tensors the file holds.
+        held = payload["model"]["targets"].shape[0]
+        if held != trials:
+            raise ValueError(f"its shape claims {trials} trials, its tensors hold {held}")
         if spec is not None:
             _check_domain(payload, features, actions, spec, source)
         if model_class == "FactoredForestModel":
             model = _factored_model(payload, trials, features, actions, device)
         elif model_class == "TabularModel":
-            model = TabularModel(trials, features, actions, int(payload["max_experiences"]), device=device)
+            capacity = int(payload["max_experiences"])
+            if not 1 <= capacity <= MAX_EXPERIENCES:
+                raise ValueError(f"max_experiences must be in [1, 2**20], got {capacity}")
+            model = TabularModel(trials, features, actions, capacity, device=device)
         else:
             raise CheckpointError(f"{source} holds an unknown model class {model_class!r}")
         model.load_state_dict({name: tensor.to(device) for name, tensor in payload["model"].items()})
