@@ -13,7 +13,7 @@ BAD_CONFIGS = [
     ({"num_trials": 0}, "num_trials must be >= 1"),
     ({"num_trials": "many"}, "num_trials must be an integer"),
     ({"num_trials": 2.5}, "num_trials must be an integer"),
-    ({"num_trails": 3}, "unknown config key 'num_trails'"),
+    ({"num_trails": 3}, "unknown config key num_trails; allowed: agents, combined_steps"),
     ({"preset": "papers"}, "preset must be one of 'paper', 'texplore_code'"),
     ({"task_reset": "yes"}, "task_reset must be true or false"),
     ({"exploration_steps": -1}, "exploration_steps must be >= 0"),
@@ -34,7 +34,7 @@ BAD_CONFIGS = [
     ({"soft_forest": {"num_trees": 9}}, "soft_forest.num_trees=9 is not used"),
     ({"agents": [{"name": "a"}, {"name": "a"}]}, "agent names must be unique"),
     ({"agents": [{"name": "a b"}]}, "agent name must be letters"),
-    ({"agents": [{"name": "a", "colour": "red"}]}, "unknown config key agents[0].'colour'"),
+    ({"agents": [{"name": "a", "colour": "red"}]}, "unknown config key agents[0].colour; allowed:"),
     ({"model": {"sample_prob": 0.0}}, "sample_prob must be in (0, 1]"),
     ({"model": {"sample_prob": 1.5}}, "sample_prob must be in (0, 1]"),
     ({"model": {"num_trees": 1}}, "needs model.num_trees >= 2"),
@@ -43,7 +43,7 @@ BAD_CONFIGS = [
     ({"planner": {"learning_rate_offset": 0.0}}, "learning_rate_offset must be > 0, got 0.0"),
     ({"planner": {"max_depth": 0}}, "max_depth must be >= 1"),
     ({"planner": {"table_capacity": 1000}}, "table_capacity must be a power of two"),
-    ({"planner": {"depth": 3}}, "unknown config key planner.'depth'"),
+    ({"planner": {"depth": 3}}, "unknown config key planner.depth; allowed:"),
     ({"task_planner": {"max_depth": 0}}, "task_planner: planner max_depth must be >= 1"),
     ({"task_planner": {"num_simulations": 4000, "max_depth": 20}}, "cannot hold one decision's 84001 states"),
     ({"model": {"feature_order": [0, 0, 1]}}, "feature_order must be a permutation of 0..F-1"),
@@ -54,7 +54,9 @@ BAD_CONFIGS = [
      "max_experiences=100 is below combined_steps=101"),
     ({"model": {"max_experiences": 100}, "exploration_steps": 60, "task_steps": 41, "task_keep_learning": True},
      "max_experiences=100 is below exploration_steps + task_steps=101"),
-    ({"env": "vanir/LightWorld-v9"}, "unknown env id 'vanir/LightWorld-v9'"),
+    ({"env": "vanir/LightWorld-v9"}, "env: unknown env id 'vanir/LightWorld-v9'"),
+    ({"model": {"bogus": 1}}, "unknown config key model.bogus; allowed: dependent"),
+    ({"model": {"a b": 1}}, "unknown config key model.'a b'; allowed:"),
     ({"env": "CartPole-v1"}, "the Box observation space needs finite bounds"),
     ({"env": "FrozenLake-v1"}, "the observation space must be a flat Box or MultiDiscrete"),
     ({"env": "Acrobot-v1"}, "the paper's protocol needs the exact model"),
@@ -93,7 +95,7 @@ def test_bad_config_is_a_one_line_error_naming_the_field(data, message):
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a torch without CUDA")
 def test_cuda_on_a_torch_without_cuda_is_refused_at_load():
-    with pytest.raises(ConfigError, match=r"^ExperimentConfig: device 'cuda' is not available on this machine"):
+    with pytest.raises(ConfigError, match=r"^device 'cuda' is not available on this machine"):
         from_dict(ExperimentConfig, {"device": "cuda"})
 
 

@@ -31,15 +31,15 @@ def from_dict(cls: type[T], data: dict[str, Any], path: str = "") -> T:
     fields = {field.name: field for field in dataclasses.fields(cls) if field.init}
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        where = f"{path}." if path else ""
-        raise ConfigError(f"unknown config key {where}{unknown[0]!r}; allowed: {', '.join(sorted(fields))}")
+        key = unknown[0] if unknown[0].isidentifier() else repr(unknown[0])
+        raise ConfigError(f"unknown config key {_join(path, key)}; allowed: {', '.join(sorted(fields))}")
     values = {name: _convert(hints[name], value, _join(path, name)) for name, value in data.items()}
     try:
         return cls(**values)
     except ConfigError:
         raise
-    except (ValueError, TypeError) as error:
-        raise ConfigError(f"{path or cls.__name__}: {error}") from None
+    except (ValueError, TypeError) as error:  # the dataclass's own checks name their fields
+        raise ConfigError(f"{path}: {error}" if path else str(error)) from None
 
 
 def _join(path: str, name: str) -> str:

@@ -157,7 +157,10 @@ class ExperimentConfig:
         duplicate = next((name for name in names if names.count(name) > 1), None)
         if duplicate:
             raise ValueError(f"agent names must be unique, {duplicate!r} appears twice")
-        check_env_id(self.env)
+        try:
+            check_env_id(self.env)
+        except ValueError as error:
+            raise ValueError(f"env: {error}") from None
         if self.preset not in PRESETS:
             raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
         for name in ("num_trials", "trial_batches", "evaluation_interval", "evaluation_samples"):

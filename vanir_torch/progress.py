@@ -29,7 +29,8 @@ def progress(items: Iterable[T], label: str, total: int | None = None, enabled: 
             remaining = (total - done - 1) / rate
             filled = int(30 * (done + 1) / max(total, 1))
             line = f"{label} [{'#' * filled}{'.' * (30 - filled)}] {done + 1}/{total} {rate:.1f}/s ETA {remaining:.0f}s"
-            sys.stderr.write(("\r" + line) if interactive else (line + "\n"))
+            # "\x1b[K" clears the rest of a longer line drawn before ("ETA 10s" -> "ETA 9s", not "9ss").
+            sys.stderr.write(("\r" + line + "\x1b[K") if interactive else (line + "\n"))
             if finished and interactive:
                 sys.stderr.write("\n")
             sys.stderr.flush()
