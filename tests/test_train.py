@@ -166,3 +166,14 @@ def test_a_bad_thread_count_is_refused_before_anything_runs(tmp_path, capsys):
     assert train.main(["--quiet", "--no-record", "--out", str(tmp_path / "t"), "--threads", "-5"]) == 2
     assert capsys.readouterr().err == "error: --threads must be >= 1, got -5\n"
     assert not (tmp_path / "t").exists()
+
+
+@pytest.mark.parametrize("name", ["default", "paper", "figure4_task"])
+def test_print_config_writes_the_effective_config_as_toml_that_loads_back_the_same(name, tmp_path, capsys):
+    overrides = ["task_planner={max_depth=30}", "model.feature_order=[4, 3, 2, 1, 0, 5, 6, 7, 8, 9, 10, 11, 12, 13, "
+                 "14, 15, 16]", 'agents.forest="soft"', "planner.initial_value_spread=0.0001"]
+    assert train.main([name, "--print-config", "--out", str(tmp_path / "never"), *set_args(overrides)]) == 0
+    printed = capsys.readouterr().out
+    assert not (tmp_path / "never").exists()  # nothing ran, nothing was written
+    (tmp_path / "printed.toml").write_text(printed)
+    assert train.load_config(str(tmp_path / "printed.toml"), []) == train.load_config(name, overrides)

@@ -8,6 +8,7 @@ e.g. `agents[2].novelty_weight`) and what is allowed.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import tomllib
 import types
@@ -102,6 +103,43 @@ def to_dict(config: Any) -> Any:
     if isinstance(config, (list, tuple)):
         return [to_dict(item) for item in config]
     return config
+
+
+def to_toml(data: dict[str, Any]) -> str:
+    """Plain config data (`to_dict`) as TOML that `load_toml` reads back to the same data: scalars
+    and lists first, then each table (`[a.b]`) and list of tables (`[[agents]]`); None is left
+    out (a field at None is its default)."""
+    lines: list[str] = []
+    _toml_table(data, [], lines)
+    return "\n".join(lines).strip() + "\n"
+
+
+def _toml_table(data: dict[str, Any], keys: list[str], lines: list[str]) -> None:
+    is_table = lambda value: isinstance(value, dict)  # noqa: E731
+    is_table_list = lambda value: isinstance(value, list) and value and all(map(is_table, value))  # noqa: E731
+    for key, value in data.items():
+        if value is not None and not is_table(value) and not is_table_list(value):
+            lines.append(f"{key} = {_toml_value(value)}")
+    for key, value in data.items():
+        if is_table(value):
+            lines += ["", f"[{'.'.join(keys + [key])}]"]
+            _toml_table(value, keys + [key], lines)
+        elif is_table_list(value):
+            for item in value:
+                lines += ["", f"[[{'.'.join(keys + [key])}]]"]
+                _toml_table(item, keys + [key], lines)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)  # a JSON string is a TOML basic string
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(item) for item in value) + "]"
+    raise ConfigError(f"cannot write {value!r} as TOML")
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import torch
 
-from vanir_torch.config import ConfigError, apply_overrides, from_dict, load_toml, to_dict
+from vanir_torch.config import ConfigError, apply_overrides, from_dict, load_toml, to_dict, to_toml
 from vanir_torch.experiment import ExperimentConfig, agent_takes, references
 from vanir_torch.files import checksum_problem, write_text_atomically
 from vanir_torch.results import SavedFileError, format_summary, write_summary
@@ -69,6 +69,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--no-record", action="store_true", help="do not write the rerun recording")
     parser.add_argument("--spawn", action="store_true", help="also stream the recording to a rerun viewer")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--print-config", action="store_true",
+                        help="print the effective config (after --set) as TOML and exit, running nothing")
     parser.add_argument("--task-from", metavar="MODEL",
                         help="skip exploration: plan the task phase on a saved model (an <agent>/model.pt, or the "
                              "<agent> folder, which also takes the per-batch checkpoints of a run in trial batches)")
@@ -177,6 +179,9 @@ def _main(argv: list[str] | None) -> int:
         if args.processes > 1 and args.ray:
             raise ConfigError(f"--processes {args.processes} and --ray exclude each other: Ray places the units itself")
         config = load_config(args.config, args.overrides)
+        if args.print_config:
+            print(to_toml(to_dict(config)), end="")
+            return 0
         out = Path(args.out) if args.out else Path("runs") / f"{Path(args.config).stem}-seed{config.seed}"
         if args.task_from and args.overwrite and _lies_within(Path(args.task_from), out):
             raise ConfigError(f"--task-from {args.task_from} lies in the results folder {out}, which --overwrite "
