@@ -177,3 +177,26 @@ def test_print_config_writes_the_effective_config_as_toml_that_loads_back_the_sa
     assert not (tmp_path / "never").exists()  # nothing ran, nothing was written
     (tmp_path / "printed.toml").write_text(printed)
     assert train.load_config(str(tmp_path / "printed.toml"), []) == train.load_config(name, overrides)
+
+
+def test_help_lists_every_config_field_with_its_default_and_docstring(capsys):
+    from vanir_torch.config import to_dict
+    from vanir_torch.experiment import AgentSpec, ExperimentConfig
+
+    with pytest.raises(SystemExit):
+        train.main(["--help"])
+    text = capsys.readouterr().out
+
+    def leaves(data, prefix=""):
+        for key, value in data.items():
+            name = f"{prefix}{key}"
+            if isinstance(value, dict):
+                yield from leaves(value, name + ".")
+            elif key != "agents" and value is not None:
+                yield name
+
+    config = to_dict(ExperimentConfig())
+    names = list(leaves(config)) + [f"agents[i].{key}" for key in to_dict(AgentSpec(name="a"))]
+    for name in names:
+        assert f"\n  {name} = " in text, name
+    assert "\n  planner.discount = 0.99: gamma (authors)." in text

@@ -7,9 +7,12 @@ e.g. `agents[2].novelty_weight`) and what is allowed.
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import inspect
 import json
 import math
+import textwrap
 import tomllib
 import types
 import typing
@@ -140,6 +143,49 @@ def _toml_value(value: Any) -> str:
     if isinstance(value, (list, tuple)):
         return "[" + ", ".join(_toml_value(item) for item in value) + "]"
     raise ConfigError(f"cannot write {value!r} as TOML")
+
+
+def field_help(cls: type, prefix: str = "") -> list[str]:
+    """One line per config field of dataclass `cls`, nested tables flattened as `a.b`:
+    `key = default: its docstring`, read from the class source so that it cannot drift."""
+    docs = _field_docstrings(cls)
+    lines = []
+    for field in dataclasses.fields(cls):
+        if not field.init:
+            continue
+        name = _join(prefix, field.name)
+        hint = get_type_hints(cls)[field.name]
+        nested = hint if dataclasses.is_dataclass(hint) else next(
+            (option for option in get_args(hint) if dataclasses.is_dataclass(option)), None)
+        if nested is not None and field.name != "agents":
+            lines.append(f"{name}: {docs.get(field.name, '')}")
+            lines += field_help(nested, name)
+            continue
+        default = field.default if field.default is not dataclasses.MISSING else (
+            field.default_factory() if field.default_factory is not dataclasses.MISSING else None)
+        shown = "(required)" if default is None and field.default is dataclasses.MISSING else _toml_value_or_repr(to_dict(default))
+        lines.append(f"{name} = {shown}: {docs.get(field.name, '')}")
+    return lines
+
+
+def _toml_value_or_repr(value: Any) -> str:
+    try:
+        return _toml_value(value)
+    except ConfigError:
+        return "..." if isinstance(value, (list, dict)) else repr(value)
+
+
+def _field_docstrings(cls: type) -> dict[str, str]:
+    """Field name -> the docstring written under it in the class body (joined to one line)."""
+    source = textwrap.dedent(inspect.getsource(cls))
+    body = ast.parse(source).body[0].body
+    docs = {}
+    for statement, following in zip(body, body[1:]):
+        if (isinstance(statement, ast.AnnAssign) and isinstance(statement.target, ast.Name)
+                and isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant)
+                and isinstance(following.value.value, str)):
+            docs[statement.target.id] = " ".join(following.value.value.split())
+    return docs
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:

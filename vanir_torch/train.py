@@ -30,8 +30,8 @@ from pathlib import Path
 
 import torch
 
-from vanir_torch.config import ConfigError, apply_overrides, from_dict, load_toml, to_dict, to_toml
-from vanir_torch.experiment import ExperimentConfig, agent_takes, references
+from vanir_torch.config import ConfigError, apply_overrides, field_help, from_dict, load_toml, to_dict, to_toml
+from vanir_torch.experiment import AgentSpec, ExperimentConfig, agent_takes, references
 from vanir_torch.files import checksum_problem, write_text_atomically
 from vanir_torch.results import SavedFileError, format_summary, write_summary
 from vanir_torch.runner import RunnerError, discard_saved, discard_unfinished, run_locally
@@ -59,7 +59,13 @@ def config_path(name: str) -> Path:
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m vanir_torch.train", description=__doc__.splitlines()[0])
+    fields = "\n".join(f"  {line}" for line in field_help(ExperimentConfig))
+    agent_fields = "\n".join(f"  agents[i].{line}" for line in field_help(AgentSpec))
+    parser = argparse.ArgumentParser(
+        prog="python -m vanir_torch.train", description=__doc__.splitlines()[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=f"config fields (--set key=value; defaults of the dataclasses, a config file may change them):\n"
+               f"{fields}\n{agent_fields}")
     parser.add_argument("config", nargs="?", default=DEFAULT_CONFIG,
                         help="a TOML file, or a packaged config's name (default: default, train/default.toml)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
