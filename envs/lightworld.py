@@ -69,7 +69,7 @@ NUM_FEATURES = len(FEATURE_NAMES)
 NUM_ACTIONS = len(ACTION_NAMES)
 ROOM_ID_FEATURE = FEATURE_NAMES.index("room_id")
 
-# Room table (DESIGN.md section 3): height, width, lock (ns, ew), door (ns, ew), has a key.
+# Room table (docs/lightworld.md): height, width, lock (ns, ew), door (ns, ew), has a key.
 ROOM_HEIGHTS = (8, 6, 8, 6)
 ROOM_WIDTHS = (7, 5, 5, 7)
 LOCK_CELLS = ((2, 6), (0, 3), (3, 4), (0, 4))

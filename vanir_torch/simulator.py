@@ -155,7 +155,7 @@ class IntrinsicRewards:
 class PredictionCache:
     """What the learned model says about each (state, action) a planner visits, computed once.
 
-    Rollouts revisit the same state-actions constantly (DESIGN.md section 11), so the simulator
+    Rollouts revisit the same state-actions constantly (docs/model.md, "Speed"), so the simulator
     keeps, per trial, what sampling a next state needs and the two intrinsic rewards of every
     (state, action) it has evaluated: `variance [B, C]`, `novelty [B, C]` and the `sampling`
     tables [B, C, ...] (an independent model's mean next-feature distributions "mean_probs"

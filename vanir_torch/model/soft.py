@@ -1,7 +1,7 @@
 """Soft (differentiable) forests: G independent forests of complete binary soft trees, trained
 together by gradient descent, that anneal into ordinary axis-aligned decision trees.
 
-The model (DESIGN.md section 4, "soft trees"). Every tree has a fixed depth d: I = 2^d - 1
+The model (docs/soft_trees.md). Every tree has a fixed depth d: I = 2^d - 1
 internal nodes in heap order and L = 2^d leaves. Internal node i holds
 
 * a feature selector, logits w_i [D]: the node tests the value v_i = softmax(w_i / T) . x, a
@@ -49,7 +49,7 @@ class SoftForestConfig:
     """Hyperparameters of `SoftForest`."""
 
     num_trees: int = 5
-    """Trees per forest (m); 5, DESIGN.md section 4's default, as for the hard forests."""
+    """Trees per forest (m); 5, as for the hard forests."""
     depth: int = 6
     """Depth of every complete binary tree: 2^depth leaves; 64 leaves cover Light World's cases."""
     temperature_start: float = 1.0
