@@ -97,9 +97,9 @@ def load_config(name: str, overrides: list[str]) -> ExperimentConfig:
 
 
 # The numbers a config gives change with some versions of this code (2: the planner's random
-# tie-break and the seeds hashed from agent names, `a0f61d3`-`39095f8`; 3: the variance reward's
-# KL floored as the authors' code does, `f21a63e`). A results folder of another version is not
-# resumed: its finished units would be merged with new ones.
+# tie-break and the seeds hashed from agent names; 3: the variance reward's KL floored as the
+# authors' code does). A results folder of another version is not resumed: its finished units
+# would be merged with new ones.
 RESULTS_VERSION = 3
 
 
