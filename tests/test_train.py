@@ -200,3 +200,16 @@ def test_help_lists_every_config_field_with_its_default_and_docstring(capsys):
     for name in names:
         assert f"\n  {name} = " in text, name
     assert "\n  planner.discount = 0.99: gamma (authors)." in text
+
+
+def test_every_packaged_config_loads_and_the_learning_task_config_runs(tmp_path):
+    for name in train.packaged_configs():
+        train.load_config(name, [])
+    tiny = ["num_trials=2", "exploration_steps=6", "evaluation_interval=6", "evaluation_samples=100", "task_steps=3",
+            "planner.num_simulations=4", "planner.parallel_rollouts=4", "planner.max_depth=4",
+            "task_planner.num_simulations=4", "task_planner.parallel_rollouts=4", "task_planner.max_depth=4"]
+    out = tmp_path / "learning"
+    assert train.main(["figure4_learning", "--quiet", "--no-record", "--out", str(out), *set_args(tiny)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["agents"]) == {"vanir_v1_n3", "random"}
+    assert json.loads((out / "config.json").read_text())["task_keep_learning"] is True
