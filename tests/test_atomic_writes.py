@@ -50,3 +50,18 @@ def test_a_results_folder_whose_config_write_failed_resumes_without_overwrite(tm
     monkeypatch.undo()
     assert (tmp_path / "config.json").read_text() == written
     prepare_folder(tmp_path, config, overwrite=False)  # and the folder still belongs to its config
+
+
+def test_a_truncated_saved_file_is_one_line_naming_it(tmp_path):
+    """What a batch file (which has no checksum) gives when a kill or a bad copy cut it short."""
+    import torch
+
+    from vanir_torch.results import SavedFileError, load_saved
+
+    path = tmp_path / "batch0.pt"
+    torch.save({"run": {"name": "a"}, "model": None}, path)
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(SavedFileError) as caught:
+        load_saved(path)
+    text = str(caught.value)
+    assert text.startswith(f"{path} cannot be read (") and "delete it" in text and "\n" not in text

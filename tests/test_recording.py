@@ -283,6 +283,7 @@ def test_the_real_spawn_with_no_viewer_warns_once_and_never_hangs(results, tmp_p
         monkeypatch.setenv("DISPLAY", display)
         monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     monkeypatch.setattr(recording, "VIEWER_PORT", 9000 + os.getpid() % 500)  # not a viewer the user has open
+    monkeypatch.setattr(recording, "VIEWER_START_SECONDS", 2.0)
     config = train.load_config(str(train.DEFAULT_CONFIG), TINY)
     run = load_agent_run(results / AGENT)
     with warnings.catch_warnings(record=True) as caught:
@@ -292,4 +293,5 @@ def test_the_real_spawn_with_no_viewer_warns_once_and_never_hangs(results, tmp_p
     messages = [str(warning.message) for warning in caught if "rerun viewer" in str(warning.message)]
     assert len(messages) == 1 and "\n" not in messages[0], messages
     assert ("no display" in messages[0]) == (display is None)
+    assert display is None or "did not listen on port" in messages[0]
     assert f"/scene/{AGENT}/trial_1/room_0/agent" in read_entities(path)

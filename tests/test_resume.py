@@ -55,11 +55,6 @@ def test_a_sweep_killed_mid_way_resumes_to_the_same_results(tmp_path, reference)
     assert not list(interrupted.glob("*.partial"))
 
 
-def _truncate(out):
-    damaged = out / "second" / "run.pt"
-    damaged.write_bytes(damaged.read_bytes()[:100])  # as by a full disk or a bad copy
-
-
 def _flip_a_bit(out):
     damaged = out / "second" / "run.pt"
     content = bytearray(damaged.read_bytes())
@@ -72,8 +67,9 @@ def _copy_another_agent(out):
     shutil.copytree(out / "first", out / "second")  # consistent checksums, the wrong agent
 
 
-@pytest.mark.parametrize("damage", [_truncate, _flip_a_bit, _copy_another_agent],
-                         ids=["truncated", "one bit flipped", "another agent's folder"])
+# (a truncated run.pt fails the same checksum as a flipped bit; a truncated file without a
+# checksum, a batch file, is test_atomic_writes' case)
+@pytest.mark.parametrize("damage", [_flip_a_bit, _copy_another_agent], ids=["one bit flipped", "another agent's folder"])
 def test_a_damaged_saved_run_stops_the_rerun_in_one_line_naming_it_and_deleting_it_reruns_that_agent(
         tmp_path, reference, damage):
     out = tmp_path / "run"
