@@ -1,5 +1,6 @@
 """Every results file is written whole or not at all: a kill during a write leaves the old file."""
 
+import gc
 import os
 import signal
 import subprocess
@@ -65,3 +66,44 @@ def test_a_truncated_saved_file_is_one_line_naming_it(tmp_path):
         load_saved(path)
     text = str(caught.value)
     assert text.startswith(f"{path} cannot be read (") and "delete it" in text and "\n" not in text
+
+
+@pytest.fixture
+def tiny_disk(tmp_path):
+    """A 256 KiB tmpfs (needs the right to mount: root on Linux; skipped elsewhere)."""
+    import shutil as shell
+
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if sys.platform != "linux" or os.geteuid() != 0 or shell.which("mount") is None:
+        pytest.skip("mounting a small tmpfs needs root on Linux")
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(disk)], capture_output=True).returncode:
+        pytest.skip("this machine does not let us mount a tmpfs")
+    yield disk
+    gc.collect()  # a failed torch.save's writer holds its deleted file open until it is collected
+    subprocess.run(["umount", str(disk)], check=True)
+
+
+def test_a_full_disk_is_one_line_naming_the_file_and_leaves_no_part(tiny_disk):
+    """torch's zip writer says only 'unexpected pos' when the disk fills; we say which file."""
+    import torch
+
+    from vanir_torch.files import DiskFullError, write_atomically
+
+    target = tiny_disk / "model.pt"
+    with pytest.raises(DiskFullError) as caught:
+        write_atomically(target, lambda partial: torch.save({"x": torch.zeros(200_000)}, partial))
+    assert caught.value.strerror.startswith(f"the disk is full: {target} could not be written")
+    assert not list(tiny_disk.iterdir())  # no .partial left behind
+
+
+def test_a_run_whose_disk_fills_says_so_in_one_line(tiny_disk, capsys):
+    from vanir_torch import train
+
+    code = train.main(["--quiet", "--no-record", "--out", str(tiny_disk / "run"), "--set", "num_trials=2",
+                       "--set", "exploration_steps=30", "--set", "evaluation_interval=30", "--set", "task_steps=0",
+                       "--set", "combined_steps=0", "--set", "planner.num_simulations=4",
+                       "--set", "planner.parallel_rollouts=4", "--set", "planner.max_depth=4"])
+    error = capsys.readouterr().err
+    assert code == 1 and error.startswith("error: the disk is full: ") and error.count("\n") == 1, error
+    assert "vanir_v1_n3" in error and not list((tiny_disk / "run").glob("*.partial"))

@@ -3,22 +3,53 @@ the checksums that let a folder's files be checked when they are read back."""
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
+import shutil
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
+
+
+class DiskFullError(OSError):
+    """A file could not be written because its disk is full (the message names the file)."""
+
+
+@contextmanager
+def reporting_full_disk(path: Path):
+    """Turn a write of `path` that failed for a full disk (ENOSPC, or torch's zip writer's opaque
+    "unexpected pos", which it raises instead) into a DiskFullError naming the file."""
+    try:
+        yield
+    except (OSError, RuntimeError) as error:
+        full = getattr(error, "errno", None) == errno.ENOSPC
+        if not full and isinstance(error, RuntimeError) and "unexpected pos" in str(error):
+            full = shutil.disk_usage(Path(path).parent).free < LOW_SPACE
+        if full:
+            raise DiskFullError(errno.ENOSPC, f"the disk is full: {path} could not be written; free some space and "
+                                "rerun the same command (what finished is kept)") from None
+        raise
+
+
+LOW_SPACE = 1 << 20  # bytes: below this, a failed write is taken for a full disk
 
 
 def write_atomically(path: str | Path, write: Callable[[Path], None]) -> Path:
     """Write `path` through write(partial), a temporary file beside it, flush that to disk and
     rename it over `path`: whoever reads it, or resumes after a kill, finds the old file or the new
-    one, never a part."""
+    one, never a part. A full disk is a DiskFullError naming `path`, and the part is removed."""
     path = Path(path)
     partial = path.with_name(path.name + ".partial")
-    write(partial)
-    with open(partial, "rb+") as file:
-        os.fsync(file.fileno())
+    try:
+        with reporting_full_disk(path):
+            write(partial)
+            with open(partial, "rb+") as file:
+                os.fsync(file.fileno())
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
     os.replace(partial, path)
     return path
 

@@ -33,7 +33,7 @@ from torch import Tensor
 
 from vanir_torch.checkpoint import model_file_name, save_payload
 from vanir_torch.experiment import PRESS_CATEGORY_NAMES, AgentRun, ExperimentReferences
-from vanir_torch.files import checksum_problem, write_checksums, write_text_atomically
+from vanir_torch.files import checksum_problem, reporting_full_disk, write_checksums, write_text_atomically
 
 Z_95 = 1.959964  # normal 97.5% quantile: the 95% interval of a mean over trials
 
@@ -69,10 +69,21 @@ def _long_format(table: Tensor) -> tuple[Tensor, Tensor, Tensor]:
 def save_agent_run(run: AgentRun, folder: Path, models: list[dict | None] = ()) -> None:
     """Write one agent's results atomically into `folder`. models: each trial batch's model as a
     `checkpoint.model_payload` (None where there is no checkpoint), written as model.pt for one
-    batch, model-batch<k>.pt for several."""
+    batch, model-batch<k>.pt for several. A full disk is a DiskFullError naming the folder."""
     partial = folder.with_name(folder.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
-    partial.mkdir(parents=True)
+    try:
+        with reporting_full_disk(folder):
+            partial.mkdir(parents=True)
+            _write_agent_files(run, partial, models)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    shutil.rmtree(folder, ignore_errors=True)
+    partial.rename(folder)
+
+
+def _write_agent_files(run: AgentRun, partial: Path, models: list[dict | None]) -> None:
     if run.accuracy_steps:
         joint, per_feature = torch.stack(run.accuracy_joint).cpu(), torch.stack(run.accuracy_per_feature).cpu()
         _, trial, joint_values = _long_format(joint)
@@ -103,8 +114,6 @@ def save_agent_run(run: AgentRun, folder: Path, models: list[dict | None] = ()) 
         if payload is not None:
             save_payload(partial / model_file_name(batch, len(models)), payload)
     write_checksums(partial)
-    shutil.rmtree(folder, ignore_errors=True)
-    partial.rename(folder)
 
 
 def to_cpu(value):

@@ -32,7 +32,7 @@ import torch
 
 from vanir_torch.config import ConfigError, apply_overrides, field_help, from_dict, load_toml, to_dict, to_toml
 from vanir_torch.experiment import AgentSpec, ExperimentConfig, agent_takes, references
-from vanir_torch.files import checksum_problem, write_text_atomically
+from vanir_torch.files import DiskFullError, checksum_problem, write_text_atomically
 from vanir_torch.results import SavedFileError, format_summary, write_summary
 from vanir_torch.runner import RunnerError, discard_saved, discard_unfinished, run_locally
 
@@ -173,6 +173,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted; rerun the same command to resume (finished agents are kept)", file=sys.stderr)
         return 130
+    except DiskFullError as error:
+        print(f"error: {error.strerror}", file=sys.stderr)
+        return 1
 
 
 def _main(argv: list[str] | None) -> int:
