@@ -29,7 +29,7 @@ from vanir_torch.environment import EnvSpec
 from vanir_torch.evaluation import nearest_reachable
 from vanir_torch.experiment import run_phase
 from vanir_torch.planner import PlannerConfig
-from vanir_torch.results import mean_interval
+from task_oracles import print_header, print_row  # this folder's table format (run as a script)
 
 ROWS = ("learned", "exact_moves", "exact_presses")
 
@@ -66,7 +66,7 @@ def main() -> None:
     [path] = checkpoint_files(args.model)
     print(f"the task on {path}, {'frozen' if args.frozen else 'learning'}, {args.steps} steps, planner "
           f"{args.simulations} x depth {args.depth}, seed {args.seed}")
-    print(f"{'row':<16} {'task reward':>15} {'trials with reward':>19} {'seconds':>8}")
+    print_header("row")
     for row in args.rows:
         started = time.perf_counter()
         model, seen = load_model(path)  # afresh per row: a learning task changes it
@@ -78,9 +78,7 @@ def main() -> None:
         generator = torch.Generator().manual_seed(args.seed)
         states = world.initial_states(model.num_trials, generator)
         total = run_phase(agent, world, states, args.steps, generator, row).sum(dim=0)
-        interval = mean_interval(total)
-        print(f"{row:<16} {interval['mean']:>7.2f} ± {interval['ci95']:<5.2f} {int((total > 0).sum()):>12d} / "
-              f"{model.num_trials:<4d} {time.perf_counter() - started:>8.0f}")
+        print_row(row, total, time.perf_counter() - started)
 
 
 if __name__ == "__main__":

@@ -76,6 +76,18 @@ class _BarePlanner:
         pass
 
 
+def print_header(first: str) -> None:
+    print(f"{first:<28} {'task reward':>15} {'trials with reward':>19} {'seconds':>8}")
+
+
+def print_row(label: str, total, seconds: float) -> None:
+    """One row of a task table: the per-trial task rewards total [B] as mean, 95% interval and
+    the trials with any reward."""
+    interval = mean_interval(total)
+    print(f"{label:<28} {interval['mean']:>7.2f} ± {interval['ci95']:<5.2f} {int((total > 0).sum()):>12d} / "
+          f"{total.numel():<4d} {seconds:>8.0f}")
+
+
 def make_performer(name: str, world: LightWorld, trials: int, planner: PlannerConfig, corrupt: float = 0.0):
     if name == "joint":
         return _BarePlanner(UCTPlanner(planner, trials, world.num_actions), EnumeratedSimulator(world, world.task_reward))
@@ -106,7 +118,7 @@ def main() -> None:
     planner = PlannerConfig(num_simulations=args.simulations, parallel_rollouts=args.simulations, max_depth=args.depth)
     print(f"Light World (paper): the task on exact models, B={args.trials}, {args.steps} steps from the start, "
           f"planner {args.simulations} x depth {args.depth}, seed {args.seed}")
-    print(f"{'model':<28} {'task reward':>15} {'trials with reward':>19} {'seconds':>8}")
+    print_header("model")
     rows = [(name, rate) for name in args.models for rate in (args.corrupt if name == "conditionals_corrupted" else [0.0])]
     for name, rate in rows:
         started = time.perf_counter()
@@ -115,9 +127,7 @@ def main() -> None:
         generator = torch.Generator().manual_seed(args.seed)
         states = world.initial_states(args.trials, generator)
         total = run_phase(performer, world, states, args.steps, generator, label).sum(dim=0)
-        interval = mean_interval(total)
-        print(f"{label:<28} {interval['mean']:>7.2f} ± {interval['ci95']:<5.2f} {int((total > 0).sum()):>12d} / "
-              f"{args.trials:<4d} {time.perf_counter() - started:>8.0f}")
+        print_row(label, total, time.perf_counter() - started)
 
 
 if __name__ == "__main__":

@@ -148,13 +148,13 @@ def _toml_value(value: Any) -> str:
 def field_help(cls: type, prefix: str = "") -> list[str]:
     """One line per config field of dataclass `cls`, nested tables flattened as `a.b`:
     `key = default: its docstring`, read from the class source so that it cannot drift."""
-    docs = _field_docstrings(cls)
+    docs, hints = _field_docstrings(cls), get_type_hints(cls)
     lines = []
     for field in dataclasses.fields(cls):
         if not field.init:
             continue
         name = _join(prefix, field.name)
-        hint = get_type_hints(cls)[field.name]
+        hint = hints[field.name]
         nested = hint if dataclasses.is_dataclass(hint) else next(
             (option for option in get_args(hint) if dataclasses.is_dataclass(option)), None)
         if nested is not None and field.name != "agents":

@@ -13,6 +13,9 @@ from pathlib import Path
 from typing import Callable
 
 
+LOW_SPACE = 1 << 20  # bytes: below this, a failed write is taken for a full disk
+
+
 class DiskFullError(OSError):
     """A file could not be written because its disk is full (the message names the file)."""
 
@@ -32,8 +35,6 @@ def reporting_full_disk(path: Path):
                                 "rerun the same command (what finished is kept)") from None
         raise
 
-
-LOW_SPACE = 1 << 20  # bytes: below this, a failed write is taken for a full disk
 
 
 def write_atomically(path: str | Path, write: Callable[[Path], None]) -> Path:

@@ -70,8 +70,11 @@ def run_unit(unit: Unit, config: ExperimentConfig, threads: int = 1, world=None,
     return AgentRun(**to_cpu(vars(run))), payload
 
 
+BATCHES_SUFFIX = ".batches"  # <out>/<agent>.batches/ holds an unfinished agent's finished batches
+
+
 def _batch_folder(out: Path, spec: AgentSpec) -> Path:
-    return out / f"{spec.name}.batches"
+    return out / f"{spec.name}{BATCHES_SUFFIX}"
 
 
 def _batch_file(out: Path, unit: Unit) -> Path:
@@ -140,10 +143,11 @@ def check_claims(run: AgentRun, spec: AgentSpec, config: ExperimentConfig, folde
 
 def discard_saved(out: Path) -> None:
     """Delete every agent's saved results in the results folder `out` (for --overwrite): the
-    folders of the agents of whatever config wrote it, their batch files, unfinished writes."""
+    folders of the agents of whatever config wrote it and their batch files (unfinished writes:
+    `discard_unfinished`)."""
     for path in out.iterdir():
         agent_folder = (path / "run.pt").exists() or any(path.glob("model*.pt"))
-        if path.is_dir() and (agent_folder or path.name.endswith((".batches", ".partial"))):
+        if path.is_dir() and (agent_folder or path.name.endswith(BATCHES_SUFFIX)):
             shutil.rmtree(path)
 
 

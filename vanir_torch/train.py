@@ -41,8 +41,11 @@ DEFAULT_CONFIG = "default"
 
 def packaged_configs() -> list[str]:
     """The names of the configs that ship with the package (the files of train/)."""
-    folder = importlib.resources.files("vanir_torch.configs")
-    return sorted(entry.name.removesuffix(".toml") for entry in folder.iterdir() if entry.name.endswith(".toml"))
+    return sorted(entry.name.removesuffix(".toml") for entry in _configs().iterdir() if entry.name.endswith(".toml"))
+
+
+def _configs():
+    return importlib.resources.files("vanir_torch.configs")
 
 
 def config_path(name: str) -> Path:
@@ -51,7 +54,7 @@ def config_path(name: str) -> Path:
     path = Path(name)
     if path.exists() or path.parent not in (Path("."), Path("train")):
         return path
-    packaged = importlib.resources.files("vanir_torch.configs") / f"{path.name.removesuffix('.toml')}.toml"
+    packaged = _configs() / f"{path.name.removesuffix('.toml')}.toml"
     if not packaged.is_file():
         raise ConfigError(f"config file {name} does not exist, nor is it a packaged config "
                           f"({', '.join(packaged_configs())})")
