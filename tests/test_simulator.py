@@ -203,3 +203,28 @@ def test_the_seen_set_grouped_by_action_holds_each_actions_states_in_order():
     with pytest.raises(ValueError, match=r"actions must lie in \[0, 3\), got 7"):
         bounded.add(torch.zeros(1, 1), torch.tensor([7]))
     assert bounded.counts().tolist() == [0] and bounded.add(torch.zeros(1, 1), torch.tensor([2])).all()
+
+
+@pytest.mark.parametrize("rule, expected", [("stay", [1.0, 0.5]), ("clamp", [2.0, 1.5])])
+def test_an_imagined_state_outside_the_ranges_stays_or_is_clamped(rule, expected):
+    """One experience (0, 0) -> (2, 1): the trees predict the changes (+2, +1) everywhere, which
+    from (1, 0.5) overshoots feature 0's range [0, 2] only: "stay" keeps the current state whole
+    (the authors' planner), "clamp" clips feature 0 and keeps feature 1's move."""
+    low, high = torch.tensor([0.0, 0.0]), torch.tensor([2.0, 2.0])
+    model = FactoredForestModel(FactoredModelConfig(max_experiences=4), 1, 2, 1, low, high, seeds=0)
+    model.add(torch.tensor([[0.0, 0.0]]), torch.tensor([0]), torch.tensor([[2.0, 1.0]]))
+    model.fit()
+    simulator = LearnedModelSimulator(model, None, RewardWeights(0.0, 0.0, 1.0), low, high, out_of_range=rule)
+    queries = torch.tensor([[[1.0, 0.5], [0.0, 0.5]]])  # the second stays in range: it moves either way
+    next_states, _ = simulator.step(queries, torch.zeros(1, 2, dtype=torch.int64), torch.Generator().manual_seed(0))
+    assert next_states[0, 0].tolist() == expected
+    assert next_states[0, 1].tolist() == [2.0, 1.5]
+
+
+def test_an_unknown_out_of_range_rule_is_refused(world):
+    spec = EnvSpec.of(world)
+    model = FactoredForestModel(FactoredModelConfig(max_experiences=4), 1, 17, 6, spec.feature_low, spec.feature_high,
+                                seeds=0)
+    with pytest.raises(ValueError, match="out_of_range must be one of stay, clamp, got 'wrap'"):
+        LearnedModelSimulator(model, None, RewardWeights(0.0, 0.0, 1.0), spec.feature_low, spec.feature_high,
+                              out_of_range="wrap")

@@ -202,9 +202,18 @@ class PredictionCache:
         self.invalidate(self.table.size > self.table.capacity // 2 - entries)
 
 
+OUT_OF_RANGE_RULES = ("stay", "clamp")
+
+
 class LearnedModelSimulator:
     """Plans on the learned model: next states sampled from the product of the per-feature forest
-    predictions (clamped to the feature ranges), rewards v * D + n * delta + external.
+    predictions (or a dependent model's joint), rewards v * D + n * delta + external.
+
+    A sampled next state with a feature outside [feature_low, feature_high] (a relative change
+    learned in one place, applied where it overshoots) is handled by `out_of_range`: "stay" (the
+    authors' planner) replaces the whole imagined state by the current one, so the rollout stays
+    on a state that exists; "clamp" clips each feature into its range, which keeps the move but
+    makes a state whose features disagree.
 
     With `cache` on, each distinct (state, action) is sent to the model once until the model
     changes (`PredictionCache`); the agent reports changes with `on_model_change` and new
@@ -223,13 +232,17 @@ class LearnedModelSimulator:
         external_reward: ExternalReward | None = None,
         external_reward_range: float = 1.0,
         cache_capacity: int = 0,
+        out_of_range: str = "stay",
     ) -> None:
+        if out_of_range not in OUT_OF_RANGE_RULES:
+            raise ValueError(f"out_of_range must be one of {', '.join(OUT_OF_RANGE_RULES)}, got {out_of_range!r}")
         if seen is None and weights.novelty > 0:
             raise ValueError(f"the novelty reward (weight {weights.novelty}) needs the seen state-actions, got seen=None")
         self.model, self.seen, self.weights = model, seen, weights
         self.feature_low, self.feature_high = feature_low, feature_high
         self.feature_range = feature_high - feature_low  # [F] the novelty reward's scale
         self.reward_scale = reward_scale
+        self.out_of_range = out_of_range
         self.external_reward = external_reward
         self.external_reward_range = external_reward_range
         self.cache = None
@@ -324,12 +337,18 @@ class LearnedModelSimulator:
             intrinsic = self.intrinsic_rewards(states, actions, prediction)
         else:
             prediction, intrinsic = self._cached(states, actions)
-        next_states = _sample(prediction, states, generator)
-        next_states = torch.maximum(torch.minimum(next_states, self.feature_high), self.feature_low)
+        next_states = self._in_range(_sample(prediction, states, generator), states)
         external = torch.zeros_like(intrinsic.variance)
         if self.external_reward is not None and self.weights.external > 0:
             external = self.external_reward(states, actions, next_states)
         return next_states, planning_reward(self.weights, intrinsic.variance, intrinsic.novelty, external)
+
+    def _in_range(self, next_states: Tensor, states: Tensor) -> Tensor:
+        """next_states [B, S, F] with the `out_of_range` rule applied."""
+        if self.out_of_range == "clamp":
+            return torch.maximum(torch.minimum(next_states, self.feature_high), self.feature_low)
+        outside = ((next_states < self.feature_low) | (next_states > self.feature_high)).any(-1, keepdim=True)
+        return torch.where(outside, states, next_states)
 
     def _cached(self, states: Tensor, actions: Tensor) -> tuple[FactoredPrediction, IntrinsicRewards]:
         """The prediction (what sampling needs: mean_probs or outcomes) and rewards of states
