@@ -6,6 +6,7 @@ import torch
 
 from vanir_torch.environment import EnvSpec
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
+from vanir_torch.planner import PlannerConfig
 from vanir_torch.rewards import RewardWeights
 from vanir_torch.simulator import EnumeratedSimulator, ExactSimulator, LearnedModelSimulator, SeenStateActions
 
@@ -222,6 +223,8 @@ def test_an_imagined_state_outside_the_ranges_stays_or_is_clamped(rule, expected
 
 
 def test_an_unknown_out_of_range_rule_is_refused(world):
+    with pytest.raises(ValueError, match="planner out_of_range must be one of stay, clamp, got 'wrap'"):
+        PlannerConfig(out_of_range="wrap")
     spec = EnvSpec.of(world)
     model = FactoredForestModel(FactoredModelConfig(max_experiences=4), 1, 17, 6, spec.feature_low, spec.feature_high,
                                 seeds=0)

@@ -54,6 +54,8 @@ class Simulator(Protocol):
 # One trial's value table at this capacity takes over 1 GB (6 actions); it also bounds a decision's states
 # (num_simulations x max_depth must fit in half of it).
 MAX_TABLE_CAPACITY = 1 << 24
+# What a simulator does with an imagined next state outside the feature ranges (`PlannerConfig.out_of_range`).
+OUT_OF_RANGE_RULES = ("stay", "clamp")
 
 
 @dataclass(frozen=True)
@@ -83,6 +85,8 @@ class PlannerConfig:
     table_capacity: int = 1 << 16
     """slots per trial in the value table (a power of two; at most half are used; a trial's table
     that could not take a decision's states is emptied before it)."""
+    out_of_range: str = "stay"
+    """an imagined next state with a feature outside its range: "stay" in the current state (authors) or "clamp" each feature."""
 
     def __post_init__(self) -> None:
         positive = ("num_simulations", "parallel_rollouts", "max_depth", "table_capacity")
@@ -110,6 +114,9 @@ class PlannerConfig:
         for name in ("state_visit_cap", "action_visit_cap"):
             if getattr(self, name) < 1:
                 raise ValueError(f"planner {name} must be >= 1, got {getattr(self, name)}")
+        if self.out_of_range not in OUT_OF_RANGE_RULES:
+            raise ValueError(f"planner out_of_range must be one of {', '.join(OUT_OF_RANGE_RULES)}, "
+                             f"got {self.out_of_range!r}")
 
     @property
     def wave_sizes(self) -> list[int]:

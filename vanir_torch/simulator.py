@@ -15,6 +15,7 @@ from torch import Tensor
 
 from vanir_torch.model.base import FactoredPrediction, TransitionModel
 from vanir_torch.model.chain import JointOutcomes
+from vanir_torch.planner import OUT_OF_RANGE_RULES
 from vanir_torch.rewards import (
     RewardScale, RewardWeights, chain_variance_reward, novelty_reward, novelty_reward_by_action, planning_reward,
     variance_reward,
@@ -202,9 +203,6 @@ class PredictionCache:
         self.invalidate(self.table.size > self.table.capacity // 2 - entries)
 
 
-OUT_OF_RANGE_RULES = ("stay", "clamp")
-
-
 class LearnedModelSimulator:
     """Plans on the learned model: next states sampled from the product of the per-feature forest
     predictions (or a dependent model's joint), rewards v * D + n * delta + external.
@@ -213,7 +211,7 @@ class LearnedModelSimulator:
     learned in one place, applied where it overshoots) is handled by `out_of_range`: "stay" (the
     authors' planner) replaces the whole imagined state by the current one, so the rollout stays
     on a state that exists; "clamp" clips each feature into its range, which keeps the move but
-    makes a state whose features disagree.
+    makes a state whose features disagree (`PlannerConfig.out_of_range`).
 
     With `cache` on, each distinct (state, action) is sent to the model once until the model
     changes (`PredictionCache`); the agent reports changes with `on_model_change` and new

@@ -15,7 +15,7 @@ from vanir_torch.model.factored import FactoredModelConfig
 from vanir_torch.model.soft import SoftForestConfig
 from vanir_torch.planner import PlannerConfig, UCTPlanner
 from vanir_torch.rewards import REWARD_SCALES, RewardScale, RewardWeights
-from vanir_torch.simulator import OUT_OF_RANGE_RULES, ExternalReward, LearnedModelSimulator, SeenStateActions
+from vanir_torch.simulator import ExternalReward, LearnedModelSimulator, SeenStateActions
 
 
 @dataclass(frozen=True)
@@ -36,8 +36,6 @@ class TexploreVanirConfig:
     """the soft trees' training schedule, used when forest = "soft"."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     """the UCT planning budget and constants."""
-    out_of_range: str = "stay"
-    """an imagined next state with a feature outside its range: "stay" in the current state (the authors' planner) or "clamp" each feature."""
     replan_on_change: bool = True
     """clear a trial's UCT values when its model or intrinsic reward changes (False: keep them and
     cap the counts, as the authors' code does; their stale intrinsic values then hold the agent in
@@ -50,8 +48,6 @@ class TexploreVanirConfig:
         check_forest_type(self.forest)
         if self.reward_scale not in REWARD_SCALES:
             raise ValueError(f"reward_scale must be one of {', '.join(REWARD_SCALES)}, got {self.reward_scale!r}")
-        if self.out_of_range not in OUT_OF_RANGE_RULES:
-            raise ValueError(f"out_of_range must be one of {', '.join(OUT_OF_RANGE_RULES)}, got {self.out_of_range!r}")
         if self.variance_weight > 0 and self.model.num_trees < 2:
             raise ValueError(f"the variance reward needs >= 2 trees per forest, got num_trees={self.model.num_trees}")
 
@@ -100,7 +96,7 @@ class TexploreVanirAgent(Agent):
         self.simulator = LearnedModelSimulator(
             self.model, self.seen, weights, self.spec.feature_low.to(self.device),
             self.spec.feature_high.to(self.device), config.reward_scale, external_reward,
-            cache_capacity=self._cache_capacity(), out_of_range=config.out_of_range,
+            cache_capacity=self._cache_capacity(), out_of_range=self.planner_config.out_of_range,
         )
         self.planner = UCTPlanner(self.planner_config, self.num_trials, self.spec.num_actions, self.device)
         self.learning = learn
