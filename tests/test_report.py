@@ -8,7 +8,7 @@ import torch
 from envs.lightworld import ROOM_ID_FEATURE, PressCategory
 from vanir_torch import report
 from vanir_torch.experiment import AgentRun
-from vanir_torch.results import save_agent_run
+from vanir_torch.results import mean_interval, save_agent_run, t_quantile_975
 
 NUM_FEATURES = 17
 
@@ -66,13 +66,14 @@ def test_the_tables_hold_each_agents_numbers_best_first(tmp_path, capsys):
     assert report.main([str(tmp_path)]) == 0
     assert capsys.readouterr().out.endswith("\nnot finished: unfinished\n\n")
     lines = report.tables(loaded).splitlines()
-    # accuracy: "better" first; 1.96 * std / sqrt(2) of (0.8, 0.9) is 0.098; 2 distinct states, 0.5 room changes
-    assert lines[2] == "| better | 0.950 ± 0.000 | 0.500 ± 0.490 | 2 | 0.50 | 12 + 4 |"
-    assert lines[3] == "| worse | 0.850 ± 0.098 | 0.500 ± 0.490 | 2 | 0.50 | 12 + 4 |"
+    # accuracy: "better" first; t(1) 12.7062 * std / sqrt(2) of (0.8, 0.9) is 0.635; 2 distinct
+    # states, 0.5 room changes
+    assert lines[2] == "| better | 0.950 ± 0.000 | 0.500 ± 3.177 | 2 | 0.50 | 12 + 4 |"
+    assert lines[3] == "| worse | 0.850 ± 0.635 | 0.500 ± 3.177 | 2 | 0.50 | 12 + 4 |"
     assert lines[7] == "| better | 0.0 | 0.0 | 0.0 | 0.0 | 1.5 | 1.5 |"  # presses per trial, same order
     assert lines[8] == "| worse | 0.0 | 0.0 | 0.0 | 0.5 | 0.0 | 0.5 |"
     # task reward, more first: "better" earned 2 and 1 in its trials, "worse" 1 and 0
-    assert lines[12:14] == ["| better | 1.50 ± 0.98 | 2 / 2 | 4 |", "| worse | 0.50 ± 0.98 | 1 / 2 | 4 |"]
+    assert lines[12:14] == ["| better | 1.50 ± 6.35 | 2 / 2 | 4 |", "| worse | 0.50 ± 6.35 | 1 / 2 | 4 |"]
     assert len(lines) == 14 and "combined" not in report.tables(loaded)
 
 
@@ -82,3 +83,19 @@ def test_the_command_prints_each_folder_and_refuses_a_folder_that_is_not_one(tmp
     assert capsys.readouterr().out == f"## {tmp_path}\n\nno finished agent\n\nnot finished: missing\n\n"
     assert report.main([str(tmp_path / "nothing")]) == 2
     assert "nothing is not a results folder: it has no config.json" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("df, quantile", [(1, 12.7062), (4, 2.7764), (29, 2.0452), (35, 2.0301), (50, 2.0086),
+                                          (100, 1.9840), (1000, 1.9623), (10**9, 1.9600)])
+def test_the_intervals_use_student_t_quantiles(df, quantile):
+    """Table values exactly; between them (35, 50, 100, 1000) and far past them within 2e-4 of the
+    published quantiles."""
+    assert t_quantile_975(df) == pytest.approx(quantile, abs=2e-4)
+
+
+def test_an_interval_of_four_trials_is_the_t_interval():
+    values = torch.tensor([1.0, 2.0, 3.0, 6.0])  # std 2.1602
+    assert mean_interval(values) == pytest.approx({"mean": 3.0, "ci95": 3.1824 * 2.1602469 / 2.0}, abs=1e-4)
+    assert mean_interval(torch.tensor([5.0]))["ci95"] == 0.0
+    with pytest.raises(ValueError, match="degrees of freedom must be >= 1, got 0"):
+        t_quantile_975(0)

@@ -16,16 +16,24 @@ from torch import Tensor
 
 from vanir_torch.experiment import PRESS_CATEGORY_NAMES, AgentRun, ExperimentReferences
 from vanir_torch.files import write_atomically
-from vanir_torch.results import Z_95
+from vanir_torch.results import interval_half_width
 
 
-def _band(axis, steps, table: Tensor, label: str) -> None:
-    """Plot the mean over trials of table [T, B] with its 95% interval."""
+def _band(axis, steps, table: Tensor, label: str, floor: float | None = None) -> None:
+    """Plot the mean over trials of table [T, B] with its 95% Student-t interval, the band cut at
+    `floor` (0 for a count or a cumulative reward, which cannot go below it)."""
     table = table.double()
-    mean = table.mean(dim=1)
-    half = Z_95 * table.std(dim=1) / table.shape[1] ** 0.5 if table.shape[1] > 1 else torch.zeros_like(mean)
+    mean, half = table.mean(dim=1), interval_half_width(table, dim=1)
+    low = mean - half if floor is None else (mean - half).clamp_min(floor)
     axis.plot(steps, mean.numpy(), label=label)
-    axis.fill_between(steps, (mean - half).numpy(), (mean + half).numpy(), alpha=0.2)
+    axis.fill_between(steps, low.numpy(), (mean + half).numpy(), alpha=0.2)
+
+
+def _band_note(tables: list[Tensor]) -> str:
+    """What the bands are, for a figure's title: tables [T, B], one per curve."""
+    trials = sorted({table.shape[1] for table in tables})
+    count = " or ".join(str(n) for n in trials)
+    return f"mean and 95% Student-t interval over {count} trials"
 
 
 def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences) -> list[Path]:
@@ -53,8 +61,9 @@ def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences) 
             _band(per_feature, run.accuracy_steps, torch.stack(run.accuracy_per_feature), run.name)
             _band(joint, run.accuracy_steps, torch.stack(run.accuracy_joint), run.name)
         joint.axhline(refs.exact_marginals_joint_accuracy, color="black", linestyle="--", label="exact marginals")
-        per_feature.set(title="Model accuracy (per feature)", xlabel="steps", ylabel="1 - mean TV error")
-        joint.set(title="Model accuracy (joint next state)", xlabel="steps", ylabel="1 - mean TV error")
+        note = _band_note([torch.stack(run.accuracy_joint) for run in with_accuracy])
+        per_feature.set(title=f"Model accuracy (per feature)\n{note}", xlabel="steps", ylabel="1 - mean TV error")
+        joint.set(title=f"Model accuracy (joint next state)\n{note}", xlabel="steps", ylabel="1 - mean TV error")
         per_feature.legend(fontsize=8)
         joint.legend(fontsize=8)
         save(figure, "accuracy.png")
@@ -70,14 +79,15 @@ def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences) 
         best_final = 0.0
         for run in with_rewards:
             table = getattr(run, attribute).cumsum(dim=0)
-            _band(axis, range(1, table.shape[0] + 1), table, run.name)
+            _band(axis, range(1, table.shape[0] + 1), table, run.name, floor=0.0)
             best_final = max(best_final, table[-1].double().mean().item())
         # The optimum is drawn only where it leaves the agents' curves readable.
         if optimum <= 5 * max(best_final, 1.0):
             axis.plot([0, table.shape[0]], [0, optimum], color="black", linestyle="--", label=f"optimal ({optimum:.1f})")
         else:
             title = f"{title} (optimum {optimum:.1f}, off this scale)"
-        axis.set(title=title, xlabel="steps", ylabel="cumulative external reward")
+        note = _band_note([getattr(run, attribute) for run in with_rewards])
+        axis.set(title=f"{title}\n{note}", xlabel="steps", ylabel="cumulative external reward")
         axis.legend(fontsize=8)
         save(figure, name)
 

@@ -9,7 +9,7 @@ the others):
 * presses per trial by category during exploration (paper Figure 5);
 * task reward and combined reward (Figures 4 and 6): the sum over the phase's steps, and how
   many trials earned any.
-Means over trials with 95% normal intervals (`results.mean_interval`); agents by their names.
+Means over trials with 95% Student-t intervals (`results.mean_interval`); agents by their names.
 """
 
 from __future__ import annotations

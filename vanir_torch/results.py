@@ -35,15 +35,46 @@ from vanir_torch.checkpoint import model_file_name, save_payload
 from vanir_torch.experiment import PRESS_CATEGORY_NAMES, AgentRun, ExperimentReferences
 from vanir_torch.files import checksum_problem, reporting_full_disk, write_checksums, write_text_atomically
 
-Z_95 = 1.959964  # normal 97.5% quantile: the 95% interval of a mean over trials
+# Student-t 97.5% quantiles by degrees of freedom (a mean over n trials has n - 1): a normal
+# interval at 4 trials would be 1.6x too narrow. Between the listed df the quantile is
+# interpolated linearly in 1 / df (error < 0.002); past 120 it tends to the normal 1.959964.
+_T_975 = {
+    1: 12.7062, 2: 4.3027, 3: 3.1824, 4: 2.7764, 5: 2.5706, 6: 2.4469, 7: 2.3646, 8: 2.3060,
+    9: 2.2622, 10: 2.2281, 11: 2.2010, 12: 2.1788, 13: 2.1604, 14: 2.1448, 15: 2.1314, 16: 2.1199,
+    17: 2.1098, 18: 2.1009, 19: 2.0930, 20: 2.0860, 21: 2.0796, 22: 2.0739, 23: 2.0687, 24: 2.0639,
+    25: 2.0595, 26: 2.0555, 27: 2.0518, 28: 2.0484, 29: 2.0452, 30: 2.0423, 40: 2.0211, 60: 2.0003,
+    120: 1.9799,
+}  # fmt: skip
+_Z_975 = 1.959964
+
+
+def t_quantile_975(df: int) -> float:
+    """The 97.5% quantile of Student's t with `df` >= 1 degrees of freedom."""
+    if df < 1:
+        raise ValueError(f"degrees of freedom must be >= 1, got {df}")
+    if df in _T_975:
+        return _T_975[df]
+    known = sorted(_T_975) + [math.inf]
+    upper = next(k for k in known if k > df)
+    lower = max(k for k in known if k < df)
+    q_low, q_up = _T_975[lower], _T_975.get(upper, _Z_975)
+    fraction = (1 / lower - 1 / df) / (1 / lower - (0.0 if upper == math.inf else 1 / upper))
+    return q_low + fraction * (q_up - q_low)
+
+
+def interval_half_width(values: Tensor, dim: int = -1) -> Tensor:
+    """Half-width of the 95% Student-t interval of the mean of values along `dim` (0 for one value)."""
+    values = values.double()
+    count = values.shape[dim]
+    if count < 2:
+        return torch.zeros_like(values.mean(dim=dim))
+    return t_quantile_975(count - 1) * values.std(dim=dim, unbiased=True) / math.sqrt(count)
 
 
 def mean_interval(values: Tensor) -> dict[str, float]:
-    """Mean and 95% normal interval half-width of per-trial values [B]."""
-    values = values.double()
-    count = values.numel()
-    std = values.std(unbiased=True).item() if count > 1 else 0.0
-    return {"mean": values.mean().item(), "ci95": Z_95 * std / math.sqrt(count)}
+    """Mean and 95% Student-t interval half-width of per-trial values [B]."""
+    values = values.double().flatten()
+    return {"mean": values.mean().item(), "ci95": interval_half_width(values).item()}
 
 
 def _format(value) -> str:
