@@ -307,18 +307,30 @@ def _log_scenes(rec: rr.RecordingStream, world: LightWorld, run: AgentRun) -> No
                 indexes=indexes,
                 columns=rr.LineStrips2D.columns(strips=strips).partition((lengths > 0).astype(np.int64)),
             )
-            marked = [rows[events[rows, trial] >= 0] for rows in window]
-            flat = np.concatenate(marked) if marked else np.zeros(0, dtype=np.int64)
-            kinds = events[flat, trial]
+            marks = [_event_marks(rows[events[rows, trial] >= 0], positions[:, trial], events[:, trial])
+                     for rows in window]
             rec.send_columns(
                 f"{entity}/events",
                 indexes=indexes,
                 columns=rr.Points2D.columns(
-                    positions=positions[flat, trial],
-                    colors=EVENT_COLORS[kinds],
-                    labels=[EVENT_NAMES[kind] for kind in kinds],
-                ).partition(np.array([len(rows) for rows in marked], dtype=np.int64)),
+                    positions=np.concatenate([mark[0] for mark in marks]),
+                    colors=EVENT_COLORS[np.concatenate([mark[1] for mark in marks])],
+                    labels=[label for mark in marks for label in mark[2]],
+                ).partition(np.array([len(mark[1]) for mark in marks], dtype=np.int64)),
             )
+
+
+def _event_marks(rows: np.ndarray, positions: np.ndarray, kinds: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """One mark per (cell, kind) among the events at steps `rows`, labelled with its count
+    ("press lock x3"), so that repeated events at one cell do not pile their labels on each other:
+    positions [M, 2], kinds [M], labels."""
+    if len(rows) == 0:
+        return np.zeros((0, 2), dtype=np.float32), np.zeros(0, dtype=np.int64), []
+    keys = np.concatenate([positions[rows], kinds[rows, None].astype(positions.dtype)], axis=1)
+    unique, first, counts = np.unique(keys, axis=0, return_index=True, return_counts=True)
+    unique_kinds = kinds[rows][first]
+    labels = [EVENT_NAMES[kind] + (f" x{count}" if count > 1 else "") for kind, count in zip(unique_kinds, counts)]
+    return positions[rows][first], unique_kinds, labels
 
 
 def _trail_windows(here: np.ndarray) -> list[np.ndarray]:
@@ -344,7 +356,8 @@ def _log_room_geometry(rec: rr.RecordingStream, entity: str, room: int) -> None:
     wall_ns, wall_ew = np.array(walls).T
     rec.log(
         f"{entity}/walls",
-        rr.Boxes2D(centers=cell_positions(wall_ns, wall_ew), half_sizes=[0.5, 0.5], colors=WALL_COLOR),
+        # One half-size per box: a single one would draw one box, not the walls.
+        rr.Boxes2D(centers=cell_positions(wall_ns, wall_ew), half_sizes=np.full((len(walls), 2), 0.5), colors=WALL_COLOR),
         static=True,
     )
     rec.log(
@@ -367,15 +380,18 @@ def make_blueprint(config: ExperimentConfig, runs: list[AgentRun]) -> rrb.Bluepr
         return rrb.Tabs(
             rrb.TimeSeriesView(name=title, origin="/", contents=means),
             rrb.TimeSeriesView(name=f"{title}, per trial", origin="/", contents=every),
+            name=title,
         )
 
     charts = [
         series("accuracy (joint)", "accuracy/joint", ["accuracy/joint/exact_marginals"]),
         series("accuracy (per feature)", "accuracy/per_feature"),
-        rrb.Tabs(series("variance reward", "intrinsic/variance"), series("novelty reward", "intrinsic/novelty")),
+        rrb.Tabs(series("variance reward", "intrinsic/variance"), series("novelty reward", "intrinsic/novelty"),
+                 name="intrinsic rewards"),
         rrb.Tabs(
             series("task reward (cumulative)", "rewards/task", ["rewards/task/optimal"]),
             series("combined reward (cumulative)", "rewards/combined", ["rewards/combined/optimal"]),
+            name="external rewards",
         ),
         rrb.TimeSeriesView(name="presses per trial (cumulative)", origin="presses"),
     ]
@@ -396,7 +412,8 @@ def make_blueprint(config: ExperimentConfig, runs: list[AgentRun]) -> rrb.Bluepr
                 name=name,
             )
             for name in names
-        ]
+        ],
+        name="rooms",
     )
     return rrb.Blueprint(
         rrb.Horizontal(
