@@ -30,3 +30,30 @@ def test_a_cumulative_rewards_band_is_the_t_interval_cut_at_zero():
 def test_the_title_says_what_the_band_is():
     assert plots._band_note([torch.zeros(5, 10), torch.zeros(5, 10)]) == "mean and 95% Student-t interval over 10 trials"
     assert plots._band_note([torch.zeros(5, 4), torch.zeros(5, 10)]).endswith("over 4 or 10 trials")
+
+
+def test_the_figures_are_written_as_png_and_svg_with_the_papers_names(tmp_path):
+    from vanir_torch.experiment import AgentRun, AgentSpec, ExperimentReferences, agent_label
+
+    presses = torch.tensor([[0, -1], [4, 4], [0, 2]])  # lock_correct, other, key; -1: no press
+    runs = [AgentRun(name, accuracy_steps=[0, 3], accuracy_joint=[torch.zeros(2), torch.ones(2)],
+                     accuracy_per_feature=[torch.zeros(2), torch.ones(2)], press_category=presses,
+                     task_rewards=torch.tensor([[0.0, 1.0], [1.0, 0.0]]))
+            for name in ("vanir_v1_n3", "random")]  # fmt: skip
+    labels = {spec.name: agent_label(spec) for spec in (AgentSpec("vanir_v1_n3"), AgentSpec("random", kind="random"))}
+    refs = ExperimentReferences(optimal_task_reward=1.0, optimal_combined_reward=1.0, exact_marginals_joint_accuracy=0.5)
+    written = plots.write_plots(tmp_path, runs, refs, labels)
+    assert sorted(path.name for path in written) == [f"{name}.{form}" for name in ("accuracy", "press", "task")
+                                                     for form in ("png", "svg")]  # fmt: skip
+    assert (tmp_path / "task.png").read_bytes().startswith(b"\x89PNG")
+    svg = (tmp_path / "press.svg").read_text()
+    assert "TEXPLORE-VANIR v=1, n=3" in svg and "vanir_v1_n3" not in svg and "lock correct" in svg
+
+
+def test_agents_are_named_as_in_the_paper():
+    from vanir_torch.experiment import AgentSpec, agent_label
+
+    assert agent_label(AgentSpec("a", variance_weight=0.0, novelty_weight=1.0)) == "TEXPLORE-VANIR v=0, n=1"
+    assert agent_label(AgentSpec("b", variance_weight=0.5, novelty_weight=3.0)) == "TEXPLORE-VANIR v=0.5, n=3"
+    assert [agent_label(AgentSpec("c", kind=kind)) for kind in ("random", "least_taken", "tabular", "iac")] == [
+        "random", "least-taken", "tabular model", "IAC"]

@@ -106,6 +106,13 @@ class AgentSpec:
                                  f"got {getattr(self, name)!r} for kind {self.kind!r}")
 
 
+def agent_label(spec: AgentSpec) -> str:
+    """How figures name an agent, as the paper does: "TEXPLORE-VANIR v=1, n=3", "random", ..."""
+    if spec.kind == "texplore_vanir":
+        return f"TEXPLORE-VANIR v={spec.variance_weight:g}, n={spec.novelty_weight:g}"
+    return {"random": "random", "least_taken": "least-taken", "tabular": "tabular model", "iac": "IAC"}[spec.kind]
+
+
 @dataclass(frozen=True)
 class ExperimentConfig:
     """A batch of trials of each agent on Light World through the paper's evaluation phases."""

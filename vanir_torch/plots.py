@@ -3,7 +3,8 @@
 * `accuracy.png` (Fig. 3): model accuracy vs steps, per-feature and joint (with the joint accuracy
   of the exact marginals for reference), mean and 95% interval over trials.
 * `task.png` (Fig. 4): cumulative task reward on the learned model, with the exact optimum.
-* `press.png` (Fig. 5): cumulative press actions by category during exploration, one panel per agent.
+* `press.png` (Fig. 5): press actions per trial by category over the exploration, one group of
+  bars per category, one bar per agent, on one scale.
 * `combined.png` (Fig. 6): cumulative external reward with intrinsic + external rewards.
 """
 
@@ -29,15 +30,24 @@ def _band(axis, steps, table: Tensor, label: str, floor: float | None = None) ->
     axis.fill_between(steps, low.numpy(), (mean + half).numpy(), alpha=0.2)
 
 
+def _trials(tables: list[Tensor]) -> str:
+    """How many trials the curves or bars of a figure average, tables [T, B] one per agent: "10", "4 or 10"."""
+    return " or ".join(str(count) for count in sorted({table.shape[1] for table in tables}))
+
+
 def _band_note(tables: list[Tensor]) -> str:
-    """What the bands are, for a figure's title: tables [T, B], one per curve."""
-    trials = sorted({table.shape[1] for table in tables})
-    count = " or ".join(str(n) for n in trials)
-    return f"mean and 95% Student-t interval over {count} trials"
+    """What the bands are, for a figure's title."""
+    return f"mean and 95% Student-t interval over {_trials(tables)} trials"
 
 
-def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences) -> list[Path]:
-    """Draw every figure the runs have data for; returns the files written ([] without matplotlib)."""
+def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences,
+                labels: dict[str, str] | None = None) -> list[Path]:
+    """Draw every figure the runs have data for, each agent named by labels[run name] (default the
+    name), as a 300 dpi PNG and an SVG; returns the files written ([] without matplotlib)."""
+    labels = labels or {}
+
+    def label(run: AgentRun) -> str:
+        return labels.get(run.name, run.name)
     try:
         import matplotlib
 
@@ -50,22 +60,24 @@ def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences) 
 
     def save(figure, name: str) -> None:
         figure.tight_layout()
-        write_atomically(folder / name, lambda partial: figure.savefig(partial, dpi=110, format="png"))
+        for path, form in ((folder / name, "png"), ((folder / name).with_suffix(".svg"), "svg")):
+            with matplotlib.rc_context({"svg.fonttype": "none"}):  # SVG text stays text, editable
+                write_atomically(path, lambda partial, form=form: figure.savefig(partial, dpi=300, format=form))
+            written.append(path)
         plt.close(figure)
-        written.append(folder / name)
 
     with_accuracy = [run for run in runs if run.accuracy_steps]
     if with_accuracy:
         figure, (per_feature, joint) = plt.subplots(1, 2, figsize=(12, 4.5))
         for run in with_accuracy:
-            _band(per_feature, run.accuracy_steps, torch.stack(run.accuracy_per_feature), run.name)
-            _band(joint, run.accuracy_steps, torch.stack(run.accuracy_joint), run.name)
+            _band(per_feature, run.accuracy_steps, torch.stack(run.accuracy_per_feature), label(run))
+            _band(joint, run.accuracy_steps, torch.stack(run.accuracy_joint), label(run))
         joint.axhline(refs.exact_marginals_joint_accuracy, color="black", linestyle="--", label="exact marginals")
         note = _band_note([torch.stack(run.accuracy_joint) for run in with_accuracy])
         per_feature.set(title=f"Model accuracy (per feature)\n{note}", xlabel="steps", ylabel="1 - mean TV error")
         joint.set(title=f"Model accuracy (joint next state)\n{note}", xlabel="steps", ylabel="1 - mean TV error")
-        per_feature.legend(fontsize=8)
-        joint.legend(fontsize=8)
+        per_feature.legend(fontsize=8, framealpha=0.7)
+        joint.legend(fontsize=8, framealpha=0.7)
         save(figure, "accuracy.png")
 
     for attribute, name, title, optimum in (
@@ -79,7 +91,7 @@ def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences) 
         best_final = 0.0
         for run in with_rewards:
             table = getattr(run, attribute).cumsum(dim=0)
-            _band(axis, range(1, table.shape[0] + 1), table, run.name, floor=0.0)
+            _band(axis, range(1, table.shape[0] + 1), table, label(run), floor=0.0)
             best_final = max(best_final, table[-1].double().mean().item())
         # The optimum is drawn only where it leaves the agents' curves readable.
         if optimum <= 5 * max(best_final, 1.0):
@@ -88,22 +100,24 @@ def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences) 
             title = f"{title} (optimum {optimum:.1f}, off this scale)"
         note = _band_note([getattr(run, attribute) for run in with_rewards])
         axis.set(title=f"{title}\n{note}", xlabel="steps", ylabel="cumulative external reward")
-        axis.legend(fontsize=8)
+        axis.legend(fontsize=8, framealpha=0.7)
         save(figure, name)
 
     with_presses = [run for run in runs if run.press_category is not None]
     if with_presses:
-        columns = min(len(with_presses), 3)
-        rows = -(-len(with_presses) // columns)
-        figure, axes = plt.subplots(rows, columns, figsize=(5 * columns, 3.8 * rows), squeeze=False)
-        for axis, run in zip(axes.flat, with_presses):
-            steps = range(1, run.press_category.shape[0] + 1)
-            for index, category in enumerate(PRESS_CATEGORY_NAMES):
-                counts = (run.press_category == index).double().cumsum(dim=0).mean(dim=1)
-                axis.plot(steps, counts.numpy(), label=category)
-            axis.set(title=f"Presses: {run.name}", xlabel="steps", ylabel="mean count")
-            axis.legend(fontsize=7)
-        for axis in list(axes.flat)[len(with_presses):]:
-            axis.set_visible(False)
+        figure, axis = plt.subplots(figsize=(max(7.0, 1.6 * len(PRESS_CATEGORY_NAMES) * len(with_presses) ** 0.5), 4.5))
+        width = 0.8 / len(with_presses)
+        for position, run in enumerate(with_presses):
+            per_trial = torch.stack([(run.press_category == index).sum(dim=0) for index in range(len(PRESS_CATEGORY_NAMES))])
+            mean, half = per_trial.double().mean(dim=1), interval_half_width(per_trial, dim=1)
+            low = torch.minimum(half, mean)  # a count's interval stops at 0
+            offsets = torch.arange(len(PRESS_CATEGORY_NAMES)) + (position - (len(with_presses) - 1) / 2) * width
+            axis.bar(offsets.numpy(), mean.numpy(), width, yerr=[low.numpy(), half.numpy()], capsize=3, label=label(run))
+        axis.set_xticks(range(len(PRESS_CATEGORY_NAMES)), [name.replace("_", " ") for name in PRESS_CATEGORY_NAMES])
+        steps = with_presses[0].press_category.shape[0]
+        trials = _trials([run.press_category for run in with_presses])
+        axis.set(title=f"Press actions by where they happen, {steps} exploration steps\n"
+                       f"bars: mean, whiskers: 95% Student-t interval over {trials} trials", ylabel="presses per trial")
+        axis.legend(fontsize=8, framealpha=0.7)
         save(figure, "press.png")
     return written

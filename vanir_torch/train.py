@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 
 from vanir_torch.config import ConfigError, apply_overrides, field_help, from_dict, load_toml, to_dict, to_toml
-from vanir_torch.experiment import AgentSpec, ExperimentConfig, agent_takes, references
+from vanir_torch.experiment import AgentSpec, ExperimentConfig, agent_label, agent_takes, references
 from vanir_torch.files import DiskFullError, checksum_problem, write_text_atomically
 from vanir_torch.results import SavedFileError, format_summary, write_summary
 from vanir_torch.runner import RunnerError, discard_saved, discard_unfinished, run_locally
@@ -240,7 +240,7 @@ def finish(args: argparse.Namespace, config: ExperimentConfig, out: Path, world,
     summary = write_summary(out, runs, refs)
     from vanir_torch.plots import write_plots
 
-    plots = write_plots(out / "plots", runs, refs)
+    plots = write_plots(out / "plots", runs, refs, {spec.name: agent_label(spec) for spec in config.agents})
     recording = None
     if not args.no_record:
         from vanir_torch.recording import write_recording
