@@ -1,6 +1,8 @@
 """The planner's simulators: the cached learned-model step equals the uncached one, and the
 enumerated exact simulator samples the exact Light World distribution."""
 
+import math
+
 import pytest
 import torch
 
@@ -231,3 +233,15 @@ def test_an_unknown_out_of_range_rule_is_refused(world):
     with pytest.raises(ValueError, match="out_of_range must be one of stay, clamp, got 'wrap'"):
         LearnedModelSimulator(model, None, RewardWeights(0.0, 0.0, 1.0), spec.feature_low, spec.feature_high,
                               out_of_range="wrap")
+
+
+def test_the_literal_reward_range_counts_the_models_trees(world):
+    """Under "literal", D sums KL over the m (m - 1) ordered tree pairs of F features, each at most
+    log 100; delta is an L1 distance over the ranges plus the action term 2."""
+    spec = EnvSpec.of(world)
+    model = FactoredForestModel(FactoredModelConfig(num_trees=4, max_experiences=4), 1, 17, 6, spec.feature_low,
+                                spec.feature_high, seeds=0)
+    simulator = LearnedModelSimulator(model, SeenStateActions(1, 17, 4), RewardWeights(1.0, 2.0, 0.0),
+                                      spec.feature_low, spec.feature_high, reward_scale="literal")
+    novelty_max = float(spec.feature_high.sum() - spec.feature_low.sum()) + 2.0
+    assert simulator.reward_range == pytest.approx(17 * 4 * 3 * math.log(100.0) + 2.0 * novelty_max)

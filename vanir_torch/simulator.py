@@ -257,7 +257,7 @@ class LearnedModelSimulator:
         below it D can be larger (in the authors' code too), and this stays the nominal range."""
         if self.reward_scale == "literal":
             features = self.model.num_features
-            trees = getattr(getattr(self.model, "config", None), "num_trees", 1)
+            trees = self.model.num_trees
             variance_max = features * trees * (trees - 1) * math.log(100.0)
             novelty_max = float(self.feature_high.sum() - self.feature_low.sum()) + 2.0
         else:

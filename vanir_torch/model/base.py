@@ -183,6 +183,8 @@ class TransitionModel(ABC):
     num_trials: int
     num_features: int
     num_actions: int
+    num_trees: int = 1
+    """trees per feature (the ensemble the variance reward compares; 1: no ensemble)."""
     caches_predictions: bool = False
     """whether a planner may cache its answers per (state, action) between fits: the model has a
     change `vocabulary` (values and class masks that only grow) and a ragged `predict_pairs`."""

@@ -229,6 +229,7 @@ class FactoredForestModel(TransitionModel):
         if forest.num_trees != self.config.num_trees:
             raise ValueError(f"forest has {forest.num_trees} trees, config.num_trees is {self.config.num_trees}")
         self.forest = forest
+        self.num_trees = self.config.num_trees
         features = torch.arange(num_features, device=self.device)
         self.forest_seeds = hash_keys(self.seeds.unsqueeze(1), features, _FOREST_STREAM).reshape(-1)  # [G]
         self._group_trial = torch.arange(num_trials, device=self.device).repeat_interleave(num_features)  # [G]
