@@ -1,12 +1,13 @@
 """The figures' bands: Student-t intervals, cut at 0 for cumulative rewards, drawn by matplotlib."""
 
-import matplotlib
+import pytest
+import torch
 
+from vanir_torch import plots
+
+matplotlib = pytest.importorskip("matplotlib")  # the optional `plots` extra
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
-
-from vanir_torch import plots  # noqa: E402
+plt = pytest.importorskip("matplotlib.pyplot")
 
 
 def _band_edges(table, floor):
@@ -51,9 +52,12 @@ def test_the_figures_are_written_as_png_and_svg_with_the_papers_names(tmp_path):
 
 
 def test_agents_are_named_as_in_the_paper():
-    from vanir_torch.experiment import AgentSpec, agent_label
+    from vanir_torch.experiment import AgentSpec, agent_label, agent_labels
 
     assert agent_label(AgentSpec("a", variance_weight=0.0, novelty_weight=1.0)) == "TEXPLORE-VANIR v=0, n=1"
     assert agent_label(AgentSpec("b", variance_weight=0.5, novelty_weight=3.0)) == "TEXPLORE-VANIR v=0.5, n=3"
     assert [agent_label(AgentSpec("c", kind=kind)) for kind in ("random", "least_taken", "tabular", "iac")] == [
         "random", "least-taken", "tabular model", "IAC"]
+    twins = [AgentSpec("fast"), AgentSpec("slow", replan_on_change=False), AgentSpec("r", kind="random")]
+    assert agent_labels(twins) == {"fast": "TEXPLORE-VANIR v=1, n=3 (fast)", "slow": "TEXPLORE-VANIR v=1, n=3 (slow)",
+                                   "r": "random"}

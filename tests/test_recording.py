@@ -191,9 +191,9 @@ def test_events_mark_presses_and_pickups_by_category(results, entities):
         for room in range(NUM_ROOMS):
             events = entities[f"/scene/{AGENT}/trial_{trial}/room_{room}/events"]
             for positions, labels in zip(events["Points2D:positions"], events["Points2D:labels"]):
-                kinds = [(tuple(position), label.split(" x")[0]) for position, label in zip(positions, labels)]
-                assert len(set(kinds)) == len(kinds)  # one mark per cell and kind: no labels piled up
-                marked |= set(kinds)
+                marks = [(tuple(position), label.split(" x")[0]) for position, label in zip(positions, labels)]
+                assert len(set(marks)) == len(marks)  # one mark per cell and kind: no labels piled up
+                marked |= set(marks)
         expected = {
             ((states[t, trial, 1], -states[t, trial, 0]),
              "pickup" if actions[t, trial] == PICKUP else PRESS_CATEGORY_NAMES[categories[t, trial]])
@@ -301,9 +301,10 @@ def test_the_real_spawn_with_no_viewer_warns_once_and_never_hangs(results, tmp_p
 
 def test_repeated_events_at_a_cell_make_one_mark_with_their_count():
     positions = np.array([[1.0, -2.0], [1.0, -2.0], [3.0, -1.0], [1.0, -2.0]], dtype=np.float32)
-    kinds = np.array([0, 0, 0, 4])  # lock_correct twice at one cell, once elsewhere; a pickup
-    where, which, labels = recording._event_marks(np.arange(4), positions, kinds)
+    kinds = np.array([0, 0, 0, 4, -1])  # lock_correct twice at one cell, once elsewhere; a pickup; no event
+    positions = np.concatenate([positions, [[9.0, -9.0]]]).astype(np.float32)
+    where, which, labels = recording._event_marks(np.arange(5), positions, kinds)
     marks = sorted(zip(map(tuple, where.tolist()), which.tolist(), labels))
     names = recording.EVENT_NAMES
     assert marks == [((1.0, -2.0), 0, f"{names[0]} x2"), ((1.0, -2.0), 4, names[4]), ((3.0, -1.0), 0, names[0])]
-    assert recording._event_marks(np.zeros(0, dtype=np.int64), positions, kinds)[2] == []
+    assert recording._event_marks(np.array([4]), positions, kinds)[2] == []

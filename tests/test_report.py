@@ -88,8 +88,8 @@ def test_the_command_prints_each_folder_and_refuses_a_folder_that_is_not_one(tmp
 @pytest.mark.parametrize("df, quantile", [(1, 12.7062), (4, 2.7764), (29, 2.0452), (35, 2.0301), (50, 2.0086),
                                           (100, 1.9840), (1000, 1.9623), (10**9, 1.9600)])
 def test_the_intervals_use_student_t_quantiles(df, quantile):
-    """Table values exactly; between them (35, 50, 100, 1000) and far past them within 2e-4 of the
-    published quantiles."""
+    """Table values (1, 4, 29); between them (35, 50, 100, 1000) and far past them within 2e-4 of
+    the published quantiles."""
     assert t_quantile_975(df) == pytest.approx(quantile, abs=2e-4)
 
 

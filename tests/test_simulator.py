@@ -243,5 +243,6 @@ def test_the_literal_reward_range_counts_the_models_trees(world):
                                 spec.feature_high, seeds=0)
     simulator = LearnedModelSimulator(model, SeenStateActions(1, 17, 4), RewardWeights(1.0, 2.0, 0.0),
                                       spec.feature_low, spec.feature_high, reward_scale="literal")
+    assert model.num_trees == 4
     novelty_max = float(spec.feature_high.sum() - spec.feature_low.sum()) + 2.0
     assert simulator.reward_range == pytest.approx(17 * 4 * 3 * math.log(100.0) + 2.0 * novelty_max)

@@ -113,6 +113,14 @@ def agent_label(spec: AgentSpec) -> str:
     return {"random": "random", "least_taken": "least-taken", "tabular": "tabular model", "iac": "IAC"}[spec.kind]
 
 
+def agent_labels(agents: list[AgentSpec]) -> dict[str, str]:
+    """Each agent's `agent_label` by name; two agents that differ only in fields the label does not
+    show keep their names beside it."""
+    labels = [agent_label(spec) for spec in agents]
+    return {spec.name: label if labels.count(label) == 1 else f"{label} ({spec.name})"
+            for spec, label in zip(agents, labels)}
+
+
 @dataclass(frozen=True)
 class ExperimentConfig:
     """A batch of trials of each agent on Light World through the paper's evaluation phases."""

@@ -1,4 +1,4 @@
-"""The paper's figures for one run, as PNG files (needs matplotlib: `pip install vanir-torch[plots]`).
+"""The paper's figures for one run, as 300 dpi PNG and SVG files (needs matplotlib: `pip install vanir-torch[plots]`).
 
 * `accuracy.png` (Fig. 3): model accuracy vs steps, per-feature and joint (with the joint accuracy
   of the exact marginals for reference), mean and 95% interval over trials.
@@ -22,7 +22,7 @@ from vanir_torch.results import interval_half_width
 
 def _band(axis, steps, table: Tensor, label: str, floor: float | None = None) -> None:
     """Plot the mean over trials of table [T, B] with its 95% Student-t interval, the band cut at
-    `floor` (0 for a count or a cumulative reward, which cannot go below it)."""
+    `floor` (0 for a cumulative reward, which cannot go below it)."""
     table = table.double()
     mean, half = table.mean(dim=1), interval_half_width(table, dim=1)
     low = mean - half if floor is None else (mean - half).clamp_min(floor)

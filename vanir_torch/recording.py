@@ -307,8 +307,7 @@ def _log_scenes(rec: rr.RecordingStream, world: LightWorld, run: AgentRun) -> No
                 indexes=indexes,
                 columns=rr.LineStrips2D.columns(strips=strips).partition((lengths > 0).astype(np.int64)),
             )
-            marks = [_event_marks(rows[events[rows, trial] >= 0], positions[:, trial], events[:, trial])
-                     for rows in window]
+            marks = [_event_marks(rows, positions[:, trial], events[:, trial]) for rows in window]
             rec.send_columns(
                 f"{entity}/events",
                 indexes=indexes,
@@ -321,16 +320,18 @@ def _log_scenes(rec: rr.RecordingStream, world: LightWorld, run: AgentRun) -> No
 
 
 def _event_marks(rows: np.ndarray, positions: np.ndarray, kinds: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """One mark per (cell, kind) among the events at steps `rows`, labelled with its count
-    ("press lock x3"), so that repeated events at one cell do not pile their labels on each other:
-    positions [M, 2], kinds [M], labels."""
+    """The events at steps `rows` (positions [T, 2] and event kinds [T] of every step, -1 for no
+    event) as one mark per (cell, kind), labelled with its count ("lock_correct x3"), so that
+    repeated events at one cell do not pile their labels on each other: positions [M, 2], kinds [M],
+    labels."""
+    rows = rows[kinds[rows] >= 0]
     if len(rows) == 0:
         return np.zeros((0, 2), dtype=np.float32), np.zeros(0, dtype=np.int64), []
-    keys = np.concatenate([positions[rows], kinds[rows, None].astype(positions.dtype)], axis=1)
-    unique, first, counts = np.unique(keys, axis=0, return_index=True, return_counts=True)
-    unique_kinds = kinds[rows][first]
-    labels = [EVENT_NAMES[kind] + (f" x{count}" if count > 1 else "") for kind, count in zip(unique_kinds, counts)]
-    return positions[rows][first], unique_kinds, labels
+    at, which = positions[rows], kinds[rows]
+    keys = np.concatenate([at, which[:, None].astype(at.dtype)], axis=1)
+    _, first, counts = np.unique(keys, axis=0, return_index=True, return_counts=True)
+    labels = [EVENT_NAMES[kind] + (f" x{count}" if count > 1 else "") for kind, count in zip(which[first], counts)]
+    return at[first], which[first], labels
 
 
 def _trail_windows(here: np.ndarray) -> list[np.ndarray]:

@@ -12,7 +12,7 @@ timings.json                 seconds per agent and phase, summed over its trial 
 <agent>/model.pt             the learned model and seen set (`vanir_torch.checkpoint`; not for IAC);
                              with trial_batches > 1, one per batch: model-batch0.pt, model-batch1.pt, ...
 <agent>/checksums.json       the SHA-256 of each file of the agent folder, checked when run.pt or a model is read
-plots/*.png                  the paper's figures for this run (with matplotlib installed)
+plots/*.png, *.svg           the paper's figures for this run (with matplotlib installed)
 recording.rrd                the rerun recording
 ```
 Each agent folder is written to a temporary name and renamed when complete, and every other file
@@ -37,15 +37,14 @@ from vanir_torch.files import checksum_problem, reporting_full_disk, write_check
 
 # Student-t 97.5% quantiles by degrees of freedom (a mean over n trials has n - 1): a normal
 # interval at 4 trials would be 1.6x too narrow. Between the listed df the quantile is
-# interpolated linearly in 1 / df (error < 0.002); past 120 it tends to the normal 1.959964.
+# interpolated linearly in 1 / df (error < 1e-4); past 120 it tends to the normal 1.959964.
 _T_975 = {
     1: 12.7062, 2: 4.3027, 3: 3.1824, 4: 2.7764, 5: 2.5706, 6: 2.4469, 7: 2.3646, 8: 2.3060,
     9: 2.2622, 10: 2.2281, 11: 2.2010, 12: 2.1788, 13: 2.1604, 14: 2.1448, 15: 2.1314, 16: 2.1199,
     17: 2.1098, 18: 2.1009, 19: 2.0930, 20: 2.0860, 21: 2.0796, 22: 2.0739, 23: 2.0687, 24: 2.0639,
     25: 2.0595, 26: 2.0555, 27: 2.0518, 28: 2.0484, 29: 2.0452, 30: 2.0423, 40: 2.0211, 60: 2.0003,
-    120: 1.9799,
+    120: 1.9799, math.inf: 1.959964,
 }  # fmt: skip
-_Z_975 = 1.959964
 
 
 def t_quantile_975(df: int) -> float:
@@ -54,12 +53,10 @@ def t_quantile_975(df: int) -> float:
         raise ValueError(f"degrees of freedom must be >= 1, got {df}")
     if df in _T_975:
         return _T_975[df]
-    known = sorted(_T_975) + [math.inf]
-    upper = next(k for k in known if k > df)
-    lower = max(k for k in known if k < df)
-    q_low, q_up = _T_975[lower], _T_975.get(upper, _Z_975)
-    fraction = (1 / lower - 1 / df) / (1 / lower - (0.0 if upper == math.inf else 1 / upper))
-    return q_low + fraction * (q_up - q_low)
+    upper = min(known for known in _T_975 if known > df)
+    lower = max(known for known in _T_975 if known < df)
+    fraction = (1 / lower - 1 / df) / (1 / lower - 1 / upper)
+    return _T_975[lower] + fraction * (_T_975[upper] - _T_975[lower])
 
 
 def interval_half_width(values: Tensor, dim: int = -1) -> Tensor:

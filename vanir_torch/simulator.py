@@ -209,7 +209,8 @@ class LearnedModelSimulator:
 
     A sampled next state with a feature outside [feature_low, feature_high] (a relative change
     learned in one place, applied where it overshoots) is handled by `out_of_range`: "stay" (the
-    authors' planner) replaces the whole imagined state by the current one, so the rollout stays
+    authors' planner, without its EPSILON margin: our features are exact) replaces the whole
+    imagined state by the current one, so the rollout stays
     on a state that exists; "clamp" clips each feature into its range, which keeps the move but
     makes a state whose features disagree (`PlannerConfig.out_of_range`).
 

@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 
 from vanir_torch.config import ConfigError, apply_overrides, field_help, from_dict, load_toml, to_dict, to_toml
-from vanir_torch.experiment import AgentSpec, ExperimentConfig, agent_label, agent_takes, references
+from vanir_torch.experiment import AgentSpec, ExperimentConfig, agent_labels, agent_takes, references
 from vanir_torch.files import DiskFullError, checksum_problem, write_text_atomically
 from vanir_torch.results import SavedFileError, format_summary, write_summary
 from vanir_torch.runner import RunnerError, discard_saved, discard_unfinished, run_locally
@@ -101,9 +101,9 @@ def load_config(name: str, overrides: list[str]) -> ExperimentConfig:
 
 # The numbers a config gives change with some versions of this code (2: the planner's random
 # tie-break and the seeds hashed from agent names; 3: the variance reward's KL floored as the
-# authors' code does). A results folder of another version is not resumed: its finished units
+# authors' code does; 4: imagined states out of range stay put). A results folder of another version is not resumed: its finished units
 # would be merged with new ones.
-RESULTS_VERSION = 3
+RESULTS_VERSION = 4
 
 
 def prepare_folder(out: Path, config: ExperimentConfig, overwrite: bool) -> None:
@@ -240,7 +240,7 @@ def finish(args: argparse.Namespace, config: ExperimentConfig, out: Path, world,
     summary = write_summary(out, runs, refs)
     from vanir_torch.plots import write_plots
 
-    plots = write_plots(out / "plots", runs, refs, {spec.name: agent_label(spec) for spec in config.agents})
+    plots = write_plots(out / "plots", runs, refs, agent_labels(config.agents))
     recording = None
     if not args.no_record:
         from vanir_torch.recording import write_recording
