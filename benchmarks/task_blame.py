@@ -27,9 +27,8 @@ from vanir_torch.agents.texplore_vanir import planning_agent
 from vanir_torch.checkpoint import checkpoint_files, load_model
 from vanir_torch.environment import EnvSpec
 from vanir_torch.evaluation import nearest_reachable
-from vanir_torch.experiment import run_phase
 from vanir_torch.planner import PlannerConfig
-from task_oracles import print_header, print_row  # this folder's table format (run as a script)
+from task_oracles import print_header, task_row  # this folder's table format (run as a script)
 
 ROWS = ("learned", "exact_moves", "exact_presses")
 
@@ -75,10 +74,7 @@ def main() -> None:
         if row != "learned":
             exact = (lambda actions: actions < PICKUP) if row == "exact_moves" else (lambda actions: actions >= PICKUP)
             agent.simulator.step = WorldForSomeActions(agent.simulator.step, world, exact)  # the rollouts' step only
-        generator = torch.Generator().manual_seed(args.seed)
-        states = world.initial_states(model.num_trials, generator)
-        total = run_phase(agent, world, states, args.steps, generator, row).sum(dim=0)
-        print_row(row, total, time.perf_counter() - started)
+        task_row(row, agent, world, model.num_trials, args.steps, args.seed, started)
 
 
 if __name__ == "__main__":

@@ -88,6 +88,15 @@ def print_row(label: str, total, seconds: float) -> None:
           f"{total.numel():<4d} {seconds:>8.0f}")
 
 
+def task_row(label: str, agent, world: LightWorld, trials: int, steps: int, seed: int, started: float) -> None:
+    """Run the task for `steps` steps from the start distribution (seeded with `seed`) and print
+    its row; `started`: when the row's work began (its model load or agent build included)."""
+    generator = torch.Generator().manual_seed(seed)
+    states = world.initial_states(trials, generator)
+    total = run_phase(agent, world, states, steps, generator, label).sum(dim=0)
+    print_row(label, total, time.perf_counter() - started)
+
+
 def make_performer(name: str, world: LightWorld, trials: int, planner: PlannerConfig, corrupt: float = 0.0):
     if name == "joint":
         return _BarePlanner(UCTPlanner(planner, trials, world.num_actions), EnumeratedSimulator(world, world.task_reward))
@@ -124,10 +133,7 @@ def main() -> None:
         started = time.perf_counter()
         performer = make_performer(name, world, args.trials, planner, rate)
         label = f"{name} {rate:g}" if name == "conditionals_corrupted" else name
-        generator = torch.Generator().manual_seed(args.seed)
-        states = world.initial_states(args.trials, generator)
-        total = run_phase(performer, world, states, args.steps, generator, label).sum(dim=0)
-        print_row(label, total, time.perf_counter() - started)
+        task_row(label, performer, world, args.trials, args.steps, args.seed, started)
 
 
 if __name__ == "__main__":

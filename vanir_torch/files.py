@@ -36,7 +36,6 @@ def reporting_full_disk(path: Path):
         raise
 
 
-
 def write_atomically(path: str | Path, write: Callable[[Path], None]) -> Path:
     """Write `path` through write(partial), a temporary file beside it, flush that to disk and
     rename it over `path`: whoever reads it, or resumes after a kill, finds the old file or the new

@@ -1,4 +1,5 @@
-"""The paper's figures for one run, as 300 dpi PNG and SVG files (needs matplotlib: `pip install vanir-torch[plots]`).
+"""The paper's figures for one run, as 300 dpi PNG and SVG files (needs matplotlib:
+`pip install vanir-torch[plots]`).
 
 * `accuracy.png` (Fig. 3): model accuracy vs steps, per-feature and joint (with the joint accuracy
   of the exact marginals for reference), mean and 95% interval over trials.
@@ -108,7 +109,8 @@ def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences,
         figure, axis = plt.subplots(figsize=(max(7.0, 1.6 * len(PRESS_CATEGORY_NAMES) * len(with_presses) ** 0.5), 4.5))
         width = 0.8 / len(with_presses)
         for position, run in enumerate(with_presses):
-            per_trial = torch.stack([(run.press_category == index).sum(dim=0) for index in range(len(PRESS_CATEGORY_NAMES))])
+            categories = torch.arange(len(PRESS_CATEGORY_NAMES)).view(-1, 1, 1)
+            per_trial = (run.press_category == categories).sum(dim=1)  # [categories, B]
             mean, half = per_trial.double().mean(dim=1), interval_half_width(per_trial, dim=1)
             low = torch.minimum(half, mean)  # a count's interval stops at 0
             offsets = torch.arange(len(PRESS_CATEGORY_NAMES)) + (position - (len(with_presses) - 1) / 2) * width

@@ -210,9 +210,9 @@ class LearnedModelSimulator:
     A sampled next state with a feature outside [feature_low, feature_high] (a relative change
     learned in one place, applied where it overshoots) is handled by `out_of_range`: "stay" (the
     authors' planner, without its EPSILON margin: our features are exact) replaces the whole
-    imagined state by the current one, so the rollout stays
-    on a state that exists; "clamp" clips each feature into its range, which keeps the move but
-    makes a state whose features disagree (`PlannerConfig.out_of_range`).
+    imagined state by the current one, so the rollout stays on a state that exists; "clamp" clips
+    each feature into its range, which keeps the move but makes a state whose features disagree
+    (`PlannerConfig.out_of_range`).
 
     With `cache` on, each distinct (state, action) is sent to the model once until the model
     changes (`PredictionCache`); the agent reports changes with `on_model_change` and new

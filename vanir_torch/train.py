@@ -101,8 +101,8 @@ def load_config(name: str, overrides: list[str]) -> ExperimentConfig:
 
 # The numbers a config gives change with some versions of this code (2: the planner's random
 # tie-break and the seeds hashed from agent names; 3: the variance reward's KL floored as the
-# authors' code does; 4: imagined states out of range stay put). A results folder of another version is not resumed: its finished units
-# would be merged with new ones.
+# authors' code does; 4: imagined states out of range stay put). A results folder of another
+# version is not resumed: its finished units would be merged with new ones.
 RESULTS_VERSION = 4
 
 
