@@ -328,6 +328,10 @@ class LightWorld:
         outcomes = self._encode(_unpack(torch.where(mask, codes, codes[:, :1])))
         return outcomes, probs, mask
 
+    def continue_from(self, next_states: Tensor) -> Tensor:
+        """The states the next step starts from: next_states itself (Light World's episodes never end)."""
+        return next_states
+
     def task_reward(self, states: Tensor, actions: Tensor, next_states: Tensor) -> Tensor:
         """[...] float32: 1 for a room transition (room_id changes), else 0. actions is unused."""
         if states.shape != next_states.shape:

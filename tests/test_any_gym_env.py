@@ -8,6 +8,7 @@ from gymnasium.envs.registration import register, registry
 
 from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirConfig
 from vanir_torch.environment import EnvSpec, GymBatchEnv
+from vanir_torch.experiment import run_phase
 from vanir_torch.model.factored import FactoredModelConfig
 from vanir_torch.planner import PlannerConfig
 
@@ -84,3 +85,67 @@ def test_a_box_space_gives_its_bounds():
     spec = EnvSpec.from_spaces(gymnasium.spaces.Box(np.array([-1.0, 0.0], dtype=np.float32), np.array([1.0, 0.5], dtype=np.float32)), gymnasium.spaces.Discrete(4))
     assert spec.feature_low.tolist() == [-1.0, 0.0] and spec.feature_high.tolist() == [1.0, 0.5]
     assert spec.num_actions == 4
+
+
+class Walk(gymnasium.Env):
+    """Cells 0..4, left / right; the episode terminates on reaching cell 4. Every reset starts at 0."""
+
+    observation_space = gymnasium.spaces.MultiDiscrete([5])
+    action_space = gymnasium.spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.cell = 0
+        return np.array([self.cell]), {}
+
+    def step(self, action):
+        self.cell = min(max(self.cell + (1 if action == 1 else -1), 0), 4)
+        return np.array([self.cell]), 0.0, self.cell == 4, False, {}
+
+
+if "test/Walk-v0" not in registry:
+    register(id="test/Walk-v0", entry_point=Walk, max_episode_steps=6)  # truncated after 6 steps
+
+
+class RecordingAgent:
+    """Acts at random and keeps every transition it is given to learn from."""
+
+    def __init__(self) -> None:
+        self.learned = []
+
+    def act(self, states, generator):
+        return torch.randint(2, (states.shape[0],), generator=generator)
+
+    def observe(self, states, actions, next_states, rewards):
+        self.learned.append((states.clone(), actions.clone(), next_states.clone()))
+
+
+def test_an_ended_episode_is_learned_up_to_its_last_observation_and_never_across_the_reset():
+    env = GymBatchEnv("test/Walk-v0", num_trials=3, seed=0)
+    generator = torch.Generator().manual_seed(0)
+    agent = RecordingAgent()
+    run_phase(agent, env, env.initial_states(3, generator), 200, generator, show_progress=False)
+    states, actions, next_states = (torch.stack(parts) for parts in zip(*agent.learned))  # [T, B, 1], [T, B]
+    # Every learned transition is one of Walk's: one cell left or right, walls kept. A reset handed
+    # over as the next state would show as a jump back to cell 0 (e.g. 3 -> 0 on "right").
+    expected = (states[..., 0] + torch.where(actions == 1, 1.0, -1.0)).clamp(0, 4)
+    assert torch.equal(next_states[..., 0], expected)
+    # Both ways an episode ends happened, reaching cell 4 (terminated) and 6 steps without it
+    # (truncated), and only there did the next step start elsewhere than the last one ended: at 0.
+    restarted = states[1:, :, 0] != next_states[:-1, :, 0]
+    terminated = next_states[:-1, :, 0] == 4
+    assert (states[1:, :, 0][restarted] == 0).all()
+    assert (restarted[terminated]).all() and terminated.sum() >= 5
+    assert (restarted & ~terminated).sum() >= 5, "too few truncations: the test does not cover them"
+
+
+def test_stepping_on_from_an_ended_episode_without_continue_from_is_refused():
+    env = GymBatchEnv("test/Walk-v0", num_trials=1, seed=0)
+    states = env.initial_states(1)
+    for _ in range(4):  # right four times: cell 4, terminated
+        states, _ = env.step(states, torch.tensor([1]))
+    assert states.tolist() == [[4.0]]
+    with pytest.raises(ValueError, match=r"episodes of trials \[0\] ended on the last step: go on from continue_from"):
+        env.step(states, torch.tensor([0]))
+    assert env.continue_from(states).tolist() == [[0.0]]
+    assert env.step(torch.tensor([[0.0]]), torch.tensor([1]))[0].tolist() == [[1.0]]

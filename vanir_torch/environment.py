@@ -1,8 +1,11 @@
 """What an agent needs to know about an environment, and batched access to any gymnasium env.
 
 Agents and the experiment loop talk to a *batched environment*: an object with
-`initial_states(B, generator) -> [B, F]` and `step(states [B, F], actions [B], generator) ->
-(next_states [B, F], rewards [B])`. `envs.lightworld.LightWorld` is one natively (tensor dynamics);
+`initial_states(B, generator) -> [B, F]`, `step(states [B, F], actions [B], generator) ->
+(next_states [B, F], rewards [B])` and `continue_from(next_states) -> [B, F]`. `step` returns the
+true next states, the ones an agent learns from; `continue_from` gives the states the next step
+starts from: the same, except where an episode ended, which starts afresh there (a reset is never
+a transition to learn). `envs.lightworld.LightWorld` is one natively (tensor dynamics, no episodes);
 `GymBatchEnv` makes one of any gymnasium env with a `Discrete` action space and a flat `Box` or
 `MultiDiscrete` observation space, by running B copies of it side by side.
 """
@@ -63,8 +66,10 @@ class GymBatchEnv:
     """B copies of a gymnasium env behind the batched interface (states as float32 tensors).
 
     Gymnasium envs hold their own state, so `step` checks that it is handed the states it
-    returned last: the batched interface is for simulation from arbitrary states only with
-    tensor dynamics such as LightWorld's. Episodes that end are reset in place.
+    handed out last (by `initial_states` or `continue_from`): the batched interface is for
+    simulation from arbitrary states only with tensor dynamics such as LightWorld's. `step`
+    returns the observation an episode ended on (terminated or truncated) as its next state, and
+    `continue_from` resets the envs whose episode ended.
     """
 
     def __init__(self, env_id: str, num_trials: int, seed: int, device: torch.device | str = "cpu", **make_kwargs):
@@ -75,6 +80,7 @@ class GymBatchEnv:
         self.seed = seed
         self.device = torch.device(device)
         self._current: Tensor | None = None
+        self._ended = torch.zeros(num_trials, dtype=torch.bool)
 
     def _to_tensor(self, observations: list) -> Tensor:
         stacked = torch.tensor(np.stack([np.asarray(o, dtype=np.float32) for o in observations]), device=self.device)
@@ -85,17 +91,33 @@ class GymBatchEnv:
             raise ValueError(f"GymBatchEnv holds {len(self.envs)} envs, asked for {batch_size} initial states")
         observations = [env.reset(seed=self.seed + index)[0] for index, env in enumerate(self.envs)]
         self._current = self._to_tensor(observations)
+        self._ended = torch.zeros_like(self._ended)
         return self._current
 
     def step(self, states: Tensor, actions: Tensor, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+        if self._ended.any():
+            raise ValueError(f"episodes of trials {self._ended.nonzero().squeeze(1).tolist()} ended on the last step: "
+                             "go on from continue_from(next_states)")
         if self._current is None or not torch.equal(states, self._current):
-            raise ValueError("GymBatchEnv.step must be given the states it returned last (gym envs keep their own state)")
-        observations, rewards = [], []
+            raise ValueError("GymBatchEnv.step must be given the states it handed out last")
+        observations, rewards, ended = [], [], []
         for env, action in zip(self.envs, actions.tolist()):
             observation, reward, terminated, truncated, _ = env.step(int(action))
-            if terminated or truncated:
-                observation, _ = env.reset()
             observations.append(observation)
             rewards.append(float(reward))
+            ended.append(terminated or truncated)
+        self._ended = torch.tensor(ended)
         self._current = self._to_tensor(observations)
         return self._current, torch.tensor(rewards, device=self.device)
+
+    def continue_from(self, next_states: Tensor) -> Tensor:
+        """The states the next step starts from: next_states [B, F] (the last step's), with every env
+        whose episode ended reset."""
+        if self._current is None or not torch.equal(next_states, self._current):
+            raise ValueError("GymBatchEnv.continue_from must be given the next states of the last step")
+        if self._ended.any():
+            observations = [env.reset()[0] if ended else state
+                            for env, ended, state in zip(self.envs, self._ended.tolist(), next_states.cpu().numpy())]
+            self._current = self._to_tensor(observations)
+            self._ended = torch.zeros_like(self._ended)
+        return self._current

@@ -377,7 +377,8 @@ def run_phase(agent: Agent, world, states: Tensor, steps: int, generator: torch.
     """One phase of the paper's protocol: for `steps` steps from states [B, F], the agent acts,
     the world steps, the agent observes (with the world's reward, or 0 where not `rewarded`: the
     exploration phase has no external reward). on_step(step, states, actions, next_states), if
-    given, sees every step. Returns the world's rewards [T, B]."""
+    given, sees every step. An episode that ends starts afresh (`continue_from`) after the agent
+    has learned the step it ended on. Returns the world's rewards [T, B]."""
     rewards = []
     for step in progress(range(steps), label, enabled=show_progress):
         actions = agent.act(states, generator)
@@ -386,7 +387,7 @@ def run_phase(agent: Agent, world, states: Tensor, steps: int, generator: torch.
         if on_step is not None:
             on_step(step, states, actions, next_states)
         rewards.append(reward)
-        states = next_states
+        states = world.continue_from(next_states)
     return torch.stack(rewards) if rewards else torch.zeros(0, states.shape[0], device=states.device)
 
 

@@ -107,8 +107,8 @@ class RealTimeRunner:
                 actions = self._best_so_far(states, env_generator)
                 next_states, rewards = self.world.step(states, actions, env_generator)
                 experiences.put((states, actions, next_states, rewards))
-                states = shared["states"] = next_states
-                trajectory.append(states)
+                trajectory.append(next_states)
+                states = shared["states"] = self.world.continue_from(next_states)
                 actions_taken.append(actions)
                 if errors:
                     break
