@@ -118,7 +118,9 @@ def run_batches(trials: int, processes: int, steps: int, budget: str, seed: int,
         "wall_s": max(result["wall_s"] for result in results),
         "planning_s": mean("planning_s"), "rewards_s": mean("rewards_s"), "refit_s": mean("refit_s"),
         "peak_mb": sum(result["peak_mb"] for result in results),
-        "step_ms_by_third": [sum(parts) / processes for parts in zip(*(r["step_ms_by_third"] for r in results))],
+        "step_ms_by_third": [
+            sum(parts) / processes for parts in zip(*(r["step_ms_by_third"] for r in results), strict=True)
+        ],
         "actions": "+".join(result["actions"] for result in results),
     }
 
@@ -155,14 +157,14 @@ def main() -> None:
     ]
     print("TEXPLORE-VANIR v=1 n=3, hard forests, Light World (paper), 1 thread per process; "
           "budget: rollouts x depth per step")
-    header = (f"{'model':>11} {'budget':>7} {'B':>3} {'procs':>5} {'steps':>6} {'wall s':>8} {'plan s':>8} {'rewards s':>10} "
-              f"{'refit s':>8} {'peak MB':>8}  {'actions':>12}  step ms (1st/2nd/3rd third)")
+    header = (f"{'model':>11} {'budget':>7} {'B':>3} {'procs':>5} {'steps':>6} {'wall s':>8} {'plan s':>8} "
+              f"{'rewards s':>10} {'refit s':>8} {'peak MB':>8}  {'actions':>12}  step ms (1st/2nd/3rd third)")
     print(header)
     for row in rows:
         thirds = " / ".join(f"{value:.0f}" for value in row["step_ms_by_third"])
-        print(f"{row['model']:>11} {row['budget']:>7} {row['trials']:>3} {row['processes']:>5} {row['steps']:>6} {row['wall_s']:>8.1f} "
-              f"{row['planning_s']:>8.1f} {row['rewards_s']:>10.1f} {row['refit_s']:>8.1f} {row['peak_mb']:>8.0f}  "
-              f"{row['actions']:>12}  {thirds}")
+        print(f"{row['model']:>11} {row['budget']:>7} {row['trials']:>3} {row['processes']:>5} {row['steps']:>6} "
+              f"{row['wall_s']:>8.1f} {row['planning_s']:>8.1f} {row['rewards_s']:>10.1f} {row['refit_s']:>8.1f} "
+              f"{row['peak_mb']:>8.0f}  {row['actions']:>12}  {thirds}")
     print("authors' C++ (paper setting): ~100 s and 10-17 GB for one 1000-step trial")
 
 

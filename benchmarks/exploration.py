@@ -18,9 +18,9 @@ import torch
 
 from envs.lightworld import LightWorld
 from vanir_torch.allocator import keep_freed_memory
+from vanir_torch.environment import EnvSpec
 from vanir_torch.evaluation import AccuracyProbe
 from vanir_torch.experiment import AgentSpec, ExperimentConfig, make_agent
-from vanir_torch.environment import EnvSpec
 from vanir_torch.model.factored import FactoredModelConfig
 from vanir_torch.planner import PlannerConfig
 from vanir_torch.state_table import state_codes
@@ -52,7 +52,8 @@ def main() -> None:
     model = FactoredModelConfig(dependent=args.dependent)
     print(f"Light World (paper), B={args.trials}, {args.steps} steps, planner {args.simulations} x depth {args.depth}, "
           f"{'dependent' if args.dependent else 'independent'} features")
-    print(f"{'agent':<14} {'distinct states':>16} {'room changes':>13} {'accuracy/feature':>17} {'joint':>15} {'seconds':>8}")
+    print(f"{'agent':<14} {'distinct states':>16} {'room changes':>13} {'accuracy/feature':>17} {'joint':>15} "
+          f"{'seconds':>8}")
     for name in args.agents:
         spec = AGENTS[name]
         config = ExperimentConfig(agents=(spec,), num_trials=args.trials, planner=planner, model=model)
@@ -73,7 +74,8 @@ def main() -> None:
         room_changes = (trajectory[:, 1:, 4] != trajectory[:, :-1, 4]).sum().item() / args.trials
         accuracy = probe.accuracy(agent.model)
         per_feature, joint = accuracy["per_feature"], accuracy["joint"]
-        print(f"{name:<14} {distinct:>16.1f} {room_changes:>13.2f} {per_feature.mean():>11.4f} ± {per_feature.std():.3f} "
+        print(f"{name:<14} {distinct:>16.1f} {room_changes:>13.2f} "
+              f"{per_feature.mean():>11.4f} ± {per_feature.std():.3f} "
               f"{joint.mean():>7.3f} ± {joint.std():.3f} {seconds:>8.0f}")
 
 

@@ -121,13 +121,13 @@ def time_sklearn(problem, rows, queries):
     # predict_proba on inputs checked and converted once (not once per tree).
     start = time.perf_counter()
     every_tree = []
-    for forest, row in zip(forests, rows):
+    for forest, row in zip(forests, rows, strict=True):
         checked = np.ascontiguousarray(query_inputs[row], dtype=np.float32)
         every_tree.extend(tree.predict_proba(checked, check_input=False) for tree in forest.estimators_)
     predict = time.perf_counter() - start
     del every_tree
     start = time.perf_counter()
-    for forest, row in zip(forests, rows):
+    for forest, row in zip(forests, rows, strict=True):
         forest.predict_proba(query_inputs[row])
     mean = time.perf_counter() - start
     return fit, predict, mean  # predict_proba is the forest mean
@@ -149,7 +149,7 @@ def time_probe_while_learning(env, trials, experiences, queries, probes=4, every
         new_probe = AccuracyProbe(env, queries, seed=0)
         timings = [(again, probe), (fresh, new_probe)]
         for seconds, scorer in timings[:: 1 if call % 2 == 0 else -1]:  # in turns: the first pays any table rebuild
-            seconds.append(timed(lambda: scorer.accuracy(model)))
+            seconds.append(timed(lambda scorer=scorer: scorer.accuracy(model)))
     return float(np.mean(again)), float(np.mean(fresh))
 
 
@@ -172,7 +172,7 @@ def time_incremental(env, trials, steps, policy):
     per_step = []
     for _ in range(steps):
         experience = walk.step()
-        per_step.append(timed(lambda: (model.add(*experience), model.fit())))
+        per_step.append(timed(lambda experience=experience: (model.add(*experience), model.fit())))
     return np.array(per_step)
 
 
@@ -227,16 +227,21 @@ def main() -> None:
                   f"{sk_fit / fit:>12.2f} {sk_predict / predict:>13.2f} {sk_mean / mean:>13.2f}", flush=True)
         model.fit()
         planner[trials] = time_planner_predict(model, env, args.planner_queries)
-        new_probes = [AccuracyProbe(env, args.queries, seed=0) for _ in range(args.repeats)]  # empty memos: every tree walked
-        probe_seconds[trials] = min(timed(lambda: new_probe.accuracy(model)) for new_probe in new_probes)
+        # Empty memos: every tree walked.
+        new_probes = [AccuracyProbe(env, args.queries, seed=0) for _ in range(args.repeats)]
+        probe_seconds[trials] = min(
+            timed(lambda new_probe=new_probe, model=model: new_probe.accuracy(model)) for new_probe in new_probes
+        )
         probe_learning[trials] = time_probe_while_learning(env, trials, args.experiences, args.queries)
     for trials, seconds in probe_seconds.items():
-        print(f"accuracy probe (a new one), B={trials}, {args.queries} state-actions, N={args.experiences}: {seconds:.3f} s/call")
+        print(f"accuracy probe (a new one), B={trials}, {args.queries} state-actions, N={args.experiences}: "
+              f"{seconds:.3f} s/call")
     for trials, (again, fresh) in probe_learning.items():
         print(f"accuracy probe every 25 steps of a learning random agent, B={trials}, N={args.experiences}+: "
               f"{again:.3f} s/call (its memos), {fresh:.3f} s/call (a new probe)")
     for trials, seconds in planner.items():
-        print(f"planner predict, B={trials}, S={args.planner_queries}, N={args.experiences}: {seconds * 1e3:.2f} ms/call")
+        print(f"planner predict, B={trials}, S={args.planner_queries}, N={args.experiences}: "
+              f"{seconds * 1e3:.2f} ms/call")
 
     trials = max(args.trials)
     for policy, steps in (("on_surprise", args.incremental_steps), ("always", args.always_steps)):

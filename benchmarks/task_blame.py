@@ -23,12 +23,12 @@ import time
 import torch
 
 from envs.lightworld import PICKUP, LightWorld
+from task_oracles import print_header, task_row  # this folder's table format (run as a script)
 from vanir_torch.agents.texplore_vanir import planning_agent
 from vanir_torch.checkpoint import checkpoint_files, load_model
 from vanir_torch.environment import EnvSpec
 from vanir_torch.evaluation import nearest_reachable
 from vanir_torch.planner import PlannerConfig
-from task_oracles import print_header, task_row  # this folder's table format (run as a script)
 
 ROWS = ("learned", "exact_moves", "exact_presses")
 

@@ -99,13 +99,17 @@ def task_row(label: str, agent, world: LightWorld, trials: int, steps: int, seed
 
 def make_performer(name: str, world: LightWorld, trials: int, planner: PlannerConfig, corrupt: float = 0.0):
     if name == "joint":
-        return _BarePlanner(UCTPlanner(planner, trials, world.num_actions), EnumeratedSimulator(world, world.task_reward))
+        return _BarePlanner(
+            UCTPlanner(planner, trials, world.num_actions), EnumeratedSimulator(world, world.task_reward)
+        )
     if name == "marginals":
         model = ExactMarginalModel(world, trials)
     else:
         order = POSITION_FIRST if name == "conditionals_position_first" else ()
         model = ExactConditionalModel(world, trials, feature_order=order)
-    agent = planning_agent(model, EnvSpec.of(world), planner).task_agent(world.task_reward, learn=False, planner=planner)
+    agent = planning_agent(model, EnvSpec.of(world), planner).task_agent(
+        world.task_reward, learn=False, planner=planner
+    )
     if name == "conditionals_corrupted":
         agent.simulator.step = CorruptedSensors(agent.simulator.step, corrupt)  # the planner's model step only
     return agent
@@ -128,7 +132,9 @@ def main() -> None:
     print(f"Light World (paper): the task on exact models, B={args.trials}, {args.steps} steps from the start, "
           f"planner {args.simulations} x depth {args.depth}, seed {args.seed}")
     print_header("model")
-    rows = [(name, rate) for name in args.models for rate in (args.corrupt if name == "conditionals_corrupted" else [0.0])]
+    rows = [
+        (name, rate) for name in args.models for rate in (args.corrupt if name == "conditionals_corrupted" else [0.0])
+    ]
     for name, rate in rows:
         started = time.perf_counter()
         performer = make_performer(name, world, args.trials, planner, rate)

@@ -165,7 +165,7 @@ _NO_OUTCOME = torch.iinfo(torch.int64).max  # sorts after every real code
 def _pack(state: RoomState) -> Tensor:
     """RoomState -> int64 codes [...] (a dense integer in 0 .. 2**16 - 1)."""
     code = torch.zeros_like(state.room)
-    for value, bits in zip(state, _CODE_BITS):
+    for value, bits in zip(state, _CODE_BITS, strict=True):
         code = (code << bits) | value.long()
     return code
 
@@ -205,7 +205,8 @@ class LightWorld:
         self._entry_ns, self._entry_ew = as_long(entry_cells).unbind(1)
         # Interior cells of each room, padded to the largest room: [R, I_max], and their count [R].
         interiors = [
-            [(ns, ew) for ns in range(1, h - 1) for ew in range(1, w - 1)] for h, w in zip(ROOM_HEIGHTS, ROOM_WIDTHS)
+            [(ns, ew) for ns in range(1, h - 1) for ew in range(1, w - 1)]
+            for h, w in zip(ROOM_HEIGHTS, ROOM_WIDTHS, strict=True)
         ]
         self.max_interior = max(len(cells) for cells in interiors)
         padded = [cells + [cells[0]] * (self.max_interior - len(cells)) for cells in interiors]
@@ -304,9 +305,9 @@ class LightWorld:
 
         acted = self._interact(state, actions)
         interaction_failed = slip < preset.action_failure_prob
-        acted = RoomState(*(torch.where(interaction_failed, old, new) for old, new in zip(state, acted)))
+        acted = RoomState(*(torch.where(interaction_failed, old, new) for old, new in zip(state, acted, strict=True)))
 
-        next_state = RoomState(*(torch.where(is_move, m, a) for m, a in zip(moved, acted)))
+        next_state = RoomState(*(torch.where(is_move, m, a) for m, a in zip(moved, acted, strict=True)))
         rewards = (is_move & left_room).to(torch.float32)
         return self._encode(next_state), rewards
 
@@ -541,8 +542,8 @@ class LightWorld:
         moved, left_room = self._move(branch_state, directions)
         acted = self._interact(branch_state, actions.unsqueeze(1).expand_as(directions))
         fails = torch.arange(3, device=self.device) == 1  # branch 1 of pickup / press: no effect
-        acted = RoomState(*(torch.where(fails, old, new) for old, new in zip(branch_state, acted)))
-        next_state = RoomState(*(torch.where(is_move, m, a) for m, a in zip(moved, acted)))
+        acted = RoomState(*(torch.where(fails, old, new) for old, new in zip(branch_state, acted, strict=True)))
+        next_state = RoomState(*(torch.where(is_move, m, a) for m, a in zip(moved, acted, strict=True)))
         left_room = left_room & is_move
 
         as_probs = lambda values: torch.tensor(values, dtype=torch.float64, device=self.device)  # noqa: E731

@@ -87,5 +87,6 @@ def test_the_largest_heap_block_limit_glibc_takes_then_no_trimming(largest, kept
     monkeypatch.setattr(allocator.ctypes, "CDLL", lambda name: libc)
     assert allocator.keep_freed_memory() == kept
     mmap, trim = allocator._M_MMAP_THRESHOLD, allocator._M_TRIM_THRESHOLD
-    tried = [(mmap, 1 << 30, int(largest >= 1 << 30))] + ([] if largest >= 1 << 30 else [(mmap, 32 << 20, int(kept > 0))])
+    tried = [(mmap, 1 << 30, int(largest >= 1 << 30))]
+    tried += [] if largest >= 1 << 30 else [(mmap, 32 << 20, int(kept > 0))]
     assert libc.calls == tried + ([(trim, 2**31 - 1, 1)] if kept else [])

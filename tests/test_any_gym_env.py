@@ -82,7 +82,8 @@ def test_unsupported_spaces_are_refused_with_a_clear_message(observation_space, 
 
 
 def test_a_box_space_gives_its_bounds():
-    spec = EnvSpec.from_spaces(gymnasium.spaces.Box(np.array([-1.0, 0.0], dtype=np.float32), np.array([1.0, 0.5], dtype=np.float32)), gymnasium.spaces.Discrete(4))
+    box = gymnasium.spaces.Box(np.array([-1.0, 0.0], dtype=np.float32), np.array([1.0, 0.5], dtype=np.float32))
+    spec = EnvSpec.from_spaces(box, gymnasium.spaces.Discrete(4))
     assert spec.feature_low.tolist() == [-1.0, 0.0] and spec.feature_high.tolist() == [1.0, 0.5]
     assert spec.num_actions == 4
 
@@ -125,7 +126,8 @@ def test_an_ended_episode_is_learned_up_to_its_last_observation_and_never_across
     generator = torch.Generator().manual_seed(0)
     agent = RecordingAgent()
     run_phase(agent, env, env.initial_states(3, generator), 200, generator, show_progress=False)
-    states, actions, next_states = (torch.stack(parts) for parts in zip(*agent.learned))  # [T, B, 1], [T, B]
+    # [T, B, 1], [T, B]
+    states, actions, next_states = (torch.stack(parts) for parts in zip(*agent.learned, strict=True))
     # Every learned transition is one of Walk's: one cell left or right, walls kept. A reset handed
     # over as the next state would show as a jump back to cell 0 (e.g. 3 -> 0 on "right").
     expected = (states[..., 0] + torch.where(actions == 1, 1.0, -1.0)).clamp(0, 4)

@@ -1,7 +1,5 @@
 """The paper's baseline agents: random (forest / tabular model), least-taken, IAC."""
 
-import math
-
 import pytest
 import torch
 from scipy import stats
@@ -32,7 +30,7 @@ def run_steps(agent, world, num_trials, steps, seed=0):
         agent.observe(states, actions, next_states, rewards)
         trail.append((states, actions, next_states))
         states = next_states
-    return tuple(torch.stack(parts) for parts in zip(*trail))
+    return tuple(torch.stack(parts) for parts in zip(*trail, strict=True))
 
 
 def assert_valid_prediction(model, world, num_trials, generator):

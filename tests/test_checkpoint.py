@@ -5,8 +5,8 @@ import json
 import pytest
 import torch
 
-from tiny import TINY_BUDGET, set_args
 from envs.lightworld import LightWorld
+from tiny import TINY_BUDGET, set_args
 from vanir_torch import experiment, train
 from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirConfig
 from vanir_torch.checkpoint import CheckpointError, checkpoint_files, load_model, save_model
@@ -102,7 +102,9 @@ def test_a_model_of_another_domain_is_refused_by_the_task_in_one_line(trained, t
     expected = {other_preset: "plan it on the preset it was learned on", nine_actions: "17 features and 9 actions",
                 ten_features: "10 features and 6 actions; this world has 17 features and 6 actions"}
     for bad, message in expected.items():
-        code = train.main(["--quiet", "--no-record", "--out", str(tmp_path / bad.stem), "--task-from", str(bad), *TINY_TASK])
+        code = train.main(
+            ["--quiet", "--no-record", "--out", str(tmp_path / bad.stem), "--task-from", str(bad), *TINY_TASK]
+        )
         error = capsys.readouterr().err
         assert code == 2 and error.count("\n") == 1 and str(bad) in error and message in error, error
         assert not (tmp_path / bad.stem / "task_from_model.json").exists()
@@ -129,7 +131,8 @@ def test_a_folder_of_batch_checkpoints_plans_every_batch_with_its_own_seed(train
     monkeypatch.setattr(experiment, "run_phase", fake_run_phase)
 
     def task(source, out):
-        assert train.main(["--quiet", "--no-record", "--out", str(tmp_path / out), "--task-from", str(source), *TINY_TASK]) == 0
+        args = ["--quiet", "--no-record", "--out", str(tmp_path / out), "--task-from", str(source), *TINY_TASK]
+        assert train.main(args) == 0
         return json.loads((tmp_path / out / "task_from_model.json").read_text())
 
     joined = task(folder, "joined")
@@ -162,7 +165,9 @@ def test_checkpoint_files_of_a_folder_and_their_errors(trained, tmp_path):
     with pytest.raises(CheckpointError, match="named unlike model-batch<k>.pt: model-batch-1.pt"):
         checkpoint_files(folder)
     (folder / "model-batch-1.pt").unlink()
-    with pytest.raises(CheckpointError, match="model.pt does not exist; .* holds per-batch checkpoints: pass the folder"):
+    with pytest.raises(
+        CheckpointError, match="model.pt does not exist; .* holds per-batch checkpoints: pass the folder"
+    ):
         checkpoint_files(folder / "model.pt")
 
 
@@ -212,7 +217,9 @@ def test_tabular_model_round_trip_predicts_bit_identically(tmp_path):
     assert loaded.num_experiences == 31 and loaded.max_experiences == 64
     _assert_same_predictions(model, loaded, world)
     queries, actions = _queries(world)
-    assert torch.equal(model.joint_probability(queries, actions, queries), loaded.joint_probability(queries, actions, queries))
+    assert torch.equal(
+        model.joint_probability(queries, actions, queries), loaded.joint_probability(queries, actions, queries)
+    )
     _assert_keeps_learning_alike(model, loaded, world)
 
 
@@ -240,7 +247,9 @@ def test_a_version_2_seen_set_with_repeats_loads_as_its_distinct_pairs(trained, 
     states, actions = agent.seen.states[:, :3].clone(), agent.seen.actions[:, :3].clone()
     # version 2 stored every experience, repeats included, without counts or capacity
     payload["version"] = 2
-    payload["seen"] = {"states": torch.cat([states, states[:, :1]], 1), "actions": torch.cat([actions, actions[:, :1]], 1)}
+    payload["seen"] = {
+        "states": torch.cat([states, states[:, :1]], 1), "actions": torch.cat([actions, actions[:, :1]], 1)
+    }
     old = tmp_path / "v2.pt"
     torch.save(payload, old)
     _, seen = load_model(old)
@@ -303,7 +312,9 @@ def test_a_checkpoint_whose_sizes_are_not_its_tensors_is_refused_before_allocati
     payload["shape"] = torch.tensor([10**6, 17, 6])
     many = tmp_path / "many.pt"
     torch.save(payload, many)
-    with pytest.raises(CheckpointError, match=r"many.pt is a damaged .*its shape claims 1000000 trials, its tensors hold 2"):
+    with pytest.raises(
+        CheckpointError, match=r"many.pt is a damaged .*its shape claims 1000000 trials, its tensors hold 2"
+    ):
         load_model(many)
     tabular = save_model(tmp_path / "tabular.pt", TabularModel(2, 17, 6, 8))
     payload = torch.load(tabular, weights_only=True)

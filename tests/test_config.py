@@ -26,7 +26,8 @@ BAD_CONFIGS = [
     ({"agents": [{"name": "t", "kind": "tabular", "forest": "soft"}]},
      "forest applies to texplore_vanir, random, least_taken agents only, got 'soft' for kind 'tabular'"),
     ({"agents": [{"name": "r", "kind": "random", "novelty_weight": 1.0}]}, "novelty_weight applies to texplore_vanir"),
-    ({"agents": [{"name": "r", "kind": "iac", "replan_on_change": False}]}, "replan_on_change applies to texplore_vanir"),
+    ({"agents": [{"name": "r", "kind": "iac", "replan_on_change": False}]},
+     "replan_on_change applies to texplore_vanir"),
     ({"agents": [{"name": "a", "reward_scale": "log"}]}, "agents[0].reward_scale must be one of"),
     ({"iac": {"split_threshold": 0}}, "split_threshold must be >= 1"),
     ({"iac": {"max_experiences": 10}, "exploration_steps": 20, "agents": [{"name": "i", "kind": "iac"}]},
@@ -49,7 +50,8 @@ BAD_CONFIGS = [
     ({"model": {"feature_order": [0, 0, 1]}}, "feature_order must be a permutation of 0..F-1"),
     ({"model": {"max_outcomes": 0}}, "max_outcomes must be >= 1"),
     ({"model": {"feature_order": [1, 0]}}, "model.feature_order must order Light World's 17 features, got 2"),
-    ({"model": {"max_experiences": 100}, "exploration_steps": 500}, "max_experiences=100 is below exploration_steps=500"),
+    ({"model": {"max_experiences": 100}, "exploration_steps": 500},
+     "max_experiences=100 is below exploration_steps=500"),
     ({"model": {"max_experiences": 100}, "exploration_steps": 0, "combined_steps": 101},
      "max_experiences=100 is below combined_steps=101"),
     ({"model": {"max_experiences": 100}, "exploration_steps": 60, "task_steps": 41, "task_keep_learning": True},
@@ -75,7 +77,8 @@ BAD_CONFIGS = [
     ({"agents": [{"name": "plots"}]}, "agent name 'plots' is the name of a results folder's own plots folder"),
     ({"agents": [{"name": "a" * 250}]}, "agent name must be at most 64 characters, got 250"),
     ({"agents": [{"name": "a", "novelty_weight": 1e308}]}, "reward weight novelty must be in [0, 1e+06]"),
-    ({"planner": {"initial_value_spread": float("inf")}}, "planner.initial_value_spread must be a finite number, got inf"),
+    ({"planner": {"initial_value_spread": float("inf")}},
+     "planner.initial_value_spread must be a finite number, got inf"),
     ({"planner": {"learning_rate_offset": float("inf")}}, "planner.learning_rate_offset must be a finite number"),
     ({"planner": {"exploration_constant": float("inf")}}, "planner.exploration_constant must be a finite number"),
     ({"model": {"forest": {"min_gain": float("nan")}}}, "model.forest.min_gain must be a finite number, got nan"),
@@ -117,7 +120,8 @@ def test_every_agent_setting_reaches_its_agent():
     from vanir_torch.experiment import make_agent
 
     config = from_dict(ExperimentConfig, {
-        "exploration_steps": 50, "combined_steps": 50, "model": {"max_experiences": 64}, "soft_forest": {"depth": 3}, "iac": {"split_threshold": 20},
+        "exploration_steps": 50, "combined_steps": 50, "model": {"max_experiences": 64}, "soft_forest": {"depth": 3},
+        "iac": {"split_threshold": 20},
         "agents": [{"name": "v", "reward_scale": "literal", "replan_on_change": False, "forest": "soft"},
                    {"name": "i", "kind": "iac"}, {"name": "r", "kind": "random", "forest": "soft"}],
     })
@@ -137,7 +141,9 @@ def test_an_agents_override_reaches_the_agents_that_use_the_field():
     assert [agent.get("novelty_weight") for agent in updated["agents"]] == [1.0, None, None]
     assert [agent["name"] for agent in updated["agents"]] == ["x"] * 3  # a field of every kind
     with pytest.raises(ConfigError, match="no entry of agents takes reward_scale"):
-        apply_overrides({"agents": [{"name": "r", "kind": "random"}]}, ["agents.reward_scale=literal"], takes=agent_takes)
+        apply_overrides(
+            {"agents": [{"name": "r", "kind": "random"}]}, ["agents.reward_scale=literal"], takes=agent_takes
+        )
 
 
 def test_a_model_may_be_filled_exactly():
@@ -148,7 +154,9 @@ def test_a_model_may_be_filled_exactly():
 
 def test_overrides_reach_nested_fields_and_every_agent():
     data = {"agents": [{"name": "a"}, {"name": "b"}]}
-    updated = apply_overrides(data, ["num_trials=5", "planner.max_depth=9", "agents.forest=soft", "preset=texplore_code"])
+    updated = apply_overrides(
+        data, ["num_trials=5", "planner.max_depth=9", "agents.forest=soft", "preset=texplore_code"]
+    )
     assert updated["num_trials"] == 5 and updated["planner"] == {"max_depth": 9}
     assert [agent["forest"] for agent in updated["agents"]] == ["soft", "soft"]
     assert updated["preset"] == "texplore_code"

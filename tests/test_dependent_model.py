@@ -67,7 +67,7 @@ def test_a_chains_outcome_probabilities_sum_to_one_and_match_the_chain_rule(feat
                                torch.ones_like(values, dtype=torch.bool), max_outcomes=classes**features)
     assert torch.allclose(outcomes.probs.sum(dim=1), torch.ones(queries))
     for query in range(queries):
-        for classes_of, prob in zip(outcomes.classes[query], outcomes.probs[query]):
+        for classes_of, prob in zip(outcomes.classes[query], outcomes.probs[query], strict=True):
             if prob == 0:
                 continue
             chain, previous = 1.0, 0
@@ -96,7 +96,9 @@ def trained_model(dependent, steps, generator, forest=None, sample_prob=0.55, tr
     """Two trials of a 2-feature world: action 1 moves both features +1 together w.p. 0.5 (else
     neither), action 0 moves neither."""
     model = FactoredForestModel(
-        FactoredModelConfig(dependent=dependent, max_experiences=steps, sample_prob=sample_prob, tree_chains=tree_chains),
+        FactoredModelConfig(
+            dependent=dependent, max_experiences=steps, sample_prob=sample_prob, tree_chains=tree_chains
+        ),
         2, 2, 2,
         torch.full((2,), -10.0), torch.full((2,), 10.0), seeds=0, forest=forest,
     )
@@ -194,7 +196,9 @@ def test_a_dependent_checkpoint_predicts_as_the_model_it_saved(tmp_path, tree_ch
     loaded, _ = load_model(path)
     states = torch.randint(-2, 3, (2, 6, 2), generator=torch.Generator().manual_seed(4)).float()
     actions = torch.randint(0, 2, (2, 6), generator=torch.Generator().manual_seed(5))
-    for left, right in zip((model.predict(states, actions).outcomes,), (loaded.predict(states, actions).outcomes,)):
+    for left, right in zip(
+        (model.predict(states, actions).outcomes,), (loaded.predict(states, actions).outcomes,), strict=True
+    ):
         assert torch.equal(left.classes, right.classes) and torch.equal(left.probs, right.probs)
     assert loaded.config.dependent and loaded.feature_order == model.feature_order
     assert loaded.config.tree_chains == tree_chains
@@ -230,7 +234,7 @@ def test_planning_on_the_exact_conditionals_in_chain_order_earns_what_the_exact_
 def joint_as_dict(outcomes, query):
     """{classes tuple: total probability} of one query's outcome table (duplicates summed)."""
     joint = {}
-    for classes_of, prob in zip(outcomes.classes[query].tolist(), outcomes.probs[query].tolist()):
+    for classes_of, prob in zip(outcomes.classes[query].tolist(), outcomes.probs[query].tolist(), strict=True):
         if prob > 0:
             joint[tuple(classes_of)] = joint.get(tuple(classes_of), 0.0) + prob
     return joint

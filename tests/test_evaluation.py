@@ -91,7 +91,9 @@ def test_chunking_does_not_change_the_scores(world):
     model.fit()
     for key in ("joint", "per_feature"):
         assert torch.allclose(whole.accuracy(model)[key], chunked.accuracy(model)[key])
-    assert not torch.allclose(whole.accuracy(model)["per_feature"], whole.accuracy(NoChangeModel(2, 17, 6))["per_feature"])
+    assert not torch.allclose(
+        whole.accuracy(model)["per_feature"], whole.accuracy(NoChangeModel(2, 17, 6))["per_feature"]
+    )
     with pytest.raises(ValueError, match="chunk_size must be >= 1, got 0"):
         AccuracyProbe(world, num_samples=10, chunk_size=0)
 
@@ -112,7 +114,8 @@ def test_a_probe_scoring_a_learning_forest_model_again_scores_as_a_new_probe(wor
         model.fit()
         states = next_states
         if step % 6 == 5:
-            scores, fresh = probe.accuracy(model), AccuracyProbe(world, num_samples=40, seed=4, chunk_size=15).accuracy(model)
+            scores = probe.accuracy(model)
+            fresh = AccuracyProbe(world, num_samples=40, seed=4, chunk_size=15).accuracy(model)
             assert all(torch.equal(scores[name], fresh[name]) for name in fresh), step
     assert all(memo.contents is not None for memo in probe._memos)
 
@@ -134,16 +137,22 @@ def _reference_accuracy(world, probe, model):
     feature_error = torch.zeros(batch, dtype=torch.float64)
     for query in range(probe.num_samples):
         support, true = outcomes[query][mask[query]], probs[query][mask[query]]  # [K_s, F], [K_s]
-        sub = FactoredPrediction(prediction.tree_probs[:, query : query + 1], prediction.change_values, prediction.class_mask)
+        sub = FactoredPrediction(
+            prediction.tree_probs[:, query : query + 1], prediction.change_values, prediction.class_mask
+        )
         state = probe.states[query].expand(batch, 1, -1)
-        predicted = torch.stack([sub.probability(state, next_state.expand(batch, 1, -1))[:, 0] for next_state in support], 1)
+        predicted = torch.stack(
+            [sub.probability(state, next_state.expand(batch, 1, -1))[:, 0] for next_state in support], 1
+        )
         joint_error += 0.5 * ((predicted.double() - true).abs().sum(1) + (1 - predicted.double().sum(1)).clamp_min(0))
         for feature in range(num_features):
             values = support[:, feature].unique()
             true_marginal = torch.stack([true[support[:, feature] == value].sum() for value in values])
             next_states = probe.states[query].repeat(len(values), 1)
             next_states[:, feature] = values
-            predicted = torch.stack([sub.feature_probability(state, s.expand(batch, 1, -1))[:, 0, feature] for s in next_states], 1)
+            predicted = torch.stack(
+                [sub.feature_probability(state, s.expand(batch, 1, -1))[:, 0, feature] for s in next_states], 1
+            )
             predicted = predicted.double()
             feature_error += 0.5 * ((predicted - true_marginal).abs().sum(1) + (1 - predicted.sum(1)).clamp_min(0))
     return 1 - joint_error / probe.num_samples, 1 - feature_error / (probe.num_samples * num_features)

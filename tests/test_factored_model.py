@@ -120,7 +120,9 @@ def test_batched_trials_equal_each_trial_alone():
     for step in range(steps):
         together.add(states[step], actions[step], states[step] + noise[step])
         for b, model in enumerate(alone):
-            model.add(states[step, b : b + 1], actions[step, b : b + 1], states[step, b : b + 1] + noise[step, b : b + 1])
+            model.add(
+                states[step, b : b + 1], actions[step, b : b + 1], states[step, b : b + 1] + noise[step, b : b + 1]
+            )
     together.fit()
     queries = torch.randint(-3, 3, (3, 10, 2), generator=generator).float()
     query_actions = torch.randint(0, 2, (3, 10), generator=generator)
@@ -177,7 +179,8 @@ def test_light_world_deterministic_effects_are_learned_for_unseen_state_actions(
     change = round_to_grid(outcomes - queries[:, None])  # [Q, outcomes, F]
     deterministic = ((change == change[:, :1]) | ~outcome_mask[..., None]).all(dim=1)  # [Q, F]
     seen = set(state_codes(torch.cat([states, actions[..., None].float()], dim=2)).reshape(-1).tolist())
-    unseen = torch.tensor([code not in seen for code in state_codes(torch.cat([queries, query_actions[:, None].float()], 1)).tolist()])
+    query_codes = state_codes(torch.cat([queries, query_actions[:, None].float()], 1)).tolist()
+    unseen = torch.tensor([code not in seen for code in query_codes])
     effect = deterministic & (change[:, 0] != 0) & unseen[:, None]  # [Q, F]
     probability = model.predict(queries.expand(batch, -1, -1), query_actions.expand(batch, -1)).feature_probability(
         queries.expand(batch, -1, -1), outcomes[:, 0].expand(batch, -1, -1))  # [B, Q, F]
@@ -225,7 +228,9 @@ def test_rebuilding_every_step_equals_one_fit_of_the_same_data():
     assert torch.equal(stepwise.forest.trees.tree_depth, fresh.forest.trees.tree_depth)
     queries = torch.randint(-3, 3, (2, 12, 2), generator=generator).float()
     query_actions = torch.randint(0, 2, (2, 12), generator=generator)
-    assert torch.equal(stepwise.predict(queries, query_actions).tree_probs, fresh.predict(queries, query_actions).tree_probs)
+    assert torch.equal(
+        stepwise.predict(queries, query_actions).tree_probs, fresh.predict(queries, query_actions).tree_probs
+    )
 
 
 def _three_trial_model(forest, generator, **config):
@@ -236,7 +241,10 @@ def _three_trial_model(forest, generator, **config):
     if forest != "unfitted":
         for _ in range(30):
             states = torch.randint(-3, 3, (3, 2), generator=generator).float()
-            model.add(states, torch.randint(0, 2, (3,), generator=generator), states + torch.randint(-1, 2, (3, 2), generator=generator))
+            model.add(
+                states, torch.randint(0, 2, (3,), generator=generator),
+                states + torch.randint(-1, 2, (3, 2), generator=generator),
+            )
         model.fit()
     return model
 

@@ -129,7 +129,9 @@ def test_every_root_split_is_a_best_test_of_the_dense_scores(seed, samples, num_
     config = preset(num_trees=1, split_dropout=0.0, min_gain=0.0)
     trees = fit_forest(config, inputs, targets, num_classes).trees
     for group in range(groups):
-        scores, values = dense_root_scores(inputs[group], targets[group], num_classes, config.criterion, config.candidate_tests)
+        scores, values = dense_root_scores(
+            inputs[group], targets[group], num_classes, config.criterion, config.candidate_tests
+        )
         best = scores.max().item()
         split_input = trees.split_input[group, 0, 0].item()
         if best <= 1e-9:
@@ -213,7 +215,7 @@ def test_distinct_row_ids_number_each_rows_distinct_inputs_in_order(packed, monk
 
 def same_partition(ids, reference):
     """Whether two labellings group the same items together."""
-    pairs = set(zip(ids.tolist(), reference.tolist()))
+    pairs = set(zip(ids.tolist(), reference.tolist(), strict=True))
     return len(pairs) == len(set(ids.tolist())) == len(set(reference.tolist()))
 
 
@@ -250,7 +252,9 @@ def test_merged_samples_are_the_trees_experiences_with_multiplicity(seed, sample
         grown_mask, targets, row_id, num_values, num_classes, new_sample
     )
     merged = {}
-    for tree, sample, count, new in zip(pair_tree.tolist(), pair_sample.tolist(), weight.tolist(), pair_new.tolist()):
+    for tree, sample, count, new in zip(
+        pair_tree.tolist(), pair_sample.tolist(), weight.tolist(), pair_new.tolist(), strict=True
+    ):
         g = tree // trees
         key = (tree, row_id[g, sample].item(), targets[g, sample].item())
         assert key not in merged and count >= 1 and grown_mask.any(dim=1)[g, sample]
@@ -277,7 +281,9 @@ def test_merging_equal_experiences_leaves_the_trees_as_they_are(monkeypatch):
     config = HardForestConfig(split_dropout=0.2)
     merged = fit_forest(config, inputs, targets, 3, tree_mask).trees.state_dict()
     # Every experience its own id: nothing is merged.
-    monkeypatch.setattr(hard.Binning, "distinct_row_ids", lambda binning: (torch.arange(binning.bins.shape[0]), binning.bins.shape[0]))
+    monkeypatch.setattr(
+        hard.Binning, "distinct_row_ids", lambda binning: (torch.arange(binning.bins.shape[0]), binning.bins.shape[0])
+    )
     unmerged = fit_forest(config, inputs, targets, 3, tree_mask).trees.state_dict()
     assert all(torch.equal(merged[name], unmerged[name]) for name in merged)
 
@@ -332,7 +338,9 @@ def test_one_tree_matches_sklearn_entropy_tree_on_its_training_set(seed):
         # much as sklearn's (which one wins a tie may differ).
         ours_left = inputs[group, :, forest.trees.split_input[group, 0, 0]] <= forest.trees.threshold[group, 0, 0]
         theirs_left = inputs[group, :, int(tree.tree_.feature[0])] <= float(tree.tree_.threshold[0])
-        assert split_gain(targets[group], ours_left) == pytest.approx(split_gain(targets[group], theirs_left), abs=1e-12)
+        assert split_gain(targets[group], ours_left) == pytest.approx(
+            split_gain(targets[group], theirs_left), abs=1e-12
+        )
 
 
 def test_tree_grown_to_purity_predicts_its_training_set_exactly():
@@ -388,7 +396,9 @@ def test_max_depth_bounds_every_tree_and_min_gain_stops_weak_splits():
     goes_left = inputs[0, :, deep.trees.split_input[0, 0, 0]] <= deep.trees.threshold[0, 0, 0]
     gain = split_gain(targets[0], goes_left)
     for min_gain, splits in ((gain - 1e-3, True), (gain + 1e-3, False)):
-        forest = fit_forest(HardForestConfig(num_trees=1, split_dropout=0.0, min_gain=min_gain), inputs[:1], targets[:1], 3)
+        forest = fit_forest(
+            HardForestConfig(num_trees=1, split_dropout=0.0, min_gain=min_gain), inputs[:1], targets[:1], 3
+        )
         assert bool(forest.trees.split_input[0, 0, 0] >= 0) == splits, min_gain
 
 
@@ -519,7 +529,8 @@ def reference_predict(trees, inputs):
 @pytest.mark.parametrize("groups_per_sum", [None, 2])
 def test_predict_matches_a_node_by_node_walk_and_tree_depths(texplore, walkers_per_block, routed, groups_per_sum,
                                                              monkeypatch):
-    if walkers_per_block is not None:  # blocks of 1 query (fewer walkers than trees), and of 4 queries with a short last one
+    # Blocks of 1 query (fewer walkers than trees), and of 4 queries with a short last one.
+    if walkers_per_block is not None:
         monkeypatch.setattr(hard, "_WALKERS_PER_BLOCK", walkers_per_block)
     if routed:  # the queries routed as bit sets, not walked
         monkeypatch.setattr(hard, "_MIN_ROUTED_QUERIES", 1)
@@ -606,8 +617,10 @@ def test_appended_refit_regrows_the_same_trees_as_a_full_fit(texplore, num_value
                         refit=refit, regrow=regrow, appended=True)
         expected = reference_predict(incremental.trees, queries)  # [G, m, Q, K]
         assert torch.equal(incremental.predict(queries), expected), count
-        pairs = incremental.predict_pairs(queries.reshape(-1, queries.shape[2]),
-                                          torch.arange(groups).repeat_interleave(queries.shape[1]), torch.arange(groups))
+        pairs = incremental.predict_pairs(
+            queries.reshape(-1, queries.shape[2]), torch.arange(groups).repeat_interleave(queries.shape[1]),
+            torch.arange(groups),
+        )
         assert torch.equal(pairs[:, 0], expected.permute(0, 2, 1, 3).reshape(-1, config.num_trees, num_classes)), count
         # The reference: a full regrowth of the same trees.
         full = HardForest(config)
@@ -703,7 +716,9 @@ def test_predict_pairs_asks_each_row_its_own_queries(texplore):
     for query, row in enumerate(query_rows.tolist()):
         for column in range(2):
             group = 2 * row + column
-            expected = group * num_nodes**5 + sum(int(leaves[group, tree, query]) * num_nodes**tree for tree in range(5))
+            expected = group * num_nodes**5 + sum(
+                int(leaves[group, tree, query]) * num_nodes**tree for tree in range(5)
+            )
             assert keys[query, column].item() == expected
     wide = HardForest(replace(forest.config, num_trees=30))  # 6 x M^30 > 2^63: no keys
     wide.fit(trial_inputs, targets, tree_mask[:, :1].expand(-1, 30, -1), torch.ones(6, 3, dtype=torch.bool),
@@ -753,12 +768,14 @@ def test_a_memo_walks_only_the_trees_regrown_since_and_answers_as_without_it(wal
     monkeypatch.setattr(HardForest, "_leaf_blocks", recording_leaf_blocks)
 
     def check(expected_walk):
-        for (queries, rows), memo in zip(ways, memos):
+        for (queries, rows), memo in zip(ways, memos, strict=True):
             walked.clear()
             with_memo = forest.predict(queries, rows=rows, memo=memo)
             assert walked == ([] if expected_walk == [] else [expected_walk])  # nothing to walk: no walk
             assert torch.equal(with_memo, forest.predict(queries, rows=rows))
-            assert torch.equal(forest.predict_mean(queries, rows=rows, memo=memo), forest.predict_mean(queries, rows=rows))
+            assert torch.equal(
+                forest.predict_mean(queries, rows=rows, memo=memo), forest.predict_mean(queries, rows=rows)
+            )
 
     check(None)  # empty memos: every tree, as without one
     node_counts = {forest.trees.num_nodes}
@@ -799,7 +816,8 @@ def test_queries_routed_as_bit_sets_reach_the_leaves_the_walk_reaches(words_per_
     # One tree grown to purity on 1500 random labels of 2 inputs with 40 values each: ~1000 leaves.
     many_inputs = torch.randint(0, 40, (1, 1500, 2), generator=generator).float()
     many_leaves = fit_forest(HardForestConfig(num_trees=1, split_dropout=0.0), many_inputs,
-                             torch.randint(0, 3, (1, 1500), generator=generator), 3, torch.ones(1, 1, 1500, dtype=torch.bool))
+                             torch.randint(0, 3, (1, 1500), generator=generator), 3,
+                             torch.ones(1, 1, 1500, dtype=torch.bool))
     queries = torch.randint(-1, 7, (3, 150, 4), generator=generator).float()
     subset, other_subset = torch.tensor([11, 0, 5, 7]), torch.tensor([3, 4])
     asked = [
@@ -808,7 +826,8 @@ def test_queries_routed_as_bit_sets_reach_the_leaves_the_walk_reaches(words_per_
         (forest, queries, torch.arange(3), subset),
         (forest, queries, torch.arange(3), other_subset),  # the kept plan is the last subset's only
         (forest, queries, torch.arange(3), subset),
-        (many_leaves, torch.randint(-1, 41, (1, 150, 2), generator=generator).float(), torch.zeros(1, dtype=torch.int64), None),
+        (many_leaves, torch.randint(-1, 41, (1, 150, 2), generator=generator).float(),
+         torch.zeros(1, dtype=torch.int64), None),
     ]
     for model, queries, rows, trees in asked:
         flat = model._flat_forest("test")
@@ -860,16 +879,22 @@ def test_routing_a_chain_of_splits_reaches_each_querys_leaf(num_leaves, monkeypa
     reached = value.clamp_min(0)  # the split that x fails first (below 0: the first)
     expected = torch.where(reached < num_leaves - 1, 2 * reached + 1, 2 * (num_leaves - 1))
     flat = forest._flat_forest("test")
-    leaves = torch.cat(list(forest._leaf_blocks(flat, value.float().view(1, -1, 1), torch.zeros(1, dtype=torch.int64))), dim=1)
+    leaves = torch.cat(
+        list(forest._leaf_blocks(flat, value.float().view(1, -1, 1), torch.zeros(1, dtype=torch.int64))), dim=1
+    )
     assert routed_calls == [1] and torch.equal(leaves[0].long(), expected)
     assert flat.routing_plan().bits == max(8, (num_leaves - 1).bit_length())
-    walked = torch.cat(list(forest._leaf_blocks(flat, value[:255].float().view(1, -1, 1), torch.zeros(1, dtype=torch.int64))), dim=1)
+    walked = torch.cat(
+        list(forest._leaf_blocks(flat, value[:255].float().view(1, -1, 1), torch.zeros(1, dtype=torch.int64))), dim=1
+    )
     assert routed_calls == [1] and torch.equal(walked[0].long(), expected[:255])
 
 
 def balanced(shapes):
     """A balanced tree over the given subtree shapes (a power of two of them)."""
-    return shapes[0] if len(shapes) == 1 else (balanced(shapes[: len(shapes) // 2]), balanced(shapes[len(shapes) // 2 :]))
+    if len(shapes) == 1:
+        return shapes[0]
+    return balanced(shapes[: len(shapes) // 2]), balanced(shapes[len(shapes) // 2 :])
 
 
 def chain_sizes(shape):
@@ -884,7 +909,8 @@ def hand_made_forest(shape):
     which are numbered left to right (x0 = s reaches chain s). Nodes are numbered breadth first,
     each split's children taking the next pair."""
 
-    def build(shape, first):  # (node, the number of chains in it); node: ("leaf",) or ("split", input, value, left, right)
+    # (node, the number of chains in it); node: ("leaf",) or ("split", input, value, left, right)
+    def build(shape, first):
         if isinstance(shape, int):
             chain = ("leaf",)
             for j in reversed(range(shape - 1)):
@@ -905,9 +931,12 @@ def hand_made_forest(shape):
     is_split = [node[0] == "split" for node in nodes]
     tree_depth = depth(nodes[0])
     state = {
-        "split_input": torch.tensor([node[1] if split else -1 for node, split in zip(nodes, is_split)]).view(1, 1, -1),
-        "threshold": torch.tensor([node[2] if split else math.inf for node, split in zip(nodes, is_split)],
-                                  dtype=torch.float32).view(1, 1, -1),
+        "split_input": torch.tensor(
+            [node[1] if split else -1 for node, split in zip(nodes, is_split, strict=True)]
+        ).view(1, 1, -1),
+        "threshold": torch.tensor(
+            [node[2] if split else math.inf for node, split in zip(nodes, is_split, strict=True)], dtype=torch.float32
+        ).view(1, 1, -1),
         "is_equality": torch.zeros(1, 1, len(nodes), dtype=torch.bool),
         "left": torch.tensor(left).view(1, 1, -1),
         "right": torch.tensor(right).view(1, 1, -1),

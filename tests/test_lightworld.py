@@ -43,7 +43,7 @@ def distribution(world, state, action):
     """{(room, ns, ew, have_key, door_open): probability} of one state-action, summed over keys."""
     outcomes, probs, mask = world.transition_distribution(state.unsqueeze(0), torch.tensor([action]))
     result = {}
-    for outcome, prob in zip(outcomes[0][mask[0]], probs[0][mask[0]]):
+    for outcome, prob in zip(outcomes[0][mask[0]], probs[0][mask[0]], strict=True):
         cell = tuple(int(outcome[feature]) for feature in (ROOM_ID, 0, 1, HAVE_KEY, DOOR_OPEN))
         result[cell] = result.get(cell, 0.0) + float(prob)
     return result
@@ -478,7 +478,9 @@ def _python(code: str, cwd) -> subprocess.CompletedProcess:
 
 def test_importing_vanir_torch_registers_light_world(tmp_path):
     """In a fresh interpreter, `import vanir_torch` alone makes the env id known to gymnasium."""
-    done = _python("import gymnasium, vanir_torch; print(gymnasium.make('vanir/LightWorld-v0').reset(seed=0)[0][:5])", tmp_path)
+    done = _python(
+        "import gymnasium, vanir_torch; print(gymnasium.make('vanir/LightWorld-v0').reset(seed=0)[0][:5])", tmp_path
+    )
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "[1. 4. 0. 0. 0.]"
 

@@ -7,8 +7,6 @@ from envs.lightworld import EAST, LightWorld, LightWorldPreset
 from envs.optimal import optimal_task_reward, optimal_task_values, transition_matrix
 
 
-
-
 @pytest.fixture(scope="module")
 def deterministic_world():
     """Same sensors as the paper, moves always succeed: optimal values are path counts."""

@@ -17,10 +17,10 @@ def test_state_table_insert_then_lookup_finds_every_code_once(codes):
     table = StateTable(len(codes), 128)
     slots, added = table.insert(padded)
     assert torch.equal(table.lookup(padded), slots)
-    for row, row_slots in zip(padded.tolist(), slots.tolist()):
+    for row, row_slots in zip(padded.tolist(), slots.tolist(), strict=True):
         # equal codes share a slot, different codes do not
         by_code = {}
-        for code, slot in zip(row, row_slots):
+        for code, slot in zip(row, row_slots, strict=True):
             assert by_code.setdefault(code, slot) == slot
         assert len(set(by_code.values())) == len(by_code)
     assert table.size.tolist() == [len(set(row)) for row in codes]
@@ -31,7 +31,8 @@ def test_state_table_insert_then_lookup_finds_every_code_once(codes):
 
 
 @settings(max_examples=30, deadline=None)
-@given(first=st.lists(st.integers(0, 60), min_size=1, max_size=40), second=st.lists(st.integers(0, 60), min_size=1, max_size=40),
+@given(first=st.lists(st.integers(0, 60), min_size=1, max_size=40),
+       second=st.lists(st.integers(0, 60), min_size=1, max_size=40),
        forgotten=st.lists(st.booleans(), min_size=3, max_size=3))
 def test_state_table_forget_empties_exactly_the_forgotten_trials(first, second, forgotten):
     table = StateTable(3, 64)  # takes at most 32 codes per trial

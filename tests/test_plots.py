@@ -29,7 +29,9 @@ def test_a_cumulative_rewards_band_is_the_t_interval_cut_at_zero():
 
 
 def test_the_title_says_what_the_band_is():
-    assert plots._band_note([torch.zeros(5, 10), torch.zeros(5, 10)]) == "mean and 95% Student-t interval over 10 trials"
+    assert (
+        plots._band_note([torch.zeros(5, 10), torch.zeros(5, 10)]) == "mean and 95% Student-t interval over 10 trials"
+    )
     assert plots._band_note([torch.zeros(5, 4), torch.zeros(5, 10)]).endswith("over 4 or 10 trials")
 
 
@@ -42,7 +44,9 @@ def test_the_figures_are_written_as_png_and_svg_with_the_papers_names(tmp_path):
                      task_rewards=torch.tensor([[0.0, 1.0], [1.0, 0.0]]))
             for name in ("vanir_v1_n3", "random")]  # fmt: skip
     labels = {spec.name: agent_label(spec) for spec in (AgentSpec("vanir_v1_n3"), AgentSpec("random", kind="random"))}
-    refs = ExperimentReferences(optimal_task_reward=1.0, optimal_combined_reward=1.0, exact_marginals_joint_accuracy=0.5)
+    refs = ExperimentReferences(
+        optimal_task_reward=1.0, optimal_combined_reward=1.0, exact_marginals_joint_accuracy=0.5
+    )
     written = plots.write_plots(tmp_path, runs, refs, labels)
     assert sorted(path.name for path in written) == [f"{name}.{form}" for name in ("accuracy", "press", "task")
                                                      for form in ("png", "svg")]  # fmt: skip

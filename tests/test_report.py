@@ -60,7 +60,9 @@ def test_the_tables_hold_each_agents_numbers_best_first(tmp_path, capsys):
     ]
     for run in runs:
         save_agent_run(run, tmp_path / run.name)
-    (tmp_path / "config.json").write_text(json.dumps({"agents": [{"name": "worse"}, {"name": "better"}, {"name": "unfinished"}]}))
+    (tmp_path / "config.json").write_text(
+        json.dumps({"agents": [{"name": "worse"}, {"name": "better"}, {"name": "unfinished"}]})
+    )
     loaded = report.finished_runs(tmp_path)
     assert [run.name for run in loaded] == ["worse", "better"]  # config order, finished agents only
     assert report.main([str(tmp_path)]) == 0

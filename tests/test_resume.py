@@ -14,10 +14,13 @@ from tiny import TINY_BUDGET, set_args
 
 TINY = TINY_BUDGET + [
     "exploration_steps=40", "evaluation_interval=20", "task_steps=5", "combined_steps=0",
-    'agents=[{name = "first", kind = "random"}, {name = "second", variance_weight = 1.0}, {name = "third", kind = "tabular"}]',
+    'agents=[{name = "first", kind = "random"}, {name = "second", variance_weight = 1.0}, '
+    '{name = "third", kind = "tabular"}]',
 ]
 RESULT_FILES = ["summary.json", "config.json"] + [
-    f"{agent}/{name}" for agent in ("first", "second", "third") for name in ("accuracy.csv", "exploration.csv", "rewards.csv")
+    f"{agent}/{name}"
+    for agent in ("first", "second", "third")
+    for name in ("accuracy.csv", "exploration.csv", "rewards.csv")
 ]
 
 
@@ -69,7 +72,9 @@ def _copy_another_agent(out):
 
 # (a truncated run.pt fails the same checksum as a flipped bit; a truncated file without a
 # checksum, a batch file, is test_atomic_writes' case)
-@pytest.mark.parametrize("damage", [_flip_a_bit, _copy_another_agent], ids=["one bit flipped", "another agent's folder"])
+@pytest.mark.parametrize(
+    "damage", [_flip_a_bit, _copy_another_agent], ids=["one bit flipped", "another agent's folder"]
+)
 def test_a_damaged_saved_run_stops_the_rerun_in_one_line_naming_it_and_deleting_it_reruns_that_agent(
         tmp_path, reference, damage):
     out = tmp_path / "run"

@@ -7,7 +7,13 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vanir_torch.rewards import RewardWeights, novelty_reward, novelty_reward_by_action, planning_reward, variance_reward
+from vanir_torch.rewards import (
+    RewardWeights,
+    novelty_reward,
+    novelty_reward_by_action,
+    planning_reward,
+    variance_reward,
+)
 
 
 def _one_query(tree_probs):
@@ -25,8 +31,8 @@ def test_variance_is_zero_when_trees_agree_even_on_a_stochastic_distribution():
 def test_variance_matches_a_hand_computation_for_two_trees_and_two_classes():
     probs, mask = _one_query([[0.2, 0.8], [0.6, 0.4]])
     p, q = (0.2, 0.8), (0.6, 0.4)
-    kl_pq = sum(a * math.log(a / b) for a, b in zip(p, q))
-    kl_qp = sum(b * math.log(b / a) for a, b in zip(p, q))
+    kl_pq = sum(a * math.log(a / b) for a, b in zip(p, q, strict=True))
+    kl_qp = sum(b * math.log(b / a) for a, b in zip(p, q, strict=True))
     literal = variance_reward(probs, mask, scale="literal").item()
     assert literal == pytest.approx(kl_pq + kl_qp, rel=1e-5)
     scaled = variance_reward(probs, mask).item()
@@ -41,9 +47,11 @@ def test_variance_of_three_trees_and_two_features_sums_or_averages_the_ordered_p
     mask = torch.ones(1, 2, 2, dtype=torch.bool)
 
     def kl(p, q):
-        return sum(a * math.log(a / b) for a, b in zip(p, q))
+        return sum(a * math.log(a / b) for a, b in zip(p, q, strict=True))
 
-    pair_sums = [sum(kl(p, q) for i, p in enumerate(trees) for j, q in enumerate(trees) if i != j) for trees in features]
+    pair_sums = [
+        sum(kl(p, q) for i, p in enumerate(trees) for j, q in enumerate(trees) if i != j) for trees in features
+    ]
     assert variance_reward(probs, mask, scale="literal").item() == pytest.approx(sum(pair_sums), rel=1e-5)
     expected = sum(pair_sum / (3 * 2 * math.log(100.0)) for pair_sum in pair_sums) / 2
     assert variance_reward(probs, mask).item() == pytest.approx(expected, rel=1e-5)
@@ -65,7 +73,7 @@ def test_variance_floors_only_zeros_and_does_not_renormalise():
     probs, mask = _one_query([list(tree) for tree in trees])
 
     def kl(p, q):
-        return sum(a * math.log(a / (b if b > 0 else 0.01)) for a, b in zip(p, q) if a > 0)
+        return sum(a * math.log(a / (b if b > 0 else 0.01)) for a, b in zip(p, q, strict=True) if a > 0)
 
     pair_sum = sum(kl(p, q) for i, p in enumerate(trees) for j, q in enumerate(trees) if i != j)
     assert variance_reward(probs, mask, scale="literal").item() == pytest.approx(pair_sum, rel=1e-5)
@@ -142,7 +150,8 @@ def test_variance_of_repeated_rows_equals_each_row_alone():
         assert variance_reward(probs[:, :0], mask, scale=scale, row_keys=keys[:, :0]).shape == (2, 0)
         # The rows are grouped by the keys, not by value: one key for all gives every query the first's terms.
         one_key = variance_reward(probs, mask, scale=scale, row_keys=torch.zeros_like(keys))
-        assert torch.equal(one_key, torch.full_like(one_key, one_key[0, 0].item())) and not torch.equal(one_key, batched)
+        assert torch.equal(one_key, torch.full_like(one_key, one_key[0, 0].item()))
+        assert not torch.equal(one_key, batched)
         with pytest.raises(ValueError, match="row_keys"):
             variance_reward(probs, mask, scale=scale, row_keys=keys.transpose(1, 2))
 

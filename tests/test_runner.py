@@ -13,7 +13,14 @@ from tiny import TINY_BUDGET, set_args
 from vanir_torch import experiment, runner, train
 from vanir_torch.checkpoint import load_model
 from vanir_torch.experiment import (
-    BATCH_SEED_STRIDE, COMBINED_PHASE, EXPLORATION_PHASE, AgentRun, ExperimentConfig, agent_seed, batch_sizes, merge_runs,
+    BATCH_SEED_STRIDE,
+    COMBINED_PHASE,
+    EXPLORATION_PHASE,
+    AgentRun,
+    ExperimentConfig,
+    agent_seed,
+    batch_sizes,
+    merge_runs,
 )
 from vanir_torch.results import load_agent_run
 
@@ -45,8 +52,9 @@ def test_every_agent_phase_and_batch_has_its_own_streams():
     names = ["vanir_v1_n3", "vanir_v3_n1", "vanir_v1_n0", "vanir_v0_n1", "vanir_v1_n1", "random"]
     seeds = sorted(agent_seed(0, name, phase, batch) for name in names
                    for phase in (EXPLORATION_PHASE, COMBINED_PHASE) for batch in range(3))
-    assert all(later - earlier >= 1000 for earlier, later in zip(seeds, seeds[1:]))
-    assert agent_seed(0, "random", EXPLORATION_PHASE, 2) == agent_seed(0, "random", EXPLORATION_PHASE) + 2 * BATCH_SEED_STRIDE
+    assert all(later - earlier >= 1000 for earlier, later in zip(seeds, seeds[1:], strict=False))
+    third_batch = agent_seed(0, "random", EXPLORATION_PHASE, 2)
+    assert third_batch == agent_seed(0, "random", EXPLORATION_PHASE) + 2 * BATCH_SEED_STRIDE
     assert agent_seed(1, "random", EXPLORATION_PHASE) != agent_seed(0, "random", EXPLORATION_PHASE)
     assert agent_seed(0, "random", EXPLORATION_PHASE) == 3124577646586564285
 
@@ -57,7 +65,8 @@ def test_merging_joins_every_table_along_the_trial_axis():
         table = values.expand(4, trials).clone()  # [T, B]: each column is its trial's index
         return AgentRun(
             "agent", accuracy_steps=[0, 2], accuracy_joint=[values, values + 10], accuracy_per_feature=[values, values],
-            states=values.view(1, -1, 1).expand(5, trials, 2).clone(), actions=table.long(), press_category=table.long(),
+            states=values.view(1, -1, 1).expand(5, trials, 2).clone(), actions=table.long(),
+            press_category=table.long(),
             variance_reward=table, novelty_reward=table, task_rewards=table, combined_rewards=None,
             seconds={"exploration": 1.5, "task": 0.25},
         )

@@ -114,10 +114,11 @@ def test_enumerated_simulator_matches_the_exact_distribution(world):
         states = state.expand(1, draws, 17).contiguous()
         next_states, _ = simulator.step(states, torch.full((1, draws), action), torch.Generator().manual_seed(action))
         outcomes, probs, mask = world.transition_distribution(state[None], torch.tensor([action]))
-        for outcome, probability in zip(outcomes[0][mask[0]], probs[0][mask[0]]):
+        for outcome, probability in zip(outcomes[0][mask[0]], probs[0][mask[0]], strict=True):
             frequency = (next_states[0] == outcome).all(dim=1).double().mean().item()
             # 5 standard errors of a binomial frequency
-            assert abs(frequency - probability.item()) < 5 * (probability.item() * (1 - probability.item()) / draws) ** 0.5 + 1e-9
+            standard_error = (probability.item() * (1 - probability.item()) / draws) ** 0.5
+            assert abs(frequency - probability.item()) < 5 * standard_error + 1e-9
 
 
 def test_exact_simulator_steps_the_world_and_rewards_with_its_reward_function(world):
@@ -149,18 +150,19 @@ def test_the_seen_set_keeps_each_pair_once_and_the_novelty_is_that_of_every_expe
         visited_actions.append(actions)
     all_states, all_actions = torch.stack(visited_states, 1), torch.stack(visited_actions, 1)
     for trial in range(trials):
-        distinct = {tuple(s.tolist()) + (int(a),) for s, a in zip(all_states[trial], all_actions[trial])}
+        distinct = {tuple(s.tolist()) + (int(a),) for s, a in zip(all_states[trial], all_actions[trial], strict=True)}
         assert int(seen.counts()[trial]) == len(distinct) == int(torch.stack(news, 1)[trial].sum())
-        stored = {tuple(s.tolist()) + (int(a),) for s, a in
-                  zip(seen.states[trial, : seen.counts()[trial]], seen.actions[trial, : seen.counts()[trial]])}
+        count = seen.counts()[trial]
+        stored = {tuple(s.tolist()) + (int(a),)
+                  for s, a in zip(seen.states[trial, :count], seen.actions[trial, :count], strict=True)}
         assert stored == distinct
     queries = world.sample_valid_states(trials * 20, generator).reshape(trials, 20, 17)
     query_actions = torch.randint(6, (trials, 20), generator=generator)
     spec = EnvSpec.of(world)
     feature_range = spec.feature_high - spec.feature_low
     for scale in ("texplore_code", "literal"):
-        deduplicated = novelty_reward(queries, query_actions, seen.states[:, : seen.rows_used], seen.actions[:, : seen.rows_used],
-                                      seen.counts(), feature_range, 6, scale=scale)
+        deduplicated = novelty_reward(queries, query_actions, seen.states[:, : seen.rows_used],
+                                      seen.actions[:, : seen.rows_used], seen.counts(), feature_range, 6, scale=scale)
         every = novelty_reward(queries, query_actions, all_states, all_actions, torch.full((trials,), steps),
                                feature_range, 6, scale=scale)
         assert torch.equal(deduplicated, every)
@@ -198,7 +200,8 @@ def test_the_seen_set_grouped_by_action_holds_each_actions_states_in_order():
     # rows grow past the first allocation, and a negative action is refused with nothing recorded
     for value in range(20):
         seen.add(torch.full((2, 1), 100.0 + value), torch.ones(2, dtype=torch.int64))
-    assert seen.rows_per_action[1] == 20 and seen.by_action[:, 1, :20, 0].tolist() == [[100.0 + v for v in range(20)]] * 2
+    assert seen.rows_per_action[1] == 20
+    assert seen.by_action[:, 1, :20, 0].tolist() == [[100.0 + v for v in range(20)]] * 2
     with pytest.raises(ValueError, match="actions must be >= 0, got -1"):
         seen.add(torch.zeros(2, 1), torch.tensor([0, -1]))
     assert seen.counts().tolist() == [24, 25]

@@ -118,9 +118,13 @@ def test_annealed_routing_is_the_hard_routing(threshold_forest):
     annealed_routing = forest.leaf_probabilities(queries, temperature=1e-6)
     assert torch.all(hard_routing.sum(-1) == 1)
     torch.testing.assert_close(annealed_routing, hard_routing, atol=1e-4, rtol=0)
-    torch.testing.assert_close(forest.predict(queries, temperature=1e-6), forest.predict(queries, hard=True), atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        forest.predict(queries, temperature=1e-6), forest.predict(queries, hard=True), atol=1e-4, rtol=0
+    )
     # The trained temperature is soft only in the last digits on the grid.
-    torch.testing.assert_close(forest.predict(inputs[:, 300:]), forest.predict(inputs[:, 300:], hard=True), atol=1e-2, rtol=0)
+    torch.testing.assert_close(
+        forest.predict(inputs[:, 300:]), forest.predict(inputs[:, 300:], hard=True), atol=1e-2, rtol=0
+    )
 
 
 @pytest.mark.parametrize("warm_start", [False, True])
@@ -142,7 +146,9 @@ def test_cold_refit_equals_a_fresh_fit():
     config = SoftForestConfig(depth=3, steps=40, warm_start=False)
     forest, inputs, targets, tree_mask, class_mask = fitted_threshold_forest(config)
     seeds = torch.arange(3) + 100
-    forest.fit(inputs[:, :300], 1 - targets[:, :300], tree_mask, class_mask, seeds, refit=torch.tensor([True, False, False]))
+    forest.fit(
+        inputs[:, :300], 1 - targets[:, :300], tree_mask, class_mask, seeds, refit=torch.tensor([True, False, False])
+    )
     fresh = SoftForest(config)
     fresh.fit(inputs[:1, :300], 1 - targets[:1, :300], tree_mask[:1], class_mask[:1], seeds[:1])
     torch.testing.assert_close(forest.predict(inputs[:, 300:])[:1], fresh.predict(inputs[:1, 300:]))
@@ -260,7 +266,9 @@ def test_lightworld_likely_effects_are_learned_beyond_predicting_no_change():
     changes; the hard forest: 0.830), and on 0.922 of all (query, feature) pairs, against 0.894
     for "no change" (seed 1: 0.237, and 0.914 against 0.898). The bounds are this seed's, with some room."""
     config = SoftForestConfig(depth=5, steps=100)
-    inputs, targets, held_out_inputs, modal_classes, likely_effect, no_change, class_mask = lightworld_transitions(400, 500, 0)
+    inputs, targets, held_out_inputs, modal_classes, likely_effect, no_change, class_mask = (
+        lightworld_transitions(400, 500, 0)
+    )
     num_features = targets.shape[0]
     tree_mask = torch.rand(num_features, config.num_trees, 400, generator=torch.Generator().manual_seed(1)) < 0.55
     forest = SoftForest(config)

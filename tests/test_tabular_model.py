@@ -41,7 +41,9 @@ def test_stochastic_pair_gets_maximum_likelihood_frequencies():
     assert torch.allclose(joint, torch.tensor([[0.75]]))
     assert torch.equal(model.joint_probability(query, query_action, torch.tensor([[[1.0, 1.0]]])), torch.zeros(1, 1))
     # Outcomes are counted per (state, action): the other pair's shared next state is its own.
-    assert torch.allclose(model.joint_probability(other[None], query_action, torch.tensor([[[1.0, 0.0]]])), torch.ones(1, 1))
+    assert torch.allclose(
+        model.joint_probability(other[None], query_action, torch.tensor([[[1.0, 0.0]]])), torch.ones(1, 1)
+    )
 
 
 def test_trials_are_independent():

@@ -105,7 +105,9 @@ def test_bad_config_and_unwritable_folder_fail_before_running(tmp_path, capsys):
     taken = tmp_path / "taken"
     (taken / "config.json").mkdir(parents=True)
     assert train.main(["--quiet", "--no-record", "--out", str(taken)]) == 2
-    assert capsys.readouterr().err == f"error: {taken / 'config.json'} is not a file; remove it or choose another --out\n"
+    assert capsys.readouterr().err == (
+        f"error: {taken / 'config.json'} is not a file; remove it or choose another --out\n"
+    )
     assert [path.name for path in taken.iterdir()] == ["config.json"]
 
 
@@ -139,7 +141,9 @@ def test_a_packaged_config_is_named_like_a_file_of_train(tmp_path, monkeypatch):
         assert train.load_config(name, []) == expected
     with pytest.raises(train.ConfigError) as caught:
         train.load_config("figure9", [])
-    assert str(caught.value) == f"config file figure9 does not exist, nor is it a packaged config ({', '.join(shipped)})"
+    assert str(caught.value) == (
+        f"config file figure9 does not exist, nor is it a packaged config ({', '.join(shipped)})"
+    )
     with pytest.raises(train.ConfigError, match="config file elsewhere/paper.toml does not exist$"):
         train.load_config("elsewhere/paper.toml", [])  # a path elsewhere is never replaced by a packaged config
 

@@ -188,9 +188,10 @@ def _check_domain(payload: dict, features: int, actions: int, spec: EnvSpec, sou
                               f"{spec.num_features} features and {spec.num_actions} actions")
     if "feature_low" in payload:
         low, high = payload["feature_low"].cpu().float(), payload["feature_high"].cpu().float()
-        if not (torch.equal(low, spec.feature_low.cpu().float()) and torch.equal(high, spec.feature_high.cpu().float())):
-            raise CheckpointError(f"{source} is a model of features ranging up to {high.tolist()}, this world's range up "
-                                  f"to {spec.feature_high.tolist()}: plan it on the preset it was learned on")
+        same_low = torch.equal(low, spec.feature_low.cpu().float())
+        if not (same_low and torch.equal(high, spec.feature_high.cpu().float())):
+            raise CheckpointError(f"{source} is a model of features ranging up to {high.tolist()}, this world's "
+                                  f"range up to {spec.feature_high.tolist()}: plan it on the preset it was learned on")
 
 
 def _seen_set(stored: dict, trials: int, features: int, num_actions: int, device) -> SeenStateActions:
@@ -217,7 +218,9 @@ def _factored_model(payload: dict, trials: int, features: int, actions: int, dev
     forest_type = payload.get("forest_type", "hard")
     if forest_type not in FOREST_TYPES:
         raise ValueError(f"unknown forest type {forest_type!r}")
-    forest = SoftForest(from_dict(SoftForestConfig, payload["forest_config"]), device=device) if forest_type == "soft" else None
+    forest = None
+    if forest_type == "soft":
+        forest = SoftForest(from_dict(SoftForestConfig, payload["forest_config"]), device=device)
     return FactoredForestModel(
         config, trials, features, actions, payload["feature_low"], payload["feature_high"],
         seeds=payload["model"]["seeds"], forest=forest, device=device,

@@ -1,8 +1,9 @@
 """Typed experiment configs: TOML files and `--set key=value` overrides into frozen dataclasses.
 
 Every field is checked at load time: an unknown key, a value of the wrong type, a float that is
-not finite (TOML's inf and nan) or a value the dataclass's own checks refuse is a one-line `ConfigError` naming the field (with its dotted path,
-e.g. `agents[2].novelty_weight`) and what is allowed.
+not finite (TOML's inf and nan) or a value the dataclass's own checks refuse is a one-line
+`ConfigError` naming the field (with its dotted path, e.g. `agents[2].novelty_weight`) and what is
+allowed.
 """
 
 from __future__ import annotations
@@ -163,7 +164,8 @@ def field_help(cls: type, prefix: str = "") -> list[str]:
             continue
         default = field.default if field.default is not dataclasses.MISSING else (
             field.default_factory() if field.default_factory is not dataclasses.MISSING else None)
-        shown = "(required)" if default is None and field.default is dataclasses.MISSING else _toml_value_or_repr(to_dict(default))
+        required = default is None and field.default is dataclasses.MISSING
+        shown = "(required)" if required else _toml_value_or_repr(to_dict(default))
         lines.append(f"{name} = {shown}: {docs.get(field.name, '')}")
     return lines
 
@@ -180,7 +182,7 @@ def _field_docstrings(cls: type) -> dict[str, str]:
     source = textwrap.dedent(inspect.getsource(cls))
     body = ast.parse(source).body[0].body
     docs = {}
-    for statement, following in zip(body, body[1:]):
+    for statement, following in zip(body, body[1:], strict=False):
         if (isinstance(statement, ast.AnnAssign) and isinstance(statement.target, ast.Name)
                 and isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant)
                 and isinstance(following.value.value, str)):

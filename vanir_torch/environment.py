@@ -101,7 +101,7 @@ class GymBatchEnv:
         if self._current is None or not torch.equal(states, self._current):
             raise ValueError("GymBatchEnv.step must be given the states it handed out last")
         observations, rewards, ended = [], [], []
-        for env, action in zip(self.envs, actions.tolist()):
+        for env, action in zip(self.envs, actions.tolist(), strict=True):
             observation, reward, terminated, truncated, _ = env.step(int(action))
             observations.append(observation)
             rewards.append(float(reward))
@@ -116,8 +116,10 @@ class GymBatchEnv:
         if self._current is None or not torch.equal(next_states, self._current):
             raise ValueError("GymBatchEnv.continue_from must be given the next states of the last step")
         if self._ended.any():
-            observations = [env.reset()[0] if ended else state
-                            for env, ended, state in zip(self.envs, self._ended.tolist(), next_states.cpu().numpy())]
+            observations = [
+                env.reset()[0] if ended else state
+                for env, ended, state in zip(self.envs, self._ended.tolist(), next_states.cpu().numpy(), strict=True)
+            ]
             self._current = self._to_tensor(observations)
             self._ended = torch.zeros_like(self._ended)
         return self._current

@@ -160,7 +160,8 @@ class AccuracyProbe:
         batch = model.num_trials
         joint_error = torch.zeros(batch, dtype=torch.float64, device=self.states.device)
         feature_error = torch.zeros_like(joint_error)
-        for start, memo, pairs in zip(range(0, self.num_samples, self.chunk_size), self._memos, self._chunks):
+        starts = range(0, self.num_samples, self.chunk_size)
+        for start, memo, pairs in zip(starts, self._memos, self._chunks, strict=True):
             stop = min(start + self.chunk_size, self.num_samples)
             states = self.states[start:stop].expand(batch, -1, -1)
             prediction = model.predict_mean(states, self.actions[start:stop].expand(batch, -1), memo=memo)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import time
 import zlib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Literal
 
 import torch
@@ -37,8 +37,8 @@ from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirC
 from vanir_torch.environment import EnvSpec
 from vanir_torch.evaluation import AccuracyProbe, ExactMarginalModel
 from vanir_torch.model.factored import FactoredModelConfig
-from vanir_torch.model.soft import SoftForestConfig
 from vanir_torch.model.random_streams import hash_keys
+from vanir_torch.model.soft import SoftForestConfig
 from vanir_torch.planner import PlannerConfig
 from vanir_torch.progress import progress
 from vanir_torch.rewards import RewardWeights
@@ -118,7 +118,7 @@ def agent_labels(agents: list[AgentSpec]) -> dict[str, str]:
     show keep their names beside it."""
     labels = [agent_label(spec) for spec in agents]
     return {spec.name: label if labels.count(label) == 1 else f"{label} ({spec.name})"
-            for spec, label in zip(agents, labels)}
+            for spec, label in zip(agents, labels, strict=True)}
 
 
 @dataclass(frozen=True)
@@ -136,7 +136,8 @@ class ExperimentConfig:
     seed: int = 0
     """the seed of everything: same config + seed = same numbers."""
     trial_batches: int = 1
-    """split each agent's trials into this many batches, each with its own random streams, to run them in parallel (--processes)."""
+    """split each agent's trials into this many batches, each with its own random streams, to run them
+    in parallel (--processes)."""
     exploration_steps: int = 1000
     """steps of the exploration phase with no external reward (the paper: 1000)."""
     evaluation_interval: int = 25
@@ -416,8 +417,10 @@ def merge_runs(runs: list[AgentRun]) -> AgentRun:
     return AgentRun(
         name=first.name,
         accuracy_steps=list(first.accuracy_steps),
-        accuracy_joint=[torch.cat(parts) for parts in zip(*(run.accuracy_joint for run in runs))],
-        accuracy_per_feature=[torch.cat(parts) for parts in zip(*(run.accuracy_per_feature for run in runs))],
+        accuracy_joint=[torch.cat(parts) for parts in zip(*(run.accuracy_joint for run in runs), strict=True)],
+        accuracy_per_feature=[
+            torch.cat(parts) for parts in zip(*(run.accuracy_per_feature for run in runs), strict=True)
+        ],
         **{name: joined(name) for name in ("states", "actions", "press_category", "variance_reward", "novelty_reward",
                                            "task_rewards", "combined_rewards")},
         seconds=seconds,

@@ -12,7 +12,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
 
-
 LOW_SPACE = 1 << 20  # bytes: below this, a failed write is taken for a full disk
 
 

@@ -86,7 +86,8 @@ class PlannerConfig:
     """slots per trial in the value table (a power of two; at most half are used; a trial's table
     that could not take a decision's states is emptied before it)."""
     out_of_range: str = "stay"
-    """an imagined next state with a feature outside its range: "stay" in the current state (authors) or "clamp" each feature."""
+    """an imagined next state with a feature outside its range: "stay" in the current state (authors)
+    or "clamp" each feature."""
 
     def __post_init__(self) -> None:
         positive = ("num_simulations", "parallel_rollouts", "max_depth", "table_capacity")
@@ -253,7 +254,9 @@ class UCTPlanner:
             # Group the rollouts that update the same (trial, state, action) at this level.
             flat = ((trial * capacity + slot.clamp_min(0)) * num_actions + action)[known]
             groups, member = torch.unique(flat, return_inverse=True)
-            count = torch.zeros(groups.shape[0], device=self.device).index_add_(0, member, torch.ones_like(member, dtype=torch.float32))
+            count = torch.zeros(groups.shape[0], device=self.device).index_add_(
+                0, member, torch.ones_like(member, dtype=torch.float32)
+            )
             mean_target = torch.zeros_like(count).index_add_(0, member, target[known]) / count
             q_flat, visits_flat = self.q_values.view(-1), self.action_visits.view(-1)
             rate = config.learning_rate_offset / (visits_flat[groups] + config.learning_rate_offset)

@@ -96,7 +96,8 @@ def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences,
             best_final = max(best_final, table[-1].double().mean().item())
         # The optimum is drawn only where it leaves the agents' curves readable.
         if optimum <= 5 * max(best_final, 1.0):
-            axis.plot([0, table.shape[0]], [0, optimum], color="black", linestyle="--", label=f"optimal ({optimum:.1f})")
+            axis.plot([0, table.shape[0]], [0, optimum], color="black", linestyle="--",
+                      label=f"optimal ({optimum:.1f})")
         else:
             title = f"{title} (optimum {optimum:.1f}, off this scale)"
         note = _band_note([getattr(run, attribute) for run in with_rewards])
@@ -114,7 +115,8 @@ def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences,
             mean, half = per_trial.double().mean(dim=1), interval_half_width(per_trial, dim=1)
             low = torch.minimum(half, mean)  # a count's interval stops at 0
             offsets = torch.arange(len(PRESS_CATEGORY_NAMES)) + (position - (len(with_presses) - 1) / 2) * width
-            axis.bar(offsets.numpy(), mean.numpy(), width, yerr=[low.numpy(), half.numpy()], capsize=3, label=label(run))
+            axis.bar(offsets.numpy(), mean.numpy(), width, yerr=[low.numpy(), half.numpy()], capsize=3,
+                     label=label(run))
         axis.set_xticks(range(len(PRESS_CATEGORY_NAMES)), [name.replace("_", " ") for name in PRESS_CATEGORY_NAMES])
         steps = with_presses[0].press_category.shape[0]
         trials = _trials([run.press_category for run in with_presses])

@@ -92,7 +92,10 @@ class RealTimeRunner:
                     agent.observe(*experience)
                 shared["learned"] += 1
 
-        threads = [threading.Thread(target=plan_forever, daemon=True), threading.Thread(target=learn_forever, daemon=True)]
+        threads = [
+            threading.Thread(target=plan_forever, daemon=True),
+            threading.Thread(target=learn_forever, daemon=True),
+        ]
         for thread in threads:
             thread.start()
         trajectory, actions_taken, times = [states], [], []

@@ -92,14 +92,17 @@ def tables(runs: list[AgentRun]) -> str:
         rows = []
         for run in explored:
             per_feature = run.accuracy_per_feature[-1]
-            seconds = " + ".join(f"{run.seconds[phase]:.0f}" for phase in ("exploration", "task") if phase in run.seconds)
+            seconds = " + ".join(
+                f"{run.seconds[phase]:.0f}" for phase in ("exploration", "task") if phase in run.seconds
+            )
             cells = [run.name, _interval(per_feature, 3), _interval(run.accuracy_joint[-1], 3),
                      f"{distinct_states(run.states).double().mean():.0f}",
                      f"{room_changes(run.states).double().mean():.2f}", seconds]
             rows.append((per_feature.double().mean().item(), cells))
         step = explored[0].accuracy_steps[-1]
         parts.append(_table(["agent", f"accuracy per feature (step {step})", "joint accuracy",
-                             "distinct states per trial", "room changes per trial", "seconds (exploration + task)"], rows))
+                             "distinct states per trial", "room changes per trial",
+                             "seconds (exploration + task)"], rows))
         pressing = [run for run in explored if run.press_category is not None]
         rows = []
         for run in pressing:

@@ -4,7 +4,8 @@ Layout of `<out>/`:
 ```
 config.json                  the full config of the run, and the results version of the code that wrote it
 summary.json                 per agent: final accuracies, task and combined rewards (mean, 95% CI), presses
-timings.json                 seconds per agent and phase, summed over its trial batches (kept apart so metrics stay byte-identical)
+timings.json                 seconds per agent and phase, summed over its trial batches
+                             (kept apart so metrics stay byte-identical)
 <agent>/accuracy.csv         step, trial, joint, per_feature
 <agent>/exploration.csv      step, trial, action, press_category, variance_reward, novelty_reward
 <agent>/rewards.csv          phase, step, trial, reward, cumulative   (task and combined phases)
@@ -79,7 +80,7 @@ def _format(value) -> str:
 
 
 def _write_csv(path: Path, header: list[str], columns: list[Tensor | list]) -> None:
-    rows = zip(*[column.tolist() if isinstance(column, Tensor) else column for column in columns])
+    rows = zip(*[column.tolist() if isinstance(column, Tensor) else column for column in columns], strict=True)
     with path.open("w") as handle:
         handle.write(",".join(header) + "\n")
         for row in rows:
@@ -132,8 +133,9 @@ def _write_agent_files(run: AgentRun, partial: Path, models: list[dict | None]) 
             continue
         step, trial, reward = _long_format(table.cpu())
         cumulative = table.cpu().cumsum(dim=0).reshape(-1)
-        for column, values in zip(reward_columns, ([phase] * len(step), step.tolist(), trial.tolist(),
-                                                    reward.double().tolist(), cumulative.double().tolist())):
+        values_of_columns = ([phase] * len(step), step.tolist(), trial.tolist(),
+                             reward.double().tolist(), cumulative.double().tolist())
+        for column, values in zip(reward_columns, values_of_columns, strict=True):
             column.extend(values)
     if reward_columns[0]:
         _write_csv(partial / "rewards.csv", ["phase", "step", "trial", "reward", "cumulative"], reward_columns)
@@ -225,7 +227,8 @@ def format_summary(summary: dict) -> str:
     cell = lambda entry: f"{entry['mean']:.3f} ± {entry['ci95']:.3f}" if entry else "-"  # noqa: E731
     for name, agent in summary["agents"].items():
         lines.append(
-            f"{name:<20} {cell(agent.get('final_accuracy_per_feature')):>18} {cell(agent.get('final_accuracy_joint')):>16}"
+            f"{name:<20} {cell(agent.get('final_accuracy_per_feature')):>18}"
+            f" {cell(agent.get('final_accuracy_joint')):>16}"
             f" {cell(agent.get('task_reward')):>14} {cell(agent.get('combined_reward')):>14}"
         )
     lines.append(

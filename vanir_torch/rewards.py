@@ -143,7 +143,8 @@ def _distinct_rows(rows: Tensor, row_mask: Tensor) -> tuple[Tensor, Tensor]:
     cost the saving: no row is merged with a different one."""
     count = rows.shape[0]
     values = torch.cat([rows.reshape(count, rows.shape[1] * rows.shape[2]), row_mask.to(rows.dtype)], dim=1).double()
-    first, inverse = _first_of_each(*torch.unique(values @ _projection(values.shape[1], values.device), return_inverse=True))
+    projected = values @ _projection(values.shape[1], values.device)
+    first, inverse = _first_of_each(*torch.unique(projected, return_inverse=True))
     representative = first.index_select(0, inverse)
     if not (
         torch.equal(rows.index_select(0, representative), rows)
@@ -252,7 +253,8 @@ def novelty_reward_by_action(
     most_queries = per_action.amax(dim=0).tolist()
     # Sorted position -> distance; position num_queries takes the padding's writes.
     nearest = query_states.new_full((batch, num_queries + 1), math.inf)
-    for action, (queries, rows) in enumerate(zip(most_queries, rows_per_action)):
+    # most_queries has one entry more than rows_per_action, key num_known's (no known action): left novel.
+    for action, (queries, rows) in enumerate(zip(most_queries, rows_per_action, strict=False)):
         if queries == 0 or rows == 0:
             continue
         rank = torch.arange(queries, device=device)

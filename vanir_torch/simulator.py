@@ -17,7 +17,12 @@ from vanir_torch.model.base import FactoredPrediction, TransitionModel
 from vanir_torch.model.chain import JointOutcomes
 from vanir_torch.planner import OUT_OF_RANGE_RULES
 from vanir_torch.rewards import (
-    RewardScale, RewardWeights, chain_variance_reward, novelty_reward, novelty_reward_by_action, planning_reward,
+    RewardScale,
+    RewardWeights,
+    chain_variance_reward,
+    novelty_reward,
+    novelty_reward_by_action,
+    planning_reward,
     variance_reward,
 )
 from vanir_torch.state_table import StateTable, state_codes
@@ -84,7 +89,7 @@ class SeenStateActions:
         unknown = valid & (self._table.lookup(codes) < 0)
         if int((self._counts + unknown.sum(dim=1)).max()) > self.capacity:  # at most: repeats count once
             # Only on the way to a likely error: the exact number of new distinct pairs per trial.
-            new = torch.tensor([torch.unique(row[mask]).numel() for row, mask in zip(codes, unknown)])
+            new = torch.tensor([torch.unique(row[mask]).numel() for row, mask in zip(codes, unknown, strict=True)])
             too_many = (self._counts + new.to(self._counts.device) > self.capacity).nonzero()
             if too_many.numel():
                 trial = int(too_many[0])
@@ -184,8 +189,8 @@ class PredictionCache:
         trials, capacity = self.states.shape[:2]
         if table is None or table.dim() != entries.dim() + 1 or table.dtype != entries.dtype:
             table = torch.zeros(trials, capacity, *entries.shape[1:], dtype=entries.dtype, device=self.device)
-        elif any(have < need for have, need in zip(table.shape[2:], entries.shape[1:])):
-            grown = torch.zeros(trials, capacity, *map(max, zip(table.shape[2:], entries.shape[1:])),
+        elif any(have < need for have, need in zip(table.shape[2:], entries.shape[1:], strict=True)):
+            grown = torch.zeros(trials, capacity, *map(max, zip(table.shape[2:], entries.shape[1:], strict=True)),
                                 dtype=table.dtype, device=self.device)
             grown[(slice(None), slice(None), *map(slice, table.shape[2:]))] = table
             table = grown
@@ -236,7 +241,9 @@ class LearnedModelSimulator:
         if out_of_range not in OUT_OF_RANGE_RULES:
             raise ValueError(f"out_of_range must be one of {', '.join(OUT_OF_RANGE_RULES)}, got {out_of_range!r}")
         if seen is None and weights.novelty > 0:
-            raise ValueError(f"the novelty reward (weight {weights.novelty}) needs the seen state-actions, got seen=None")
+            raise ValueError(
+                f"the novelty reward (weight {weights.novelty}) needs the seen state-actions, got seen=None"
+            )
         self.model, self.seen, self.weights = model, seen, weights
         self.feature_low, self.feature_high = feature_low, feature_high
         self.feature_range = feature_high - feature_low  # [F] the novelty reward's scale
@@ -247,7 +254,9 @@ class LearnedModelSimulator:
         self.cache = None
         if cache_capacity:
             if not model.caches_predictions:
-                raise ValueError(f"the prediction cache needs a model that caches its predictions, got {type(model).__name__}")
+                raise ValueError(
+                    f"the prediction cache needs a model that caches its predictions, got {type(model).__name__}"
+                )
             self.cache = PredictionCache(model.num_trials, model.num_features, cache_capacity, feature_low.device)
 
     @property
@@ -391,7 +400,9 @@ class LearnedModelSimulator:
                 (cache.actions, query_actions[added]),
                 (cache.variance, variance.index_select(0, miss)),
                 (cache.novelty, novelty.index_select(0, miss)),
-            ] + [(cache.fit_sampling(name, entries), entries.index_select(0, miss)) for name, entries in computed.items()]
+            ] + [
+                (cache.fit_sampling(name, entries), entries.index_select(0, miss)) for name, entries in computed.items()
+            ]
             for table, entries in new_entries:
                 _entries(table).index_copy_(0, at, _padded_to(entries, table.shape[2:]))
             # The misses' new slots (-1 where the table was full) next to the hits' old ones.
@@ -402,7 +413,7 @@ class LearnedModelSimulator:
         tables = [cache.variance, cache.novelty, *cache.sampling.values()]
         answer = {
             name: _entries(table).index_select(0, entry).view(*slots.shape, *table.shape[2:])
-            for name, table in zip(names, tables)
+            for name, table in zip(names, tables, strict=True)
         }
         if most_missing:
             unstored = (new_slots < 0) & is_miss  # a full table kept no entry: answer from the misses' results
@@ -428,7 +439,11 @@ def _entries(table: Tensor) -> Tensor:
 
 def _padded_to(entries: Tensor, trailing: tuple[int, ...]) -> Tensor:
     """entries [M, ...] zero-padded at the end of each trailing dimension to `trailing`."""
-    padding = [pad for have, want in zip(reversed(entries.shape[1:]), reversed(trailing)) for pad in (0, want - have)]
+    padding = [
+        pad
+        for have, want in zip(reversed(entries.shape[1:]), reversed(trailing), strict=True)
+        for pad in (0, want - have)
+    ]
     return torch.nn.functional.pad(entries, padding) if any(padding) else entries
 
 

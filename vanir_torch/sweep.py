@@ -1,4 +1,5 @@
-"""Run the units of a config, one batch of one agent each, as Ray tasks (`python -m vanir_torch.train CONFIG --ray auto`).
+"""Run the units of a config, one batch of one agent each, as Ray tasks
+(`python -m vanir_torch.train CONFIG --ray auto`).
 
 The units and their bookkeeping are `vanir_torch.runner`'s: each task runs `runner.run_unit`
 (building its own Light World and accuracy probe) and hands back the `AgentRun` and the model's
@@ -21,7 +22,9 @@ class SweepError(RuntimeError):
     """The Ray sweep could not run (Ray missing, no cluster) or some of its units failed."""
 
 
-def run_on_ray(config: ExperimentConfig, out: Path, address: str, threads: int = 1, quiet: bool = False) -> list[AgentRun]:
+def run_on_ray(
+    config: ExperimentConfig, out: Path, address: str, threads: int = 1, quiet: bool = False
+) -> list[AgentRun]:
     """Every unit of `config` as a Ray task; returns the agents' runs in config order.
 
     address: "auto" connects to the cluster named by RAY_ADDRESS or started by `ray start` on this

@@ -84,8 +84,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="skip exploration: plan the task phase on a saved model (an <agent>/model.pt, or the "
                              "<agent> folder, which also takes the per-batch checkpoints of a run in trial batches)")
     parser.add_argument("--ray", metavar="ADDRESS",
-                        help="run each (agent, trial batch) unit as a Ray task: 'auto' (this machine's cluster, else a local one) "
-                             "or a cluster address (needs pip install vanir-torch[ray])")
+                        help="run each (agent, trial batch) unit as a Ray task: 'auto' (this machine's cluster, "
+                             "else a local one) or a cluster address (needs pip install vanir-torch[ray])")
     parser.add_argument("--processes", type=int, default=1,
                         help="run up to this many (agent, trial batch) units at once, each in its own process "
                              "(default 1: one after another in this process, with progress bars)")
@@ -129,7 +129,9 @@ def prepare_folder(out: Path, config: ExperimentConfig, overwrite: bool) -> None
                 "discards its finished runs)"
             )
         if not _holds_config(existing, config):
-            raise ConfigError(f"results folder {out} holds a run of another config; pass --overwrite or choose another --out")
+            raise ConfigError(
+                f"results folder {out} holds a run of another config; pass --overwrite or choose another --out"
+            )
     if overwrite:
         discard_saved(out)
     discard_unfinished(out)
@@ -282,7 +284,7 @@ def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_pr
         return 2
     planner = config.task_planner or config.planner
     rewards = []
-    for file, (model, seen) in zip(files, models):
+    for file, (model, seen) in zip(files, models, strict=True):
         batch = batch_number(file) or 0
         generator = torch.Generator(device=config.device).manual_seed(config.seed + batch * BATCH_SEED_STRIDE)
         states = world.initial_states(model.num_trials, generator)
@@ -300,10 +302,13 @@ def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_pr
         "task_reward_per_trial": rewards.sum(dim=0).tolist(),
         "optimal_task_reward": optimal_task_reward(world, config.task_steps),
     }
-    write_text_atomically(out / "task_from_model.json", json.dumps(result, indent=2, sort_keys=True, allow_nan=False) + "\n")
+    write_text_atomically(
+        out / "task_from_model.json", json.dumps(result, indent=2, sort_keys=True, allow_nan=False) + "\n"
+    )
     reward = result["task_reward"]
     print(f"task reward on {path} ({rewards.shape[1]} trials): {reward['mean']:.2f} ± {reward['ci95']:.2f} over "
-          f"{config.task_steps} steps (optimal {result['optimal_task_reward']:.2f}); written to {out / 'task_from_model.json'}")
+          f"{config.task_steps} steps (optimal {result['optimal_task_reward']:.2f}); "
+          f"written to {out / 'task_from_model.json'}")
     return 0
 
 

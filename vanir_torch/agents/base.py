@@ -61,6 +61,7 @@ class Agent(ABC):
         """Learn from one transition per trial (states [B, F], actions [B], next_states [B, F],
         rewards [B] the environment's external reward)."""
 
+    @abstractmethod
     def set_task(self, external_reward: ExternalReward | None, intrinsic: bool, learn: bool,
                  planner: PlannerConfig | None = None) -> None:
         """Switch phase: plan for `external_reward` (None: none), with or without the intrinsic

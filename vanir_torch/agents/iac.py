@@ -102,7 +102,8 @@ def best_split(inputs: Tensor, outputs: Tensor, mask: Tensor) -> tuple[Tensor, T
                          f"got {tuple(outputs.shape)} and {tuple(mask.shape)}")
     if count < 2:
         zeros = torch.zeros(groups, dtype=torch.int64, device=inputs.device)
-        return zeros, torch.zeros(groups, device=inputs.device), torch.zeros(groups, dtype=torch.bool, device=inputs.device)
+        none_found = torch.zeros(groups, dtype=torch.bool, device=inputs.device)
+        return zeros, torch.zeros(groups, device=inputs.device), none_found
     values = torch.where(mask.unsqueeze(2), inputs.double(), torch.full_like(inputs, float("inf"), dtype=torch.float64))
     sorted_values, order = values.sort(dim=1)  # [G, N, D]; the set's exemplars first
     y = (outputs.double() * mask.unsqueeze(2)).unsqueeze(1).expand(groups, dims, count, outputs.shape[2])
@@ -139,7 +140,9 @@ def learning_progress(errors: Tensor, regions: Tensor, num_regions: int, window:
     most `delay` errors has LP 0.
     """
     if errors.shape != regions.shape or errors.dim() != 2:
-        raise ValueError(f"errors and regions must both be [B, N], got {tuple(errors.shape)} and {tuple(regions.shape)}")
+        raise ValueError(
+            f"errors and regions must both be [B, N], got {tuple(errors.shape)} and {tuple(regions.shape)}"
+        )
     batch, count = errors.shape
     zeros = torch.zeros(batch, num_regions, dtype=errors.dtype, device=errors.device)
     if count == 0:

@@ -41,7 +41,8 @@ class TexploreVanirConfig:
     cap the counts, as the authors' code does; their stale intrinsic values then hold the agent in
     explored places: 19 vs 63 distinct states in 200 steps, measured in docs/algorithm.md)."""
     prediction_cache: int = 4096
-    """slots per trial caching the model's answer per (state, action) between model changes (0: off; raised to a power of two >= 2 x planner.queries_per_plan, so a decision fits)."""
+    """slots per trial caching the model's answer per (state, action) between model changes (0: off;
+    raised to a power of two >= 2 x planner.queries_per_plan, so a decision fits)."""
 
     def __post_init__(self) -> None:
         RewardWeights(self.variance_weight, self.novelty_weight)  # validates both weights
@@ -132,7 +133,10 @@ class TexploreVanirAgent(Agent):
         if not self.learning:
             return
         self.model.add(states, actions, next_states)
-        new_pair = self.seen.add(states, actions) if self.seen is not None else torch.zeros_like(actions, dtype=torch.bool)
+        if self.seen is not None:
+            new_pair = self.seen.add(states, actions)
+        else:
+            new_pair = torch.zeros_like(actions, dtype=torch.bool)
         changed = self.model.fit()
         self.simulator.on_model_change(changed)
         self.simulator.on_experience(states, actions, new_pair)  # the caches that are still valid

@@ -74,7 +74,8 @@ class Forest(ABC):
         per_group = torch.bincount(groups, minlength=num_groups)
         order = torch.argsort(groups, stable=True)
         rank = torch.empty_like(order)
-        rank[order] = torch.arange(groups.numel(), device=groups.device) - (torch.cumsum(per_group, 0) - per_group)[groups[order]]
+        group_start = torch.cumsum(per_group, 0) - per_group
+        rank[order] = torch.arange(groups.numel(), device=groups.device) - group_start[groups[order]]
         padded = inputs.new_zeros(num_groups, int(per_group.max()) if groups.numel() else 0, inputs.shape[1])
         padded[groups, rank] = inputs
         return self.predict(padded).permute(0, 2, 1, 3)[groups, rank]

@@ -96,8 +96,11 @@ def enumerate_chain(
         width = prefix_probs.shape[1]
         live = (prefix_probs > 0).view(-1).nonzero().squeeze(1)  # query-major: query ids nondecreasing
         query = live // width
-        rows = torch.cat([inputs.index_select(0, query), prefix.reshape(num_queries * width, position).index_select(0, live),
-                          inputs.new_zeros(live.numel(), num_features - position)], dim=1)
+        rows = torch.cat([
+            inputs.index_select(0, query),
+            prefix.reshape(num_queries * width, position).index_select(0, live),
+            inputs.new_zeros(live.numel(), num_features - position),
+        ], dim=1)
         tree_probs = conditional(position, rows, query)
         known = tree_probs.shape[2]
         live_probs = prefix_probs.view(-1).index_select(0, live)
@@ -135,7 +138,8 @@ def _most_likely(candidates: Tensor, count: int) -> tuple[Tensor, Tensor]:
     equal ones in column order: (values [Q, count'], columns [Q, count']). A top-k of int64 keys
     (the float's bits, which order as the floats do, above the inverted column), not a sort."""
     columns = candidates.shape[1]
-    keys = (candidates.view(torch.int32).to(torch.int64) << 32) | (columns - 1 - torch.arange(columns, device=candidates.device))
+    inverted_column = columns - 1 - torch.arange(columns, device=candidates.device)
+    keys = (candidates.view(torch.int32).to(torch.int64) << 32) | inverted_column
     top_keys = keys.topk(min(count, columns), dim=1).values
     top = columns - 1 - (top_keys & 0xFFFFFFFF)
     return candidates.gather(1, top), top

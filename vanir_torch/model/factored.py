@@ -107,7 +107,9 @@ class FactoredModelConfig:
         if self.tree_chains and not self.dependent:
             raise ValueError("tree_chains chains a dependent model's trees; it needs dependent=True")
         if sorted(self.feature_order) != list(range(len(self.feature_order))):
-            raise ValueError(f"feature_order must be a permutation of 0..F-1 (or empty), got {list(self.feature_order)}")
+            raise ValueError(
+                f"feature_order must be a permutation of 0..F-1 (or empty), got {list(self.feature_order)}"
+            )
 
     @classmethod
     def texplore_code(cls, **overrides) -> "FactoredModelConfig":
@@ -425,8 +427,10 @@ class FactoredForestModel(TransitionModel):
         inputs = self.encode_inputs(states.to(self.device).float(), actions.to(self.device))
         if self.config.dependent:
             outcomes = self._outcomes(inputs, trials, keep_levels=True)
-            return FactoredPrediction(None, self.vocabulary.change_values()[trials], self.vocabulary.class_mask()[trials],
-                                      outcomes=outcomes.reshape(trials.numel(), 1))
+            return FactoredPrediction(
+                None, self.vocabulary.change_values()[trials], self.vocabulary.class_mask()[trials],
+                outcomes=outcomes.reshape(trials.numel(), 1),
+            )
         row_keys = None
         if not self._fitted:
             tree_probs = torch.ones(trials.numel(), self.num_features, self.config.num_trees, 1, device=self.device)
@@ -451,10 +455,13 @@ class FactoredForestModel(TransitionModel):
         if states.dim() != 3:
             raise ValueError(f"predict takes states [B, S, F], got {tuple(states.shape)}")
         batch, queries = actions.shape
-        inputs = self.encode_inputs(states.to(self.device).float(), actions.to(self.device)).reshape(batch * queries, -1)
+        inputs = self.encode_inputs(states.to(self.device).float(), actions.to(self.device))
+        inputs = inputs.reshape(batch * queries, -1)
         trials = torch.arange(batch, device=self.device).repeat_interleave(queries)
         outcomes = self._outcomes(inputs, trials, keep_levels).reshape(batch, queries)
-        return FactoredPrediction(None, self.vocabulary.change_values(), self.vocabulary.class_mask(), outcomes=outcomes)
+        return FactoredPrediction(
+            None, self.vocabulary.change_values(), self.vocabulary.class_mask(), outcomes=outcomes
+        )
 
     def _outcomes(self, inputs: Tensor, trials: Tensor, keep_levels: bool) -> JointOutcomes:
         """The joint outcome table of Q queries by the chain rule: inputs [Q, F + A] (state,

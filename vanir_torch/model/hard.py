@@ -181,7 +181,9 @@ class HardTrees:
     def index_select(self, groups: Tensor) -> "HardTrees":
         """The trees of the given groups [g] (depth stays that of all trees)."""
         tables = {
-            field.name: getattr(self, field.name).index_select(0, groups) for field in fields(self) if field.name != "depth"
+            field.name: getattr(self, field.name).index_select(0, groups)
+            for field in fields(self)
+            if field.name != "depth"
         }
         return HardTrees(**tables, depth=self.depth)
 
@@ -659,7 +661,9 @@ class HardForest(Forest):
         if rows is None:
             rows = torch.arange(groups, device=inputs.device)
         selected = None if refit is None else refit.nonzero().squeeze(1)
-        if regrow is not None and (refit is None or regrow.shape != (groups, self.num_trees) or regrow.dtype != torch.bool):
+        if regrow is not None and (
+            refit is None or regrow.shape != (groups, self.num_trees) or regrow.dtype != torch.bool
+        ):
             raise ValueError(f"regrow must be bool [G, m] = ({groups}, {self.num_trees}) and come with refit")
         if input_mask is not None and (input_mask.shape != (groups, inputs.shape[2]) or input_mask.dtype != torch.bool):
             raise ValueError(f"input_mask must be bool [G, D] = ({groups}, {inputs.shape[2]}), got "
@@ -837,7 +841,8 @@ class HardForest(Forest):
         pair_slot = pair_tree.to(pair_type)  # index of the sample's node in the current level
         # The split dropout's hash chain starts with (seed, tree): hashed once per tree, not per node.
         tree_ids = torch.arange(num_trees, device=device)
-        tree_key = splitmix64(splitmix64(seeds.index_select(0, tree_ids // trees_per_group)) ^ (tree_ids % trees_per_group))
+        tree_seeds = seeds.index_select(0, tree_ids // trees_per_group)
+        tree_key = splitmix64(splitmix64(tree_seeds) ^ (tree_ids % trees_per_group))
         incremental = previous is not None
         if incremental:
             old_trees, grown_samples = previous
@@ -923,8 +928,8 @@ class HardForest(Forest):
                 left_old = torch.where(same_split, old_left.index_select(0, old_slot), -1)
                 right_old = torch.where(same_split, old_right.index_select(0, old_slot), -1)
             records.append(
-                (node_tree, node_local, split_input, threshold, split_is_equality, left_local, right_local, class_counts,
-                 old_source)
+                (node_tree, node_local, split_input, threshold, split_is_equality, left_local, right_local,
+                 class_counts, old_source)
             )
 
             # Route the samples of split nodes to their children; samples at leaves are done.
@@ -962,7 +967,7 @@ class HardForest(Forest):
             if node_tree.numel() > 0:
                 depth += 1
         tree, local, split_input, threshold, is_equality, left, right, class_counts, old_source = (
-            torch.cat(parts) for parts in zip(*records)
+            torch.cat(parts) for parts in zip(*records, strict=True)
         )
         distribution = _node_distributions(
             class_counts, prior.index_select(0, tree // trees_per_group), old_source,
@@ -1053,7 +1058,7 @@ class HardForest(Forest):
                 )
                 score = score.masked_fill(dropped, -math.inf)
             results.append(first_max_per_node(score, entry_node, entry_cell, nodes.numel()))
-        best_score, best_cell, best_test = (torch.cat(parts) for parts in zip(*results))
+        best_score, best_cell, best_test = (torch.cat(parts) for parts in zip(*results, strict=True))
         return best_score, cells.input.index_select(0, best_cell), cells.bin.index_select(0, best_cell), best_test == 1
 
     def _entry_scores(
@@ -1193,7 +1198,9 @@ class HardForest(Forest):
             self._flat = FlatForest.of(self.trees)
         return self._flat
 
-    def _leaves(self, flat: FlatForest, inputs: Tensor, rows: Tensor | None, memo: QueryMemo | None) -> Iterator[Tensor]:
+    def _leaves(
+        self, flat: FlatForest, inputs: Tensor, rows: Tensor | None, memo: QueryMemo | None
+    ) -> Iterator[Tensor]:
         """Every tree's leaf for `predict`'s arguments: leaves [T, q] (trees in id order g * m + t)
         for consecutive blocks of the queries, each found when asked for."""
         groups = self.trees.split_input.shape[0]
@@ -1209,7 +1216,9 @@ class HardForest(Forest):
             return self._leaf_blocks(flat, inputs, rows)
         return iter([self._remembered_leaves(flat, inputs, rows, memo)])
 
-    def _leaf_blocks(self, flat: FlatForest, inputs: Tensor, rows: Tensor, trees: Tensor | None = None) -> Iterator[Tensor]:
+    def _leaf_blocks(
+        self, flat: FlatForest, inputs: Tensor, rows: Tensor, trees: Tensor | None = None
+    ) -> Iterator[Tensor]:
         """The leaves of trees [P] (ids g * m + t; None: all, in id order) for inputs [R, Q, D]
         read by rows [G], a block of queries at a time: leaves [P, q], the trees in the order
         given, for consecutive blocks of the queries, each found when asked for."""
@@ -1220,7 +1229,9 @@ class HardForest(Forest):
             groups, trees_per_group, _ = self.trees.split_input.shape
             tree_ids = torch.arange(groups * trees_per_group, device=self.device) if trees is None else trees
             outcome_row = rows.index_select(0, tree_ids // trees_per_group) * outcome.shape[2]
-            return routing.leaf_slot_blocks(flat.routing_plan(trees), routing.pack_outcomes(outcome), outcome_row, queries)
+            return routing.leaf_slot_blocks(
+                flat.routing_plan(trees), routing.pack_outcomes(outcome), outcome_row, queries
+            )
         root, tree_row, active_trees = flat.root, rows.index_select(0, flat.tree_group), flat.active_trees
         if trees is None:
             position_of_tree = flat.tree_position
@@ -1338,7 +1349,9 @@ class HardForest(Forest):
         flat = self._flat_forest("predict_pairs")
         groups, trees_per_group, _ = self.trees.split_input.shape
         if inputs.dim() != 2 or query_rows.shape != inputs.shape[:1]:
-            raise ValueError(f"inputs must be [Q, D] with query_rows [Q], got {tuple(inputs.shape)}, {tuple(query_rows.shape)}")
+            raise ValueError(
+                f"inputs must be [Q, D] with query_rows [Q], got {tuple(inputs.shape)}, {tuple(query_rows.shape)}"
+            )
         if rows.shape != (groups,):
             raise ValueError(f"rows must be [G={groups}], got shape {tuple(rows.shape)}")
         rows, query_rows = rows.to(self.device), query_rows.to(self.device)
@@ -1430,7 +1443,8 @@ def split_scores(histogram: Tensor, criterion: str = "information_gain", candida
     node_counts = histogram[:, 0].sum(dim=1)  # [C, K]
     size, parent = (term[:, None, None] for term in node_terms(node_counts, xlogx))
     scores = [
-        test_scores(left_count, node_counts[:, None, None], size, parent, criterion, xlogx) for left_count in left_counts
+        test_scores(left_count, node_counts[:, None, None], size, parent, criterion, xlogx)
+        for left_count in left_counts
     ]
     empty_bin = (histogram.sum(dim=3) == 0).unsqueeze(3)
     return torch.stack(scores, dim=3).masked_fill(empty_bin, -math.inf)
@@ -1562,7 +1576,8 @@ def _columns(matrix: Tensor, index: Tensor) -> Tensor:
     int32 indices (twice as fast as index_select along dim 1)."""
     rows, width = matrix.shape
     index_type = torch.int32 if matrix.numel() < _INT32_LIMIT else torch.int64
-    flat = torch.arange(0, rows * width, width, dtype=index_type, device=matrix.device).unsqueeze(1) + index.to(index_type)
+    row_starts = torch.arange(0, rows * width, width, dtype=index_type, device=matrix.device)
+    flat = row_starts.unsqueeze(1) + index.to(index_type)
     return matrix.reshape(-1).index_select(0, flat.view(-1)).view(rows, index.numel())
 
 

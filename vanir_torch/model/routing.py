@@ -274,7 +274,8 @@ def route(plan: RoutingPlan, outcome: Tensor, outcome_row: Tensor, num_queries: 
     planes, children, frontier, added_rows = rows.split(sizes)
     planes.zero_()
     if plan.levels:
-        queries = pack_bits(torch.ones(num_queries, dtype=torch.bool, device=device)).expand(plan.levels[0].tree.numel(), words)
+        every_query = pack_bits(torch.ones(num_queries, dtype=torch.bool, device=device))
+        queries = every_query.expand(plan.levels[0].tree.numel(), words)
         for level in plan.levels:
             splits = level.tree.numel()
             left, right = children[:splits], children[splits : 2 * splits]

@@ -113,7 +113,7 @@ class _SoftTrees:
 
     def assign(self, groups: Tensor, trees: "_SoftTrees") -> None:
         """Overwrite the trees of the given groups [G'] with `trees` (G' groups)."""
-        for mine, theirs in zip(self._fields(), trees._fields()):
+        for mine, theirs in zip(self._fields(), trees._fields(), strict=True):
             mine.index_copy_(0, groups, theirs.detach().to(mine.dtype))
 
     def _fields(self) -> tuple[Tensor, ...]:
@@ -238,7 +238,10 @@ class SoftForest(Forest):
         tree_mask = tree_mask.to(device=device, dtype=torch.bool)
         class_mask = class_mask.to(device=device, dtype=torch.bool)
         seeds = seeds.to(device=device, dtype=torch.int64)
-        refit = torch.ones(num_groups, dtype=torch.bool, device=device) if refit is None else refit.to(device, torch.bool)
+        if refit is None:
+            refit = torch.ones(num_groups, dtype=torch.bool, device=device)
+        else:
+            refit = refit.to(device, torch.bool)
 
         num_classes = class_mask.shape[1]
         if not bool(class_mask.any(dim=1).all()):
