@@ -18,8 +18,8 @@ import torch
 from rerun.chunk import RrdReader
 
 from envs.lightworld import NUM_ROOMS, PICKUP, PRESS, LightWorld
-from vanir_torch import recording, train
 from tiny import set_args
+from vanir_torch import recording, train
 from vanir_torch.experiment import PRESS_CATEGORY_NAMES, ExperimentReferences
 from vanir_torch.results import load_agent_run
 
@@ -49,7 +49,8 @@ def read_entities(path: Path) -> dict[str, dict[str, list]]:
     rows: dict[str, list[dict]] = defaultdict(list)
     for chunk in RrdReader(path).stream().to_chunks():
         batch = chunk.to_record_batch()
-        columns = {name: batch.column(name).to_pylist() for name in batch.schema.names if name != "rerun.controls.RowId"}
+        names = [name for name in batch.schema.names if name != "rerun.controls.RowId"]
+        columns = {name: batch.column(name).to_pylist() for name in names}
         for index in range(batch.num_rows):
             rows[chunk.entity_path].append({name: values[index] for name, values in columns.items()})
     entities = {}
@@ -139,7 +140,8 @@ def test_reward_series_equal_csvs(results, entities):
     for phase in ("task", "combined"):
         for trial in range(TRIALS):
             steps, values = scalars(entities, f"/rewards/{phase}/{AGENT}/trial_{trial}")
-            expected = [float(row["cumulative"]) for row in rewards if row["phase"] == phase and int(row["trial"]) == trial]
+            expected = [float(row["cumulative"]) for row in rewards
+                        if row["phase"] == phase and int(row["trial"]) == trial]
             assert steps == list(range(11))  # after 0..10 steps: csv step s is recording step s + 1
             assert values == pytest.approx([0.0, *expected])
         assert scalars(entities, f"/rewards/{phase}/optimal")[0] == [0, 10]
@@ -156,14 +158,16 @@ def test_scene_equals_trajectory(results, entities):
             scene = f"/scene/{AGENT}/trial_{trial}/room_{room}"
             agent, trail = entities[f"{scene}/agent"], entities[f"{scene}/trail"]
             assert agent["step"] == list(range(EXPLORATION_STEPS + 1))
-            for step, (positions, strips) in enumerate(zip(agent["Points2D:positions"], trail["LineStrips2D:strips"])):
+            paths = zip(agent["Points2D:positions"], trail["LineStrips2D:strips"], strict=True)
+            for step, (positions, strips) in enumerate(paths):
                 state = states[step, trial]
                 if int(state[4]) != room:
                     assert positions == [] and strips == []
                     continue
                 assert positions == [[state[1], -state[0]]]  # x = ew, y = -ns
                 visit = [step]
-                while visit[0] > 0 and int(states[visit[0] - 1, trial, 4]) == room and len(visit) < recording.TRAIL_LENGTH:
+                while (visit[0] > 0 and int(states[visit[0] - 1, trial, 4]) == room
+                       and len(visit) < recording.TRAIL_LENGTH):
                     visit.insert(0, visit[0] - 1)
                 assert strips == [[[states[t, trial, 1], -states[t, trial, 0]] for t in visit]]
             key = entities[f"{scene}/key"]["Points2D:positions"]
@@ -176,7 +180,8 @@ def test_scene_equals_trajectory(results, entities):
                     assert positions == []
             door = entities[f"{scene}/door"]
             lit = [tuple(recording.DOOR_OPEN_COLOR) == _rgb(colors[0]) for colors in door["Boxes2D:colors"]]
-            assert lit == [bool(states[t, trial, 3] > 0.5 and int(states[t, trial, 4]) == room) for t in range(len(lit))]
+            expected = [bool(states[t, trial, 3] > 0.5 and int(states[t, trial, 4]) == room) for t in range(len(lit))]
+            assert lit == expected
 
 
 def _rgb(packed: int) -> tuple[int, int, int]:
@@ -190,8 +195,9 @@ def test_events_mark_presses_and_pickups_by_category(results, entities):
         marked = set()
         for room in range(NUM_ROOMS):
             events = entities[f"/scene/{AGENT}/trial_{trial}/room_{room}/events"]
-            for positions, labels in zip(events["Points2D:positions"], events["Points2D:labels"]):
-                marks = [(tuple(position), label.split(" x")[0]) for position, label in zip(positions, labels)]
+            for positions, labels in zip(events["Points2D:positions"], events["Points2D:labels"], strict=True):
+                marks = [(tuple(position), label.split(" x")[0])
+                         for position, label in zip(positions, labels, strict=True)]
                 assert len(set(marks)) == len(marks)  # one mark per cell and kind: no labels piled up
                 marked |= set(marks)
         expected = {
@@ -203,7 +209,10 @@ def test_events_mark_presses_and_pickups_by_category(results, entities):
         assert marked == expected
     # Each event kind's series: the events per trial (mean over trials) after 0 .. T steps.
     for name in (*PRESS_CATEGORY_NAMES, "pickup"):
-        happened = actions == PICKUP if name == "pickup" else (actions == PRESS) & (categories == PRESS_CATEGORY_NAMES.index(name))
+        if name == "pickup":
+            happened = actions == PICKUP
+        else:
+            happened = (actions == PRESS) & (categories == PRESS_CATEGORY_NAMES.index(name))
         steps, counts = scalars(entities, f"/presses/{AGENT}/{name}")
         assert steps == list(range(EXPLORATION_STEPS + 1))
         expected = np.concatenate([[0.0], happened[:EXPLORATION_STEPS].sum(axis=1).cumsum() / TRIALS])
@@ -267,7 +276,8 @@ def test_spawn_without_viewer_warns_and_still_writes(results, tmp_path, monkeypa
     run = load_agent_run(results / AGENT)
     refs = ExperimentReferences(0.0, 0.0, 0.5)
     with pytest.warns(UserWarning, match=r"no rerun viewer: it could not be started \(no viewer here\)"):
-        path = recording.write_recording(tmp_path / "recording.rrd", config, LightWorld("paper"), [run], refs, spawn=True)
+        path = recording.write_recording(tmp_path / "recording.rrd", config, LightWorld("paper"), [run], refs,
+                                         spawn=True)
     assert path == tmp_path / "recording.rrd"
     assert f"/scene/{AGENT}/trial_1/room_0/agent" in read_entities(path)
 
@@ -304,7 +314,7 @@ def test_repeated_events_at_a_cell_make_one_mark_with_their_count():
     kinds = np.array([0, 0, 0, 4, -1])  # lock_correct twice at one cell, once elsewhere; a pickup; no event
     positions = np.concatenate([positions, [[9.0, -9.0]]]).astype(np.float32)
     where, which, labels = recording._event_marks(np.arange(5), positions, kinds)
-    marks = sorted(zip(map(tuple, where.tolist()), which.tolist(), labels))
+    marks = sorted(zip(map(tuple, where.tolist()), which.tolist(), labels, strict=True))
     names = recording.EVENT_NAMES
     assert marks == [((1.0, -2.0), 0, f"{names[0]} x2"), ((1.0, -2.0), 4, names[4]), ((3.0, -1.0), 0, names[0])]
     assert recording._event_marks(np.array([4]), positions, kinds)[2] == []
