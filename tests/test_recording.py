@@ -17,7 +17,7 @@ import rerun as rr
 import torch
 from rerun.chunk import RrdReader
 
-from envs.lightworld import NUM_ROOMS, PICKUP, PRESS, LightWorld
+from envs.lightworld import NUM_ROOMS, PICKUP, PRESS, ROOM_HEIGHTS, ROOM_WIDTHS, LightWorld
 from tiny import set_args
 from vanir_torch import recording, train
 from vanir_torch.experiment import PRESS_CATEGORY_NAMES, ExperimentReferences
@@ -28,7 +28,7 @@ TRIALS = 2
 EXPLORATION_STEPS = 30
 TINY = [
     f"num_trials={TRIALS}", f"exploration_steps={EXPLORATION_STEPS}", "evaluation_samples=200",
-    "task_steps=10", "combined_steps=10",
+    "task_steps=10", "combined_steps=10", "cell_map_interval=10",
     "planner.num_simulations=4", "planner.parallel_rollouts=4", "planner.max_depth=5",
 ]  # fmt: skip
 
@@ -93,7 +93,8 @@ def test_expected_entities_and_blueprint(results, entities):
     for trial in range(TRIALS):
         for room in range(NUM_ROOMS):
             scene = f"/scene/{AGENT}/trial_{trial}/room_{room}"
-            expected |= {f"{scene}/{part}" for part in ("walls", "lock", "door", "key", "agent", "trail", "events")}
+            parts = ("walls", "lock", "door", "key", "agent", "trail", "events", "curiosity", "model_error")
+            expected |= {f"{scene}/{part}" for part in parts}
     assert expected <= set(entities)
     reader = RrdReader(results / "recording.rrd")
     assert [store.application_id for store in reader.recordings()] == ["vanir-torch"]
@@ -318,3 +319,23 @@ def test_repeated_events_at_a_cell_make_one_mark_with_their_count():
     names = recording.EVENT_NAMES
     assert marks == [((1.0, -2.0), 0, f"{names[0]} x2"), ((1.0, -2.0), 4, names[4]), ((3.0, -1.0), 0, names[0])]
     assert recording._event_marks(np.array([4]), positions, kinds)[2] == []
+
+
+def test_cell_maps_are_the_runs_maps_as_images_on_the_rooms(results, entities):
+    run = load_agent_run(results / AGENT)
+    assert run.map_steps == list(range(0, EXPLORATION_STEPS + 1, 10))
+    cells = run.map_cells.numpy()
+    curiosity = run.curiosity_maps.double().numpy()
+    shown = {"curiosity": curiosity / curiosity.max(axis=2, keepdims=True),  # each map to its own largest value
+             "model_error": run.error_maps.double().numpy()}
+    for trial in range(TRIALS):
+        for room in range(NUM_ROOMS):
+            for name, values in shown.items():
+                columns = entities[f"/scene/{AGENT}/trial_{trial}/room_{room}/{name}"]
+                assert columns["step"] == run.map_steps
+                image_format = columns["Image:format"][0][0]
+                assert (image_format["width"], image_format["height"]) == (ROOM_WIDTHS[room], ROOM_HEIGHTS[room])
+                buffers = np.array([buffer[0] for buffer in columns["Image:buffer"]], dtype=np.uint8)
+                expected = recording.map_images(cells, values[:, trial], room)
+                assert np.array_equal(buffers.reshape(expected.shape), expected)
+                assert columns["Transform3D:translation"][0][0] == [-0.5, 0.5 - ROOM_HEIGHTS[room], 0.0]

@@ -157,9 +157,18 @@ class AccuracyProbe:
 
     def accuracy(self, model: TransitionModel) -> dict[str, Tensor]:
         """Score a model on the sample: {"joint": [B], "per_feature": [B]} accuracies in [0, 1]."""
+        joint_error, feature_error = self.errors(model)
+        num_features = self.states.shape[1]
+        return {
+            "joint": (1.0 - joint_error.sum(dim=1) / self.num_samples).float(),
+            "per_feature": (1.0 - feature_error.sum(dim=1) / (self.num_samples * num_features)).float(),
+        }
+
+    def errors(self, model: TransitionModel) -> tuple[Tensor, Tensor]:
+        """Each state-action's error, float64 [B, S]: the TV distance of the predicted joint next
+        state, and the sum over features of each feature's TV distance."""
         batch = model.num_trials
-        joint_error = torch.zeros(batch, dtype=torch.float64, device=self.states.device)
-        feature_error = torch.zeros_like(joint_error)
+        joint_errors, feature_errors = [], []
         starts = range(0, self.num_samples, self.chunk_size)
         for start, memo, pairs in zip(starts, self._memos, self._chunks, strict=True):
             stop = min(start + self.chunk_size, self.num_samples)
@@ -168,15 +177,11 @@ class AccuracyProbe:
             class_ids = self._class_ids(prediction)
             mean = prediction.mean().contiguous()  # once: each error gathers from it as flat rows
             if prediction.outcomes is not None:  # a dependent model's joint: its outcome table
-                joint_error += self._joint_error_of_outcomes(prediction.outcomes, class_ids, pairs).sum(dim=1)
+                joint_errors.append(self._joint_error_of_outcomes(prediction.outcomes, class_ids, pairs))
             else:
-                joint_error += self._joint_error(mean, class_ids, pairs).sum(dim=1)
-            feature_error += self._feature_error(mean, class_ids, pairs).sum(dim=1)
-        num_features = self.states.shape[1]
-        return {
-            "joint": (1.0 - joint_error / self.num_samples).float(),
-            "per_feature": (1.0 - feature_error / (self.num_samples * num_features)).float(),
-        }
+                joint_errors.append(self._joint_error(mean, class_ids, pairs))
+            feature_errors.append(self._feature_error(mean, class_ids, pairs))
+        return torch.cat(joint_errors, dim=1), torch.cat(feature_errors, dim=1)
 
     def _joint_error(self, mean: Tensor, class_ids: Tensor, pairs: _ChunkPairs) -> Tensor:
         """TV distance of each query's predicted joint distribution, [B, Q]: mean [B, Q, F, K]

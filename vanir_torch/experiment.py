@@ -34,6 +34,7 @@ from vanir_torch.agents.iac import IACAgent, IACConfig
 from vanir_torch.agents.least_taken import LeastTakenAgent, LeastTakenConfig
 from vanir_torch.agents.random_agent import RandomAgent, RandomAgentConfig
 from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirConfig
+from vanir_torch.cell_maps import CellMaps
 from vanir_torch.environment import EnvSpec
 from vanir_torch.evaluation import AccuracyProbe, ExactMarginalModel
 from vanir_torch.model.factored import FactoredModelConfig
@@ -144,6 +145,8 @@ class ExperimentConfig:
     """steps between model-accuracy evaluations (the paper: 25)."""
     evaluation_samples: int = 5000
     """state-actions in the accuracy sample (the paper: 5000)."""
+    cell_map_interval: int = 100
+    """exploration steps between the recording's maps of curiosity and model error per cell (0: none)."""
     task_steps: int = 1000
     """steps of the task phase on the learned model (the paper: 1000; 0 skips it)."""
     task_reset: bool = True
@@ -190,7 +193,7 @@ class ExperimentConfig:
         check_device(self.device)
         if self.trial_batches > self.num_trials:
             raise ValueError(f"trial_batches={self.trial_batches} is more than num_trials={self.num_trials}")
-        for name in ("exploration_steps", "task_steps", "combined_steps"):
+        for name in ("exploration_steps", "task_steps", "combined_steps", "cell_map_interval"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.model.feature_order and len(self.model.feature_order) != NUM_FEATURES:
@@ -266,6 +269,10 @@ class AgentRun:
     novelty_reward: Tensor | None = None  # [T, B]
     task_rewards: Tensor | None = None  # [T_task, B]
     combined_rewards: Tensor | None = None  # [T_combined, B]
+    map_cells: Tensor | None = None  # [C, 3] (room, ns, ew) of each cell of the maps (`cell_maps.CellMaps`)
+    map_steps: list[int] = field(default_factory=list)  # the exploration steps of the maps
+    curiosity_maps: Tensor | None = None  # [E, B, C] the best action's intrinsic reward per cell
+    error_maps: Tensor | None = None  # [E, B, C] the model's joint TV error per cell
     seconds: dict[str, float] = field(default_factory=dict)
 
 
@@ -407,7 +414,7 @@ def merge_runs(runs: list[AgentRun]) -> AgentRun:
     if len(runs) == 1:
         return first
 
-    def joined(name: str) -> Tensor | None:  # [T, B] or [T + 1, B, F]: trials are dim 1
+    def joined(name: str) -> Tensor | None:  # [T, B], [T + 1, B, F] or [E, B, C]: trials are dim 1
         return None if getattr(first, name) is None else torch.cat([getattr(run, name) for run in runs], dim=1)
 
     seconds: dict[str, float] = {}
@@ -422,17 +429,31 @@ def merge_runs(runs: list[AgentRun]) -> AgentRun:
             torch.cat(parts) for parts in zip(*(run.accuracy_per_feature for run in runs), strict=True)
         ],
         **{name: joined(name) for name in ("states", "actions", "press_category", "variance_reward", "novelty_reward",
-                                           "task_rewards", "combined_rewards")},
+                                           "task_rewards", "combined_rewards", "curiosity_maps", "error_maps")},
+        map_cells=first.map_cells,
+        map_steps=list(first.map_steps),
         seconds=seconds,
     )
 
 
 def _explore(agent, trials, label, config, world, probe, generator, run, show_progress) -> None:
     """The exploration phase with no external reward: the trajectory, every press by category, the
-    intrinsic rewards of the actions taken, and the model's accuracy every evaluation_interval."""
+    intrinsic rewards of the actions taken, the model's accuracy every evaluation_interval and the
+    cell maps every cell_map_interval."""
     states = world.initial_states(trials, generator)
     trajectory, actions_taken, press, variance, novelty = [states], [], [], [], []
     zero_reward = torch.zeros(trials, device=states.device)
+    cell_maps = CellMaps(world) if config.cell_map_interval > 0 else None
+    curiosity_maps, error_maps = [], []
+
+    def draw_maps(step: int) -> None:
+        curiosity, error = cell_maps.curiosity(agent, trials), cell_maps.model_error(agent)
+        if error is None:  # an agent without a model has nothing to draw
+            return
+        run.map_steps.append(step)
+        error_maps.append(error)
+        if curiosity is not None:
+            curiosity_maps.append(curiosity)
 
     def evaluate(step: int) -> None:
         if agent.model is None:
@@ -451,11 +472,18 @@ def _explore(agent, trials, label, config, world, probe, generator, run, show_pr
         actions_taken.append(actions)
         if (step + 1) % config.evaluation_interval == 0:
             evaluate(step + 1)
+        if cell_maps is not None and (step + 1) % config.cell_map_interval == 0:
+            draw_maps(step + 1)
 
     evaluate(0)
+    if cell_maps is not None:
+        draw_maps(0)
     run_phase(agent, world, states, config.exploration_steps, generator, f"{label} explore", show_progress,
               rewarded=False, on_step=record)
     run.states = torch.stack(trajectory)
+    if error_maps:
+        run.map_cells, run.error_maps = cell_maps.cells, torch.stack(error_maps)
+        run.curiosity_maps = torch.stack(curiosity_maps) if curiosity_maps else None
     if actions_taken:
         run.actions, run.press_category = torch.stack(actions_taken), torch.stack(press)
         run.variance_reward, run.novelty_reward = torch.stack(variance), torch.stack(novelty)

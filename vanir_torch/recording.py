@@ -10,6 +10,7 @@ rewards/{task,combined}/<agent>/mean|trial_<b>   cumulative external reward of t
 rewards/{task,combined}/optimal                   the exact optimum, scaled by step / steps
 presses/<agent>/<category>                        cumulative presses of a category (and pickups) per trial
 scene/<agent>/trial_<b>/room_<r>/...              walls, lock, door, key, agent, trail, events
+scene/<agent>/trial_<b>/room_<r>/{curiosity,model_error}  per-cell maps at the map steps (images)
 log/config, log/<agent>                           the config as JSON; one entry per phase
 ```
 Timelines: `step`, the step within its phase (exploration, task or combined, as in the CSVs of
@@ -57,7 +58,9 @@ TRAIL_LENGTH = 50
 """The trail drawn at a step: the agent's last positions in the room, at most this many (a trail of
 the whole visit would make the recording grow with the square of the steps)."""
 
-NS, EW, HAVE_KEY, DOOR_OPEN, ROOM_ID = (FEATURE_NAMES.index(name) for name in ("ns", "ew", "have_key", "door_open", "room_id"))
+NS, EW, HAVE_KEY, DOOR_OPEN, ROOM_ID = (
+    FEATURE_NAMES.index(name) for name in ("ns", "ew", "have_key", "door_open", "room_id")
+)
 KEY_SENSORS = slice(FEATURE_NAMES.index("key_n"), FEATURE_NAMES.index("key_s") + 1)  # n, e, w, s
 
 EVENT_NAMES = (*PRESS_CATEGORY_NAMES, "pickup")
@@ -69,6 +72,12 @@ WALL_COLOR, LOCK_COLOR, KEY_COLOR, AGENT_COLOR, TRAIL_COLOR = (
     (110, 110, 110), (255, 140, 0), (255, 215, 0), (30, 144, 255), (135, 206, 250),
 )  # fmt: skip
 DOOR_OPEN_COLOR, DOOR_CLOSED_COLOR = (255, 255, 80), (110, 60, 20)
+MAP_COLORS = np.array(  # viridis at 0, 1/4, 1/2, 3/4, 1: dark purple (low) to yellow (high)
+    [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], dtype=np.float64
+)
+MAPS = ("curiosity", "model_error")
+"""The per-cell maps (`vanir_torch.cell_maps`): curiosity scaled to each map's own largest value
+(where the agent is most curious at that step), model error on a fixed scale (TV 0 to 1)."""
 
 
 def cell_positions(ns: np.ndarray, ew: np.ndarray) -> np.ndarray:
@@ -218,7 +227,8 @@ def _log_agent(
             _send_table(rec, f"accuracy/{name}/{run.name}", steps, table)
         final = run.accuracy_joint[-1].double().mean().item()
         note("exploration", config.exploration_steps,
-             f"done; joint accuracy {final:.3f} at step {steps[-1]} (exact marginals {refs.exact_marginals_joint_accuracy:.3f})")
+             f"done; joint accuracy {final:.3f} at step {steps[-1]} "
+             f"(exact marginals {refs.exact_marginals_joint_accuracy:.3f})")
     if run.actions is not None:
         steps = np.arange(run.actions.shape[0])
         _send_table(rec, f"intrinsic/variance/{run.name}", steps, run.variance_reward.cpu().double().numpy())
@@ -226,6 +236,10 @@ def _log_agent(
         _log_presses(rec, run)
     if run.states is not None:
         _log_scenes(rec, world, run)
+    if run.error_maps is not None:
+        _log_maps(rec, run)
+        note("exploration", 0, f"cell maps at steps {run.map_steps}: curiosity (best action's intrinsic reward, "
+                               "bright = the most at that step), model error (TV, bright = 1)")
 
     for phase, table, optimum in (
         ("task", run.task_rewards, refs.optimal_task_reward),
@@ -319,7 +333,54 @@ def _log_scenes(rec: rr.RecordingStream, world: LightWorld, run: AgentRun) -> No
             )
 
 
-def _event_marks(rows: np.ndarray, positions: np.ndarray, kinds: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:
+def map_colors(values: np.ndarray) -> np.ndarray:
+    """Values in [0, 1] (any shape) -> uint8 RGB [..., 3] on MAP_COLORS, linearly between its stops."""
+    position = np.clip(values, 0.0, 1.0) * (len(MAP_COLORS) - 1)
+    low = np.minimum(np.floor(position).astype(np.int64), len(MAP_COLORS) - 2)
+    fraction = (position - low)[..., None]
+    return np.rint(MAP_COLORS[low] * (1 - fraction) + MAP_COLORS[low + 1] * fraction).astype(np.uint8)
+
+
+def map_images(cells: np.ndarray, values: np.ndarray, room: int) -> np.ndarray:
+    """The room's cells as an RGBA image [E, h, w, 4] (row 0 the north wall), one per map: cells
+    [C, 3] (room, ns, ew), values [E, C] in [0, 1]; cells without a value are transparent."""
+    height, width = ROOM_HEIGHTS[room], ROOM_WIDTHS[room]
+    here = cells[:, 0] == room
+    rows, cols = height - 1 - cells[here, 1], cells[here, 2]
+    images = np.zeros((values.shape[0], height, width, 4), dtype=np.uint8)
+    images[:, rows, cols, :3] = map_colors(values[:, here])
+    images[:, rows, cols, 3] = 200
+    return images
+
+
+def _log_maps(rec: rr.RecordingStream, run: AgentRun) -> None:
+    """Each trial's maps per room, as images under the scene (a cell per pixel, placed on the
+    scene's cells) at the map steps."""
+    cells = run.map_cells.cpu().numpy()
+    maps = {"model_error": run.error_maps.cpu().double().numpy()}  # [E, B, C]
+    if run.curiosity_maps is not None:
+        curiosity = run.curiosity_maps.cpu().double().numpy()
+        largest = curiosity.max(axis=2, keepdims=True)
+        maps["curiosity"] = np.divide(curiosity, largest, out=np.zeros_like(curiosity), where=largest > 0)
+    for trial in range(maps["model_error"].shape[1]):
+        for room in range(NUM_ROOMS):
+            entity = f"scene/{run.name}/trial_{trial}/room_{room}"
+            for name, values in maps.items():
+                # Pixel (row i, col j) covers [j, j + 1] x [i, i + 1]; cell (ns, ew) covers
+                # [ew - 0.5, ew + 0.5] x [-ns - 0.5, -ns + 0.5], and row i holds ns = h - 1 - i.
+                translation = [-0.5, 0.5 - ROOM_HEIGHTS[room], 0.0]
+                image_format = rr.components.ImageFormat(width=ROOM_WIDTHS[room], height=ROOM_HEIGHTS[room],
+                                                         color_model="RGBA", channel_datatype="U8")
+                rec.log(f"{entity}/{name}", rr.Transform3D(translation=translation),
+                        rr.Image.from_fields(format=image_format, draw_order=-10.0), static=True)
+                images = map_images(cells, values[:, trial], room)
+                rec.send_columns(f"{entity}/{name}", indexes=_indexes(run.map_steps, 0),
+                                 columns=rr.Image.columns(buffer=images.reshape(len(images), -1)))
+
+
+def _event_marks(
+    rows: np.ndarray, positions: np.ndarray, kinds: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """The events at steps `rows` (positions [T, 2] and event kinds [T] of every step, -1 for no
     event) as one mark per (cell, kind), labelled with its count ("lock_correct x3"), so that
     repeated events at one cell do not pile their labels on each other: positions [M, 2], kinds [M],
@@ -330,7 +391,8 @@ def _event_marks(rows: np.ndarray, positions: np.ndarray, kinds: np.ndarray) -> 
     at, which = positions[rows], kinds[rows]
     keys = np.concatenate([at, which[:, None].astype(at.dtype)], axis=1)
     _, first, counts = np.unique(keys, axis=0, return_index=True, return_counts=True)
-    labels = [EVENT_NAMES[kind] + (f" x{count}" if count > 1 else "") for kind, count in zip(which[first], counts)]
+    labels = [EVENT_NAMES[kind] + (f" x{count}" if count > 1 else "")
+              for kind, count in zip(which[first], counts, strict=True)]
     return at[first], which[first], labels
 
 
@@ -358,7 +420,8 @@ def _log_room_geometry(rec: rr.RecordingStream, entity: str, room: int) -> None:
     rec.log(
         f"{entity}/walls",
         # One half-size per box: a single one would draw one box, not the walls.
-        rr.Boxes2D(centers=cell_positions(wall_ns, wall_ew), half_sizes=np.full((len(walls), 2), 0.5), colors=WALL_COLOR),
+        rr.Boxes2D(centers=cell_positions(wall_ns, wall_ew), half_sizes=np.full((len(walls), 2), 0.5),
+                   colors=WALL_COLOR),
         static=True,
     )
     rec.log(
@@ -396,24 +459,28 @@ def make_blueprint(config: ExperimentConfig, runs: list[AgentRun]) -> rrb.Bluepr
         ),
         rrb.TimeSeriesView(name="presses per trial (cumulative)", origin="presses"),
     ]
+    def room_grid(name: str, shown_map: str | None) -> rrb.Grid:
+        """Trial 0's four rooms with their trail and events, over one map (or none)."""
+        hidden = [f"- $origin/{other}/**" for other in MAPS if other != shown_map]
+        title = f"{name}, " + (shown_map.replace("_", " ") if shown_map else "trail")
+        return rrb.Grid(
+            *[
+                rrb.Spatial2DView(
+                    name=f"{title}: trial 0 room {room}",
+                    origin=f"scene/{name}/trial_0/room_{room}",
+                    contents=["+ $origin/**", *hidden],
+                    visual_bounds=rrb.VisualBounds2D(x_range=[-1, ROOM_WIDTHS[room]], y_range=[-ROOM_HEIGHTS[room], 1]),
+                )
+                for room in range(NUM_ROOMS)
+            ],
+            grid_columns=2,
+            name=title,
+        )
+
+    with_maps = {run.name: (["curiosity"] if run.curiosity_maps is not None else [])
+                 + (["model_error"] if run.error_maps is not None else []) for run in runs}
     rooms = rrb.Tabs(
-        *[
-            rrb.Grid(
-                *[
-                    rrb.Spatial2DView(
-                        name=f"{name} trial 0 room {room}",
-                        origin=f"scene/{name}/trial_0/room_{room}",
-                        visual_bounds=rrb.VisualBounds2D(
-                            x_range=[-1, ROOM_WIDTHS[room]], y_range=[-ROOM_HEIGHTS[room], 1]
-                        ),
-                    )
-                    for room in range(NUM_ROOMS)
-                ],
-                grid_columns=2,
-                name=name,
-            )
-            for name in names
-        ],
+        *[grid for name in names for grid in [room_grid(name, shown) for shown in with_maps[name] or [None]]],
         name="rooms",
     )
     return rrb.Blueprint(

@@ -79,6 +79,11 @@ class Agent(ABC):
             raise ValueError(f"{type(self).__name__} has no model to plan a task on")
         return planning_agent(self.model, self.spec, planner, self.device).task_agent(external_reward, learn, planner)
 
+    def intrinsic_reward(self, states: Tensor, actions: Tensor) -> Tensor | None:
+        """The intrinsic reward the agent's planner gives state-actions (states [B, S, F], actions
+        [B, S]) on its current model, [B, S]; None for an agent without one."""
+        return None
+
     def step_log(self) -> dict[str, Tensor]:
         """Per-trial values [B] of the last decision worth logging (e.g. the intrinsic rewards)."""
         return {}

@@ -14,7 +14,7 @@ from vanir_torch.model.base import TransitionModel
 from vanir_torch.model.factored import FactoredModelConfig
 from vanir_torch.model.soft import SoftForestConfig
 from vanir_torch.planner import PlannerConfig, UCTPlanner
-from vanir_torch.rewards import REWARD_SCALES, RewardScale, RewardWeights
+from vanir_torch.rewards import REWARD_SCALES, RewardScale, RewardWeights, planning_reward
 from vanir_torch.simulator import ExternalReward, LearnedModelSimulator, SeenStateActions
 
 
@@ -121,6 +121,18 @@ class TexploreVanirAgent(Agent):
             self.simulator.cache.make_room(self.planner_config.queries_per_plan)
         self.planner.make_room()
         self.planner.plan(self.simulator, states, generator)
+
+    def intrinsic_reward(self, states: Tensor, actions: Tensor) -> Tensor | None:
+        """v * D + n * delta of state-actions [B, S] on the current model (the exploration weights
+        whatever the phase; None when both are 0)."""
+        config = self.config
+        if config.variance_weight == 0 and config.novelty_weight == 0:
+            return None
+        weights = RewardWeights(variance=config.variance_weight, novelty=config.novelty_weight, external=0.0)
+        simulator = LearnedModelSimulator(self.model, self.seen, weights, self.spec.feature_low.to(self.device),
+                                          self.spec.feature_high.to(self.device), config.reward_scale)
+        intrinsic = simulator.intrinsic_rewards(states, actions)
+        return planning_reward(weights, intrinsic.variance, intrinsic.novelty, torch.zeros_like(intrinsic.variance))
 
     def act(self, states: Tensor, generator: torch.Generator) -> Tensor:
         self.plan(states, generator)
