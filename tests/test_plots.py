@@ -65,3 +65,29 @@ def test_agents_are_named_as_in_the_paper():
     twins = [AgentSpec("fast"), AgentSpec("slow", replan_on_change=False), AgentSpec("r", kind="random")]
     assert agent_labels(twins) == {"fast": "TEXPLORE-VANIR v=1, n=3 (fast)", "slow": "TEXPLORE-VANIR v=1, n=3 (slow)",
                                    "r": "random"}
+
+
+def test_rooms_image_puts_each_cell_on_its_room_and_row():
+    import numpy as np
+
+    # rooms 7, 5, 5, 7 cells wide, a column apart: room 1 starts at column 8, room 3 at 20; height 8
+    cells = np.array([[0, 0, 2], [1, 3, 0], [3, 5, 6]])
+    image = plots.rooms_image(cells, np.array([0.25, 0.5, 0.75]))
+    assert image.shape == (8, 27)
+    assert image[7, 2] == 0.25 and image[4, 8] == 0.5 and image[2, 26] == 0.75
+    assert np.isnan(image).sum() == image.size - 3
+
+
+def test_cell_maps_are_drawn_for_the_agents_that_have_them(tmp_path):
+    from vanir_torch.experiment import AgentRun, ExperimentReferences
+
+    cells = torch.tensor([[0, 1, 1], [1, 1, 1], [2, 1, 1], [3, 1, 1]])
+    maps = torch.rand(3, 2, 4)  # [E, B, C]
+    vanir = AgentRun("vanir", map_cells=cells, map_steps=[0, 10, 20], curiosity_maps=maps, error_maps=maps)
+    random_agent = AgentRun("random", map_cells=cells, map_steps=[0, 10, 20], error_maps=maps)
+    written = plots.write_plots(tmp_path, [vanir, random_agent], ExperimentReferences(1.0, 1.0, 0.5))
+    assert sorted(path.name for path in written) == ["curiosity.png", "curiosity.svg", "model_error.png",
+                                                     "model_error.svg"]
+    curiosity, error = (tmp_path / "curiosity.svg").read_text(), (tmp_path / "model_error.svg").read_text()
+    assert "mean over 2 trials" in curiosity and "vanir" in curiosity and "random" not in curiosity
+    assert "random" in error and "step 20" in error

@@ -7,15 +7,20 @@
 * `press.png` (Fig. 5): press actions per trial by category over the exploration, one group of
   bars per category, one bar per agent, on one scale.
 * `combined.png` (Fig. 6): cumulative external reward with intrinsic + external rewards.
+* `curiosity.png`, `model_error.png` (not in the paper): the cell maps of `vanir_torch.cell_maps`
+  at up to six exploration steps, one row per agent, the four rooms side by side in each panel.
 """
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import Tensor
 
+from envs.lightworld import NUM_ROOMS, ROOM_HEIGHTS, ROOM_WIDTHS
 from vanir_torch.experiment import PRESS_CATEGORY_NAMES, AgentRun, ExperimentReferences
 from vanir_torch.files import write_atomically
 from vanir_torch.results import interval_half_width
@@ -60,7 +65,8 @@ def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences,
     written = []
 
     def save(figure, name: str) -> None:
-        figure.tight_layout()
+        if figure.get_layout_engine() is None:  # a figure with a colorbar lays itself out (constrained)
+            figure.tight_layout()
         for path, form in ((folder / name, "png"), ((folder / name).with_suffix(".svg"), "svg")):
             with matplotlib.rc_context({"svg.fonttype": "none"}):  # SVG text stays text, editable
                 write_atomically(path, lambda partial, form=form: figure.savefig(partial, dpi=300, format=form))
@@ -124,4 +130,61 @@ def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences,
                        f"bars: mean, whiskers: 95% Student-t interval over {trials} trials", ylabel="presses per trial")
         axis.legend(fontsize=8, framealpha=0.7)
         save(figure, "press.png")
+    for attribute, name, what in (
+        ("curiosity_maps", "curiosity.png", "Curiosity per cell: the best action's intrinsic reward, as a share of "
+                                            "the trial's largest at that step"),
+        ("error_maps", "model_error.png", "Model error per cell: TV distance of the predicted next state"),
+    ):
+        with_maps = [run for run in runs if getattr(run, attribute) is not None]
+        if with_maps:
+            figure = _map_figure(plt, with_maps, attribute, label, what)
+            save(figure, name)
     return written
+
+
+MAP_COLUMNS = 6  # the map steps a figure shows, spread over the run
+
+
+def rooms_image(cells: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """The four rooms side by side, a column apart, as one [max height, widths + 3] image of the
+    cells' values (cells [C, 3] (room, ns, ew), values [C]); NaN where no cell is. Row 0 is north."""
+    height = max(ROOM_HEIGHTS)
+    starts = np.cumsum([0] + [width + 1 for width in ROOM_WIDTHS[:-1]])
+    image = np.full((height, starts[-1] + ROOM_WIDTHS[-1]), np.nan)
+    room, ns, ew = cells.T
+    image[height - 1 - ns, starts[room] + ew] = values
+    return image
+
+
+def _map_figure(plt, runs: list[AgentRun], attribute: str, label, what: str):
+    steps = runs[0].map_steps
+    shown = sorted({round(i * (len(steps) - 1) / (MAP_COLUMNS - 1)) for i in range(MAP_COLUMNS)}) if len(steps) > 1 \
+        else [0]
+    tables = []
+    for run in runs:
+        maps = getattr(run, attribute).double().numpy()  # [E, B, C]
+        if attribute == "curiosity_maps":
+            largest = maps.max(axis=2, keepdims=True)
+            maps = np.divide(maps, largest, out=np.zeros_like(maps), where=largest > 0)
+        tables.append(maps[shown].mean(axis=1))  # [shown, C], mean over trials
+    top = max(float(np.max(table)) for table in tables) or 1.0
+    trials = _trials([getattr(run, attribute)[:, :, 0] for run in runs])  # [E, B] each
+    figure, axes = plt.subplots(len(runs), len(shown), figsize=(2.6 * len(shown), 1.1 + 0.9 * len(runs)),
+                                squeeze=False, layout="constrained")
+    colormap = plt.get_cmap("viridis").with_extremes(bad="#dddddd")
+    for row, (run, table) in enumerate(zip(runs, tables, strict=True)):
+        for column, index in enumerate(shown):
+            axis = axes[row, column]
+            picture = axis.imshow(rooms_image(run.map_cells.numpy(), table[column]), cmap=colormap, vmin=0.0, vmax=top)
+            axis.set_xticks([])
+            axis.set_yticks([])
+            if row == 0:
+                axis.set_title(f"step {steps[index]}", fontsize=9)
+            if column == 0:
+                axis.set_ylabel(textwrap.fill(label(run), 16), fontsize=7)
+    rooms = ", ".join(f"room {room}" for room in range(NUM_ROOMS))
+    figure.suptitle(f"{what}\nmean over {trials} trials; in each panel {rooms} from left to right, north up",
+                    fontsize=10)
+    figure.colorbar(picture, ax=axes, shrink=0.8, label="share of the largest" if attribute == "curiosity_maps"
+                    else "TV distance")
+    return figure
