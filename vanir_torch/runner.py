@@ -66,7 +66,7 @@ def run_unit(unit: Unit, config: ExperimentConfig, threads: int = 1, world=None,
     world = world if world is not None else LightWorld(config.preset, device=config.device)
     probe = probe if probe is not None else AccuracyProbe(world, config.evaluation_samples, seed=config.seed)
     run, agent = run_agent(unit.spec, config, world, probe, show_progress=show_progress, batch=unit.batch)
-    payload = checkpointable_payload(agent.model, getattr(agent, "seen", None))
+    payload = checkpointable_payload(agent.model, agent.seen)
     return AgentRun(**to_cpu(vars(run))), payload
 
 

@@ -15,7 +15,7 @@ from vanir_torch.model.base import TransitionModel
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
 from vanir_torch.model.soft import SoftForest, SoftForestConfig
 from vanir_torch.planner import PlannerConfig
-from vanir_torch.simulator import ExternalReward
+from vanir_torch.simulator import ExternalReward, SeenStateActions
 
 FOREST_TYPES = ("hard", "soft")
 ForestType = Literal["hard", "soft"]
@@ -48,6 +48,8 @@ class Agent(ABC):
 
     model: TransitionModel | None
     """The learned transition model the evaluation measures (None for agents without one)."""
+    seen: SeenStateActions | None = None
+    """The state-actions the novelty reward measures against, saved with the model (None: none)."""
     spec: EnvSpec
     """The environment's features and actions."""
     device: torch.device
