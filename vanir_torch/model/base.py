@@ -36,7 +36,11 @@ def round_to_grid(values: Tensor) -> Tensor:
 
 
 class Forest(ABC):
-    """G independent forests of `num_trees` trees each (G = trials x features)."""
+    """G independent forests of `num_trees` trees each (G = trials x features).
+
+    Groups may share their inputs: with `rows` [G] int64, group g reads inputs[rows[g]] (a trial's
+    F forests read one copy of its experiences and queries). The fit hints `regrow` and `appended`
+    and the prediction `memo` let a forest do less work; a forest may ignore them."""
 
     num_trees: int
 
@@ -49,46 +53,78 @@ class Forest(ABC):
         class_mask: Tensor,
         seeds: Tensor,
         refit: Tensor | None = None,
+        rows: Tensor | None = None,
+        regrow: Tensor | None = None,
+        appended: bool = False,
         input_mask: Tensor | None = None,
     ) -> None:
         """Fit every tree of the selected groups on its own subset of the experiences.
 
-        inputs [G, N, D] float (may be an expanded view), targets [G, N] int64 class ids,
-        tree_mask [G, m, N] bool (experience n is in tree t's sample), class_mask [G, K] bool
-        (classes that exist; targets only use these), seeds [G] int64 (each group's own random
-        stream, so a group's trees do not depend on which other groups are fitted with it),
-        refit [G] bool or None (None: all groups; otherwise the other groups keep their trees),
-        input_mask [G, D] bool or None: the inputs each group's trees may use (None: all); a
-        prediction then ignores the others' values.
+        inputs [G, N, D] float (may be an expanded view), or [R, N, D] with rows [G] (see the
+        class), targets [G, N] int64 class ids, tree_mask [G, m, N] bool (experience n is in tree
+        t's sample), class_mask [G, K] bool (classes that exist; targets only use these), seeds
+        [G] int64 (each group's own random stream, so a group's trees do not depend on which other
+        groups are fitted with it), refit [G] bool or None (None: all groups; otherwise the other
+        groups keep their trees), input_mask [G, D] bool or None: the inputs each group's trees may
+        use (None: all); a prediction then ignores the others' values. regrow [G, m] bool (with
+        refit): only these trees of the refitted groups need regrowing; appended (with refit):
+        since the last fit experiences were only appended.
         """
 
     @abstractmethod
-    def predict(self, inputs: Tensor) -> Tensor:
-        """inputs [G, Q, D] -> class distributions [G, m, Q, K] of every tree (rows sum to 1)."""
+    def predict(self, inputs: Tensor, rows: Tensor | None = None, memo=None) -> Tensor:
+        """inputs [G, Q, D] (or [R, Q, D] with rows) -> class distributions [G, m, Q, K] of every
+        tree (rows sum to 1). memo: a `QueryMemo` for queries that will be asked again."""
+
+    def predict_mean(self, inputs: Tensor, rows: Tensor | None = None, memo=None) -> Tensor:
+        """inputs as `predict` -> each forest's mean distribution [G, Q, K] (a forest may compute it
+        without every tree's distribution)."""
+        return self.predict(inputs, rows=rows, memo=memo).mean(dim=1)
 
     def predict_in_groups(self, inputs: Tensor, groups: Tensor) -> Tensor:
         """Each query asked of one group: inputs [Q, D], groups [Q] int64 -> every tree's class
         distribution [Q, m, K]. By default each group's queries are padded to the most any group
         has and sent to `predict`."""
-        num_groups = self.num_groups
-        per_group = torch.bincount(groups, minlength=num_groups)
-        order = torch.argsort(groups, stable=True)
-        rank = torch.empty_like(order)
-        group_start = torch.cumsum(per_group, 0) - per_group
-        rank[order] = torch.arange(groups.numel(), device=groups.device) - group_start[groups[order]]
-        padded = inputs.new_zeros(num_groups, int(per_group.max()) if groups.numel() else 0, inputs.shape[1])
-        padded[groups, rank] = inputs
+        padded, rank = _padded_by(inputs, groups, self.num_groups)
         return self.predict(padded).permute(0, 2, 1, 3)[groups, rank]
+
+    def predict_pairs_with_keys(self, inputs: Tensor, query_rows: Tensor, rows: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Each query asked of its own row's groups: inputs [Q, D], query_rows [Q] int64, rows [G]
+        int64 (nondecreasing, every row the same number of groups G_r) -> every tree's class
+        distribution [Q, G_r, m, K], and keys [Q, G_r] int64 equal where the distributions are
+        (None: no keys). By default each row's queries are padded to the most any row has."""
+        num_rows = int(rows.max()) + 1 if rows.numel() else 0
+        padded, rank = _padded_by(inputs, query_rows, num_rows)
+        probs = self.predict(padded, rows=rows)  # [G, m, P, K]
+        groups_per_row = rows.numel() // max(num_rows, 1)
+        probs = probs.view(num_rows, groups_per_row, *probs.shape[1:]).permute(0, 3, 1, 2, 4)  # [R, P, G_r, m, K]
+        return probs[query_rows, rank], None
 
     @property
     @abstractmethod
     def num_groups(self) -> int:
         """G, the number of forests fitted (0 before the first fit)."""
 
-    def predict_mean(self, inputs: Tensor) -> Tensor:
-        """inputs [G, Q, D] -> each forest's mean distribution [G, Q, K] (a forest may compute it
-        without every tree's distribution)."""
-        return self.predict(inputs).mean(dim=1)
+    @abstractmethod
+    def state_dict(self) -> dict[str, Tensor]:
+        """The fitted trees as plain tensors (empty before the first fit)."""
+
+    @abstractmethod
+    def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        """Restore trees saved by `state_dict` (into a forest built with the same config)."""
+
+
+def _padded_by(inputs: Tensor, owners: Tensor, num_owners: int) -> tuple[Tensor, Tensor]:
+    """Queries inputs [Q, D] of owners [Q] as one padded [num_owners, most per owner, D] batch, and
+    each query's rank [Q] among its owner's (its place in the padded batch)."""
+    per_owner = torch.bincount(owners, minlength=num_owners)
+    order = torch.argsort(owners, stable=True)
+    rank = torch.empty_like(order)
+    start = torch.cumsum(per_owner, 0) - per_owner
+    rank[order] = torch.arange(owners.numel(), device=owners.device) - start[owners[order]]
+    padded = inputs.new_zeros(num_owners, int(per_owner.max()) if owners.numel() else 0, inputs.shape[1])
+    padded[owners, rank] = inputs
+    return padded, rank
 
 
 @dataclass

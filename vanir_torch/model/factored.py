@@ -340,24 +340,21 @@ class FactoredForestModel(TransitionModel):
             self.forest_seeds,
         )
         refit = stale_forests.reshape(-1) if self._fitted else None
-        if isinstance(self.forest, HardForest):  # one copy of a trial's inputs serves its F forests
-            # An empty tree predicts its forest's class distribution, which every new experience
-            # changes: regrow it with its forest.
-            regrow = None
-            if refit is not None:
-                regrow = self._stale.reshape(groups, -1)
-                if self._some_tree_empty:
-                    empty = ~problem[1].any(dim=2)
-                    self._some_tree_empty = bool(empty.any())
-                    regrow = regrow | empty
-            # Experiences are only ever appended, so a regrown tree reuses its unchanged subtrees.
-            self.forest.fit(
-                self.inputs(), *problem, refit=refit, rows=self._group_trial, regrow=regrow, appended=refit is not None,
-                input_mask=self._input_mask,
-            )
-        else:  # the forest's refit unit is the forest: all m trees of a stale forest are retrained
-            inputs = self.inputs().unsqueeze(1).expand(-1, self.num_features, -1, -1).reshape(groups, count, -1)
-            self.forest.fit(inputs, *problem, refit=refit, input_mask=self._input_mask)
+        # An empty tree predicts its forest's class distribution, which every new experience
+        # changes: regrow it with its forest.
+        regrow = None
+        if refit is not None:
+            regrow = self._stale.reshape(groups, -1)
+            if self._some_tree_empty:
+                empty = ~problem[1].any(dim=2)
+                self._some_tree_empty = bool(empty.any())
+                regrow = regrow | empty
+        # One copy of a trial's inputs serves its F forests; experiences are only ever appended,
+        # so a forest that regrows by node may reuse a regrown tree's unchanged subtrees.
+        self.forest.fit(
+            self.inputs(), *problem, refit=refit, rows=self._group_trial, regrow=regrow, appended=refit is not None,
+            input_mask=self._input_mask,
+        )
         self._fitted = True
         self._stale.zero_()
         return changed
@@ -434,15 +431,9 @@ class FactoredForestModel(TransitionModel):
         row_keys = None
         if not self._fitted:
             tree_probs = torch.ones(trials.numel(), self.num_features, self.config.num_trees, 1, device=self.device)
-        elif isinstance(self.forest, HardForest):
+        else:
             # [Q, F, m, K_fit], and keys [Q, F] of the (feature, leaves) combinations for the variance reward
             tree_probs, row_keys = self.forest.predict_pairs_with_keys(inputs, trials, self._group_trial)
-        else:  # forests without a ragged predict: pad each trial's queries to the most any trial has
-            per_trial = torch.bincount(trials, minlength=self.num_trials)
-            rank = torch.arange(trials.numel(), device=self.device) - (torch.cumsum(per_trial, 0) - per_trial)[trials]
-            padded = inputs.new_zeros(self.num_trials, int(per_trial.max()) if trials.numel() else 0, inputs.shape[1])
-            padded[trials, rank] = inputs
-            tree_probs = self._forest_predict(padded)[trials, rank]  # [Q, F, m, K_fit]
         tree_probs = self._padded(tree_probs)
         return FactoredPrediction(
             tree_probs[:, None], self.vocabulary.change_values()[trials], self.vocabulary.class_mask()[trials],
@@ -488,13 +479,8 @@ class FactoredForestModel(TransitionModel):
         if not self._fitted:
             return torch.ones(batch, queries, self.num_features, *trees, 1, device=self.device)
         forest_predict = self.forest.predict_mean if mean_only else self.forest.predict
-        if isinstance(self.forest, HardForest):  # the F forests of a trial read one copy of its queries
-            probs = forest_predict(inputs, rows=self._group_trial, memo=memo)  # [G, (m,) S, K_fit]
-        else:
-            grouped = inputs.unsqueeze(1).expand(-1, self.num_features, -1, -1).reshape(
-                batch * self.num_features, queries, -1
-            )
-            probs = forest_predict(grouped)
+        # [G, (m,) S, K_fit]; a trial's F forests read one copy of its queries
+        probs = forest_predict(inputs, rows=self._group_trial, memo=memo)
         probs = probs.reshape(batch, self.num_features, *trees, queries, -1)
         return probs.permute(0, 2, 1, 3) if mean_only else probs.permute(0, 3, 1, 2, 4)
 
@@ -512,7 +498,7 @@ class FactoredForestModel(TransitionModel):
             "fitted": torch.tensor(self._fitted),
             **self.vocabulary.state_dict(),
         }
-        if self._fitted and hasattr(self.forest, "state_dict"):
+        if self._fitted:
             state.update({f"forest.{name}": tensor for name, tensor in self.forest.state_dict().items()})
         return state
 

@@ -160,16 +160,23 @@ class SoftForest(Forest):
         class_mask: Tensor,
         seeds: Tensor,
         refit: Tensor | None = None,
+        rows: Tensor | None = None,
+        regrow: Tensor | None = None,
+        appended: bool = False,
         input_mask: Tensor | None = None,
     ) -> None:
         """Train every tree of the selected groups on its own bag; see `Forest.fit` for shapes.
         An input a group may not use (input_mask) reads as 0, in training and in prediction.
+        The refit unit is the forest: all m trees of a refitted group are trained (regrow and
+        appended are not used).
 
         A group that is refitted after an earlier fit starts, with `warm_start`, from its old
         splits (thresholds carried over to the new input range) with fresh leaves, and runs the
         short `warm_start_steps` anneal; otherwise it is initialised from its seed and runs the
         full `steps` anneal. Groups outside `refit` keep their parameters bit for bit.
         """
+        if rows is not None:
+            inputs = inputs.index_select(0, rows.to(inputs.device))
         inputs, targets, tree_mask, class_mask, seeds, refit = self._checked_fit_arguments(
             inputs, targets, tree_mask, class_mask, seeds, refit
         )
@@ -371,13 +378,16 @@ class SoftForest(Forest):
 
     # ------------------------------------------------------------------ prediction
 
-    def predict(self, inputs: Tensor, temperature: float | None = None, hard: bool = False) -> Tensor:
-        """inputs [G, Q, D] -> every tree's class distribution [G, m, Q, K].
+    def predict(self, inputs: Tensor, rows: Tensor | None = None, memo=None, temperature: float | None = None,
+                hard: bool = False) -> Tensor:
+        """inputs [G, Q, D] (or [R, Q, D] with rows [G]) -> every tree's class distribution [G, m, Q, K].
 
         temperature: routing temperature (default `temperature_end`, the one training ended at);
         hard: route every sample down its argmax path (the T -> 0 limit). Rows sum to 1 and are
-        0 on classes outside the group's class_mask.
+        0 on classes outside the group's class_mask. memo is not used (every call routes anew).
         """
+        if rows is not None:
+            inputs = inputs.index_select(0, rows.to(inputs.device))
         routing = self.leaf_probabilities(inputs, temperature=temperature, hard=hard)
         assert self._trees is not None
         leaf_distributions = _masked_softmax(self._trees.leaf_logits, self._trees.class_mask)
