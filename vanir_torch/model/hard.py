@@ -64,10 +64,8 @@ _SLOT_BLOCK = 65536
 # `predict` walks this many (tree, query) walkers at a time (their int32 arrays: 4 MB each).
 _WALKERS_PER_BLOCK = 2**20
 # From this many queries per row, `predict` routes the queries as bit sets (`routing`) instead of
-# walking them. At B = 30 (Light World, 1000 experiences) the routing overtakes the walk at ~64
-# queries (4.8 against 6.0 ms) once planned, and is over twice as fast at 256 (9 against 22 ms);
-# the plan (26 ms, built again after a refit) is shared by the calls until the next refit, and
-# at 512 queries routing wins even with a plan per call (9 + 26 against 38 ms).
+# walking them: from here routing wins even when its plan is rebuilt after every refit
+# (docs/model.md, "Speed").
 _MIN_ROUTED_QUERIES = 256
 # `predict_mean` sums about this many floats (bags x classes) per `embedding_bag` call: 1 MB,
 # which stays in cache until divided into the output (18 groups of 2048 queries at K = 7).
@@ -1170,11 +1168,8 @@ class HardForest(Forest):
         distribution = flat.distribution
         mean = torch.empty(groups, inputs.shape[1], distribution.shape[1], dtype=distribution.dtype, device=self.device)
         start = 0
-        # Each block of leaves is averaged as soon as it is found, while it is in cache (B = 30,
-        # Q = 5000: 0.175 against 0.186 s for all blocks' leaves first, in alternating runs),
-        # a few groups at a time, so that their sums stay in cache until divided into `mean`
-        # (0.067 against 0.094 s for whole blocks, leaves given, with glibc's default; no gain
-        # once freed memory is kept, `vanir_torch.allocator`).
+        # Each block of leaves is averaged as soon as it is found, while it is in cache, a few
+        # groups at a time, so that their sums stay in cache until divided into `mean`.
         for leaf in blocks:
             queries = leaf.shape[1]
             bags = leaf.view(groups, trees_per_group, queries).transpose(1, 2)  # [G, q, m]

@@ -39,9 +39,8 @@ from vanir_torch.model.indices import flatnonzero
 
 # The transpose in `codes_of_planes` reads memory byte j of an int64 as its bits 8j .. 8j + 7.
 LITTLE_ENDIAN = sys.byteorder == "little"
-# Queries are routed 64 * WORDS_PER_BLOCK at a time, so that a block's working rows (18 MB at
-# B = 30) stay in the last-level cache; 32 measured fastest with freed memory kept
-# (`vanir_torch.allocator`; docs/model.md, "Speed").
+# Queries are routed 64 * WORDS_PER_BLOCK at a time, so that a block's working rows stay in the
+# last-level cache (docs/model.md, "Speed", has the sizes that were measured).
 WORDS_PER_BLOCK = 32
 # Code indices p * 2**bits + code are int32 below this, int64 from it.
 _INT32_LIMIT = 2**31
