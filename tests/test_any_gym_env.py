@@ -151,3 +151,26 @@ def test_stepping_on_from_an_ended_episode_without_continue_from_is_refused():
         env.step(states, torch.tensor([0]))
     assert env.continue_from(states).tolist() == [[0.0]]
     assert env.step(torch.tensor([[0.0]]), torch.tensor([1]))[0].tolist() == [[1.0]]
+
+
+def test_envs_can_be_given_as_an_id_a_factory_or_instances_wrapped_or_not():
+    from gymnasium.wrappers import TimeLimit
+
+    by_id = GymBatchEnv("test/Corridor-v0", num_trials=2, seed=0)
+    by_factory = GymBatchEnv(lambda: TimeLimit(Corridor(), max_episode_steps=50), num_trials=2, seed=0)
+    by_instances = GymBatchEnv([Corridor(), TimeLimit(Corridor(), max_episode_steps=50)], num_trials=2, seed=0)
+    one = GymBatchEnv(Corridor(), num_trials=1, seed=0)
+    for env in (by_id, by_factory, by_instances):
+        states = env.initial_states(2)
+        next_states, _ = env.step(states, torch.tensor([1, 1]))
+        assert next_states.tolist() == [[1.0, 0.0], [1.0, 0.0]]
+    assert one.initial_states(1).tolist() == [[0.0, 0.0]]
+    shared = Corridor()
+    with pytest.raises(ValueError, match="its own env instance"):
+        GymBatchEnv([shared, shared], num_trials=2, seed=0)
+    with pytest.raises(ValueError, match="give 2 gymnasium.Env instances"):
+        GymBatchEnv(Corridor(), num_trials=2, seed=0)
+    with pytest.raises(ValueError, match="apply only to an env id"):
+        GymBatchEnv(Corridor, num_trials=2, seed=0, max_episode_steps=5)
+    with pytest.raises(ValueError, match="env must be a gymnasium id"):
+        GymBatchEnv(3, num_trials=2, seed=0)

@@ -72,8 +72,11 @@ class GymBatchEnv:
     `continue_from` resets the envs whose episode ended.
     """
 
-    def __init__(self, env_id: str, num_trials: int, seed: int, device: torch.device | str = "cpu", **make_kwargs):
-        self.envs = [gymnasium.make(env_id, **make_kwargs) for _ in range(num_trials)]
+    def __init__(self, env, num_trials: int, seed: int, device: torch.device | str = "cpu", **make_kwargs):
+        """env: a registered id (made num_trials times with make_kwargs), a callable that makes one
+        env (called num_trials times), or the num_trials env instances themselves (wrapped or not;
+        one instance where num_trials is 1)."""
+        self.envs = _make_envs(env, num_trials, make_kwargs)
         spec = EnvSpec.from_spaces(self.envs[0].observation_space, self.envs[0].action_space)
         self.num_features, self.num_actions = spec.num_features, spec.num_actions
         self.feature_low, self.feature_high = spec.feature_low.to(device), spec.feature_high.to(device)
@@ -123,3 +126,25 @@ class GymBatchEnv:
             self._current = self._to_tensor(observations)
             self._ended = torch.zeros_like(self._ended)
         return self._current
+
+
+def _make_envs(env, num_trials: int, make_kwargs: dict) -> list[gymnasium.Env]:
+    if isinstance(env, (str, gymnasium.envs.registration.EnvSpec)):
+        return [gymnasium.make(env, **make_kwargs) for _ in range(num_trials)]
+    if make_kwargs:
+        raise ValueError(f"make_kwargs {sorted(make_kwargs)} apply only to an env id, not to {type(env).__name__}")
+    if isinstance(env, gymnasium.Env):
+        env = [env]
+    if isinstance(env, (list, tuple)):
+        if len(env) != num_trials or not all(isinstance(one, gymnasium.Env) for one in env):
+            raise ValueError(f"give {num_trials} gymnasium.Env instances, one per trial, got "
+                             f"{[type(one).__name__ for one in env]}")
+        if len({id(one) for one in env}) != len(env):
+            raise ValueError("each trial needs its own env instance; the same one appears twice")
+        return list(env)
+    if callable(env):
+        envs = [env() for _ in range(num_trials)]
+        if not all(isinstance(one, gymnasium.Env) for one in envs):
+            raise ValueError(f"the env factory must return gymnasium.Env instances, got {type(envs[0]).__name__}")
+        return envs
+    raise ValueError(f"env must be a gymnasium id, an env factory or gymnasium.Env instances, got {type(env).__name__}")
