@@ -13,7 +13,7 @@ timings.json                 seconds per agent and phase, summed over its trial 
 <agent>/model.pt             the learned model and seen set (`vanir_torch.checkpoint`; not for IAC);
                              with trial_batches > 1, one per batch: model-batch0.pt, model-batch1.pt, ...
 <agent>/checksums.json       the SHA-256 of each file of the agent folder, checked when run.pt or a model is read
-plots/*.png, *.svg           the paper's figures for this run (with matplotlib installed)
+plots/*.png, *.svg           the paper's figures for this run, and the cell maps (with matplotlib installed)
 recording.rrd                the rerun recording
 ```
 Each agent folder is written to a temporary name and renamed when complete, and every other file
