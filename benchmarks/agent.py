@@ -4,13 +4,15 @@
     python benchmarks/agent.py --trials 30 --steps 200 --budgets 32x20 8x8
     python benchmarks/agent.py --trials 30 --processes 1 2    # also the 30 trials as 2 batches of 15 at once
     python benchmarks/agent.py --trials 30 --steps 150 --models independent dependent
+    python benchmarks/agent.py --trials 30 --steps 100 --forests hard soft     # the soft forest beside the hard
 
 Each (budget, batch size) runs in its own process (so peak memory is its own). With P processes, the
 B trials run as P batches in P processes at the same time (`--set trial_batches=P` with
 `--processes P` in `vanir_torch.train`): the wall time is the slowest batch's, the memory the sum of
 their peaks, the other columns a batch's mean. Printed per run: the planning budget (rollouts x
 depth per step), total wall time, seconds in planning (UCT + model queries), in the intrinsic
-rewards (part of planning), in the model refit, peak resident memory, and the mean step time in
+rewards (part of planning), in the model refit, simulated model steps per second of planning (all
+trials together: B x steps x rollouts x depth / planning seconds), peak resident memory, and the mean step time in
 three windows of the run (how a step's cost grows with the number of experiences), and a hash
 of the actions taken (equal hashes: the same run, so a pure speed-up keeps it). For
 comparison: the authors' C++ needs about 100 s and 10-17 GB for ONE 1000-step trial at its default
@@ -28,7 +30,8 @@ import sys
 import time
 
 
-def measure(trials: int, steps: int, simulations: int, depth: int, seed: int, dependent: bool = False) -> dict:
+def measure(trials: int, steps: int, simulations: int, depth: int, seed: int, dependent: bool = False,
+            forest: str = "hard") -> dict:
     import torch
 
     from vanir_torch.allocator import keep_freed_memory
@@ -44,7 +47,7 @@ def measure(trials: int, steps: int, simulations: int, depth: int, seed: int, de
     with torch.inference_mode():  # as `experiment.run_agent` runs
         world = LightWorld("paper")
         planner = PlannerConfig(num_simulations=simulations, parallel_rollouts=simulations, max_depth=depth)
-        config = TexploreVanirConfig(planner=planner, model=FactoredModelConfig(dependent=dependent))
+        config = TexploreVanirConfig(planner=planner, model=FactoredModelConfig(dependent=dependent), forest=forest)
         agent = TexploreVanirAgent(config, EnvSpec.of(world), trials, seed)
         seconds = {"rewards": 0.0}
 
@@ -84,6 +87,7 @@ def measure(trials: int, steps: int, simulations: int, depth: int, seed: int, de
             "steps": steps,
             "budget": f"{simulations}x{depth}",
             "model": "dependent" if dependent else "independent",
+            "forest": forest,
             "wall_s": total,
             "planning_s": plan_time,
             "rewards_s": seconds["rewards"],
@@ -94,13 +98,15 @@ def measure(trials: int, steps: int, simulations: int, depth: int, seed: int, de
         }
 
 
-def run_batches(trials: int, processes: int, steps: int, budget: str, seed: int, model: str = "independent") -> dict:
+def run_batches(trials: int, processes: int, steps: int, budget: str, seed: int, model: str = "independent",
+                forest: str = "hard") -> dict:
     """The B trials as P near-equal batches, all P child processes at once; batch k's seed is
     seed + k * 2**32, as in `vanir_torch.experiment`, so no two batches share a trial's seed."""
     sizes = [trials // processes + (batch < trials % processes) for batch in range(processes)]
     children = [
         subprocess.Popen([sys.executable, __file__, "--child", "--trials", str(size), "--steps", str(steps),
-                          "--budgets", budget, "--seed", str(seed + batch * 2**32), "--models", model],
+                          "--budgets", budget, "--seed", str(seed + batch * 2**32), "--models", model,
+                          "--forests", forest],
                          stdout=subprocess.PIPE, text=True)
         for batch, size in enumerate(sizes)
     ]
@@ -114,7 +120,7 @@ def run_batches(trials: int, processes: int, steps: int, budget: str, seed: int,
         results.append(json.loads(output.strip().splitlines()[-1]))
     mean = lambda key: sum(result[key] for result in results) / processes  # noqa: E731
     return {
-        "trials": trials, "processes": processes, "steps": steps, "budget": budget, "model": model,
+        "trials": trials, "processes": processes, "steps": steps, "budget": budget, "model": model, "forest": forest,
         "wall_s": max(result["wall_s"] for result in results),
         "planning_s": mean("planning_s"), "rewards_s": mean("rewards_s"), "refit_s": mean("refit_s"),
         "peak_mb": sum(result["peak_mb"] for result in results),
@@ -134,6 +140,8 @@ def main() -> None:
                         help="run the B trials as P batches in P processes at once (one row per P)")
     parser.add_argument("--models", nargs="+", default=["independent"], choices=["independent", "dependent"],
                         help="the forest model's features: independent (paper) or dependent (chained)")
+    parser.add_argument("--forests", nargs="+", default=["hard"], choices=["hard", "soft"],
+                        help="the trees: hard (C4.5-style, the default) or soft (differentiable)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -145,26 +153,31 @@ def main() -> None:
             parser.error(f"a budget is ROLLOUTSxDEPTH, e.g. 32x20; got {budget!r}")
         budgets.append((simulations, depth))
     if args.child:
-        print(json.dumps(measure(args.trials[0], args.steps, *budgets[0], args.seed, args.models[0] == "dependent")))
+        print(json.dumps(measure(args.trials[0], args.steps, *budgets[0], args.seed, args.models[0] == "dependent",
+                                 args.forests[0])))
         return
     for trials in args.trials:
         for processes in args.processes:
             if not 1 <= processes <= trials:
                 parser.error(f"--processes must be in [1, B={trials}], got {processes}")
     rows = [
-        run_batches(trials, processes, args.steps, budget, args.seed, model)
-        for model in args.models for budget in args.budgets for trials in args.trials for processes in args.processes
+        run_batches(trials, processes, args.steps, budget, args.seed, model, forest)
+        for forest in args.forests for model in args.models for budget in args.budgets for trials in args.trials
+        for processes in args.processes
     ]
-    print("TEXPLORE-VANIR v=1 n=3, hard forests, Light World (paper), 1 thread per process; "
-          "budget: rollouts x depth per step")
-    header = (f"{'model':>11} {'budget':>7} {'B':>3} {'procs':>5} {'steps':>6} {'wall s':>8} {'plan s':>8} "
-              f"{'rewards s':>10} {'refit s':>8} {'peak MB':>8}  {'actions':>12}  step ms (1st/2nd/3rd third)")
+    print("TEXPLORE-VANIR v=1 n=3, Light World (paper), 1 thread per process; budget: rollouts x depth per step; "
+          "sim k/s: simulated model steps per second of planning, all trials together")
+    header = (f"{'forest':>6} {'model':>11} {'budget':>7} {'B':>3} {'procs':>5} {'steps':>6} {'wall s':>8} "
+              f"{'plan s':>8} {'rewards s':>10} {'refit s':>8} {'sim k/s':>8} {'peak MB':>8}  {'actions':>12}  "
+              "step ms (1st/2nd/3rd third)")
     print(header)
     for row in rows:
         thirds = " / ".join(f"{value:.0f}" for value in row["step_ms_by_third"])
-        print(f"{row['model']:>11} {row['budget']:>7} {row['trials']:>3} {row['processes']:>5} {row['steps']:>6} "
-              f"{row['wall_s']:>8.1f} {row['planning_s']:>8.1f} {row['rewards_s']:>10.1f} {row['refit_s']:>8.1f} "
-              f"{row['peak_mb']:>8.0f}  {row['actions']:>12}  {thirds}")
+        simulations, depth = (int(part) for part in row["budget"].split("x"))
+        simulated = row["trials"] * row["steps"] * simulations * depth / max(row["planning_s"], 1e-9) / 1000
+        print(f"{row['forest']:>6} {row['model']:>11} {row['budget']:>7} {row['trials']:>3} {row['processes']:>5} "
+              f"{row['steps']:>6} {row['wall_s']:>8.1f} {row['planning_s']:>8.1f} {row['rewards_s']:>10.1f} "
+              f"{row['refit_s']:>8.1f} {simulated:>8.0f} {row['peak_mb']:>8.0f}  {row['actions']:>12}  {thirds}")
     print("authors' C++ (paper setting): ~100 s and 10-17 GB for one 1000-step trial")
 
 
