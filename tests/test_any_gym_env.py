@@ -56,7 +56,7 @@ def test_the_agent_explores_a_custom_env_and_learns_its_dynamics():
         next_states, rewards = env.step(states, actions, generator)
         agent.observe(states, actions, next_states, rewards)
         toggled_by = torch.where((toggled_by < 0) & (next_states[:, 1] == 1), step + 1, toggled_by)
-        states = next_states
+        states = env.continue_from(next_states)  # where an episode ended, its reset (Corridor's never end)
     # The novelty reward draws both trials down the whole corridor to the switch within 30 steps
     # (measured: 26 and 15 here; at most 28 over seeds 0-7, median 15). Uniform random actions do
     # it in both trials with probability 0.075 (200 seeds).
@@ -174,3 +174,7 @@ def test_envs_can_be_given_as_an_id_a_factory_or_instances_wrapped_or_not():
         GymBatchEnv(Corridor, num_trials=2, seed=0, max_episode_steps=5)
     with pytest.raises(ValueError, match="env must be a gymnasium id"):
         GymBatchEnv(3, num_trials=2, seed=0)
+    with pytest.raises(ValueError, match="returned the same instance twice"):
+        GymBatchEnv(lambda: shared, num_trials=2, seed=0)
+    with pytest.raises(ValueError, match="same observation and action spaces"):
+        GymBatchEnv([Corridor(), Walk()], num_trials=2, seed=0)

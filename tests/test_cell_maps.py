@@ -13,6 +13,7 @@ from vanir_torch.cell_maps import CellMaps
 from vanir_torch.environment import EnvSpec
 from vanir_torch.evaluation import AccuracyProbe, ExactMarginalModel
 from vanir_torch.experiment import AgentSpec, ExperimentConfig, run_agent
+from vanir_torch.model.factored import FactoredModelConfig
 from vanir_torch.planner import PlannerConfig
 
 
@@ -90,14 +91,16 @@ def test_a_fresh_vanir_agent_is_equally_curious_everywhere_and_a_random_one_has_
     assert error.shape == (2, maps.num_cells) and torch.all((error >= 0) & (error <= 1))
 
 
-def test_maps_follow_the_run_and_change_nothing_it_does(world):
+@pytest.mark.parametrize("model", [FactoredModelConfig(), FactoredModelConfig(dependent=True, tree_chains=True)],
+                         ids=["independent", "dependent"])
+def test_maps_follow_the_run_and_change_nothing_it_does(world, model):
     probe = AccuracyProbe(world, 200, seed=0)
     runs = []
     for interval in (0, 10):
         config = ExperimentConfig(
             agents=(AgentSpec("vanir_v1_n3", variance_weight=1.0, novelty_weight=3.0),), num_trials=2,
             exploration_steps=30, task_steps=0, combined_steps=0, evaluation_samples=200, cell_map_interval=interval,
-            planner=PlannerConfig(num_simulations=4, parallel_rollouts=4, max_depth=5),
+            planner=PlannerConfig(num_simulations=4, parallel_rollouts=4, max_depth=5), model=model,
         )
         runs.append(run_agent(config.agents[0], config, world, probe, show_progress=False)[0])
     without, with_maps = runs

@@ -82,7 +82,7 @@ def test_cell_maps_are_drawn_for_the_agents_that_have_them(tmp_path):
     from vanir_torch.experiment import AgentRun, ExperimentReferences
 
     cells = torch.tensor([[0, 1, 1], [1, 1, 1], [2, 1, 1], [3, 1, 1]])
-    maps = torch.rand(3, 2, 4)  # [E, B, C]
+    maps = torch.rand(3, 2, 4, generator=torch.Generator().manual_seed(0))  # [E, B, C]
     vanir = AgentRun("vanir", map_cells=cells, map_steps=[0, 10, 20], curiosity_maps=maps, error_maps=maps)
     random_agent = AgentRun("random", map_cells=cells, map_steps=[0, 10, 20], error_maps=maps)
     written = plots.write_plots(tmp_path, [vanir, random_agent], ExperimentReferences(1.0, 1.0, 0.5))

@@ -68,6 +68,8 @@ def test_merging_joins_every_table_along_the_trial_axis():
             states=values.view(1, -1, 1).expand(5, trials, 2).clone(), actions=table.long(),
             press_category=table.long(),
             variance_reward=table, novelty_reward=table, task_rewards=table, combined_rewards=None,
+            map_cells=torch.zeros(3, 3, dtype=torch.long), map_steps=[0, 4],
+            curiosity_maps=values.view(1, -1, 1).expand(2, trials, 3).clone(), error_maps=None,
             seconds={"exploration": 1.5, "task": 0.25},
         )
 
@@ -77,7 +79,9 @@ def test_merging_joins_every_table_along_the_trial_axis():
     assert torch.equal(merged.states[:, :, 0], torch.arange(3.0).expand(5, 3))
     for name in ("actions", "press_category", "variance_reward", "novelty_reward", "task_rewards"):
         assert torch.equal(getattr(merged, name)[3].double(), torch.arange(3.0, dtype=torch.float64)), name
-    assert merged.combined_rewards is None
+    assert merged.combined_rewards is None and merged.error_maps is None
+    assert merged.map_steps == [0, 4] and merged.map_cells.shape == (3, 3)
+    assert torch.equal(merged.curiosity_maps[1, :, 0], torch.arange(3.0))
     assert merged.seconds == {"exploration": 3.0, "task": 0.5}
 
 
@@ -167,6 +171,8 @@ def test_merging_refuses_batches_of_different_runs():
         merge_runs([AgentRun("a"), AgentRun("b")])
     with pytest.raises(ValueError, match=r"accuracy steps \[0, 5\]"):
         merge_runs([AgentRun("a", accuracy_steps=[0, 10]), AgentRun("a", accuracy_steps=[0, 5])])
+    with pytest.raises(ValueError, match=r"map steps \[\]"):  # e.g. a batch saved before the maps existed
+        merge_runs([AgentRun("a", map_steps=[0, 100]), AgentRun("a")])
 
 
 def test_an_interrupted_run_keeps_its_finished_batches(tmp_path, monkeypatch):

@@ -8,7 +8,8 @@ At a step of the exploration, for every cell the agent can stand on (room, ns, e
   (`AccuracyProbe`'s joint error), averaged over those states and the six actions.
 
 Each cell is represented by up to `states_per_cell` of its reachable states, spread evenly over
-them in `reachable_states` order (Light World: 92 cells, 593 states, 3,558 state-actions). A map
+them in `reachable_states` order (Light World: 92 cells, 609 of the 1,807 reachable states,
+3,654 state-actions). A map
 costs about as much as planning a few steps; `ExperimentConfig.cell_map_interval` sets how often
 the exploration draws one.
 """
@@ -28,7 +29,8 @@ NS, EW, ROOM_ID = (FEATURE_NAMES.index(name) for name in ("ns", "ew", "room_id")
 class CellMaps:
     """The cells of a Light World and the state-actions that stand on each (see the module)."""
 
-    def __init__(self, world, states_per_cell: int = 8, chunk_size: int = 2000) -> None:
+    def __init__(self, world, states_per_cell: int = 8, chunk_size: int = 12000) -> None:
+        """chunk_size: the state-actions asked of a model at a time."""
         if states_per_cell < 1:
             raise ValueError(f"states_per_cell must be >= 1, got {states_per_cell}")
         reachable = world.reachable_states()  # [R, F]
@@ -40,10 +42,9 @@ class CellMaps:
         count = torch.bincount(cell_of, minlength=len(self.cells))
         first = torch.cumsum(count, 0) - count
         rank = torch.empty_like(cell_of)
-        rank[order] = torch.arange(len(cell_of)) - first[cell_of[order]]
+        rank[order] = torch.arange(len(cell_of), device=cell_of.device) - first[cell_of[order]]
         n = count[cell_of]
-        kept = (rank * states_per_cell // n) != ((rank - 1) * states_per_cell // n)
-        kept |= rank == 0
+        kept = (rank * states_per_cell // n) != ((rank - 1) * states_per_cell // n)  # rank 0 always
         states, self.cell_of_state = reachable[kept], cell_of[kept]  # [M, F], [M]
         num_states, num_actions = states.shape[0], world.num_actions
         self.num_actions = num_actions
@@ -70,9 +71,10 @@ class CellMaps:
         agent without intrinsic rewards)."""
         num_states, num_actions = self.states.shape[0], self.num_actions
         pairs = self.probe.states, self.probe.actions
+        step = max(self.chunk_size // num_actions, 1) * num_actions  # whole states per chunk
         best = []
-        for start in range(0, num_states * num_actions, self.chunk_size * num_actions):
-            stop = min(start + self.chunk_size * num_actions, num_states * num_actions)
+        for start in range(0, num_states * num_actions, step):
+            stop = min(start + step, num_states * num_actions)
             states = pairs[0][start:stop].expand(num_trials, -1, -1)
             reward = agent.intrinsic_reward(states, pairs[1][start:stop].expand(num_trials, -1))
             if reward is None:

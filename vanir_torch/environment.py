@@ -77,7 +77,11 @@ class GymBatchEnv:
         env (called num_trials times), or the num_trials env instances themselves (wrapped or not;
         one instance where num_trials is 1)."""
         self.envs = _make_envs(env, num_trials, make_kwargs)
-        spec = EnvSpec.from_spaces(self.envs[0].observation_space, self.envs[0].action_space)
+        first = self.envs[0]
+        if any((one.observation_space, one.action_space) != (first.observation_space, first.action_space)
+               for one in self.envs):
+            raise ValueError("the envs of the trials must have the same observation and action spaces")
+        spec = EnvSpec.from_spaces(first.observation_space, first.action_space)
         self.num_features, self.num_actions = spec.num_features, spec.num_actions
         self.feature_low, self.feature_high = spec.feature_low.to(device), spec.feature_high.to(device)
         self.seed = seed
@@ -146,5 +150,7 @@ def _make_envs(env, num_trials: int, make_kwargs: dict) -> list[gymnasium.Env]:
         envs = [env() for _ in range(num_trials)]
         if not all(isinstance(one, gymnasium.Env) for one in envs):
             raise ValueError(f"the env factory must return gymnasium.Env instances, got {type(envs[0]).__name__}")
+        if len({id(one) for one in envs}) != len(envs):
+            raise ValueError("the env factory returned the same instance twice; each trial needs its own env")
         return envs
     raise ValueError(f"env must be a gymnasium id, an env factory or gymnasium.Env instances, got {type(env).__name__}")

@@ -406,10 +406,10 @@ def merge_runs(runs: list[AgentRun]) -> AgentRun:
         raise ValueError("merge_runs needs at least one run")
     first = runs[0]
     for run in runs[1:]:
-        if run.name != first.name or run.accuracy_steps != first.accuracy_steps:
+        if (run.name, run.accuracy_steps, run.map_steps) != (first.name, first.accuracy_steps, first.map_steps):
             raise ValueError(
-                f"cannot merge the batches of different runs: {run.name!r} (accuracy steps {run.accuracy_steps}) "
-                f"and {first.name!r} ({first.accuracy_steps})"
+                f"cannot merge the batches of different runs: {run.name!r} (accuracy steps {run.accuracy_steps}, "
+                f"map steps {run.map_steps}) and {first.name!r} ({first.accuracy_steps}, {first.map_steps})"
             )
     if len(runs) == 1:
         return first
@@ -447,11 +447,12 @@ def _explore(agent, trials, label, config, world, probe, generator, run, show_pr
     curiosity_maps, error_maps = [], []
 
     def draw_maps(step: int) -> None:
-        curiosity, error = cell_maps.curiosity(agent, trials), cell_maps.model_error(agent)
+        error = cell_maps.model_error(agent)
         if error is None:  # an agent without a model has nothing to draw
             return
         run.map_steps.append(step)
         error_maps.append(error)
+        curiosity = cell_maps.curiosity(agent, trials)
         if curiosity is not None:
             curiosity_maps.append(curiosity)
 

@@ -167,7 +167,7 @@ def _map_figure(plt, runs: list[AgentRun], attribute: str, label, what: str):
             largest = maps.max(axis=2, keepdims=True)
             maps = np.divide(maps, largest, out=np.zeros_like(maps), where=largest > 0)
         tables.append(maps[shown].mean(axis=1))  # [shown, C], mean over trials
-    top = max(float(np.max(table)) for table in tables) or 1.0
+    top = 1.0  # curiosity as a share of the largest, the error as a TV distance: both in [0, 1]
     trials = _trials([getattr(run, attribute)[:, :, 0] for run in runs])  # [E, B] each
     figure, axes = plt.subplots(len(runs), len(shown), figsize=(2.6 * len(shown), 1.1 + 0.9 * len(runs)),
                                 squeeze=False, layout="constrained")

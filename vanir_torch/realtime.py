@@ -34,7 +34,7 @@ from vanir_torch.state_table import state_codes
 class RealTimeResult:
     """What a real-time run did: tensors over its steps T."""
 
-    states: Tensor  # [T + 1, B, F]
+    states: Tensor  # [T + 1, B, F] the states acted from (after an episode ended: its reset), then the last
     actions: Tensor  # [T, B]
     action_times: Tensor  # [T] float64 seconds since the start at which each action was taken
     planner_waves: int  # UCT waves the planner thread completed
@@ -110,8 +110,8 @@ class RealTimeRunner:
                 actions = self._best_so_far(states, env_generator)
                 next_states, rewards = self.world.step(states, actions, env_generator)
                 experiences.put((states, actions, next_states, rewards))
-                trajectory.append(next_states)
                 states = shared["states"] = self.world.continue_from(next_states)
+                trajectory.append(states)
                 actions_taken.append(actions)
                 if errors:
                     break

@@ -434,8 +434,8 @@ def _log_room_geometry(rec: rr.RecordingStream, entity: str, room: int) -> None:
 
 def make_blueprint(config: ExperimentConfig, runs: list[AgentRun]) -> rrb.Blueprint:
     """Time series on the left (accuracy, intrinsic rewards, external rewards, presses), each as a
-    tab of the means and a tab with every trial; on the right the rooms of trial 0 of each agent
-    and the text log."""
+    tab of the means and a tab with every trial; on the right the rooms of trial 0 of each agent,
+    a tab per cell map (curiosity, model error; one "trail" tab without maps), and the text log."""
     names = [run.name for run in runs]
 
     def series(title: str, group: str, extra: list[str] = ()) -> rrb.Tabs:
@@ -459,6 +459,7 @@ def make_blueprint(config: ExperimentConfig, runs: list[AgentRun]) -> rrb.Bluepr
         ),
         rrb.TimeSeriesView(name="presses per trial (cumulative)", origin="presses"),
     ]
+
     def room_grid(name: str, shown_map: str | None) -> rrb.Grid:
         """Trial 0's four rooms with their trail and events, over one map (or none)."""
         hidden = [f"- $origin/{other}/**" for other in MAPS if other != shown_map]
