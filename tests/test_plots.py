@@ -91,3 +91,21 @@ def test_cell_maps_are_drawn_for_the_agents_that_have_them(tmp_path):
     curiosity, error = (tmp_path / "curiosity.svg").read_text(), (tmp_path / "model_error.svg").read_text()
     assert "mean over 2 trials" in curiosity and "vanir" in curiosity and "random" not in curiosity
     assert "random" in error and "step 20" in error
+
+
+def test_figure5_bars_are_each_agents_mean_presses_per_trial_by_category(tmp_path, monkeypatch):
+    from vanir_torch.experiment import PRESS_CATEGORY_NAMES, AgentRun, ExperimentReferences
+
+    closed = []
+    monkeypatch.setattr(plt, "close", closed.append)  # keep the figures to read their bars
+    # two trials, three steps: agent "a" presses lock_correct twice in trial 0, other once in trial 1
+    a = torch.tensor([[0, 4], [0, -1], [-1, -1]])
+    b = torch.tensor([[2, 2], [2, 2], [2, -1]])  # key presses: 3 and 2
+    runs = [AgentRun("a", press_category=a), AgentRun("b", press_category=b)]
+    plots.write_plots(tmp_path, runs, ExperimentReferences(1.0, 1.0, 0.5))
+    (axis,) = next(figure for figure in closed if figure.axes[0].get_title().startswith("Press")).axes
+    heights = [patch.get_height() for patch in axis.patches]
+    categories = len(PRESS_CATEGORY_NAMES)
+    expected_a = [1.0 if name == "lock_correct" else 0.5 if name == "other" else 0.0 for name in PRESS_CATEGORY_NAMES]
+    expected_b = [2.5 if name == "key" else 0.0 for name in PRESS_CATEGORY_NAMES]
+    assert heights == expected_a + expected_b and len(heights) == 2 * categories
