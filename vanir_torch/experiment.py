@@ -22,14 +22,14 @@ from __future__ import annotations
 import time
 import zlib
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, get_args
 
 import torch
 from torch import Tensor
 
 from envs.lightworld import NUM_FEATURES, PRESETS, LightWorld, PressCategory
 from envs.optimal import optimal_task_reward
-from vanir_torch.agents.base import Agent
+from vanir_torch.agents.base import Agent, ForestType
 from vanir_torch.agents.iac import IACAgent, IACConfig
 from vanir_torch.agents.least_taken import LeastTakenAgent, LeastTakenConfig
 from vanir_torch.agents.random_agent import RandomAgent, RandomAgentConfig
@@ -42,9 +42,10 @@ from vanir_torch.model.random_streams import hash_keys
 from vanir_torch.model.soft import SoftForestConfig
 from vanir_torch.planner import PlannerConfig
 from vanir_torch.progress import progress
-from vanir_torch.rewards import RewardWeights
+from vanir_torch.rewards import RewardScale, RewardWeights
 
-AGENT_KINDS = ("texplore_vanir", "random", "least_taken", "tabular", "iac")
+AgentKind = Literal["texplore_vanir", "random", "least_taken", "tabular", "iac"]
+AGENT_KINDS = get_args(AgentKind)
 # Bounds checked at load, so that a run cannot fail for memory or a file name after it started.
 MAX_AGENT_NAME = 64
 # An agent's results are the folder <out>/<name>: these names are the folder's own.
@@ -76,15 +77,15 @@ class AgentSpec:
 
     name: str
     """label in the results and plots, e.g. "vanir_v1_n3"."""
-    kind: Literal["texplore_vanir", "random", "least_taken", "tabular", "iac"] = "texplore_vanir"
+    kind: AgentKind = "texplore_vanir"
     """which agent: TEXPLORE-VANIR or one of the paper's baselines."""
     variance_weight: float = 1.0
     """v (texplore_vanir only)."""
     novelty_weight: float = 3.0
     """n (texplore_vanir only)."""
-    forest: Literal["hard", "soft"] = "hard"
+    forest: ForestType = "hard"
     """the trees of the forest model (texplore_vanir, random and least_taken: the agents with one)."""
-    reward_scale: Literal["texplore_code", "literal"] = "texplore_code"
+    reward_scale: RewardScale = "texplore_code"
     """the intrinsic rewards' scale (texplore_vanir only): the authors' code or the paper's eqs. 3 and 5."""
     replan_on_change: bool = True
     """clear a trial's UCT values when its model or reward changes (texplore_vanir only; False: the

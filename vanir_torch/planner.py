@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Literal, Protocol, get_args
 
 import torch
 from torch import Tensor
@@ -55,7 +55,8 @@ class Simulator(Protocol):
 # (num_simulations x max_depth must fit in half of it).
 MAX_TABLE_CAPACITY = 1 << 24
 # What a simulator does with an imagined next state outside the feature ranges (`PlannerConfig.out_of_range`).
-OUT_OF_RANGE_RULES = ("stay", "clamp")
+OutOfRangeRule = Literal["stay", "clamp"]
+OUT_OF_RANGE_RULES = get_args(OutOfRangeRule)
 
 
 @dataclass(frozen=True)
@@ -85,7 +86,7 @@ class PlannerConfig:
     table_capacity: int = 1 << 16
     """slots per trial in the value table (a power of two; at most half are used; a trial's table
     that could not take a decision's states is emptied before it)."""
-    out_of_range: str = "stay"
+    out_of_range: OutOfRangeRule = "stay"
     """an imagined next state with a feature outside its range: "stay" in the current state (authors)
     or "clamp" each feature."""
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, get_args
 
 import torch
 from torch import Tensor
@@ -26,7 +26,7 @@ from torch import Tensor
 from vanir_torch.model.chain import ChainLevel
 
 RewardScale = Literal["texplore_code", "literal"]
-REWARD_SCALES: tuple[str, ...] = ("texplore_code", "literal")
+REWARD_SCALES: tuple[str, ...] = get_args(RewardScale)
 
 
 def _check_scale(scale: str) -> None:

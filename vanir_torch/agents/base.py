@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import replace
-from typing import Literal
+from typing import Literal, get_args
 
 import torch
 from torch import Tensor
@@ -17,8 +17,8 @@ from vanir_torch.model.soft import SoftForest, SoftForestConfig
 from vanir_torch.planner import PlannerConfig
 from vanir_torch.simulator import ExternalReward, SeenStateActions
 
-FOREST_TYPES = ("hard", "soft")
 ForestType = Literal["hard", "soft"]
+FOREST_TYPES = get_args(ForestType)
 
 
 def check_forest_type(forest: str) -> None:

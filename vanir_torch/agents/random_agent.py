@@ -5,7 +5,7 @@ actions with a tabular model") learning from the experience."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, get_args
 
 import torch
 from torch import Tensor
@@ -17,14 +17,15 @@ from vanir_torch.model.factored import FactoredModelConfig
 from vanir_torch.model.soft import SoftForestConfig
 from vanir_torch.model.tabular import TabularModel
 
-MODEL_TYPES = ("forest", "tabular")
+ModelType = Literal["forest", "tabular"]
+MODEL_TYPES = get_args(ModelType)
 
 
 @dataclass(frozen=True)
 class RandomAgentConfig:
     """Hyperparameters of the random-action agents (paper section 4, agents 1 and 3)."""
 
-    model_type: Literal["forest", "tabular"] = "forest"
+    model_type: ModelType = "forest"
     """"forest": the factored forest model (paper agent 1); "tabular": the ML tabular model (agent 3)."""
     model: FactoredModelConfig = field(default_factory=FactoredModelConfig)
     """the forest model's hyperparameters; for "tabular" only `max_experiences` is used."""

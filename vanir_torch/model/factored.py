@@ -36,6 +36,7 @@ split only on the changes before its own feature.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import Literal, get_args
 
 import torch
 from torch import Tensor
@@ -45,7 +46,8 @@ from vanir_torch.model.chain import JointOutcomes, enumerate_chain
 from vanir_torch.model.hard import HardForest, HardForestConfig
 from vanir_torch.model.random_streams import hash_keys, uniform
 
-REFIT_POLICIES = ("always", "on_surprise")
+RefitPolicy = Literal["always", "on_surprise"]
+REFIT_POLICIES = get_args(RefitPolicy)
 
 # Stream ids, so that the different uses of a trial's seed never share random numbers.
 _BAG_STREAM = 1
@@ -67,7 +69,7 @@ class FactoredModelConfig:
     """Trees per feature forest (m); overrides `forest.num_trees`."""
     sample_prob: float = 0.55
     """w: each tree gets each experience with this probability (one random tree if none did)."""
-    refit_policy: str = "on_surprise"
+    refit_policy: RefitPolicy = "on_surprise"
     """"on_surprise" (the authors' code; default) or "always"; see the module docstring."""
     surprise_threshold: float = 0.75
     """on_surprise regrows a tree that received an experience and gave its outcome less than this probability."""
