@@ -200,12 +200,12 @@ class ExperimentConfig:
         if self.model.feature_order and len(self.model.feature_order) != NUM_FEATURES:
             raise ValueError(f"model.feature_order must order Light World's {NUM_FEATURES} features, got "
                              f"{len(self.model.feature_order)}")
-        for agent in self.agents:
-            if agent.kind == "texplore_vanir" and agent.variance_weight > 0 and self.model.num_trees < 2:
-                raise ValueError(
-                    f"agent {agent.name!r} uses the variance reward, which needs model.num_trees >= 2, "
-                    f"got {self.model.num_trees}"
-                )
+        for agent in self.agents:  # each TEXPLORE-VANIR agent's own checks, named after it
+            if agent.kind == "texplore_vanir":
+                try:
+                    texplore_vanir_config(agent, self)
+                except ValueError as error:
+                    raise ValueError(f"agent {agent.name!r}: {error}") from None
         # The experiences each model must hold: the exploring agent's (and its task's, when the
         # model keeps learning), and the combined phase's fresh agent's.
         explored = ("exploration_steps", self.exploration_steps)
@@ -277,21 +277,25 @@ class AgentRun:
     seconds: dict[str, float] = field(default_factory=dict)
 
 
+def texplore_vanir_config(spec: AgentSpec, config: ExperimentConfig) -> TexploreVanirConfig:
+    """The TEXPLORE-VANIR agent of a spec in an experiment (checked by TexploreVanirConfig)."""
+    return TexploreVanirConfig(
+        variance_weight=spec.variance_weight,
+        novelty_weight=spec.novelty_weight,
+        forest=spec.forest,
+        reward_scale=spec.reward_scale,
+        model=config.model,
+        soft_forest=config.soft_forest,
+        planner=config.planner,
+        replan_on_change=spec.replan_on_change,
+    )
+
+
 def make_agent(spec: AgentSpec, config: ExperimentConfig, env_spec: EnvSpec, trials: int, seed: int) -> Agent:
     """Build the agent of a spec for a batch of `trials` trials."""
     device = config.device
     if spec.kind == "texplore_vanir":
-        vanir = TexploreVanirConfig(
-            variance_weight=spec.variance_weight,
-            novelty_weight=spec.novelty_weight,
-            forest=spec.forest,
-            reward_scale=spec.reward_scale,
-            model=config.model,
-            soft_forest=config.soft_forest,
-            planner=config.planner,
-            replan_on_change=spec.replan_on_change,
-        )
-        return TexploreVanirAgent(vanir, env_spec, trials, seed, device)
+        return TexploreVanirAgent(texplore_vanir_config(spec, config), env_spec, trials, seed, device)
     if spec.kind in ("random", "tabular"):
         model_type = "forest" if spec.kind == "random" else "tabular"
         random_config = RandomAgentConfig(model_type=model_type, model=config.model, forest=spec.forest,

@@ -50,7 +50,7 @@ class TexploreVanirConfig:
         if self.reward_scale not in REWARD_SCALES:
             raise ValueError(f"reward_scale must be one of {', '.join(REWARD_SCALES)}, got {self.reward_scale!r}")
         if self.variance_weight > 0 and self.model.num_trees < 2:
-            raise ValueError(f"the variance reward needs >= 2 trees per forest, got num_trees={self.model.num_trees}")
+            raise ValueError(f"the variance reward needs model.num_trees >= 2, got {self.model.num_trees}")
 
 
 class TexploreVanirAgent(Agent):
