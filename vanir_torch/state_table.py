@@ -22,7 +22,9 @@ _MASK63 = (1 << 63) - 1
 
 
 def _mix64(values: Tensor) -> Tensor:
-    """splitmix64's finaliser on int64 tensors (wrapping arithmetic), a good bit mixer."""
+    """A bit mixer on int64 tensors (wrapping arithmetic) in the style of splitmix64's finaliser
+    (xor-shift, multiply, twice, xor-shift), with its own shifts and multipliers: not
+    `random_streams.splitmix64`, whose numbers the random streams must keep."""
     values = values ^ (values >> 31 & 0x1FFFFFFFF)
     values = values * -7046029254386353131  # 0x9E3779B97F4A7C15 as a signed int64
     values = values ^ (values >> 29 & 0x7FFFFFFFF)
