@@ -12,8 +12,36 @@ from sklearn.tree import DecisionTreeClassifier
 
 from vanir_torch.model import hard, routing
 from vanir_torch.model.base import QueryMemo
-from vanir_torch.model.hard import Binning, HardForest, HardForestConfig, compact_classes, split_scores
+from vanir_torch.model.hard import Binning, HardForest, HardForestConfig, compact_classes
 from vanir_torch.model.random_streams import uniform
+
+
+def split_scores(
+    histogram: torch.Tensor, criterion: str = "information_gain", candidate_tests: str = "threshold"
+) -> torch.Tensor:
+    """The score of every candidate test of C nodes, from their histograms.
+
+    histogram [C, D, bins, K]: class counts of each node's samples per input and value bin (bins
+    sorted by value). Returns [C, D, bins, T] in bits, where T = 1 ("threshold": test x <= v_b)
+    or T = 2 ("threshold_and_equality": also x == v_b), -inf for impossible tests (a value bin
+    with no sample at the node, or a test that sends every sample left). criterion
+    "information_gain": H(node) - n_L/n H(left) - n_R/n H(right); "gain_ratio": that gain divided
+    by the split information H(n_L/n, n_R/n).
+    """
+    # The dense reference of the sparse search in `HardForest._entry_scores`.
+    xlogx = lambda values: torch.special.xlogy(values, values)  # noqa: E731
+    left_counts = [histogram.cumsum(dim=2)]  # counts with x <= v_b, per input
+    if candidate_tests == "threshold_and_equality":
+        left_counts.append(histogram)  # counts with x == v_b
+    node_counts = histogram[:, 0].sum(dim=1)  # [C, K]
+    size, parent = (term[:, None, None] for term in hard.node_terms(node_counts, xlogx))
+    scores = [
+        hard.test_scores(left_count, node_counts[:, None, None], size, parent, criterion, xlogx)
+        for left_count in left_counts
+    ]
+    empty_bin = (histogram.sum(dim=3) == 0).unsqueeze(3)
+    return torch.stack(scores, dim=3).masked_fill(empty_bin, -math.inf)
+
 
 
 def entropy_bits(counts):
@@ -296,7 +324,9 @@ def test_trees_and_predictions_do_not_depend_on_blocks_or_integer_types(monkeypa
 
     def fit_and_predict():
         forest = fit_forest(config, inputs, targets, num_classes=4)
-        pairs = forest.predict_pairs(queries.reshape(-1, 4), torch.arange(3).repeat_interleave(11), torch.arange(3))
+        pairs, _ = forest.predict_pairs_with_keys(
+            queries.reshape(-1, 4), torch.arange(3).repeat_interleave(11), torch.arange(3)
+        )
         return forest, forest.trees.state_dict(), forest.predict(queries), pairs
 
     _, default, default_predict, default_pairs = fit_and_predict()
@@ -617,7 +647,7 @@ def test_appended_refit_regrows_the_same_trees_as_a_full_fit(texplore, num_value
                         refit=refit, regrow=regrow, appended=True)
         expected = reference_predict(incremental.trees, queries)  # [G, m, Q, K]
         assert torch.equal(incremental.predict(queries), expected), count
-        pairs = incremental.predict_pairs(
+        pairs, _ = incremental.predict_pairs_with_keys(
             queries.reshape(-1, queries.shape[2]), torch.arange(groups).repeat_interleave(queries.shape[1]),
             torch.arange(groups),
         )
@@ -702,12 +732,12 @@ def test_predict_pairs_asks_each_row_its_own_queries(texplore):
     forest.fit(trial_inputs, targets, tree_mask, torch.ones(6, 3, dtype=torch.bool), torch.arange(6), rows=rows)
     query_rows = torch.tensor([0, 0, 0, 2, 2])  # trial 1 asks nothing
     queries = torch.randint(0, 5, (5, 4), generator=generator).float()
-    probs = forest.predict_pairs(queries, query_rows, rows)
+    probs, _ = forest.predict_pairs_with_keys(queries, query_rows, rows)
     assert probs.shape == (5, 2, 5, 3)
     dense = forest.predict(queries[None].expand(3, -1, -1), rows=rows)  # [G, m, Q, K]: every row asks all
     for query, row in enumerate(query_rows.tolist()):
         assert torch.equal(probs[query], dense[2 * row : 2 * row + 2, :, query])
-    assert forest.predict_pairs(queries[:0], query_rows[:0], rows).shape == (0, 2, 5, 3)
+    assert forest.predict_pairs_with_keys(queries[:0], query_rows[:0], rows)[0].shape == (0, 2, 5, 3)
     # Leaf keys: the group and its trees' leaves as the digits of a base-M number.
     same_probs, keys = forest.predict_pairs_with_keys(queries, query_rows, rows)
     assert torch.equal(same_probs, probs)
@@ -725,9 +755,9 @@ def test_predict_pairs_asks_each_row_its_own_queries(texplore):
              torch.arange(6), rows=rows)
     assert wide.predict_pairs_with_keys(queries, query_rows, rows)[1] is None
     with pytest.raises(ValueError, match="query_rows"):
-        forest.predict_pairs(queries, query_rows.flip(0), rows)
+        forest.predict_pairs_with_keys(queries, query_rows.flip(0), rows)
     with pytest.raises(ValueError, match="rows"):
-        forest.predict_pairs(queries, query_rows, torch.tensor([0, 0, 1, 2, 2, 2]))
+        forest.predict_pairs_with_keys(queries, query_rows, torch.tensor([0, 0, 1, 2, 2, 2]))
 
 
 @pytest.mark.parametrize("walkers_per_block, int64_on_growth, routed", [(None, False, False), (7, True, False),

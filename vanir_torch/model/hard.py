@@ -1261,19 +1261,16 @@ class HardForest(Forest):
         memo.contents = _RememberedLeaves(inputs.clone(), rows.clone(), self._tree_version.clone(), num_nodes, leaf)
         return leaf
 
-    def predict_pairs(self, inputs: Tensor, query_rows: Tensor, rows: Tensor) -> Tensor:
+    def predict_pairs_with_keys(self, inputs: Tensor, query_rows: Tensor, rows: Tensor) -> tuple[Tensor, Tensor | None]:
         """Each query asked of its own row's groups only: inputs [Q, D], query_rows [Q] int64
         (nondecreasing), rows [G] int64 (nondecreasing, every row the same number of groups
-        G_r) -> leaf distributions [Q, G_r, m, K] (query q, the i-th group of row query_rows[q]).
+        G_r) -> leaf distributions [Q, G_r, m, K] (query q, the i-th group of row query_rows[q]),
+        and keys [Q, G_r] int64 that are equal exactly where the group and its m leaves are (so
+        equal keys mean equal distributions), or None where such keys do not fit in int64
+        (G x M^m >= 2^63).
 
         This is `predict` for a batch where rows ask different numbers of queries (the planner's
         cache misses), without padding every row to the longest."""
-        return self._leaf_distributions(self._pair_leaves(inputs, query_rows, rows))
-
-    def predict_pairs_with_keys(self, inputs: Tensor, query_rows: Tensor, rows: Tensor) -> tuple[Tensor, Tensor | None]:
-        """`predict_pairs`, and keys [Q, G_r] int64 that are equal exactly where the group and its
-        m leaves are (so equal keys mean equal distributions), or None where such keys do not
-        fit in int64 (G x M^m >= 2^63)."""
         leaf = self._pair_leaves(inputs, query_rows, rows)
         return self._leaf_distributions(leaf), self._leaf_keys(leaf, query_rows.to(self.device))
 
@@ -1340,7 +1337,7 @@ class HardForest(Forest):
         return distribution.index_select(0, leaf.reshape(-1)).view(*leaf.shape, distribution.shape[1])
 
     def _pair_leaves(self, inputs: Tensor, query_rows: Tensor, rows: Tensor) -> Tensor:
-        """`predict_pairs`'s leaves [Q, G_r, m] (table slots tree * M + node)."""
+        """`predict_pairs_with_keys`'s leaves [Q, G_r, m] (table slots tree * M + node)."""
         flat = self._flat_forest("predict_pairs")
         groups, trees_per_group, _ = self.trees.split_input.shape
         if inputs.dim() != 2 or query_rows.shape != inputs.shape[:1]:
@@ -1418,31 +1415,6 @@ class HardForest(Forest):
         self._node_records = None
         self._grown_samples = None
         self._binning = None
-
-
-def split_scores(histogram: Tensor, criterion: str = "information_gain", candidate_tests: str = "threshold") -> Tensor:
-    """The score of every candidate test of C nodes, from their histograms.
-
-    histogram [C, D, bins, K]: class counts of each node's samples per input and value bin (bins
-    sorted by value). Returns [C, D, bins, T] in bits, where T = 1 ("threshold": test x <= v_b)
-    or T = 2 ("threshold_and_equality": also x == v_b), -inf for impossible tests (a value bin
-    with no sample at the node, or a test that sends every sample left). criterion
-    "information_gain": H(node) - n_L/n H(left) - n_R/n H(right); "gain_ratio": that gain divided
-    by the split information H(n_L/n, n_R/n).
-    """
-    # The dense reference of the sparse search in `HardForest._entry_scores` (tests compare them).
-    xlogx = lambda values: torch.special.xlogy(values, values)  # noqa: E731
-    left_counts = [histogram.cumsum(dim=2)]  # counts with x <= v_b, per input
-    if candidate_tests == "threshold_and_equality":
-        left_counts.append(histogram)  # counts with x == v_b
-    node_counts = histogram[:, 0].sum(dim=1)  # [C, K]
-    size, parent = (term[:, None, None] for term in node_terms(node_counts, xlogx))
-    scores = [
-        test_scores(left_count, node_counts[:, None, None], size, parent, criterion, xlogx)
-        for left_count in left_counts
-    ]
-    empty_bin = (histogram.sum(dim=3) == 0).unsqueeze(3)
-    return torch.stack(scores, dim=3).masked_fill(empty_bin, -math.inf)
 
 
 def node_terms(node_counts: Tensor, xlogx, class_dim: int = -1) -> tuple[Tensor, Tensor]:
