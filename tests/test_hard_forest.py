@@ -10,10 +10,17 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from sklearn.tree import DecisionTreeClassifier
 
-from vanir_torch.model import hard, routing
+from vanir_torch.model import hard, routing, tree_growth, tree_tables
 from vanir_torch.model.base import QueryMemo
-from vanir_torch.model.hard import Binning, HardForest, HardForestConfig, compact_classes
+from vanir_torch.model.hard import HardForest, HardForestConfig
 from vanir_torch.model.random_streams import uniform
+from vanir_torch.model.tree_growth import Binning, compact_classes
+
+
+def every_count_in_int64(monkeypatch) -> None:
+    """Counts and indices in int64 everywhere, as past INT32_LIMIT."""
+    for module in (hard, tree_growth, tree_tables):
+        monkeypatch.setattr(module, "INT32_LIMIT", 0)
 
 
 def split_scores(
@@ -34,9 +41,9 @@ def split_scores(
     if candidate_tests == "threshold_and_equality":
         left_counts.append(histogram)  # counts with x == v_b
     node_counts = histogram[:, 0].sum(dim=1)  # [C, K]
-    size, parent = (term[:, None, None] for term in hard.node_terms(node_counts, xlogx))
+    size, parent = (term[:, None, None] for term in tree_growth.node_terms(node_counts, xlogx))
     scores = [
-        hard.test_scores(left_count, node_counts[:, None, None], size, parent, criterion, xlogx)
+        tree_growth.test_scores(left_count, node_counts[:, None, None], size, parent, criterion, xlogx)
         for left_count in left_counts
     ]
     empty_bin = (histogram.sum(dim=3) == 0).unsqueeze(3)
@@ -214,31 +221,32 @@ def test_slot_counts_in_blocks_and_in_int64_equal_a_weighted_bincount(monkeypatc
     total = int(weights.sum())
     slots = (row_cell[rows] + sample_slot[:, None]).view(-1).long()
     expected = torch.bincount(slots, weights=weights.repeat_interleave(4).double(), minlength=180).long()
-    whole = hard._slot_counts(row_cell, rows, sample_slot, weights, total, 180, hard._ReusedMemory())
+    whole = tree_growth.slot_counts(row_cell, rows, sample_slot, weights, total, 180, tree_growth.ReusedMemory())
     assert whole.dtype == torch.int32 and torch.equal(whole.long(), expected)
-    monkeypatch.setattr(hard, "_SLOT_BLOCK", 7)  # 8 blocks, the last one short
-    monkeypatch.setattr(hard, "_INT32_LIMIT", 0)
-    blocks = hard._slot_counts(row_cell, rows, sample_slot, weights, total, 180, hard._ReusedMemory())
+    monkeypatch.setattr(tree_growth, "_SLOT_BLOCK", 7)  # 8 blocks, the last one short
+    every_count_in_int64(monkeypatch)
+    blocks = tree_growth.slot_counts(row_cell, rows, sample_slot, weights, total, 180, tree_growth.ReusedMemory())
     assert blocks.dtype == torch.int64 and torch.equal(blocks, expected)
-    empty = hard._slot_counts(row_cell, rows[:0], sample_slot[:0], weights[:0], 0, 180, hard._ReusedMemory())
+    empty = tree_growth.slot_counts(row_cell, rows[:0], sample_slot[:0], weights[:0], 0, 180,
+                                    tree_growth.ReusedMemory())
     assert torch.equal(empty, torch.zeros(180, dtype=torch.int64))
     # Reused memory: handed out zeroed again, also after a smaller and a larger use.
-    memory = hard._ReusedMemory()
+    memory = tree_growth.ReusedMemory()
     for num_slots in (300, 180, 300, 400):
-        counts = hard._slot_counts(row_cell, rows, sample_slot, weights, total, num_slots, memory)
+        counts = tree_growth.slot_counts(row_cell, rows, sample_slot, weights, total, num_slots, memory)
         assert counts.shape == (num_slots,) and torch.equal(counts[:180].long(), expected) and not counts[180:].any()
 
 
 @pytest.mark.parametrize("packed", [True, False])
 def test_distinct_row_ids_number_each_rows_distinct_inputs_in_order(packed, monkeypatch):
     if not packed:
-        monkeypatch.setattr(hard, "_PACKED_KEY_LIMIT", 0)  # compared row by row
+        monkeypatch.setattr(tree_growth, "_PACKED_KEY_LIMIT", 0)  # compared row by row
     # Row 0 (ids 0, 2, 4, 6): inputs [1, 0], [0, 2], [1, 0], [0, 0]; row 1: [1, 0] four times.
     bins = torch.tensor([[1, 0], [1, 0], [0, 2], [1, 0], [1, 0], [1, 0], [0, 0], [1, 0]])
-    distinct = hard.DistinctRows.of(bins, num_rows=2)
+    distinct = tree_growth.DistinctRows.of(bins, num_rows=2)
     assert distinct.ids.tolist() == [2, 0, 1, 0, 2, 0, 0, 0] and distinct.most == 3  # row 0: [0, 0] < [0, 2] < [1, 0]
     assert (distinct.keys is not None) == packed
-    assert hard.DistinctRows.of(bins[:0], num_rows=2).most == 0
+    assert tree_growth.DistinctRows.of(bins[:0], num_rows=2).most == 0
 
 
 def same_partition(ids, reference):
@@ -254,8 +262,8 @@ def test_extended_distinct_rows_number_the_new_experiences_like_a_fresh_count(se
     num_rows = 3
     bins = torch.randint(0, num_values, ((old + new) * num_rows, 3), generator=generator)
     bins[0] = num_values - 1  # every bin value occurs among the old experiences, as in a Binning
-    fresh = hard.DistinctRows.of(bins, num_rows)
-    before = hard.DistinctRows.of(bins[: old * num_rows], num_rows)
+    fresh = tree_growth.DistinctRows.of(bins, num_rows)
+    before = tree_growth.DistinctRows.of(bins[: old * num_rows], num_rows)
     after = before.extended(bins[old * num_rows :], num_rows)
     assert torch.equal(after.ids[: old * num_rows], before.ids)  # old experiences keep their ids
     row = torch.arange(bins.shape[0]) % num_rows
@@ -276,7 +284,7 @@ def test_merged_samples_are_the_trees_experiences_with_multiplicity(seed, sample
     targets = torch.randint(0, num_classes, (groups, samples), generator=generator)
     row_id = torch.randint(0, num_values, (groups, samples), generator=generator)
     new_sample = torch.rand(groups, trees, samples, generator=generator) < 0.3
-    pair_tree, pair_sample, weight, pair_new = hard._merged_samples(
+    pair_tree, pair_sample, weight, pair_new = tree_growth.merged_samples(
         grown_mask, targets, row_id, num_values, num_classes, new_sample
     )
     merged = {}
@@ -310,7 +318,8 @@ def test_merging_equal_experiences_leaves_the_trees_as_they_are(monkeypatch):
     merged = fit_forest(config, inputs, targets, 3, tree_mask).trees.state_dict()
     # Every experience its own id: nothing is merged.
     monkeypatch.setattr(
-        hard.Binning, "distinct_row_ids", lambda binning: (torch.arange(binning.bins.shape[0]), binning.bins.shape[0])
+        tree_growth.Binning, "distinct_row_ids",
+        lambda binning: (torch.arange(binning.bins.shape[0]), binning.bins.shape[0]),
     )
     unmerged = fit_forest(config, inputs, targets, 3, tree_mask).trees.state_dict()
     assert all(torch.equal(merged[name], unmerged[name]) for name in merged)
@@ -330,9 +339,9 @@ def test_trees_and_predictions_do_not_depend_on_blocks_or_integer_types(monkeypa
         return forest, forest.trees.state_dict(), forest.predict(queries), pairs
 
     _, default, default_predict, default_pairs = fit_and_predict()
-    monkeypatch.setattr(hard, "_SLOT_BLOCK", 13)
+    monkeypatch.setattr(tree_growth, "_SLOT_BLOCK", 13)
     monkeypatch.setattr(hard, "_WALKERS_PER_BLOCK", 20)
-    monkeypatch.setattr(hard, "_INT32_LIMIT", 0)  # every count and index int64
+    every_count_in_int64(monkeypatch)  # every count and index int64
     forest, small_blocks, small_predict, small_pairs = fit_and_predict()
     assert forest._flat.table.dtype == torch.int64
     assert default.keys() == small_blocks.keys()
@@ -627,7 +636,7 @@ def test_refit_reads_only_the_refitted_groups():
 def test_appended_refit_regrows_the_same_trees_as_a_full_fit(texplore, num_values, all_int64, monkeypatch):
     """Refits after appending experiences (reusing the unchanged subtrees) equal fresh full fits."""
     if all_int64:
-        monkeypatch.setattr(hard, "_INT32_LIMIT", 0)
+        every_count_in_int64(monkeypatch)
     generator = torch.Generator().manual_seed(7)
     config = HardForestConfig.texplore_code() if texplore else HardForestConfig()
     groups, total, num_classes = 4, 200, 3
@@ -781,7 +790,7 @@ def test_a_memo_walks_only_the_trees_regrown_since_and_answers_as_without_it(wal
     forest = HardForest(config)
     forest.fit(inputs[:, :40], targets[:, :40], tree_mask[..., :40], class_mask, seeds)
     if int64_on_growth:  # int32 table slots for the first layout only
-        monkeypatch.setattr(hard, "_INT32_LIMIT", 4 * num_trees * forest.trees.num_nodes + 1)
+        monkeypatch.setattr(tree_tables, "INT32_LIMIT", 4 * num_trees * forest.trees.num_nodes + 1)
     ways = [  # (inputs, rows) of each way of asking, with its memo
         (torch.randint(-1, 6, (1, 30, 4), generator=generator).float().expand(groups, -1, -1), None),
         (torch.randint(-1, 6, (groups, 30, 4), generator=generator).float(), None),

@@ -39,15 +39,31 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
 
 from vanir_torch.model import routing
 from vanir_torch.model.base import Forest, QueryMemo
-from vanir_torch.model.indices import flatnonzero
-from vanir_torch.model.random_streams import float_bits, shift_right_logical, splitmix64
+from vanir_torch.model.indices import INT32_LIMIT, flatnonzero
+from vanir_torch.model.random_streams import shift_right_logical, splitmix64
+from vanir_torch.model.tree_growth import (
+    Binning,
+    Cells,
+    ReusedMemory,
+    columns_at,
+    compact_classes,
+    first_max_per_node,
+    in_some_tree,
+    merged_samples,
+    node_distributions,
+    node_terms,
+    slot_counts,
+    table_xlogx,
+    test_scores,
+)
+from vanir_torch.model.tree_tables import FlatForest, HardTrees, RememberedLeaves, deeper_than_each_step
 
 CRITERIA = ("information_gain", "gain_ratio")
 CANDIDATE_TESTS = ("threshold", "threshold_and_equality")
@@ -55,12 +71,6 @@ CANDIDATE_TESTS = ("threshold", "threshold_and_equality")
 # A best score must beat min_gain by this much: a split whose true gain is 0 can come out as
 # 1e-16 in floating point, and "nothing gains" must still stop the tree.
 _GAIN_TOLERANCE = 1e-9
-# Counts and indices are int32 while the values they can take stay below this (int32 gathers
-# and index_add_ are faster than int64), int64 past it: a level's histogram counts while its
-# total count (sample weights x inputs) does, the routed samples' arrays, the walk's offsets.
-_INT32_LIMIT = 2**31
-# A level's histogram is counted this many samples at a time (`_slot_counts`).
-_SLOT_BLOCK = 65536
 # `predict` walks this many (tree, query) walkers at a time (their int32 arrays: 4 MB each).
 _WALKERS_PER_BLOCK = 2**20
 # From this many queries per row, `predict` routes the queries as bit sets (`routing`) instead of
@@ -72,10 +82,6 @@ _MIN_ROUTED_QUERIES = 256
 _SUMMED_FLOATS_PER_CALL = 2**18
 # Numbers for grown trees, unique across forests: a tree keeps its number until it is regrown.
 _TREE_VERSIONS = itertools.count(1)
-_LN2 = math.log(2.0)
-# Experiences' binned inputs are compared as one packed int64 key (mixed radix) while the number
-# of possible keys stays below this, else row by row.
-_PACKED_KEY_LIMIT = 2**62
 
 
 @dataclass(frozen=True)
@@ -124,480 +130,6 @@ class HardForestConfig:
         return replace(preset, **overrides)
 
 
-@dataclass
-class HardTrees:
-    """A fitted forest as flat tensors; node 0 of each tree is its root.
-
-    split_input [G, m, M] int64: the input a node tests, -1 at a leaf. threshold [G, m, M] float32:
-    the test's value v (+inf at a leaf, so every query goes "left" to itself). is_equality
-    [G, m, M] bool: the test is x == v instead of x <= v. left, right [G, m, M] int64: child node ids
-    (a leaf's children are itself). distribution [G, m, M, K] float32: the class distribution of
-    the node's training samples. tree_depth [G, m] int64: each tree's depth (0 for a single leaf).
-    depth: the depth of the deepest tree (prediction steps).
-    """
-
-    split_input: Tensor
-    threshold: Tensor
-    is_equality: Tensor
-    left: Tensor
-    right: Tensor
-    distribution: Tensor
-    tree_depth: Tensor
-    depth: int
-
-    @property
-    def num_nodes(self) -> int:
-        """M, the node slots per tree."""
-        return self.split_input.shape[2]
-
-    def padded(self, num_nodes: int, num_classes: int) -> "HardTrees":
-        """The same trees with M raised to `num_nodes` and K to `num_classes` (new slots unused)."""
-        groups, trees, nodes = self.split_input.shape
-        extra_nodes = num_nodes - nodes
-        extra_classes = num_classes - self.distribution.shape[3]
-        if extra_nodes == 0 and extra_classes == 0:
-            return self
-        device = self.split_input.device
-        self_ids = torch.arange(nodes, num_nodes, device=device).expand(groups, trees, extra_nodes)
-
-        def pad(table: Tensor, fill: float | int | bool) -> Tensor:
-            filler = torch.full((groups, trees, extra_nodes), fill, dtype=table.dtype, device=device)
-            return torch.cat([table, filler], dim=2)
-
-        distribution = torch.nn.functional.pad(self.distribution, (0, extra_classes, 0, extra_nodes))
-        return HardTrees(
-            split_input=pad(self.split_input, -1),
-            threshold=pad(self.threshold, math.inf),
-            is_equality=pad(self.is_equality, False),
-            left=torch.cat([self.left, self_ids], dim=2),
-            right=torch.cat([self.right, self_ids], dim=2),
-            distribution=distribution,
-            tree_depth=self.tree_depth.clone(),
-            depth=self.depth,
-        )
-
-    def index_select(self, groups: Tensor) -> "HardTrees":
-        """The trees of the given groups [g] (depth stays that of all trees)."""
-        tables = {
-            field.name: getattr(self, field.name).index_select(0, groups)
-            for field in fields(self)
-            if field.name != "depth"
-        }
-        return HardTrees(**tables, depth=self.depth)
-
-    def state_dict(self) -> dict[str, Tensor]:
-        """The tables as plain tensors (depth as a 0-d int64 tensor)."""
-        # Copies: later refits rewrite the fitted tables in place.
-        state = {field.name: getattr(self, field.name).clone() for field in fields(self) if field.name != "depth"}
-        state["depth"] = torch.tensor(self.depth, dtype=torch.int64)
-        return state
-
-    @classmethod
-    def from_state_dict(cls, state: dict[str, Tensor]) -> "HardTrees":
-        """Inverse of `state_dict` (a state without tree_depth gets every tree the deepest depth)."""
-        tables = {name: tensor for name, tensor in state.items() if name != "depth"}
-        depth = int(state["depth"])
-        if "tree_depth" not in tables:
-            tables["tree_depth"] = torch.full(tables["split_input"].shape[:2], depth, dtype=torch.int64)
-        return cls(**tables, depth=depth)
-
-
-@dataclass
-class FlatForest:
-    """`HardTrees` as a node table for prediction, kept in step with the trees by `update`.
-
-    A node is 4 consecutive int32 (int64 if too big) entries `[test, left, right, 0]`, so a step's
-    two lookups hit one cache line, at slot tree * M + node: the trees' own [T, M] layout, so a
-    refit that regrows a few trees rewrites only their slots instead of rebuilding the table. A
-    walker holds its node's address a = 4 * slot: its test is `table[a]`, its child r is
-    `table[a + 1 + r]` (an address again). Walkers go in position order, deepest tree first, so
-    step k of the gather loop moves only the walkers of the `active_trees[k]` trees deeper than k
-    (a prefix, no compaction). The distinct (input, value, kind) tests of the split nodes are
-    numbered as they first appear: an update appends its new ones and keeps the old numbers (a
-    number no tree uses any more stays taken until a rebuild; there is at most one per distinct
-    test). A query's outcome of every test is computed once per call. A leaf's children are
-    itself and its test is test 0 (input 0 <= +inf: always "left").
-
-    test_key [U] int64: (input << 34) | (value bits << 1) | is_equality of each test;
-    test_input [U] int64, test_value [U] float32, test_is_equality [U] bool: the same, unpacked.
-    table [4 * T * M]. root [T]: the roots' addresses in position order. distribution [T * M, K]:
-    the trees' distributions (rebound at every update). position_tree [T]: the tree g * m + t at
-    each position, tree_group [T] its group, position_depth [T] its depth (nonincreasing);
-    tree_position [T]: the position of tree g * m + t.
-    """
-
-    test_key: Tensor
-    test_input: Tensor
-    test_value: Tensor
-    test_is_equality: Tensor
-    has_equality: bool
-    table: Tensor
-    root: Tensor
-    distribution: Tensor
-    position_tree: Tensor
-    tree_group: Tensor
-    tree_position: Tensor
-    position_depth: Tensor
-    active_trees: list[int]
-    # Routing plans, built on first use until the next update: every tree's, and the last subset's.
-    _routing_plan: routing.RoutingPlan | None = field(default=None, repr=False, compare=False)
-    _subset_plan: tuple[Tensor, routing.RoutingPlan] | None = field(default=None, repr=False, compare=False)
-
-    @classmethod
-    def of(cls, trees: HardTrees) -> "FlatForest":
-        groups, trees_per_group, num_nodes = trees.split_input.shape
-        num_slots = groups * trees_per_group * num_nodes
-        device = trees.split_input.device
-        index_type = torch.int32 if 4 * num_slots < _INT32_LIMIT else torch.int64
-        leaf_key = _test_keys(torch.zeros(1, dtype=torch.int64, device=device), torch.tensor([math.inf], device=device),
-                              torch.zeros(1, dtype=torch.bool, device=device))
-        empty = torch.empty(0, device=device)
-        flat = cls(
-            test_key=empty, test_input=empty, test_value=empty, test_is_equality=empty, has_equality=False,
-            table=torch.zeros(4 * num_slots, dtype=index_type, device=device), root=empty, distribution=empty,
-            position_tree=empty, tree_group=empty, tree_position=empty, position_depth=empty, active_trees=[],
-        )
-        flat._set_tests(leaf_key)
-        flat.update(trees, torch.arange(groups * trees_per_group, device=device))
-        return flat
-
-    def update(self, trees: HardTrees, changed_trees: Tensor) -> None:
-        """Rewrite the slots of the trees `changed_trees` [c] (ids g * m + t) from `trees`, which
-        has the layout (G, m, M, K) this table was built for, and re-sort the trees by depth."""
-        groups, trees_per_group, num_nodes = trees.split_input.shape
-        device = trees.split_input.device
-        # Only the used slots: a tree with s splits uses local ids 0 .. 2s (children take
-        # consecutive ids); the slots past them are never reached.
-        splits = (trees.split_input.reshape(-1, num_nodes).index_select(0, changed_trees) >= 0).sum(dim=1)
-        used = 1 + 2 * splits
-        first = torch.cumsum(used, dim=0) - used
-        tree_of_slot = torch.repeat_interleave(used)
-        local = torch.arange(tree_of_slot.numel(), device=device) - first.index_select(0, tree_of_slot)
-        slot = changed_trees.index_select(0, tree_of_slot) * num_nodes + local
-        split_input, threshold, is_equality, left, right = (
-            getattr(trees, name).reshape(-1).index_select(0, slot)
-            for name in ("split_input", "threshold", "is_equality", "left", "right")
-        )
-        tree_start = slot - slot % num_nodes
-        # A leaf's key (input -1 -> 0, +inf, "<=") is test 0's; split thresholds are finite.
-        test = self._number_tests(_test_keys(split_input.clamp_min(0), threshold, is_equality))
-        rows = torch.stack([test, 4 * (tree_start + left), 4 * (tree_start + right), torch.zeros_like(test)], dim=1)
-        self.table.view(-1, 4).index_copy_(0, slot, rows.to(self.table.dtype))
-        self.distribution = trees.distribution.reshape(-1, trees.distribution.shape[3])  # rebound at every update
-
-        num_trees = groups * trees_per_group
-        tree_depth = trees.tree_depth.reshape(num_trees)
-        order = torch.sort(tree_depth, descending=True, stable=True).indices  # position -> tree
-        self.position_tree = order
-        self.tree_group = order // trees_per_group
-        self.tree_position = torch.empty_like(order)
-        self.tree_position[order] = torch.arange(num_trees, device=device)
-        self.root = (4 * num_nodes * order).to(self.table.dtype)
-        self.position_depth = tree_depth.index_select(0, order)
-        self.active_trees = _deeper_than_each_step(self.position_depth)
-        self._routing_plan = self._subset_plan = None
-
-    def routing_plan(self, trees: Tensor | None = None) -> routing.RoutingPlan:
-        """The bit-set routing plan of trees [P] (ids g * m + t; None: all, in id order). The last
-        one of each kind is kept until the next update (a probe asks chunk after chunk)."""
-        if trees is not None:
-            if self._subset_plan is None or not torch.equal(self._subset_plan[0], trees):
-                roots = self.root.index_select(0, self.tree_position.index_select(0, trees))
-                self._subset_plan = (trees.clone(), routing.RoutingPlan.of(self.table, roots))
-            return self._subset_plan[1]
-        if self._routing_plan is None:
-            self._routing_plan = routing.RoutingPlan.of(self.table, self.root.index_select(0, self.tree_position))
-        return self._routing_plan
-
-    def _set_tests(self, test_key: Tensor) -> None:
-        """Number the tests with keys test_key [U] 0 .. U-1 (the unpacked fields follow)."""
-        self.test_key = test_key
-        value_bits = ((test_key >> 1) & 0xFFFFFFFF).to(torch.int32)  # low 32 bits: the float's pattern
-        self.test_input = test_key >> 34
-        self.test_value = value_bits.view(torch.float32)
-        self.test_is_equality = (test_key & 1).bool()
-        self.has_equality = bool(self.test_is_equality.any())
-
-    def _number_tests(self, keys: Tensor) -> Tensor:
-        """The test number of each key [n], numbering the keys not seen before after the others."""
-        known, position = torch.sort(self.test_key)
-        index = torch.searchsorted(known, keys).clamp_max(known.numel() - 1)
-        found = known.index_select(0, index) == keys
-        if not bool(found.all()):
-            self._set_tests(torch.cat([self.test_key, torch.unique(keys[~found])]))
-            known, position = torch.sort(self.test_key)
-            index = torch.searchsorted(known, keys)
-        return position.index_select(0, index)
-
-    def test_outcomes(self, inputs: Tensor) -> Tensor:
-        """The outcome of every distinct test for every query, [R, Q, U] bool ("right" is True):
-        inputs [R, Q, D]."""
-        tested = inputs.float().index_select(2, self.test_input)
-        if self.has_equality:
-            outcome = torch.where(self.test_is_equality, tested != self.test_value, tested > self.test_value)
-        else:
-            outcome = tested > self.test_value
-        return outcome
-
-    def walk_block(self, outcome: Tensor, root: Tensor, tree_row: Tensor, active_trees: list[int]) -> Tensor:
-        """Some trees' leaves for a block of queries: outcome [R, q, U] (`test_outcomes`); the
-        trees' roots [P] in position order (`root`, or a subsequence of it), the outcome row each
-        reads tree_row [P], and how many are deeper than each step k, active_trees (see
-        `active_trees`) -> leaf nodes [P, q]."""
-        rows, queries, num_tests = outcome.shape
-        # Added to addresses, so converted to the address type once, not per step. A block's
-        # outcomes fit in cache, so their layout [R, q, U] (a test's offset is the test itself)
-        # costs nothing.
-        outcome = outcome.reshape(-1).to(self.table.dtype)
-        # base: offset of each walker's (row, query, test 0) in `outcome`; walkers [T, q] in depth order.
-        base_type = torch.int32 if outcome.numel() < _INT32_LIMIT else torch.int64
-        query_offset = torch.arange(0, queries * num_tests, num_tests, dtype=base_type, device=outcome.device)
-        base = (tree_row.to(base_type) * (queries * num_tests)).unsqueeze(1).add(query_offset).view(-1)
-        address = root.repeat_interleave(queries)
-        active_walkers = [trees * queries for trees in active_trees]
-        return self.walk(outcome, address, base, active_walkers).view(root.numel(), queries)
-
-    def walk(self, outcome: Tensor, address: Tensor, base: Tensor, active_walkers: list[int]) -> Tensor:
-        """The depth-bounded gather loop: walkers start at `address` (their trees' roots, in
-        position order, so step k moves the prefix `active_walkers[k]` of the walkers whose trees
-        are deeper than k); a walker at node a goes right where outcome[base + test(a)] is 1.
-        Returns each walker's leaf node [W]."""
-        children = self.table[1:]  # children[a + r] = table[a + 1 + r]
-        for count in active_walkers:
-            walkers = address[:count]
-            test = self.table.index_select(0, walkers).to(base.dtype).add_(base[:count])
-            goes_right = outcome.index_select(0, test)
-            torch.index_select(children, 0, walkers + goes_right, out=walkers)
-        return address >> 2
-
-
-def _deeper_than_each_step(depth: Tensor) -> list[int]:
-    """How many of the trees of depths [P] (nonincreasing) are deeper than k, for each step k of
-    the deepest's walk: the prefix of walkers that step k moves."""
-    shallower = torch.cumsum(torch.bincount(depth), dim=0)  # [deepest + 1]: trees of depth <= k
-    return (depth.numel() - shallower[:-1]).tolist()
-
-
-@dataclass
-class Binning:
-    """The inputs of a fit as value bins: each input's values ranked among its distinct values (over
-    the rows binned), so "x <= v" becomes "bin <= b".
-
-    Experiences are numbered sample-major, id = sample * R + row (inputs [R, N, D]), so the
-    experiences appended since a fit take the ids after the old ones and `extended` bins only them.
-    bins [N * R, D] int64; bin_values [D, bins] float32, each input's distinct values ascending,
-    +inf past its last.
-    """
-
-    bins: Tensor
-    bin_values: Tensor
-    num_rows: int
-    samples: int
-    _distinct_rows: "DistinctRows | None" = field(default=None, repr=False, compare=False)
-
-    def distinct_row_ids(self) -> tuple[Tensor, int]:
-        """Each experience's id among the distinct binned inputs of its row, [N * R] int64 (ids
-        0, 1, ... per row), and the most distinct inputs a row has. Computed once per binning,
-        and carried over to an extended binning, which numbers only the new experiences."""
-        if self._distinct_rows is None:
-            self._distinct_rows = DistinctRows.of(self.bins, self.num_rows)
-        return self._distinct_rows.ids, self._distinct_rows.most
-
-    @classmethod
-    def of(cls, inputs: Tensor, max_bins: int) -> "Binning":
-        """Bin inputs [R, N, D] (ValueError if one is not finite or an input has > max_bins values)."""
-        num_rows, samples, num_inputs = inputs.shape
-        columns = _sample_major_columns(inputs)
-        if columns.shape[1] == 0:
-            return cls(columns.T.long(), torch.full((num_inputs, 1), math.inf, device=columns.device), num_rows, 0)
-        sorted_values, order = columns.sort(dim=1)  # rows are contiguous: a fast sort per input
-        is_new = torch.ones_like(sorted_values, dtype=torch.bool)
-        is_new[:, 1:] = sorted_values[:, 1:] != sorted_values[:, :-1]
-        rank_sorted = torch.cumsum(is_new, dim=1) - 1
-        num_bins = int(rank_sorted[:, -1].max()) + 1
-        if num_bins > max_bins:
-            raise ValueError(f"an input takes {num_bins} distinct values, more than max_bins={max_bins}")
-        bins = torch.empty_like(rank_sorted).scatter_(1, order, rank_sorted)
-        bin_values = torch.full((num_inputs, num_bins), math.inf, device=columns.device)
-        bin_values.scatter_(1, rank_sorted, sorted_values)
-        return cls(bins.T.contiguous(), bin_values, num_rows, samples)
-
-    def extends_to(self, inputs: Tensor) -> bool:
-        """Whether inputs [R, N', D] could be these inputs with samples appended (same R and D, N' >= N)."""
-        num_rows, samples, num_inputs = inputs.shape
-        return num_rows == self.num_rows and num_inputs == self.bins.shape[1] and samples >= self.samples
-
-    def extended(self, inputs: Tensor, max_bins: int) -> "Binning":
-        """The binning of inputs [R, N', D] whose first N samples are the ones binned here: the new
-        samples' bins are found by search; a value not seen before rebins everything."""
-        new = _sample_major_columns(inputs[:, self.samples :])
-        bin_of_new = torch.searchsorted(self.bin_values, new)
-        found = self.bin_values.gather(1, bin_of_new.clamp_max(self.bin_values.shape[1] - 1)) == new
-        if not bool(found.all()):
-            return Binning.of(inputs, max_bins)
-        distinct_rows = None
-        if self._distinct_rows is not None and self._distinct_rows.keys is not None:
-            distinct_rows = self._distinct_rows.extended(bin_of_new.T, self.num_rows)
-        return Binning(torch.cat([self.bins, bin_of_new.T]), self.bin_values, self.num_rows, inputs.shape[1],
-                       distinct_rows)
-
-
-@dataclass
-class DistinctRows:
-    """Each experience's id among the distinct binned inputs of its row, kept as experiences are
-    appended (experience n * R + r is row r's n-th).
-
-    ids [N * R] int64: ids 0, 1, ... within each row; most: the most ids a row has. When an
-    experience's bins pack into one int64 key (mixed radix, `radix` = bins per input, the row
-    most significant), the keys seen are kept sorted (keys [U]) with their ids (key_ids [U]) and
-    each row's count of ids (per_row [R]), so that `extended` numbers only the new experiences;
-    otherwise (keys None) rows are compared whole and a new binning starts afresh.
-    """
-
-    ids: Tensor
-    most: int
-    radix: list[int] | None = None
-    keys: Tensor | None = None
-    key_ids: Tensor | None = None
-    per_row: Tensor | None = None
-
-    @classmethod
-    def of(cls, bins: Tensor, num_rows: int) -> "DistinctRows":
-        device = bins.device
-        if bins.shape[0] == 0:
-            return cls(torch.zeros(0, dtype=torch.int64, device=device), 0)
-        row = torch.arange(bins.shape[0], device=device) % num_rows
-        radix = (bins.amax(dim=0) + 1).tolist()
-        if math.prod(radix) * num_rows >= _PACKED_KEY_LIMIT:  # too many values to pack: rows compared whole
-            distinct, inverse = torch.unique(torch.cat([row.unsqueeze(1), bins], dim=1), dim=0, return_inverse=True)
-            ids, _ = _rank_within_rows(inverse, distinct[:, 0], num_rows)
-            return cls(ids, int(torch.bincount(distinct[:, 0], minlength=num_rows).max()))
-        keys, inverse = torch.unique(_packed_keys(bins, row, radix), return_inverse=True)
-        key_row = keys // math.prod(radix)
-        ids, key_ids = _rank_within_rows(inverse, key_row, num_rows)
-        per_row = torch.bincount(key_row, minlength=num_rows)
-        return cls(ids, int(per_row.max()), radix, keys, key_ids, per_row)
-
-    def extended(self, new_bins: Tensor, num_rows: int) -> "DistinctRows":
-        """The ids after appending experiences with bins new_bins [n * R, D] (the same bins'
-        layout): a key seen before keeps its id, a new one takes its row's next ids."""
-        assert self.keys is not None and self.key_ids is not None and self.per_row is not None and self.radix
-        device = new_bins.device
-        row = (self.ids.numel() + torch.arange(new_bins.shape[0], device=device)) % num_rows
-        key = _packed_keys(new_bins, row, self.radix)
-        at = torch.searchsorted(self.keys, key).clamp_max(self.keys.numel() - 1)  # keys: never empty
-        found = self.keys.index_select(0, at) == key
-        new_ids = self.key_ids.index_select(0, at)
-        keys, key_ids, per_row = self.keys, self.key_ids, self.per_row
-        if not bool(found.all()):
-            unseen = flatnonzero(~found)
-            fresh, inverse = torch.unique(key.index_select(0, unseen), return_inverse=True)
-            fresh_row = fresh // math.prod(self.radix)
-            _, rank = _rank_within_rows(inverse, fresh_row, num_rows)
-            fresh_ids = per_row.index_select(0, fresh_row) + rank
-            new_ids = new_ids.index_copy(0, unseen, fresh_ids.index_select(0, inverse))
-            keys, order = torch.sort(torch.cat([keys, fresh]))
-            key_ids = torch.cat([key_ids, fresh_ids]).index_select(0, order)
-            per_row = per_row + torch.bincount(fresh_row, minlength=num_rows)
-        return DistinctRows(torch.cat([self.ids, new_ids]), int(per_row.max()), self.radix, keys, key_ids, per_row)
-
-
-def _packed_keys(bins: Tensor, row: Tensor, radix: list[int]) -> Tensor:
-    """One int64 key per experience, bins [n, D] of rows row [n]: row, then the bins, in mixed radix."""
-    place_values = torch.tensor([math.prod(radix[d + 1 :]) for d in range(len(radix))], device=bins.device)
-    return row * math.prod(radix) + (bins * place_values).sum(dim=1)
-
-
-def _rank_within_rows(inverse: Tensor, distinct_row: Tensor, num_rows: int) -> tuple[Tensor, Tensor]:
-    """Distinct values sorted by row first (distinct_row [U] nondecreasing: each value's row), each
-    item's value inverse [n] -> each item's value's rank within its row [n], and each value's [U]."""
-    per_row = torch.bincount(distinct_row, minlength=num_rows)
-    first = torch.cumsum(per_row, dim=0) - per_row
-    value_rank = torch.arange(distinct_row.numel(), device=distinct_row.device) - first.index_select(0, distinct_row)
-    return value_rank.index_select(0, inverse), value_rank
-
-
-def _sample_major_columns(inputs: Tensor) -> Tensor:
-    """inputs [R, N, D] -> float32 columns [D, N * R], value n * R + r of column d being
-    inputs[r, n, d]; ValueError if one is not finite."""
-    num_rows, samples, num_inputs = inputs.shape
-    # + 0.0: -0.0 becomes 0.0, so the two zeros are one value.
-    rows = inputs.transpose(0, 1).reshape(samples * num_rows, num_inputs).float() + 0.0
-    if not torch.isfinite(rows).all():
-        raise ValueError("inputs must be finite, got NaN or inf")
-    return rows.T.contiguous()  # each input's values contiguous, for its sort
-
-
-def _test_keys(split_input: Tensor, threshold: Tensor, is_equality: Tensor) -> Tensor:
-    """One int64 key per test (input, value, kind): (input << 34) | (value bits << 1) | is_equality."""
-    return (split_input << 34) | ((float_bits(threshold) & 0xFFFFFFFF) << 1) | is_equality.long()
-
-
-@dataclass
-class Cells:
-    """The histogram layout of one fit: every (input, value bin) pair that occurs is a cell, the
-    cells of an input consecutive in value order (an input with few values takes few cells).
-
-    input, bin, value_key [cells] int64: the cell's input, its bin, the value's bits (for the
-    dropout hash). row_cell [rows, D] int32: the cell of each experience row's value of each input.
-    """
-
-    input: Tensor
-    bin: Tensor
-    value_key: Tensor
-    row_cell: Tensor
-    num_inputs: int
-
-    @classmethod
-    def of(cls, bins: Tensor, bin_values: Tensor) -> "Cells":
-        num_inputs = bin_values.shape[0]
-        device = bin_values.device
-        bins_per_input = torch.isfinite(bin_values).sum(dim=1).clamp_min(1)  # [D]
-        first_cell = torch.cumsum(bins_per_input, dim=0) - bins_per_input
-        cell_input = torch.arange(num_inputs, device=device).repeat_interleave(bins_per_input)
-        cell_bin = torch.arange(cell_input.numel(), device=device) - first_cell[cell_input]
-        # int32: a chunk's (class, node, cell) slots stay below histogram_budget (< 2**31).
-        row_cell = (bins + first_cell).int()
-        return cls(
-            input=cell_input,
-            bin=cell_bin,
-            value_key=float_bits(bin_values[cell_input, cell_bin]),
-            row_cell=row_cell,
-            num_inputs=num_inputs,
-        )
-
-
-@dataclass
-class _RememberedLeaves:
-    """A hard forest's `QueryMemo` contents: every tree's leaf [T, Q] (table slots tree * M + node,
-    trees in id order) for the queries inputs [R, Q, D] read by rows [G], walked when the trees
-    had the versions tree_version [T] and M = num_nodes node slots each."""
-
-    inputs: Tensor
-    rows: Tensor
-    tree_version: Tensor
-    num_nodes: int
-    leaf: Tensor
-
-    def matches(self, inputs: Tensor, rows: Tensor, num_trees: int) -> bool:
-        """Whether these are leaves of num_trees trees (some perhaps regrown since) for the same
-        queries."""
-        return (
-            self.inputs.device == inputs.device and torch.equal(self.inputs, inputs)
-            and torch.equal(self.rows, rows) and self.tree_version.numel() == num_trees
-        )
-
-    def slots(self, num_nodes: int, dtype: torch.dtype) -> Tensor:
-        """The leaves as slots of a table with num_nodes slots per tree (a refit may have made
-        room for more nodes; node ids stay)."""
-        leaf = self.leaf.to(dtype)
-        if num_nodes == self.num_nodes:
-            return leaf
-        # Row t holds tree t's slots t * M_old + node: moved by t * (M_new - M_old).
-        tree = torch.arange(leaf.shape[0], dtype=dtype, device=leaf.device)
-        return leaf + tree.mul_(num_nodes - self.num_nodes).unsqueeze(1)
-
-
 class HardForest(Forest):
     """G independent C4.5-style random forests of m trees, fitted and queried as tensors."""
 
@@ -614,7 +146,7 @@ class HardForest(Forest):
         # [G * m] int64: each tree's number from _TREE_VERSIONS, new whenever the tree is grown, so
         # that a QueryMemo's leaves of a tree are valid while its number is the same.
         self._tree_version: Tensor | None = None
-        self._histogram_memory = _ReusedMemory()  # every level's histogram, in turn
+        self._histogram_memory = ReusedMemory()  # every level's histogram, in turn
 
     @property
     def num_groups(self) -> int:
@@ -674,7 +206,7 @@ class HardForest(Forest):
             )
             if input_mask is not None:
                 input_mask = input_mask.index_select(0, selected.to(input_mask.device))
-        used = _in_some_tree(tree_mask)  # [g, N]: the experiences in some tree
+        used = in_some_tree(tree_mask)  # [g, N]: the experiences in some tree
         self._check_fit_values(targets, used, class_mask)
         prior = self._prior_distribution(targets, used, class_mask)
         samples = targets.shape[1]
@@ -822,7 +354,7 @@ class HardForest(Forest):
         new_sample = None
         if previous is not None:  # an appended refit: the experiences since each tree was grown
             new_sample = torch.arange(samples, device=device) >= previous[1].to(device).unsqueeze(2)  # [g, m, N]
-        pair_tree, pair_sample, pair_weight, pair_new = _merged_samples(
+        pair_tree, pair_sample, pair_weight, pair_new = merged_samples(
             grown_mask, targets, row_id.index_select(0, sample_row.view(-1)).view(groups, samples), num_row_ids,
             num_classes, new_sample,
         )
@@ -832,7 +364,7 @@ class HardForest(Forest):
         # having fewer nodes than num_trees + 2 * total_weight (a split node's children each get
         # some of its weight; an appended refit's clean nodes are old ones, grown on fewer).
         largest = max(bins.numel(), (num_trees + 2 * total_weight) * num_classes)
-        pair_type = torch.int32 if largest < _INT32_LIMIT else torch.int64
+        pair_type = torch.int32 if largest < INT32_LIMIT else torch.int64
         pair_row = (pair_sample * binning.num_rows + group_row[pair_group]).to(pair_type)  # row of `bins`
         pair_target = targets.reshape(-1)[pair_group * samples + pair_sample].to(pair_type)
         pair_weight = pair_weight.to(pair_type)
@@ -967,7 +499,7 @@ class HardForest(Forest):
         tree, local, split_input, threshold, is_equality, left, right, class_counts, old_source = (
             torch.cat(parts) for parts in zip(*records, strict=True)
         )
-        distribution = _node_distributions(
+        distribution = node_distributions(
             class_counts, prior.index_select(0, tree // trees_per_group), old_source,
             old_distribution if incremental else None,
         )
@@ -1036,14 +568,14 @@ class HardForest(Forest):
             # the classes adds K' rows (a sum over a short last axis is several times slower).
             level_cells = nodes.numel() * num_cells
             sample_slot = (targets * level_cells + local * num_cells).to(cells.row_cell.dtype)
-            histogram = _slot_counts(
+            histogram = slot_counts(
                 cells.row_cell, rows, sample_slot, weights, total_weight, level_classes * level_cells,
                 self._histogram_memory,
             ).view(level_classes, level_cells)
             occupied = flatnonzero(histogram.amax(dim=0) > 0)
             entry_node = occupied // num_cells
             entry_cell = occupied - entry_node * num_cells
-            counts = _columns(histogram, occupied)
+            counts = columns_at(histogram, occupied)
             score, entry_node, entry_cell = self._entry_scores(
                 counts, node_counts[start : start + chunk].T.contiguous(), entry_node, entry_cell, cells, xlogx
             )
@@ -1081,17 +613,17 @@ class HardForest(Forest):
         with_equality = self.config.candidate_tests == "threshold_and_equality"
         possible = ~(is_last & is_first) if with_equality else ~is_last
         kept = flatnonzero(possible)
-        left_counts = [_columns(cumulative, kept + 1) - _columns(cumulative, segment_start.index_select(0, kept))]
+        left_counts = [columns_at(cumulative, kept + 1) - columns_at(cumulative, segment_start.index_select(0, kept))]
         if with_equality:
-            left_counts.append(_columns(counts, kept))  # x == v_b
+            left_counts.append(columns_at(counts, kept))  # x == v_b
         entry_node, entry_cell = entry_node.index_select(0, kept), entry_cell.index_select(0, kept)
-        xlogx = _table_xlogx(xlogx)
+        xlogx = table_xlogx(xlogx)
         # In the entries' count type (int32 unless the level is huge): the table lookups below
         # then all take int32 indices, which index_select gathers about 3x faster than int64.
         node_counts = node_counts.to(counts.dtype)
         # The node's own terms once per node, then per entry.
         size, parent = (term.index_select(0, entry_node) for term in node_terms(node_counts, xlogx, class_dim=0))
-        node_counts = _columns(node_counts, entry_node)  # [K, E']
+        node_counts = columns_at(node_counts, entry_node)  # [K, E']
         scores = torch.stack([
             test_scores(left_count, node_counts, size, parent, self.config.criterion, xlogx, class_dim=0)
             for left_count in left_counts
@@ -1233,7 +765,7 @@ class HardForest(Forest):
         else:  # walked in position (depth) order, returned in the order asked
             positions, asked = torch.sort(flat.tree_position.index_select(0, trees))
             root, tree_row = root.index_select(0, positions), tree_row.index_select(0, positions)
-            active_trees = _deeper_than_each_step(flat.position_depth.index_select(0, positions))
+            active_trees = deeper_than_each_step(flat.position_depth.index_select(0, positions))
             position_of_tree = torch.argsort(asked)
         # The walk goes a block of queries at a time, all trees at once: about _WALKERS_PER_BLOCK
         # walkers, whose arrays stay in cache (twice as fast at B = 30 as one pass over all).
@@ -1252,13 +784,13 @@ class HardForest(Forest):
         kept = memo.contents
         num_nodes = self.trees.num_nodes
         stale = None  # all trees
-        if isinstance(kept, _RememberedLeaves) and kept.matches(inputs, rows, self._tree_version.numel()):
+        if isinstance(kept, RememberedLeaves) and kept.matches(inputs, rows, self._tree_version.numel()):
             leaf = kept.slots(num_nodes, flat.table.dtype)
             stale = (kept.tree_version != self._tree_version).nonzero().squeeze(1)
         if stale is None or stale.numel() > 0:
             walked = torch.cat(list(self._leaf_blocks(flat, inputs, rows, stale)), dim=1)
             leaf = walked if stale is None else leaf.index_copy_(0, stale, walked)
-        memo.contents = _RememberedLeaves(inputs.clone(), rows.clone(), self._tree_version.clone(), num_nodes, leaf)
+        memo.contents = RememberedLeaves(inputs.clone(), rows.clone(), self._tree_version.clone(), num_nodes, leaf)
         return leaf
 
     def predict_pairs_with_keys(self, inputs: Tensor, query_rows: Tensor, rows: Tensor) -> tuple[Tensor, Tensor | None]:
@@ -1318,7 +850,7 @@ class HardForest(Forest):
         if self._node_records is None:
             trees = self.trees
             groups, trees_per_group, num_nodes = trees.split_input.shape
-            if groups * trees_per_group * num_nodes >= _INT32_LIMIT:
+            if groups * trees_per_group * num_nodes >= INT32_LIMIT:
                 raise ValueError("the forest is too large for predict_in_groups' int32 node records")
             test_input = trees.split_input.clamp_min(0)
             test_input = torch.where(trees.is_equality, -1 - test_input, test_input)
@@ -1377,7 +909,7 @@ class HardForest(Forest):
             - (position_end - walker_count).index_select(0, walker_position)
             + row_start.index_select(0, tree_row).index_select(0, walker_position)
         )
-        base_type = torch.int32 if outcome.numel() < _INT32_LIMIT else torch.int64
+        base_type = torch.int32 if outcome.numel() < INT32_LIMIT else torch.int64
         base = walker_query.to(base_type) * num_tests
         address = flat.root.index_select(0, walker_position)
         leaf = flat.walk(outcome, address, base, active_walkers)
@@ -1415,195 +947,3 @@ class HardForest(Forest):
         self._node_records = None
         self._grown_samples = None
         self._binning = None
-
-
-def node_terms(node_counts: Tensor, xlogx, class_dim: int = -1) -> tuple[Tensor, Tensor]:
-    """A node's sample count n and n * H(counts / n) in nats (n log n - sum_k c_k log c_k), from
-    its class counts (the classes along class_dim)."""
-    size = node_counts.sum(dim=class_dim, dtype=node_counts.dtype)  # integer counts keep their type
-    return size, xlogx(size) - xlogx(node_counts).sum(dim=class_dim)
-
-
-def test_scores(
-    left_count: Tensor, node_counts: Tensor, size: Tensor, parent: Tensor, criterion: str, xlogx, class_dim: int = -1
-) -> Tensor:
-    """The score in bits of tests that send `left_count` of a node's `node_counts` (broadcast;
-    the classes along class_dim) left; size, parent: the node's `node_terms`. -inf for a test
-    that sends every sample left."""
-    left_size = left_count.sum(dim=class_dim, dtype=left_count.dtype)
-    right_size = size - left_size
-    children = (
-        xlogx(left_size) + xlogx(right_size)
-        - (xlogx(left_count) + xlogx(node_counts - left_count)).sum(dim=class_dim)
-    )
-    gain = (parent - children) / size / _LN2
-    if criterion == "gain_ratio":
-        split_information = (xlogx(size) - xlogx(left_size) - xlogx(right_size)) / size / _LN2
-        gain = gain / split_information.clamp_min(1e-300)
-    return gain.masked_fill(right_size == 0, -math.inf)
-
-
-class _ReusedMemory:
-    """One flat tensor, grown as needed and handed out zeroed: the histograms of successive levels
-    and fits reuse memory that is still in cache (zeroing it is about 4x faster than a fresh
-    allocation). What it hands out is valid until the next call."""
-
-    def __init__(self) -> None:
-        self._tensor: Tensor | None = None
-
-    def zeros(self, size: int, dtype: torch.dtype, device: torch.device) -> Tensor:
-        tensor = self._tensor
-        if tensor is None or tensor.numel() < size or tensor.dtype != dtype or tensor.device != device:
-            tensor = self._tensor = torch.empty(size, dtype=dtype, device=device)
-        return tensor[:size].zero_()
-
-
-def _slot_counts(
-    row_cell: Tensor, rows: Tensor, sample_slot: Tensor, weights: Tensor, total_weight: int, num_slots: int,
-    memory: _ReusedMemory,
-) -> Tensor:
-    """How many samples fall in each (class, node, cell) slot, [num_slots]: sample p, of weight
-    weights[p], has the D slots row_cell[rows[p]] + sample_slot[p] (its cells plus one offset for
-    its class and node). total_weight: at least the weights' sum. memory: where the counts are
-    written (they are valid until its next use).
-
-    Counted by an integer index_add_ (about twice as fast as bincount, which also scans for the
-    largest slot), int32 while the total count, total_weight * D, fits (the entries' running sums
-    then fit too), a block of samples at a time so that the [block, D] slots stay in cache (a third
-    faster at the root level of a full fit than one [P, D] array)."""
-    num_samples, num_inputs, block = rows.numel(), row_cell.shape[1], _SLOT_BLOCK
-    count_type = torch.int32 if total_weight * num_inputs < _INT32_LIMIT else torch.int64
-    counts = memory.zeros(num_slots, count_type, row_cell.device)
-    weights = weights.to(count_type)
-    slots = torch.empty(min(num_samples, block), num_inputs, dtype=row_cell.dtype, device=row_cell.device)
-    slot_weights = torch.empty(min(num_samples, block), num_inputs, dtype=count_type, device=row_cell.device)
-    for start in range(0, num_samples, block):  # one block unless the level is big (a full fit's first levels)
-        block_rows = rows[start : start + block]
-        size = block_rows.numel()
-        block_slots = torch.index_select(row_cell, 0, block_rows, out=slots[:size])
-        block_slots.add_(sample_slot[start : start + block].unsqueeze(1))
-        block_weights = slot_weights[:size].copy_(weights[start : start + block].unsqueeze(1).expand(-1, num_inputs))
-        counts.index_add_(0, block_slots.view(-1), block_weights.view(-1))
-    return counts
-
-
-def _in_some_tree(tree_mask: Tensor) -> Tensor:
-    """tree_mask [g, m, N] bool -> [g, N]: any over the trees, as the bytes' amax (any over a middle
-    axis is 25x slower)."""
-    return tree_mask.view(torch.uint8).amax(dim=1).bool()
-
-
-def _merged_samples(
-    grown_mask: Tensor, targets: Tensor, row_id: Tensor, num_row_ids: int, num_classes: int, new_sample: Tensor | None
-) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
-    """The samples to route, one per (tree, distinct experience): tree, experience, weight [P] each,
-    and (new_sample given) whether one of its experiences is new.
-
-    A group's experiences with the same binned inputs and target take the same path down every
-    tree and add the same counts, so each tree routes one of them, weighted by how many of them
-    the tree has: the trees do not change, the samples to route drop (a Light World agent's 1000
-    experiences hold about 330 distinct inputs). grown_mask [g, m, N]; targets [g, N]; row_id
-    [g, N]: each experience's id among its row's distinct binned inputs (< num_row_ids);
-    new_sample [g, m, N] bool (optional). The experience routed is the group's first one."""
-    groups, trees_per_group, samples = grown_mask.shape
-    device = grown_mask.device
-    used = _in_some_tree(grown_mask)  # [g, N]
-    # Each used experience's key: the rank of its (row id, target) among those of its group.
-    spare = num_row_ids * num_classes  # the column of the unused experiences
-    code = torch.where(used, row_id * num_classes + targets, spare)
-    present = torch.zeros(groups, spare + 1, dtype=torch.bool, device=device).scatter_(1, code, True)
-    present[:, spare] = False
-    num_keys = max(int(present.sum(dim=1).max()) if groups else 0, 1)
-    key = torch.where(used, (present.cumsum(dim=1) - 1).gather(1, code), num_keys)  # unused: num_keys
-    sample_ids = torch.arange(samples, device=device).expand(groups, -1)
-    first = torch.full((groups, num_keys + 1), samples, dtype=torch.int64, device=device)
-    first = first.scatter_reduce(1, key, sample_ids, reduce="amin")[:, :num_keys]
-    # Count each tree's experiences per key: slot tree * K + key, K = num_keys (an unused
-    # experience is in no tree: it adds 0, at a slot past its tree's). In int32 when it fits
-    # (six times faster than int64 here).
-    num_slots = groups * trees_per_group * num_keys + 1
-    index_type = torch.int32 if num_slots < _INT32_LIMIT else torch.int64
-    tree_ids = torch.arange(groups * trees_per_group, dtype=index_type, device=device).view(groups, trees_per_group, 1)
-    slot = (tree_ids * num_keys + key.to(index_type).unsqueeze(1)).view(-1)
-    weight = torch.zeros(num_slots, dtype=index_type, device=device)
-    weight.index_add_(0, slot, grown_mask.reshape(-1).to(index_type))
-    merged = flatnonzero(weight[:-1] != 0)
-    pair_tree, pair_key = merged // num_keys, merged % num_keys
-    pair_sample = first.reshape(-1).index_select(0, (pair_tree // trees_per_group) * num_keys + pair_key)
-    pair_new = None
-    if new_sample is not None:
-        is_new = (grown_mask & new_sample).reshape(-1)
-        has_new = torch.zeros_like(weight, dtype=torch.bool).index_fill_(0, slot[is_new].long(), True)
-        pair_new = has_new.index_select(0, merged)
-    return pair_tree, pair_sample, weight.index_select(0, merged).long(), pair_new
-
-
-def _columns(matrix: Tensor, index: Tensor) -> Tensor:
-    """matrix [K, X] (contiguous), index [E] -> matrix[:, index], [K, E], by one flat gather with
-    int32 indices (twice as fast as index_select along dim 1)."""
-    rows, width = matrix.shape
-    index_type = torch.int32 if matrix.numel() < _INT32_LIMIT else torch.int64
-    row_starts = torch.arange(0, rows * width, width, dtype=index_type, device=matrix.device)
-    flat = row_starts.unsqueeze(1) + index.to(index_type)
-    return matrix.reshape(-1).index_select(0, flat.view(-1)).view(rows, index.numel())
-
-
-def _table_xlogx(table: Tensor):
-    """c log c of integer counts by lookup in `table` (exactly the values xlogy would give)."""
-    return lambda counts: table.index_select(0, counts.reshape(-1)).view(counts.shape)
-
-
-def _node_distributions(
-    class_counts: Tensor, node_prior: Tensor, old_source: Tensor, old_distribution: Tensor | None
-) -> Tensor:
-    """Each grown node's class distribution [n, K] float64: that of its samples (class_counts
-    [n, K]), its group's prior [n, K] when it has none, or, where old_source [n] >= 0 (a clean
-    node of an appended refit), its old node's row of old_distribution [old slots, K_old]."""
-    node_size = class_counts.sum(dim=1, keepdim=True)
-    distribution = torch.where(node_size > 0, class_counts.double() / node_size.clamp_min(1).double(), node_prior)
-    if old_distribution is None:
-        return distribution
-    old_here = old_distribution.index_select(0, old_source.clamp_min(0)).double()
-    old_here = torch.nn.functional.pad(old_here, (0, class_counts.shape[1] - old_here.shape[1]))
-    return torch.where((old_source >= 0).unsqueeze(1), old_here, distribution)
-
-
-def compact_classes(node_counts: Tensor, pair_node: Tensor, pair_target: Tensor) -> tuple[Tensor, Tensor]:
-    """Each node's classes renumbered in order among those it has samples of, so that the split
-    search works on K' = the most classes any node has instead of K (deep nodes hold 2 or 3 of
-    a feature's change classes). node_counts [C, K], pair_node [P] (each sample's node),
-    pair_target [P] -> node counts [C, K'], the samples' new class ids [P] (C >= 1).
-
-    Leaving out empty classes changes no score mathematically (they add c log c = 0); the float
-    sums over the shorter class axis may group their terms differently, which could only break an
-    exact tie between tests another way (the trees came out bit-identical in the checks of
-    docs/model.md)."""
-    num_classes = node_counts.shape[1]
-    present = node_counts > 0
-    level_classes = int(present.sum(dim=1).max())  # one host sync per level
-    if level_classes == num_classes:
-        return node_counts, pair_target
-    local_class = present.cumsum(dim=1) - 1  # [C, K]: a present class's rank at its node
-    pair_target = local_class.view(-1).to(pair_target.dtype).index_select(0, pair_node * num_classes + pair_target)
-    # An absent class adds its count, 0, to some slot.
-    compact = torch.zeros(node_counts.shape[0], level_classes, dtype=node_counts.dtype, device=node_counts.device)
-    return compact.scatter_add_(1, local_class.clamp_min(0), node_counts), pair_target
-
-
-def first_max_per_node(score: Tensor, entry_node: Tensor, entry_cell: Tensor, num_nodes: int) -> tuple[Tensor, ...]:
-    """Per node, the best entry's score, cell and test, [C] each; ties go to the first (cell,
-    test) in order, as `max` over a dense row would. score [E, T], entries sorted by node then
-    cell. A node without entries gets score -inf."""
-    num_tests = score.shape[1]
-    flat_node = entry_node.repeat_interleave(num_tests)
-    flat_score = score.reshape(-1)
-    best = torch.full((num_nodes,), -math.inf, dtype=score.dtype, device=score.device)
-    best = best.scatter_reduce(0, flat_node, flat_score, reduce="amax")
-    order = torch.arange(flat_score.numel(), device=score.device)
-    candidate = torch.where(flat_score == best[flat_node], order, flat_score.numel())
-    first = torch.full((num_nodes,), flat_score.numel(), dtype=torch.int64, device=score.device)
-    first = first.scatter_reduce(0, flat_node, candidate, reduce="amin").clamp_max(max(flat_score.numel() - 1, 0))
-    if flat_score.numel() == 0:
-        zeros = torch.zeros(num_nodes, dtype=torch.int64, device=score.device)
-        return best, zeros, zeros
-    return best, entry_cell[first // num_tests], first % num_tests

@@ -1,4 +1,5 @@
-"""`flatnonzero`: the indices of a 1-d mask's true elements, by NumPy on the CPU.
+"""Index helpers of the hard forest: `flatnonzero`, the indices of a 1-d mask's true elements, by
+NumPy on the CPU, and `INT32_LIMIT`.
 
 torch's CPU `nonzero` takes 1.7-4.6 ns per element on the masks the hard forest's level loop
 compacts with (0.6-0.9 M elements, 10-90% set: 0.9-4.0 ms), NumPy's `flatnonzero` 0.3-0.45 ns
@@ -10,6 +11,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 from torch import Tensor
+
+# Counts and indices are int32 while the values they can take stay below this (int32 gathers
+# and index_add_ are faster than int64), int64 past it: a level's histogram counts while its
+# total count (sample weights x inputs) does, the routed samples' arrays, the walk's offsets.
+INT32_LIMIT = 2**31
 
 
 def flatnonzero(mask: Tensor) -> Tensor:
