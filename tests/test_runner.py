@@ -17,6 +17,7 @@ from vanir_torch.experiment import (
     COMBINED_PHASE,
     EXPLORATION_PHASE,
     AgentRun,
+    AgentSpec,
     ExperimentConfig,
     agent_seed,
     batch_sizes,
@@ -226,3 +227,24 @@ def test_bad_process_counts_are_refused(tmp_path, capsys):
     assert "--processes must be >= 1, got 0" in capsys.readouterr().err
     assert _train(tmp_path / "run", "--processes", "2", "--ray", "auto") == 2
     assert "--processes 2 and --ray exclude each other" in capsys.readouterr().err
+
+
+def _worker_ends_as_on_ctrl_c(*args):
+    os._exit(130)  # what a worker's SIGINT handler does (`exit_with_parent`)
+
+
+def _worker_crashes(*args):
+    os._exit(3)
+
+
+@pytest.mark.parametrize("unit, raised", [(_worker_ends_as_on_ctrl_c, KeyboardInterrupt),
+                                          (_worker_crashes, runner.RunnerError)])
+def test_workers_ended_by_a_ctrl_c_the_driver_missed_mean_an_interrupted_run(tmp_path, monkeypatch, unit, raised):
+    """A Ctrl-C while the pool starts finds the driver ignoring it (its workers must be born
+    ignoring it) and ends the started workers: the driver reports an interrupt, not broken units,
+    and a worker that crashed otherwise is still a failure."""
+    config = ExperimentConfig(agents=(AgentSpec("a", kind="random"), AgentSpec("b", kind="random")), num_trials=2,
+                              exploration_steps=2, task_steps=0, combined_steps=0, evaluation_samples=10)
+    monkeypatch.setattr(runner, "run_unit", unit)  # the workers import it from this module by name
+    with pytest.raises(raised):
+        runner.run_locally(config, tmp_path, world=None, probe=None, processes=2, show_progress=False)

@@ -203,6 +203,7 @@ def run_locally(config: ExperimentConfig, out: Path, world, probe, processes: in
         try:
             pool = ProcessPoolExecutor(workers, context, initializer=exit_with_parent, initargs=(os.getpid(),))
             futures = {pool.submit(run_unit, unit, config, threads): unit for unit in pending}
+            started = list(pool._processes.values())  # the worker processes, whose exit codes tell a Ctrl-C
         finally:
             signal.signal(signal.SIGINT, driver_handler)
         with pool:
@@ -223,5 +224,9 @@ def run_locally(config: ExperimentConfig, out: Path, world, probe, processes: in
                     worker.terminate()
                 raise
         if failures:
+            # A Ctrl-C while the workers were being started found the driver ignoring it, and the
+            # started workers ending on it (exit code 130): the run was interrupted, not broken.
+            if any(worker.exitcode == 130 for worker in started):
+                raise KeyboardInterrupt
             raise RunnerError(f"{len(failures)} unit(s) failed, the others are saved: {'; '.join(failures)}")
     return [runs[spec.name] for spec in config.agents]
