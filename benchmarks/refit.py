@@ -21,7 +21,7 @@ from vanir_torch.checkpoint import save_model
 from vanir_torch.environment import EnvSpec
 from vanir_torch.model.factored import FactoredModelConfig
 from vanir_torch.results import load_agent_run
-from vanir_torch.simulator import SeenStateActions
+from vanir_torch.seen import SeenStateActions
 
 FORMS = {
     "independent": FactoredModelConfig(),

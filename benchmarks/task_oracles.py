@@ -35,9 +35,9 @@ from vanir_torch.environment import EnvSpec
 from vanir_torch.evaluation import ExactConditionalModel, ExactMarginalModel
 from vanir_torch.experiment import run_phase
 from vanir_torch.model.base import round_to_grid
+from vanir_torch.oracle_simulators import EnumeratedSimulator
 from vanir_torch.planner import PlannerConfig, UCTPlanner
 from vanir_torch.results import mean_interval
-from vanir_torch.simulator import EnumeratedSimulator
 
 POSITION_FIRST = (0, 1, 4, 2, 3) + tuple(range(5, 17))  # ns, ew, room, then the state order
 MODELS = ("joint", "marginals", "conditionals_state_order", "conditionals_position_first", "conditionals_corrupted")

@@ -15,9 +15,10 @@ from vanir_torch.model.chain import enumerate_chain
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
 from vanir_torch.model.hard import HardForest, HardForestConfig
 from vanir_torch.model.soft import SoftForest, SoftForestConfig
+from vanir_torch.oracle_simulators import EnumeratedSimulator
 from vanir_torch.planner import PlannerConfig, UCTPlanner
 from vanir_torch.rewards import RewardWeights, chain_variance_reward
-from vanir_torch.simulator import EnumeratedSimulator, LearnedModelSimulator
+from vanir_torch.simulator import LearnedModelSimulator
 
 # Two features, vocabularies (0, +1, -1): feature 0 moves +1 w.p. 0.7; feature 1 follows it when
 # it moved, else goes 0 or -1 with equal chances.

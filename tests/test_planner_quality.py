@@ -5,8 +5,8 @@ import torch
 
 from envs.lightworld import LightWorld
 from envs.optimal import optimal_task_reward
+from vanir_torch.oracle_simulators import EnumeratedSimulator
 from vanir_torch.planner import PlannerConfig, UCTPlanner
-from vanir_torch.simulator import EnumeratedSimulator
 
 # The budget of the experiment configs under train/ (32 rollouts of depth 20 per step).
 BUDGET = PlannerConfig(num_simulations=32, parallel_rollouts=32, max_depth=20)

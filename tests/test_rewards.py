@@ -227,7 +227,7 @@ def test_planning_reward_combines_the_terms_and_rejects_negative_weights():
 def test_novelty_by_action_equals_the_masked_search_bit_for_bit(trials, features, num_actions, batches, queries, seed):
     """The default scale's action-grouped search (the planner's) against `novelty_reward` on the
     same seen set, filled in several calls with repeats; queries also take actions never seen."""
-    from vanir_torch.simulator import SeenStateActions
+    from vanir_torch.seen import SeenStateActions
 
     generator = torch.Generator().manual_seed(seed)
     feature_range = torch.randint(0, 4, (features,), generator=generator).float()  # 0: a constant feature
@@ -246,7 +246,7 @@ def test_novelty_by_action_equals_the_masked_search_bit_for_bit(trials, features
 
 
 def test_novelty_by_action_takes_any_float_type_and_calls_a_negative_action_unseen():
-    from vanir_torch.simulator import SeenStateActions
+    from vanir_torch.seen import SeenStateActions
 
     seen = SeenStateActions(1, 2, capacity=4)
     seen.add_many(torch.tensor([[[1.0, 0.0], [4.0, 2.0]]]), torch.tensor([[0, 1]]))

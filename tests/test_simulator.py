@@ -8,9 +8,11 @@ import torch
 
 from vanir_torch.environment import EnvSpec
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
+from vanir_torch.oracle_simulators import EnumeratedSimulator, ExactSimulator
 from vanir_torch.planner import PlannerConfig
 from vanir_torch.rewards import RewardWeights
-from vanir_torch.simulator import EnumeratedSimulator, ExactSimulator, LearnedModelSimulator, SeenStateActions
+from vanir_torch.seen import SeenStateActions
+from vanir_torch.simulator import LearnedModelSimulator
 
 
 def _simulators(world, seed, trials=2, capacity=256):

@@ -30,7 +30,7 @@ from vanir_torch.model.factored import MAX_EXPERIENCES, FactoredForestModel, Fac
 from vanir_torch.model.hard import HardForest
 from vanir_torch.model.soft import SoftForest, SoftForestConfig
 from vanir_torch.model.tabular import TabularModel
-from vanir_torch.simulator import SeenStateActions
+from vanir_torch.seen import SeenStateActions
 
 FORMAT = "vanir-torch-model"
 VERSION = 3  # 1: factored models with hard trees only; 2: seen sets without per-trial counts (both still read)

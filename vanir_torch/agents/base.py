@@ -15,7 +15,8 @@ from vanir_torch.model.base import TransitionModel
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
 from vanir_torch.model.soft import SoftForest, SoftForestConfig
 from vanir_torch.planner import PlannerConfig
-from vanir_torch.simulator import ExternalReward, SeenStateActions
+from vanir_torch.seen import SeenStateActions
+from vanir_torch.simulator import ExternalReward
 
 ForestType = Literal["hard", "soft"]
 FOREST_TYPES = get_args(ForestType)

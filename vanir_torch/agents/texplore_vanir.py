@@ -15,7 +15,8 @@ from vanir_torch.model.factored import FactoredModelConfig
 from vanir_torch.model.soft import SoftForestConfig
 from vanir_torch.planner import PlannerConfig, UCTPlanner
 from vanir_torch.rewards import REWARD_SCALES, RewardScale, RewardWeights, planning_reward
-from vanir_torch.simulator import ExternalReward, LearnedModelSimulator, SeenStateActions
+from vanir_torch.seen import SeenStateActions
+from vanir_torch.simulator import ExternalReward, LearnedModelSimulator
 
 
 @dataclass(frozen=True)
