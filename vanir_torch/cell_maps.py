@@ -26,6 +26,13 @@ from vanir_torch.evaluation import AccuracyProbe
 NS, EW, ROOM_ID = (FEATURE_NAMES.index(name) for name in ("ns", "ew", "room_id"))
 
 
+def share_of_largest(curiosity: Tensor) -> Tensor:
+    """Curiosity maps [E, B, C] as a share of each map's largest value (0 where a map is all 0):
+    where an agent is most curious at that step, as the recording and the plots show it."""
+    largest = curiosity.amax(dim=-1, keepdim=True)
+    return torch.where(largest > 0, curiosity / largest.clamp_min(torch.finfo(curiosity.dtype).tiny), 0.0)
+
+
 class CellMaps:
     """The cells of a Light World and the state-actions that stand on each (see the module)."""
 

@@ -21,6 +21,7 @@ import torch
 from torch import Tensor
 
 from envs.lightworld import NUM_ROOMS, ROOM_HEIGHTS, ROOM_WIDTHS
+from vanir_torch.cell_maps import share_of_largest
 from vanir_torch.experiment import PRESS_CATEGORY_NAMES, AgentRun, ExperimentReferences
 from vanir_torch.files import write_atomically
 from vanir_torch.results import interval_half_width
@@ -162,10 +163,8 @@ def _map_figure(plt, runs: list[AgentRun], attribute: str, label, what: str):
         else [0]
     tables = []
     for run in runs:
-        maps = getattr(run, attribute).double().numpy()  # [E, B, C]
-        if attribute == "curiosity_maps":
-            largest = maps.max(axis=2, keepdims=True)
-            maps = np.divide(maps, largest, out=np.zeros_like(maps), where=largest > 0)
+        maps = getattr(run, attribute).cpu().double()  # [E, B, C]
+        maps = (share_of_largest(maps) if attribute == "curiosity_maps" else maps).numpy()
         tables.append(maps[shown].mean(axis=1))  # [shown, C], mean over trials
     top = 1.0  # curiosity as a share of the largest, the error as a TV distance: both in [0, 1]
     trials = _trials([getattr(run, attribute)[:, :, 0] for run in runs])  # [E, B] each

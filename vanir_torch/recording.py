@@ -50,6 +50,7 @@ from envs.lightworld import (
     ROOM_WIDTHS,
     LightWorld,
 )
+from vanir_torch.cell_maps import share_of_largest
 from vanir_torch.config import to_dict
 from vanir_torch.experiment import PRESS_CATEGORY_NAMES, AgentRun, ExperimentConfig, ExperimentReferences
 
@@ -359,9 +360,7 @@ def _log_maps(rec: rr.RecordingStream, run: AgentRun) -> None:
     cells = run.map_cells.cpu().numpy()
     maps = {"model_error": run.error_maps.cpu().double().numpy()}  # [E, B, C]
     if run.curiosity_maps is not None:
-        curiosity = run.curiosity_maps.cpu().double().numpy()
-        largest = curiosity.max(axis=2, keepdims=True)
-        maps["curiosity"] = np.divide(curiosity, largest, out=np.zeros_like(curiosity), where=largest > 0)
+        maps["curiosity"] = share_of_largest(run.curiosity_maps.cpu().double()).numpy()
     for trial in range(maps["model_error"].shape[1]):
         for room in range(NUM_ROOMS):
             entity = f"scene/{run.name}/trial_{trial}/room_{room}"
