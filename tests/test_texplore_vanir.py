@@ -5,6 +5,7 @@ import torch
 from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirConfig
 from vanir_torch.environment import EnvSpec
 from vanir_torch.planner import PlannerConfig
+from vanir_torch.rewards import planning_reward
 
 
 def test_planner_values_are_cleared_only_where_the_model_or_the_novelty_reward_changed(world):
@@ -102,6 +103,25 @@ def test_the_task_phase_runs_through_the_agent_and_updates_its_seen_set_when_lea
         assert agent.model.num_experiences == experiences_before + learn
         assert agent.seen.counts().tolist() == (seen_before + learn).tolist()  # each pair was new
         states = next_states
+
+
+def test_the_task_reward_enters_the_plan_with_the_agents_external_weight(world):
+    task = PlannerConfig(num_simulations=4, parallel_rollouts=4, max_depth=3)
+    config = TexploreVanirConfig(external_weight=10.0, planner=task)
+    agent = TexploreVanirAgent(config, EnvSpec.of(world), num_trials=2, seed=0)
+    generator = torch.Generator().manual_seed(5)
+    states = world.initial_states(2, generator)
+    next_rooms = torch.tensor([1.0, 0.0])  # trial 0 leaves room 0 for room 1, trial 1 stays
+    for intrinsic in (False, True):
+        agent.set_task(world.task_reward, intrinsic=intrinsic, learn=False, planner=task)
+        simulator = agent.simulator
+        assert simulator.reward_range == 10.0 + intrinsic * (1.0 + 3.0)  # v D + n delta, each term at most v, n
+        next_states = states.clone()
+        next_states[:, 4] = next_rooms
+        external = simulator.external_reward(states, torch.zeros(2, dtype=torch.int64), next_states)
+        assert external.tolist() == [1.0, 0.0]
+        reward = planning_reward(simulator.weights, torch.zeros(2), torch.zeros(2), external)
+        assert reward.tolist() == [10.0, 0.0]
 
 
 def test_a_task_on_another_agents_model_is_planned_without_touching_that_agents_planner(world):

@@ -57,6 +57,7 @@ MAX_EVALUATION_SAMPLES = 1_000_000
 KIND_FIELDS = {
     "variance_weight": ("texplore_vanir",),
     "novelty_weight": ("texplore_vanir",),
+    "external_weight": ("texplore_vanir",),
     "reward_scale": ("texplore_vanir",),
     "replan_on_change": ("texplore_vanir",),
     "forest": ("texplore_vanir", "random", "least_taken"),
@@ -83,6 +84,8 @@ class AgentSpec:
     """v (texplore_vanir only)."""
     novelty_weight: float = 3.0
     """n (texplore_vanir only)."""
+    external_weight: float = 1.0
+    """the planner's weight on the task reward in the task and combined phases (texplore_vanir only)."""
     forest: ForestType = "hard"
     """the trees of the forest model (texplore_vanir, random and least_taken: the agents with one)."""
     reward_scale: RewardScale = "texplore_code"
@@ -100,7 +103,7 @@ class AgentSpec:
         if len(self.name) > MAX_AGENT_NAME:  # it names the agent's results folder and files
             raise ValueError(f"agent name must be at most {MAX_AGENT_NAME} characters, got {len(self.name)}: "
                              f"{self.name[:20]!r}...")
-        RewardWeights(self.variance_weight, self.novelty_weight)
+        RewardWeights(self.variance_weight, self.novelty_weight, self.external_weight)
         # A field an agent kind does not use must keep its default: a changed one would be ignored.
         for name, kinds in KIND_FIELDS.items():
             if self.kind not in kinds and getattr(self, name) != AgentSpec.__dataclass_fields__[name].default:
@@ -282,6 +285,7 @@ def texplore_vanir_config(spec: AgentSpec, config: ExperimentConfig) -> Texplore
     return TexploreVanirConfig(
         variance_weight=spec.variance_weight,
         novelty_weight=spec.novelty_weight,
+        external_weight=spec.external_weight,
         forest=spec.forest,
         reward_scale=spec.reward_scale,
         model=config.model,

@@ -27,6 +27,9 @@ class TexploreVanirConfig:
     """v, the coefficient of the variance reward D(s, a)."""
     novelty_weight: float = 3.0
     """n, the coefficient of the novelty reward delta(s, a); (v, n) = (1, 3) is the paper's best."""
+    external_weight: float = 1.0
+    """the coefficient of a task's external reward in the planning reward (the task and combined
+    phases): how much a unit of the env's reward is worth against intrinsic rewards in [0, 1]."""
     forest: ForestType = "hard"
     """the trees of every feature's forest: "hard" (C4.5-style, paper) or "soft" (differentiable)."""
     reward_scale: RewardScale = "texplore_code"
@@ -46,7 +49,7 @@ class TexploreVanirConfig:
     raised to a power of two >= 2 x planner.queries_per_plan, so a decision fits)."""
 
     def __post_init__(self) -> None:
-        RewardWeights(self.variance_weight, self.novelty_weight)  # validates both weights
+        RewardWeights(self.variance_weight, self.novelty_weight, self.external_weight)  # validates the weights
         check_forest_type(self.forest)
         if self.reward_scale not in REWARD_SCALES:
             raise ValueError(f"reward_scale must be one of {', '.join(REWARD_SCALES)}, got {self.reward_scale!r}")
@@ -93,7 +96,7 @@ class TexploreVanirAgent(Agent):
         weights = RewardWeights(
             variance=config.variance_weight if intrinsic else 0.0,
             novelty=config.novelty_weight if intrinsic else 0.0,
-            external=1.0,
+            external=config.external_weight,
         )
         self.simulator = LearnedModelSimulator(
             self.model, self.seen, weights, self.spec.feature_low.to(self.device),
