@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from vanir_torch.environment import EnvSpec
-from vanir_torch.evaluation import AccuracyProbe, ExactMarginalModel, NoChangeModel
+from vanir_torch.evaluation import AccuracyProbe, ExactMarginalModel, HeldOutTransitions, NoChangeModel
 from vanir_torch.model.base import FactoredPrediction
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
 
@@ -199,3 +199,102 @@ def test_a_probe_of_given_state_actions_scores_them_as_the_sampled_probe_scores_
 def test_a_probe_of_given_state_actions_refuses_mismatched_lengths_in_one_line(world):
     with pytest.raises(ValueError, match="got 3 and 2"):
         AccuracyProbe.at(world, world.sample_valid_states(3), torch.zeros(2, dtype=torch.long))
+
+
+def _walked_model(world, dependent: bool) -> FactoredForestModel:
+    """A forest model of two trials after a 150-step random walk each."""
+    spec = EnvSpec.of(world)
+    config = FactoredModelConfig(max_experiences=150, dependent=dependent, tree_chains=dependent)
+    model = FactoredForestModel(config, 2, 17, 6, spec.feature_low, spec.feature_high, seeds=7)
+    generator = torch.Generator().manual_seed(7)
+    states = world.initial_states(2, generator)
+    for _ in range(150):
+        actions = torch.randint(6, (2,), generator=generator)
+        next_states, _ = world.step(states, actions, generator)
+        model.add(states, actions, next_states)
+        states = next_states
+    model.fit()
+    return model
+
+
+@pytest.mark.parametrize("dependent", [False, True])
+def test_held_out_scores_estimate_the_exact_expected_probability_within_sampling_error(world, dependent):
+    """On 200 state-actions, each sampled 30 times, the held-out scores match sum_s' P(s') Q(s')
+    computed from the exact distributions, within 4 standard errors of the 6000 transitions."""
+    model = _walked_model(world, dependent)
+    generator = torch.Generator().manual_seed(8)
+    states = world.sample_valid_states(200, generator)
+    actions = torch.randint(6, (200,), generator=generator)
+    repeats = 30
+    held_states, held_actions = states.repeat(repeats, 1), actions.repeat(repeats)
+    held_out = HeldOutTransitions(held_states, held_actions, world.step(held_states, held_actions, generator)[0])
+    scores = held_out.accuracy(model, chunk_size=700)
+
+    outcomes, probs, mask = world.transition_distribution(states, actions)  # [S, K, F], [S, K]
+    width = outcomes.shape[1]
+    queries = states[:, None].expand(-1, width, -1).reshape(1, -1, 17).expand(2, -1, -1)
+    prediction = model.predict_mean(queries, actions[:, None].expand(-1, width).reshape(1, -1).expand(2, -1))
+    nexts = outcomes.reshape(1, -1, 17).expand(2, -1, -1)
+    weights = (probs * mask).double().reshape(1, -1)
+    exact_joint = (prediction.probability(queries, nexts).double() * weights).view(2, 200, width).sum(dim=2)
+    exact_feature = (prediction.feature_probability(queries, nexts).double().mean(dim=2) * weights)
+    exact_feature = exact_feature.view(2, 200, width).sum(dim=2)
+
+    held_prediction = model.predict_mean(held_states.expand(2, -1, -1), held_actions.expand(2, -1))
+    nexts_held = held_out.next_states.expand(2, -1, -1)
+    samples = {"joint": held_prediction.probability(held_states.expand(2, -1, -1), nexts_held).double(),
+               "per_feature": held_prediction.feature_probability(held_states.expand(2, -1, -1),
+                                                                  nexts_held).double().mean(dim=2)}
+    for key, exact in (("joint", exact_joint), ("per_feature", exact_feature)):
+        assert torch.allclose(scores[key].double(), samples[key].mean(dim=1), atol=1e-6)  # the chunks add up
+        standard_error = samples[key].std(dim=1) / samples[key].shape[1] ** 0.5
+        gap = (scores[key].double() - exact.mean(dim=1)).abs()
+        assert (gap < 4 * standard_error + 1e-9).all(), (key, gap, standard_error)
+    assert (scores["joint"] < scores["per_feature"]).all()  # a walked model is far from certain of the joint
+
+
+def test_held_out_scores_of_hand_made_cases(world):
+    """Presses are deterministic in the paper preset: the exact marginals give every press's
+    outcome probability 1. The "no change" model scores the share of transitions that changed
+    nothing, jointly, and per feature the share of features that kept their value."""
+    generator = torch.Generator().manual_seed(9)
+    states = world.sample_valid_states(300, generator)
+    presses = torch.full((300,), 5)
+    pressed = HeldOutTransitions(states, presses, world.step(states, presses, generator)[0])
+    exact = pressed.accuracy(ExactMarginalModel(world))
+    assert exact["joint"].tolist() == [1.0] and exact["per_feature"].tolist() == [1.0]
+
+    moves = torch.randint(4, (300,), generator=generator)
+    next_states = world.step(states, moves, generator)[0]
+    moved = HeldOutTransitions(states, moves, next_states).accuracy(NoChangeModel(1, 17, 6))
+    unchanged = (next_states == states).all(dim=1).double().mean()
+    kept = (next_states == states).double().mean()
+    assert moved["joint"].item() == pytest.approx(unchanged.item(), abs=1e-6)
+    assert moved["per_feature"].item() == pytest.approx(kept.item(), abs=1e-6)
+    with pytest.raises(ValueError, match=r"need states \[N, F\], actions \[N\] and next_states \[N, F\]"):
+        HeldOutTransitions(states, moves[:10], next_states)
+
+
+def test_collected_transitions_never_record_a_reset_as_a_next_state(world):
+    """Episodes truncated every 3 steps through gymnasium: every collected transition is one the
+    exact world can make (a reset recorded as a next state would put the agent anywhere), and the
+    same seed collects the same set."""
+    import envs  # noqa: F401  (registers vanir/LightWorld-v0)
+    from vanir_torch.environment import GymBatchEnv
+
+    def collect(seed):
+        env = GymBatchEnv("vanir/LightWorld-v0", num_trials=2, seed=seed, max_episode_steps=3)
+        return HeldOutTransitions.collect(env, num_transitions=41, seed=seed, batch_size=2)
+
+    held_out = collect(3)
+    assert held_out.num_transitions == 41
+    outcomes, probs, mask = world.transition_distribution(held_out.states, held_out.actions)
+    possible = ((outcomes == held_out.next_states[:, None]).all(dim=2) & mask & (probs > 0)).any(dim=1)
+    assert possible.all()
+    states, next_states = held_out.states[0::2], held_out.next_states[0::2]  # trial 0's 21 transitions
+    went_on = (states[1:] == next_states[:-1]).all(dim=1)
+    assert (~went_on).nonzero().squeeze(1).add(1).tolist() == [3, 6, 9, 12, 15, 18]  # each after a reset
+    again = collect(3)
+    assert torch.equal(again.states, held_out.states) and torch.equal(again.next_states, held_out.next_states)
+    with pytest.raises(ValueError, match="num_transitions and batch_size must be >= 1"):
+        HeldOutTransitions.collect(world, num_transitions=0, seed=0)

@@ -242,6 +242,70 @@ def _total_variation(predicted: Tensor, true: Tensor, row: Tensor, num_rows: int
     return 0.5 * (gap + (1.0 - inside).clamp_min(0.0))
 
 
+class HeldOutTransitions:
+    """Model accuracy on transitions an env produced, for an env without an exact model.
+
+    `AccuracyProbe` needs the true next-state distributions; most envs offer only samples. A
+    held-out set of sampled transitions (s, a, s') scores a model by the probability it gives
+    what happened: per feature, the mean over transitions and features of P(s'_i | s, a); joint,
+    the mean of P(s' | s, a) (the product of the marginals, or a dependent model's chain-rule
+    joint). Both lie in [0, 1]; their expectation over the env's noise is sum_{s'} P(s') Q(s'),
+    which is 1 only for a deterministic env and a model certain of it, so a score is read against
+    other models on the same set (and the exact world's own score, where it is known), not
+    against 1. They are not the paper's 1 - TV: that needs P.
+
+    `collect` is the documented procedure: from the env's initial states, uniformly random
+    actions drawn from `seed`; a transition that ends an episode (terminated or truncated) is kept
+    up to the observation it ended on, and the next one starts from the reset state
+    (`continue_from`), so no reset is ever recorded as a next state.
+    """
+
+    def __init__(self, states: Tensor, actions: Tensor, next_states: Tensor) -> None:
+        if states.dim() != 2 or next_states.shape != states.shape or actions.shape != states.shape[:1]:
+            raise ValueError(f"need states [N, F], actions [N] and next_states [N, F], got {tuple(states.shape)}, "
+                             f"{tuple(actions.shape)} and {tuple(next_states.shape)}")
+        if states.shape[0] < 1:
+            raise ValueError("a held-out set needs at least one transition")
+        self.states, self.actions, self.next_states = states, actions.long(), next_states
+
+    @classmethod
+    def collect(cls, env, num_transitions: int, seed: int, batch_size: int = 1) -> "HeldOutTransitions":
+        """num_transitions transitions of a batched env (`initial_states`, `step`,
+        `continue_from`, `num_actions`: a `GymBatchEnv` of batch_size envs, or `LightWorld`),
+        batch_size at a time, all random draws from `seed`."""
+        if num_transitions < 1 or batch_size < 1:
+            raise ValueError(f"num_transitions and batch_size must be >= 1, got {num_transitions} and {batch_size}")
+        generator = torch.Generator(device="cpu").manual_seed(seed)
+        states = env.initial_states(batch_size, generator)
+        collected = []
+        for _ in range(-(-num_transitions // batch_size)):  # one env step per pass: the env is stateful
+            actions = torch.randint(env.num_actions, (batch_size,), generator=generator).to(states.device)
+            next_states, _ = env.step(states, actions, generator)
+            collected.append((states, actions, next_states))
+            states = env.continue_from(next_states)
+        states, actions, next_states = (torch.cat(part)[:num_transitions] for part in zip(*collected, strict=True))
+        return cls(states, actions, next_states)
+
+    @property
+    def num_transitions(self) -> int:
+        return self.states.shape[0]
+
+    def accuracy(self, model: TransitionModel, chunk_size: int = 500) -> dict[str, Tensor]:
+        """Score a model of B trials on the set: {"joint": [B], "per_feature": [B]}, each the mean
+        probability of what happened (see the class docstring)."""
+        batch = model.num_trials
+        joint, per_feature = [], []
+        for start in range(0, self.num_transitions, chunk_size):
+            stop = min(start + chunk_size, self.num_transitions)
+            states = self.states[start:stop].expand(batch, -1, -1)
+            next_states = self.next_states[start:stop].expand(batch, -1, -1)
+            prediction = model.predict_mean(states, self.actions[start:stop].expand(batch, -1))
+            joint.append(prediction.probability(states, next_states).double())
+            per_feature.append(prediction.feature_probability(states, next_states).double().mean(dim=2))
+        return {"joint": torch.cat(joint, dim=1).mean(dim=1).float(),
+                "per_feature": torch.cat(per_feature, dim=1).mean(dim=1).float()}
+
+
 class _FixedModel(TransitionModel):
     """A reference model that does not learn: add and fit do nothing."""
 
