@@ -84,6 +84,8 @@ def test_the_prediction_cache_grows_to_fit_a_decision(world):
     small = TexploreVanirAgent(TexploreVanirConfig(planner=PlannerConfig(num_simulations=4, parallel_rollouts=4,
                                                                          max_depth=4)), EnvSpec.of(world), 1, 0)
     assert small.simulator.cache.table.capacity == 4096  # the configured size already fits
+    odd = TexploreVanirConfig(prediction_cache=5000, planner=small.planner_config)
+    assert TexploreVanirAgent(odd, EnvSpec.of(world), 1, 0).simulator.cache.table.capacity == 8192  # a power of two
 
 
 def test_the_task_phase_runs_through_the_agent_and_updates_its_seen_set_when_learning(world):

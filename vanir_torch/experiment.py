@@ -54,12 +54,12 @@ MAX_TRIALS = 10_000
 MAX_EVALUATION_SAMPLES = 1_000_000
 # The AgentSpec fields only some kinds use, and those kinds; another kind must leave them at
 # their defaults, and `--set agents.x=...` sets x of the agents that use it.
+# The TEXPLORE-VANIR hyperparameters an agent table may set: AgentSpec takes their defaults from
+# TexploreVanirConfig, and `texplore_vanir_config` hands them on by name.
+TEXPLORE_VANIR_FIELDS = ("variance_weight", "novelty_weight", "external_weight", "reward_scale", "replan_on_change",
+                         "prediction_cache")
 KIND_FIELDS = {
-    "variance_weight": ("texplore_vanir",),
-    "novelty_weight": ("texplore_vanir",),
-    "external_weight": ("texplore_vanir",),
-    "reward_scale": ("texplore_vanir",),
-    "replan_on_change": ("texplore_vanir",),
+    **{name: ("texplore_vanir",) for name in TEXPLORE_VANIR_FIELDS},
     "forest": ("texplore_vanir", "random", "least_taken"),
 }
 
@@ -80,19 +80,21 @@ class AgentSpec:
     """label in the results and plots, e.g. "vanir_v1_n3"."""
     kind: AgentKind = "texplore_vanir"
     """which agent: TEXPLORE-VANIR or one of the paper's baselines."""
-    variance_weight: float = 1.0
-    """v (texplore_vanir only)."""
-    novelty_weight: float = 3.0
-    """n (texplore_vanir only)."""
-    external_weight: float = 1.0
-    """the planner's weight on the task reward in the task and combined phases (texplore_vanir only)."""
     forest: ForestType = "hard"
     """the trees of the forest model (texplore_vanir, random and least_taken: the agents with one)."""
-    reward_scale: RewardScale = "texplore_code"
-    """the intrinsic rewards' scale (texplore_vanir only): the authors' code or the paper's eqs. 3 and 5."""
-    replan_on_change: bool = True
-    """clear a trial's UCT values when its model or reward changes (texplore_vanir only; False: the
-    authors' count capping)."""
+    # texplore_vanir only (`TEXPLORE_VANIR_FIELDS`): TexploreVanirConfig's fields, documented there.
+    variance_weight: float = TexploreVanirConfig.variance_weight
+    """v."""
+    novelty_weight: float = TexploreVanirConfig.novelty_weight
+    """n."""
+    external_weight: float = TexploreVanirConfig.external_weight
+    """the planner's weight on the task reward in the task and combined phases."""
+    reward_scale: RewardScale = TexploreVanirConfig.reward_scale
+    """the intrinsic rewards' scale: the authors' code or the paper's eqs. 3 and 5."""
+    replan_on_change: bool = TexploreVanirConfig.replan_on_change
+    """clear a trial's UCT values when its model or reward changes (False: the authors' count capping)."""
+    prediction_cache: int = TexploreVanirConfig.prediction_cache
+    """slots per trial caching the model's answers between model changes (0: off)."""
 
     def __post_init__(self) -> None:
         if not self.name or not self.name.replace("_", "").replace("-", "").isalnum():
@@ -283,15 +285,11 @@ class AgentRun:
 def texplore_vanir_config(spec: AgentSpec, config: ExperimentConfig) -> TexploreVanirConfig:
     """The TEXPLORE-VANIR agent of a spec in an experiment (checked by TexploreVanirConfig)."""
     return TexploreVanirConfig(
-        variance_weight=spec.variance_weight,
-        novelty_weight=spec.novelty_weight,
-        external_weight=spec.external_weight,
         forest=spec.forest,
-        reward_scale=spec.reward_scale,
         model=config.model,
         soft_forest=config.soft_forest,
         planner=config.planner,
-        replan_on_change=spec.replan_on_change,
+        **{name: getattr(spec, name) for name in TEXPLORE_VANIR_FIELDS},
     )
 
 

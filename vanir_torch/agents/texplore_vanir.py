@@ -18,6 +18,10 @@ from vanir_torch.rewards import REWARD_SCALES, RewardScale, RewardWeights, plann
 from vanir_torch.seen import SeenStateActions
 from vanir_torch.simulator import ExternalReward, LearnedModelSimulator
 
+# A slot holds a state-action's prediction and rewards: about 2.3 KB per trial for a dependent Light
+# World model (16 outcomes of 17 features), so 2**16 slots are about 4.5 GB at B = 30.
+MAX_PREDICTION_CACHE = 1 << 16
+
 
 @dataclass(frozen=True)
 class TexploreVanirConfig:
@@ -46,13 +50,16 @@ class TexploreVanirConfig:
     explored places: 19 vs 63 distinct states in 200 steps, measured in docs/algorithm.md)."""
     prediction_cache: int = 4096
     """slots per trial caching the model's answer per (state, action) between model changes (0: off;
-    raised to a power of two >= 2 x planner.queries_per_plan, so a decision fits)."""
+    raised to a power of two, and to at least 2 x planner.queries_per_plan so that a decision fits)."""
 
     def __post_init__(self) -> None:
         RewardWeights(self.variance_weight, self.novelty_weight, self.external_weight)  # validates the weights
         check_forest_type(self.forest)
         if self.reward_scale not in REWARD_SCALES:
             raise ValueError(f"reward_scale must be one of {', '.join(REWARD_SCALES)}, got {self.reward_scale!r}")
+        if not 0 <= self.prediction_cache <= MAX_PREDICTION_CACHE:
+            raise ValueError(f"prediction_cache must be in [0, {MAX_PREDICTION_CACHE}] (0: off), "
+                             f"got {self.prediction_cache}")
         if self.variance_weight > 0 and self.model.num_trees < 2:
             raise ValueError(f"the variance reward needs model.num_trees >= 2, got {self.model.num_trees}")
 
@@ -116,8 +123,8 @@ class TexploreVanirAgent(Agent):
         (0 for a model that does not cache its predictions)."""
         if self.config.prediction_cache == 0 or not self.model.caches_predictions:
             return 0
-        decision_slots = 2 * self.planner_config.queries_per_plan
-        return max(self.config.prediction_cache, 1 << (decision_slots - 1).bit_length())
+        needed = max(self.config.prediction_cache, 2 * self.planner_config.queries_per_plan)
+        return 1 << (needed - 1).bit_length()
 
     def plan(self, states: Tensor, generator: torch.Generator) -> None:
         """Spend one planning budget from states [B, F] on the current model."""
