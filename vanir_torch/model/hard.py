@@ -51,12 +51,18 @@ from vanir_torch.model.random_streams import shift_right_logical, splitmix64
 from vanir_torch.model.tree_growth import (
     Binning,
     Cells,
+    LevelNodes,
+    LevelSamples,
+    LevelSplits,
+    OldTrees,
     ReusedMemory,
+    child_ids,
     columns_at,
     compact_classes,
     first_max_per_node,
     in_some_tree,
     merged_samples,
+    next_level,
     node_distributions,
     node_terms,
     slot_counts,
@@ -128,6 +134,21 @@ class HardForestConfig:
         """The behaviour of the authors' C++ C45Tree: gain ratio, x <= v and x == v, min gain 1e-4."""
         preset = cls(criterion="gain_ratio", candidate_tests="threshold_and_equality", min_gain=1e-4)
         return replace(preset, **overrides)
+
+
+@dataclass
+class _Growth:
+    """What every level of one `HardForest._grow` call reads: the histogram cells, the total sample
+    weight, each tree's split-dropout key, c log c of every count, the bins' values, the inputs each
+    group may split on, and (an appended refit) the old trees."""
+
+    cells: Cells
+    total_weight: int
+    tree_key: Tensor
+    xlogx: Tensor
+    bin_values: Tensor
+    input_mask: Tensor | None
+    old: OldTrees | None
 
 
 class HardForest(Forest):
@@ -328,7 +349,6 @@ class HardForest(Forest):
         copied from the old tree and its samples are not routed further; only dirty nodes are histogrammed. A
         dirty node that picks its old split keeps its old children (dirty if a new sample reaches them).
         input_mask [g, D] bool (optional): the inputs each group's trees may split on."""
-        config = self.config
         device = self.device
         group_row = group_row.to(device)
         targets = targets.to(device)
@@ -342,7 +362,6 @@ class HardForest(Forest):
         num_trees = groups * trees_per_group
 
         bins, bin_values = binning.bins, binning.bin_values  # [N * r, D], [D, bins]
-        num_inputs = bins.shape[1]
         cells = Cells.of(bins, bin_values)
         xlogx = torch.arange(samples + 1, dtype=torch.float64, device=device)
         xlogx = torch.special.xlogy(xlogx, xlogx)  # c log c of every possible count
@@ -368,143 +387,89 @@ class HardForest(Forest):
         pair_row = (pair_sample * binning.num_rows + group_row[pair_group]).to(pair_type)  # row of `bins`
         pair_target = targets.reshape(-1)[pair_group * samples + pair_sample].to(pair_type)
         pair_weight = pair_weight.to(pair_type)
-        pair_slot = pair_tree.to(pair_type)  # index of the sample's node in the current level
+        samples_at = LevelSamples(pair_tree.to(pair_type), pair_row, pair_target, pair_weight, pair_new)
         # The split dropout's hash chain starts with (seed, tree): hashed once per tree, not per node.
         tree_ids = torch.arange(num_trees, device=device)
         tree_seeds = seeds.index_select(0, tree_ids // trees_per_group)
         tree_key = splitmix64(splitmix64(tree_seeds) ^ (tree_ids % trees_per_group))
-        incremental = previous is not None
-        if incremental:
-            old_trees, grown_samples = previous
-            old_nodes = old_trees.num_nodes
-            old_split_input = old_trees.split_input.reshape(-1).to(device)
-            old_threshold = old_trees.threshold.reshape(-1).to(device)
-            old_is_equality = old_trees.is_equality.reshape(-1).to(device)
-            old_left = old_trees.left.reshape(-1).to(device)
-            old_right = old_trees.right.reshape(-1).to(device)
-            old_distribution = old_trees.distribution.reshape(num_trees * old_nodes, -1).to(device)
-            node_old = torch.zeros(num_trees, dtype=torch.int64, device=device)  # old local id, -1: none
-            node_dirty = torch.ones(num_trees, dtype=torch.bool, device=device)
+        old = None if previous is None else OldTrees.of(previous[0], device)
+        growth = _Growth(cells, total_weight, tree_key, xlogx, bin_values, input_mask, old)
 
-        # The current level's nodes, ordered by (tree, local id).
-        node_tree = torch.arange(num_trees, device=device)
-        node_local = torch.zeros(num_trees, dtype=torch.int64, device=device)
-        node_path = torch.ones(num_trees, dtype=torch.int64, device=device)  # root 1, children 2p, 2p+1
+        nodes = LevelNodes.roots(num_trees, device, appended=old is not None)
         next_free_local = torch.ones(num_trees, dtype=torch.int64, device=device)
         tree_depth = torch.zeros(num_trees, dtype=torch.int64, device=device)
-
         records: list[tuple[Tensor, ...]] = []
         depth = 0
-        while node_tree.numel() > 0:  # one iteration per tree level
-            num_level_nodes = node_tree.numel()
-            class_counts = torch.zeros(num_level_nodes * num_classes, dtype=pair_type, device=device).index_add_(
-                0, pair_slot * num_classes + pair_target, pair_weight
-            ).view(num_level_nodes, num_classes)
-            splittable = ((class_counts > 0).sum(dim=1) > 1) & (depth < config.max_depth)
-            # Where a node's distribution comes from: its class counts, or (a clean node) its old
-            # node's slot; computed for all levels at once after the loop.
-            old_source = torch.full_like(node_tree, -1)
-            if incremental:  # a clean node keeps its old split and distribution (elementwise, no masks)
-                splittable &= node_dirty
-                clean = ~node_dirty
-                old_slot = node_tree * old_nodes + node_old.clamp_min(0)
-                old_source = torch.where(clean, old_slot, -1)
-                old_split_here = old_split_input.index_select(0, old_slot)
-                old_equality_here = old_is_equality.index_select(0, old_slot)
-                old_threshold_here = old_threshold.index_select(0, old_slot).double()
-
-            split_input = torch.full((num_level_nodes,), -1, dtype=torch.int64, device=device)
-            split_bin = torch.zeros(num_level_nodes, dtype=torch.int64, device=device)
-            split_is_equality = torch.zeros(num_level_nodes, dtype=torch.bool, device=device)
-            candidates = flatnonzero(splittable)
-            if candidates.numel() > 0:
-                best_score, best_input, best_bin, best_equality = self._best_splits(
-                    candidates, pair_slot, pair_row, pair_target, pair_weight, total_weight, cells, class_counts,
-                    tree_key.index_select(0, node_tree), node_path, xlogx,
-                    None if input_mask is None else input_mask.index_select(0, node_tree // trees_per_group),
-                )
-                does_split = best_score > config.min_gain + _GAIN_TOLERANCE
-                split_input[candidates] = torch.where(does_split, best_input, -1)
-                split_bin[candidates] = torch.where(does_split, best_bin, 0)
-                split_is_equality[candidates] = best_equality & does_split
-            if incremental:
-                split_input = torch.where(clean, old_split_here, split_input)
-                split_is_equality = torch.where(clean, old_equality_here, split_is_equality)
-            is_split = split_input >= 0
-            tree_depth[node_tree[is_split]] = depth + 1  # levels only grow: the last write is the max
-
-            # Child ids: within a tree, split nodes (in level order) take consecutive id pairs.
-            splits_before = torch.cumsum(is_split.long(), dim=0) - is_split.long()
-            tree_start = torch.searchsorted(node_tree, node_tree)
-            rank_in_tree = splits_before - splits_before.index_select(0, tree_start)
-            left_local = next_free_local.index_select(0, node_tree) + 2 * rank_in_tree
-            next_free_local.index_add_(0, node_tree, 2 * is_split.long())
-            left_local = torch.where(is_split, left_local, node_local)
-            right_local = torch.where(is_split, left_local + 1, node_local)
-            threshold = torch.where(
-                is_split, bin_values[split_input.clamp_min(0), split_bin],
-                torch.full((num_level_nodes,), math.inf, dtype=torch.float64, device=device),
-            )
-            if incremental:
-                threshold = torch.where(clean, old_threshold_here, threshold)
-                # Children keep their old ids when the node is clean or picked its old split.
-                same_split = (node_old >= 0) & (
-                    clean | (
-                        (split_input == old_split_here)
-                        & (threshold == old_threshold_here)
-                        & (split_is_equality == old_equality_here)
-                    )
-                )
-                left_old = torch.where(same_split, old_left.index_select(0, old_slot), -1)
-                right_old = torch.where(same_split, old_right.index_select(0, old_slot), -1)
-            records.append(
-                (node_tree, node_local, split_input, threshold, split_is_equality, left_local, right_local,
-                 class_counts, old_source)
-            )
-
-            # Route the samples of split nodes to their children; samples at leaves are done.
-            # (One index per compaction, shared by the pair arrays: boolean masks would each
-            # recount it.)
-            kept = flatnonzero(is_split.index_select(0, pair_slot))
-            pair_slot, pair_row, pair_target, pair_weight = (
-                t.index_select(0, kept) for t in (pair_slot, pair_row, pair_target, pair_weight)
-            )
-            if incremental:
-                pair_new = pair_new.index_select(0, kept)
-            pair_split_input = split_input.to(pair_type).index_select(0, pair_slot)
-            sample_bin = bins.view(-1).index_select(0, pair_row * num_inputs + pair_split_input)
-            pair_split_bin = split_bin.index_select(0, pair_slot)
-            goes_left = torch.where(
-                split_is_equality.index_select(0, pair_slot), sample_bin == pair_split_bin, sample_bin <= pair_split_bin
-            )
-            split_position = torch.cumsum(is_split, dim=0, dtype=pair_type) - 1  # index among this level's splits
-            pair_slot = 2 * split_position.index_select(0, pair_slot) + (~goes_left).to(pair_type)
-            splitting = flatnonzero(is_split)
-            node_tree = node_tree.index_select(0, splitting).repeat_interleave(2)
-            node_local = torch.stack([left_local, right_local], dim=1).index_select(0, splitting).reshape(-1)
-            parent_path = node_path.index_select(0, splitting)
-            node_path = torch.stack([2 * parent_path, 2 * parent_path + 1], dim=1).reshape(-1)
-            if incremental:
-                node_old = torch.stack([left_old, right_old], dim=1).index_select(0, splitting).reshape(-1)
-                # A child is dirty unless it is an old node that no new sample reaches.
-                new_samples = torch.bincount(pair_slot[pair_new], minlength=node_old.numel())  # few are new
-                node_dirty = (node_old < 0) | (new_samples > 0)
-                # Samples at clean nodes are done: the old subtree below is reused.
-                kept = flatnonzero(node_dirty.index_select(0, pair_slot))
-                pair_slot, pair_row, pair_target, pair_weight, pair_new = (
-                    t.index_select(0, kept) for t in (pair_slot, pair_row, pair_target, pair_weight, pair_new)
-                )
-            if node_tree.numel() > 0:
+        while nodes.count > 0:  # one iteration per tree level
+            class_counts = samples_at.class_counts(nodes.count, num_classes)
+            splits = self._level_splits(nodes, samples_at, class_counts, depth, growth)
+            tree_depth[nodes.tree[splits.is_split]] = depth + 1  # levels only grow: the last write is the max
+            left, right = child_ids(nodes, splits.is_split, next_free_local)
+            records.append((nodes.tree, nodes.local, splits.split_input, splits.threshold, splits.is_equality, left,
+                            right, class_counts, splits.old_source))
+            nodes, samples_at = next_level(nodes, samples_at, splits, left, right, bins)
+            if nodes.count > 0:
                 depth += 1
         tree, local, split_input, threshold, is_equality, left, right, class_counts, old_source = (
             torch.cat(parts) for parts in zip(*records, strict=True)
         )
         distribution = node_distributions(
             class_counts, prior.index_select(0, tree // trees_per_group), old_source,
-            old_distribution if incremental else None,
+            None if old is None else old.distribution,
         )
-        nodes = (tree, local, split_input, threshold, is_equality, left, right, distribution)
-        return self._assemble(nodes, groups, num_classes, tree_depth, depth)
+        grown = (tree, local, split_input, threshold, is_equality, left, right, distribution)
+        return self._assemble(grown, groups, num_classes, tree_depth, depth)
+
+    def _level_splits(
+        self, nodes: LevelNodes, samples: LevelSamples, class_counts: Tensor, depth: int, growth: "_Growth"
+    ) -> LevelSplits:
+        """Each node's test at this level: the best split of a node with more than one class (and
+        under max_depth) where it gains enough, else none; in an appended refit a clean node keeps
+        its old test and distribution, and a node that keeps its old split keeps its old children."""
+        config, device, count, old = self.config, class_counts.device, nodes.count, growth.old
+        splittable = ((class_counts > 0).sum(dim=1) > 1) & (depth < config.max_depth)
+        old_source = torch.full_like(nodes.tree, -1)
+        if old is not None:  # elementwise, no masks
+            splittable &= nodes.dirty
+            clean = ~nodes.dirty
+            old_slot = nodes.tree * old.num_nodes + nodes.old.clamp_min(0)
+            old_source = torch.where(clean, old_slot, -1)
+            old_split = old.split_input.index_select(0, old_slot)
+            old_equality = old.is_equality.index_select(0, old_slot)
+            old_threshold = old.threshold.index_select(0, old_slot).double()
+
+        split_input = torch.full((count,), -1, dtype=torch.int64, device=device)
+        split_bin = torch.zeros(count, dtype=torch.int64, device=device)
+        is_equality = torch.zeros(count, dtype=torch.bool, device=device)
+        candidates = flatnonzero(splittable)
+        if candidates.numel() > 0:
+            input_mask = growth.input_mask
+            best_score, best_input, best_bin, best_equality = self._best_splits(
+                candidates, samples.slot, samples.row, samples.target, samples.weight, growth.total_weight,
+                growth.cells, class_counts, growth.tree_key.index_select(0, nodes.tree), nodes.path, growth.xlogx,
+                None if input_mask is None else input_mask.index_select(0, nodes.tree // self.num_trees),
+            )
+            does_split = best_score > config.min_gain + _GAIN_TOLERANCE
+            split_input[candidates] = torch.where(does_split, best_input, -1)
+            split_bin[candidates] = torch.where(does_split, best_bin, 0)
+            is_equality[candidates] = best_equality & does_split
+        if old is not None:
+            split_input = torch.where(clean, old_split, split_input)
+            is_equality = torch.where(clean, old_equality, is_equality)
+        threshold = torch.where(
+            split_input >= 0, growth.bin_values[split_input.clamp_min(0), split_bin],
+            torch.full((count,), math.inf, dtype=torch.float64, device=device),
+        )
+        if old is None:
+            return LevelSplits(split_input, split_bin, is_equality, threshold, old_source)
+        threshold = torch.where(clean, old_threshold, threshold)
+        # Children keep their old ids when the node is clean or picked its old split.
+        same_split = (nodes.old >= 0) & (
+            clean | ((split_input == old_split) & (threshold == old_threshold) & (is_equality == old_equality))
+        )
+        return LevelSplits(split_input, split_bin, is_equality, threshold, old_source,
+                           torch.where(same_split, old.left.index_select(0, old_slot), -1),
+                           torch.where(same_split, old.right.index_select(0, old_slot), -1))
 
     @staticmethod
     def _prior_distribution(targets: Tensor, used: Tensor, class_mask: Tensor) -> Tensor:

@@ -395,3 +395,139 @@ def first_max_per_node(score: Tensor, entry_node: Tensor, entry_cell: Tensor, nu
         zeros = torch.zeros(num_nodes, dtype=torch.int64, device=score.device)
         return best, zeros, zeros
     return best, entry_cell[first // num_tests], first % num_tests
+
+
+# ---- one level of growth: the nodes, the samples at them, and what each node does -----------------
+@dataclass
+class LevelNodes:
+    """The nodes of the level being grown, ordered by (tree, local id): tree and local id, and
+    path (root 1, children 2p and 2p + 1: the split dropout's key). An appended refit's nodes also
+    hold old, the id of the old tree's node each one continues (-1: none), and dirty, whether a
+    sample that came after the old tree was grown reaches it."""
+
+    tree: Tensor
+    local: Tensor
+    path: Tensor
+    old: Tensor | None = None
+    dirty: Tensor | None = None
+
+    @classmethod
+    def roots(cls, num_trees: int, device: torch.device, appended: bool) -> "LevelNodes":
+        zeros = torch.zeros(num_trees, dtype=torch.int64, device=device)
+        if not appended:
+            return cls(torch.arange(num_trees, device=device), zeros, torch.ones_like(zeros))
+        return cls(torch.arange(num_trees, device=device), zeros, torch.ones_like(zeros), zeros.clone(),
+                   torch.ones(num_trees, dtype=torch.bool, device=device))
+
+    @property
+    def count(self) -> int:
+        return self.tree.numel()
+
+
+@dataclass
+class LevelSamples:
+    """The samples still routed down the trees, one per (tree, distinct experience) that reached a
+    node of the level: slot, the node's index in the level; row, the experience's row of the binned
+    inputs; target, its class; weight, how many of the tree's experiences it stands for; new (an
+    appended refit's), whether one of them came after the tree was grown."""
+
+    slot: Tensor
+    row: Tensor
+    target: Tensor
+    weight: Tensor
+    new: Tensor | None = None
+
+    def select(self, kept: Tensor) -> "LevelSamples":
+        """The samples at positions kept (one index for every array: boolean masks would each recount it)."""
+        new = None if self.new is None else self.new.index_select(0, kept)
+        return LevelSamples(*(t.index_select(0, kept) for t in (self.slot, self.row, self.target, self.weight)), new)
+
+    def class_counts(self, num_nodes: int, num_classes: int) -> Tensor:
+        """[num_nodes, num_classes]: each node's weighted class counts."""
+        counts = torch.zeros(num_nodes * num_classes, dtype=self.weight.dtype, device=self.weight.device)
+        return counts.index_add_(0, self.slot * num_classes + self.target, self.weight).view(num_nodes, num_classes)
+
+
+@dataclass
+class OldTrees:
+    """An appended refit's trees as they were, flattened: node slot tree * num_nodes + local."""
+
+    num_nodes: int
+    split_input: Tensor
+    threshold: Tensor
+    is_equality: Tensor
+    left: Tensor
+    right: Tensor
+    distribution: Tensor  # [num_trees * num_nodes, K]
+
+    @classmethod
+    def of(cls, trees, device: torch.device) -> "OldTrees":
+        """trees: `tree_tables.HardTrees` [g, m, M]."""
+        flat = lambda table: table.reshape(-1).to(device)  # noqa: E731
+        num_trees = trees.split_input.shape[0] * trees.split_input.shape[1]
+        return cls(trees.num_nodes, flat(trees.split_input), flat(trees.threshold), flat(trees.is_equality),
+                   flat(trees.left), flat(trees.right),
+                   trees.distribution.reshape(num_trees * trees.num_nodes, -1).to(device))
+
+
+@dataclass
+class LevelSplits:
+    """What each node of a level does: split_input (-1: it is a leaf), split_bin, is_equality and
+    threshold (+inf at a leaf) of its test; old_source, its old node's slot where it is a clean node
+    of an appended refit (its distribution is copied from there), else -1; left_old and right_old,
+    its children's old ids where it kept its old split (else -1; None outside an appended refit)."""
+
+    split_input: Tensor
+    split_bin: Tensor
+    is_equality: Tensor
+    threshold: Tensor
+    old_source: Tensor
+    left_old: Tensor | None = None
+    right_old: Tensor | None = None
+
+    @property
+    def is_split(self) -> Tensor:
+        return self.split_input >= 0
+
+
+def child_ids(nodes: LevelNodes, is_split: Tensor, next_free_local: Tensor) -> tuple[Tensor, Tensor]:
+    """The local ids of each node's children (a leaf's are its own): within a tree, the split nodes
+    take consecutive id pairs in level order from next_free_local [trees], which advances."""
+    splits_before = torch.cumsum(is_split.long(), dim=0) - is_split.long()
+    tree_start = torch.searchsorted(nodes.tree, nodes.tree)
+    rank_in_tree = splits_before - splits_before.index_select(0, tree_start)
+    left = next_free_local.index_select(0, nodes.tree) + 2 * rank_in_tree
+    next_free_local.index_add_(0, nodes.tree, 2 * is_split.long())
+    left = torch.where(is_split, left, nodes.local)
+    return left, torch.where(is_split, left + 1, nodes.local)
+
+
+def next_level(
+    nodes: LevelNodes, samples: LevelSamples, splits: LevelSplits, left: Tensor, right: Tensor, bins: Tensor,
+) -> tuple[LevelNodes, LevelSamples]:
+    """The children of the split nodes, and the samples routed to them (samples at leaves are done;
+    in an appended refit, so are those at clean children: the old subtree below them is kept).
+    bins [rows, D]: the binned inputs."""
+    is_split = splits.is_split
+    samples = samples.select(flatnonzero(is_split.index_select(0, samples.slot)))
+    index_type = samples.slot.dtype
+    sample_bin = bins.view(-1).index_select(
+        0, samples.row * bins.shape[1] + splits.split_input.to(index_type).index_select(0, samples.slot)
+    )
+    split_bin = splits.split_bin.index_select(0, samples.slot)
+    goes_left = torch.where(splits.is_equality.index_select(0, samples.slot), sample_bin == split_bin,
+                            sample_bin <= split_bin)
+    split_position = torch.cumsum(is_split, dim=0, dtype=index_type) - 1  # index among this level's splits
+    samples.slot = 2 * split_position.index_select(0, samples.slot) + (~goes_left).to(index_type)
+
+    splitting = flatnonzero(is_split)
+    pairs = lambda first, second: torch.stack([first, second], dim=1).index_select(0, splitting).reshape(-1)  # noqa: E731
+    children = LevelNodes(nodes.tree.index_select(0, splitting).repeat_interleave(2), pairs(left, right),
+                          pairs(2 * nodes.path, 2 * nodes.path + 1))
+    if nodes.old is not None:
+        children.old = pairs(splits.left_old, splits.right_old)
+        # A child is dirty unless it is an old node that no new sample reaches.
+        new_samples = torch.bincount(samples.slot[samples.new], minlength=children.count)  # few are new
+        children.dirty = (children.old < 0) | (new_samples > 0)
+        samples = samples.select(flatnonzero(children.dirty.index_select(0, samples.slot)))
+    return children, samples
