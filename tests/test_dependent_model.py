@@ -135,7 +135,7 @@ def test_features_that_change_together_are_learned_jointly_only_by_the_dependent
 
 @pytest.mark.parametrize("forest", ["hard", "soft"])
 def test_a_dependent_forest_splits_only_on_the_changes_before_its_feature(forest):
-    trees = SoftForest(SoftForestConfig(num_trees=5, depth=2, steps=30)) if forest == "soft" else None
+    trees = SoftForest(SoftForestConfig(depth=2, steps=30), num_trees=5) if forest == "soft" else None
     model = trained_model(dependent=True, steps=50, generator=torch.Generator().manual_seed(0), forest=trees)
     # Inputs: 2 state features, 2 action columns, then the changes of features 0 and 1.
     if forest == "hard":
@@ -158,7 +158,7 @@ def test_a_groups_trees_never_test_an_input_its_mask_forbids():
     tree_mask = torch.rand(3, 5, 80, generator=generator) < 0.6
     allowed = torch.ones(3, 4, dtype=torch.bool)
     allowed[1, 3] = allowed[2, 0] = False
-    forest = HardForest(HardForestConfig(num_trees=5))
+    forest = HardForest(HardForestConfig(), num_trees=5)
     forest.fit(inputs, targets, tree_mask, torch.ones(3, 3, dtype=torch.bool), torch.arange(3), input_mask=allowed)
     split_input = forest.trees.split_input
     assert (split_input[0] == 3).any() and (split_input[0] == 0).any()

@@ -235,7 +235,7 @@ def test_rebuilding_every_step_equals_one_fit_of_the_same_data():
 
 def _three_trial_model(forest, generator, **config):
     """3 trials, 2 features, 2 actions; a hard or soft forest fitted on 30 random steps, or "unfitted"."""
-    soft = SoftForest(SoftForestConfig(num_trees=5, depth=2, steps=5)) if forest == "soft" else None
+    soft = SoftForest(SoftForestConfig(depth=2, steps=5), num_trees=5) if forest == "soft" else None
     model = FactoredForestModel(FactoredModelConfig(max_experiences=64, **config), 3, 2, 2, torch.full((2,), -10.0),
                                 torch.full((2,), 10.0), seeds=0, forest=soft)
     if forest != "unfitted":

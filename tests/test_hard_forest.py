@@ -1,7 +1,6 @@
 """The tensorized hard forest: split scores by hand, agreement with sklearn, batching invariance."""
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -15,6 +14,8 @@ from vanir_torch.model.base import QueryMemo
 from vanir_torch.model.hard import HardForest, HardForestConfig
 from vanir_torch.model.random_streams import uniform
 from vanir_torch.model.tree_growth import Binning, compact_classes
+
+NUM_TREES = HardForest().num_trees  # m of a forest built without num_trees
 
 
 def every_count_in_int64(monkeypatch) -> None:
@@ -66,13 +67,14 @@ def split_gain(targets, goes_left):
     return entropy_of(targets) - (left.numel() * entropy_of(left) + right.numel() * entropy_of(right)) / size
 
 
-def fit_forest(config, inputs, targets, num_classes, tree_mask=None, seeds=None, refit=None, forest=None):
+def fit_forest(config, inputs, targets, num_classes, tree_mask=None, seeds=None, refit=None, forest=None, num_trees=1):
+    """A forest of num_trees trees (tree_mask's, if given) fitted on every experience."""
     groups, samples, _ = inputs.shape
     if tree_mask is None:
-        tree_mask = torch.ones(groups, config.num_trees, samples, dtype=torch.bool)
+        tree_mask = torch.ones(groups, num_trees, samples, dtype=torch.bool)
     if seeds is None:
         seeds = torch.arange(groups)
-    forest = forest if forest is not None else HardForest(config)
+    forest = forest if forest is not None else HardForest(config, num_trees=tree_mask.shape[1])
     class_mask = torch.ones(groups, num_classes, dtype=torch.bool)
     forest.fit(inputs, targets, tree_mask, class_mask, seeds, refit)
     return forest
@@ -117,7 +119,7 @@ def test_root_split_is_the_best_candidate(criterion):
     # Input 1 separates the classes better than input 0; the root must split on it.
     inputs = torch.tensor([[0, 0], [0, 1], [1, 2], [1, 3], [2, 4], [2, 5]], dtype=torch.float32)
     targets = torch.tensor([0, 0, 0, 1, 1, 1])
-    config = HardForestConfig(num_trees=1, split_dropout=0.0, criterion=criterion)
+    config = HardForestConfig(split_dropout=0.0, criterion=criterion)
     forest = fit_forest(config, inputs.unsqueeze(0), targets.unsqueeze(0), 2)
     assert forest.trees.split_input[0, 0, 0].item() == 1
     assert forest.trees.threshold[0, 0, 0].item() == 2.0
@@ -127,7 +129,7 @@ def test_root_split_is_the_best_candidate(criterion):
 def test_equality_test_is_chosen_when_it_separates_best():
     inputs = torch.arange(5, dtype=torch.float32).view(1, 5, 1).repeat(1, 2, 1)
     targets = (inputs[..., 0] == 2).long()
-    config = HardForestConfig.texplore_code(num_trees=1, split_dropout=0.0)
+    config = HardForestConfig.texplore_code(split_dropout=0.0)
     forest = fit_forest(config, inputs, targets, 2)
     assert bool(forest.trees.is_equality[0, 0, 0]) and forest.trees.threshold[0, 0, 0].item() == 2.0
     assert forest.trees.depth == 1
@@ -161,7 +163,7 @@ def test_every_root_split_is_a_best_test_of_the_dense_scores(seed, samples, num_
     targets[1] = targets[1] % 2  # groups with fewer classes than K, and one pure group
     targets[2] = 0
     preset = HardForestConfig.texplore_code if texplore else HardForestConfig
-    config = preset(num_trees=1, split_dropout=0.0, min_gain=0.0)
+    config = preset(split_dropout=0.0, min_gain=0.0)
     trees = fit_forest(config, inputs, targets, num_classes).trees
     for group in range(groups):
         scores, values = dense_root_scores(
@@ -187,7 +189,7 @@ def test_every_split_of_a_tree_is_a_best_test_of_its_samples(texplore, histogram
     generator = torch.Generator().manual_seed(11)
     inputs, targets = random_problem(generator, groups=3, samples=150, num_classes=4, noise=0.3)
     preset = HardForestConfig.texplore_code if texplore else HardForestConfig
-    config = preset(num_trees=1, split_dropout=0.0, min_gain=0.0, histogram_budget=histogram_budget)
+    config = preset(split_dropout=0.0, min_gain=0.0, histogram_budget=histogram_budget)
     trees = fit_forest(config, inputs, targets, num_classes=6).trees
     checked = 0
     for group in range(3):
@@ -329,10 +331,10 @@ def test_trees_and_predictions_do_not_depend_on_blocks_or_integer_types(monkeypa
     generator = torch.Generator().manual_seed(12)
     inputs, targets = random_problem(generator, groups=3, samples=150, num_classes=4, noise=0.3)
     queries = torch.randint(-1, 6, (3, 11, 4), generator=generator).float()
-    config = HardForestConfig(num_trees=3)
+    config = HardForestConfig()
 
     def fit_and_predict():
-        forest = fit_forest(config, inputs, targets, num_classes=4)
+        forest = fit_forest(config, inputs, targets, num_classes=4, num_trees=3)
         pairs, _ = forest.predict_pairs_with_keys(
             queries.reshape(-1, 4), torch.arange(3).repeat_interleave(11), torch.arange(3)
         )
@@ -365,7 +367,7 @@ def test_compact_classes_renumbers_each_nodes_classes_in_order():
 def test_one_tree_matches_sklearn_entropy_tree_on_its_training_set(seed):
     generator = torch.Generator().manual_seed(seed)
     inputs, targets = random_problem(generator, groups=4, num_classes=3)
-    forest = fit_forest(HardForestConfig(num_trees=1, split_dropout=0.0), inputs, targets, 3)
+    forest = fit_forest(HardForestConfig(split_dropout=0.0), inputs, targets, 3)
     ours = forest.predict(inputs)[:, 0].numpy()  # [G, N, K]
     for group in range(inputs.shape[0]):
         tree = DecisionTreeClassifier(criterion="entropy", random_state=0)
@@ -385,7 +387,7 @@ def test_one_tree_matches_sklearn_entropy_tree_on_its_training_set(seed):
 def test_tree_grown_to_purity_predicts_its_training_set_exactly():
     generator = torch.Generator().manual_seed(3)
     inputs, targets = random_problem(generator, groups=2, noise=0.0)
-    forest = fit_forest(HardForestConfig(num_trees=1, split_dropout=0.0), inputs, targets, 3)
+    forest = fit_forest(HardForestConfig(split_dropout=0.0), inputs, targets, 3)
     predicted = forest.predict(inputs)[:, 0]  # [G, N, K]
     expected = torch.nn.functional.one_hot(targets, 3).float()
     assert torch.equal(predicted, expected)
@@ -415,11 +417,11 @@ def test_split_dropout_makes_trees_depend_on_the_seed():
     inputs, targets = random_problem(generator, groups=1, samples=150)
     inputs, targets = inputs.expand(16, -1, -1), targets.expand(16, -1)
     seeds = torch.tensor([1000 + group // 2 for group in range(16)])  # each seed twice, at positions 2k and 2k + 1
-    forest = fit_forest(HardForestConfig(num_trees=1, split_dropout=0.5), inputs, targets, 3, seeds=seeds)
+    forest = fit_forest(HardForestConfig(split_dropout=0.5), inputs, targets, 3, seeds=seeds)
     roots = forest.trees.split_input[:, 0, 0] * 100 + forest.trees.threshold[:, 0, 0]
     assert roots.unique().numel() > 1
     assert torch.equal(forest.trees.split_input[0::2], forest.trees.split_input[1::2])
-    again = fit_forest(HardForestConfig(num_trees=1, split_dropout=0.5), inputs, targets, 3, seeds=seeds)
+    again = fit_forest(HardForestConfig(split_dropout=0.5), inputs, targets, 3, seeds=seeds)
     assert torch.equal(forest.trees.split_input, again.trees.split_input)
 
 
@@ -428,15 +430,15 @@ def test_max_depth_bounds_every_tree_and_min_gain_stops_weak_splits():
     best test gains g bits (computed by hand) splits at min_gain just below g, not just above."""
     generator = torch.Generator().manual_seed(11)
     inputs, targets = random_problem(generator, groups=3, samples=150, noise=0.4)
-    deep = fit_forest(HardForestConfig(num_trees=2, split_dropout=0.0), inputs, targets, 3)
+    deep = fit_forest(HardForestConfig(split_dropout=0.0), inputs, targets, 3, num_trees=2)
     assert (deep.trees.tree_depth > 2).any()
-    bounded = fit_forest(HardForestConfig(num_trees=2, split_dropout=0.0, max_depth=2), inputs, targets, 3)
+    bounded = fit_forest(HardForestConfig(split_dropout=0.0, max_depth=2), inputs, targets, 3, num_trees=2)
     assert bounded.trees.tree_depth.max() == 2
     goes_left = inputs[0, :, deep.trees.split_input[0, 0, 0]] <= deep.trees.threshold[0, 0, 0]
     gain = split_gain(targets[0], goes_left)
     for min_gain, splits in ((gain - 1e-3, True), (gain + 1e-3, False)):
         forest = fit_forest(
-            HardForestConfig(num_trees=1, split_dropout=0.0, min_gain=min_gain), inputs[:1], targets[:1], 3
+            HardForestConfig(split_dropout=0.0, min_gain=min_gain), inputs[:1], targets[:1], 3
         )
         assert bool(forest.trees.split_input[0, 0, 0] >= 0) == splits, min_gain
 
@@ -450,7 +452,7 @@ def test_split_dropout_leaves_out_its_fraction_of_the_candidate_tests(split_drop
     values = torch.randint(0, 6, (1, 80, 2), generator=generator).float()
     groups = 600
     inputs, targets = values.expand(groups, -1, -1), (values[..., 0] > 2).long().expand(groups, -1)
-    forest = fit_forest(HardForestConfig(num_trees=1, split_dropout=split_dropout), inputs, targets, 2,
+    forest = fit_forest(HardForestConfig(split_dropout=split_dropout), inputs, targets, 2,
                         seeds=1000 + torch.arange(groups))
     best = (forest.trees.split_input[:, 0, 0] == 0) & (forest.trees.threshold[:, 0, 0] == 2.0)
     dropped = (~best).float().mean().item()
@@ -490,7 +492,7 @@ def test_a_tree_without_samples_predicts_its_groups_class_distribution():
     inputs = torch.tensor([[[0.0], [1.0], [2.0], [3.0]]])
     targets = torch.tensor([[0, 0, 0, 1]])
     tree_mask = torch.tensor([[[True, True, True, True], [False, False, False, False]]])
-    forest = fit_forest(HardForestConfig(num_trees=2, split_dropout=0.0), inputs, targets, 3, tree_mask)
+    forest = fit_forest(HardForestConfig(split_dropout=0.0), inputs, targets, 3, tree_mask)
     empty_tree = forest.predict(inputs)[0, 1]
     assert torch.allclose(empty_tree, torch.tensor([0.75, 0.25, 0.0]).expand(4, 3))
 
@@ -508,7 +510,7 @@ def test_predictions_are_probability_distributions(seed, samples, num_classes, d
     inputs = torch.randint(0, 4, (2, samples, 3), generator=generator).float()
     targets = torch.randint(0, num_classes, (2, samples), generator=generator)
     tree_mask = torch.rand(2, 3, samples, generator=generator) < 0.5
-    config = (HardForestConfig.texplore_code if texplore else HardForestConfig)(num_trees=3, split_dropout=dropout)
+    config = (HardForestConfig.texplore_code if texplore else HardForestConfig)(split_dropout=dropout)
     forest = fit_forest(config, inputs, targets, num_classes, tree_mask)
     queries = torch.randint(-1, 5, (2, 7, 3), generator=generator).float()
     probs = forest.predict(queries)
@@ -518,7 +520,7 @@ def test_predictions_are_probability_distributions(seed, samples, num_classes, d
 
 
 def test_bad_input_raises_value_error():
-    forest = HardForest(HardForestConfig(num_trees=2))
+    forest = HardForest(HardForestConfig(), num_trees=2)
     inputs = torch.zeros(1, 3, 2)
     ok = dict(
         targets=torch.zeros(1, 3, dtype=torch.long), tree_mask=torch.ones(1, 2, 3, dtype=torch.bool),
@@ -578,7 +580,7 @@ def test_predict_matches_a_node_by_node_walk_and_tree_depths(texplore, walkers_p
     generator = torch.Generator().manual_seed(7)
     inputs, targets = random_problem(generator, groups=3, samples=60)
     tree_mask = torch.rand(3, 4, 60, generator=generator) < 0.5
-    config = (HardForestConfig.texplore_code if texplore else HardForestConfig)(num_trees=4, split_dropout=0.3)
+    config = (HardForestConfig.texplore_code if texplore else HardForestConfig)(split_dropout=0.3)
     forest = fit_forest(config, inputs, targets, 3, tree_mask)
     queries = torch.randint(-1, 6, (3, 9, 4), generator=generator).float()
     expected = reference_predict(forest.trees, queries)
@@ -642,7 +644,7 @@ def test_appended_refit_regrows_the_same_trees_as_a_full_fit(texplore, num_value
     groups, total, num_classes = 4, 200, 3
     inputs, targets = random_problem(generator, groups=groups, samples=total, num_values=num_values,
                                      num_classes=num_classes)
-    tree_mask = torch.rand(groups, config.num_trees, total, generator=generator) < 0.55
+    tree_mask = torch.rand(groups, NUM_TREES, total, generator=generator) < 0.55
     class_mask = torch.ones(groups, num_classes, dtype=torch.bool)
     seeds = torch.arange(groups)
     incremental = HardForest(config)
@@ -650,7 +652,7 @@ def test_appended_refit_regrows_the_same_trees_as_a_full_fit(texplore, num_value
     queries = torch.randint(-1, 6, (groups, 9, inputs.shape[2]), generator=generator).float()
     for count in (121, 122, 140, 141, 200):  # some steps refit only some groups and trees
         refit = torch.arange(groups) != count % groups
-        regrow = tree_mask[..., count - 1] | (torch.arange(config.num_trees) == 0)
+        regrow = tree_mask[..., count - 1] | (torch.arange(NUM_TREES) == 0)
         incremental.predict(queries)  # builds the prediction table, which the refit then updates
         incremental.fit(inputs[:, :count], targets[:, :count], tree_mask[..., :count], class_mask, seeds,
                         refit=refit, regrow=regrow, appended=True)
@@ -660,7 +662,7 @@ def test_appended_refit_regrows_the_same_trees_as_a_full_fit(texplore, num_value
             queries.reshape(-1, queries.shape[2]), torch.arange(groups).repeat_interleave(queries.shape[1]),
             torch.arange(groups),
         )
-        assert torch.equal(pairs[:, 0], expected.permute(0, 2, 1, 3).reshape(-1, config.num_trees, num_classes)), count
+        assert torch.equal(pairs[:, 0], expected.permute(0, 2, 1, 3).reshape(-1, NUM_TREES, num_classes)), count
         # The reference: a full regrowth of the same trees.
         full = HardForest(config)
         full.fit(inputs[:, :count], targets[:, :count], tree_mask[..., :count], class_mask, seeds)
@@ -675,7 +677,7 @@ def test_appended_refit_regrows_the_same_trees_as_a_full_fit(texplore, num_value
     # Regrowing every tree at last gives the full fit's trees.
     everything = torch.ones(groups, dtype=torch.bool)
     incremental.fit(inputs, targets, tree_mask, class_mask, seeds, refit=everything,
-                    regrow=torch.ones(groups, config.num_trees, dtype=torch.bool), appended=True)
+                    regrow=torch.ones(groups, NUM_TREES, dtype=torch.bool), appended=True)
     nodes = max(incremental.trees.num_nodes, full.trees.num_nodes)
     ours, theirs = incremental.trees.padded(nodes, num_classes), full.trees.padded(nodes, num_classes)
     for name in ("split_input", "threshold", "is_equality", "left", "right", "distribution", "tree_depth"):
@@ -686,7 +688,7 @@ def test_an_appended_refit_of_no_group_changes_nothing_and_later_refits_still_ma
     generator = torch.Generator().manual_seed(14)
     config = HardForestConfig()
     inputs, targets = random_problem(generator, groups=3, samples=80)
-    tree_mask = torch.rand(3, config.num_trees, 80, generator=generator) < 0.55
+    tree_mask = torch.rand(3, NUM_TREES, 80, generator=generator) < 0.55
     class_mask, seeds = torch.ones(3, 3, dtype=torch.bool), torch.arange(3)
     forest = HardForest(config)
     forest.fit(inputs[:, :60], targets[:, :60], tree_mask[..., :60], class_mask, seeds)
@@ -759,7 +761,7 @@ def test_predict_pairs_asks_each_row_its_own_queries(texplore):
                 int(leaves[group, tree, query]) * num_nodes**tree for tree in range(5)
             )
             assert keys[query, column].item() == expected
-    wide = HardForest(replace(forest.config, num_trees=30))  # 6 x M^30 > 2^63: no keys
+    wide = HardForest(forest.config, num_trees=30)  # 6 x M^30 > 2^63: no keys
     wide.fit(trial_inputs, targets, tree_mask[:, :1].expand(-1, 30, -1), torch.ones(6, 3, dtype=torch.bool),
              torch.arange(6), rows=rows)
     assert wide.predict_pairs_with_keys(queries, query_rows, rows)[1] is None
@@ -783,9 +785,9 @@ def test_a_memo_walks_only_the_trees_regrown_since_and_answers_as_without_it(wal
     generator = torch.Generator().manual_seed(21)
     config = HardForestConfig()
     groups, total, num_classes = 4, 260, 3
-    num_trees = groups * config.num_trees
+    num_trees = groups * NUM_TREES
     inputs, targets = random_problem(generator, groups=groups, samples=total, num_classes=num_classes)
-    tree_mask = torch.rand(groups, config.num_trees, total, generator=generator) < 0.55
+    tree_mask = torch.rand(groups, NUM_TREES, total, generator=generator) < 0.55
     class_mask, seeds = torch.ones(groups, num_classes, dtype=torch.bool), torch.arange(groups)
     forest = HardForest(config)
     forest.fit(inputs[:, :40], targets[:, :40], tree_mask[..., :40], class_mask, seeds)
@@ -820,7 +822,7 @@ def test_a_memo_walks_only_the_trees_regrown_since_and_answers_as_without_it(wal
     node_counts = {forest.trees.num_nodes}
     for count in (41, 42, 60, 61, 130, 260):
         refit = torch.arange(groups) != count % groups
-        regrow = tree_mask[..., count - 1] | (torch.arange(config.num_trees) == 0)
+        regrow = tree_mask[..., count - 1] | (torch.arange(NUM_TREES) == 0)
         forest.fit(inputs[:, :count], targets[:, :count], tree_mask[..., :count], class_mask, seeds,
                    refit=refit, regrow=regrow, appended=True)
         node_counts.add(forest.trees.num_nodes)
@@ -851,10 +853,10 @@ def test_queries_routed_as_bit_sets_reach_the_leaves_the_walk_reaches(words_per_
     monkeypatch.setattr(routing, "WORDS_PER_BLOCK", words_per_block)
     generator = torch.Generator().manual_seed(23)
     inputs, targets = random_problem(generator, groups=3, samples=200, num_values=6, noise=0.4)
-    forest = fit_forest(HardForestConfig.texplore_code(num_trees=4), inputs, targets, 3)
+    forest = fit_forest(HardForestConfig.texplore_code(), inputs, targets, 3, num_trees=4)
     # One tree grown to purity on 1500 random labels of 2 inputs with 40 values each: ~1000 leaves.
     many_inputs = torch.randint(0, 40, (1, 1500, 2), generator=generator).float()
-    many_leaves = fit_forest(HardForestConfig(num_trees=1, split_dropout=0.0), many_inputs,
+    many_leaves = fit_forest(HardForestConfig(split_dropout=0.0), many_inputs,
                              torch.randint(0, 3, (1, 1500), generator=generator), 3,
                              torch.ones(1, 1, 1500, dtype=torch.bool))
     queries = torch.randint(-1, 7, (3, 150, 4), generator=generator).float()
@@ -900,7 +902,7 @@ def chain_forest(num_leaves):
         "tree_depth": torch.tensor([[splits]]),
         "depth": torch.tensor(splits),
     }
-    forest = HardForest(HardForestConfig(num_trees=1))
+    forest = HardForest(HardForestConfig(), num_trees=1)
     forest.load_state_dict(state)
     return forest
 
@@ -983,7 +985,7 @@ def hand_made_forest(shape):
         "tree_depth": torch.tensor([[tree_depth]]),
         "depth": torch.tensor(tree_depth),
     }
-    forest = HardForest(HardForestConfig(num_trees=1))
+    forest = HardForest(HardForestConfig(), num_trees=1)
     forest.load_state_dict(state)
     return forest
 
@@ -1031,8 +1033,8 @@ def test_codes_of_planes_reads_each_querys_code_from_the_bit_planes(bits, trees,
 def test_a_memo_works_with_loaded_trees_of_another_forest_size():
     generator = torch.Generator().manual_seed(22)
     inputs, targets = random_problem(generator, groups=2, samples=50)
-    three = fit_forest(HardForestConfig(num_trees=3), inputs, targets, 3)
-    five = HardForest(HardForestConfig(num_trees=5))
+    three = fit_forest(HardForestConfig(), inputs, targets, 3, num_trees=3)
+    five = HardForest(HardForestConfig(), num_trees=5)
     five.load_state_dict(three.state_dict())
     memo, queries = QueryMemo(), inputs[:, :10]
     for _ in range(2):  # the second call reuses the memo

@@ -38,7 +38,7 @@ def random_bags(generator: torch.Generator, num_groups: int, num_trees: int, num
 def fitted_threshold_forest(config: SoftForestConfig = FAST, num_groups: int = 3, seed: int = 0):
     inputs, targets, generator = threshold_problem(num_groups, 400, 4, seed)
     forest = SoftForest(config)
-    tree_mask = random_bags(generator, num_groups, config.num_trees, 300)
+    tree_mask = random_bags(generator, num_groups, forest.num_trees, 300)
     class_mask = torch.ones(num_groups, 2, dtype=torch.bool)
     forest.fit(inputs[:, :300], targets[:, :300], tree_mask, class_mask, torch.arange(num_groups) + 100)
     return forest, inputs, targets, tree_mask, class_mask
@@ -70,7 +70,7 @@ def test_predictions_are_distributions_over_the_existing_classes(
     drawn = torch.multinomial(existing, num_samples, replacement=True, generator=generator)  # [G, N]
     inputs = torch.randn(num_groups, num_samples, num_inputs, generator=generator)
     tree_mask = torch.rand(num_groups, num_trees, num_samples, generator=generator) < 0.5
-    forest = SoftForest(SoftForestConfig(num_trees=num_trees, depth=depth, steps=3))
+    forest = SoftForest(SoftForestConfig(depth=depth, steps=3), num_trees=num_trees)
     forest.fit(inputs, drawn, tree_mask, class_mask, torch.arange(num_groups))
 
     queries = 3 * torch.randn(num_groups, 5, num_inputs, generator=generator)  # also outside the range
@@ -180,7 +180,7 @@ def test_each_tree_learns_only_from_its_own_bag():
     # Class 2 occurs only where x0 = 5; tree 0's bag holds none of those experiences.
     inputs, targets, generator = threshold_problem(1, 300, 3, seed=3)
     targets = torch.where(inputs[..., 0] == 5, 2, targets)
-    tree_mask = random_bags(generator, 1, FAST.num_trees, 300)
+    tree_mask = random_bags(generator, 1, SoftForest(FAST).num_trees, 300)
     tree_mask[:, 0] &= targets != 2
     tree_mask[:, 1:] |= targets.unsqueeze(1) == 2
     forest = SoftForest(FAST)
@@ -270,8 +270,8 @@ def test_lightworld_likely_effects_are_learned_beyond_predicting_no_change():
         lightworld_transitions(400, 500, 0)
     )
     num_features = targets.shape[0]
-    tree_mask = torch.rand(num_features, config.num_trees, 400, generator=torch.Generator().manual_seed(1)) < 0.55
     forest = SoftForest(config)
+    tree_mask = torch.rand(num_features, forest.num_trees, 400, generator=torch.Generator().manual_seed(1)) < 0.55
     forest.fit(inputs.expand(num_features, -1, -1), targets, tree_mask, class_mask, torch.arange(num_features))
     predicted = forest.predict(held_out_inputs.expand(num_features, -1, -1), hard=True).mean(dim=1).argmax(-1)
     correct = (predicted == modal_classes).T  # [T, 17]

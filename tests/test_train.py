@@ -78,6 +78,12 @@ def test_a_folder_written_before_a_config_field_existed_is_the_same_config_at_it
     assert "finished earlier" in capsys.readouterr().err
     assert "trial_batches" in json.loads((out / "config.json").read_text())
     assert train.main(["--quiet", *arguments, "--set", "trial_batches=2"]) == 2  # another value is another config
+    # Written before the forests' num_trees had one home: both forest tables held it too.
+    stored = json.loads((out / "config.json").read_text())
+    stored["soft_forest"]["num_trees"] = stored["model"]["forest"]["num_trees"] = 5
+    (out / "config.json").write_text(json.dumps(stored))
+    assert train.main(arguments) == 0
+    assert "finished earlier" in capsys.readouterr().err
 
 
 def test_a_folder_of_another_results_version_is_not_resumed(tmp_path, capsys):

@@ -33,7 +33,9 @@ from vanir_torch.model.tabular import TabularModel
 from vanir_torch.seen import SeenStateActions
 
 FORMAT = "vanir-torch-model"
-VERSION = 3  # 1: factored models with hard trees only; 2: seen sets without per-trial counts (both still read)
+# 1: factored models with hard trees only; 2: seen sets without per-trial counts; 3: num_trees also in the
+# forest configs (always the model's; dropped on reading). All still read.
+VERSION = 4
 FOREST_TYPES = {"hard": HardForest, "soft": SoftForest}
 
 
@@ -148,7 +150,7 @@ def model_from_payload(payload, device: torch.device | str = "cpu", source: str 
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{source} is not a vanir-torch model checkpoint (no {FORMAT!r} format tag)")
     version = payload.get("version")
-    if version not in (1, 2, VERSION):
+    if version not in (1, 2, 3, VERSION):
         raise CheckpointError(f"{source} has checkpoint version {version}, this code reads 1 to {VERSION}")
     model_class = payload.get("model_class", "FactoredForestModel")
     try:
@@ -213,14 +215,23 @@ def _seen_set(stored: dict, trials: int, features: int, num_actions: int, device
     return seen
 
 
+def _without_num_trees(table: dict) -> dict:
+    """A forest config of a version <= 3 checkpoint, less the num_trees it then also held."""
+    return {name: value for name, value in table.items() if name != "num_trees"}
+
+
 def _factored_model(payload: dict, trials: int, features: int, actions: int, device) -> FactoredForestModel:
-    config = from_dict(FactoredModelConfig, payload["config"])
+    stored = dict(payload["config"])
+    if isinstance(stored.get("forest"), dict):
+        stored["forest"] = _without_num_trees(stored["forest"])
+    config = from_dict(FactoredModelConfig, stored)
     forest_type = payload.get("forest_type", "hard")
     if forest_type not in FOREST_TYPES:
         raise ValueError(f"unknown forest type {forest_type!r}")
     forest = None
     if forest_type == "soft":
-        forest = SoftForest(from_dict(SoftForestConfig, payload["forest_config"]), device=device)
+        soft = from_dict(SoftForestConfig, _without_num_trees(payload["forest_config"]))
+        forest = SoftForest(soft, num_trees=config.num_trees, device=device)
     return FactoredForestModel(
         config, trials, features, actions, payload["feature_low"], payload["feature_high"],
         seeds=payload["model"]["seeds"], forest=forest, device=device,

@@ -223,9 +223,6 @@ class ExperimentConfig:
             for name, steps in (explored, ("combined_steps", self.combined_steps)):
                 if steps > capacity:
                     raise ValueError(f"{capacity_name}={capacity} is below {name}={steps}")
-        if self.soft_forest.num_trees != SoftForestConfig().num_trees:
-            raise ValueError(f"soft_forest.num_trees={self.soft_forest.num_trees} is not used: a soft forest has "
-                             f"model.num_trees={self.model.num_trees} trees; set model.num_trees instead")
 
 
 EXPERIMENT_ENVS = ("vanir/LightWorld-v0",)

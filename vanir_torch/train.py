@@ -166,6 +166,12 @@ def _holds_config(path: Path, config: ExperimentConfig) -> bool:
     if data is None:
         return False
     data.pop("results_version", None)
+    # Folders written before the forests' num_trees had one home (model.num_trees) hold it in both
+    # forest tables too, always at its default there.
+    model = data.get("model")
+    for table in (data.get("soft_forest"), model.get("forest") if isinstance(model, dict) else None):
+        if isinstance(table, dict):
+            table.pop("num_trees", None)
     try:
         return from_dict(ExperimentConfig, data) == config
     except ValueError:  # not a config of this version (ConfigError): another config

@@ -4,7 +4,6 @@ agent they measure (TEXPLORE-VANIR, random, least-taken, tabular, IAC)."""
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import replace
 from typing import Literal, get_args
 
 import torch
@@ -32,12 +31,12 @@ def make_forest_model(
     forest: ForestType = "hard", soft_forest: SoftForestConfig | None = None,
 ) -> FactoredForestModel:
     """The factored forest model of B trials over the spec's features, trial b with seed `seed + b`:
-    hard trees (config.forest's), or soft trees trained with `soft_forest`'s schedule (its
-    num_trees taken from config)."""
+    hard trees (config.forest's), or soft trees trained with `soft_forest`'s schedule; config.num_trees
+    trees per forest either way."""
     check_forest_type(forest)
     trees = None
     if forest == "soft":
-        trees = SoftForest(replace(soft_forest or SoftForestConfig(), num_trees=config.num_trees), device=device)
+        trees = SoftForest(soft_forest, num_trees=config.num_trees, device=device)
     return FactoredForestModel(
         config, num_trials, spec.num_features, spec.num_actions, spec.feature_low.to(device),
         spec.feature_high.to(device), seeds=seed, forest=trees, device=device,

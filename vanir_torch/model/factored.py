@@ -66,7 +66,7 @@ class FactoredModelConfig:
     """Hyperparameters of the factored forest model."""
 
     num_trees: int = 5
-    """Trees per feature forest (m); overrides `forest.num_trees`."""
+    """Trees per feature forest (m), hard or soft."""
     sample_prob: float = 0.55
     """w: each tree gets each experience with this probability (one random tree if none did)."""
     refit_policy: RefitPolicy = "on_surprise"
@@ -229,7 +229,7 @@ class FactoredForestModel(TransitionModel):
         if self.seeds.shape != (num_trials,):
             raise ValueError(f"seeds must be an int or [B={num_trials}], got shape {tuple(self.seeds.shape)}")
         if forest is None:
-            forest = HardForest(replace(self.config.forest, num_trees=self.config.num_trees), device=self.device)
+            forest = HardForest(self.config.forest, num_trees=self.config.num_trees, device=self.device)
         if forest.num_trees != self.config.num_trees:
             raise ValueError(f"forest has {forest.num_trees} trees, config.num_trees is {self.config.num_trees}")
         self.forest = forest

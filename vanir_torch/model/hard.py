@@ -94,8 +94,6 @@ _TREE_VERSIONS = itertools.count(1)
 class HardForestConfig:
     """Hyperparameters of the hard (C4.5-style) random forest."""
 
-    num_trees: int = 5
-    """Trees per forest (m)."""
     split_dropout: float = 0.2
     """Fraction of the candidate splits left out at random at each node, redrawn per node."""
     criterion: str = "information_gain"
@@ -112,8 +110,6 @@ class HardForestConfig:
     """Most histogram cells built at once (< 2**31); nodes of a level are processed in chunks to respect it."""
 
     def __post_init__(self) -> None:
-        if self.num_trees < 1:
-            raise ValueError(f"num_trees must be >= 1, got {self.num_trees}")
         if not 0.0 <= self.split_dropout < 1.0:
             raise ValueError(f"split_dropout must be in [0, 1), got {self.split_dropout}")
         if self.criterion not in CRITERIA:
@@ -152,11 +148,14 @@ class _Growth:
 
 
 class HardForest(Forest):
-    """G independent C4.5-style random forests of m trees, fitted and queried as tensors."""
+    """G independent C4.5-style random forests of m = num_trees trees, fitted and queried as tensors."""
 
-    def __init__(self, config: HardForestConfig | None = None, device: torch.device | str = "cpu") -> None:
+    def __init__(self, config: HardForestConfig | None = None, num_trees: int = 5,
+                 device: torch.device | str = "cpu") -> None:
+        if num_trees < 1:
+            raise ValueError(f"num_trees must be >= 1, got {num_trees}")
         self.config = config if config is not None else HardForestConfig()
-        self.num_trees = self.config.num_trees
+        self.num_trees = num_trees
         self.device = torch.device(device)
         self.trees: HardTrees | None = None
         self._flat: FlatForest | None = None  # the prediction table of `trees`, built on first use

@@ -48,8 +48,6 @@ _THRESHOLD_STREAM = 2
 class SoftForestConfig:
     """Hyperparameters of `SoftForest`."""
 
-    num_trees: int = 5
-    """Trees per forest (m); 5, as for the hard forests."""
     depth: int = 6
     """Depth of every complete binary tree: 2^depth leaves; 64 leaves cover Light World's cases."""
     temperature_start: float = 1.0
@@ -72,8 +70,6 @@ class SoftForestConfig:
     """Std of the initial selector logits: near-uniform mixes, so no node commits to an input early."""
 
     def __post_init__(self) -> None:
-        if self.num_trees < 1:
-            raise ValueError(f"num_trees must be >= 1, got {self.num_trees}")
         if not 1 <= self.depth <= 12:
             raise ValueError(f"depth must be in 1..12, got {self.depth}")
         for name in ("temperature_start", "temperature_end", "warm_start_temperature", "learning_rate"):
@@ -135,10 +131,13 @@ class SoftForest(Forest):
     hard (`hard=True`: each node tests its argmax input against its threshold, the T -> 0 limit).
     """
 
-    def __init__(self, config: SoftForestConfig | None = None, device: torch.device | str = "cpu") -> None:
+    def __init__(self, config: SoftForestConfig | None = None, num_trees: int = 5,
+                 device: torch.device | str = "cpu") -> None:
+        if num_trees < 1:
+            raise ValueError(f"num_trees must be >= 1, got {num_trees}")
         self.config = config if config is not None else SoftForestConfig()
         self.device = torch.device(device)
-        self.num_trees = self.config.num_trees
+        self.num_trees = num_trees
         self.depth = self.config.depth
         self.num_internal = 2**self.depth - 1
         self.num_leaves = 2**self.depth
