@@ -5,6 +5,7 @@
     python benchmarks/agent.py --trials 30 --processes 1 2    # also the 30 trials as 2 batches of 15 at once
     python benchmarks/agent.py --trials 30 --steps 150 --models independent dependent
     python benchmarks/agent.py --trials 30 --steps 100 --forests hard soft     # the soft forest beside the hard
+    python benchmarks/agent.py --trials 1 10 30 100 --plot cost.png   # how a step's cost grows (a figure)
 
 Each (budget, batch size) runs in its own process (so peak memory is its own). With P processes, the
 B trials run as P batches in P processes at the same time (`--set trial_batches=P` with
@@ -14,7 +15,10 @@ depth per step), total wall time, seconds in planning (UCT + model queries), in 
 rewards (part of planning), in the model refit, simulated model steps per second of planning (all
 trials together: B x steps x rollouts x depth / planning seconds), peak resident memory, and the mean step time in
 three windows of the run (how a step's cost grows with the number of experiences), and a hash
-of the actions taken (equal hashes: the same run, so a pure speed-up keeps it). For
+of the actions taken (equal hashes: the same run, so a pure speed-up keeps it). `--plot PATH`
+also draws, per batch size B, the step time against the number of experiences (planning, of it the
+intrinsic rewards, and the refit, each averaged over 50 steps) and the mean step time against B
+(one process per run). For
 comparison: the authors' C++ needs about 100 s and 10-17 GB for ONE 1000-step trial at its default
 10 Hz.
 """
@@ -64,7 +68,7 @@ def measure(trials: int, steps: int, simulations: int, depth: int, seed: int, de
         generator = torch.Generator().manual_seed(seed)
         states = world.initial_states(trials, generator)
         plan_time = refit_time = 0.0
-        step_times = []
+        step_times, plan_ms, rewards_ms, refit_ms = [], [], [], []
         actions_taken = hashlib.sha256()
         started = time.perf_counter()
         for _ in range(steps):
@@ -78,6 +82,9 @@ def measure(trials: int, steps: int, simulations: int, depth: int, seed: int, de
             plan_time += acted - step_start
             refit_time += done - observe_start
             step_times.append(done - step_start)
+            plan_ms.append(1000 * (acted - step_start))
+            rewards_ms.append(1000 * seconds["rewards"] - sum(rewards_ms))
+            refit_ms.append(1000 * (done - observe_start))
             actions_taken.update(actions.cpu().numpy().astype("int64").tobytes())
             states = next_states
         total = time.perf_counter() - started
@@ -95,6 +102,7 @@ def measure(trials: int, steps: int, simulations: int, depth: int, seed: int, de
             "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "step_ms_by_third": [1000 * sum(part) / max(len(part), 1) for part in thirds],
             "actions": actions_taken.hexdigest()[:12],
+            "per_step_ms": {"planning": plan_ms, "rewards": rewards_ms, "refit": refit_ms},
         }
 
 
@@ -128,7 +136,66 @@ def run_batches(trials: int, processes: int, steps: int, budget: str, seed: int,
             sum(parts) / processes for parts in zip(*(r["step_ms_by_third"] for r in results), strict=True)
         ],
         "actions": "+".join(result["actions"] for result in results),
+        "per_step_ms": {  # a batch's mean
+            part: [sum(values) / processes for values in zip(*(r["per_step_ms"][part] for r in results), strict=True)]
+            for part in ("planning", "rewards", "refit")
+        },
     }
+
+
+def _window_means(values: list[float], window: int) -> list[float]:
+    """The means of consecutive windows of `window` values (the last may be shorter)."""
+    return [sum(values[start:start + window]) / len(values[start:start + window])
+            for start in range(0, len(values), window)]
+
+
+def plot_cost(rows: list[dict], path: str, window: int = 50) -> None:
+    """Step time against the number of experiences, per batch size (planning, of it the intrinsic
+    rewards, and the refit; means over `window` steps), and the mean step time against B."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    single = [row for row in rows if row["processes"] == 1]
+    if not single:
+        raise SystemExit("--plot needs runs in one process (--processes 1)")
+    figure, (by_step, by_batch) = plt.subplots(1, 2, figsize=(11, 5), constrained_layout=True)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for index, row in enumerate(single):
+        colour = colours[index % len(colours)]
+        steps = len(row["per_step_ms"]["planning"])
+        centre = [start + min(window, steps - start) / 2 for start in range(0, steps, window)]
+        windowed = lambda part, row=row: _window_means(row["per_step_ms"][part], window)  # noqa: E731
+        label = f"B = {row['trials']}, {row['budget']}, {row['model']}"
+        by_step.plot(centre, windowed("planning"), color=colour, label=f"{label}: planning")
+        by_step.plot(centre, windowed("rewards"), color=colour, linestyle=":", label="  of it, intrinsic rewards")
+        by_step.plot(centre, windowed("refit"), color=colour, linestyle="--", label="  model add + refit")
+    by_step.set_xlabel("experiences (steps taken)")
+    by_step.set_ylabel(f"ms per step (mean over {window} steps)")
+    by_step.set_title("A step's cost as the model grows", pad=70 if len(single) > 1 else 50)
+    by_step.set_ylim(bottom=0)
+    by_step.legend(fontsize=7, loc="lower center", bbox_to_anchor=(0.5, 1.08), ncol=max(len(single), 1))
+    for group in sorted({(row["budget"], row["model"]) for row in single}):
+        chosen = sorted((row for row in single if (row["budget"], row["model"]) == group), key=lambda r: r["trials"])
+        batch = [row["trials"] for row in chosen]
+        mean_ms = lambda row, part: sum(row["per_step_ms"][part]) / len(row["per_step_ms"][part])  # noqa: E731
+        by_batch.plot(batch, [mean_ms(row, "planning") + mean_ms(row, "refit") for row in chosen], marker="o",
+                      label=f"{group[0]}, {group[1]}: step")
+        by_batch.plot(batch, [mean_ms(row, "refit") for row in chosen], marker="s", linestyle="--",
+                      label=f"{group[0]}, {group[1]}: add + refit")
+    by_batch.set_xscale("log")
+    sizes = sorted({row["trials"] for row in single})
+    by_batch.set_xticks(sizes, [str(size) for size in sizes])
+    by_batch.minorticks_off()
+    by_batch.set_ylim(bottom=0)
+    by_batch.set_xlabel("trials in one batch, B")
+    by_batch.set_ylabel(f"mean ms per step over {single[0]['steps']} steps")
+    by_batch.set_title("A step's cost against the batch size (1 thread)")
+    by_batch.legend(fontsize=7)
+    figure.suptitle("TEXPLORE-VANIR v=1, n=3 exploring Light World (benchmarks/agent.py)", fontsize=10)
+    figure.savefig(path, dpi=150)
+    print(f"wrote {path}")
 
 
 def main() -> None:
@@ -143,6 +210,7 @@ def main() -> None:
     parser.add_argument("--forests", nargs="+", default=["hard"], choices=["hard", "soft"],
                         help="the trees: hard (C4.5-style, the default) or soft (differentiable)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--plot", metavar="PATH", help="also draw the cost figure to PATH (.png or .svg)")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     budgets = []
@@ -179,6 +247,8 @@ def main() -> None:
               f"{row['steps']:>6} {row['wall_s']:>8.1f} {row['planning_s']:>8.1f} {row['rewards_s']:>10.1f} "
               f"{row['refit_s']:>8.1f} {simulated:>8.0f} {row['peak_mb']:>8.0f}  {row['actions']:>12}  {thirds}")
     print("authors' C++ (paper setting): ~100 s and 10-17 GB for one 1000-step trial")
+    if args.plot:
+        plot_cost(rows, args.plot)
 
 
 if __name__ == "__main__":
