@@ -1,6 +1,7 @@
 """Growing hard trees, the fitting side of `vanir_torch.model.hard`: input binning and distinct
 rows (`Binning`, `DistinctRows`), the histogram cells (`Cells`), split scores from class counts,
-the samples of each level and the nodes' class distributions."""
+one level of growth (its nodes, the samples routed to them and what each node does: `LevelNodes`,
+`LevelSamples`, `LevelSplits`; `child_ids`, `next_level`) and the nodes' class distributions."""
 
 from __future__ import annotations
 
