@@ -114,7 +114,7 @@ def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences,
 
     with_presses = [run for run in runs if run.press_category is not None]
     if with_presses:
-        figure, axis = plt.subplots(figsize=(max(7.0, 1.6 * len(PRESS_CATEGORY_NAMES) * len(with_presses) ** 0.5), 4.5))
+        figure, axis = plt.subplots(figsize=(min(max(7.0, 1.2 * len(with_presses) + 2.0), 12.0), 4.5))
         width = 0.8 / len(with_presses)
         for position, run in enumerate(with_presses):
             categories = torch.arange(len(PRESS_CATEGORY_NAMES)).view(-1, 1, 1)
@@ -127,8 +127,12 @@ def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences,
         axis.set_xticks(range(len(PRESS_CATEGORY_NAMES)), [name.replace("_", " ") for name in PRESS_CATEGORY_NAMES])
         steps = with_presses[0].press_category.shape[0]
         trials = _trials([run.press_category for run in with_presses])
+        # Presses elsewhere outnumber those on the objects 50 to 1: a log scale shows both.
+        axis.set_yscale("log")
+        axis.set_ylim(bottom=0.1)
         axis.set(title=f"Press actions by where they happen, {steps} exploration steps\n"
-                       f"bars: mean, whiskers: 95% Student-t interval over {trials} trials", ylabel="presses per trial")
+                       f"bars: mean, whiskers: 95% Student-t interval over {trials} trials",
+                 ylabel="presses per trial (log scale)")
         axis.legend(fontsize=8, framealpha=0.7)
         save(figure, "press.png")
     for attribute, name, what in (
