@@ -160,7 +160,7 @@ def plot_cost(rows: list[dict], path: str, window: int = 50) -> None:
     single = [row for row in rows if row["processes"] == 1]
     if not single:
         raise SystemExit("--plot needs runs in one process (--processes 1)")
-    figure, (by_step, by_batch) = plt.subplots(1, 2, figsize=(11, 5), constrained_layout=True)
+    figure, (by_step, by_batch) = plt.subplots(1, 2, figsize=(11, 5.5), constrained_layout=True)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for index, row in enumerate(single):
         colour = colours[index % len(colours)]
@@ -173,9 +173,9 @@ def plot_cost(rows: list[dict], path: str, window: int = 50) -> None:
         by_step.plot(centre, windowed("refit"), color=colour, linestyle="--", label="  model add + refit")
     by_step.set_xlabel("experiences (steps taken)")
     by_step.set_ylabel(f"ms per step (mean over {window} steps)")
-    by_step.set_title("A step's cost as the model grows", pad=70 if len(single) > 1 else 50)
+    by_step.set_title("A step's cost as the model grows")
     by_step.set_ylim(bottom=0)
-    by_step.legend(fontsize=7, loc="lower center", bbox_to_anchor=(0.5, 1.08), ncol=max(len(single), 1))
+    figure.legend(*by_step.get_legend_handles_labels(), loc="outside lower center", ncol=len(single), fontsize=7)
     for group in sorted({(row["budget"], row["model"]) for row in single}):
         chosen = sorted((row for row in single if (row["budget"], row["model"]) == group), key=lambda r: r["trials"])
         batch = [row["trials"] for row in chosen]
@@ -192,7 +192,7 @@ def plot_cost(rows: list[dict], path: str, window: int = 50) -> None:
     by_batch.set_xlabel("trials in one batch, B")
     by_batch.set_ylabel(f"mean ms per step over {single[0]['steps']} steps")
     by_batch.set_title("A step's cost against the batch size (1 thread)")
-    by_batch.legend(fontsize=7)
+    by_batch.legend(fontsize=7, loc="upper left")
     figure.suptitle("TEXPLORE-VANIR v=1, n=3 exploring Light World (benchmarks/agent.py)", fontsize=10)
     figure.savefig(path, dpi=150)
     print(f"wrote {path}")
