@@ -93,10 +93,14 @@ def test_a_damaged_saved_run_stops_the_rerun_in_one_line_naming_it_and_deleting_
         assert (out / name).read_bytes() == content, name
 
 
-def test_ctrl_c_says_so_in_one_line_exits_130_and_the_rerun_finishes_the_same(tmp_path, reference):
-    """SIGINT to the terminal's whole process group, driver and workers, as Ctrl-C sends it."""
-    interrupted = tmp_path / "interrupted"
-    command = _command(interrupted) + ["--processes", "2"]
+def test_ctrl_c_says_so_in_one_line_exits_130_and_the_rerun_finishes_the_same(tmp_path):
+    """SIGINT to the terminal's whole process group, driver and workers, as Ctrl-C sends it. The
+    sweep explores 400 steps, so that it is still running 3 s after it starts on a fast machine
+    (the 40 steps of the other tests end in about 3 s on two idle cores)."""
+    longer = ["--processes", "2", "--set", "exploration_steps=400", "--set", "evaluation_interval=100"]
+    reference, interrupted = tmp_path / "reference", tmp_path / "interrupted"
+    subprocess.run(_command(reference) + longer, check=True, capture_output=True, timeout=600)
+    command = _command(interrupted) + longer
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                                start_new_session=True)
     deadline = time.monotonic() + 600
