@@ -52,12 +52,12 @@ MAX_AGENT_NAME = 64
 RESERVED_NAMES = {"plots": "plots folder"}
 MAX_TRIALS = 10_000
 MAX_EVALUATION_SAMPLES = 1_000_000
-# The AgentSpec fields only some kinds use, and those kinds; another kind must leave them at
-# their defaults, and `--set agents.x=...` sets x of the agents that use it.
 # The TEXPLORE-VANIR hyperparameters an agent table may set: AgentSpec takes their defaults from
 # TexploreVanirConfig, and `texplore_vanir_config` hands them on by name.
 TEXPLORE_VANIR_FIELDS = ("variance_weight", "novelty_weight", "external_weight", "reward_scale", "replan_on_change",
                          "prediction_cache")
+# The AgentSpec fields only some kinds use, and those kinds; another kind must leave them at
+# their defaults, and `--set agents.x=...` sets x of the agents that use it.
 KIND_FIELDS = {
     **{name: ("texplore_vanir",) for name in TEXPLORE_VANIR_FIELDS},
     "forest": ("texplore_vanir", "random", "least_taken"),
@@ -84,9 +84,9 @@ class AgentSpec:
     """the trees of the forest model (texplore_vanir, random and least_taken: the agents with one)."""
     # texplore_vanir only (`TEXPLORE_VANIR_FIELDS`): TexploreVanirConfig's fields, documented there.
     variance_weight: float = TexploreVanirConfig.variance_weight
-    """v."""
+    """v, the coefficient of the variance reward."""
     novelty_weight: float = TexploreVanirConfig.novelty_weight
-    """n."""
+    """n, the coefficient of the novelty reward."""
     external_weight: float = TexploreVanirConfig.external_weight
     """the planner's weight on the task reward in the task and combined phases."""
     reward_scale: RewardScale = TexploreVanirConfig.reward_scale
