@@ -69,6 +69,7 @@ def measure(trials: int, steps: int, simulations: int, depth: int, seed: int, de
         states = world.initial_states(trials, generator)
         plan_time = refit_time = 0.0
         step_times, plan_ms, rewards_ms, refit_ms = [], [], [], []
+        rewards_before = 0.0  # seconds["rewards"] at the start of the step
         actions_taken = hashlib.sha256()
         started = time.perf_counter()
         for _ in range(steps):
@@ -83,7 +84,8 @@ def measure(trials: int, steps: int, simulations: int, depth: int, seed: int, de
             refit_time += done - observe_start
             step_times.append(done - step_start)
             plan_ms.append(1000 * (acted - step_start))
-            rewards_ms.append(1000 * seconds["rewards"] - sum(rewards_ms))
+            rewards_ms.append(1000 * (seconds["rewards"] - rewards_before))
+            rewards_before = seconds["rewards"]
             refit_ms.append(1000 * (done - observe_start))
             actions_taken.update(actions.cpu().numpy().astype("int64").tobytes())
             states = next_states
@@ -143,6 +145,11 @@ def run_batches(trials: int, processes: int, steps: int, budget: str, seed: int,
     }
 
 
+def _mean_ms(row: dict, part: str) -> float:
+    """A run's mean ms per step in `part` ("planning", "rewards" or "refit")."""
+    return sum(row["per_step_ms"][part]) / len(row["per_step_ms"][part])
+
+
 def _window_means(values: list[float], window: int) -> list[float]:
     """The means of consecutive windows of `window` values (the last may be shorter)."""
     return [sum(values[start:start + window]) / len(values[start:start + window])
@@ -179,10 +186,9 @@ def plot_cost(rows: list[dict], path: str, window: int = 50) -> None:
     for group in sorted({(row["budget"], row["model"]) for row in single}):
         chosen = sorted((row for row in single if (row["budget"], row["model"]) == group), key=lambda r: r["trials"])
         batch = [row["trials"] for row in chosen]
-        mean_ms = lambda row, part: sum(row["per_step_ms"][part]) / len(row["per_step_ms"][part])  # noqa: E731
-        by_batch.plot(batch, [mean_ms(row, "planning") + mean_ms(row, "refit") for row in chosen], marker="o",
+        by_batch.plot(batch, [_mean_ms(row, "planning") + _mean_ms(row, "refit") for row in chosen], marker="o",
                       label=f"{group[0]}, {group[1]}: step")
-        by_batch.plot(batch, [mean_ms(row, "refit") for row in chosen], marker="s", linestyle="--",
+        by_batch.plot(batch, [_mean_ms(row, "refit") for row in chosen], marker="s", linestyle="--",
                       label=f"{group[0]}, {group[1]}: add + refit")
     by_batch.set_xscale("log")
     sizes = sorted({row["trials"] for row in single})

@@ -415,10 +415,10 @@ class LevelNodes:
     @classmethod
     def roots(cls, num_trees: int, device: torch.device, appended: bool) -> "LevelNodes":
         zeros = torch.zeros(num_trees, dtype=torch.int64, device=device)
-        if not appended:
-            return cls(torch.arange(num_trees, device=device), zeros, torch.ones_like(zeros))
-        return cls(torch.arange(num_trees, device=device), zeros, torch.ones_like(zeros), zeros.clone(),
-                   torch.ones(num_trees, dtype=torch.bool, device=device))
+        nodes = cls(torch.arange(num_trees, device=device), zeros, torch.ones_like(zeros))
+        if appended:  # each root continues its old tree's root, and every root is dirty
+            nodes.old, nodes.dirty = zeros.clone(), torch.ones(num_trees, dtype=torch.bool, device=device)
+        return nodes
 
     @property
     def count(self) -> int:
