@@ -10,10 +10,10 @@ from hypothesis import strategies as st
 from vanir_torch.rewards import (
     RewardWeights,
     novelty_reward,
-    novelty_reward_by_action,
     planning_reward,
     variance_reward,
 )
+from vanir_torch.seen import SeenStateActions, pairs_by_action
 
 
 def _one_query(tree_probs):
@@ -156,17 +156,31 @@ def test_variance_of_repeated_rows_equals_each_row_alone():
             variance_reward(probs, mask, scale=scale, row_keys=keys.transpose(1, 2))
 
 
+def brute_force_novelty(query_states, query_actions, seen_states, seen_actions, feature_range, scale):
+    """delta(s, a) [B, S] by the definition, pair by pair in float64 (seen_states [B][N_b][F] lists)."""
+    batch, queries, features = query_states.shape
+    range_safe = [r if r > 0 else 1.0 for r in feature_range.tolist()]
+    largest = 1.0 if scale == "texplore_code" else float(feature_range.sum()) + 2.0
+    out = torch.full((batch, queries), largest, dtype=torch.float64)
+    for b in range(batch):
+        for q in range(queries):
+            point, action = query_states[b, q].tolist(), int(query_actions[b, q])
+            for seen, seen_action in zip(seen_states[b], seen_actions[b], strict=True):
+                if scale == "texplore_code":
+                    if seen_action != action:
+                        continue
+                    distance = sum(abs(x - y) / r for x, y, r in zip(point, seen, range_safe, strict=True)) / features
+                else:
+                    distance = sum(abs(x - y) for x, y in zip(point, seen, strict=True)) + 2.0 * (seen_action != action)
+                out[b, q] = min(out[b, q], distance)
+    return out
+
+
 def _novelty(query_states, query_actions, seen_states, seen_actions, scale, feature_range=(4.0, 2.0)):
-    return novelty_reward(
-        torch.tensor([query_states], dtype=torch.float32),
-        torch.tensor([query_actions]),
-        torch.tensor([seen_states], dtype=torch.float32),
-        torch.tensor([seen_actions]),
-        torch.tensor([len(seen_states)]),
-        torch.tensor(feature_range),
-        num_actions=3,
-        scale=scale,
-    )[0]
+    seen = SeenStateActions(1, 2, capacity=8)
+    seen.add_many(torch.tensor([seen_states], dtype=torch.float32), torch.tensor([seen_actions]))
+    return novelty_reward(torch.tensor([query_states], dtype=torch.float32), torch.tensor([query_actions]),
+                          seen.by_action, seen.rows_per_action, torch.tensor(feature_range), scale)[0]
 
 
 def test_novelty_is_zero_for_a_seen_pair():
@@ -180,6 +194,8 @@ def test_novelty_literal_matches_a_hand_computation():
     # seen (4, 2) a0 -> 2 + 1 = 3. Nearest: 2.
     value = _novelty([[2.0, 1.0]], [0], [[1.0, 0.0], [2.0, 1.0], [4.0, 2.0]], [0, 2, 0], "literal")
     assert value.tolist() == [2.0]
+    # another action's pair only: 2 farther than the states' distance
+    assert _novelty([[2.0, 1.0]], [1], [[1.0, 1.0]], [0], "literal").tolist() == [3.0]
 
 
 def test_novelty_scaled_uses_same_action_pairs_and_feature_ranges():
@@ -190,22 +206,59 @@ def test_novelty_scaled_uses_same_action_pairs_and_feature_ranges():
     assert _novelty([[2.0, 1.0]], [1], [[1.0, 0.0]], [0], "texplore_code").tolist() == [1.0]
 
 
-def test_novelty_ignores_rows_beyond_num_seen_and_chunks_consistently():
-    generator = torch.Generator().manual_seed(3)
-    queries = torch.randint(0, 5, (2, 50, 3), generator=generator).float()
-    query_actions = torch.randint(0, 2, (2, 50), generator=generator)
-    seen = torch.randint(0, 5, (2, 20, 3), generator=generator).float()
-    seen_actions = torch.randint(0, 2, (2, 20), generator=generator)
-    num_seen = torch.tensor([20, 7])
-    args = (queries, query_actions, seen, seen_actions, num_seen, torch.full((3,), 4.0), 2)
-    whole = novelty_reward(*args, scale="literal")
-    chunked = novelty_reward(*args, scale="literal", chunk_size=7)
-    assert torch.equal(whole, chunked)
-    # trial 1 only knows its first 7 rows: a brute-force minimum over those
-    points = torch.cat([queries[1], torch.eye(2)[query_actions[1]]], dim=1)
-    seen_points = torch.cat([seen[1, :7], torch.eye(2)[seen_actions[1, :7]]], dim=1)
-    brute = (points[:, None] - seen_points[None]).abs().sum(-1).amin(1)
-    assert torch.allclose(whole[1], brute)
+def test_with_nothing_seen_novelty_is_the_largest_distance_of_its_scale():
+    seen = SeenStateActions(1, 2, capacity=4)
+    queries, actions, feature_range = torch.zeros(1, 3, 2), torch.tensor([[0, 1, 2]]), torch.tensor([4.0, 2.0])
+    for scale, largest in (("texplore_code", 1.0), ("literal", 8.0)):
+        value = novelty_reward(queries, actions, seen.by_action, seen.rows_per_action, feature_range, scale)
+        assert value.tolist() == [[largest] * 3]
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    trials=st.integers(1, 3), features=st.integers(1, 4), num_actions=st.integers(1, 4),
+    batches=st.lists(st.integers(0, 12), min_size=1, max_size=3), queries=st.integers(0, 15),
+    scale=st.sampled_from(["texplore_code", "literal"]), seed=st.integers(0, 2**31 - 1),
+)
+def test_novelty_is_the_distance_to_the_nearest_seen_pair_by_its_definition(
+    trials, features, num_actions, batches, queries, scale, seed
+):
+    """The action-grouped search (the planner's) against the definition, pair by pair, on a seen
+    set filled in several calls with repeats; queries also take actions never seen, and states
+    off the feature ranges."""
+    generator = torch.Generator().manual_seed(seed)
+    feature_range = torch.randint(0, 4, (features,), generator=generator).float()  # 0: a constant feature
+    seen = SeenStateActions(trials, features, capacity=sum(batches) + 1)
+    every_state, every_action = [[] for _ in range(trials)], [[] for _ in range(trials)]
+    for size in batches:
+        states = torch.randint(0, 4, (trials, size, features), generator=generator).float()
+        actions = torch.randint(0, num_actions, (trials, size), generator=generator)
+        seen.add_many(states, actions)
+        for b in range(trials):
+            every_state[b] += states[b].tolist()
+            every_action[b] += actions[b].tolist()
+    query_states = torch.randint(-1, 6, (trials, queries, features), generator=generator).float()
+    query_actions = torch.randint(0, num_actions + 1, (trials, queries), generator=generator)
+    value = novelty_reward(query_states, query_actions, seen.by_action, seen.rows_per_action, feature_range, scale)
+    expected = brute_force_novelty(query_states, query_actions, every_state, every_action, feature_range, scale)
+    assert torch.allclose(value.double(), expected, atol=1e-5)
+    if scale == "texplore_code":
+        assert bool(((value >= 0) & (value <= 1)).all())
+
+
+def test_one_pair_per_trial_in_the_grouped_layout_is_a_seen_set_of_that_pair_bit_for_bit():
+    """The prediction cache's update (`pairs_by_action`) and a seen set holding only that pair."""
+    generator = torch.Generator().manual_seed(4)
+    states, actions = torch.randint(0, 5, (3, 4), generator=generator).float(), torch.tensor([0, 2, 2])
+    queries = torch.randint(0, 5, (3, 9, 4), generator=generator).float()
+    query_actions = torch.randint(0, 3, (3, 9), generator=generator)
+    seen = SeenStateActions(3, 4, capacity=2)
+    seen.add(states, actions)
+    grouped, rows = pairs_by_action(states, actions, num_actions=3)
+    feature_range = torch.full((4,), 4.0)
+    for scale in ("texplore_code", "literal"):
+        expected = novelty_reward(queries, query_actions, seen.by_action, seen.rows_per_action, feature_range, scale)
+        assert torch.equal(novelty_reward(queries, query_actions, grouped, rows, feature_range, scale), expected)
 
 
 def test_planning_reward_combines_the_terms_and_rejects_negative_weights():
@@ -218,42 +271,13 @@ def test_planning_reward_combines_the_terms_and_rejects_negative_weights():
         variance_reward(*_one_query([[0.5, 0.5], [0.5, 0.5]]), scale="paper")
 
 
-@settings(max_examples=40, deadline=None)
-@given(
-    trials=st.integers(1, 3), features=st.integers(1, 4), num_actions=st.integers(1, 4),
-    batches=st.lists(st.integers(0, 12), min_size=1, max_size=3), queries=st.integers(0, 15),
-    seed=st.integers(0, 2**31 - 1),
-)
-def test_novelty_by_action_equals_the_masked_search_bit_for_bit(trials, features, num_actions, batches, queries, seed):
-    """The default scale's action-grouped search (the planner's) against `novelty_reward` on the
-    same seen set, filled in several calls with repeats; queries also take actions never seen."""
-    from vanir_torch.seen import SeenStateActions
-
-    generator = torch.Generator().manual_seed(seed)
-    feature_range = torch.randint(0, 4, (features,), generator=generator).float()  # 0: a constant feature
-    seen = SeenStateActions(trials, features, capacity=sum(batches) + 1)
-    for size in batches:
-        states = torch.randint(0, 4, (trials, size, features), generator=generator).float()
-        seen.add_many(states, torch.randint(0, num_actions, (trials, size), generator=generator))
-    query_states = torch.randint(-1, 6, (trials, queries, features), generator=generator).float()  # some off the range
-    query_actions = torch.randint(0, num_actions + 1, (trials, queries), generator=generator)
-    rows = seen.rows_used
-    expected = novelty_reward(query_states, query_actions, seen.states[:, :rows], seen.actions[:, :rows], seen.counts(),
-                              feature_range, num_actions + 1)
-    grouped = novelty_reward_by_action(query_states, query_actions, seen.by_action, seen.rows_per_action, feature_range)
-    assert torch.equal(grouped, expected)
-    assert bool(((grouped >= 0) & (grouped <= 1)).all())
-
-
-def test_novelty_by_action_takes_any_float_type_and_calls_a_negative_action_unseen():
-    from vanir_torch.seen import SeenStateActions
-
+def test_novelty_takes_any_float_type_and_calls_a_negative_action_unseen():
     seen = SeenStateActions(1, 2, capacity=4)
     seen.add_many(torch.tensor([[[1.0, 0.0], [4.0, 2.0]]]), torch.tensor([[0, 1]]))
     queries = torch.tensor([[[2.0, 1.0], [2.0, 1.0], [2.0, 1.0]]], dtype=torch.float64)
     feature_range = torch.tensor([4.0, 2.0], dtype=torch.float64)
-    value = novelty_reward_by_action(queries, torch.tensor([[0, -1, 1]]), seen.by_action.double(), seen.rows_per_action,
-                                     feature_range)
+    value = novelty_reward(queries, torch.tensor([[0, -1, 1]]), seen.by_action.double(), seen.rows_per_action,
+                           feature_range)
     assert value.dtype == torch.float64
     # action 0: (1/4 + 1/2) / 2; no action -1 was seen; action 1: (2/4 + 1/2) / 2
     assert value.tolist() == [[0.375, 1.0, 0.5]]

@@ -136,6 +136,7 @@ def test_exact_simulator_steps_the_world_and_rewards_with_its_reward_function(wo
 
 def test_the_seen_set_keeps_each_pair_once_and_the_novelty_is_that_of_every_experience(world):
     """Deduplication changes nothing the novelty reward sees: the nearest seen pair is the same."""
+    from test_rewards import brute_force_novelty
     from vanir_torch.rewards import novelty_reward
 
     generator = torch.Generator().manual_seed(5)
@@ -163,11 +164,11 @@ def test_the_seen_set_keeps_each_pair_once_and_the_novelty_is_that_of_every_expe
     spec = EnvSpec.of(world)
     feature_range = spec.feature_high - spec.feature_low
     for scale in ("texplore_code", "literal"):
-        deduplicated = novelty_reward(queries, query_actions, seen.states[:, : seen.rows_used],
-                                      seen.actions[:, : seen.rows_used], seen.counts(), feature_range, 6, scale=scale)
-        every = novelty_reward(queries, query_actions, all_states, all_actions, torch.full((trials,), steps),
-                               feature_range, 6, scale=scale)
-        assert torch.equal(deduplicated, every)
+        deduplicated = novelty_reward(queries, query_actions, seen.by_action, seen.rows_per_action, feature_range,
+                                      scale)
+        every = brute_force_novelty(queries, query_actions, all_states.tolist(), all_actions.tolist(), feature_range,
+                                    scale)
+        assert torch.allclose(deduplicated.double(), every, atol=1e-5)
 
 
 def test_a_full_seen_set_refuses_a_new_pair_and_records_nothing():

@@ -171,75 +171,59 @@ def _projection(size: int, device: torch.device) -> Tensor:
 def novelty_reward(
     query_states: Tensor,
     query_actions: Tensor,
-    seen_states: Tensor,
-    seen_actions: Tensor,
-    num_seen: Tensor,
-    feature_range: Tensor,
-    num_actions: int,
-    scale: RewardScale = "texplore_code",
-    chunk_size: int = 4096,
-) -> Tensor:
-    """delta(s, a) for every query: the L1 distance to the nearest seen state-action, [B, S].
-
-    query_states [B, S, F], query_actions [B, S]; seen_states [B, N, F], seen_actions [B, N]; only
-    the first num_seen[b] seen rows of trial b count; feature_range [F] (high - low).
-    `"literal"` (paper eq. 5): L1 over <s, a> with the action one-hot, so another action adds 2.
-    `"texplore_code"`: only seen pairs with the same action, each feature difference divided by its
-    range, the sum divided by the number of features, at most 1 (so delta lies in [0, 1]).
-    With nothing seen to compare with, delta is the largest distance the scale allows.
-    The search over the seen set is one masked `cdist(p=1)` per chunk of queries.
-    """
-    _check_scale(scale)
-    batch, num_queries, num_features = query_states.shape
-    if scale == "texplore_code":
-        range_safe = torch.where(feature_range > 0, feature_range, torch.ones_like(feature_range))
-        query_points, seen_points = query_states / range_safe, seen_states / range_safe
-        largest = torch.tensor(1.0, device=query_states.device)
-        normaliser = float(num_features)
-    else:
-        eye = torch.eye(num_actions, device=query_states.device, dtype=query_states.dtype)
-        query_points = torch.cat([query_states, eye[query_actions]], dim=-1)
-        seen_points = torch.cat([seen_states, eye[seen_actions]], dim=-1)
-        largest = feature_range.sum() + 2.0
-        normaliser = 1.0
-    seen_index = torch.arange(seen_states.shape[1], device=seen_states.device)
-    valid_seen = seen_index[None, :] < num_seen[:, None]  # [B, N]
-    pieces = []
-    for start in range(0, num_queries, chunk_size):
-        stop = min(start + chunk_size, num_queries)
-        distance = torch.cdist(query_points[:, start:stop], seen_points, p=1.0)  # [B, s, N]
-        usable = valid_seen[:, None, :].expand_as(distance)
-        if scale == "texplore_code":
-            usable = usable & (query_actions[:, start:stop, None] == seen_actions[:, None, :])
-        distance = torch.where(usable, distance / normaliser, largest)
-        pieces.append(distance.amin(dim=2) if distance.shape[2] > 0 else largest.expand(batch, stop - start))
-    delta = torch.cat(pieces, dim=1) if pieces else query_states.new_zeros(batch, 0)
-    # A state outside the feature ranges could lie farther than the scale's largest distance.
-    return delta.clamp_max(1.0) if scale == "texplore_code" else delta
-
-
-def novelty_reward_by_action(
-    query_states: Tensor,
-    query_actions: Tensor,
     seen_by_action: Tensor,
     rows_per_action: list[int],
     feature_range: Tensor,
+    scale: RewardScale = "texplore_code",
 ) -> Tensor:
-    """`novelty_reward`'s `"texplore_code"` scale, bit for bit, on a seen set grouped by action:
-    query_states [B, S, F], query_actions [B, S]; seen_by_action [B, A', C, F], trial b's seen
-    states of action a in seen_by_action[b, a] and +inf in its unused rows; rows_per_action [A']:
-    the rows worth reading per action (`SeenStateActions.by_action`) -> delta [B, S].
+    """delta(s, a) for every query: the L1 distance to the nearest seen state-action, [B, S].
 
-    A query is only compared with the seen pairs of its own action, so the queries are sorted by
-    action and each action's queries searched against that action's rows alone: one `cdist`
-    per action (a Python loop over the A actions, not over data) instead of one over every seen
-    pair with the other actions masked out (half the time of `novelty_reward` in a 32 x 20
-    planning run, where the seen pairs spread over all actions). Unlike `novelty_reward` it does
-    not chunk the queries: an action's search holds B x S_a x C distances, small for the
-    planner's few queries per trial and call."""
-    batch, num_queries, num_features = query_states.shape
-    device = query_states.device
+    query_states [B, S, F], query_actions [B, S]; the seen set grouped by action
+    (`SeenStateActions.by_action`): seen_by_action [B, A', C, F], trial b's seen states of action a
+    in seen_by_action[b, a] and +inf in its unused rows, rows_per_action [A'] the rows worth
+    reading per action; feature_range [F] (high - low).
+    `"texplore_code"`: only seen pairs with the query's action, each feature difference divided by
+    its range, the sum divided by the number of features, at most 1 (so delta lies in [0, 1]).
+    `"literal"` (paper eq. 5): L1 over <s, a> with the action one-hot, so a seen pair of another
+    action lies 2 farther.
+    With nothing seen to compare with (or an action < 0 or beyond A'), delta is the largest
+    distance the scale allows.
+
+    A `"texplore_code"` query is only compared with its own action's pairs, so the queries are
+    sorted by action and each action's queries searched against that action's rows alone: one
+    `cdist` per action (a Python loop over the A actions, not over data) instead of one over every
+    seen pair with the other actions masked out (half the time in a 32 x 20 planning run). A
+    `"literal"` query is searched against every action's rows, the other actions' 2 farther.
+    """
+    _check_scale(scale)
+    if scale == "literal":
+        return _nearest_over_actions(query_states, query_actions, seen_by_action, rows_per_action,
+                                     largest=float(feature_range.sum()) + 2.0)
     range_safe = torch.where(feature_range > 0, feature_range, torch.ones_like(feature_range))
+    nearest = _nearest_of_own_action(query_states / range_safe, query_actions, seen_by_action, rows_per_action,
+                                     range_safe)
+    return (nearest / query_states.shape[-1]).clamp_max(1.0)
+
+
+def _nearest_over_actions(query_states: Tensor, query_actions: Tensor, seen_by_action: Tensor,
+                          rows_per_action: list[int], largest: float) -> Tensor:
+    """`"literal"` delta [B, S]: the minimum over actions a of the L1 distance to a's seen states,
+    plus 2 for a's one-hot where a is not the query's action."""
+    nearest = query_states.new_full(query_actions.shape, math.inf)
+    for action, rows in enumerate(rows_per_action):
+        if rows == 0:
+            continue
+        distance = torch.cdist(query_states, seen_by_action[:, action, :rows], p=1.0).amin(dim=2)
+        nearest = torch.minimum(nearest, torch.where(query_actions == action, distance, distance + 2.0))
+    return nearest.clamp_max(largest)
+
+
+def _nearest_of_own_action(points: Tensor, query_actions: Tensor, seen_by_action: Tensor, rows_per_action: list[int],
+                           range_safe: Tensor) -> Tensor:
+    """Each query point's L1 distance [B, S] to the nearest seen state of its own action (states
+    divided by range_safe), +inf where its action has none."""
+    batch, num_queries, num_features = points.shape
+    device = points.device
     num_known = len(rows_per_action)
     # Queries in action order within each trial; those of an action no trial has seen (or of no
     # action at all, < 0) are last, as novel as can be.
@@ -249,10 +233,10 @@ def novelty_reward_by_action(
     per_action = torch.zeros(batch, num_known + 1, dtype=torch.int64, device=device)
     per_action.scatter_add_(1, action_key, torch.ones_like(action_key))
     first = per_action.cumsum(dim=1) - per_action  # [B, A' + 1]: each action's first sorted query
-    points = (query_states / range_safe).gather(1, order[..., None].expand(-1, -1, num_features))
+    points = points.gather(1, order[..., None].expand(-1, -1, num_features))
     most_queries = per_action.amax(dim=0).tolist()
     # Sorted position -> distance; position num_queries takes the padding's writes.
-    nearest = query_states.new_full((batch, num_queries + 1), math.inf)
+    nearest = points.new_full((batch, num_queries + 1), math.inf)
     # most_queries has one entry more than rows_per_action, key num_known's (no known action): left novel.
     for action, (queries, rows) in enumerate(zip(most_queries, rows_per_action, strict=False)):
         if queries == 0 or rows == 0:
@@ -262,9 +246,8 @@ def novelty_reward_by_action(
         action_points = points.gather(1, position.clamp_max(num_queries - 1)[..., None].expand(-1, -1, num_features))
         seen_points = seen_by_action[:, action, :rows] / range_safe
         nearest.scatter_(1, position, torch.cdist(action_points, seen_points, p=1.0).amin(dim=2))
-    # Back to query order; no seen pair of the action (inf) is the largest distance, 1.
-    delta = query_states.new_empty(batch, num_queries).scatter_(1, order, nearest[:, :num_queries])
-    return (delta / num_features).clamp_max(1.0)
+    # Back to query order.
+    return points.new_empty(batch, num_queries).scatter_(1, order, nearest[:, :num_queries])
 
 
 MAX_REWARD_WEIGHT = 1e6

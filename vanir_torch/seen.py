@@ -15,6 +15,15 @@ def state_action_codes(states: Tensor, actions: Tensor) -> Tensor:
     return state_codes(torch.cat([states, actions[..., None].to(states.dtype)], dim=-1))
 
 
+def pairs_by_action(states: Tensor, actions: Tensor, num_actions: int) -> tuple[Tensor, list[int]]:
+    """One state-action per trial (states [B, F], actions [B] in [0, num_actions)) in the layout
+    of `SeenStateActions.by_action`: ([B, num_actions, 1, F], +inf but at each trial's action;
+    rows_per_action [num_actions], all 1)."""
+    grouped = states.new_full((states.shape[0], num_actions, 1, states.shape[1]), math.inf)
+    grouped[torch.arange(states.shape[0], device=states.device), actions.long(), 0] = states
+    return grouped, [1] * num_actions
+
+
 class SeenStateActions:
     """The distinct state-actions a model was trained on, per trial, for the novelty reward.
 
@@ -24,7 +33,7 @@ class SeenStateActions:
     over and over, so the novelty search stays small as the experiences pile up.
 
     The same states are also kept grouped by action, for the novelty search of the default scale,
-    which compares a query with its own action's pairs only (`rewards.novelty_reward_by_action`):
+    which compares a query with its own action's pairs only (`rewards.novelty_reward`):
     by_action [B, A', C, F], trial b's states of action a in by_action[b, a] in the order they came,
     +inf in the unused rows; rows_per_action [A'] the most any trial has of each action. A' (one
     past the largest action seen) and C grow as needed; `num_actions`, when given, bounds the

@@ -22,11 +22,10 @@ from vanir_torch.rewards import (
     RewardWeights,
     chain_variance_reward,
     novelty_reward,
-    novelty_reward_by_action,
     planning_reward,
     variance_reward,
 )
-from vanir_torch.seen import SeenStateActions, state_action_codes
+from vanir_torch.seen import SeenStateActions, pairs_by_action, state_action_codes
 from vanir_torch.state_table import StateTable
 
 ExternalReward = Callable[[Tensor, Tensor, Tensor], Tensor]
@@ -183,17 +182,8 @@ class LearnedModelSimulator:
 
     def novelty(self, states: Tensor, actions: Tensor) -> Tensor:
         """delta(s, a) against the seen state-actions, [B, S]: states [B, S, F], actions [B, S]."""
-        seen = self.seen
-        if self.reward_scale == "texplore_code":  # same-action pairs only: searched action by action
-            return novelty_reward_by_action(states, actions, seen.by_action, seen.rows_per_action, self.feature_range)
-        return self._novelty(states, actions, seen.states[:, : seen.rows_used], seen.actions[:, : seen.rows_used],
-                             seen.counts())
-
-    def _novelty(self, states, actions, seen_states, seen_actions, num_seen) -> Tensor:
-        return novelty_reward(
-            states, actions, seen_states, seen_actions, num_seen,
-            self.feature_range, self.model.num_actions, scale=self.reward_scale,
-        )
+        return novelty_reward(states, actions, self.seen.by_action, self.seen.rows_per_action, self.feature_range,
+                              self.reward_scale)
 
     # ---- keeping the cache valid ------------------------------------------------------------
 
@@ -214,10 +204,9 @@ class LearnedModelSimulator:
         trials = (joined & (cache.table.size > 0)).nonzero().squeeze(1)
         if trials.numel() == 0:
             return
-        one_each = torch.ones_like(trials)
-        distance = self._novelty(
-            cache.states[trials], cache.actions[trials], states[trials, None], actions[trials, None], one_each
-        )
+        joined_pairs, rows_per_action = pairs_by_action(states[trials], actions[trials], self.model.num_actions)
+        distance = novelty_reward(cache.states[trials], cache.actions[trials], joined_pairs, rows_per_action,
+                                  self.feature_range, self.reward_scale)
         cache.novelty[trials] = torch.minimum(cache.novelty[trials], distance)
 
     # ---- the planner's step -----------------------------------------------------------------
