@@ -53,8 +53,10 @@ def test_the_agent_explores_a_custom_env_and_learns_its_dynamics():
     toggled_by = torch.full((2,), -1)  # the step after which each trial had turned the switch on
     for step in range(60):
         actions = agent.act(states, generator)
-        next_states, rewards = env.step(states, actions, generator)
-        agent.observe(states, actions, next_states, rewards)
+        next_states, _ = env.step(states, actions, generator)
+        # Exploration is reward-free: the agent learns from no external reward (a task's reward is
+        # a function of (s, a, s') that the planner evaluates on the model, `agent.set_task`).
+        agent.observe(states, actions, next_states, torch.zeros(2))
         toggled_by = torch.where((toggled_by < 0) & (next_states[:, 1] == 1), step + 1, toggled_by)
         states = env.continue_from(next_states)  # where an episode ended, its reset (Corridor's never end)
     # The novelty reward draws both trials down the whole corridor to the switch within 30 steps

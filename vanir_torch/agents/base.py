@@ -61,7 +61,8 @@ class Agent(ABC):
     @abstractmethod
     def observe(self, states: Tensor, actions: Tensor, next_states: Tensor, rewards: Tensor) -> None:
         """Learn from one transition per trial (states [B, F], actions [B], next_states [B, F],
-        rewards [B] the environment's external reward)."""
+        rewards [B] the environment's external reward: 0 in a reward-free phase; an agent that
+        plans a task from its reward function, as TEXPLORE-VANIR does, may ignore it)."""
 
     @abstractmethod
     def set_task(self, external_reward: ExternalReward | None, intrinsic: bool, learn: bool,
