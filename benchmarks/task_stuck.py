@@ -8,8 +8,8 @@ saved model as `--task-from` plans it (the same seeds), at the task budget of
 `train/figure4_learning.toml` (64 rollouts of depth 40). A trial is *stuck* when one
 state-action takes at least half of its last `--window` steps. The table sorts the stuck trials by
 where that state-action lies and gives, at it, what the world does (the probability that nothing
-changes) and what the model at the end of the task predicts: P(room change), P(door opens) and P(key taken),
-means over the trials of the row. Trials are run in one batch; prints one table.
+changes) and what the model at the end of the task predicts: P(room change), P(door opens) and
+P(key taken), means over the trials of the row. Trials are run in one batch; prints one table.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ def place_of(state: Tensor, action: int) -> str:
     if action == PICKUP:
         return "pickup"
     if on_lock:
-        return "a move on the lock's cell"
+        return "a move on the lock's cell, door " + ("open" if door_open else "closed")
     return "a move on the door's cell, door closed" if on_door and not door_open else "any other move"
 
 
