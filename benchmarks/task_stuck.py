@@ -20,11 +20,12 @@ from collections import Counter
 import torch
 from torch import Tensor
 
-from envs.lightworld import DOOR_CELLS, LOCK_CELLS, PICKUP, PRESS, LightWorld
+from envs.lightworld import DOOR_CELLS, LOCK_CELLS, PICKUP, PRESS, LightWorld, PressCategory
 from vanir_torch.agents.texplore_vanir import planning_agent
-from vanir_torch.checkpoint import checkpoint_files, load_model
+from vanir_torch.checkpoint import batch_number, checkpoint_files, load_model
 from vanir_torch.environment import EnvSpec
 from vanir_torch.experiment import run_phase
+from vanir_torch.files import checksum_problem
 from vanir_torch.planner import PlannerConfig
 
 HAVE_KEY, DOOR_OPEN, ROOM = 2, 3, 4
@@ -47,6 +48,31 @@ def place_of(state: Tensor, action: int) -> str:
     return "a move on the door's cell, door closed" if on_door and not door_open else "any other move"
 
 
+def lock_presses_without_key(world: LightWorld, model) -> None:
+    """Print how often the model's experiences press the lock without the key (door closed), and
+    in how many trials the model says such a press opens the door (P > 0.2 in any of the lock's
+    states without the key: one per place of the key)."""
+    inputs = model.inputs()  # [B, N, D]: the state, then the one-hot action
+    features = model.num_features  # a dependent model's inputs then hold the changes: not read here
+    states = inputs[..., :features]
+    actions = inputs[..., features:features + model.num_actions].argmax(dim=-1)
+    without_key = (states[..., HAVE_KEY] == 0) & (states[..., DOOR_OPEN] == 0)
+    on_lock = world.press_category(states) == int(PressCategory.LOCK_INCORRECT)
+    presses = ((actions == PRESS) & without_key & on_lock).sum(dim=1)  # [B]
+    reachable = world.reachable_states()
+    lock_states = reachable[(world.press_category(reachable) == int(PressCategory.LOCK_INCORRECT))
+                            & (reachable[:, HAVE_KEY] == 0) & (reachable[:, DOOR_OPEN] == 0)]  # [L, F]
+    with torch.inference_mode():
+        prediction = model.predict_mean(lock_states.expand(model.num_trials, -1, -1),
+                                        torch.full((model.num_trials, lock_states.shape[0]), PRESS))
+        mean, values = prediction.mean(), prediction.change_values  # [B, L, F, K], [B, F, K]
+        opens = (mean[:, :, DOOR_OPEN] * (values[:, None, DOOR_OPEN] > 0)).sum(dim=2)  # [B, L]
+    print(f"lock presses without the key in the model's experiences: {float(presses.float().mean()):.1f} per "
+          f"trial ({int(presses.min())}-{int(presses.max())}; none in {int((presses == 0).sum())} of "
+          f"{model.num_trials} trials); models that open the door at such a press (P > 0.2 at one of the "
+          f"lock's {lock_states.shape[0]} states without the key): {int((opens > 0.2).any(dim=1).sum())}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("folder", help="an agent's results folder (with model.pt) or a checkpoint")
@@ -59,10 +85,17 @@ def main() -> None:
     args = parser.parse_args()
     if not 0 < args.window <= args.steps:
         parser.error(f"--window must be in [1, --steps], got {args.window}")
+    files = checkpoint_files(args.folder)
+    if len(files) != 1 or batch_number(files[0]) is not None:
+        parser.error(f"{args.folder} holds a run in trial batches: this script plans on one model.pt")
+    problem = checksum_problem(files[0], required=False)
+    if problem is not None:
+        parser.error(problem)
     torch.set_num_threads(1)
     world = LightWorld("paper")
     spec = EnvSpec.of(world)
-    model, seen = load_model(checkpoint_files(args.folder)[0], spec=spec)
+    model, seen = load_model(files[0], spec=spec)
+    lock_presses_without_key(world, model)
     planner = PlannerConfig(num_simulations=args.rollouts, parallel_rollouts=args.rollouts, max_depth=args.depth)
     generator = torch.Generator().manual_seed(args.seed)  # as --task-from: the task's seed
     states = world.initial_states(model.num_trials, generator)

@@ -30,13 +30,16 @@ def installed(tmp_path_factory):
             shutil.copytree(REPOSITORY / name, source / name, ignore=shutil.ignore_patterns("__pycache__"))
         else:
             shutil.copy2(REPOSITORY / name, source / name)
-    pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "--no-input", "--quiet"]
-    subprocess.run([*pip, "wheel", "--no-deps", "--no-build-isolation", "--wheel-dir", str(wheels), str(source)],
-                   check=True, capture_output=True, text=True)
+    _pip("wheel", "--no-deps", "--no-build-isolation", "--wheel-dir", str(wheels), str(source))
     (wheel,) = wheels.glob("vanir_torch-*.whl")
-    subprocess.run([*pip, "install", "--no-deps", "--no-index", "--target", str(target), str(wheel)],
-                   check=True, capture_output=True, text=True)
+    _pip("install", "--no-deps", "--no-index", "--target", str(target), str(wheel))
     return target, work
+
+
+def _pip(*arguments: str) -> None:
+    command = [sys.executable, "-m", "pip", "--disable-pip-version-check", "--no-input", "--quiet", *arguments]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, f"pip {arguments[0]} failed:\n{done.stdout}\n{done.stderr}"
 
 
 def _run(installed, *args: str) -> subprocess.CompletedProcess:
@@ -51,13 +54,15 @@ def _run(installed, *args: str) -> subprocess.CompletedProcess:
 def test_the_installed_copy_is_the_one_imported_and_registers_the_env(installed):
     target, _ = installed
     done = _run(installed, "-c", (
-        "import gymnasium, vanir_torch, envs;"
-        "print(vanir_torch.__file__); print(envs.__file__);"
+        "import importlib.resources, gymnasium, vanir_torch, vanir_torch.train, envs;"
+        "print(vanir_torch.__file__); print(vanir_torch.train.__file__); print(envs.__file__);"
+        "print(importlib.resources.files('vanir_torch.configs') / 'default.toml');"
         "print(gymnasium.make('vanir/LightWorld-v0').observation_space.shape)"
     ))
     assert done.returncode == 0, done.stderr
-    package, env_package, shape = done.stdout.splitlines()
-    assert Path(package).is_relative_to(target) and Path(env_package).is_relative_to(target)
+    *paths, shape = done.stdout.splitlines()
+    for path in paths:  # the configs too: an editable install maps vanir_torch.configs to the checkout's train/
+        assert Path(path).is_relative_to(target) and Path(path).is_file(), path
     assert shape == "(17,)"
 
 

@@ -15,7 +15,7 @@ from vanir_torch.seen import SeenStateActions
 from vanir_torch.simulator import LearnedModelSimulator
 
 
-def _simulators(world, seed, trials=2, capacity=256):
+def _simulators(world, seed, trials=2, capacity=256, scale="texplore_code"):
     """A model and seen set shared by an uncached and a cached simulator, a generator and start states."""
     spec = EnvSpec.of(world)
     model = FactoredForestModel(FactoredModelConfig(max_experiences=200), trials, 17, 6,
@@ -24,7 +24,7 @@ def _simulators(world, seed, trials=2, capacity=256):
     weights = RewardWeights(variance=1.0, novelty=3.0, external=1.0)
     make = lambda capacity: LearnedModelSimulator(  # noqa: E731
         model, seen, weights, spec.feature_low, spec.feature_high, external_reward=world.task_reward,
-        cache_capacity=capacity,
+        reward_scale=scale, cache_capacity=capacity,
     )
     generator = torch.Generator().manual_seed(seed)
     return model, seen, make(0), make(capacity), generator, world.initial_states(trials, generator)
@@ -47,8 +47,9 @@ def _assert_steps_agree(plain, cached, queries, query_actions, seed, label=None)
     assert torch.allclose(expected[1], got[1], atol=1e-6), label
 
 
-def test_cached_steps_equal_uncached_steps_through_model_changes(world):
-    model, seen, plain, cached, generator, states = _simulators(world, seed=0)
+@pytest.mark.parametrize("scale", ["texplore_code", "literal"])
+def test_cached_steps_equal_uncached_steps_through_model_changes(world, scale):
+    model, seen, plain, cached, generator, states = _simulators(world, seed=0, scale=scale)
     for step in range(40):
         # learn from a random walk, then query both simulators with the same random stream
         actions, next_states = _random_step(world, model, seen, states, generator)
@@ -87,8 +88,9 @@ def test_a_full_cache_still_answers_every_query_like_the_model(world):
     assert cached.cache.table.size.tolist() == [4, 4]
 
 
-def test_a_new_pair_lowers_the_cached_novelty_only_where_it_joined_and_the_cache_is_kept(world):
-    model, seen, plain, cached, generator, states = _simulators(world, seed=1)
+@pytest.mark.parametrize("scale", ["texplore_code", "literal"])
+def test_a_new_pair_lowers_the_cached_novelty_only_where_it_joined_and_the_cache_is_kept(world, scale):
+    model, seen, plain, cached, generator, states = _simulators(world, seed=1, scale=scale)
     for _ in range(10):
         _, states = _random_step(world, model, seen, states, generator)
     model.fit()

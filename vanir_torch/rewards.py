@@ -185,9 +185,10 @@ def novelty_reward(
     `"texplore_code"`: only seen pairs with the query's action, each feature difference divided by
     its range, the sum divided by the number of features, at most 1 (so delta lies in [0, 1]).
     `"literal"` (paper eq. 5): L1 over <s, a> with the action one-hot, so a seen pair of another
-    action lies 2 farther.
-    With nothing seen to compare with (or an action < 0 or beyond A'), delta is the largest
-    distance the scale allows.
+    action lies 2 farther (a query action < 0 or beyond A' is another action to every pair), at
+    most sum(feature_range) + 2.
+    With nothing seen to compare with (under `"texplore_code"`: nothing of the query's action, or
+    an action < 0 or beyond A'), delta is the largest distance the scale allows.
 
     A `"texplore_code"` query is only compared with its own action's pairs, so the queries are
     sorted by action and each action's queries searched against that action's rows alone: one
@@ -196,6 +197,7 @@ def novelty_reward(
     `"literal"` query is searched against every action's rows, the other actions' 2 farther.
     """
     _check_scale(scale)
+    seen_by_action = seen_by_action.to(query_states.dtype)  # the seen set is float32; a query may not be
     if scale == "literal":
         return _nearest_over_actions(query_states, query_actions, seen_by_action, rows_per_action,
                                      largest=float(feature_range.sum()) + 2.0)
