@@ -48,6 +48,11 @@ def place_of(state: Tensor, action: int) -> str:
     return "a move on the door's cell, door closed" if on_door and not door_open else "any other move"
 
 
+def rise_probability(mean: Tensor, values: Tensor, feature: int) -> Tensor:
+    """P(feature's change > 0) of mean predictions [..., F, K] with change values broadcastable to them."""
+    return (mean[..., feature, :] * (values[..., feature, :] > 0)).sum(dim=-1)
+
+
 def lock_presses_without_key(world: LightWorld, model) -> None:
     """Print how often the model's experiences press the lock without the key (door closed), and
     in how many trials the model says such a press opens the door (P > 0.2 in any of the lock's
@@ -66,7 +71,7 @@ def lock_presses_without_key(world: LightWorld, model) -> None:
         prediction = model.predict_mean(lock_states.expand(model.num_trials, -1, -1),
                                         torch.full((model.num_trials, lock_states.shape[0]), PRESS))
         mean, values = prediction.mean(), prediction.change_values  # [B, L, F, K], [B, F, K]
-        opens = (mean[:, :, DOOR_OPEN] * (values[:, None, DOOR_OPEN] > 0)).sum(dim=2)  # [B, L]
+        opens = rise_probability(mean, values[:, None], DOOR_OPEN)  # [B, L]
     print(f"lock presses without the key in the model's experiences: {float(presses.float().mean()):.1f} per "
           f"trial ({int(presses.min())}-{int(presses.max())}; none in {int((presses == 0).sum())} of "
           f"{model.num_trials} trials); models that open the door at such a press (P > 0.2 at one of the "
@@ -123,8 +128,7 @@ def main() -> None:
         prediction = model.predict_mean(pair_states[:, None], pair_actions[:, None])
         mean, values = prediction.mean()[:, 0], prediction.change_values  # [B, F, K], [B, F, K]
         room_change = 1.0 - (mean[:, ROOM] * (values[:, ROOM] == 0)).sum(dim=1)
-        door_opens = (mean[:, DOOR_OPEN] * (values[:, DOOR_OPEN] > 0)).sum(dim=1)
-        key_taken = (mean[:, HAVE_KEY] * (values[:, HAVE_KEY] > 0)).sum(dim=1)
+        door_opens, key_taken = rise_probability(mean, values, DOOR_OPEN), rise_probability(mean, values, HAVE_KEY)
 
     rows: dict[str, list[int]] = {}
     for trial in range(model.num_trials):

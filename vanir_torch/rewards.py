@@ -200,7 +200,7 @@ def novelty_reward(
     seen_by_action = seen_by_action.to(query_states.dtype)  # the seen set is float32; a query may not be
     if scale == "literal":
         return _nearest_over_actions(query_states, query_actions, seen_by_action, rows_per_action,
-                                     largest=float(feature_range.sum()) + 2.0)
+                                     largest=feature_range.sum() + 2.0)
     range_safe = torch.where(feature_range > 0, feature_range, torch.ones_like(feature_range))
     nearest = _nearest_of_own_action(query_states / range_safe, query_actions, seen_by_action, rows_per_action,
                                      range_safe)
@@ -208,7 +208,7 @@ def novelty_reward(
 
 
 def _nearest_over_actions(query_states: Tensor, query_actions: Tensor, seen_by_action: Tensor,
-                          rows_per_action: list[int], largest: float) -> Tensor:
+                          rows_per_action: list[int], largest: Tensor) -> Tensor:
     """`"literal"` delta [B, S]: the minimum over actions a of the L1 distance to a's seen states,
     plus 2 for a's one-hot where a is not the query's action."""
     nearest = query_states.new_full(query_actions.shape, math.inf)
