@@ -1,0 +1,214 @@
+"""Gymnasium's toy-text envs in factored form, and their exact transition tables as a world.
+
+Taxi, FrozenLake and CliffWalking number their states 0..S-1 (`Discrete(S)`), which a forest
+model cannot generalise over: state 328 and state 329 share nothing it could split on. A
+*factored* observation names what the number encodes, one feature per variable:
+
+- `vanir/FactoredTaxi-v0` (`Taxi-v4`): MultiDiscrete([5, 5, 5, 4]), the taxi's row and column,
+  the passenger's location (4: in the taxi) and the destination;
+- `vanir/FactoredFrozenLake-v0` (`FrozenLake-v1`): MultiDiscrete([rows, columns]), the agent's cell;
+- `vanir/FactoredCliffWalking-v0` (`CliffWalking-v1`): MultiDiscrete([4, 12]), the agent's cell.
+
+Each accepts the wrapped env's own keyword arguments (`map_name`, `is_slippery`, `is_rainy`, ...)
+and keeps its time limit. `ToyTextWorld(env)` reads the wrapped env's transition table `P` and
+gives the exact interface `vanir_torch.evaluation` scores models with (`transition_distribution`,
+`reachable_states`, `sample_valid_states`), so a model learned on one of these envs gets the paper's
+accuracy metric (1 - TV against the true distributions), not only the held-out one. The table
+describes the env's dynamics only where they are a function of the state: Taxi's
+`fickle_passenger` option changes the passenger's destination outside it, and is refused.
+"""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import torch
+from gymnasium.envs.toy_text import CliffWalkingEnv, FrozenLakeEnv, TaxiEnv
+from torch import Tensor
+
+
+class FactoredToyText(gymnasium.ObservationWrapper):
+    """A toy-text env whose state number is observed as its factors (`features_of`)."""
+
+    def __init__(self, env: gymnasium.Env, sizes: list[int]) -> None:
+        super().__init__(env)
+        self.observation_space = gymnasium.spaces.MultiDiscrete(sizes)
+
+    def features_of(self, index: int) -> tuple[int, ...]:
+        """The factored observation of the wrapped env's state number `index`."""
+        raise NotImplementedError
+
+    def observation(self, observation) -> np.ndarray:
+        return np.array(self.features_of(int(observation)), dtype=np.int64)
+
+
+class TaxiFeatures(FactoredToyText):
+    """Taxi's state as (taxi row, taxi column, passenger location, destination), as `TaxiEnv.decode`."""
+
+    def __init__(self, env: gymnasium.Env) -> None:
+        super().__init__(env, [5, 5, 5, 4])
+
+    def features_of(self, index: int) -> tuple[int, ...]:
+        return tuple(int(value) for value in self.env.unwrapped.decode(index))
+
+
+class GridFeatures(FactoredToyText):
+    """A grid world's state number row * columns + column as (row, column)."""
+
+    def __init__(self, env: gymnasium.Env, rows: int, columns: int) -> None:
+        super().__init__(env, [rows, columns])
+        self.columns = columns
+
+    def features_of(self, index: int) -> tuple[int, ...]:
+        return divmod(index, self.columns)
+
+
+def factored_taxi(**kwargs) -> TaxiFeatures:
+    """Taxi-v4 (its keyword arguments) with the factored observation."""
+    if kwargs.get("fickle_passenger"):
+        raise ValueError("fickle_passenger=True changes the destination outside Taxi's transition table; "
+                         "the factored Taxi supports fickle_passenger=False only")
+    return TaxiFeatures(TaxiEnv(**kwargs))
+
+
+def factored_frozen_lake(**kwargs) -> GridFeatures:
+    """FrozenLake-v1 (its keyword arguments: map_name, desc, is_slippery, ...) as (row, column)."""
+    env = FrozenLakeEnv(**kwargs)
+    return GridFeatures(env, env.nrow, env.ncol)
+
+
+def factored_cliff_walking(**kwargs) -> GridFeatures:
+    """CliffWalking-v1 (its keyword arguments) as (row, column)."""
+    env = CliffWalkingEnv(**kwargs)
+    rows, columns = env.shape
+    return GridFeatures(env, rows, columns)
+
+
+class ToyTextWorld:
+    """The exact dynamics of a factored toy-text env, from its transition table `P`.
+
+    env: a `FactoredToyText` wrapper, or an env made from one (`gymnasium.make` of the ids above
+    adds gymnasium's own wrappers outside it). States are float32 feature rows [..., F] as the
+    wrapper observes them. The *valid* states are those an episode can be in before it ends: the
+    closure of the initial state distribution under the transitions that do not end the episode;
+    a transition that ends it (FrozenLake's hole or goal, Taxi's drop-off) has its observation as
+    an outcome but is never a state to act from (the env resets instead).
+    """
+
+    def __init__(self, env: gymnasium.Env, device: torch.device | str = "cpu") -> None:
+        wrapper = _factored_wrapper(env)
+        unwrapped = env.unwrapped
+        self.device = torch.device(device)
+        table = unwrapped.P
+        num_states, self.num_actions = len(table), int(unwrapped.action_space.n)
+        sizes = [int(size) for size in wrapper.observation_space.nvec]
+        self.num_features = len(sizes)
+        self.feature_low = torch.zeros(self.num_features, device=self.device)
+        self.feature_high = torch.tensor(sizes, dtype=torch.float32, device=self.device) - 1
+        # Every state number's features, and a number per feature row (mixed radix) to find it again.
+        self._radix = torch.tensor(np.cumprod([1] + sizes[:-1]), dtype=torch.int64, device=self.device)
+        features = torch.tensor([wrapper.features_of(index) for index in range(num_states)], dtype=torch.float32)
+        self._features = features.to(self.device)
+        self._index_of_code = torch.full((int(np.prod(sizes)),), -1, dtype=torch.int64, device=self.device)
+        self._index_of_code[self._codes(self._features)] = torch.arange(num_states, device=self.device)
+        outcomes, probs, ends = self._outcome_table(table, num_states)
+        self._outcomes, self._probs = outcomes.to(self.device), probs.to(self.device)  # [S, A, K]
+        self._valid_index = self._closure(np.flatnonzero(unwrapped.initial_state_distrib), outcomes, probs, ends)
+        self._valid = torch.zeros(num_states, dtype=torch.bool, device=self.device)
+        self._valid[self._valid_index] = True
+
+    def _outcome_table(self, table: dict, num_states: int) -> tuple[Tensor, Tensor, Tensor]:
+        """Each (state, action)'s distinct next states [S, A, K] (padded with the first), their
+        probabilities [S, A, K] (0 in padding) and whether they end the episode [S, A, K]. The
+        table is read once, here: P lists a next state once per way of reaching it."""
+        merged = [[{} for _ in range(self.num_actions)] for _ in range(num_states)]
+        for state in range(num_states):  # construction only: S * A entries of a Python dict
+            for action in range(self.num_actions):
+                for probability, next_state, _, terminated in table[state][action]:
+                    previous, ended = merged[state][action].get(int(next_state), (0.0, False))
+                    merged[state][action][int(next_state)] = (previous + probability, ended or bool(terminated))
+        width = max(len(entry) for row in merged for entry in row)
+        outcomes = torch.zeros(num_states, self.num_actions, width, dtype=torch.int64)
+        probs = torch.zeros(num_states, self.num_actions, width, dtype=torch.float64)
+        ends = torch.zeros(num_states, self.num_actions, width, dtype=torch.bool)
+        for state in range(num_states):
+            for action in range(self.num_actions):
+                entry = merged[state][action]
+                nexts = list(entry)
+                outcomes[state, action] = nexts[0]
+                outcomes[state, action, : len(nexts)] = torch.tensor(nexts)
+                probs[state, action, : len(nexts)] = torch.tensor([entry[n][0] for n in nexts], dtype=torch.float64)
+                ends[state, action, : len(nexts)] = torch.tensor([entry[n][1] for n in nexts])
+        return outcomes, probs, ends
+
+    def _closure(self, starts: np.ndarray, outcomes: Tensor, probs: Tensor, ends: Tensor) -> Tensor:
+        """The state numbers reachable from `starts` without ending an episode, sorted."""
+        reached = torch.zeros(outcomes.shape[0], dtype=torch.bool)
+        reached[torch.as_tensor(starts)] = True
+        while True:  # breadth-first, one layer per pass over every reached state at once
+            continuing = (probs[reached] > 0) & ~ends[reached]  # [R, A, K]
+            grown = reached.clone()
+            grown[outcomes[reached][continuing]] = True
+            if torch.equal(grown, reached):
+                return reached.nonzero().squeeze(1).to(self.device)
+            reached = grown
+
+    def _codes(self, states: Tensor) -> Tensor:
+        return (states.round().long().clamp_min(0) * self._radix).sum(dim=-1)
+
+    def state_index(self, states: Tensor) -> Tensor:
+        """int64 [...]: each state's number in the wrapped env, -1 for a row that is not a state."""
+        if states.shape[-1] != self.num_features:
+            raise ValueError(f"states must have {self.num_features} features, got shape {tuple(states.shape)}")
+        on_grid = (states == states.round()) & (states >= self.feature_low) & (states <= self.feature_high)
+        index = self._index_of_code[self._codes(states).clamp(0, self._index_of_code.numel() - 1)]
+        return torch.where(on_grid.all(dim=-1), index, torch.full_like(index, -1))
+
+    def is_valid(self, states: Tensor) -> Tensor:
+        """bool [...]: the row is a state an episode can act from."""
+        index = self.state_index(states)
+        return (index >= 0) & self._valid[index.clamp_min(0)]
+
+    def reachable_states(self) -> Tensor:
+        """[M, F] every valid state, in the order of the wrapped env's numbers."""
+        return self._features[self._valid_index]
+
+    @property
+    def num_reachable_states(self) -> int:
+        return int(self._valid_index.numel())
+
+    def sample_valid_states(self, n: int, generator: torch.Generator | None = None) -> Tensor:
+        """[n, F] valid states drawn uniformly, with replacement."""
+        if n < 0:
+            raise ValueError(f"n must be >= 0, got {n}")
+        pick = torch.randint(0, self.num_reachable_states, (n,), generator=generator).to(self.device)
+        return self.reachable_states()[pick]
+
+    def transition_distribution(self, states: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The exact next-state distribution of valid states [N, F] and actions [N]: outcomes
+        [N, K, F], probabilities [N, K] and mask [N, K] (False in padding, whose outcome repeats the
+        first), as `envs.lightworld.LightWorld.transition_distribution`."""
+        if states.dim() != 2 or actions.shape != states.shape[:1]:
+            raise ValueError(f"need states [N, {self.num_features}] and actions [N], got "
+                             f"{tuple(states.shape)} and {tuple(actions.shape)}")
+        valid = self.is_valid(states)
+        if not bool(valid.all()):
+            raise ValueError(f"not a valid state: {states[~valid][0].tolist()}")
+        actions = actions.to(self.device, torch.int64)
+        if bool(((actions < 0) | (actions >= self.num_actions)).any()):
+            raise ValueError(f"actions must be in [0, {self.num_actions}), got {actions.min()}..{actions.max()}")
+        index = self.state_index(states)
+        outcomes = self._outcomes[index, actions]  # [N, K]
+        probs = self._probs[index, actions]
+        return self._features[outcomes], probs.float(), probs > 0
+
+
+def _factored_wrapper(env: gymnasium.Env) -> FactoredToyText:
+    """The `FactoredToyText` wrapper inside env's chain of wrappers."""
+    layer = env
+    while not isinstance(layer, FactoredToyText):
+        if not isinstance(layer, gymnasium.Wrapper):
+            raise ValueError(f"ToyTextWorld needs an env with a FactoredToyText wrapper (e.g. "
+                             f"gymnasium.make('vanir/FactoredTaxi-v0')), got {env}")
+        layer = layer.env
+    return layer
