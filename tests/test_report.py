@@ -47,6 +47,10 @@ def test_the_exploration_measures_count_per_trial():
     # trial 0: (0, 0), (1, 0), (1, 1) are 3 states (the room is a feature; (0, 0) twice); trial 1: 1
     assert report.distinct_states(states).tolist() == [3, 1]
     assert report.room_changes(states).tolist() == [1, 0]
+    assert report.rooms_left(states).tolist() == [1, 0]
+    # A lap (0 -> 1 -> 2 -> 3 -> 0 -> 1) leaves every room; a trial stuck in room 3 leaves three.
+    lap, stuck = [(0, room) for room in (0, 1, 2, 3, 0, 1)], [(0, room) for room in (0, 1, 2, 3, 3, 3)]
+    assert report.rooms_left(_states([lap, stuck])).tolist() == [4, 3]
     lock, other = PressCategory.LOCK_CORRECT, -1  # -1: not a press
     press_category = torch.tensor([[lock, other], [other, other], [lock, PressCategory.DOOR]])
     assert report.presses_per_trial(press_category).tolist() == [1.0, 0.0, 0.0, 0.5, 0.0]
@@ -69,9 +73,9 @@ def test_the_tables_hold_each_agents_numbers_best_first(tmp_path, capsys):
     assert capsys.readouterr().out.endswith("\nnot finished: unfinished\n\n")
     lines = report.tables(loaded).splitlines()
     # accuracy: "better" first; t(1) 12.7062 * std / sqrt(2) of (0.8, 0.9) is 0.635; 2 distinct
-    # states, 0.5 room changes
-    assert lines[2] == "| better | 0.950 ± 0.000 | 0.500 ± 3.177 | 2 | 0.50 | 12 + 4 |"
-    assert lines[3] == "| worse | 0.850 ± 0.635 | 0.500 ± 3.177 | 2 | 0.50 | 12 + 4 |"
+    # states, 0.5 room changes, no trial left every room
+    assert lines[2] == "| better | 0.950 ± 0.000 | 0.500 ± 3.177 | 2 | 0.50 | 0 / 2 | 12 + 4 |"
+    assert lines[3] == "| worse | 0.850 ± 0.635 | 0.500 ± 3.177 | 2 | 0.50 | 0 / 2 | 12 + 4 |"
     assert lines[7] == "| better | 0.0 | 0.0 | 0.0 | 0.0 | 1.5 | 1.5 |"  # presses per trial, same order
     assert lines[8] == "| worse | 0.0 | 0.0 | 0.0 | 0.5 | 0.0 | 0.5 |"
     # task reward, more first: "better" earned 2 and 1 in its trials, "worse" 1 and 0

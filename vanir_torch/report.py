@@ -5,7 +5,8 @@ For the finished agents of each folder (a `python -m vanir_torch.train` output),
 kind of data the agents have, best first (by per-feature accuracy in the first two, by reward in
 the others):
 * model accuracy at the last evaluation (per feature and joint), with what the exploration
-  reached: distinct states and room changes per trial, and the exploration (+ task) seconds;
+  reached: distinct states and room changes per trial, the trials that left every room (Figure 4's
+  task reward follows them), and the exploration (+ task) seconds;
 * presses per trial by category during exploration (paper Figure 5);
 * task reward and combined reward (Figures 4 and 6): the sum over the phase's steps, and how
   many trials earned any.
@@ -22,7 +23,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from envs.lightworld import ROOM_ID_FEATURE
+from envs.lightworld import NUM_ROOMS, ROOM_ID_FEATURE
 from vanir_torch.experiment import PRESS_CATEGORY_NAMES, AgentRun
 from vanir_torch.results import load_agent_run, mean_interval
 from vanir_torch.state_table import state_codes
@@ -52,6 +53,18 @@ def room_changes(states: Tensor) -> Tensor:
     """How many times each trial changed rooms: states [T + 1, B, F] -> [B]."""
     room = states[..., ROOM_ID_FEATURE]
     return (room[1:] != room[:-1]).sum(dim=0)
+
+
+def rooms_left(states: Tensor) -> Tensor:
+    """How many of the rooms each trial left at least once: states [T + 1, B, F] -> [B]. A trial
+    that left all four went through every door of the task's chain, room 3's exit (a change of
+    room_id no tree can predict before seeing it) among them."""
+    room = states[..., ROOM_ID_FEATURE].long()
+    left = room[:-1][room[1:] != room[:-1]]  # the rooms left, trial by trial below
+    trial = torch.arange(room.shape[1], device=room.device).expand_as(room[:-1])[room[1:] != room[:-1]]
+    seen = torch.zeros(room.shape[1], NUM_ROOMS, dtype=torch.bool, device=room.device)
+    seen[trial, left] = True
+    return seen.sum(dim=1)
 
 
 def presses_per_trial(press_category: Tensor) -> Tensor:
@@ -97,12 +110,13 @@ def tables(runs: list[AgentRun]) -> str:
             )
             cells = [run.name, _interval(per_feature, 3), _interval(run.accuracy_joint[-1], 3),
                      f"{distinct_states(run.states).double().mean():.0f}",
-                     f"{room_changes(run.states).double().mean():.2f}", seconds]
+                     f"{room_changes(run.states).double().mean():.2f}",
+                     f"{int((rooms_left(run.states) == NUM_ROOMS).sum())} / {run.states.shape[1]}", seconds]
             rows.append((per_feature.double().mean().item(), cells))
         step = explored[0].accuracy_steps[-1]
         parts.append(_table(["agent", f"accuracy per feature (step {step})", "joint accuracy",
                              "distinct states per trial", "room changes per trial",
-                             "seconds (exploration + task)"], rows))
+                             "trials that left every room", "seconds (exploration + task)"], rows))
         pressing = [run for run in explored if run.press_category is not None]
         rows = []
         for run in pressing:
