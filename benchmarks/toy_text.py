@@ -74,8 +74,9 @@ def main() -> None:
         agent = make(EnvSpec.of(env), args.trials, args.seed, planner)
         generator = torch.Generator().manual_seed(args.seed)
         visited = [env.initial_states(args.trials, generator)]
+        keep = visited.append
         run_phase(agent, env, visited[0], args.steps, generator, name, show_progress=False, rewarded=False,
-                  on_step=lambda step, states, actions, next_states: visited.append(next_states.clone()))
+                  on_step=lambda step, states, actions, next_states, keep=keep: keep(next_states.clone()))
         exact, sampled = probe.accuracy(agent.model), held_out.accuracy(agent.model)
         distinct = distinct_states(torch.stack(visited)).double().mean()
         print(f"| {name} | {interval(exact['per_feature'])} | {interval(exact['joint'])} | "
