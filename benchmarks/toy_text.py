@@ -28,8 +28,7 @@ from vanir_torch.environment import EnvSpec, GymBatchEnv
 from vanir_torch.evaluation import AccuracyProbe, ExactMarginalModel, HeldOutTransitions, NoChangeModel
 from vanir_torch.experiment import run_phase
 from vanir_torch.planner import PlannerConfig
-from vanir_torch.report import distinct_states
-from vanir_torch.results import mean_interval
+from vanir_torch.report import distinct_states, format_interval
 
 AGENTS = {
     "TEXPLORE-VANIR v=1, n=3": lambda spec, trials, seed, planner: TexploreVanirAgent(
@@ -39,11 +38,6 @@ AGENTS = {
     "random actions, tabular model": lambda spec, trials, seed, planner: RandomAgent(
         RandomAgentConfig(model_type="tabular"), spec, trials, seed),
 }
-
-
-def interval(values: torch.Tensor) -> str:
-    summary = mean_interval(values)
-    return f"{summary['mean']:.3f} ± {summary['ci95']:.3f}"
 
 
 @torch.inference_mode()
@@ -79,8 +73,8 @@ def main() -> None:
                   on_step=lambda step, states, actions, next_states, keep=keep: keep(next_states.clone()))
         exact, sampled = probe.accuracy(agent.model), held_out.accuracy(agent.model)
         distinct = distinct_states(torch.stack(visited)).double().mean()
-        print(f"| {name} | {interval(exact['per_feature'])} | {interval(exact['joint'])} | "
-              f"{interval(sampled['joint'])} | {float(distinct):.0f} | {time.perf_counter() - started:.0f} |")
+        print(f"| {name} | {format_interval(exact['per_feature'], 3)} | {format_interval(exact['joint'], 3)} | "
+              f"{format_interval(sampled['joint'], 3)} | {float(distinct):.0f} | {time.perf_counter() - started:.0f} |")
     for name, model in (("no change", NoChangeModel(1, world.num_features, world.num_actions)),
                         ("exact marginals", ExactMarginalModel(world))):
         exact, sampled = probe.accuracy(model), held_out.accuracy(model)

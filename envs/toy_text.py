@@ -96,18 +96,22 @@ class ToyTextWorld:
     """
 
     def __init__(self, env: gymnasium.Env, device: torch.device | str = "cpu") -> None:
-        wrapper = _factored_wrapper(env)
+        try:  # FactoredToyText's, wherever it sits among the env's wrappers
+            features_of = env.get_wrapper_attr("features_of")
+        except AttributeError:
+            raise ValueError(f"ToyTextWorld needs an env with a FactoredToyText wrapper (e.g. "
+                             f"gymnasium.make('vanir/FactoredTaxi-v0')), got {env}") from None
         unwrapped = env.unwrapped
         self.device = torch.device(device)
         table = unwrapped.P
         num_states, self.num_actions = len(table), int(unwrapped.action_space.n)
-        sizes = [int(size) for size in wrapper.observation_space.nvec]
+        sizes = [int(size) for size in env.observation_space.nvec]  # the wrappers above pass it on
         self.num_features = len(sizes)
         self.feature_low = torch.zeros(self.num_features, device=self.device)
         self.feature_high = torch.tensor(sizes, dtype=torch.float32, device=self.device) - 1
         # Every state number's features, and a number per feature row (mixed radix) to find it again.
         self._radix = torch.tensor(np.cumprod([1] + sizes[:-1]), dtype=torch.int64, device=self.device)
-        features = torch.tensor([wrapper.features_of(index) for index in range(num_states)], dtype=torch.float32)
+        features = torch.tensor([features_of(index) for index in range(num_states)], dtype=torch.float32)
         self._features = features.to(self.device)
         self._index_of_code = torch.full((int(np.prod(sizes)),), -1, dtype=torch.int64, device=self.device)
         self._index_of_code[self._codes(self._features)] = torch.arange(num_states, device=self.device)
@@ -202,13 +206,3 @@ class ToyTextWorld:
         probs = self._probs[index, actions]
         return self._features[outcomes], probs.float(), probs > 0
 
-
-def _factored_wrapper(env: gymnasium.Env) -> FactoredToyText:
-    """The `FactoredToyText` wrapper inside env's chain of wrappers."""
-    layer = env
-    while not isinstance(layer, FactoredToyText):
-        if not isinstance(layer, gymnasium.Wrapper):
-            raise ValueError(f"ToyTextWorld needs an env with a FactoredToyText wrapper (e.g. "
-                             f"gymnasium.make('vanir/FactoredTaxi-v0')), got {env}")
-        layer = layer.env
-    return layer

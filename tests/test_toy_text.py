@@ -159,3 +159,8 @@ def test_the_example_of_docs_environments_runs_and_its_agent_learns_taxi(capsys)
     # 300 curious steps teach every trial most of Taxi: well above predicting no change (< 0.9).
     assert (exact["per_feature"] > 0.95).all(), exact
     assert ((sampled["joint"] > 0.5) & (sampled["joint"] <= 1)).all(), sampled
+
+
+def test_a_world_of_an_env_without_factored_features_is_refused_in_one_line():
+    with pytest.raises(ValueError, match="needs an env with a FactoredToyText wrapper"):
+        ToyTextWorld(gymnasium.make("FrozenLake-v1"))

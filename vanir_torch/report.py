@@ -60,11 +60,10 @@ def rooms_left(states: Tensor) -> Tensor:
     that left all four went through every door of the task's chain, room 3's exit (a change of
     room_id no tree can predict before seeing it) among them."""
     room = states[..., ROOM_ID_FEATURE].long()
-    left = room[:-1][room[1:] != room[:-1]]  # the rooms left, trial by trial below
-    trial = torch.arange(room.shape[1], device=room.device).expand_as(room[:-1])[room[1:] != room[:-1]]
-    seen = torch.zeros(room.shape[1], NUM_ROOMS, dtype=torch.bool, device=room.device)
-    seen[trial, left] = True
-    return seen.sum(dim=1)
+    step, trial = (room[1:] != room[:-1]).nonzero(as_tuple=True)
+    left = torch.zeros(room.shape[1], NUM_ROOMS, dtype=torch.bool, device=room.device)
+    left[trial, room[step, trial]] = True
+    return left.sum(dim=1)
 
 
 def presses_per_trial(press_category: Tensor) -> Tensor:
@@ -73,7 +72,8 @@ def presses_per_trial(press_category: Tensor) -> Tensor:
     return (press_category.unsqueeze(-1) == categories).sum(dim=(0, 1)).double() / press_category.shape[1]
 
 
-def _interval(values: Tensor, digits: int) -> str:
+def format_interval(values: Tensor, digits: int) -> str:
+    """'mean ± half-width' of values over trials, to `digits` decimals."""
     interval = mean_interval(values)
     return f"{interval['mean']:.{digits}f} ± {interval['ci95']:.{digits}f}"
 
@@ -91,7 +91,7 @@ def _reward_rows(runs: list[AgentRun], phase: str) -> list[tuple[float, list[str
         rewards = getattr(run, f"{phase}_rewards")
         if rewards is not None:
             total = rewards.sum(dim=0)
-            cells = [run.name, _interval(total, 2), f"{int((total > 0).sum())} / {total.numel()}",
+            cells = [run.name, format_interval(total, 2), f"{int((total > 0).sum())} / {total.numel()}",
                      f"{run.seconds.get(phase, 0.0):.0f}"]
             rows.append((total.double().mean().item(), cells))
     return rows
@@ -108,7 +108,7 @@ def tables(runs: list[AgentRun]) -> str:
             seconds = " + ".join(
                 f"{run.seconds[phase]:.0f}" for phase in ("exploration", "task") if phase in run.seconds
             )
-            cells = [run.name, _interval(per_feature, 3), _interval(run.accuracy_joint[-1], 3),
+            cells = [run.name, format_interval(per_feature, 3), format_interval(run.accuracy_joint[-1], 3),
                      f"{distinct_states(run.states).double().mean():.0f}",
                      f"{room_changes(run.states).double().mean():.2f}",
                      f"{int((rooms_left(run.states) == NUM_ROOMS).sum())} / {run.states.shape[1]}", seconds]
