@@ -95,6 +95,15 @@ class ToyTextWorld:
     an outcome but is never a state to act from (the env resets instead).
     """
 
+    @staticmethod
+    def has_table(env: gymnasium.Env) -> bool:
+        """Whether `env` is one this class can read: a FactoredToyText wrapper over an env with `P`."""
+        try:
+            env.get_wrapper_attr("features_of")
+        except AttributeError:
+            return False
+        return isinstance(getattr(env.unwrapped, "P", None), dict)
+
     def __init__(self, env: gymnasium.Env, device: torch.device | str = "cpu") -> None:
         try:  # FactoredToyText's, wherever it sits among the env's wrappers
             features_of = env.get_wrapper_attr("features_of")
@@ -115,26 +124,31 @@ class ToyTextWorld:
         self._features = features.to(self.device)
         self._index_of_code = torch.full((int(np.prod(sizes)),), -1, dtype=torch.int64, device=self.device)
         self._index_of_code[self._codes(self._features)] = torch.arange(num_states, device=self.device)
-        outcomes, probs, ends = self._outcome_table(table, num_states)
+        outcomes, probs, ends, rewards = self._outcome_table(table, num_states)
         self._outcomes, self._probs = outcomes.to(self.device), probs.to(self.device)  # [S, A, K]
+        self._rewards = rewards.to(self.device)  # [S, A, K]
+        self._mean_rewards = (probs * rewards).sum(dim=-1).to(self.device)  # [S, A]
         self._valid_index = self._closure(np.flatnonzero(unwrapped.initial_state_distrib), outcomes, probs, ends)
         self._valid = torch.zeros(num_states, dtype=torch.bool, device=self.device)
         self._valid[self._valid_index] = True
 
-    def _outcome_table(self, table: dict, num_states: int) -> tuple[Tensor, Tensor, Tensor]:
+    def _outcome_table(self, table: dict, num_states: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Each (state, action)'s distinct next states [S, A, K] (padded with the first), their
-        probabilities [S, A, K] (0 in padding) and whether they end the episode [S, A, K]. The
-        table is read once, here: P lists a next state once per way of reaching it."""
+        probabilities [S, A, K] (0 in padding), whether they end the episode [S, A, K] and their
+        rewards [S, A, K] (the mean over the ways of reaching them). The table is read once, here:
+        P lists a next state once per way of reaching it."""
         merged = [[{} for _ in range(self.num_actions)] for _ in range(num_states)]
         for state in range(num_states):  # construction only: S * A entries of a Python dict
             for action in range(self.num_actions):
-                for probability, next_state, _, terminated in table[state][action]:
-                    previous, ended = merged[state][action].get(int(next_state), (0.0, False))
-                    merged[state][action][int(next_state)] = (previous + probability, ended or bool(terminated))
+                for probability, next_state, reward, terminated in table[state][action]:
+                    previous, ended, weighted = merged[state][action].get(int(next_state), (0.0, False, 0.0))
+                    merged[state][action][int(next_state)] = (previous + probability, ended or bool(terminated),
+                                                              weighted + probability * float(reward))
         width = max(len(entry) for row in merged for entry in row)
         outcomes = torch.zeros(num_states, self.num_actions, width, dtype=torch.int64)
         probs = torch.zeros(num_states, self.num_actions, width, dtype=torch.float64)
         ends = torch.zeros(num_states, self.num_actions, width, dtype=torch.bool)
+        rewards = torch.zeros(num_states, self.num_actions, width, dtype=torch.float64)
         for state in range(num_states):
             for action in range(self.num_actions):
                 entry = merged[state][action]
@@ -143,7 +157,32 @@ class ToyTextWorld:
                 outcomes[state, action, : len(nexts)] = torch.tensor(nexts)
                 probs[state, action, : len(nexts)] = torch.tensor([entry[n][0] for n in nexts], dtype=torch.float64)
                 ends[state, action, : len(nexts)] = torch.tensor([entry[n][1] for n in nexts])
-        return outcomes, probs, ends
+                rewards[state, action, : len(nexts)] = torch.tensor(
+                    [entry[n][2] / entry[n][0] if entry[n][0] > 0 else 0.0 for n in nexts], dtype=torch.float64)
+        return outcomes, probs, ends, rewards
+
+    @property
+    def reward_range(self) -> float:
+        """max - min of the rewards the table can give (Taxi: 20 - (-10) = 30)."""
+        rewards = self._rewards[self._probs > 0]
+        return float(rewards.max() - rewards.min())
+
+    def task_reward(self, states: Tensor, actions: Tensor, next_states: Tensor) -> Tensor:
+        """float32 [...]: the env's reward for (state, action, next state) from its table, for the
+        task and combined phases' planner. Where the table cannot lead from the state to that next
+        state (a learned model's imagined outcome), the expected reward of (state, action); 0 for
+        a row that is not a state at all."""
+        if states.shape != next_states.shape or actions.shape != states.shape[:-1]:
+            raise ValueError(f"need states [..., F], actions [...] and next_states [..., F], got "
+                             f"{tuple(states.shape)}, {tuple(actions.shape)} and {tuple(next_states.shape)}")
+        index, next_index = self.state_index(states), self.state_index(next_states)
+        known = index >= 0
+        index, actions = index.clamp_min(0), actions.to(self.device, torch.int64).clamp(0, self.num_actions - 1)
+        outcomes, probs = self._outcomes[index, actions], self._probs[index, actions]  # [..., K]
+        match = (outcomes == next_index.unsqueeze(-1)) & (probs > 0)
+        matched = (self._rewards[index, actions] * match).sum(dim=-1)
+        reward = torch.where(match.any(dim=-1), matched, self._mean_rewards[index, actions])
+        return torch.where(known, reward, torch.zeros_like(reward)).float()
 
     def _closure(self, starts: np.ndarray, outcomes: Tensor, probs: Tensor, ends: Tensor) -> Tensor:
         """The state numbers reachable from `starts` without ending an episode, sorted."""

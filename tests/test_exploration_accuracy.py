@@ -8,11 +8,10 @@ and this budget explores at least as well (docs/reproduction.md has both, at 30 
 """
 
 from vanir_torch.config import from_dict
-from vanir_torch.evaluation import AccuracyProbe
-from vanir_torch.experiment import ExperimentConfig, run_agent
+from vanir_torch.experiment import ExperimentConfig, experiment_domain, run_agent
 
 
-def test_vanir_v1_n3_ends_with_a_more_accurate_model_than_random_after_1000_steps(world):
+def test_vanir_v1_n3_ends_with_a_more_accurate_model_than_random_after_1000_steps():
     config = from_dict(ExperimentConfig, {
         "preset": "paper", "num_trials": 10, "seed": 0,
         "exploration_steps": 1000, "task_steps": 0, "combined_steps": 0,
@@ -23,10 +22,10 @@ def test_vanir_v1_n3_ends_with_a_more_accurate_model_than_random_after_1000_step
             {"name": "random", "kind": "random"},
         ],
     })
-    probe = AccuracyProbe(world, config.evaluation_samples, seed=config.seed)
+    domain = experiment_domain(config)
     final = {}
     for spec in config.agents:
-        run, _ = run_agent(spec, config, world, probe, show_progress=False)
+        run, _ = run_agent(spec, config, domain, show_progress=False)
         assert run.accuracy_steps[-1] == 1000
         final[spec.name] = run.accuracy_per_feature[-1]  # [B] one model per trial
     vanir, random = final["vanir_v1_n3"].mean().item(), final["random"].mean().item()

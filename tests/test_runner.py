@@ -180,11 +180,11 @@ def test_an_interrupted_run_keeps_its_finished_batches(tmp_path, monkeypatch):
     real_run_agent = experiment.run_agent
     calls = []
 
-    def failing_second_batch(spec, config, world, probe, show_progress=True, batch=0):
+    def failing_second_batch(spec, config, domain, show_progress=True, batch=0):
         calls.append((spec.name, batch))
         if spec.name == "table" and batch == 1:
             raise KeyboardInterrupt  # as if the run were stopped here
-        return real_run_agent(spec, config, world, probe, show_progress, batch)
+        return real_run_agent(spec, config, domain, show_progress, batch)
 
     monkeypatch.setattr("vanir_torch.runner.run_agent", failing_second_batch)
     assert _train(tmp_path / "run") == 130  # interrupted: said in one line, the exit code of SIGINT
@@ -192,9 +192,9 @@ def test_an_interrupted_run_keeps_its_finished_batches(tmp_path, monkeypatch):
     assert (tmp_path / "run" / "table.batches" / "batch0.pt").exists()
     assert not (tmp_path / "run" / "table").exists()
 
-    def counted(spec, config, world, probe, show_progress=True, batch=0):
+    def counted(spec, config, domain, show_progress=True, batch=0):
         calls.append((spec.name, batch))
-        return real_run_agent(spec, config, world, probe, show_progress, batch)
+        return real_run_agent(spec, config, domain, show_progress, batch)
 
     calls.clear()
     monkeypatch.setattr("vanir_torch.runner.run_agent", counted)
@@ -247,4 +247,4 @@ def test_workers_ended_by_a_ctrl_c_the_driver_missed_mean_an_interrupted_run(tmp
                               exploration_steps=2, task_steps=0, combined_steps=0, evaluation_samples=10)
     monkeypatch.setattr(runner, "run_unit", unit)  # the workers import it from this module by name
     with pytest.raises(raised):
-        runner.run_locally(config, tmp_path, world=None, probe=None, processes=2, show_progress=False)
+        runner.run_locally(config, tmp_path, domain=None, processes=2, show_progress=False)

@@ -65,7 +65,8 @@ class EnvSpec:
 class GymBatchEnv:
     """B copies of a gymnasium env behind the batched interface (states as float32 tensors).
 
-    Gymnasium envs hold their own state, so `step` checks that it is handed the states it
+    Trial b's env is reset with seed + b the first time `initial_states` is called, without a seed
+    after that. Gymnasium envs hold their own state, so `step` checks that it is handed the states it
     handed out last (by `initial_states` or `continue_from`): the batched interface is for
     simulation from arbitrary states only with tensor dynamics such as LightWorld's. `step`
     returns the observation an episode ended on (terminated or truncated) as its next state, and
@@ -87,6 +88,7 @@ class GymBatchEnv:
         self.seed = seed
         self.device = torch.device(device)
         self._current: Tensor | None = None
+        self._seeded = False
         self._ended = torch.zeros(num_trials, dtype=torch.bool)
 
     def _to_tensor(self, observations: list) -> Tensor:
@@ -96,7 +98,11 @@ class GymBatchEnv:
     def initial_states(self, batch_size: int, generator: torch.Generator | None = None) -> Tensor:
         if batch_size != len(self.envs):
             raise ValueError(f"GymBatchEnv holds {len(self.envs)} envs, asked for {batch_size} initial states")
-        observations = [env.reset(seed=self.seed + index)[0] for index, env in enumerate(self.envs)]
+        # Seeded on the first reset only, as gymnasium intends: a later phase's reset goes on with
+        # each env's own random stream instead of replaying the first phase's.
+        seeds = [None if self._seeded else self.seed + index for index in range(len(self.envs))]
+        observations = [env.reset(seed=seed)[0] for env, seed in zip(self.envs, seeds, strict=True)]
+        self._seeded = True
         self._current = self._to_tensor(observations)
         self._ended = torch.zeros_like(self._ended)
         return self._current

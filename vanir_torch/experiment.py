@@ -4,15 +4,16 @@ An agent's trials run as one batch (`trial_batches = 1`, the default) or as seve
 their own random streams, so that separate processes can run them at once (`vanir_torch.runner`);
 `merge_runs` joins the batches' results along the trial axis.
 
-For each agent (paper section 4):
+The env is Light World (the paper's) or any gymnasium env the agents can take (`vanir_torch.domain`
+says what each kind of env gives). For each agent (paper section 4):
 1. **exploration**: `exploration_steps` steps with no external reward; the model's accuracy every
-   `evaluation_interval` steps on a fixed sample (`evaluation.AccuracyProbe`); every press action by
-   the category of the state it was taken in.
+   `evaluation_interval` steps on a fixed sample (`Domain.probe`); on Light World, every press
+   action by the category of the state it was taken in.
 2. **task**: the agent's learned model, planned on with UCT for the task reward (1 per room
-   transition) and no intrinsic reward, for `task_steps` steps; the cumulative reward beside the exact
-   optimum. `task_reset` restarts the world from the start distribution (default: yes, so every
-   agent faces the same task); `task_keep_learning` lets the model keep learning (default: no, the
-   paper tests "using their learned transition models").
+   transition; another env's own reward) and no intrinsic reward, for `task_steps` steps; the
+   cumulative reward beside the exact optimum. `task_reset` restarts the world from the start
+   distribution (default: yes, so every agent faces the same task); `task_keep_learning` lets the
+   model keep learning (default: no, the paper tests "using their learned transition models").
 3. **combined**: a fresh agent from scratch, intrinsic + external reward, `combined_steps` steps; the
    cumulative external reward. Agents that do not plan act as in exploration.
 """
@@ -22,12 +23,13 @@ from __future__ import annotations
 import time
 import zlib
 from dataclasses import dataclass, field
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 import torch
 from torch import Tensor
 
-from envs.lightworld import NUM_FEATURES, PRESETS, LightWorld, PressCategory
+from envs import LIGHT_WORLD_ID
+from envs.lightworld import NUM_FEATURES, PRESETS, PressCategory
 from envs.optimal import optimal_task_reward
 from vanir_torch.agents.base import Agent, ForestType
 from vanir_torch.agents.iac import IACAgent, IACConfig
@@ -35,8 +37,9 @@ from vanir_torch.agents.least_taken import LeastTakenAgent, LeastTakenConfig
 from vanir_torch.agents.random_agent import RandomAgent, RandomAgentConfig
 from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirConfig
 from vanir_torch.cell_maps import CellMaps
+from vanir_torch.domain import Domain, EnvSource, make_domain
 from vanir_torch.environment import EnvSpec
-from vanir_torch.evaluation import AccuracyProbe, ExactMarginalModel
+from vanir_torch.evaluation import ExactMarginalModel
 from vanir_torch.model.factored import FactoredModelConfig
 from vanir_torch.model.random_streams import hash_keys
 from vanir_torch.model.soft import SoftForestConfig
@@ -130,12 +133,18 @@ def agent_labels(agents: list[AgentSpec]) -> dict[str, str]:
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    """A batch of trials of each agent on Light World through the paper's evaluation phases."""
+    """A batch of trials of each agent on an env (Light World: the paper's) through the paper's
+    evaluation phases."""
 
     agents: tuple[AgentSpec, ...] = (AgentSpec(name="vanir_v1_n3"),)
     """the agents to run, each as its own batch of num_trials trials."""
-    env: str = "vanir/LightWorld-v0"
-    """the gymnasium id of the domain; the paper's protocol needs its exact model (Light World)."""
+    env: str = LIGHT_WORLD_ID
+    """the gymnasium id of the domain: Light World (the paper's), or any registered env with Discrete
+    actions and a flat Box or MultiDiscrete observation space (docs/environments.md)."""
+    env_kwargs: dict[str, Any] = field(default_factory=dict, hash=False)
+    """keyword arguments of gymnasium.make for env (not Light World's: its dynamics are `preset`)."""
+    wrapper: str = ""
+    """"module:callable" applied to each made env, e.g. a wrapper that factors its observation ("": none)."""
     preset: Literal["paper", "texplore_code"] = "paper"
     """Light World's dynamics: the paper's text or the authors' code."""
     num_trials: int = 30
@@ -182,12 +191,9 @@ class ExperimentConfig:
         duplicate = next((name for name in names if names.count(name) > 1), None)
         if duplicate:
             raise ValueError(f"agent names must be unique, {duplicate!r} appears twice")
-        try:
-            check_env_id(self.env)
-        except ValueError as error:
-            raise ValueError(f"env: {error}") from None
         if self.preset not in PRESETS:
             raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
+        num_features = check_env(self)
         for name in ("num_trials", "trial_batches", "evaluation_interval", "evaluation_samples"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -202,8 +208,8 @@ class ExperimentConfig:
         for name in ("exploration_steps", "task_steps", "combined_steps", "cell_map_interval"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.model.feature_order and len(self.model.feature_order) != NUM_FEATURES:
-            raise ValueError(f"model.feature_order must order Light World's {NUM_FEATURES} features, got "
+        if self.model.feature_order and len(self.model.feature_order) != num_features:
+            raise ValueError(f"model.feature_order must order the env's {num_features} features, got "
                              f"{len(self.model.feature_order)}")
         for agent in self.agents:  # each TEXPLORE-VANIR agent's own checks, named after it
             if agent.kind == "texplore_vanir":
@@ -225,9 +231,6 @@ class ExperimentConfig:
                     raise ValueError(f"{capacity_name}={capacity} is below {name}={steps}")
 
 
-EXPERIMENT_ENVS = ("vanir/LightWorld-v0",)
-
-
 def check_device(device: str) -> None:
     """Refuse a torch device that this machine's torch cannot use."""
     try:
@@ -239,22 +242,37 @@ def check_device(device: str) -> None:
         raise ValueError(f"device {device!r} is not available on this machine (torch {torch.__version__})")
 
 
-def check_env_id(env_id: str) -> None:
-    """Refuse an env the experiment cannot run: unknown ids, unsupported spaces, no exact model."""
-    import gymnasium
+def env_source(config: ExperimentConfig) -> EnvSource:
+    """How to make the config's env."""
+    return EnvSource(config.env, tuple(sorted(config.env_kwargs.items())), config.wrapper)
 
-    import envs  # noqa: F401  (registers vanir/LightWorld-v0)
 
-    if env_id not in gymnasium.registry:
-        raise ValueError(f"unknown env id {env_id!r}; registered vanir envs: {', '.join(EXPERIMENT_ENVS)}")
-    if env_id not in EXPERIMENT_ENVS:
-        probe = gymnasium.make(env_id)
-        EnvSpec.from_spaces(probe.observation_space, probe.action_space)  # a clear error for bad spaces
-        probe.close()
-        raise ValueError(
-            f"env {env_id!r}: the paper's protocol needs the exact model of one of {', '.join(EXPERIMENT_ENVS)}; "
-            "run the agent on other envs from Python (vanir_torch.environment.GymBatchEnv)"
-        )
+def check_env(config: ExperimentConfig) -> int:
+    """Refuse an env the experiment cannot run (unknown id, bad kwargs or wrapper, unsupported
+    spaces, phases that need a reward the env has none of); returns its number of features."""
+    if config.env == LIGHT_WORLD_ID:
+        if config.env_kwargs or config.wrapper:
+            raise ValueError("env_kwargs and wrapper do not apply to Light World (its dynamics are set by preset)")
+        return NUM_FEATURES
+    if config.preset != ExperimentConfig.preset:
+        raise ValueError(f"preset applies to Light World only, got preset={config.preset!r} for env {config.env!r}")
+    source = env_source(config)
+    try:
+        spec = source.spec()
+        has_reward = source.has_table()
+    except ValueError as error:
+        raise ValueError(f"env {config.env!r}: {error}") from None
+    phases = [name for name in ("task_steps", "combined_steps") if getattr(config, name) > 0]
+    if phases and not has_reward:
+        raise ValueError(f"env {config.env!r}: {' and '.join(phases)} need a reward function the planner can use, "
+                         "which only Light World and the factored toy-text envs give (envs.toy_text); set "
+                         f"{' and '.join(f'{name}=0' for name in phases)}")
+    return spec.num_features
+
+
+def experiment_domain(config: ExperimentConfig) -> Domain:
+    """The config's env as the experiment uses it (the same for the same config)."""
+    return make_domain(env_source(config), config.preset, config.evaluation_samples, config.seed, config.device)
 
 
 @dataclass
@@ -344,30 +362,32 @@ def batch_label(name: str, batch: int, config: ExperimentConfig) -> str:
 # cheaper (an 8 x 8, B = 30 run: about 10% less wall time, the same actions).
 @torch.inference_mode()
 def run_agent(
-    spec: AgentSpec, config: ExperimentConfig, world: LightWorld, probe: AccuracyProbe, show_progress: bool = True,
-    batch: int = 0,
+    spec: AgentSpec, config: ExperimentConfig, domain: Domain, show_progress: bool = True, batch: int = 0,
 ) -> tuple[AgentRun, Agent]:
     """Run one batch of an agent's trials through exploration, task and combined phases; returns
-    the run and the exploring agent (whose model is the learned one)."""
+    the run and the exploring agent (whose model is the learned one). domain: the config's env
+    (`experiment_domain`)."""
     sizes = batch_sizes(config)
     if not 0 <= batch < len(sizes):
         raise ValueError(f"batch must be in [0, {len(sizes)}) for trial_batches={config.trial_batches}, got {batch}")
-    trials, env_spec = sizes[batch], EnvSpec.of(world)
+    trials, env_spec = sizes[batch], domain.spec
     label = batch_label(spec.name, batch, config)
     run = AgentRun(spec.name)
     exploring_seed = agent_seed(config.seed, spec.name, EXPLORATION_PHASE, batch)
     generator = _generator(exploring_seed, config.device)
     agent = make_agent(spec, config, env_spec, trials, exploring_seed)
+    world = domain.make_world(trials, exploring_seed)
 
     task_planner = config.task_planner or config.planner
     started = time.perf_counter()
-    _explore(agent, trials, label, config, world, probe, generator, run, show_progress)
+    _explore(agent, trials, label, config, domain, world, generator, run, show_progress)
     run.seconds["exploration"] = time.perf_counter() - started
 
     if config.task_steps > 0:
         started = time.perf_counter()
         states = world.initial_states(trials, generator) if config.task_reset else run.states[-1]
-        performer = agent.task_agent(world.task_reward, config.task_keep_learning, task_planner)
+        performer = agent.task_agent(domain.task_reward, config.task_keep_learning, task_planner,
+                                     domain.task_reward_range)
         run.task_rewards = run_phase(performer, world, states, config.task_steps, generator, f"{label} task",
                                      show_progress)
         run.seconds["task"] = time.perf_counter() - started
@@ -375,10 +395,12 @@ def run_agent(
     if config.combined_steps > 0:
         started = time.perf_counter()
         fresh = make_agent(spec, config, env_spec, trials, agent_seed(config.seed, spec.name, COMBINED_PHASE, batch))
-        fresh.set_task(world.task_reward, intrinsic=True, learn=True, planner=task_planner)
-        states = world.initial_states(trials, generator)
-        run.combined_rewards = run_phase(fresh, world, states, config.combined_steps, generator, f"{label} combined",
-                                         show_progress)
+        fresh.set_task(domain.task_reward, intrinsic=True, learn=True, planner=task_planner,
+                       reward_range=domain.task_reward_range)
+        fresh_world = domain.make_world(trials, agent_seed(config.seed, spec.name, COMBINED_PHASE, batch))
+        states = fresh_world.initial_states(trials, generator)
+        run.combined_rewards = run_phase(fresh, fresh_world, states, config.combined_steps, generator,
+                                         f"{label} combined", show_progress)
         run.seconds["combined"] = time.perf_counter() - started
     return run, agent
 
@@ -390,16 +412,18 @@ def run_phase(agent: Agent, world, states: Tensor, steps: int, generator: torch.
     the world steps, the agent observes (with the world's reward, or 0 where not `rewarded`: the
     exploration phase has no external reward). on_step(step, states, actions, next_states), if
     given, sees every step. An episode that ends starts afresh (`continue_from`) after the agent
-    has learned the step it ended on. Returns the world's rewards [T, B]."""
+    has learned the step it ended on, so states may be where the last phase's episode ended.
+    Returns the world's rewards [T, B]."""
     rewards = []
     for step in progress(range(steps), label, enabled=show_progress):
+        states = world.continue_from(states)
         actions = agent.act(states, generator)
         next_states, reward = world.step(states, actions, generator)
         agent.observe(states, actions, next_states, reward if rewarded else torch.zeros_like(reward))
         if on_step is not None:
             on_step(step, states, actions, next_states)
         rewards.append(reward)
-        states = world.continue_from(next_states)
+        states = next_states
     return torch.stack(rewards) if rewards else torch.zeros(0, states.shape[0], device=states.device)
 
 
@@ -440,14 +464,15 @@ def merge_runs(runs: list[AgentRun]) -> AgentRun:
     )
 
 
-def _explore(agent, trials, label, config, world, probe, generator, run, show_progress) -> None:
-    """The exploration phase with no external reward: the trajectory, every press by category, the
-    intrinsic rewards of the actions taken, the model's accuracy every evaluation_interval and the
-    cell maps every cell_map_interval."""
+def _explore(agent, trials, label, config, domain: Domain, world, generator, run, show_progress) -> None:
+    """The exploration phase with no external reward: the trajectory, the intrinsic rewards of the
+    actions taken, the model's accuracy every evaluation_interval and, on Light World, every press
+    by category and the cell maps every cell_map_interval."""
     states = world.initial_states(trials, generator)
     trajectory, actions_taken, press, variance, novelty = [states], [], [], [], []
     zero_reward = torch.zeros(trials, device=states.device)
-    cell_maps = CellMaps(world) if config.cell_map_interval > 0 else None
+    light_world = domain.light_world
+    cell_maps = CellMaps(light_world) if light_world is not None and config.cell_map_interval > 0 else None
     curiosity_maps, error_maps = [], []
 
     def draw_maps(step: int) -> None:
@@ -463,13 +488,15 @@ def _explore(agent, trials, label, config, world, probe, generator, run, show_pr
     def evaluate(step: int) -> None:
         if agent.model is None:
             return
-        scores = probe.accuracy(agent.model)
+        scores = domain.probe.accuracy(agent.model)
         run.accuracy_steps.append(step)
         run.accuracy_joint.append(scores["joint"])
         run.accuracy_per_feature.append(scores["per_feature"])
 
     def record(step: int, states: Tensor, actions: Tensor, next_states: Tensor) -> None:
-        press.append(torch.where(actions == world.action_names.index("press"), world.press_category(states), -1))
+        if light_world is not None:
+            pressed = actions == light_world.action_names.index("press")
+            press.append(torch.where(pressed, light_world.press_category(states), -1))
         log = agent.step_log()
         variance.append(log.get("variance_reward", zero_reward))
         novelty.append(log.get("novelty_reward", zero_reward))
@@ -490,25 +517,33 @@ def _explore(agent, trials, label, config, world, probe, generator, run, show_pr
         run.map_cells, run.error_maps = cell_maps.cells, torch.stack(error_maps)
         run.curiosity_maps = torch.stack(curiosity_maps) if curiosity_maps else None
     if actions_taken:
-        run.actions, run.press_category = torch.stack(actions_taken), torch.stack(press)
+        run.actions = torch.stack(actions_taken)
+        run.press_category = torch.stack(press) if press else None
         run.variance_reward, run.novelty_reward = torch.stack(variance), torch.stack(novelty)
 
 
 @dataclass
 class ExperimentReferences:
-    """Numbers every agent of an experiment is compared with."""
+    """Numbers every agent of an experiment is compared with (None where the env does not give them)."""
 
-    optimal_task_reward: float
-    """the exact optimal expected task reward over task_steps steps from the start (value iteration)."""
-    optimal_combined_reward: float
+    optimal_task_reward: float | None
+    """the exact optimal expected task reward over task_steps steps from the start (value
+    iteration; Light World only)."""
+    optimal_combined_reward: float | None
     """the same over combined_steps steps."""
-    exact_marginals_joint_accuracy: float
-    """the joint accuracy of the true per-feature marginals (`ExactMarginalModel`), a reference."""
+    exact_marginals_joint_accuracy: float | None
+    """the joint accuracy of the true per-feature marginals (`ExactMarginalModel`; envs with an exact model)."""
+    exact_accuracy: bool = True
+    """whether the accuracies are the paper's exact 1 - TV (else held-out probabilities, `vanir_torch.domain`)."""
 
 
-def references(config: ExperimentConfig, world: LightWorld, probe: AccuracyProbe) -> ExperimentReferences:
-    exact_marginals = probe.accuracy(ExactMarginalModel(world, 1))["joint"][0].item()
-    optimum = lambda steps: optimal_task_reward(world, steps) if steps > 0 else 0.0  # noqa: E731
+def references(config: ExperimentConfig, domain: Domain) -> ExperimentReferences:
+    exact_marginals = None
+    if domain.exact_world is not None:
+        exact_marginals = domain.probe.accuracy(ExactMarginalModel(domain.exact_world, 1))["joint"][0].item()
+    if domain.light_world is None:
+        return ExperimentReferences(None, None, exact_marginals, domain.exact_accuracy)
+    optimum = lambda steps: optimal_task_reward(domain.light_world, steps) if steps > 0 else 0.0  # noqa: E731
     return ExperimentReferences(optimum(config.task_steps), optimum(config.combined_steps), exact_marginals)
 
 

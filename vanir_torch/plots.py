@@ -29,7 +29,7 @@ from vanir_torch.results import interval_half_width
 
 def _band(axis, steps, table: Tensor, label: str, floor: float | None = None) -> None:
     """Plot the mean over trials of table [T, B] with its 95% Student-t interval, the band cut at
-    `floor` (0 for a cumulative reward, which cannot go below it)."""
+    `floor` (0 for a cumulative reward of rewards >= 0, which cannot go below it)."""
     table = table.double()
     mean, half = table.mean(dim=1), interval_half_width(table, dim=1)
     low = mean - half if floor is None else (mean - half).clamp_min(floor)
@@ -80,10 +80,12 @@ def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences,
         for run in with_accuracy:
             _band(per_feature, run.accuracy_steps, torch.stack(run.accuracy_per_feature), label(run))
             _band(joint, run.accuracy_steps, torch.stack(run.accuracy_joint), label(run))
-        joint.axhline(refs.exact_marginals_joint_accuracy, color="black", linestyle="--", label="exact marginals")
+        if refs.exact_marginals_joint_accuracy is not None:
+            joint.axhline(refs.exact_marginals_joint_accuracy, color="black", linestyle="--", label="exact marginals")
         note = _band_note([torch.stack(run.accuracy_joint) for run in with_accuracy])
-        per_feature.set(title=f"Model accuracy (per feature)\n{note}", xlabel="steps", ylabel="1 - mean TV error")
-        joint.set(title=f"Model accuracy (joint next state)\n{note}", xlabel="steps", ylabel="1 - mean TV error")
+        measure = "1 - mean TV error" if refs.exact_accuracy else "mean probability of the held-out next state"
+        per_feature.set(title=f"Model accuracy (per feature)\n{note}", xlabel="steps", ylabel=measure)
+        joint.set(title=f"Model accuracy (joint next state)\n{note}", xlabel="steps", ylabel=measure)
         per_feature.legend(fontsize=8, framealpha=0.7)
         joint.legend(fontsize=8, framealpha=0.7)
         save(figure, "accuracy.png")
@@ -99,13 +101,15 @@ def write_plots(folder: Path, runs: list[AgentRun], refs: ExperimentReferences,
         best_final = 0.0
         for run in with_rewards:
             table = getattr(run, attribute).cumsum(dim=0)
-            _band(axis, range(1, table.shape[0] + 1), table, label(run), floor=0.0)
+            floor = 0.0 if bool((getattr(run, attribute) >= 0).all()) else None
+            _band(axis, range(1, table.shape[0] + 1), table, label(run), floor=floor)
             best_final = max(best_final, table[-1].double().mean().item())
-        # The optimum is drawn only where it leaves the agents' curves readable.
-        if optimum <= 5 * max(best_final, 1.0):
+        # The optimum (where known) is drawn only where it leaves the agents' curves readable.
+        readable = optimum is not None and optimum <= 5 * max(best_final, 1.0)
+        if readable:
             axis.plot([0, table.shape[0]], [0, optimum], color="black", linestyle="--",
                       label=f"optimal ({optimum:.1f})")
-        else:
+        elif optimum is not None:
             title = f"{title} (optimum {optimum:.1f}, off this scale)"
         note = _band_note([getattr(run, attribute) for run in with_rewards])
         axis.set(title=f"{title}\n{note}", xlabel="steps", ylabel="cumulative external reward")

@@ -8,9 +8,10 @@ accuracy/joint/exact_marginals                    the joint accuracy of the exac
 intrinsic/{variance,novelty}/<agent>/mean|trial_<b>  the intrinsic reward of each action taken
 rewards/{task,combined}/<agent>/mean|trial_<b>   cumulative external reward of the phase
 rewards/{task,combined}/optimal                   the exact optimum, scaled by step / steps
-presses/<agent>/<category>                        cumulative presses of a category (and pickups) per trial
+presses/<agent>/<category>                        (Light World) cumulative presses of a category (and pickups) per trial
 scene/<agent>/trial_<b>/room_<r>/...              walls, lock, door, key, agent, trail, events
 scene/<agent>/trial_<b>/room_<r>/{curiosity,model_error}  per-cell maps at the map steps (images)
+trace/<agent>/trial_<b>/feature_<i>               another env than Light World: each feature of the states (no scenes)
 log/config, log/<agent>                           the config as JSON; one entry per phase
 ```
 Timelines: `step`, the step within its phase (exploration, task or combined, as in the CSVs of
@@ -131,17 +132,19 @@ def viewer_sink(rec: rr.RecordingStream, blueprint) -> rr.GrpcSink:
 def write_recording(
     path: Path,
     config: ExperimentConfig,
-    world: LightWorld,
+    world: LightWorld | None,
     runs: list[AgentRun],
     refs: ExperimentReferences,
     spawn: bool = False,
 ) -> Path:
-    """Write the recording of `runs` to `path` (and stream it to a viewer with spawn=True); returns path."""
+    """Write the recording of `runs` to `path` (and stream it to a viewer with spawn=True); returns
+    path. world: Light World, whose rooms the scenes draw; None for another env, whose states are
+    drawn as a time series per feature (`trace/...`) instead."""
     path = Path(path)
     config_json = json.dumps(to_dict(config), indent=2, sort_keys=True, allow_nan=False)
     run_id = f"{path.parent.name}-{hashlib.sha1(config_json.encode()).hexdigest()[:8]}"
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
-    blueprint = make_blueprint(config, runs)
+    blueprint = make_blueprint(config, runs, scenes=world is not None)
     sinks = [rr.FileSink(str(path))]
     if spawn:
         try:
@@ -152,7 +155,7 @@ def write_recording(
     rec.send_recording_name(path.parent.name)
 
     _send_text(rec, "log/config", [0], [0], [f"config\n{config_json}"])
-    if any(run.accuracy_steps for run in runs):
+    if any(run.accuracy_steps for run in runs) and refs.exact_marginals_joint_accuracy is not None:
         last = max(config.exploration_steps, 1)
         rec.log("accuracy/joint/exact_marginals", rr.SeriesLines(names="exact marginals", widths=2), static=True)
         _send_scalars(rec, "accuracy/joint/exact_marginals", [0, last], [refs.exact_marginals_joint_accuracy] * 2)
@@ -160,7 +163,7 @@ def write_recording(
         ("task", config.task_steps, refs.optimal_task_reward),
         ("combined", config.combined_steps, refs.optimal_combined_reward),
     ):
-        if steps > 0 and any(getattr(run, f"{phase}_rewards") is not None for run in runs):
+        if steps > 0 and optimum is not None and any(getattr(run, f"{phase}_rewards") is not None for run in runs):
             offset = _phase_offsets(config)[phase]
             rec.log(f"rewards/{phase}/optimal", rr.SeriesLines(names="optimal", widths=2), static=True)
             _send_scalars(rec, f"rewards/{phase}/optimal", [0, steps], [0.0, optimum], offset)
@@ -210,7 +213,8 @@ def _send_text(rec: rr.RecordingStream, entity: str, steps, run_steps, texts: li
 
 
 def _log_agent(
-    rec: rr.RecordingStream, config: ExperimentConfig, world: LightWorld, run: AgentRun, refs: ExperimentReferences
+    rec: rr.RecordingStream, config: ExperimentConfig, world: LightWorld | None, run: AgentRun,
+    refs: ExperimentReferences,
 ) -> None:
     offsets = _phase_offsets(config)
     log_steps, log_run_steps, log_texts = [], [], []
@@ -227,16 +231,20 @@ def _log_agent(
             table = np.stack([value.cpu().double().numpy() for value in values])
             _send_table(rec, f"accuracy/{name}/{run.name}", steps, table)
         final = run.accuracy_joint[-1].double().mean().item()
-        note("exploration", config.exploration_steps,
-             f"done; joint accuracy {final:.3f} at step {steps[-1]} "
-             f"(exact marginals {refs.exact_marginals_joint_accuracy:.3f})")
+        reference = refs.exact_marginals_joint_accuracy
+        note("exploration", config.exploration_steps, f"done; joint accuracy {final:.3f} at step {steps[-1]}"
+             + ("" if reference is None else f" (exact marginals {reference:.3f})")
+             + ("" if refs.exact_accuracy else " (held out: mean probability of the observed next state)"))
     if run.actions is not None:
         steps = np.arange(run.actions.shape[0])
         _send_table(rec, f"intrinsic/variance/{run.name}", steps, run.variance_reward.cpu().double().numpy())
         _send_table(rec, f"intrinsic/novelty/{run.name}", steps, run.novelty_reward.cpu().double().numpy())
-        _log_presses(rec, run)
-    if run.states is not None:
+        if run.press_category is not None:
+            _log_presses(rec, run)
+    if run.states is not None and world is not None:
         _log_scenes(rec, world, run)
+    elif run.states is not None:
+        _log_traces(rec, run)
     if run.error_maps is not None:
         _log_maps(rec, run)
         note("exploration", 0, f"cell maps at steps {run.map_steps}: curiosity (best action's intrinsic reward, "
@@ -252,8 +260,20 @@ def _log_agent(
         cumulative = np.concatenate([np.zeros((1, rewards.shape[1])), rewards.cumsum(axis=0)])  # after 0..T steps
         _send_table(rec, f"rewards/{phase}/{run.name}", np.arange(len(cumulative)), cumulative, offsets[phase])
         note(phase, 0, f"{len(rewards)} steps" + (" on the learned model" if phase == "task" else " from scratch"))
-        note(phase, len(rewards), f"reward {cumulative[-1].mean():.2f} per trial (optimum {optimum:.2f})")
+        note(phase, len(rewards), f"reward {cumulative[-1].mean():.2f} per trial"
+             + ("" if optimum is None else f" (optimum {optimum:.2f})"))
     _send_text(rec, f"log/{run.name}", log_steps, log_run_steps, log_texts)
+
+
+def _log_traces(rec: rr.RecordingStream, run: AgentRun) -> None:
+    """Every trial's exploration states, one series per feature: trace/<agent>/trial_<b>/feature_<i>."""
+    states = run.states.cpu().double().numpy()  # [T + 1, B, F]
+    steps = np.arange(states.shape[0])
+    for trial in range(states.shape[1]):
+        for feature in range(states.shape[2]):
+            entity = f"trace/{run.name}/trial_{trial}/feature_{feature}"
+            rec.log(entity, rr.SeriesLines(names=f"feature {feature}"), static=True)
+            _send_scalars(rec, entity, steps, states[:, trial, feature])
 
 
 def _log_presses(rec: rr.RecordingStream, run: AgentRun) -> None:
@@ -431,10 +451,11 @@ def _log_room_geometry(rec: rr.RecordingStream, entity: str, room: int) -> None:
     )
 
 
-def make_blueprint(config: ExperimentConfig, runs: list[AgentRun]) -> rrb.Blueprint:
+def make_blueprint(config: ExperimentConfig, runs: list[AgentRun], scenes: bool = True) -> rrb.Blueprint:
     """Time series on the left (accuracy, intrinsic rewards, external rewards, presses), each as a
     tab of the means and a tab with every trial; on the right the rooms of trial 0 of each agent,
-    a tab per cell map (curiosity, model error; one "trail" tab without maps), and the text log."""
+    a tab per cell map (curiosity, model error; one "trail" tab without maps), and the text log.
+    Without scenes (an env other than Light World), trial 0's states per feature instead of rooms."""
     names = [run.name for run in runs]
 
     def series(title: str, group: str, extra: list[str] = ()) -> rrb.Tabs:
@@ -479,10 +500,15 @@ def make_blueprint(config: ExperimentConfig, runs: list[AgentRun]) -> rrb.Bluepr
 
     with_maps = {run.name: (["curiosity"] if run.curiosity_maps is not None else [])
                  + (["model_error"] if run.error_maps is not None else []) for run in runs}
-    rooms = rrb.Tabs(
-        *[grid for name in names for grid in [room_grid(name, shown) for shown in with_maps[name] or [None]]],
-        name="rooms",
-    )
+    if scenes:
+        rooms = rrb.Tabs(
+            *[grid for name in names for grid in [room_grid(name, shown) for shown in with_maps[name] or [None]]],
+            name="rooms",
+        )
+    else:
+        charts = charts[:-1]  # no presses
+        rooms = rrb.Tabs(*[rrb.TimeSeriesView(name=f"{name}: trial 0 states", origin=f"trace/{name}/trial_0")
+                           for name in names], name="states")
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(*charts),

@@ -7,7 +7,7 @@ summary.json                 per agent: final accuracies, task and combined rewa
 timings.json                 seconds per agent and phase, summed over its trial batches
                              (kept apart so metrics stay byte-identical)
 <agent>/accuracy.csv         step, trial, joint, per_feature
-<agent>/exploration.csv      step, trial, action, press_category, variance_reward, novelty_reward
+<agent>/exploration.csv      step, trial, action, press_category (Light World only), variance_reward, novelty_reward
 <agent>/rewards.csv          phase, step, trial, reward, cumulative   (task and combined phases)
 <agent>/run.pt               the whole AgentRun, so a resumed sweep skips this agent
 <agent>/model.pt             the learned model and seen set (`vanir_torch.checkpoint`; not for IAC);
@@ -121,11 +121,13 @@ def _write_agent_files(run: AgentRun, partial: Path, models: list[dict | None]) 
                    [step, trial, joint_values.double(), per_feature.reshape(-1).double()])
     if run.actions is not None:
         step, trial, actions = _long_format(run.actions.cpu())
+        names, columns = ["step", "trial", "action"], [step, trial, actions]
+        if run.press_category is not None:  # Light World's
+            names, columns = names + ["press_category"], columns + [run.press_category.cpu().reshape(-1)]
         _write_csv(
             partial / "exploration.csv",
-            ["step", "trial", "action", "press_category", "variance_reward", "novelty_reward"],
-            [step, trial, actions, run.press_category.cpu().reshape(-1),
-             run.variance_reward.cpu().reshape(-1).double(), run.novelty_reward.cpu().reshape(-1).double()],
+            names + ["variance_reward", "novelty_reward"],
+            columns + [run.variance_reward.cpu().reshape(-1).double(), run.novelty_reward.cpu().reshape(-1).double()],
         )
     reward_columns: list[list] = [[], [], [], [], []]
     for phase, table in (("task", run.task_rewards), ("combined", run.combined_rewards)):
@@ -231,8 +233,12 @@ def format_summary(summary: dict) -> str:
             f" {cell(agent.get('final_accuracy_joint')):>16}"
             f" {cell(agent.get('task_reward')):>14} {cell(agent.get('combined_reward')):>14}"
         )
-    lines.append(
-        f"optimal reward: task {refs['optimal_task_reward']:.2f}, combined {refs['optimal_combined_reward']:.2f}; "
-        f"joint accuracy of the exact marginals {refs['exact_marginals_joint_accuracy']:.3f}"
-    )
+    references = []
+    if refs["optimal_task_reward"] is not None:
+        references.append(f"optimal reward: task {refs['optimal_task_reward']:.2f}, "
+                          f"combined {refs['optimal_combined_reward']:.2f}")
+    if refs["exact_marginals_joint_accuracy"] is not None:
+        references.append(f"joint accuracy of the exact marginals {refs['exact_marginals_joint_accuracy']:.3f}")
+    if references:
+        lines.append("; ".join(references))
     return "\n".join(lines)

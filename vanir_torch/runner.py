@@ -30,7 +30,16 @@ import torch
 
 from vanir_torch.allocator import keep_freed_memory
 from vanir_torch.checkpoint import checkpointable_payload
-from vanir_torch.experiment import AgentRun, AgentSpec, ExperimentConfig, batch_label, merge_runs, run_agent
+from vanir_torch.domain import Domain
+from vanir_torch.experiment import (
+    AgentRun,
+    AgentSpec,
+    ExperimentConfig,
+    batch_label,
+    experiment_domain,
+    merge_runs,
+    run_agent,
+)
 from vanir_torch.files import write_atomically
 from vanir_torch.progress import progress
 from vanir_torch.results import SavedFileError, load_agent_run, load_saved, save_agent_run, to_cpu
@@ -52,20 +61,16 @@ class Unit:
         return batch_label(self.spec.name, self.batch, config)
 
 
-def run_unit(unit: Unit, config: ExperimentConfig, threads: int = 1, world=None, probe=None,
+def run_unit(unit: Unit, config: ExperimentConfig, threads: int = 1, domain: Domain | None = None,
              show_progress: bool = False) -> tuple[AgentRun, dict | None]:
     """Run one unit: its AgentRun (CPU tensors) and its model's checkpoint payload (None for none).
-    A worker process builds its own Light World and accuracy probe (the same ones: both follow
+    A worker process builds its own domain (env and accuracy probe: the same one, as it follows
     from the config). The process keeps its freed memory from here on (`vanir_torch.allocator`:
     fewer page faults, the same numbers), wherever the unit runs."""
-    from envs.lightworld import LightWorld
-    from vanir_torch.evaluation import AccuracyProbe
-
     keep_freed_memory()
     torch.set_num_threads(threads)
-    world = world if world is not None else LightWorld(config.preset, device=config.device)
-    probe = probe if probe is not None else AccuracyProbe(world, config.evaluation_samples, seed=config.seed)
-    run, agent = run_agent(unit.spec, config, world, probe, show_progress=show_progress, batch=unit.batch)
+    domain = domain if domain is not None else experiment_domain(config)
+    run, agent = run_agent(unit.spec, config, domain, show_progress=show_progress, batch=unit.batch)
     payload = checkpointable_payload(agent.model, agent.seen)
     return AgentRun(**to_cpu(vars(run))), payload
 
@@ -179,7 +184,7 @@ def exit_with_parent(parent: int, interval: float = 1.0) -> None:
     signal.signal(signal.SIGINT, lambda number, frame: os._exit(130))
 
 
-def run_locally(config: ExperimentConfig, out: Path, world, probe, processes: int = 1, threads: int = 1,
+def run_locally(config: ExperimentConfig, out: Path, domain: Domain, processes: int = 1, threads: int = 1,
                 show_progress: bool = True) -> list[AgentRun]:
     """Every unit not saved earlier, here (processes = 1) or in up to `processes` local worker
     processes; each saved as it finishes. Returns the agents' runs in config order."""
@@ -188,7 +193,7 @@ def run_locally(config: ExperimentConfig, out: Path, world, probe, processes: in
     runs, pending = pending_units(config, out, report=show_progress)
     if processes == 1 or len(pending) <= 1:
         for unit in pending:
-            run, payload = run_unit(unit, config, threads, world, probe, show_progress=show_progress)
+            run, payload = run_unit(unit, config, threads, domain, show_progress=show_progress)
             merged = save_unit(out, config, unit, run, payload)
             if merged is not None:
                 runs[unit.spec.name] = merged

@@ -2,7 +2,7 @@
 (`python -m vanir_torch.train CONFIG --ray auto`).
 
 The units and their bookkeeping are `vanir_torch.runner`'s: each task runs `runner.run_unit`
-(building its own Light World and accuracy probe) and hands back the `AgentRun` and the model's
+(building its own domain: env and accuracy probe) and hands back the `AgentRun` and the model's
 checkpoint payload (plain CPU tensors); the driver saves every result with `runner.save_unit` as it
 arrives, into the same results folder, and skips what was saved earlier, so a killed Ray sweep
 resumes like a local one, and a sweep may be resumed either way. Ray is an optional extra:

@@ -31,7 +31,14 @@ from pathlib import Path
 import torch
 
 from vanir_torch.config import ConfigError, apply_overrides, field_help, from_dict, load_toml, to_dict, to_toml
-from vanir_torch.experiment import AgentSpec, ExperimentConfig, agent_labels, agent_takes, references
+from vanir_torch.experiment import (
+    AgentSpec,
+    ExperimentConfig,
+    agent_labels,
+    agent_takes,
+    experiment_domain,
+    references,
+)
 from vanir_torch.files import DiskFullError, checksum_problem, write_text_atomically
 from vanir_torch.results import SavedFileError, format_summary, write_summary
 from vanir_torch.runner import RunnerError, discard_saved, discard_unfinished, run_locally
@@ -212,14 +219,10 @@ def _main(argv: list[str] | None) -> int:
         return 2
     torch.set_num_threads(args.threads)
 
-    from envs.lightworld import LightWorld
-    from vanir_torch.evaluation import AccuracyProbe
-
     if args.task_from:
         return task_from_checkpoint(args.task_from, config, out, show_progress=not args.quiet)
     started = time.perf_counter()
-    world = LightWorld(config.preset, device=config.device)
-    probe = AccuracyProbe(world, config.evaluation_samples, seed=config.seed)
+    domain = experiment_domain(config)
     if args.ray:
         from vanir_torch.sweep import SweepError, run_on_ray
 
@@ -230,21 +233,21 @@ def _main(argv: list[str] | None) -> int:
             return 2
     else:
         try:
-            runs = run_locally(config, out, world, probe, args.processes, args.threads, not args.quiet)
+            runs = run_locally(config, out, domain, args.processes, args.threads, not args.quiet)
         except RunnerError as error:
             print(f"error: {error}", file=sys.stderr)
             return 1
         except SavedFileError as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
-    finish(args, config, out, world, probe, runs, started)
+    finish(args, config, out, domain, runs, started)
     return 0
 
 
-def finish(args: argparse.Namespace, config: ExperimentConfig, out: Path, world, probe, runs: list,
+def finish(args: argparse.Namespace, config: ExperimentConfig, out: Path, domain, runs: list,
            started: float) -> None:
     """What every sweep ends with, however its agents ran: summary, plots, recording, the report."""
-    refs = references(config, world, probe)
+    refs = references(config, domain)
     summary = write_summary(out, runs, refs)
     from vanir_torch.plots import write_plots
 
@@ -253,7 +256,7 @@ def finish(args: argparse.Namespace, config: ExperimentConfig, out: Path, world,
     if not args.no_record:
         from vanir_torch.recording import write_recording
 
-        recording = write_recording(out / "recording.rrd", config, world, runs, refs, spawn=args.spawn)
+        recording = write_recording(out / "recording.rrd", config, domain.light_world, runs, refs, spawn=args.spawn)
     print(format_summary(summary))
     print(f"results: {out}  ({time.perf_counter() - started:.1f} s)")
     if plots:
@@ -269,22 +272,20 @@ def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_pr
     batches, every batch's checkpoint, the per-trial rewards joined in batch order. A checkpoint
     named model-batch<k>.pt, in a folder or alone, is planned on with the seed config.seed + k *
     2**32 (any other, with config.seed), so a batch plans the same either way."""
-    from envs.lightworld import LightWorld
     from envs.optimal import optimal_task_reward
     from vanir_torch.agents.texplore_vanir import planning_agent
     from vanir_torch.checkpoint import CheckpointError, batch_number, checkpoint_files, load_model
-    from vanir_torch.environment import EnvSpec
     from vanir_torch.experiment import BATCH_SEED_STRIDE, run_phase
     from vanir_torch.results import mean_interval
 
-    world = LightWorld(config.preset, device=config.device)
+    domain = experiment_domain(config)
     try:
         files = checkpoint_files(path)
         for file in files:
             problem = checksum_problem(file, required=False)
             if problem is not None:
                 raise CheckpointError(problem)
-        models = [load_model(file, device=config.device, spec=EnvSpec.of(world)) for file in files]
+        models = [load_model(file, device=config.device, spec=domain.spec) for file in files]
     except CheckpointError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
@@ -293,10 +294,11 @@ def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_pr
     for file, (model, seen) in zip(files, models, strict=True):
         batch = batch_number(file) or 0
         generator = torch.Generator(device=config.device).manual_seed(config.seed + batch * BATCH_SEED_STRIDE)
+        world = domain.make_world(model.num_trials, config.seed + batch * BATCH_SEED_STRIDE)
         states = world.initial_states(model.num_trials, generator)
         label = "task" if len(files) == 1 else f"task {file.name}"
-        agent = planning_agent(model, EnvSpec.of(world), planner, config.device, seen)
-        performer = agent.task_agent(world.task_reward, config.task_keep_learning, planner)
+        agent = planning_agent(model, domain.spec, planner, config.device, seen)
+        performer = agent.task_agent(domain.task_reward, config.task_keep_learning, planner, domain.task_reward_range)
         rewards.append(run_phase(performer, world, states, config.task_steps, generator, label, show_progress))
     rewards = torch.cat(rewards, dim=1)  # [T, trials of all batches]
     result = {
@@ -306,15 +308,16 @@ def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_pr
         "task_steps": config.task_steps,
         "task_reward": mean_interval(rewards.sum(dim=0)),
         "task_reward_per_trial": rewards.sum(dim=0).tolist(),
-        "optimal_task_reward": optimal_task_reward(world, config.task_steps),
+        "optimal_task_reward": (None if domain.light_world is None
+                                else optimal_task_reward(domain.light_world, config.task_steps)),
     }
     write_text_atomically(
         out / "task_from_model.json", json.dumps(result, indent=2, sort_keys=True, allow_nan=False) + "\n"
     )
-    reward = result["task_reward"]
+    reward, optimum = result["task_reward"], result["optimal_task_reward"]
+    optimum_text = "" if optimum is None else f" (optimal {optimum:.2f})"
     print(f"task reward on {path} ({rewards.shape[1]} trials): {reward['mean']:.2f} ± {reward['ci95']:.2f} over "
-          f"{config.task_steps} steps (optimal {result['optimal_task_reward']:.2f}); "
-          f"written to {out / 'task_from_model.json'}")
+          f"{config.task_steps} steps{optimum_text}; written to {out / 'task_from_model.json'}")
     return 0
 
 

@@ -66,21 +66,25 @@ class Agent(ABC):
 
     @abstractmethod
     def set_task(self, external_reward: ExternalReward | None, intrinsic: bool, learn: bool,
-                 planner: PlannerConfig | None = None) -> None:
-        """Switch phase: plan for `external_reward` (None: none), with or without the intrinsic
-        rewards, with `planner`'s budget (None: the agent's own), and keep learning the model or
-        freeze it. Agents that do not plan ignore all but `learn`."""
+                 planner: PlannerConfig | None = None, reward_range: float = 1.0) -> None:
+        """Switch phase: plan for `external_reward` (None: none), whose one-step values span
+        `reward_range` (max - min: the planner's exploration bonus follows it), with or without the
+        intrinsic rewards, with `planner`'s budget (None: the agent's own), and keep learning the
+        model or freeze it. Agents that do not plan ignore all but `learn`."""
 
-    def task_agent(self, external_reward: ExternalReward, learn: bool, planner: PlannerConfig) -> Agent:
+    def task_agent(self, external_reward: ExternalReward, learn: bool, planner: PlannerConfig,
+                   reward_range: float = 1.0) -> Agent:
         """The agent that performs a task with what this one learned (paper section 4: every
         agent is tested "using their learned transition models"): UCT with `planner`'s budget on
-        this agent's model for `external_reward` alone, the model learning on if `learn`. By
-        default a planning agent on this agent's model (TEXPLORE-VANIR switches itself)."""
+        this agent's model for `external_reward` alone (spanning `reward_range`), the model
+        learning on if `learn`. By default a planning agent on this agent's model (TEXPLORE-VANIR
+        switches itself)."""
         from vanir_torch.agents.texplore_vanir import planning_agent
 
         if self.model is None:
             raise ValueError(f"{type(self).__name__} has no model to plan a task on")
-        return planning_agent(self.model, self.spec, planner, self.device).task_agent(external_reward, learn, planner)
+        return planning_agent(self.model, self.spec, planner, self.device).task_agent(external_reward, learn, planner,
+                                                                                 reward_range)
 
     def intrinsic_reward(self, states: Tensor, actions: Tensor) -> Tensor | None:
         """The intrinsic reward the agent's planner gives state-actions (states [B, S, F], actions

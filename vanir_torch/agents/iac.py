@@ -400,7 +400,7 @@ class IACAgent(Agent):
         self.learning = True
         self._last_log: dict[str, Tensor] = {}
 
-    def set_task(self, external_reward, intrinsic: bool, learn: bool, planner=None) -> None:
+    def set_task(self, external_reward, intrinsic: bool, learn: bool, planner=None, reward_range: float = 1.0) -> None:
         """IAC has no task reward to plan for; `learn=False` freezes the regions and predictors."""
         self.learning = learn
 

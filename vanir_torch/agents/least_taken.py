@@ -71,7 +71,7 @@ class LeastTakenAgent(Agent):
         self.learning = True
         self._last_log: dict[str, Tensor] = {}
 
-    def set_task(self, external_reward, intrinsic: bool, learn: bool, planner=None) -> None:
+    def set_task(self, external_reward, intrinsic: bool, learn: bool, planner=None, reward_range: float = 1.0) -> None:
         """The agent ignores rewards; `learn=False` freezes the model (the counts keep counting)."""
         self.learning = learn
 

@@ -69,7 +69,7 @@ class RandomAgent(Agent):
             )
         self.learning = True
 
-    def set_task(self, external_reward, intrinsic: bool, learn: bool, planner=None) -> None:
+    def set_task(self, external_reward, intrinsic: bool, learn: bool, planner=None, reward_range: float = 1.0) -> None:
         """Random agents ignore rewards; `learn=False` freezes the model."""
         self.learning = learn
 

@@ -94,7 +94,7 @@ class TexploreVanirAgent(Agent):
         self.set_task(external_reward=None, intrinsic=True, learn=True)
 
     def set_task(self, external_reward: ExternalReward | None, intrinsic: bool, learn: bool,
-                 planner: PlannerConfig | None = None) -> None:
+                 planner: PlannerConfig | None = None, reward_range: float = 1.0) -> None:
         """Plan for v * D + n * delta (if intrinsic) + external with `planner`'s budget (default
         config.planner); a new reward starts a new value table."""
         config = self.config
@@ -108,14 +108,17 @@ class TexploreVanirAgent(Agent):
         self.simulator = LearnedModelSimulator(
             self.model, self.seen, weights, self.spec.feature_low.to(self.device),
             self.spec.feature_high.to(self.device), config.reward_scale, external_reward,
-            cache_capacity=self._cache_capacity(), out_of_range=self.planner_config.out_of_range,
+            external_reward_range=reward_range, cache_capacity=self._cache_capacity(),
+            out_of_range=self.planner_config.out_of_range,
         )
         self.planner = UCTPlanner(self.planner_config, self.num_trials, self.spec.num_actions, self.device)
         self.learning = learn
 
-    def task_agent(self, external_reward: ExternalReward, learn: bool, planner: PlannerConfig) -> Agent:
+    def task_agent(self, external_reward: ExternalReward, learn: bool, planner: PlannerConfig,
+                   reward_range: float = 1.0) -> Agent:
         """This agent, planning for the task reward alone."""
-        self.set_task(external_reward, intrinsic=False, learn=learn, planner=planner)
+        self.set_task(external_reward, intrinsic=False, learn=learn, planner=planner,
+                      reward_range=reward_range)
         return self
 
     def _cache_capacity(self) -> int:
