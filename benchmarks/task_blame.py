@@ -41,12 +41,12 @@ class WorldForSomeActions:
         self.model_step, self.world, self.exact = model_step, world, exact
 
     def __call__(self, states, actions, generator):
-        next_states, _ = self.model_step(states, actions, generator)
+        next_states, _, ended = self.model_step(states, actions, generator)
         shape = states.shape
         real = nearest_reachable(self.world, states.reshape(-1, shape[-1]))
         world_next, _ = self.world.step(real, actions.reshape(-1), generator)
         next_states = torch.where(self.exact(actions)[..., None], world_next.reshape(shape), next_states)
-        return next_states, self.world.task_reward(states, actions, next_states)
+        return next_states, self.world.task_reward(states, actions, next_states), ended
 
 
 def main() -> None:

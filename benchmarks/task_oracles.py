@@ -53,14 +53,14 @@ class CorruptedSensors:
         self.inner_step, self.rate = step, rate
 
     def __call__(self, states, actions, generator):
-        next_states, rewards = self.inner_step(states, actions, generator)
+        next_states, rewards, ended = self.inner_step(states, actions, generator)
         shape = next_states.shape[:-1]
         hit = torch.rand(shape, generator=generator) < self.rate
         feature = torch.randint(SENSORS.start, SENSORS.stop, shape, generator=generator)
         sign = torch.randint(0, 2, shape, generator=generator) * 2 - 1
         delta = torch.zeros_like(next_states).scatter_(-1, feature[..., None], (SENSOR_STEP * sign)[..., None].float())
         corrupted = round_to_grid((next_states + delta).clamp(0.0, 1.0))
-        return torch.where(hit[..., None], corrupted, next_states), rewards
+        return torch.where(hit[..., None], corrupted, next_states), rewards, ended
 
 
 class _BarePlanner:

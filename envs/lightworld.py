@@ -333,6 +333,10 @@ class LightWorld:
         """The states the next step starts from: next_states itself (Light World's episodes never end)."""
         return next_states
 
+    def terminated(self, next_states: Tensor) -> None:
+        """Which steps ended their episode: none ever (None), Light World's episodes never end."""
+        return None
+
     def task_reward(self, states: Tensor, actions: Tensor, next_states: Tensor) -> Tensor:
         """[...] float32: 1 for a room transition (room_id changes), else 0. actions is unused."""
         if states.shape != next_states.shape:

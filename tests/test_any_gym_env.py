@@ -11,6 +11,7 @@ from vanir_torch.environment import EnvSpec, GymBatchEnv
 from vanir_torch.experiment import run_phase
 from vanir_torch.model.factored import FactoredModelConfig
 from vanir_torch.planner import PlannerConfig
+from vanir_torch.rewards import RewardWeights
 
 
 class Corridor(gymnasium.Env):
@@ -119,8 +120,8 @@ class RecordingAgent:
     def act(self, states, generator):
         return torch.randint(2, (states.shape[0],), generator=generator)
 
-    def observe(self, states, actions, next_states, rewards):
-        self.learned.append((states.clone(), actions.clone(), next_states.clone()))
+    def observe(self, states, actions, next_states, rewards, terminated=None):
+        self.learned.append((states.clone(), actions.clone(), next_states.clone(), terminated.clone()))
 
 
 def test_an_ended_episode_is_learned_up_to_its_last_observation_and_never_across_the_reset():
@@ -129,7 +130,7 @@ def test_an_ended_episode_is_learned_up_to_its_last_observation_and_never_across
     agent = RecordingAgent()
     run_phase(agent, env, env.initial_states(3, generator), 200, generator, show_progress=False)
     # [T, B, 1], [T, B]
-    states, actions, next_states = (torch.stack(parts) for parts in zip(*agent.learned, strict=True))
+    states, actions, next_states, terminal = (torch.stack(parts) for parts in zip(*agent.learned, strict=True))
     # Every learned transition is one of Walk's: one cell left or right, walls kept. A reset handed
     # over as the next state would show as a jump back to cell 0 (e.g. 3 -> 0 on "right").
     expected = (states[..., 0] + torch.where(actions == 1, 1.0, -1.0)).clamp(0, 4)
@@ -141,6 +142,34 @@ def test_an_ended_episode_is_learned_up_to_its_last_observation_and_never_across
     assert (states[1:, :, 0][restarted] == 0).all()
     assert (restarted[terminated]).all() and terminated.sum() >= 5
     assert (restarted & ~terminated).sum() >= 5, "too few truncations: the test does not cover them"
+    # The agent is told which steps terminated (reaching cell 4), never the truncations.
+    assert torch.equal(terminal, next_states[..., 0] == 4)
+
+
+def test_the_model_learns_where_episodes_end_and_the_planner_stops_there():
+    from vanir_torch.simulator import LearnedModelSimulator
+
+    env = GymBatchEnv("test/Walk-v0", num_trials=2, seed=0)
+    generator = torch.Generator().manual_seed(0)
+    planner = PlannerConfig(num_simulations=8, parallel_rollouts=8, max_depth=6)
+    agent = TexploreVanirAgent(TexploreVanirConfig(planner=planner), EnvSpec.of(env), 2, seed=0)
+    with torch.inference_mode():
+        run_phase(agent, env, env.initial_states(2, generator), 300, generator, show_progress=False, rewarded=False)
+    cells = torch.arange(5.0).view(1, 5, 1).expand(2, 5, 1)
+    right, left = torch.ones(2, 5, dtype=torch.int64), torch.zeros(2, 5, dtype=torch.int64)
+    ends_right = agent.model.terminal_probability(cells, right)
+    # Right from cell 3 ends the episode; nothing else does (truncations are not ends). A forest
+    # mean of 5 trees: a tree whose bag missed the ends, or that split elsewhere, disagrees.
+    assert (ends_right[:, 3] >= 0.6).all() and (ends_right[:, [0, 1, 2]] < 0.25).all(), ends_right
+    assert (agent.model.terminal_probability(cells, left)[:, :4] < 0.25).all()
+    # The planner's step draws the end from that probability.
+    simulator = LearnedModelSimulator(agent.model, None, RewardWeights(0.0, 0.0, 1.0), env.feature_low,
+                                      env.feature_high, external_reward=lambda s, a, n: torch.zeros(a.shape))
+    at_three = torch.full((2, 200, 1), 3.0)
+    _, _, ended = simulator.step(at_three, torch.ones(2, 200, dtype=torch.int64), generator)
+    assert ended.float().mean() > 0.75
+    _, _, ended = simulator.step(at_three, torch.zeros(2, 200, dtype=torch.int64), generator)
+    assert ended.float().mean() < 0.2
 
 
 def test_stepping_on_from_an_ended_episode_without_continue_from_is_refused():
@@ -180,3 +209,28 @@ def test_envs_can_be_given_as_an_id_a_factory_or_instances_wrapped_or_not():
         GymBatchEnv(lambda: shared, num_trials=2, seed=0)
     with pytest.raises(ValueError, match="same observation and action spaces"):
         GymBatchEnv([Corridor(), Walk()], num_trials=2, seed=0)
+
+
+def test_a_saved_model_keeps_its_terminal_model(tmp_path):
+    from vanir_torch.checkpoint import load_model, save_model
+
+    env = GymBatchEnv("test/Walk-v0", num_trials=2, seed=0)
+    generator = torch.Generator().manual_seed(1)
+    planner = PlannerConfig(num_simulations=4, parallel_rollouts=4, max_depth=4)
+    agent = TexploreVanirAgent(TexploreVanirConfig(planner=planner), EnvSpec.of(env), 2, seed=0)
+    with torch.inference_mode():
+        run_phase(agent, env, env.initial_states(2, generator), 120, generator, show_progress=False, rewarded=False)
+    loaded, _ = load_model(save_model(tmp_path / "model.pt", agent.model, agent.seen))
+    cells = torch.arange(5.0).view(1, 5, 1).expand(2, 5, 1)
+    for action in (0, 1):
+        actions = torch.full((2, 5), action)
+        before = agent.model.terminal_probability(cells, actions)
+        assert before is not None and torch.equal(before, loaded.terminal_probability(cells, actions))
+    # and both go on learning alike (the stale trees and bags came along)
+    state, step_action = torch.tensor([[3.0], [3.0]]), torch.tensor([1, 1])
+    with torch.inference_mode():  # as the runs learn
+        for model in (agent.model, loaded):
+            model.add(state, step_action, torch.tensor([[4.0], [4.0]]), torch.tensor([True, True]))
+            model.fit()
+    right = torch.ones(2, 5, dtype=torch.int64)
+    assert torch.equal(agent.model.terminal_probability(cells, right), loaded.terminal_probability(cells, right))

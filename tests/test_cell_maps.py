@@ -12,7 +12,7 @@ from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirC
 from vanir_torch.cell_maps import CellMaps
 from vanir_torch.environment import EnvSpec
 from vanir_torch.evaluation import AccuracyProbe, ExactMarginalModel
-from vanir_torch.experiment import AgentSpec, ExperimentConfig, run_agent
+from vanir_torch.experiment import AgentSpec, ExperimentConfig, experiment_domain, run_agent
 from vanir_torch.model.factored import FactoredModelConfig
 from vanir_torch.planner import PlannerConfig
 
@@ -93,8 +93,7 @@ def test_a_fresh_vanir_agent_is_equally_curious_everywhere_and_a_random_one_has_
 
 @pytest.mark.parametrize("model", [FactoredModelConfig(), FactoredModelConfig(dependent=True, tree_chains=True)],
                          ids=["independent", "dependent"])
-def test_maps_follow_the_run_and_change_nothing_it_does(world, model):
-    probe = AccuracyProbe(world, 200, seed=0)
+def test_maps_follow_the_run_and_change_nothing_it_does(model):
     runs = []
     for interval in (0, 10):
         config = ExperimentConfig(
@@ -102,7 +101,7 @@ def test_maps_follow_the_run_and_change_nothing_it_does(world, model):
             exploration_steps=30, task_steps=0, combined_steps=0, evaluation_samples=200, cell_map_interval=interval,
             planner=PlannerConfig(num_simulations=4, parallel_rollouts=4, max_depth=5), model=model,
         )
-        runs.append(run_agent(config.agents[0], config, world, probe, show_progress=False)[0])
+        runs.append(run_agent(config.agents[0], config, experiment_domain(config), show_progress=False)[0])
     without, with_maps = runs
     assert torch.equal(without.states, with_maps.states) and torch.equal(without.actions, with_maps.actions)
     assert without.map_steps == [] and without.error_maps is None

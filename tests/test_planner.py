@@ -79,7 +79,7 @@ class Chain:
         moved = torch.where(actions == 1, position + 1, (position - 1).clamp_min(0))
         reward = (moved >= self.length).float()
         moved = torch.where(moved >= self.length, torch.zeros_like(moved), moved)
-        return moved[..., None], reward
+        return moved[..., None], reward, None
 
 
 def _run(planner, simulator, steps, batch, generator):
@@ -87,7 +87,7 @@ def _run(planner, simulator, steps, batch, generator):
     total = torch.zeros(batch)
     for _ in range(steps):
         actions = planner.act(simulator, states, generator)
-        states, rewards = simulator.step(states[:, None], actions[:, None], generator)
+        states, rewards, _ = simulator.step(states[:, None], actions[:, None], generator)
         states, total = states[:, 0], total + rewards[:, 0]
     return total
 
@@ -106,6 +106,29 @@ def test_uct_values_persist_beyond_the_rollout_depth():
     planner = UCTPlanner(PlannerConfig(num_simulations=8, parallel_rollouts=8, max_depth=4), 2, 2)
     total = _run(planner, Chain(10), steps=400, batch=2, generator=generator)
     assert (total >= 30).all(), total
+
+
+class EndOrStay:
+    """One state: action 0 pays 1 and ends the episode, action 1 pays 0.5 and goes on."""
+
+    reward_range = 1.0
+
+    def step(self, states, actions, generator):
+        return states.clone(), torch.where(actions == 0, 1.0, 0.5), actions == 0
+
+
+def test_an_imagined_end_of_episode_is_not_bootstrapped_past():
+    planner = UCTPlanner(PlannerConfig(num_simulations=32, parallel_rollouts=8, max_depth=10), 2, 2)
+    states, generator = torch.zeros(2, 1), torch.Generator().manual_seed(0)
+    for _ in range(20):
+        planner.plan(EndOrStay(), states, generator)
+    slots = planner.table.lookup(state_codes(states)[:, None])[:, 0]
+    q = planner.q_values[torch.arange(2), slots]  # [B, A]
+    # Ending pays 1 and nothing after it: its Q only ever moves toward 1 (were the end ignored, it
+    # would approach 1 + 0.99 V > 1); going on pays 0.5 a step, worth far more.
+    assert (planner.action_visits[torch.arange(2), slots, 0] > 0).all()
+    assert (q[:, 0] <= 1.0 + 1e-6).all() and (q[:, 0] > 0.9).all(), q
+    assert (q[:, 1] > 2.0).all() and planner.greedy_actions(states).tolist() == [1, 1]
 
 
 def test_planner_is_deterministic_given_the_generator():
@@ -144,7 +167,7 @@ class FreshStates:
         count = states[..., 0].numel()
         fresh = torch.arange(self.next_state, self.next_state + count, dtype=torch.float32).view(states.shape)
         self.next_state += count
-        return fresh, torch.zeros(actions.shape)
+        return fresh, torch.zeros(actions.shape), None
 
 
 def test_a_new_states_untried_actions_come_in_a_random_order():

@@ -60,6 +60,9 @@ def test_agents_are_named_as_in_the_paper():
 
     assert agent_label(AgentSpec("a", variance_weight=0.0, novelty_weight=1.0)) == "TEXPLORE-VANIR v=0, n=1"
     assert agent_label(AgentSpec("b", variance_weight=0.5, novelty_weight=3.0)) == "TEXPLORE-VANIR v=0.5, n=3"
+    # Figure 6's "agent using only external rewards"
+    external_only = AgentSpec("e", variance_weight=0.0, novelty_weight=0.0)
+    assert agent_label(external_only) == "TEXPLORE-VANIR, external reward only"
     assert [agent_label(AgentSpec("c", kind=kind)) for kind in ("random", "least_taken", "tabular", "iac")] == [
         "random", "least-taken", "tabular model", "IAC"]
     twins = [AgentSpec("fast"), AgentSpec("slow", replan_on_change=False), AgentSpec("r", kind="random")]

@@ -116,7 +116,8 @@ def test_enumerated_simulator_matches_the_exact_distribution(world):
     draws = 20_000
     for action in (0, 2, 4):
         states = state.expand(1, draws, 17).contiguous()
-        next_states, _ = simulator.step(states, torch.full((1, draws), action), torch.Generator().manual_seed(action))
+        generator = torch.Generator().manual_seed(action)
+        next_states, _, _ = simulator.step(states, torch.full((1, draws), action), generator)
         outcomes, probs, mask = world.transition_distribution(state[None], torch.tensor([action]))
         for outcome, probability in zip(outcomes[0][mask[0]], probs[0][mask[0]], strict=True):
             frequency = (next_states[0] == outcome).all(dim=1).double().mean().item()
@@ -130,7 +131,8 @@ def test_exact_simulator_steps_the_world_and_rewards_with_its_reward_function(wo
     generator = torch.Generator().manual_seed(0)
     states = world.sample_valid_states(2 * 5, generator).view(2, 5, 17)
     actions = torch.randint(6, (2, 5), generator=generator)
-    next_states, rewards = simulator.step(states, actions, torch.Generator().manual_seed(1))
+    next_states, rewards, ended = simulator.step(states, actions, torch.Generator().manual_seed(1))
+    assert ended is None  # Light World never ends
     expected, _ = world.step(states.view(10, 17), actions.view(10), torch.Generator().manual_seed(1))
     assert torch.equal(next_states, expected.view(2, 5, 17))
     assert torch.equal(rewards, world.task_reward(states, actions, next_states))
@@ -227,7 +229,7 @@ def test_an_imagined_state_outside_the_ranges_stays_or_is_clamped(rule, expected
     model.fit()
     simulator = LearnedModelSimulator(model, None, RewardWeights(0.0, 0.0, 1.0), low, high, out_of_range=rule)
     queries = torch.tensor([[[1.0, 0.5], [0.0, 0.5]]])  # the second stays in range: it moves either way
-    next_states, _ = simulator.step(queries, torch.zeros(1, 2, dtype=torch.int64), torch.Generator().manual_seed(0))
+    next_states, _, _ = simulator.step(queries, torch.zeros(1, 2, dtype=torch.int64), torch.Generator().manual_seed(0))
     assert next_states[0, 0].tolist() == expected
     assert next_states[0, 1].tolist() == [2.0, 1.5]
 

@@ -2,10 +2,13 @@
 
 Agents and the experiment loop talk to a *batched environment*: an object with
 `initial_states(B, generator) -> [B, F]`, `step(states [B, F], actions [B], generator) ->
-(next_states [B, F], rewards [B])` and `continue_from(next_states) -> [B, F]`. `step` returns the
-true next states, the ones an agent learns from; `continue_from` gives the states the next step
-starts from: the same, except where an episode ended, which starts afresh there (a reset is never
-a transition to learn). `envs.lightworld.LightWorld` is one natively (tensor dynamics, no episodes);
+(next_states [B, F], rewards [B])`, `terminated(next_states) -> [B] bool or None` and
+`continue_from(next_states) -> [B, F]`. `step` returns the true next states, the ones an agent
+learns from; `terminated` says which of those steps ended their episode by termination (a goal,
+a hole: the terminal model learns it), not by a time limit (None: the env never ends);
+`continue_from` gives the states the next step starts from: the same, except where an episode
+ended (terminated or truncated), which starts afresh there (a reset is never a transition to
+learn). `envs.lightworld.LightWorld` is one natively (tensor dynamics, no episodes);
 `GymBatchEnv` makes one of any gymnasium env with a `Discrete` action space and a flat `Box` or
 `MultiDiscrete` observation space, by running B copies of it side by side.
 """
@@ -90,6 +93,7 @@ class GymBatchEnv:
         self._current: Tensor | None = None
         self._seeded = False
         self._ended = torch.zeros(num_trials, dtype=torch.bool)
+        self._terminated = torch.zeros(num_trials, dtype=torch.bool)
 
     def _to_tensor(self, observations: list) -> Tensor:
         stacked = torch.tensor(np.stack([np.asarray(o, dtype=np.float32) for o in observations]), device=self.device)
@@ -105,6 +109,7 @@ class GymBatchEnv:
         self._seeded = True
         self._current = self._to_tensor(observations)
         self._ended = torch.zeros_like(self._ended)
+        self._terminated = torch.zeros_like(self._terminated)
         return self._current
 
     def step(self, states: Tensor, actions: Tensor, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
@@ -113,15 +118,23 @@ class GymBatchEnv:
                              "go on from continue_from(next_states)")
         if self._current is None or not torch.equal(states, self._current):
             raise ValueError("GymBatchEnv.step must be given the states it handed out last")
-        observations, rewards, ended = [], [], []
+        observations, rewards, ended, terminal = [], [], [], []
         for env, action in zip(self.envs, actions.tolist(), strict=True):
             observation, reward, terminated, truncated, _ = env.step(int(action))
             observations.append(observation)
             rewards.append(float(reward))
             ended.append(terminated or truncated)
-        self._ended = torch.tensor(ended)
+            terminal.append(bool(terminated))
+        self._ended, self._terminated = torch.tensor(ended), torch.tensor(terminal)
         self._current = self._to_tensor(observations)
         return self._current, torch.tensor(rewards, device=self.device)
+
+    def terminated(self, next_states: Tensor) -> Tensor:
+        """[B] bool: which envs' last step, the one that gave next_states, terminated its episode
+        (a truncation by a time limit does not count)."""
+        if self._current is None or not torch.equal(next_states, self._current):
+            raise ValueError("GymBatchEnv.terminated must be given the next states of the last step")
+        return self._terminated.to(self.device)
 
     def continue_from(self, next_states: Tensor) -> Tensor:
         """The states the next step starts from: next_states [B, F] (the last step's), with every env
@@ -135,6 +148,7 @@ class GymBatchEnv:
             ]
             self._current = self._to_tensor(observations)
             self._ended = torch.zeros_like(self._ended)
+            self._terminated = torch.zeros_like(self._terminated)
         return self._current
 
 

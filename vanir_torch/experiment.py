@@ -117,7 +117,10 @@ class AgentSpec:
 
 
 def agent_label(spec: AgentSpec) -> str:
-    """How figures name an agent, as the paper does: "TEXPLORE-VANIR v=1, n=3", "random", ..."""
+    """How figures name an agent, as the paper does: "TEXPLORE-VANIR v=1, n=3", "random", ...;
+    a TEXPLORE-VANIR agent without intrinsic rewards is the paper's "only external rewards" agent."""
+    if spec.kind == "texplore_vanir" and spec.variance_weight == spec.novelty_weight == 0.0:
+        return "TEXPLORE-VANIR, external reward only"
     if spec.kind == "texplore_vanir":
         return f"TEXPLORE-VANIR v={spec.variance_weight:g}, n={spec.novelty_weight:g}"
     return {"random": "random", "least_taken": "least-taken", "tabular": "tabular model", "iac": "IAC"}[spec.kind]
@@ -419,7 +422,8 @@ def run_phase(agent: Agent, world, states: Tensor, steps: int, generator: torch.
         states = world.continue_from(states)
         actions = agent.act(states, generator)
         next_states, reward = world.step(states, actions, generator)
-        agent.observe(states, actions, next_states, reward if rewarded else torch.zeros_like(reward))
+        agent.observe(states, actions, next_states, reward if rewarded else torch.zeros_like(reward),
+                      world.terminated(next_states))
         if on_step is not None:
             on_step(step, states, actions, next_states)
         rewards.append(reward)

@@ -1,5 +1,6 @@
 """The planner on a world's true dynamics: references for the tests and benchmarks (what a perfect
-model earns), beside the learned model's `simulator.LearnedModelSimulator`."""
+model earns), beside the learned model's `simulator.LearnedModelSimulator`. Their worlds' episodes
+do not end (Light World's): no step is marked as ending one."""
 
 from __future__ import annotations
 
@@ -15,11 +16,11 @@ class ExactSimulator:
     def __init__(self, world, reward: ExternalReward, reward_range: float = 1.0) -> None:
         self.world, self.reward, self.reward_range = world, reward, reward_range
 
-    def step(self, states: Tensor, actions: Tensor, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+    def step(self, states: Tensor, actions: Tensor, generator: torch.Generator) -> tuple[Tensor, Tensor, None]:
         batch, rollouts, features = states.shape
         next_states, _ = self.world.step(states.reshape(-1, features), actions.reshape(-1), generator)
         next_states = next_states.reshape(batch, rollouts, features)
-        return next_states, self.reward(states, actions, next_states)
+        return next_states, self.reward(states, actions, next_states), None
 
 
 class EnumeratedSimulator:
@@ -45,9 +46,9 @@ class EnumeratedSimulator:
         self.cumulative = cumulative.scatter(1, last, 1.0).where(mask, torch.full_like(cumulative, 2.0)).float()
         self.states, self.num_actions = states, num_actions
 
-    def step(self, states: Tensor, actions: Tensor, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+    def step(self, states: Tensor, actions: Tensor, generator: torch.Generator) -> tuple[Tensor, Tensor, None]:
         row = self.world.state_index(states) * self.num_actions + actions  # [B, R]
         draw = torch.rand(row.shape, generator=generator, device=states.device)
         outcome = (draw[..., None] >= self.cumulative[row]).sum(dim=-1)  # [B, R]
         next_states = self.states[self.successor[row, outcome]]
-        return next_states, self.reward(states, actions, next_states)
+        return next_states, self.reward(states, actions, next_states), None

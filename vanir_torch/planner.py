@@ -21,7 +21,9 @@ Each planning call runs `num_simulations` rollouts per trial, `parallel_rollouts
   state the wave reaches before it is in the table is ordered by the same Q it then gets.
 * `backward`: from the leaf up, `q = r + gamma * value_below`; Q moves toward q with the rate
   `10 / (N(s, a) + 10)`, and the value passed up is the lambda-return
-  `lambda * q + (1 - lambda) * max_a Q(s)`.
+  `lambda * q + (1 - lambda) * max_a Q(s)`. A rollout whose imagined step ended its episode (the
+  model's terminal prediction) stops there: that step's q is its reward alone, and the levels
+  after it neither earn nor update anything.
 
 When the model changes, `on_model_change` caps the counts (N(s) <= 60, N(s, a) <= 10) so UCB
 explores again, keeping Q, as the authors do. The acting policy is greedy in Q at the current state.
@@ -46,8 +48,9 @@ class Simulator(Protocol):
     reward_range: float
     """The spread of one-step rewards (max - min), used to scale the UCB bonus."""
 
-    def step(self, states: Tensor, actions: Tensor, generator: torch.Generator) -> tuple[Tensor, Tensor]:
-        """states [B, R, F], actions [B, R] -> next_states [B, R, F], rewards [B, R]."""
+    def step(self, states: Tensor, actions: Tensor, generator: torch.Generator) -> tuple[Tensor, Tensor, Tensor | None]:
+        """states [B, R, F], actions [B, R] -> next_states [B, R, F], rewards [B, R], and ended
+        [B, R] bool: the imagined step terminated its episode (None: no rollout's did)."""
         ...
 
 
@@ -205,17 +208,22 @@ class UCTPlanner:
         path_codes = torch.empty(depth + 1, batch, rollouts, dtype=torch.int64, device=self.device)
         path_actions = torch.empty(depth, batch, rollouts, dtype=torch.int64, device=self.device)
         path_rewards = torch.empty(depth, batch, rollouts, device=self.device)
+        path_ended = None  # [H, B, R] bool: the step of the level ended its rollout's episode (None: none did)
         for level in range(depth):
             codes = state_codes(states)
             path_codes[level] = codes
             actions = self._select(codes, bonus_scale)
-            states, rewards = simulator.step(states, actions, generator)
+            states, rewards, ended = simulator.step(states, actions, generator)
             path_actions[level] = actions
             path_rewards[level] = rewards
+            if ended is not None and path_ended is None:
+                path_ended = torch.zeros(depth, batch, rollouts, dtype=torch.bool, device=self.device)
+            if ended is not None:
+                path_ended[level] = ended
         path_codes[depth] = state_codes(states)
         slots = self._insert(path_codes.permute(1, 0, 2).reshape(batch, -1))
         slots = slots.reshape(batch, depth + 1, rollouts).permute(1, 0, 2)
-        self._backward(slots, path_actions, path_rewards)
+        self._backward(slots, path_actions, path_rewards, path_ended)
 
     def _select(self, codes: Tensor, bonus_scale: float) -> Tensor:
         """UCB1 actions [B, R] for the states with codes [B, R]."""
@@ -241,17 +249,22 @@ class UCTPlanner:
         rank = ((codes[:, :, None] == codes[:, None, :]) & earlier).sum(dim=2) % self.num_actions
         return order.gather(2, rank[..., None]).squeeze(2)
 
-    def _backward(self, slots: Tensor, actions: Tensor, rewards: Tensor) -> None:
-        """Back up lambda-returns along the wave's paths: slots [H+1, B, R], actions/rewards [H, B, R]."""
+    def _backward(self, slots: Tensor, actions: Tensor, rewards: Tensor, ended: Tensor | None = None) -> None:
+        """Back up lambda-returns along the wave's paths: slots [H+1, B, R], actions/rewards [H, B, R],
+        ended [H, B, R] bool (None: no rollout's episode ended)."""
         config = self.config
         depth, batch, rollouts = actions.shape
         capacity, num_actions = self.table.capacity, self.num_actions
         value_below = self._gather_q(slots[depth]).amax(dim=2)  # [B, R]
         trial = torch.arange(batch, device=self.device)[:, None].expand(batch, rollouts)
+        # live[level]: the rollout's episode had not ended before the level's step.
+        live = None if ended is None else ~(ended.cumsum(dim=0) - ended.long()).bool()
         for level in reversed(range(depth)):
+            if ended is not None:  # nothing follows the end of an episode
+                value_below = torch.where(ended[level], torch.zeros_like(value_below), value_below)
             target = rewards[level] + config.discount * value_below
             slot, action = slots[level], actions[level]
-            known = slot >= 0
+            known = slot >= 0 if live is None else (slot >= 0) & live[level]
             # Group the rollouts that update the same (trial, state, action) at this level.
             flat = ((trial * capacity + slot.clamp_min(0)) * num_actions + action)[known]
             groups, member = torch.unique(flat, return_inverse=True)

@@ -109,7 +109,7 @@ class RealTimeRunner:
                 times.append(time.perf_counter() - start)
                 actions = self._best_so_far(states, env_generator)
                 next_states, rewards = self.world.step(states, actions, env_generator)
-                experiences.put((states, actions, next_states, rewards))
+                experiences.put((states, actions, next_states, rewards, self.world.terminated(next_states)))
                 states = shared["states"] = self.world.continue_from(next_states)
                 trajectory.append(states)
                 actions_taken.append(actions)

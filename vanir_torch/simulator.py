@@ -211,7 +211,7 @@ class LearnedModelSimulator:
 
     # ---- the planner's step -----------------------------------------------------------------
 
-    def step(self, states: Tensor, actions: Tensor, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+    def step(self, states: Tensor, actions: Tensor, generator: torch.Generator) -> tuple[Tensor, Tensor, Tensor | None]:
         if self.cache is None:
             prediction = self.model.predict(states, actions)
             intrinsic = self.intrinsic_rewards(states, actions, prediction)
@@ -221,7 +221,16 @@ class LearnedModelSimulator:
         external = torch.zeros_like(intrinsic.variance)
         if self.external_reward is not None and self.weights.external > 0:
             external = self.external_reward(states, actions, next_states)
-        return next_states, planning_reward(self.weights, intrinsic.variance, intrinsic.novelty, external)
+        return next_states, planning_reward(self.weights, intrinsic.variance, intrinsic.novelty, external), \
+            self._ended(states, actions, generator)
+
+    def _ended(self, states: Tensor, actions: Tensor, generator: torch.Generator) -> Tensor | None:
+        """Whether each imagined step ends its episode [B, S], drawn from the model's terminal
+        probability (None, and no draw, while the model predicts no termination)."""
+        terminal = self.model.terminal_probability(states, actions)
+        if terminal is None:
+            return None
+        return torch.rand(terminal.shape, generator=generator, device=terminal.device) < terminal
 
     def _in_range(self, next_states: Tensor, states: Tensor) -> Tensor:
         """next_states [B, S, F] with the `out_of_range` rule applied."""

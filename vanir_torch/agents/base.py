@@ -59,10 +59,12 @@ class Agent(ABC):
         """Choose actions [B] for states [B, F]."""
 
     @abstractmethod
-    def observe(self, states: Tensor, actions: Tensor, next_states: Tensor, rewards: Tensor) -> None:
+    def observe(self, states: Tensor, actions: Tensor, next_states: Tensor, rewards: Tensor,
+                terminated: Tensor | None = None) -> None:
         """Learn from one transition per trial (states [B, F], actions [B], next_states [B, F],
         rewards [B] the environment's external reward: 0 in a reward-free phase; an agent that
-        plans a task from its reward function, as TEXPLORE-VANIR does, may ignore it)."""
+        plans a task from its reward function, as TEXPLORE-VANIR does, may ignore it; terminated
+        [B] bool where the step ended its episode, None where the env never ends)."""
 
     @abstractmethod
     def set_task(self, external_reward: ExternalReward | None, intrinsic: bool, learn: bool,

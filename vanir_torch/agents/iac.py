@@ -304,9 +304,10 @@ class RegionTreeModel(TransitionModel):
         return FactoredPrediction(probs.unsqueeze(3), self.vocabulary.change_values(), self.vocabulary.class_mask())
 
     # ---------------------------------------------------------------- learning
-    def add(self, states: Tensor, actions: Tensor, next_states: Tensor) -> None:
+    def add(self, states: Tensor, actions: Tensor, next_states: Tensor, terminated: Tensor | None = None) -> None:
         """Record one experience per trial (states [B, F], actions [B], next_states [B, F]) with the
-        error its region's predictor makes on it now."""
+        error its region's predictor makes on it now. IAC has no terminal model (`terminated` is
+        ignored)."""
         check_transition_args(self, states, actions, next_states)
         if states.dim() != 2:
             raise ValueError(f"add takes one experience per trial, states [B, F], got {tuple(states.shape)}")
@@ -425,10 +426,11 @@ class IACAgent(Agent):
         }
         return actions
 
-    def observe(self, states: Tensor, actions: Tensor, next_states: Tensor, rewards: Tensor) -> None:
+    def observe(self, states: Tensor, actions: Tensor, next_states: Tensor, rewards: Tensor,
+                terminated: Tensor | None = None) -> None:
         if not self.learning:
             return
-        self.model.add(states, actions, next_states)
+        self.model.add(states, actions, next_states, terminated)
         self.model.fit()
 
     def step_log(self) -> dict[str, Tensor]:

@@ -93,7 +93,8 @@ class LeastTakenAgent(Agent):
         self._last_log = {"action_count": counts.gather(1, actions.unsqueeze(1))[:, 0].float()}
         return actions
 
-    def observe(self, states: Tensor, actions: Tensor, next_states: Tensor, rewards: Tensor) -> None:
+    def observe(self, states: Tensor, actions: Tensor, next_states: Tensor, rewards: Tensor,
+                terminated: Tensor | None = None) -> None:
         """Count the (state, action), then add the experience to the model and refit it."""
         states, actions = states.to(self.device), actions.to(self.device)
         slots, _ = self.table.insert(state_codes(states).unsqueeze(1))
@@ -102,7 +103,7 @@ class LeastTakenAgent(Agent):
         rows = torch.arange(self.num_trials, device=self.device)
         self.counts[rows[counted], slots[counted], actions[counted]] += 1
         if self.learning:
-            self.model.add(states, actions, next_states)
+            self.model.add(states, actions, next_states, terminated)
             self.model.fit()
 
     def step_log(self) -> dict[str, Tensor]:

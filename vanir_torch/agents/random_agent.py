@@ -79,9 +79,10 @@ class RandomAgent(Agent):
             raise ValueError(f"states must be [B={self.num_trials}, F], got shape {tuple(states.shape)}")
         return uniform_actions(self.num_trials, self.spec.num_actions, generator, self.device)
 
-    def observe(self, states: Tensor, actions: Tensor, next_states: Tensor, rewards: Tensor) -> None:
+    def observe(self, states: Tensor, actions: Tensor, next_states: Tensor, rewards: Tensor,
+                terminated: Tensor | None = None) -> None:
         """Add the experience to the model and refit it (unless frozen)."""
         if not self.learning:
             return
-        self.model.add(states, actions, next_states)
+        self.model.add(states, actions, next_states, terminated)
         self.model.fit()

@@ -155,10 +155,11 @@ class TexploreVanirAgent(Agent):
         self._last_log = {"variance_reward": intrinsic.variance[:, 0], "novelty_reward": intrinsic.novelty[:, 0]}
         return actions
 
-    def observe(self, states: Tensor, actions: Tensor, next_states: Tensor, rewards: Tensor) -> None:
+    def observe(self, states: Tensor, actions: Tensor, next_states: Tensor, rewards: Tensor,
+                terminated: Tensor | None = None) -> None:
         if not self.learning:
             return
-        self.model.add(states, actions, next_states)
+        self.model.add(states, actions, next_states, terminated)
         if self.seen is not None:
             new_pair = self.seen.add(states, actions)
         else:

@@ -227,8 +227,10 @@ class TransitionModel(ABC):
     change `vocabulary` (values and class masks that only grow) and a ragged `predict_pairs`."""
 
     @abstractmethod
-    def add(self, states: Tensor, actions: Tensor, next_states: Tensor) -> None:
-        """Record one experience per trial: states [B, F], actions [B], next_states [B, F]."""
+    def add(self, states: Tensor, actions: Tensor, next_states: Tensor, terminated: Tensor | None = None) -> None:
+        """Record one experience per trial: states [B, F], actions [B], next_states [B, F];
+        terminated [B] bool where the step ended its episode (None: it did not). A model without
+        a terminal model ignores it."""
 
     @abstractmethod
     def fit(self) -> Tensor:
@@ -243,3 +245,8 @@ class TransitionModel(ABC):
         None. A model may compute it more cheaply than `predict`, and reuse work kept in `memo`
         when the same queries come again; by default it is `predict`."""
         return self.predict(states, actions)
+
+    def terminal_probability(self, states: Tensor, actions: Tensor) -> Tensor | None:
+        """P(the episode terminates) [B, S] of states [B, S, F], actions [B, S]; None: the model
+        predicts no termination (it has none, or has seen none)."""
+        return None

@@ -45,6 +45,7 @@ from vanir_torch.model.base import FactoredPrediction, Forest, QueryMemo, Transi
 from vanir_torch.model.chain import JointOutcomes, enumerate_chain
 from vanir_torch.model.hard import HardForest, HardForestConfig
 from vanir_torch.model.random_streams import hash_keys, uniform
+from vanir_torch.model.terminal import TerminalModel
 
 RefitPolicy = Literal["always", "on_surprise"]
 REFIT_POLICIES = get_args(RefitPolicy)
@@ -262,6 +263,9 @@ class FactoredForestModel(TransitionModel):
         self.vocabulary = ChangeVocabulary(num_trials, num_features, self.config.initial_classes, self.device)
         # The trees to regrow at the next fit (see the refit policies), [B, F, m].
         self._stale = torch.zeros(num_trials, num_features, self.config.num_trees, dtype=torch.bool, device=self.device)
+        # Forest id F: the terminal model's own bags and stream, apart from the features' 0..F-1.
+        self.terminal = TerminalModel(self.config.forest, self.config.num_trees, self.config.surprise_threshold,
+                                      num_trials, capacity, self._terminal_seeds(), self.device)
         self.num_experiences = 0
         self._fitted = False
         self._some_tree_empty = True  # until a fit finds every tree with samples (they keep them)
@@ -277,8 +281,12 @@ class FactoredForestModel(TransitionModel):
         one_hot = (actions.unsqueeze(-1) == self._action_ids).to(states.dtype)  # no host sync, unlike one_hot()
         return torch.cat([states, one_hot], dim=-1)
 
-    def add(self, states: Tensor, actions: Tensor, next_states: Tensor) -> None:
-        """Record one experience per trial: states [B, F], actions [B], next_states [B, F]."""
+    def _terminal_seeds(self) -> Tensor:
+        return hash_keys(self.seeds, self.num_features, _FOREST_STREAM)
+
+    def add(self, states: Tensor, actions: Tensor, next_states: Tensor, terminated: Tensor | None = None) -> None:
+        """Record one experience per trial: states [B, F], actions [B], next_states [B, F];
+        terminated [B] bool: the step ended its episode (None: it did not; `model.terminal`)."""
         check_transition_args(self, states, actions, next_states)
         if states.dim() != 2:
             raise ValueError(f"add takes one experience per trial, states [B, F], got {tuple(states.shape)}")
@@ -303,15 +311,21 @@ class FactoredForestModel(TransitionModel):
         self._inputs[:, index] = new_input
         self._targets[:, :, index] = class_ids
         self._tree_mask[:, :, :, index] = bag
+        if terminated is not None:
+            state_action = new_input[:, : self.num_features + self.num_actions]
+            terminal_bag = self._draw_bag(index, forests=torch.tensor([self.num_features], device=self.device))
+            self.terminal.add(index, state_action, terminated.to(self.device), terminal_bag[:, 0])
         self.num_experiences += 1
 
-    def _draw_bag(self, index: int) -> Tensor:
-        """Which trees get experience `index`, [B, F, m]: each w.p. w, else one random tree."""
+    def _draw_bag(self, index: int, forests: Tensor | None = None) -> Tensor:
+        """Which trees get experience `index`, [B, F, m] (or [B, len(forests), m] for the given
+        forest ids; the terminal model's is F): each w.p. w, else one random tree."""
         num_trees = self.config.num_trees
         seeds = self.seeds.view(-1, 1, 1)
-        features = torch.arange(self.num_features, device=self.device).view(1, -1, 1)
+        features = torch.arange(self.num_features, device=self.device) if forests is None else forests
+        features = features.view(1, -1, 1)
         trees = torch.arange(num_trees, device=self.device).view(1, 1, -1)
-        if self.config.tree_chains:  # the t-th trees of all features form one model: one bag
+        if self.config.tree_chains and forests is None:  # the t-th trees of all features form one model: one bag
             features = torch.zeros_like(features)
         bag = uniform(seeds, features, trees, index, _BAG_STREAM) < self.config.sample_prob
         fallback_tree = (uniform(seeds, features, index, _FALLBACK_STREAM) * num_trees).long()  # [B, F, 1]
@@ -330,6 +344,13 @@ class FactoredForestModel(TransitionModel):
     def fit(self) -> Tensor:
         """Regrow the stale trees (see the refit policies); returns changed [B] bool: the trials
         whose trees were regrown (or all, at the first fit)."""
+        changed = self._fit_features()
+        if self.terminal.seen_termination:  # (an env that never ends fits no terminal forest)
+            state_actions = self.inputs()[:, :, : self.num_features + self.num_actions]
+            changed = changed | self.terminal.fit(state_actions, self.num_experiences)
+        return changed
+
+    def _fit_features(self) -> Tensor:
         stale_forests = self._stale.any(dim=2)  # [B, F]
         changed = stale_forests.any(dim=1)
         if self.num_experiences == 0 or not bool(changed.any()):
@@ -360,6 +381,14 @@ class FactoredForestModel(TransitionModel):
         self._fitted = True
         self._stale.zero_()
         return changed
+
+    def terminal_probability(self, states: Tensor, actions: Tensor) -> Tensor | None:
+        """P(the episode terminates) [B, S] of states [B, S, F], actions [B, S] (`model.terminal`);
+        None while no trial has seen a termination."""
+        if not self.terminal.seen_termination:
+            return None
+        state_actions = self._query_inputs(states, actions)[..., : self.num_features + self.num_actions]
+        return self.terminal.probability(state_actions)
 
     # -------------------------------------------------------------- prediction
     def predict(self, states: Tensor, actions: Tensor) -> FactoredPrediction:
@@ -502,6 +531,7 @@ class FactoredForestModel(TransitionModel):
         }
         if self._fitted:
             state.update({f"forest.{name}": tensor for name, tensor in self.forest.state_dict().items()})
+        state.update({f"terminal.{name}": tensor for name, tensor in self.terminal.state_dict(count).items()})
         return state
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
@@ -512,6 +542,7 @@ class FactoredForestModel(TransitionModel):
         self.seeds = state["seeds"].to(self.device).clone()
         features = torch.arange(self.num_features, device=self.device)
         self.forest_seeds = hash_keys(self.seeds.unsqueeze(1), features, _FOREST_STREAM).reshape(-1)
+        self.terminal.seeds = self._terminal_seeds()
         self._inputs.zero_()
         self._targets.zero_()
         self._tree_mask.zero_()
@@ -527,6 +558,9 @@ class FactoredForestModel(TransitionModel):
         self._fitted = bool(state["fitted"])
         self._some_tree_empty = True
         self.vocabulary.load_state_dict(state)
+        terminal_state = {name[len("terminal."):]: t for name, t in state.items() if name.startswith("terminal.")}
+        if terminal_state:  # (a state saved before the terminal model existed has none: nothing terminated)
+            self.terminal.load_state_dict(terminal_state, count)
         forest_state = {name[len("forest."):]: t for name, t in state.items() if name.startswith("forest.")}
         if self._fitted and forest_state:
             self.forest.load_state_dict(forest_state)

@@ -55,8 +55,9 @@ class TabularModel(TransitionModel):
         per_feature = splitmix64(float_bits(round_to_grid(states.float())) ^ self._feature_keys)
         return hash_keys(per_feature.sum(dim=-1), actions)  # int64 sums wrap, like uint64
 
-    def add(self, states: Tensor, actions: Tensor, next_states: Tensor) -> None:
-        """Record one experience per trial: states [B, F], actions [B], next_states [B, F]."""
+    def add(self, states: Tensor, actions: Tensor, next_states: Tensor, terminated: Tensor | None = None) -> None:
+        """Record one experience per trial: states [B, F], actions [B], next_states [B, F]. The
+        tabular baseline has no terminal model (`terminated` is ignored)."""
         check_transition_args(self, states, actions, next_states)
         if states.dim() != 2:
             raise ValueError(f"add takes one experience per trial, states [B, F], got {tuple(states.shape)}")
