@@ -126,7 +126,8 @@ class ToyTextWorld:
         self._index_of_code[self._codes(self._features)] = torch.arange(num_states, device=self.device)
         outcomes, probs, ends, rewards = self._outcome_table(table, num_states)
         self._outcomes, self._probs = outcomes.to(self.device), probs.to(self.device)  # [S, A, K]
-        self._rewards = rewards.to(self.device)  # [S, A, K]
+        self._rewards, self._ends = rewards.to(self.device), ends.to(self.device)  # [S, A, K]
+        self._initial = torch.as_tensor(unwrapped.initial_state_distrib, dtype=torch.float64, device=self.device)
         self._mean_rewards = (probs * rewards).sum(dim=-1).to(self.device)  # [S, A]
         self._valid_index = self._closure(np.flatnonzero(unwrapped.initial_state_distrib), outcomes, probs, ends)
         self._valid = torch.zeros(num_states, dtype=torch.bool, device=self.device)
@@ -166,6 +167,20 @@ class ToyTextWorld:
         """max - min of the rewards the table can give (Taxi: 20 - (-10) = 30)."""
         rewards = self._rewards[self._probs > 0]
         return float(rewards.max() - rewards.min())
+
+    def optimal_reward(self, horizon: int) -> float:
+        """The optimal expected reward over `horizon` steps from the initial distribution, an
+        episode that terminates starting afresh from it: finite-horizon value iteration on the
+        table. Time limits are not modelled (an upper bound where one binds; an optimal taxi's
+        episodes take under 20 of its 200 steps)."""
+        if horizon < 0:
+            raise ValueError(f"horizon must be >= 0, got {horizon}")
+        values = torch.zeros(self._outcomes.shape[0], dtype=torch.float64, device=self.device)
+        for _ in range(horizon):  # a loop over the horizon, batched over every (state, action, outcome)
+            restart = (self._initial * values).sum()
+            after = torch.where(self._ends, restart, values[self._outcomes])  # [S, A, K]
+            values = (self._probs * (self._rewards + after)).sum(dim=-1).amax(dim=-1)
+        return float((self._initial * values).sum())
 
     def task_reward(self, states: Tensor, actions: Tensor, next_states: Tensor) -> Tensor:
         """float32 [...]: the env's reward for (state, action, next state) from its table, for the

@@ -121,6 +121,9 @@ def test_taxi_through_the_cli_is_scored_exactly_and_planned_on_its_own_reward(ta
     # Taxi is deterministic: the product of its exact marginals is its exact joint.
     assert summary["references"]["exact_marginals_joint_accuracy"] == pytest.approx(1.0)
     assert summary["references"]["exact_accuracy"] is True
+    # The optimum over 40 task steps: no delivery fits in most starts, -1 a step (value iteration).
+    taxi = ToyTextWorld(gymnasium.make(envs.FACTORED_TAXI_ID))
+    assert summary["references"]["optimal_task_reward"] == pytest.approx(taxi.optimal_reward(40))
     rewards = read_csv(taxi_run / "vanir_v1_n3" / "rewards.csv")
     assert {row["phase"] for row in rewards} == {"task", "combined"}
     assert len(rewards) == 2 * (40 + 30)
@@ -135,7 +138,8 @@ def test_a_model_of_another_env_is_refused_by_task_from_in_one_line(taxi_run, tm
     assert "\n" not in error and "4 features" in error and "17 features" in error
     assert run_cli(tmp_path / "taxi", TAXI, "--task-from", str(model)) == 0
     result = json.loads((tmp_path / "taxi" / "task_from_model.json").read_text())
-    assert result["trials"] == 2 and result["optimal_task_reward"] is None
+    assert result["trials"] == 2 and result["optimal_task_reward"] == pytest.approx(
+        ToyTextWorld(gymnasium.make(envs.FACTORED_TAXI_ID)).optimal_reward(40))
     assert set(result["task_reward_per_trial"]) <= {float(total) for total in range(-400, 801)}
 
 
@@ -159,6 +163,18 @@ def test_the_toy_text_table_gives_the_envs_own_rewards():
     rewards = lake.task_reward(near_goal, torch.tensor([2, 2]), torch.tensor([[3.0, 3.0], [2.0, 2.0]]))
     assert rewards.tolist() == [1.0, 0.0]
     assert (taxi.reward_range, lake.reward_range) == (30.0, 1.0)
+
+
+def test_the_optimum_of_a_toy_text_env_restarts_its_episodes():
+    # The 4 x 4 lake without slipping: the goal is 6 moves away, pays 1 and ends the episode,
+    # which starts afresh at the start: floor(T / 6) over T steps.
+    lake = ToyTextWorld(gymnasium.make(envs.FACTORED_FROZEN_LAKE_ID, is_slippery=False))
+    assert [lake.optimal_reward(steps) for steps in (0, 5, 6, 11, 12, 100)] == [0.0, 0.0, 1.0, 1.0, 2.0, 16.0]
+    # Taxi: every step costs 1 until a delivery pays 20; the start is a uniform draw, so within
+    # 3 steps nothing can be delivered (-3), and over long horizons each delivery nets about +8.
+    taxi = ToyTextWorld(gymnasium.make(envs.FACTORED_TAXI_ID))
+    assert taxi.optimal_reward(3) == pytest.approx(-3.0)
+    assert 0.5 < taxi.optimal_reward(1000) / 1000 < 0.7
 
 
 def test_the_planners_bonus_follows_the_tasks_reward_range():

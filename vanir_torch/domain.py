@@ -10,7 +10,8 @@ kinds differ in what is known about the env beyond its steps:
   against the true distributions); the task reward is 1 per room change; references: the task's
   optimum and the exact marginals' accuracy.
 - **a factored toy-text env** (`envs.toy_text`): B gymnasium envs; exact accuracy from the env's
-  table `P`; the table's rewards; the exact marginals' accuracy.
+  table `P`; the table's rewards; the optimum (value iteration on the table, episodes restarting)
+  and the exact marginals' accuracy.
 - **any other env**: B gymnasium envs; held-out accuracy (the probability of what the env did, on
   a fixed set of its own transitions); no reward to plan for, so task_steps = combined_steps = 0;
   no references.
@@ -116,6 +117,8 @@ class Domain:
     """the reward the task and combined phases plan for; None: the env has none to give."""
     task_reward_range: float = 1.0
     """max - min of task_reward's one-step values (the planner's exploration bonus follows it)."""
+    optimal_reward: Callable[[int], float] | None = None
+    """steps -> the optimal expected task reward over that many steps from the start (None: unknown)."""
     exact_world: object | None = None
     """the env's exact dynamics (`transition_distribution`, `reachable_states`, ...), if known."""
     light_world: LightWorld | None = None
@@ -129,8 +132,10 @@ def make_domain(source: EnvSource, preset: str, evaluation_samples: int, seed: i
         from vanir_torch.evaluation import AccuracyProbe
 
         probe = AccuracyProbe(world, evaluation_samples, seed=seed)
+        from envs.optimal import optimal_task_reward
+
         return Domain(EnvSpec.of(world), lambda trials, trial_seed: world, probe, True, world.task_reward, 1.0,
-                      exact_world=world, light_world=world)
+                      lambda steps: optimal_task_reward(world, steps), exact_world=world, light_world=world)
 
     def make_world(trials: int, trial_seed: int) -> GymBatchEnv:
         return GymBatchEnv(source.make, trials, trial_seed, device=device)
@@ -143,7 +148,8 @@ def make_domain(source: EnvSource, preset: str, evaluation_samples: int, seed: i
         from vanir_torch.evaluation import AccuracyProbe
 
         probe = AccuracyProbe(world, evaluation_samples, seed=seed)
-        return Domain(spec, make_world, probe, True, world.task_reward, world.reward_range, exact_world=world)
+        return Domain(spec, make_world, probe, True, world.task_reward, world.reward_range, world.optimal_reward,
+                      exact_world=world)
     one.close()
     from vanir_torch.evaluation import HeldOutTransitions
 

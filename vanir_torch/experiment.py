@@ -30,7 +30,6 @@ from torch import Tensor
 
 from envs import LIGHT_WORLD_ID
 from envs.lightworld import NUM_FEATURES, PRESETS, PressCategory
-from envs.optimal import optimal_task_reward
 from vanir_torch.agents.base import Agent, ForestType
 from vanir_torch.agents.iac import IACAgent, IACConfig
 from vanir_torch.agents.least_taken import LeastTakenAgent, LeastTakenConfig
@@ -532,7 +531,7 @@ class ExperimentReferences:
 
     optimal_task_reward: float | None
     """the exact optimal expected task reward over task_steps steps from the start (value
-    iteration; Light World only)."""
+    iteration; Light World and the factored toy-text envs)."""
     optimal_combined_reward: float | None
     """the same over combined_steps steps."""
     exact_marginals_joint_accuracy: float | None
@@ -545,10 +544,13 @@ def references(config: ExperimentConfig, domain: Domain) -> ExperimentReferences
     exact_marginals = None
     if domain.exact_world is not None:
         exact_marginals = domain.probe.accuracy(ExactMarginalModel(domain.exact_world, 1))["joint"][0].item()
-    if domain.light_world is None:
-        return ExperimentReferences(None, None, exact_marginals, domain.exact_accuracy)
-    optimum = lambda steps: optimal_task_reward(domain.light_world, steps) if steps > 0 else 0.0  # noqa: E731
-    return ExperimentReferences(optimum(config.task_steps), optimum(config.combined_steps), exact_marginals)
+    def optimum(steps: int) -> float | None:
+        if domain.optimal_reward is None:
+            return None
+        return domain.optimal_reward(steps) if steps > 0 else 0.0
+
+    return ExperimentReferences(optimum(config.task_steps), optimum(config.combined_steps), exact_marginals,
+                                domain.exact_accuracy)
 
 
 PRESS_CATEGORY_NAMES = tuple(category.name.lower() for category in PressCategory)

@@ -272,7 +272,6 @@ def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_pr
     batches, every batch's checkpoint, the per-trial rewards joined in batch order. A checkpoint
     named model-batch<k>.pt, in a folder or alone, is planned on with the seed config.seed + k *
     2**32 (any other, with config.seed), so a batch plans the same either way."""
-    from envs.optimal import optimal_task_reward
     from vanir_torch.agents.texplore_vanir import planning_agent
     from vanir_torch.checkpoint import CheckpointError, batch_number, checkpoint_files, load_model
     from vanir_torch.experiment import BATCH_SEED_STRIDE, run_phase
@@ -308,8 +307,7 @@ def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_pr
         "task_steps": config.task_steps,
         "task_reward": mean_interval(rewards.sum(dim=0)),
         "task_reward_per_trial": rewards.sum(dim=0).tolist(),
-        "optimal_task_reward": (None if domain.light_world is None
-                                else optimal_task_reward(domain.light_world, config.task_steps)),
+        "optimal_task_reward": None if domain.optimal_reward is None else domain.optimal_reward(config.task_steps),
     }
     write_text_atomically(
         out / "task_from_model.json", json.dumps(result, indent=2, sort_keys=True, allow_nan=False) + "\n"
