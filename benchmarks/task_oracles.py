@@ -72,7 +72,7 @@ class _BarePlanner:
     def act(self, states, generator):
         return self.planner.act(self.simulator, states, generator)
 
-    def observe(self, states, actions, next_states, rewards) -> None:
+    def observe(self, states, actions, next_states, rewards, terminated=None) -> None:
         pass
 
 

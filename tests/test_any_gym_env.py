@@ -234,3 +234,23 @@ def test_a_saved_model_keeps_its_terminal_model(tmp_path):
             model.fit()
     right = torch.ones(2, 5, dtype=torch.int64)
     assert torch.equal(agent.model.terminal_probability(cells, right), loaded.terminal_probability(cells, right))
+
+
+@pytest.mark.parametrize("refit_policy", ["on_surprise", "always"])
+def test_the_terminal_model_on_hand_made_experiences(refit_policy):
+    from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
+
+    config = FactoredModelConfig(num_trees=1, sample_prob=1.0, refit_policy=refit_policy)
+    model = FactoredForestModel(config, 1, 1, 2, torch.zeros(1), torch.full((1,), 4.0), seeds=0)
+    cells = torch.arange(5.0).view(1, 5, 1)
+    right = torch.ones(1, 5, dtype=torch.int64)
+    for cell in (0.0, 1.0, 2.0):  # episodes that go on: no terminal model yet
+        model.add(torch.tensor([[cell]]), torch.tensor([1]), torch.tensor([[cell + 1]]), torch.tensor([False]))
+        model.fit()
+    assert model.terminal_probability(cells, right) is None
+    model.add(torch.tensor([[3.0]]), torch.tensor([1]), torch.tensor([[4.0]]), torch.tensor([True]))
+    assert model.fit().tolist() == [True]  # the new terminal forest changes the model
+    assert model.terminal_probability(cells, right)[0, :4].tolist() == [0.0, 0.0, 0.0, 1.0]
+    # A second termination the tree already predicts is no surprise: nothing is regrown.
+    model.add(torch.tensor([[3.0]]), torch.tensor([1]), torch.tensor([[4.0]]), torch.tensor([True]))
+    assert model.fit().tolist() == [refit_policy == "always"]

@@ -1,8 +1,9 @@
 """The planner's simulator of the learned model, with the intrinsic rewards and its prediction cache.
 
 It implements `planner.Simulator`: `step(states [B, R, F], actions [B, R], generator) ->
-(next_states [B, R, F], rewards [B, R])` and `reward_range` (as do the exact references of
-`vanir_torch.oracle_simulators`).
+(next_states [B, R, F], rewards [B, R], ended [B, R] or None)` and `reward_range` (as do the
+exact references of `vanir_torch.oracle_simulators`); `ended` is drawn from the model's terminal
+probability, None while it predicts no termination.
 """
 
 from __future__ import annotations

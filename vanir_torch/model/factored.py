@@ -264,8 +264,9 @@ class FactoredForestModel(TransitionModel):
         # The trees to regrow at the next fit (see the refit policies), [B, F, m].
         self._stale = torch.zeros(num_trials, num_features, self.config.num_trees, dtype=torch.bool, device=self.device)
         # Forest id F: the terminal model's own bags and stream, apart from the features' 0..F-1.
-        self.terminal = TerminalModel(self.config.forest, self.config.num_trees, self.config.surprise_threshold,
-                                      num_trials, capacity, self._terminal_seeds(), self.device)
+        threshold = self.config.surprise_threshold if self.config.refit_policy == "on_surprise" else None
+        self.terminal = TerminalModel(self.config.forest, self.config.num_trees, threshold, num_trials, capacity,
+                                      self._terminal_seeds(), self.device)
         self.num_experiences = 0
         self._fitted = False
         self._some_tree_empty = True  # until a fit finds every tree with samples (they keep them)

@@ -4,9 +4,10 @@ has one for episodic tasks; the paper's Light World never ends).
 One hard forest per trial, on the feature forests' (state, one-hot action) inputs, over two
 classes: 0 the episode goes on, 1 it terminated. A time-limit truncation is not a termination:
 it is learned as going on. Each tree gets each experience as a feature's trees do (with
-probability w, else one random tree: `FactoredForestModel` draws the bag) and is regrown on
-surprise, when it got the experience and gave its outcome a probability below the surprise
-threshold.
+probability w, else one random tree: `FactoredForestModel` draws the bag) and is regrown under
+the model's refit policy: on surprise (it got the experience and gave its outcome a probability
+below the surprise threshold), or whenever it got one ("always"); an empty tree is regrown with
+its forest, as the feature forests' are.
 
 Until some trial has seen a termination, every tree would predict "goes on" with probability 1:
 nothing is fitted, and `probability` is None, so an env that never ends (Light World) pays
@@ -27,9 +28,10 @@ TERMINATED = 1
 class TerminalModel:
     """B forests of P(terminated | s, a) (see the module docstring)."""
 
-    def __init__(self, forest_config: HardForestConfig, num_trees: int, surprise_threshold: float, num_trials: int,
-                 capacity: int, seeds: Tensor, device: torch.device) -> None:
-        """seeds [B] int64: each trial's forest's own stream."""
+    def __init__(self, forest_config: HardForestConfig, num_trees: int, surprise_threshold: float | None,
+                 num_trials: int, capacity: int, seeds: Tensor, device: torch.device) -> None:
+        """surprise_threshold: regrow a tree that got an experience whose outcome it gave less
+        (None: regrow every tree that got one); seeds [B] int64: each trial's forest's own stream."""
         self.forest = HardForest(forest_config, num_trees=num_trees, device=device)
         self.surprise_threshold = surprise_threshold
         self.seeds = seeds
@@ -50,7 +52,7 @@ class TerminalModel:
         self.seen_termination = self.seen_termination or bool(terminated.any())  # one host sync per step
         if not self.seen_termination:
             return
-        if not self._fitted:
+        if not self._fitted or self.surprise_threshold is None:
             self._stale |= bag
             return
         probs = self.forest.predict(inputs.unsqueeze(1))[:, :, 0]  # [B, m, 2]
@@ -63,9 +65,11 @@ class TerminalModel:
         stale = self._stale.any(dim=1)
         if not bool(stale.any()):
             return stale
-        refit = stale if self._fitted else None
-        self.forest.fit(inputs, self._targets[:, :count], self._tree_mask[:, :, :count], self._class_mask, self.seeds,
-                        refit=refit, regrow=self._stale if self._fitted else None, appended=self._fitted)
+        tree_mask = self._tree_mask[:, :, :count]
+        # An empty tree predicts its forest's class distribution, which a new experience changes.
+        regrow = (self._stale | ~tree_mask.any(dim=2)) if self._fitted else None
+        self.forest.fit(inputs, self._targets[:, :count], tree_mask, self._class_mask, self.seeds,
+                        refit=stale if self._fitted else None, regrow=regrow, appended=self._fitted)
         changed = stale if self._fitted else torch.ones_like(stale)
         self._fitted = True
         self._stale.zero_()
