@@ -190,6 +190,8 @@ class LightWorld:
     num_actions = NUM_ACTIONS
     feature_names = FEATURE_NAMES
     action_names = ACTION_NAMES
+    episodic = False
+    """its episodes never end (an episodic exact world also has `terminal_probability`)."""
 
     def __init__(self, preset: str | LightWorldPreset = "paper", device: str | torch.device = "cpu"):
         self.preset = get_preset(preset)

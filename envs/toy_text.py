@@ -104,6 +104,9 @@ class ToyTextWorld:
             return False
         return isinstance(getattr(env.unwrapped, "P", None), dict)
 
+    episodic = True
+    """its episodes end (`terminal_probability`)."""
+
     def __init__(self, env: gymnasium.Env, device: torch.device | str = "cpu") -> None:
         try:  # FactoredToyText's, wherever it sits among the env's wrappers
             features_of = env.get_wrapper_attr("features_of")
@@ -167,6 +170,14 @@ class ToyTextWorld:
         """max - min of the rewards the table can give (Taxi: 20 - (-10) = 30)."""
         rewards = self._rewards[self._probs > 0]
         return float(rewards.max() - rewards.min())
+
+    def terminal_probability(self, states: Tensor, actions: Tensor) -> Tensor:
+        """P(the step ends the episode) [N] of valid states [N, F] and actions [N], from the table."""
+        index = self.state_index(states)
+        if not bool((index >= 0).all()):
+            raise ValueError(f"not a state: {states[index < 0][0].tolist()}")
+        actions = actions.to(self.device, torch.int64)
+        return (self._probs[index, actions] * self._ends[index, actions]).sum(dim=-1).float()
 
     def optimal_reward(self, horizon: int) -> float:
         """The optimal expected reward over `horizon` steps from the initial distribution, an

@@ -165,6 +165,16 @@ def test_the_toy_text_table_gives_the_envs_own_rewards():
     assert (taxi.reward_range, lake.reward_range) == (30.0, 1.0)
 
 
+def test_the_exact_model_of_an_episodic_world_knows_where_episodes_end(world):
+    from vanir_torch.evaluation import ExactMarginalModel
+
+    taxi = ToyTextWorld(gymnasium.make(envs.FACTORED_TAXI_ID))
+    aboard_at_g = torch.tensor([[[0.0, 4.0, 4.0, 1.0], [0.0, 4.0, 4.0, 1.0], [0.0, 3.0, 4.0, 1.0]]])
+    actions = torch.tensor([[5, 4, 5]])  # drop-off at G (delivered: the end), pickup, drop-off a cell short
+    assert ExactMarginalModel(taxi).terminal_probability(aboard_at_g, actions).tolist() == [[1.0, 0.0, 0.0]]
+    assert ExactMarginalModel(world).terminal_probability(world.initial_states(1)[None], torch.tensor([[0]])) is None
+
+
 def test_the_optimum_of_a_toy_text_env_restarts_its_episodes():
     # The 4 x 4 lake without slipping: the goal is 6 moves away, pays 1 and ends the episode,
     # which starts afresh at the start: floor(T / 6) over T steps.

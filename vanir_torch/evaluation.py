@@ -322,8 +322,10 @@ class ExactMarginalModel(_FixedModel):
     Its per-feature accuracy is 1; its joint accuracy is the runs' reference line (not the best a
     factored model can score: see the module docstring). A query at a state the world cannot be
     in (a planner's rollout on this model drifts into them) is answered for the nearest reachable
-    state (L1 over the features). world: `reachable_states`, `is_valid`, `transition_distribution`
-    and `num_features`, `num_actions` (as `LightWorld`).
+    state (L1 over the features); so is, in an `episodic` world, its probability that the step
+    ends the episode. world: `reachable_states`, `is_valid`, `transition_distribution`,
+    `episodic` (and if so `terminal_probability`), `num_features`, `num_actions` (as `LightWorld`
+    and `envs.toy_text.ToyTextWorld`).
     """
 
     def __init__(self, world, num_trials: int = 1) -> None:
@@ -353,6 +355,13 @@ class ExactMarginalModel(_FixedModel):
         tree_probs = marginals.reshape(batch, queries, num_features, 1, -1)
         expand = lambda table: table[None].expand(batch, -1, -1)  # noqa: E731
         return FactoredPrediction(tree_probs, expand(self.change_values), expand(self.class_mask))
+
+    def terminal_probability(self, states: Tensor, actions: Tensor) -> Tensor | None:
+        if not self.world.episodic:
+            return None
+        batch, queries, num_features = states.shape
+        reachable = nearest_reachable(self.world, states.reshape(-1, num_features))
+        return self.world.terminal_probability(reachable, actions.reshape(-1)).reshape(batch, queries)
 
 
 class ExactConditionalModel(ExactMarginalModel):
