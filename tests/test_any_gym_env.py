@@ -254,3 +254,34 @@ def test_the_terminal_model_on_hand_made_experiences(refit_policy):
     # A second termination the tree already predicts is no surprise: nothing is regrown.
     model.add(torch.tensor([[3.0]]), torch.tensor([1]), torch.tensor([[4.0]]), torch.tensor([True]))
     assert model.fit().tolist() == [refit_policy == "always"]
+
+
+def test_the_reward_model_on_hand_made_rewards(tmp_path):
+    from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
+    from vanir_torch.rewards import LearnedTaskReward
+
+    def model_of(reward_model):
+        config = FactoredModelConfig(num_trees=1, sample_prob=1.0, reward_model=reward_model)
+        model = FactoredForestModel(config, 1, 1, 2, torch.zeros(1), torch.full((1,), 4.0), seeds=0)
+        # right from 0..3 pays 0, 0, 0, 5; left from 1 pays -1 (each seen twice)
+        for cell, action, reward in [(0, 1, 0.0), (1, 1, 0.0), (2, 1, 0.0), (3, 1, 5.0), (1, 0, -1.0)] * 2:
+            next_cell = cell + (1 if action == 1 else -1)
+            model.add(torch.tensor([[float(cell)]]), torch.tensor([action]), torch.tensor([[float(next_cell)]]),
+                      rewards=torch.tensor([reward]))
+            model.fit()
+        return model
+
+    cells = torch.tensor([[[0.0], [1.0], [2.0], [3.0], [1.0]]])
+    actions = torch.tensor([[1, 1, 1, 1, 0]])
+    model = model_of(reward_model=True)
+    assert model.expected_reward(cells, actions).tolist() == [[0.0, 0.0, 0.0, 5.0, -1.0]]
+    assert model.reward_range() == 6.0
+    assert LearnedTaskReward(model)(cells, actions, cells).tolist() == [[0.0, 0.0, 0.0, 5.0, -1.0]]
+    from vanir_torch.checkpoint import load_model, save_model
+
+    loaded, _ = load_model(save_model(tmp_path / "model.pt", model))
+    assert torch.equal(loaded.expected_reward(cells, actions), model.expected_reward(cells, actions))
+    # Without reward_model the rewards are ignored: the planner's learned task reward is 0.
+    ignoring = model_of(reward_model=False)
+    assert ignoring.expected_reward(cells, actions) is None and ignoring.reward_range() == 0.0
+    assert LearnedTaskReward(ignoring)(cells, actions, cells).tolist() == [[0.0] * 5]

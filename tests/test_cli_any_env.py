@@ -54,9 +54,19 @@ def factored(env):
     return CorridorFeatures(env)
 
 
-CORRIDOR_ID = "test/NumberedCorridor-v0"
-if CORRIDOR_ID not in registry:
-    register(id=CORRIDOR_ID, entry_point=NumberedCorridor, max_episode_steps=40)
+class PayingCorridor(NumberedCorridor):
+    """The corridor that pays 1 for each toggle of its switch (at the far end)."""
+
+    def step(self, action):
+        toggles = action == 2 and self.position == POSITIONS - 1
+        observation, _, terminated, truncated, info = super().step(action)
+        return observation, float(toggles), terminated, truncated, info
+
+
+CORRIDOR_ID, PAYING_CORRIDOR_ID = "test/NumberedCorridor-v0", "test/PayingCorridor-v0"
+for env_id, entry_point in ((CORRIDOR_ID, NumberedCorridor), (PAYING_CORRIDOR_ID, PayingCorridor)):
+    if env_id not in registry:
+        register(id=env_id, entry_point=entry_point, max_episode_steps=40)
 
 CORRIDOR = [f"env={CORRIDOR_ID}", "wrapper=test_cli_any_env:factored", "exploration_steps=200",
             "evaluation_interval=50", "task_steps=0", "combined_steps=0", "evaluation_samples=300"]
@@ -103,6 +113,21 @@ def test_the_same_config_and_seed_give_the_same_numbers_on_a_gymnasium_env(corri
     assert run_cli(tmp_path, CORRIDOR) == 0
     for name in ("accuracy.csv", "exploration.csv"):
         assert (tmp_path / "vanir_v1_n3" / name).read_bytes() == (corridor_run / "vanir_v1_n3" / name).read_bytes()
+
+
+def test_a_task_on_an_env_without_a_reward_function_plans_on_the_learned_reward(tmp_path, capsys):
+    paying = [f"env={PAYING_CORRIDOR_ID}", "wrapper=test_cli_any_env:factored", "exploration_steps=150",
+              "evaluation_interval=50", "task_steps=60", "combined_steps=0", "evaluation_samples=300",
+              "planner.num_simulations=16", "planner.parallel_rollouts=16", "planner.max_depth=10"]
+    assert run_cli(tmp_path / "refused", paying) == 2
+    error = capsys.readouterr().err.strip()
+    assert "\n" not in error and "set model.reward_model=true to learn it, or task_steps=0" in error
+    assert run_cli(tmp_path / "learned", [*paying, "model.reward_model=true"]) == 0
+    rewards = read_csv(tmp_path / "learned" / "vanir_v1_n3" / "rewards.csv")
+    totals = [sum(float(row["reward"]) for row in rewards if row["trial"] == trial) for trial in ("0", "1")]
+    # The curious exploration toggled the switch and the model learned that it pays: the task
+    # walks to the end and toggles (an optimal 60 steps: 5 moves, then 55 toggles).
+    assert all(total >= 30 for total in totals), totals
 
 
 TAXI = [f"env={envs.FACTORED_TAXI_ID}", "exploration_steps=60", "evaluation_interval=30", "task_steps=40",

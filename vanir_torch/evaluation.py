@@ -309,7 +309,8 @@ class HeldOutTransitions:
 class _FixedModel(TransitionModel):
     """A reference model that does not learn: add and fit do nothing."""
 
-    def add(self, states: Tensor, actions: Tensor, next_states: Tensor, terminated: Tensor | None = None) -> None:
+    def add(self, states: Tensor, actions: Tensor, next_states: Tensor, terminated: Tensor | None = None,
+            rewards: Tensor | None = None) -> None:
         pass
 
     def fit(self) -> Tensor:

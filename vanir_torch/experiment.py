@@ -44,7 +44,7 @@ from vanir_torch.model.random_streams import hash_keys
 from vanir_torch.model.soft import SoftForestConfig
 from vanir_torch.planner import PlannerConfig
 from vanir_torch.progress import progress
-from vanir_torch.rewards import RewardScale, RewardWeights
+from vanir_torch.rewards import LearnedTaskReward, RewardScale, RewardWeights
 
 AgentKind = Literal["texplore_vanir", "random", "least_taken", "tabular", "iac"]
 AGENT_KINDS = get_args(AgentKind)
@@ -265,11 +265,20 @@ def check_env(config: ExperimentConfig) -> int:
     except ValueError as error:
         raise ValueError(f"env {config.env!r}: {error}") from None
     phases = [name for name in ("task_steps", "combined_steps") if getattr(config, name) > 0]
-    if phases and not has_reward:
+    if phases and not (has_reward or config.model.reward_model):
         raise ValueError(f"env {config.env!r}: {' and '.join(phases)} need a reward function the planner can use, "
                          "which only Light World and the factored toy-text envs give (envs.toy_text); set "
+                         "model.reward_model=true to learn it, or "
                          f"{' and '.join(f'{name}=0' for name in phases)}")
     return spec.num_features
+
+
+def planned_reward(config: ExperimentConfig, domain: Domain, model) -> tuple[object, float]:
+    """The reward the task and combined phases plan for, and its range: the one `model` learns
+    (`model.reward_model`), else the env's own (`Domain.task_reward`)."""
+    if config.model.reward_model:
+        return LearnedTaskReward(model), model.reward_range()
+    return domain.task_reward, domain.task_reward_range
 
 
 def experiment_domain(config: ExperimentConfig) -> Domain:
@@ -388,8 +397,8 @@ def run_agent(
     if config.task_steps > 0:
         started = time.perf_counter()
         states = world.initial_states(trials, generator) if config.task_reset else run.states[-1]
-        performer = agent.task_agent(domain.task_reward, config.task_keep_learning, task_planner,
-                                     domain.task_reward_range)
+        reward, reward_range = planned_reward(config, domain, agent.model)
+        performer = agent.task_agent(reward, config.task_keep_learning, task_planner, reward_range)
         run.task_rewards = run_phase(performer, world, states, config.task_steps, generator, f"{label} task",
                                      show_progress)
         run.seconds["task"] = time.perf_counter() - started
@@ -397,8 +406,8 @@ def run_agent(
     if config.combined_steps > 0:
         started = time.perf_counter()
         fresh = make_agent(spec, config, env_spec, trials, agent_seed(config.seed, spec.name, COMBINED_PHASE, batch))
-        fresh.set_task(domain.task_reward, intrinsic=True, learn=True, planner=task_planner,
-                       reward_range=domain.task_reward_range)
+        reward, reward_range = planned_reward(config, domain, fresh.model)
+        fresh.set_task(reward, intrinsic=True, learn=True, planner=task_planner, reward_range=reward_range)
         fresh_world = domain.make_world(trials, agent_seed(config.seed, spec.name, COMBINED_PHASE, batch))
         states = fresh_world.initial_states(trials, generator)
         run.combined_rewards = run_phase(fresh, fresh_world, states, config.combined_steps, generator,
@@ -513,8 +522,9 @@ def _explore(agent, trials, label, config, domain: Domain, world, generator, run
     evaluate(0)
     if cell_maps is not None:
         draw_maps(0)
+    # No external reward to plan for; a model that learns the reward (model.reward_model) is shown it.
     run_phase(agent, world, states, config.exploration_steps, generator, f"{label} explore", show_progress,
-              rewarded=False, on_step=record)
+              rewarded=config.model.reward_model, on_step=record)
     run.states = torch.stack(trajectory)
     if error_maps:
         run.map_cells, run.error_maps = cell_maps.cells, torch.stack(error_maps)

@@ -5,6 +5,8 @@
 * `novelty_reward`: delta(s, a), the L1 distance from (s, a) to the nearest state-action the model
   was trained on (paper eq. 5).
 
+`LearnedTaskReward` is the other reward a planner may be given: a task reward the model learned.
+
 Both come in two scales (`RewardScale`): `"literal"` is the paper's formula as printed; `"texplore_code"`
 (the default, docs/algorithm.md) is the scaling of the authors' code that produced the figures, which
 keeps both rewards in [0, 1] so that the coefficients v and n mean the same thing in every domain
@@ -277,3 +279,16 @@ class RewardWeights:
 def planning_reward(weights: RewardWeights, variance: Tensor, novelty: Tensor, external: Tensor) -> Tensor:
     """The reward the planner maximises: v * D(s,a) + n * delta(s,a) + external(s,a,s')."""
     return weights.variance * variance + weights.novelty * novelty + weights.external * external
+
+
+class LearnedTaskReward:
+    """A task reward learned by a model (`TransitionModel.expected_reward`, e.g. the forest
+    model's with `reward_model`), as a reward function of (s, a, s') for the planner: the
+    expected reward of (s, a), 0 where the model has been shown no reward yet."""
+
+    def __init__(self, model) -> None:
+        self.model = model
+
+    def __call__(self, states: Tensor, actions: Tensor, next_states: Tensor) -> Tensor:
+        reward = self.model.expected_reward(states, actions)
+        return torch.zeros(actions.shape, device=states.device) if reward is None else reward

@@ -274,7 +274,7 @@ def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_pr
     2**32 (any other, with config.seed), so a batch plans the same either way."""
     from vanir_torch.agents.texplore_vanir import planning_agent
     from vanir_torch.checkpoint import CheckpointError, batch_number, checkpoint_files, load_model
-    from vanir_torch.experiment import BATCH_SEED_STRIDE, run_phase
+    from vanir_torch.experiment import BATCH_SEED_STRIDE, planned_reward, run_phase
     from vanir_torch.results import mean_interval
 
     domain = experiment_domain(config)
@@ -297,7 +297,8 @@ def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_pr
         states = world.initial_states(model.num_trials, generator)
         label = "task" if len(files) == 1 else f"task {file.name}"
         agent = planning_agent(model, domain.spec, planner, config.device, seen)
-        performer = agent.task_agent(domain.task_reward, config.task_keep_learning, planner, domain.task_reward_range)
+        reward, reward_range = planned_reward(config, domain, model)
+        performer = agent.task_agent(reward, config.task_keep_learning, planner, reward_range)
         rewards.append(run_phase(performer, world, states, config.task_steps, generator, label, show_progress))
     rewards = torch.cat(rewards, dim=1)  # [T, trials of all batches]
     result = {

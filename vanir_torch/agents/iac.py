@@ -45,7 +45,8 @@ from vanir_torch.agents.base import Agent
 from vanir_torch.agents.random_agent import uniform_actions
 from vanir_torch.environment import EnvSpec
 from vanir_torch.model.base import FactoredPrediction, TransitionModel, round_to_grid
-from vanir_torch.model.factored import ChangeVocabulary, check_transition_args
+from vanir_torch.model.factored import check_transition_args
+from vanir_torch.model.vocabulary import ChangeVocabulary
 
 _SAME_DISTANCE = 1e-6
 """Exemplars within this (range-scaled L1) distance of the nearest one count as equally near."""
@@ -304,10 +305,11 @@ class RegionTreeModel(TransitionModel):
         return FactoredPrediction(probs.unsqueeze(3), self.vocabulary.change_values(), self.vocabulary.class_mask())
 
     # ---------------------------------------------------------------- learning
-    def add(self, states: Tensor, actions: Tensor, next_states: Tensor, terminated: Tensor | None = None) -> None:
+    def add(self, states: Tensor, actions: Tensor, next_states: Tensor, terminated: Tensor | None = None,
+            rewards: Tensor | None = None) -> None:
         """Record one experience per trial (states [B, F], actions [B], next_states [B, F]) with the
-        error its region's predictor makes on it now. IAC has no terminal model (`terminated` is
-        ignored)."""
+        error its region's predictor makes on it now. IAC has no terminal or reward model
+        (`terminated` and `rewards` are ignored)."""
         check_transition_args(self, states, actions, next_states)
         if states.dim() != 2:
             raise ValueError(f"add takes one experience per trial, states [B, F], got {tuple(states.shape)}")
@@ -430,7 +432,7 @@ class IACAgent(Agent):
                 terminated: Tensor | None = None) -> None:
         if not self.learning:
             return
-        self.model.add(states, actions, next_states, terminated)
+        self.model.add(states, actions, next_states, terminated, rewards)
         self.model.fit()
 
     def step_log(self) -> dict[str, Tensor]:

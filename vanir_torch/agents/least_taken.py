@@ -103,7 +103,7 @@ class LeastTakenAgent(Agent):
         rows = torch.arange(self.num_trials, device=self.device)
         self.counts[rows[counted], slots[counted], actions[counted]] += 1
         if self.learning:
-            self.model.add(states, actions, next_states, terminated)
+            self.model.add(states, actions, next_states, terminated, rewards)
             self.model.fit()
 
     def step_log(self) -> dict[str, Tensor]:

@@ -84,5 +84,5 @@ class RandomAgent(Agent):
         """Add the experience to the model and refit it (unless frozen)."""
         if not self.learning:
             return
-        self.model.add(states, actions, next_states, terminated)
+        self.model.add(states, actions, next_states, terminated, rewards)
         self.model.fit()

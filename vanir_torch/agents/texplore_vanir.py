@@ -159,7 +159,7 @@ class TexploreVanirAgent(Agent):
                 terminated: Tensor | None = None) -> None:
         if not self.learning:
             return
-        self.model.add(states, actions, next_states, terminated)
+        self.model.add(states, actions, next_states, terminated, rewards)
         if self.seen is not None:
             new_pair = self.seen.add(states, actions)
         else:

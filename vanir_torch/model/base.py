@@ -227,10 +227,11 @@ class TransitionModel(ABC):
     change `vocabulary` (values and class masks that only grow) and a ragged `predict_pairs`."""
 
     @abstractmethod
-    def add(self, states: Tensor, actions: Tensor, next_states: Tensor, terminated: Tensor | None = None) -> None:
+    def add(self, states: Tensor, actions: Tensor, next_states: Tensor, terminated: Tensor | None = None,
+            rewards: Tensor | None = None) -> None:
         """Record one experience per trial: states [B, F], actions [B], next_states [B, F];
-        terminated [B] bool where the step ended its episode (None: it did not). A model without
-        a terminal model ignores it."""
+        terminated [B] bool where the step ended its episode (None: it did not); rewards [B] the
+        env's reward. A model without a terminal or reward model ignores them."""
 
     @abstractmethod
     def fit(self) -> Tensor:
@@ -250,3 +251,12 @@ class TransitionModel(ABC):
         """P(the episode terminates) [B, S] of states [B, S, F], actions [B, S]; None: the model
         predicts no termination (it has none, or has seen none)."""
         return None
+
+    def expected_reward(self, states: Tensor, actions: Tensor) -> Tensor | None:
+        """The learned expected reward [B, S] of states [B, S, F], actions [B, S]; None: the model
+        learns no reward, or has been shown none but 0."""
+        return None
+
+    def reward_range(self) -> float:
+        """max - min of the rewards the model learned from (0: none)."""
+        return 0.0

@@ -44,8 +44,9 @@ from torch import Tensor
 from vanir_torch.model.base import FactoredPrediction, Forest, QueryMemo, TransitionModel, round_to_grid
 from vanir_torch.model.chain import JointOutcomes, enumerate_chain
 from vanir_torch.model.hard import HardForest, HardForestConfig
+from vanir_torch.model.outcome import OutcomeModel
 from vanir_torch.model.random_streams import hash_keys, uniform
-from vanir_torch.model.terminal import TerminalModel
+from vanir_torch.model.vocabulary import ChangeVocabulary
 
 RefitPolicy = Literal["always", "on_surprise"]
 REFIT_POLICIES = get_args(RefitPolicy)
@@ -54,6 +55,8 @@ REFIT_POLICIES = get_args(RefitPolicy)
 _BAG_STREAM = 1
 _FALLBACK_STREAM = 2
 _FOREST_STREAM = 3
+# The outcome models' forest ids, after the features' (F + these).
+_TERMINAL, _REWARD = 0, 1
 
 
 # Bounds on what one trial preallocates (experiences, trees): beyond them a run fails for memory
@@ -85,6 +88,9 @@ class FactoredModelConfig:
     """the chain's order as feature indices (a permutation; empty: the state order, as the authors')."""
     max_outcomes: int = 16
     """a dependent prediction keeps each query's most likely next states, at most this many."""
+    reward_model: bool = False
+    """learn the env's reward with a forest per trial (the authors' reward model, `model.outcome`),
+    for a task planned on it; False: rewards handed to `add` are ignored."""
     tree_chains: bool = False
     """a dependent model's joint: the mean over t of the chain of every feature's tree t (the
     t-th trees share their bags, so the changes of an experience come together in the trees that
@@ -120,55 +126,6 @@ class FactoredModelConfig:
         equality tests."""
         preset = cls(refit_policy="on_surprise", forest=HardForestConfig.texplore_code())
         return replace(preset, **overrides)
-
-
-class ChangeVocabulary:
-    """Per trial and feature, the distinct relative changes seen so far, as class ids.
-
-    values [B, F, K_cap] float32 (class 0 is 0.0; unused slots 0), sizes [B, F] int64 (classes in
-    use, >= 1). `num_classes` is the largest size, the K of every prediction.
-    """
-
-    def __init__(self, num_trials: int, num_features: int, capacity: int, device: torch.device) -> None:
-        self.values = torch.zeros(num_trials, num_features, capacity, device=device)
-        self.sizes = torch.ones(num_trials, num_features, dtype=torch.int64, device=device)
-        self.num_classes = 1
-
-    def class_mask(self) -> Tensor:
-        """[B, F, K] bool: the classes that exist."""
-        classes = torch.arange(self.num_classes, device=self.sizes.device)
-        return classes < self.sizes.unsqueeze(2)
-
-    def change_values(self) -> Tensor:
-        """[B, F, K]: the change each class stands for."""
-        return self.values[:, :, : self.num_classes]
-
-    def encode(self, changes: Tensor) -> Tensor:
-        """changes [B, F] (on the grid) -> class ids [B, F], adding the values not seen before."""
-        matches = (self.values == changes.unsqueeze(2)) & (
-            torch.arange(self.values.shape[2], device=changes.device) < self.sizes.unsqueeze(2)
-        )
-        known = matches.any(dim=2)
-        class_ids = torch.where(known, matches.long().argmax(dim=2), self.sizes)
-        unknown = ~known
-        needed = int((self.sizes + unknown.long()).max())  # one host sync per experience
-        if needed > self.values.shape[2]:
-            grown = torch.zeros(*self.values.shape[:2], 2 * needed, device=self.values.device)
-            grown[:, :, : self.values.shape[2]] = self.values
-            self.values = grown
-        # A known change rewrites its own (equal) value; an unknown one takes the next free slot.
-        self.values.scatter_(2, class_ids.unsqueeze(2), changes.unsqueeze(2))
-        self.sizes += unknown.long()
-        self.num_classes = max(self.num_classes, needed)
-        return class_ids
-
-    def state_dict(self) -> dict[str, Tensor]:
-        return {"change_values": self.values.clone(), "vocabulary_sizes": self.sizes.clone()}
-
-    def load_state_dict(self, state: dict[str, Tensor]) -> None:
-        self.values = state["change_values"].to(self.sizes.device).clone()
-        self.sizes = state["vocabulary_sizes"].to(self.sizes.device).clone()
-        self.num_classes = int(self.sizes.max())
 
 
 def check_transition_args(
@@ -263,10 +220,14 @@ class FactoredForestModel(TransitionModel):
         self.vocabulary = ChangeVocabulary(num_trials, num_features, self.config.initial_classes, self.device)
         # The trees to regrow at the next fit (see the refit policies), [B, F, m].
         self._stale = torch.zeros(num_trials, num_features, self.config.num_trees, dtype=torch.bool, device=self.device)
-        # Forest id F: the terminal model's own bags and stream, apart from the features' 0..F-1.
+        # Forest ids F and F + 1: the terminal and reward models' own bags and streams, apart from
+        # the features' 0..F-1 (`model.outcome`).
         threshold = self.config.surprise_threshold if self.config.refit_policy == "on_surprise" else None
-        self.terminal = TerminalModel(self.config.forest, self.config.num_trees, threshold, num_trials, capacity,
-                                      self._terminal_seeds(), self.device)
+        self.terminal, self.reward = (
+            OutcomeModel(self.config.forest, self.config.num_trees, threshold, num_trials, capacity,
+                         self._outcome_seeds(outcome), self.device)
+            for outcome in (_TERMINAL, _REWARD)
+        )
         self.num_experiences = 0
         self._fitted = False
         self._some_tree_empty = True  # until a fit finds every tree with samples (they keep them)
@@ -282,12 +243,15 @@ class FactoredForestModel(TransitionModel):
         one_hot = (actions.unsqueeze(-1) == self._action_ids).to(states.dtype)  # no host sync, unlike one_hot()
         return torch.cat([states, one_hot], dim=-1)
 
-    def _terminal_seeds(self) -> Tensor:
-        return hash_keys(self.seeds, self.num_features, _FOREST_STREAM)
+    def _outcome_seeds(self, outcome: int) -> Tensor:
+        return hash_keys(self.seeds, self.num_features + outcome, _FOREST_STREAM)
 
-    def add(self, states: Tensor, actions: Tensor, next_states: Tensor, terminated: Tensor | None = None) -> None:
+    def add(self, states: Tensor, actions: Tensor, next_states: Tensor, terminated: Tensor | None = None,
+            rewards: Tensor | None = None) -> None:
         """Record one experience per trial: states [B, F], actions [B], next_states [B, F];
-        terminated [B] bool: the step ended its episode (None: it did not; `model.terminal`)."""
+        terminated [B] bool: the step ended its episode (None: it did not); rewards [B]: the env's
+        reward (ignored unless config.reward_model). The last two train `terminal` and `reward`
+        (`model.outcome`)."""
         check_transition_args(self, states, actions, next_states)
         if states.dim() != 2:
             raise ValueError(f"add takes one experience per trial, states [B, F], got {tuple(states.shape)}")
@@ -312,15 +276,17 @@ class FactoredForestModel(TransitionModel):
         self._inputs[:, index] = new_input
         self._targets[:, :, index] = class_ids
         self._tree_mask[:, :, :, index] = bag
-        if terminated is not None:
-            state_action = new_input[:, : self.num_features + self.num_actions]
-            terminal_bag = self._draw_bag(index, forests=torch.tensor([self.num_features], device=self.device))
-            self.terminal.add(index, state_action, terminated.to(self.device), terminal_bag[:, 0])
+        rewards = rewards if self.config.reward_model else None
+        for outcome, model, values in ((_TERMINAL, self.terminal, terminated), (_REWARD, self.reward, rewards)):
+            if values is not None:
+                bag = self._draw_bag(index, forests=torch.tensor([self.num_features + outcome], device=self.device))
+                state_action = new_input[:, : self.num_features + self.num_actions]
+                model.add(index, state_action, round_to_grid(values.to(self.device).float()), bag[:, 0])
         self.num_experiences += 1
 
     def _draw_bag(self, index: int, forests: Tensor | None = None) -> Tensor:
         """Which trees get experience `index`, [B, F, m] (or [B, len(forests), m] for the given
-        forest ids; the terminal model's is F): each w.p. w, else one random tree."""
+        forest ids; the terminal and reward models' are F and F + 1): each w.p. w, else one random tree."""
         num_trees = self.config.num_trees
         seeds = self.seeds.view(-1, 1, 1)
         features = torch.arange(self.num_features, device=self.device) if forests is None else forests
@@ -346,9 +312,10 @@ class FactoredForestModel(TransitionModel):
         """Regrow the stale trees (see the refit policies); returns changed [B] bool: the trials
         whose trees were regrown (or all, at the first fit)."""
         changed = self._fit_features()
-        if self.terminal.seen_termination:  # (an env that never ends fits no terminal forest)
-            state_actions = self.inputs()[:, :, : self.num_features + self.num_actions]
-            changed = changed | self.terminal.fit(state_actions, self.num_experiences)
+        for outcome in (self.terminal, self.reward):
+            if outcome.seen_any:  # (a run that never ends, or sees no reward, fits no such forest)
+                state_actions = self.inputs()[:, :, : self.num_features + self.num_actions]
+                changed = changed | outcome.fit(state_actions, self.num_experiences)
         return changed
 
     def _fit_features(self) -> Tensor:
@@ -384,12 +351,23 @@ class FactoredForestModel(TransitionModel):
         return changed
 
     def terminal_probability(self, states: Tensor, actions: Tensor) -> Tensor | None:
-        """P(the episode terminates) [B, S] of states [B, S, F], actions [B, S] (`model.terminal`);
+        """P(the episode terminates) [B, S] of states [B, S, F], actions [B, S] (`model.outcome`);
         None while no trial has seen a termination."""
-        if not self.terminal.seen_termination:
+        return self._expected(self.terminal, states, actions)
+
+    def expected_reward(self, states: Tensor, actions: Tensor) -> Tensor | None:
+        """The expected reward [B, S] of states [B, S, F], actions [B, S] (`model.outcome`); None
+        while no trial has been shown a reward other than 0."""
+        return self._expected(self.reward, states, actions)
+
+    def reward_range(self) -> float:
+        """max - min of the rewards the model has been shown (0 before any)."""
+        return self.reward.value_range()
+
+    def _expected(self, outcome: OutcomeModel, states: Tensor, actions: Tensor) -> Tensor | None:
+        if not outcome.seen_any:
             return None
-        state_actions = self._query_inputs(states, actions)[..., : self.num_features + self.num_actions]
-        return self.terminal.probability(state_actions)
+        return outcome.expected(self._query_inputs(states, actions)[..., : self.num_features + self.num_actions])
 
     # -------------------------------------------------------------- prediction
     def predict(self, states: Tensor, actions: Tensor) -> FactoredPrediction:
@@ -532,7 +510,8 @@ class FactoredForestModel(TransitionModel):
         }
         if self._fitted:
             state.update({f"forest.{name}": tensor for name, tensor in self.forest.state_dict().items()})
-        state.update({f"terminal.{name}": tensor for name, tensor in self.terminal.state_dict(count).items()})
+        for prefix, outcome in (("terminal", self.terminal), ("reward", self.reward)):
+            state.update({f"{prefix}.{name}": tensor for name, tensor in outcome.state_dict(count).items()})
         return state
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
@@ -543,7 +522,7 @@ class FactoredForestModel(TransitionModel):
         self.seeds = state["seeds"].to(self.device).clone()
         features = torch.arange(self.num_features, device=self.device)
         self.forest_seeds = hash_keys(self.seeds.unsqueeze(1), features, _FOREST_STREAM).reshape(-1)
-        self.terminal.seeds = self._terminal_seeds()
+        self.terminal.seeds, self.reward.seeds = self._outcome_seeds(_TERMINAL), self._outcome_seeds(_REWARD)
         self._inputs.zero_()
         self._targets.zero_()
         self._tree_mask.zero_()
@@ -559,9 +538,10 @@ class FactoredForestModel(TransitionModel):
         self._fitted = bool(state["fitted"])
         self._some_tree_empty = True
         self.vocabulary.load_state_dict(state)
-        terminal_state = {name[len("terminal."):]: t for name, t in state.items() if name.startswith("terminal.")}
-        if terminal_state:  # (a state saved before the terminal model existed has none: nothing terminated)
-            self.terminal.load_state_dict(terminal_state, count)
+        for prefix, outcome in (("terminal", self.terminal), ("reward", self.reward)):
+            outcome_state = {name[len(prefix) + 1:]: t for name, t in state.items() if name.startswith(f"{prefix}.")}
+            if outcome_state:  # (a state saved before these existed has none: it saw no end, no reward)
+                outcome.load_state_dict(outcome_state, count)
         forest_state = {name[len("forest."):]: t for name, t in state.items() if name.startswith("forest.")}
         if self._fitted and forest_state:
             self.forest.load_state_dict(forest_state)

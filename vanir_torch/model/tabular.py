@@ -18,8 +18,9 @@ import torch
 from torch import Tensor
 
 from vanir_torch.model.base import FactoredPrediction, TransitionModel, round_to_grid
-from vanir_torch.model.factored import ChangeVocabulary, check_transition_args
+from vanir_torch.model.factored import check_transition_args
 from vanir_torch.model.random_streams import float_bits, hash_keys, splitmix64
+from vanir_torch.model.vocabulary import ChangeVocabulary
 
 _UNUSED_CODE = torch.iinfo(torch.int64).max  # sorts after every real code
 
@@ -55,9 +56,10 @@ class TabularModel(TransitionModel):
         per_feature = splitmix64(float_bits(round_to_grid(states.float())) ^ self._feature_keys)
         return hash_keys(per_feature.sum(dim=-1), actions)  # int64 sums wrap, like uint64
 
-    def add(self, states: Tensor, actions: Tensor, next_states: Tensor, terminated: Tensor | None = None) -> None:
+    def add(self, states: Tensor, actions: Tensor, next_states: Tensor, terminated: Tensor | None = None,
+            rewards: Tensor | None = None) -> None:
         """Record one experience per trial: states [B, F], actions [B], next_states [B, F]. The
-        tabular baseline has no terminal model (`terminated` is ignored)."""
+        tabular baseline has no terminal or reward model (`terminated` and `rewards` are ignored)."""
         check_transition_args(self, states, actions, next_states)
         if states.dim() != 2:
             raise ValueError(f"add takes one experience per trial, states [B, F], got {tuple(states.shape)}")
