@@ -275,7 +275,7 @@ def test_the_reward_model_on_hand_made_rewards(tmp_path):
     actions = torch.tensor([[1, 1, 1, 1, 0]])
     model = model_of(reward_model=True)
     assert model.expected_reward(cells, actions).tolist() == [[0.0, 0.0, 0.0, 5.0, -1.0]]
-    assert model.reward_range() == 6.0
+    assert model.learns_reward
     assert LearnedTaskReward(model)(cells, actions, cells).tolist() == [[0.0, 0.0, 0.0, 5.0, -1.0]]
     from vanir_torch.checkpoint import load_model, save_model
 
@@ -283,5 +283,5 @@ def test_the_reward_model_on_hand_made_rewards(tmp_path):
     assert torch.equal(loaded.expected_reward(cells, actions), model.expected_reward(cells, actions))
     # Without reward_model the rewards are ignored: the planner's learned task reward is 0.
     ignoring = model_of(reward_model=False)
-    assert ignoring.expected_reward(cells, actions) is None and ignoring.reward_range() == 0.0
+    assert ignoring.expected_reward(cells, actions) is None and not ignoring.learns_reward
     assert LearnedTaskReward(ignoring)(cells, actions, cells).tolist() == [[0.0] * 5]

@@ -225,3 +225,10 @@ def test_the_planners_bonus_follows_the_tasks_reward_range():
     performer = agent.task_agent(domain.task_reward, learn=False, planner=planner,
                                  reward_range=domain.task_reward_range)
     assert performer.simulator.reward_range == 30.0  # external weight 1, no intrinsic terms
+
+
+def test_task_from_refuses_a_model_without_the_learned_reward_the_config_plans_on(taxi_run, tmp_path, capsys):
+    model = taxi_run / "vanir_v1_n3" / "model.pt"
+    assert run_cli(tmp_path, [*TAXI, "model.reward_model=true"], "--task-from", str(model)) == 2
+    error = capsys.readouterr().err.strip()
+    assert "\n" not in error and "holds a model that learned no reward" in error

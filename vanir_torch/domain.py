@@ -13,8 +13,8 @@ kinds differ in what is known about the env beyond its steps:
   table `P`; the table's rewards; the optimum (value iteration on the table, episodes restarting)
   and the exact marginals' accuracy.
 - **any other env**: B gymnasium envs; held-out accuracy (the probability of what the env did, on
-  a fixed set of its own transitions); no reward to plan for, so task_steps = combined_steps = 0;
-  no references.
+  a fixed set of its own transitions); no reward function, so the task and combined phases plan
+  for a learned reward (`model.reward_model`) or do not run; no references.
 
 Only Light World has the paper's own measures besides (presses by category, the cell maps, the
 recording's rooms): `light_world` is None for the others.

@@ -10,10 +10,11 @@ says what each kind of env gives). For each agent (paper section 4):
    `evaluation_interval` steps on a fixed sample (`Domain.probe`); on Light World, every press
    action by the category of the state it was taken in.
 2. **task**: the agent's learned model, planned on with UCT for the task reward (1 per room
-   transition; another env's own reward) and no intrinsic reward, for `task_steps` steps; the
-   cumulative reward beside the exact optimum. `task_reset` restarts the world from the start
-   distribution (default: yes, so every agent faces the same task); `task_keep_learning` lets the
-   model keep learning (default: no, the paper tests "using their learned transition models").
+   transition; another env's own reward, or the one its model learned with `model.reward_model`)
+   and no intrinsic reward, for `task_steps` steps; the cumulative reward beside the exact
+   optimum. `task_reset` restarts the world from the start distribution (default: yes, so every
+   agent faces the same task); `task_keep_learning` lets the model keep learning (default: no,
+   the paper tests "using their learned transition models").
 3. **combined**: a fresh agent from scratch, intrinsic + external reward, `combined_steps` steps; the
    cumulative external reward. Agents that do not plan act as in exploration.
 """
@@ -274,11 +275,18 @@ def check_env(config: ExperimentConfig) -> int:
 
 
 def planned_reward(config: ExperimentConfig, domain: Domain, model) -> tuple[object, float]:
-    """The reward the task and combined phases plan for, and its range: the one `model` learns
-    (`model.reward_model`), else the env's own (`Domain.task_reward`)."""
-    if config.model.reward_model:
-        return LearnedTaskReward(model), model.reward_range()
-    return domain.task_reward, domain.task_reward_range
+    """The reward the task and combined phases plan for, and its range (the planner's bonus
+    scale): the one `model` learns where it learns one (`model.reward_model`), else the env's
+    own (`Domain.task_reward`), else 0 (a baseline without a reward model on an env without a
+    reward function). The range is the domain's in every case (1 where the env gives none: a
+    learned reward's range is not known in advance, and one measured per batch would tie a
+    trial's plan to its batch's other trials); scale `task_planner.exploration_constant` for
+    rewards far from [0, 1]."""
+    if config.model.reward_model and model.learns_reward:
+        return LearnedTaskReward(model), domain.task_reward_range
+    if domain.task_reward is not None:
+        return domain.task_reward, domain.task_reward_range
+    return LearnedTaskReward(model), domain.task_reward_range
 
 
 def experiment_domain(config: ExperimentConfig) -> Domain:

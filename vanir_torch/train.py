@@ -285,6 +285,11 @@ def task_from_checkpoint(path: str, config: ExperimentConfig, out: Path, show_pr
             if problem is not None:
                 raise CheckpointError(problem)
         models = [load_model(file, device=config.device, spec=domain.spec) for file in files]
+        unrewarded = next((file for file, (model, _) in zip(files, models, strict=True)
+                           if config.model.reward_model and not model.learns_reward), None)
+        if unrewarded is not None:
+            raise CheckpointError(f"{unrewarded} holds a model that learned no reward, and the config plans on a "
+                                  "learned one (model.reward_model=true); drop that setting to plan on the env's own")
     except CheckpointError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -257,6 +257,7 @@ class TransitionModel(ABC):
         learns no reward, or has been shown none but 0."""
         return None
 
-    def reward_range(self) -> float:
-        """max - min of the rewards the model learned from (0: none)."""
-        return 0.0
+    @property
+    def learns_reward(self) -> bool:
+        """whether `expected_reward` learns the env's reward (else it is always None)."""
+        return False

@@ -360,9 +360,9 @@ class FactoredForestModel(TransitionModel):
         while no trial has been shown a reward other than 0."""
         return self._expected(self.reward, states, actions)
 
-    def reward_range(self) -> float:
-        """max - min of the rewards the model has been shown (0 before any)."""
-        return self.reward.value_range()
+    @property
+    def learns_reward(self) -> bool:
+        return self.config.reward_model
 
     def _expected(self, outcome: OutcomeModel, states: Tensor, actions: Tensor) -> Tensor | None:
         if not outcome.seen_any:

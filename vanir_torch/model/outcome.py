@@ -88,12 +88,6 @@ class OutcomeModel:
         values = self.vocabulary.change_values()[:, 0, : probs.shape[-1]]  # [B, K_fit]
         return (probs * values[:, None, :]).sum(dim=-1)
 
-    def value_range(self) -> float:
-        """max - min of the values seen by any trial (0 before any)."""
-        mask = self.vocabulary.class_mask()[:, 0]
-        values = self.vocabulary.change_values()[:, 0][mask]
-        return float(values.max() - values.min())
-
     def state_dict(self, count: int) -> dict[str, Tensor]:
         state = {"targets": self._targets[:, :count].clone(), "tree_mask": self._tree_mask[:, :, :count].clone(),
                  "stale": self._stale.clone(), "seen_any": torch.tensor(self.seen_any),
