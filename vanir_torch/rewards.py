@@ -6,11 +6,11 @@
   was trained on (paper eq. 5).
 
 The two intrinsic rewards come in two scales (`RewardScale`): `"literal"` is the paper's formula
-as printed; `"texplore_code"` (the default, docs/algorithm.md) is the scaling of the authors'
-code that produced the figures, which keeps both rewards in [0, 1] so that the coefficients v and n mean the same thing in every domain
-(the variance reward while every positive tree probability is at least the KL floor, 0.01: always
-for hard-forest leaves of up to 100 samples; below it a KL can exceed log 100, in the authors'
-code too).
+as printed; `"texplore_code"` (the default, docs/algorithm.md) is the scaling of the authors' code
+that produced the figures, which keeps both rewards in [0, 1] so that the coefficients v and n
+mean the same thing in every domain (the variance reward while every positive tree probability is
+at least the KL floor, 0.01: always for hard-forest leaves of up to 100 samples; below it a KL can
+exceed log 100, in the authors' code too).
 
 `LearnedTaskReward` is the other reward a planner may be given: a task reward the model learned.
 """
