@@ -146,15 +146,21 @@ def test_an_ended_episode_is_learned_up_to_its_last_observation_and_never_across
     assert torch.equal(terminal, next_states[..., 0] == 4)
 
 
+def _walked(steps: int, seed: int, rollouts: int, depth: int):
+    """Two trials of TEXPLORE-VANIR after `steps` reward-free steps of Walk: (env, agent, generator)."""
+    env = GymBatchEnv("test/Walk-v0", num_trials=2, seed=0)
+    generator = torch.Generator().manual_seed(seed)
+    planner = PlannerConfig(num_simulations=rollouts, parallel_rollouts=rollouts, max_depth=depth)
+    agent = TexploreVanirAgent(TexploreVanirConfig(planner=planner), EnvSpec.of(env), 2, seed=0)
+    with torch.inference_mode():
+        run_phase(agent, env, env.initial_states(2, generator), steps, generator, show_progress=False, rewarded=False)
+    return env, agent, generator
+
+
 def test_the_model_learns_where_episodes_end_and_the_planner_stops_there():
     from vanir_torch.simulator import LearnedModelSimulator
 
-    env = GymBatchEnv("test/Walk-v0", num_trials=2, seed=0)
-    generator = torch.Generator().manual_seed(0)
-    planner = PlannerConfig(num_simulations=8, parallel_rollouts=8, max_depth=6)
-    agent = TexploreVanirAgent(TexploreVanirConfig(planner=planner), EnvSpec.of(env), 2, seed=0)
-    with torch.inference_mode():
-        run_phase(agent, env, env.initial_states(2, generator), 300, generator, show_progress=False, rewarded=False)
+    env, agent, generator = _walked(300, seed=0, rollouts=8, depth=6)
     cells = torch.arange(5.0).view(1, 5, 1).expand(2, 5, 1)
     right, left = torch.ones(2, 5, dtype=torch.int64), torch.zeros(2, 5, dtype=torch.int64)
     ends_right = agent.model.terminal_probability(cells, right)
@@ -214,12 +220,7 @@ def test_envs_can_be_given_as_an_id_a_factory_or_instances_wrapped_or_not():
 def test_a_saved_model_keeps_its_terminal_model(tmp_path):
     from vanir_torch.checkpoint import load_model, save_model
 
-    env = GymBatchEnv("test/Walk-v0", num_trials=2, seed=0)
-    generator = torch.Generator().manual_seed(1)
-    planner = PlannerConfig(num_simulations=4, parallel_rollouts=4, max_depth=4)
-    agent = TexploreVanirAgent(TexploreVanirConfig(planner=planner), EnvSpec.of(env), 2, seed=0)
-    with torch.inference_mode():
-        run_phase(agent, env, env.initial_states(2, generator), 120, generator, show_progress=False, rewarded=False)
+    _, agent, _ = _walked(120, seed=1, rollouts=4, depth=4)
     loaded, _ = load_model(save_model(tmp_path / "model.pt", agent.model, agent.seen))
     cells = torch.arange(5.0).view(1, 5, 1).expand(2, 5, 1)
     for action in (0, 1):
