@@ -214,7 +214,7 @@ def main() -> None:
     parser.add_argument("--models", nargs="+", default=["independent"], choices=["independent", "dependent"],
                         help="the forest model's features: independent (paper) or dependent (chained)")
     parser.add_argument("--forests", nargs="+", default=["hard"], choices=["hard", "soft"],
-                        help="the trees: hard (C4.5-style, the default) or soft (differentiable)")
+                        help="the trees: hard (C4.5-style, the default) or soft (the same trees routed softly)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--plot", metavar="PATH", help="also draw the cost figure to PATH (.png or .svg)")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)

@@ -22,8 +22,8 @@ glibc's default, which hands large freed blocks back to the system.
 
 The hard forest is fitted and queried the way `FactoredForestModel` calls it: one copy of a
 trial's inputs serves its F forests (`rows`). sklearn fits one RandomForestClassifier(entropy,
-5 trees) per trial and feature, in a loop (it has no batch). The soft forest is slow (gradient
-descent); it runs only at the smallest B with `--soft-experiences` experiences.
+5 trees) per trial and feature, in a loop (it has no batch). The soft forest grows the same
+trees as the hard one and routes the queries softly (its default temperature).
 """
 
 from __future__ import annotations
@@ -40,11 +40,7 @@ from vanir_torch.allocator import keep_freed_memory
 from vanir_torch.evaluation import AccuracyProbe
 from vanir_torch.model.factored import FactoredForestModel, FactoredModelConfig
 from vanir_torch.model.hard import HardForest
-
-try:  # the soft forest is optional here
-    from vanir_torch.model.soft import SoftForest
-except ImportError:
-    SoftForest = None
+from vanir_torch.model.soft import SoftForest
 
 
 class RandomWalk:
@@ -98,11 +94,10 @@ def time_hard(problem, rows, queries):
 
 
 def time_soft(problem, rows, queries):
-    inputs = problem[0][rows]
     forest = SoftForest()
-    fit = timed(lambda: forest.fit(inputs, *problem[1:]))
-    predict = timed(lambda: forest.predict(queries[rows]))
-    mean = timed(lambda: forest.predict_mean(queries[rows]))
+    fit = timed(lambda: forest.fit(*problem, rows=rows))
+    predict = timed(lambda: forest.predict(queries, rows=rows))
+    mean = timed(lambda: forest.predict_mean(queries, rows=rows))
     return fit, predict, mean
 
 
@@ -182,7 +177,6 @@ def main() -> None:
     parser.add_argument("--queries", type=int, default=5000)
     parser.add_argument("--trials", type=int, nargs="+", default=[1, 30])
     parser.add_argument("--planner-queries", type=int, default=16)
-    parser.add_argument("--soft-experiences", type=int, default=300)
     parser.add_argument("--incremental-steps", type=int, default=1000, help="steps of the on_surprise run")
     parser.add_argument("--always-steps", type=int, default=200, help="steps of the always run (a full fit each)")
     parser.add_argument("--threads", type=int, default=1)
@@ -206,15 +200,11 @@ def main() -> None:
         states = env.sample_valid_states(args.queries, generator)
         actions = torch.randint(0, env.num_actions, (args.queries,), generator=generator)
         queries = model.encode_inputs(states, actions).expand(trials, -1, -1)
-        sizes = [(args.experiences, "hard"), (args.experiences, "sklearn")]
-        if SoftForest is not None and trials == min(args.trials):
-            sizes += [(args.soft_experiences, "soft"), (args.soft_experiences, "sklearn")]
-        # Each model in turn, `repeats` rounds (the soft forest once: it is slow); the best time of each.
+        sizes = [(args.experiences, "hard"), (args.experiences, "soft"), (args.experiences, "sklearn")]
+        # Each model in turn, `repeats` rounds; the best time of each.
         best: dict[tuple[int, str], tuple[float, ...]] = {}
-        for round_ in range(args.repeats):
+        for _ in range(args.repeats):
             for experiences, name in sizes:
-                if name == "soft" and round_ > 0:
-                    continue
                 problem, rows = forest_problem(model, experiences)
                 timer = {"hard": time_hard, "soft": time_soft, "sklearn": time_sklearn}[name]
                 seconds = timer(problem, rows, queries)  # fit, predict, mean

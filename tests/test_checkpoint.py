@@ -226,14 +226,14 @@ def test_tabular_model_round_trip_predicts_bit_identically(tmp_path):
 def test_soft_forest_model_round_trip_predicts_bit_identically(tmp_path):
     world = LightWorld("paper")
     spec = EnvSpec.of(world)
-    soft = SoftForestConfig(depth=2, steps=5, warm_start=True, warm_start_steps=3)
+    soft = SoftForestConfig(temperature=0.2)
     model = FactoredForestModel(FactoredModelConfig(num_trees=2, max_experiences=64), 2, 17, 6, spec.feature_low,
                                 spec.feature_high, seeds=11, forest=SoftForest(soft, num_trees=2))
     _explore_randomly(world, model, 12, seed=10)
     loaded, _ = load_model(save_model(tmp_path / "soft.pt", model))
     assert isinstance(loaded.forest, SoftForest) and loaded.forest.config == soft and loaded.forest.num_trees == 2
     _assert_same_predictions(model, loaded, world)
-    _assert_keeps_learning_alike(model, loaded, world)  # warm refits start from the loaded trees
+    _assert_keeps_learning_alike(model, loaded, world)  # appended refits extend the loaded trees
 
 
 def test_models_checkpoints_do_not_hold_are_refused(tmp_path):
@@ -257,22 +257,35 @@ def test_a_version_2_seen_set_with_repeats_loads_as_its_distinct_pairs(trained, 
     assert torch.equal(seen.states[:, :3], states) and torch.equal(seen.actions[:, :3], actions)
 
 
-def test_a_version_3_checkpoint_with_num_trees_in_its_forest_configs_loads_as_it_was_saved(tmp_path):
+def test_a_version_3_checkpoint_with_num_trees_in_its_forest_config_loads_as_it_was_saved(tmp_path):
     """Up to version 3 the forest configs held num_trees too (always the model's); it is dropped."""
     world = LightWorld("paper")
     spec = EnvSpec.of(world)
-    soft = SoftForestConfig(depth=2, steps=5)
     model = FactoredForestModel(FactoredModelConfig(num_trees=3, max_experiences=64), 2, 17, 6, spec.feature_low,
-                                spec.feature_high, seeds=12, forest=SoftForest(soft, num_trees=3))
+                                spec.feature_high, seeds=12)
     _explore_randomly(world, model, 10, seed=12)
     payload = torch.load(save_model(tmp_path / "new.pt", model), weights_only=True)
     payload["version"] = 3
     payload["config"]["forest"]["num_trees"] = 5  # ignored then as now: the model's 3 counted
-    payload["forest_config"]["num_trees"] = 3
     torch.save(payload, tmp_path / "v3.pt")
     loaded, _ = load_model(tmp_path / "v3.pt")
-    assert loaded.forest.num_trees == loaded.num_trees == 3 and loaded.forest.config == soft
+    assert loaded.forest.num_trees == loaded.num_trees == 3
     _assert_same_predictions(model, loaded, world)
+
+
+def test_a_soft_forest_of_a_version_4_checkpoint_is_refused_in_one_line(tmp_path):
+    """Up to version 4 soft trees were trained from scratch by gradient descent; they are not
+    this code's soft trees (hard trees routed softly)."""
+    world = LightWorld("paper")
+    spec = EnvSpec.of(world)
+    model = FactoredForestModel(FactoredModelConfig(num_trees=2, max_experiences=64), 2, 17, 6, spec.feature_low,
+                                spec.feature_high, seeds=12, forest=SoftForest(num_trees=2))
+    _explore_randomly(world, model, 10, seed=12)
+    payload = torch.load(save_model(tmp_path / "new.pt", model), weights_only=True)
+    payload["version"] = 4
+    torch.save(payload, tmp_path / "v4.pt")
+    with pytest.raises(CheckpointError, match=r"v4.pt holds soft trees trained from scratch \(checkpoint version 4\)"):
+        load_model(tmp_path / "v4.pt")
 
 
 @pytest.mark.parametrize("counts, message", [([5, 1], r"counts must be 2 values in \[0, 3\], got \[5, 1\]"),

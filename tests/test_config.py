@@ -40,7 +40,7 @@ BAD_CONFIGS = [
     ({"iac": {"split_threshold": 0}}, "split_threshold must be >= 1"),
     ({"iac": {"max_experiences": 10}, "exploration_steps": 20, "agents": [{"name": "i", "kind": "iac"}]},
      "iac.max_experiences=10 is below exploration_steps=20"),
-    ({"soft_forest": {"num_trees": 9}}, "unknown config key soft_forest.num_trees; allowed: depth,"),
+    ({"soft_forest": {"num_trees": 9}}, "unknown config key soft_forest.num_trees; allowed: min_path_probability,"),
     ({"model": {"forest": {"num_trees": 9}}}, "unknown config key model.forest.num_trees; allowed: candidate_tests,"),
     ({"agents": [{"name": "a"}, {"name": "a"}]}, "agent names must be unique"),
     ({"agents": [{"name": "a b"}]}, "agent name must be letters"),
@@ -108,9 +108,9 @@ BAD_CONFIGS = [
     ({"planner": {"learning_rate_offset": float("inf")}}, "planner.learning_rate_offset must be a finite number"),
     ({"planner": {"exploration_constant": float("inf")}}, "planner.exploration_constant must be a finite number"),
     ({"model": {"forest": {"min_gain": float("nan")}}}, "model.forest.min_gain must be a finite number, got nan"),
-    ({"soft_forest": {"learning_rate": float("inf")}}, "soft_forest.learning_rate must be a finite number"),
-    ({"soft_forest": {"selector_init_scale": float("nan")}}, "soft_forest.selector_init_scale must be a finite"),
-    ({"soft_forest": {"temperature_start": float("inf")}}, "soft_forest.temperature_start must be a finite"),
+    ({"soft_forest": {"temperature": float("inf")}}, "soft_forest.temperature must be a finite number"),
+    ({"soft_forest": {"temperature": -1.0}}, "soft_forest: temperature must be a finite number >= 0, got -1.0"),
+    ({"soft_forest": {"min_path_probability": 0.0}}, "soft_forest: min_path_probability must be in (0, 0.5), got 0.0"),
 ]
 
 
@@ -146,14 +146,15 @@ def test_every_agent_setting_reaches_its_agent():
     from vanir_torch.experiment import make_agent
 
     config = from_dict(ExperimentConfig, {
-        "exploration_steps": 50, "combined_steps": 50, "model": {"max_experiences": 64}, "soft_forest": {"depth": 3},
+        "exploration_steps": 50, "combined_steps": 50, "model": {"max_experiences": 64},
+        "soft_forest": {"temperature": 0.3},
         "iac": {"split_threshold": 20},
         "agents": [{"name": "v", "reward_scale": "literal", "replan_on_change": False, "forest": "soft"},
                    {"name": "i", "kind": "iac"}, {"name": "r", "kind": "random", "forest": "soft"}],
     })
     vanir, iac, random = (make_agent(spec, config, EnvSpec.of(LightWorld()), 2, 0) for spec in config.agents)
     assert vanir.config.reward_scale == "literal" and vanir.config.replan_on_change is False
-    assert vanir.model.forest.config.depth == 3 and random.model.forest.config.depth == 3
+    assert vanir.model.forest.config.temperature == 0.3 and random.model.forest.config.temperature == 0.3
     assert iac.config.split_threshold == 20
 
 

@@ -135,7 +135,7 @@ def test_features_that_change_together_are_learned_jointly_only_by_the_dependent
 
 @pytest.mark.parametrize("forest", ["hard", "soft"])
 def test_a_dependent_forest_splits_only_on_the_changes_before_its_feature(forest):
-    trees = SoftForest(SoftForestConfig(depth=2, steps=30), num_trees=5) if forest == "soft" else None
+    trees = SoftForest(SoftForestConfig(temperature=0.2), num_trees=5) if forest == "soft" else None
     model = trained_model(dependent=True, steps=50, generator=torch.Generator().manual_seed(0), forest=trees)
     # Inputs: 2 state features, 2 action columns, then the changes of features 0 and 1.
     if forest == "hard":

@@ -235,7 +235,7 @@ def test_rebuilding_every_step_equals_one_fit_of_the_same_data():
 
 def _three_trial_model(forest, generator, **config):
     """3 trials, 2 features, 2 actions; a hard or soft forest fitted on 30 random steps, or "unfitted"."""
-    soft = SoftForest(SoftForestConfig(depth=2, steps=5), num_trees=5) if forest == "soft" else None
+    soft = SoftForest(SoftForestConfig(temperature=0.2), num_trees=5) if forest == "soft" else None
     model = FactoredForestModel(FactoredModelConfig(max_experiences=64, **config), 3, 2, 2, torch.full((2,), -10.0),
                                 torch.full((2,), 10.0), seeds=0, forest=soft)
     if forest != "unfitted":
@@ -258,7 +258,10 @@ def test_predict_pairs_equals_predict_of_each_pair(forest):
     dense = model.predict(states, actions)
     trials, queries = torch.tensor([0, 0, 2, 2, 2]), torch.tensor([1, 3, 0, 1, 2])  # trial 1 asks nothing
     pairs = model.predict_pairs(trials, states[trials, queries], actions[trials, queries])
-    assert torch.equal(pairs.tree_probs[:, 0], dense.tree_probs[trials, queries])
+    if forest == "soft":  # torch's sigmoid rounds differently in its vector and scalar loops
+        torch.testing.assert_close(pairs.tree_probs[:, 0], dense.tree_probs[trials, queries], atol=1e-6, rtol=0)
+    else:
+        assert torch.equal(pairs.tree_probs[:, 0], dense.tree_probs[trials, queries])
     assert torch.equal(pairs.change_values, dense.change_values[trials])
     assert torch.equal(pairs.class_mask, dense.class_mask[trials])
     # The hard forest's keys of each (feature, leaves) combination: distinct features never share one.

@@ -1,5 +1,6 @@
-"""Tests of the soft (differentiable) forest: distributions, masks, learning, the hard limit,
-refits, determinism, bags, and accuracy on Light World transitions."""
+"""Tests of the soft forest: the hard trees exactly at temperature 0, exact soft routing on
+hand-made trees, a dense reference for the pruned walk, distributions, refits, independence of
+groups, and accuracy on Light World transitions."""
 
 from __future__ import annotations
 
@@ -10,219 +11,14 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vanir_torch.model.soft import (
-    SoftForest,
-    SoftForestConfig,
-    _hard_leaf_indices,
-    _soft_leaf_probabilities,
-)
+from vanir_torch.model.hard import HardForest, HardForestConfig
+from vanir_torch.model.soft import SoftForest, SoftForestConfig
 
-# Small trees and short anneals keep the file fast; the defaults are exercised on Light World.
-FAST = SoftForestConfig(depth=3, steps=80)
+GROWTHS = {"paper": HardForestConfig(), "texplore_code": HardForestConfig.texplore_code()}
 
 
-def threshold_problem(num_groups: int, num_samples: int, num_inputs: int, seed: int):
-    """Integer inputs in 0..5 [G, N, D]; class = [x0 <= 2] in group 0 and [x_g <= 2] in group g."""
-    generator = torch.Generator().manual_seed(seed)
-    inputs = torch.randint(0, 6, (num_groups, num_samples, num_inputs), generator=generator).float()
-    relevant = torch.arange(num_groups) % num_inputs
-    relevant_values = inputs.gather(2, relevant.view(-1, 1, 1).expand(-1, num_samples, 1)).squeeze(2)
-    targets = (relevant_values <= 2).long()
-    return inputs, targets, generator
-
-
-def random_bags(generator: torch.Generator, num_groups: int, num_trees: int, num_samples: int) -> torch.Tensor:
-    return torch.rand(num_groups, num_trees, num_samples, generator=generator) < 0.55
-
-
-def fitted_threshold_forest(config: SoftForestConfig = FAST, num_groups: int = 3, seed: int = 0):
-    inputs, targets, generator = threshold_problem(num_groups, 400, 4, seed)
-    forest = SoftForest(config)
-    tree_mask = random_bags(generator, num_groups, forest.num_trees, 300)
-    class_mask = torch.ones(num_groups, 2, dtype=torch.bool)
-    forest.fit(inputs[:, :300], targets[:, :300], tree_mask, class_mask, torch.arange(num_groups) + 100)
-    return forest, inputs, targets, tree_mask, class_mask
-
-
-@pytest.fixture(scope="module")
-def threshold_forest():
-    """One fitted forest shared by the tests that only read it."""
-    return fitted_threshold_forest()
-
-
-@settings(max_examples=20, deadline=None)
-@given(
-    num_groups=st.integers(1, 3),
-    num_trees=st.integers(1, 3),
-    num_samples=st.integers(1, 12),
-    num_inputs=st.integers(1, 4),
-    num_classes=st.integers(1, 4),
-    depth=st.integers(1, 3),
-    seed=st.integers(0, 2**31),
-)
-def test_predictions_are_distributions_over_the_existing_classes(
-    num_groups, num_trees, num_samples, num_inputs, num_classes, depth, seed
-):
-    generator = torch.Generator().manual_seed(seed)
-    class_mask = torch.rand(num_groups, num_classes, generator=generator) < 0.6
-    class_mask[:, 0] = True  # every group has at least one class
-    existing = class_mask.float()
-    drawn = torch.multinomial(existing, num_samples, replacement=True, generator=generator)  # [G, N]
-    inputs = torch.randn(num_groups, num_samples, num_inputs, generator=generator)
-    tree_mask = torch.rand(num_groups, num_trees, num_samples, generator=generator) < 0.5
-    forest = SoftForest(SoftForestConfig(depth=depth, steps=3), num_trees=num_trees)
-    forest.fit(inputs, drawn, tree_mask, class_mask, torch.arange(num_groups))
-
-    queries = 3 * torch.randn(num_groups, 5, num_inputs, generator=generator)  # also outside the range
-    for kwargs in ({}, {"temperature": 0.7}, {"hard": True}):
-        probs = forest.predict(queries, **kwargs)
-        assert probs.shape == (num_groups, num_trees, 5, num_classes)
-        assert torch.all(probs >= 0)
-        torch.testing.assert_close(probs.sum(-1), torch.ones(num_groups, num_trees, 5))
-        assert torch.all(probs.masked_select(~class_mask[:, None, None, :]) == 0)
-
-
-def test_hand_made_tree_routes_exactly():
-    # One depth-2 tree over D = 2 inputs: the root tests x0 at 0.5, its left child x1 at 0.25,
-    # its right child x1 at 0.75 (heap order: root, left, right). Logits far apart make the
-    # selectors one-hot at T = 1 (softmax of (+-50) differences).
-    selector_logits = torch.tensor([[[[50.0, 0.0], [0.0, 50.0], [0.0, 50.0]]]])  # [1, 1, 3, 2]
-    thresholds = torch.tensor([[[0.5, 0.25, 0.75]]])
-    inputs = torch.tensor([[[0.2, 0.1], [0.2, 0.9], [0.8, 0.5], [0.8, 0.9]]])  # [1, 4, 2]
-
-    leaves = _hard_leaf_indices(inputs, selector_logits, thresholds)
-    assert leaves.tolist() == [[[0, 1, 2, 3]]]
-
-    soft = _soft_leaf_probabilities(inputs, selector_logits, thresholds, temperature=1.0)
-    sigmoid = lambda z: 1 / (1 + math.exp(-z))  # noqa: E731
-    root, left, right = sigmoid(0.2 - 0.5), sigmoid(0.1 - 0.25), sigmoid(0.1 - 0.75)
-    expected_first = [(1 - root) * (1 - left), (1 - root) * left, root * (1 - right), root * right]
-    torch.testing.assert_close(soft[0, 0, 0], torch.tensor(expected_first))
-    torch.testing.assert_close(soft.sum(-1), torch.ones(1, 1, 4))
-
-
-def test_learns_a_threshold_to_high_accuracy_soft_and_hard(threshold_forest):
-    forest, inputs, targets, _, _ = threshold_forest
-    held_out_inputs, held_out_targets = inputs[:, 300:], targets[:, 300:]
-    for hard in (False, True):
-        forest_probs = forest.predict(held_out_inputs, hard=hard).mean(dim=1)  # [G, Q, K]
-        accuracy = (forest_probs.argmax(-1) == held_out_targets).float().mean()
-        assert accuracy > 0.95, f"hard={hard}: accuracy {accuracy:.3f}"
-
-
-def test_annealed_routing_is_the_hard_routing(threshold_forest):
-    forest, inputs, _, _, _ = threshold_forest
-    # Continuous queries: no query sits exactly on a threshold, where the soft limit is 1/2.
-    queries = inputs[:, 300:] + 0.37 * torch.rand(inputs[:, 300:].shape, generator=torch.Generator().manual_seed(5))
-    hard_routing = forest.leaf_probabilities(queries, hard=True)
-    annealed_routing = forest.leaf_probabilities(queries, temperature=1e-6)
-    assert torch.all(hard_routing.sum(-1) == 1)
-    torch.testing.assert_close(annealed_routing, hard_routing, atol=1e-4, rtol=0)
-    torch.testing.assert_close(
-        forest.predict(queries, temperature=1e-6), forest.predict(queries, hard=True), atol=1e-4, rtol=0
-    )
-    # The trained temperature is soft only in the last digits on the grid.
-    torch.testing.assert_close(
-        forest.predict(inputs[:, 300:]), forest.predict(inputs[:, 300:], hard=True), atol=1e-2, rtol=0
-    )
-
-
-@pytest.mark.parametrize("warm_start", [False, True])
-def test_refit_leaves_other_groups_untouched_and_relearns_the_refitted(warm_start):
-    config = SoftForestConfig(depth=3, steps=80, warm_start=warm_start, warm_start_steps=40)
-    forest, inputs, targets, tree_mask, class_mask = fitted_threshold_forest(config)
-    queries = inputs[:, 300:]
-    before = forest.predict(queries).clone()
-    flipped = 1 - targets  # a new labelling the refitted group must learn
-    refit = torch.tensor([False, True, False])
-    forest.fit(inputs[:, :300], flipped[:, :300], tree_mask, class_mask, torch.arange(3) + 100, refit=refit)
-    after = forest.predict(queries)
-    assert torch.equal(after[~refit], before[~refit])
-    accuracy = (after[1].mean(0).argmax(-1) == flipped[1, 300:]).float().mean()
-    assert accuracy > 0.95, f"refit accuracy {accuracy:.3f}"
-
-
-def test_cold_refit_equals_a_fresh_fit():
-    config = SoftForestConfig(depth=3, steps=40, warm_start=False)
-    forest, inputs, targets, tree_mask, class_mask = fitted_threshold_forest(config)
-    seeds = torch.arange(3) + 100
-    forest.fit(
-        inputs[:, :300], 1 - targets[:, :300], tree_mask, class_mask, seeds, refit=torch.tensor([True, False, False])
-    )
-    fresh = SoftForest(config)
-    fresh.fit(inputs[:1, :300], 1 - targets[:1, :300], tree_mask[:1], class_mask[:1], seeds[:1])
-    torch.testing.assert_close(forest.predict(inputs[:, 300:])[:1], fresh.predict(inputs[:1, 300:]))
-
-
-def test_same_seeds_same_predictions_other_seeds_other_trees():
-    config = SoftForestConfig(depth=3, steps=30)
-    first, inputs, _, _, _ = fitted_threshold_forest(config)
-    second, _, _, _, _ = fitted_threshold_forest(config)
-    queries = torch.rand(3, 50, 4, generator=torch.Generator().manual_seed(1)) * 5
-    assert torch.equal(first.predict(queries), second.predict(queries))
-
-    _, _, targets, tree_mask, class_mask = fitted_threshold_forest(config)
-    reseeded = SoftForest(config)
-    reseeded.fit(inputs[:, :300], targets[:, :300], tree_mask, class_mask, torch.arange(3) + 7)
-    assert not torch.allclose(first.predict(queries, temperature=0.3), reseeded.predict(queries, temperature=0.3))
-
-
-def test_a_group_does_not_depend_on_the_groups_fitted_beside_it():
-    config = SoftForestConfig(depth=3, steps=40)
-    together, inputs, targets, tree_mask, class_mask = fitted_threshold_forest(config)
-    alone = SoftForest(config)
-    alone.fit(inputs[2:, :300], targets[2:, :300], tree_mask[2:], class_mask[2:], torch.tensor([102]))
-    queries = inputs[:, 300:]
-    torch.testing.assert_close(together.predict(queries)[2:], alone.predict(queries[2:]), atol=1e-4, rtol=0)
-
-
-def test_each_tree_learns_only_from_its_own_bag():
-    # Class 2 occurs only where x0 = 5; tree 0's bag holds none of those experiences.
-    inputs, targets, generator = threshold_problem(1, 300, 3, seed=3)
-    targets = torch.where(inputs[..., 0] == 5, 2, targets)
-    tree_mask = random_bags(generator, 1, SoftForest(FAST).num_trees, 300)
-    tree_mask[:, 0] &= targets != 2
-    tree_mask[:, 1:] |= targets.unsqueeze(1) == 2
-    forest = SoftForest(FAST)
-    forest.fit(inputs, targets, tree_mask, torch.ones(1, 3, dtype=torch.bool), torch.tensor([9]))
-    class_two_queries = inputs[:, targets[0] == 2]
-    mass_on_class_two = forest.predict(class_two_queries)[0, :, :, 2].mean(dim=1)  # [m]
-    assert mass_on_class_two[0] < 0.05, mass_on_class_two
-    assert torch.all(mass_on_class_two[1:] > 0.9), mass_on_class_two
-
-
-def test_growing_class_vocabulary_gives_old_groups_no_mass_on_new_classes():
-    forest, inputs, targets, tree_mask, class_mask = fitted_threshold_forest(SoftForestConfig(depth=3, steps=60))
-    grown_targets = torch.where(inputs[..., 1] == 0, 2, targets)
-    grown_mask = torch.ones(3, 3, dtype=torch.bool)
-    refit = torch.tensor([True, False, False])
-    forest.fit(inputs[:, :300], grown_targets[:, :300], tree_mask, grown_mask, torch.arange(3), refit=refit)
-    probs = forest.predict(inputs[:, 300:])
-    assert probs.shape[-1] == 3
-    assert torch.all(probs[1:, ..., 2] == 0)
-    assert probs[0, ..., 2].max() > 0.5
-
-
-def test_bad_input_raises_value_error_naming_the_value():
-    forest = SoftForest(SoftForestConfig(depth=2, steps=2))
-    inputs = torch.zeros(1, 4, 2)
-    tree_mask = torch.ones(1, 5, 4, dtype=torch.bool)
-    class_mask = torch.tensor([[True, True, False]])
-    seeds = torch.zeros(1, dtype=torch.int64)
-    with pytest.raises(ValueError, match="got 7"):
-        forest.fit(inputs, torch.tensor([[0, 1, 7, 0]]), tree_mask, class_mask, seeds)
-    with pytest.raises(ValueError, match="class 2 is outside"):
-        forest.fit(inputs, torch.tensor([[0, 1, 2, 0]]), tree_mask, class_mask, seeds)
-    with pytest.raises(ValueError, match="no class"):
-        forest.fit(inputs, torch.zeros(1, 4, dtype=torch.int64), tree_mask, torch.zeros(1, 3, dtype=torch.bool), seeds)
-    with pytest.raises(ValueError, match="tree_mask"):
-        forest.fit(inputs, torch.zeros(1, 4, dtype=torch.int64), tree_mask[:, :2], class_mask, seeds)
-    with pytest.raises(RuntimeError, match="before fit"):
-        forest.predict(inputs)
-    with pytest.raises(ValueError, match="depth"):
-        SoftForestConfig(depth=0)
-    with pytest.raises(ValueError, match="optimiser"):
-        SoftForestConfig(optimiser="lbfgs")
+def sigmoid(z: float) -> float:
+    return 1 / (1 + math.exp(-z))
 
 
 def lightworld_transitions(num_train: int, num_test: int, seed: int):
@@ -260,34 +56,210 @@ def lightworld_transitions(num_train: int, num_test: int, seed: int):
             no_change, class_mask)
 
 
-def test_lightworld_likely_effects_are_learned_beyond_predicting_no_change():
-    """Measured at depth 5, 100 steps, N = 400 (docs/soft_trees.md): the forest mean's argmax is
-    the modal change on 0.417 of the 905 held-out likely effects (moves' position and room
-    changes; the hard forest: 0.830), and on 0.922 of all (query, feature) pairs, against 0.894
-    for "no change" (seed 1: 0.237, and 0.914 against 0.898). The bounds are this seed's, with some room."""
-    config = SoftForestConfig(depth=5, steps=100)
-    inputs, targets, held_out_inputs, modal_classes, likely_effect, no_change, class_mask = (
-        lightworld_transitions(400, 500, 0)
-    )
+@pytest.fixture(scope="module")
+def lightworld():
+    """400 training and 500 held-out Light World transitions (seed 0), with bags for 5 trees."""
+    data = lightworld_transitions(400, 500, 0)
+    num_features = data[1].shape[0]
+    bags = torch.rand(num_features, 5, 400, generator=torch.Generator().manual_seed(1)) < 0.55
+    return data, bags
+
+
+def fitted(forest, lightworld):
+    (inputs, targets, _, _, _, _, class_mask), bags = lightworld
     num_features = targets.shape[0]
-    forest = SoftForest(config)
-    tree_mask = torch.rand(num_features, forest.num_trees, 400, generator=torch.Generator().manual_seed(1)) < 0.55
-    forest.fit(inputs.expand(num_features, -1, -1), targets, tree_mask, class_mask, torch.arange(num_features))
-    predicted = forest.predict(held_out_inputs.expand(num_features, -1, -1), hard=True).mean(dim=1).argmax(-1)
-    correct = (predicted == modal_classes).T  # [T, 17]
-    no_change_correct = (no_change[:, None] == modal_classes).T
-    effect_accuracy = correct[likely_effect].float().mean()
-    assert likely_effect.sum() > 500 and not no_change_correct[likely_effect].any()
-    assert effect_accuracy > 0.3, f"likely-effect accuracy {effect_accuracy:.4f}"
-    gain = correct.float().mean() - no_change_correct.float().mean()
-    assert gain > 0.015, f"accuracy above no change {gain:.4f}"
+    forest.fit(inputs.expand(num_features, -1, -1), targets, bags, class_mask, torch.arange(num_features))
+    return forest
 
 
-def test_groups_without_experience_predict_uniform_over_their_classes():
-    forest = SoftForest(SoftForestConfig(depth=2, steps=5))
-    class_mask = torch.tensor([[True, True, False], [True, True, True]])
-    no_experience = torch.zeros(2, 0, dtype=torch.int64)
-    forest.fit(torch.zeros(2, 0, 3), no_experience, torch.zeros(2, 5, 0, dtype=torch.bool), class_mask, torch.arange(2))
-    probs = forest.predict(torch.rand(2, 4, 3, generator=torch.Generator().manual_seed(0)))
-    torch.testing.assert_close(probs[0], torch.tensor([0.5, 0.5, 0.0]).expand(5, 4, 3))
-    torch.testing.assert_close(probs[1], torch.full((5, 4, 3), 1 / 3))
+def one_split_forest(temperature: float, tests: str = "threshold", min_path_probability: float = 1e-4):
+    """One tree over one input with values 0..5: class 1 exactly where x <= 2 (threshold tests) or
+    where x == 2 (equality tests, gain ratio): a single split, at v = 2, with gaps 1 on each side."""
+    values = torch.arange(6.0).repeat(10)
+    targets = (values <= 2) if tests == "threshold" else (values == 2)
+    growth = HardForestConfig(split_dropout=0.0, candidate_tests="threshold" if tests == "threshold"
+                              else "threshold_and_equality", criterion="gain_ratio")
+    forest = SoftForest(SoftForestConfig(temperature, min_path_probability), num_trees=1, growth=growth)
+    forest.fit(values.view(1, -1, 1), targets.long().view(1, -1), torch.ones(1, 1, 60, dtype=torch.bool),
+               torch.ones(1, 2, dtype=torch.bool), torch.tensor([0]))
+    return forest
+
+
+def test_temperature_zero_is_the_hard_forest_bit_for_bit_through_refits(lightworld):
+    """Every prediction path, both presets' trees (equality tests too), after a first fit and after
+    an appended, partly regrown refit."""
+    (inputs, targets, held_out, _, _, _, class_mask), bags = lightworld
+    num_features = targets.shape[0]
+    queries = torch.cat([held_out, held_out + 0.5])  # values the trees never saw too
+    for growth in GROWTHS.values():
+        hard, soft = HardForest(growth), SoftForest(SoftForestConfig(temperature=0.0), growth=growth)
+        half = torch.rand(num_features, 5, generator=torch.Generator().manual_seed(2)) < 0.5
+        for first, refit, regrow in ((300, None, None), (400, torch.arange(num_features) % 3 == 0, half)):
+            for forest in (hard, soft):
+                forest.fit(inputs[:first].expand(num_features, -1, -1), targets[:, :first], bags[..., :first],
+                           class_mask, torch.arange(num_features), refit=refit, regrow=regrow,
+                           appended=refit is not None)
+            assert torch.equal(soft.predict(queries.expand(num_features, -1, -1)),
+                               hard.predict(queries.expand(num_features, -1, -1)))
+            groups = torch.arange(queries.shape[0]) % num_features
+            assert torch.equal(soft.predict_in_groups(queries, groups), hard.predict_in_groups(queries, groups))
+            trial_of_query = torch.zeros(queries.shape[0], dtype=torch.int64)
+            rows = torch.zeros(num_features, dtype=torch.int64)
+            assert torch.equal(soft.predict_pairs_with_keys(queries, trial_of_query, rows)[0],
+                               hard.predict_pairs_with_keys(queries, trial_of_query, rows)[0])
+
+
+@pytest.mark.parametrize("temperature", [0.1, 0.25])
+def test_a_threshold_split_routes_by_the_sigmoid_halfway_between_its_values(temperature):
+    forest = one_split_forest(temperature, min_path_probability=1e-12)
+    queries = torch.tensor([[[0.0], [2.0], [2.5], [3.0], [2.25], [-7.0]]])
+    p_class_one = forest.predict(queries)[0, 0, :, 1]
+    # Left (x <= 2) leaf: class 1 only; right leaf: class 0 only. Boundary at 2.5, width T * 1.
+    expected = [sigmoid((2.5 - x) / temperature) for x in (0.0, 2.0, 2.5, 3.0, 2.25, -7.0)]
+    torch.testing.assert_close(p_class_one, torch.tensor(expected), atol=1e-6, rtol=1e-5)
+
+
+def test_an_equality_split_routes_by_two_sigmoids():
+    temperature = 0.2
+    forest = one_split_forest(temperature, tests="equality", min_path_probability=1e-12)
+    assert bool(forest.hard.trees.is_equality[0, 0, 0])
+    queries = torch.tensor([[[2.0], [1.0], [2.4], [1.7], [3.0]]])
+    p_class_one = forest.predict(queries)[0, 0, :, 1]
+    expected = [sigmoid((x - 1.5) / temperature) * sigmoid((2.5 - x) / temperature) for x in (2.0, 1.0, 2.4, 1.7, 3.0)]
+    torch.testing.assert_close(p_class_one, torch.tensor(expected), atol=1e-6, rtol=1e-5)
+
+
+def dense_reference(forest: SoftForest, queries: torch.Tensor) -> torch.Tensor:
+    """The first G groups' trees' unpruned soft predictions [G, m, Q, K] for queries [G, Q, D], by
+    recursion over their nodes (a test's P(left | x) as the module docstring defines it), in float64."""
+    trees, tests = forest.hard.trees, forest.tests
+    groups, trees_per_group = queries.shape[0], forest.num_trees
+    out = torch.zeros(groups, trees_per_group, queries.shape[1], trees.distribution.shape[3], dtype=torch.float64)
+
+    def visit(g: int, t: int, q: int, node: int, weight: float) -> None:
+        split = int(trees.split_input[g, t, node])
+        if split < 0:
+            out[g, t, q] += weight * trees.distribution[g, t, node].double()
+            return
+        x = float(queries[g, q, split])
+        lower, lower_width, upper, upper_width = (float(getattr(tests, name)[g, t, node])
+                                                  for name in ("lower", "lower_width", "upper", "upper_width"))
+        left = (1.0 if lower == -math.inf else sigmoid((x - lower) / lower_width)) * sigmoid((upper - x) / upper_width)
+        visit(g, t, q, int(trees.left[g, t, node]), weight * left)
+        visit(g, t, q, int(trees.right[g, t, node]), weight * (1 - left))
+
+    for g in range(groups):
+        for t in range(trees_per_group):
+            for q in range(queries.shape[1]):
+                visit(g, t, q, 0, 1.0)
+    return out
+
+
+@pytest.mark.parametrize("preset", list(GROWTHS))
+def test_the_pruned_walk_is_the_dense_mixture_within_its_dropped_mass(lightworld, preset):
+    """Unpruned (min_path_probability 1e-30) the walk equals the recursion; pruned at the default,
+    each tree loses at most depth x min_path_probability before renormalising."""
+    (inputs, _, held_out, _, _, _, _), _ = lightworld
+    num_features = 17
+    queries = (held_out[:12] + torch.rand(12, 23, generator=torch.Generator().manual_seed(3)) * 0.6)
+    queries = queries.expand(num_features, -1, -1)
+    unpruned = fitted(SoftForest(SoftForestConfig(0.3, 1e-30), growth=GROWTHS[preset]), lightworld)
+    reference = dense_reference(unpruned, queries[:3])  # three features' forests keep the recursion short
+    torch.testing.assert_close(unpruned.predict(queries)[:3].double(), reference, atol=1e-5, rtol=0)
+    default = SoftForestConfig(0.3)
+    pruned = fitted(SoftForest(default, growth=GROWTHS[preset]), lightworld)
+    bound = 2 * (pruned.hard.trees.depth + 1) * default.min_path_probability
+    difference = (pruned.predict(queries)[:3].double() - reference).abs().max()
+    assert difference <= bound, f"{difference} > {bound}"
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    num_groups=st.integers(1, 3),
+    num_trees=st.integers(1, 3),
+    num_samples=st.integers(0, 12),
+    num_inputs=st.integers(1, 4),
+    num_classes=st.integers(1, 4),
+    temperature=st.sampled_from([0.0, 0.05, 0.5, 3.0]),
+    seed=st.integers(0, 2**31),
+)
+def test_predictions_are_distributions_over_the_existing_classes(
+    num_groups, num_trees, num_samples, num_inputs, num_classes, temperature, seed
+):
+    generator = torch.Generator().manual_seed(seed)
+    class_mask = torch.rand(num_groups, num_classes, generator=generator) < 0.6
+    class_mask[:, 0] = True  # every group has at least one class
+    drawn = torch.multinomial(class_mask.float(), max(num_samples, 1), replacement=True, generator=generator)
+    inputs = torch.randint(0, 4, (num_groups, num_samples, num_inputs), generator=generator).float()
+    tree_mask = torch.rand(num_groups, num_trees, num_samples, generator=generator) < 0.5
+    forest = SoftForest(SoftForestConfig(temperature), num_trees=num_trees)
+    forest.fit(inputs, drawn[:, :num_samples], tree_mask, class_mask, torch.arange(num_groups))
+
+    queries = 3 * torch.randn(num_groups, 5, num_inputs, generator=generator)  # also outside the range
+    probs = forest.predict(queries)
+    assert probs.shape == (num_groups, num_trees, 5, num_classes)
+    assert torch.all(probs >= 0)
+    torch.testing.assert_close(probs.sum(-1), torch.ones(num_groups, num_trees, 5))
+    assert torch.all(probs.masked_select(~class_mask[:, None, None, :]) == 0)
+
+
+def test_a_group_does_not_depend_on_the_groups_fitted_beside_it(lightworld):
+    """Fitted beside the others or alone, a feature's soft forest predicts the same numbers (its
+    gaps come from its own bags, not from values other groups bring)."""
+    (inputs, targets, held_out, _, _, _, class_mask), bags = lightworld
+    together = fitted(SoftForest(), lightworld)
+    alone = SoftForest()
+    alone.fit(inputs[None], targets[4:5], bags[4:5], class_mask[4:5], torch.tensor([4]))
+    assert torch.equal(together.predict(held_out.expand(17, -1, -1))[4:5], alone.predict(held_out[None]))
+
+
+def test_a_refit_softens_only_the_trees_it_regrows(lightworld):
+    (inputs, targets, held_out, _, _, _, class_mask), bags = lightworld
+    forest = SoftForest()
+    forest.fit(inputs[:300].expand(17, -1, -1), targets[:, :300], bags[..., :300], class_mask, torch.arange(17))
+    before = forest.predict(held_out.expand(17, -1, -1)).clone()
+    refit = torch.arange(17) == 3
+    forest.fit(inputs.expand(17, -1, -1), targets, bags, class_mask, torch.arange(17), refit=refit)
+    after = forest.predict(held_out.expand(17, -1, -1))
+    assert torch.equal(after[~refit], before[~refit])
+    fresh = SoftForest()
+    fresh.fit(inputs[None], targets[3:4], bags[3:4], class_mask[3:4], torch.tensor([3]))
+    assert torch.equal(after[3:4], fresh.predict(held_out[None]))
+
+
+def test_state_dict_round_trip_predicts_the_same(lightworld):
+    (_, _, held_out, _, _, _, _), _ = lightworld
+    forest = fitted(SoftForest(SoftForestConfig(0.2), growth=GROWTHS["texplore_code"]), lightworld)
+    loaded = SoftForest(SoftForestConfig(0.2), growth=GROWTHS["texplore_code"])
+    loaded.load_state_dict(forest.state_dict())
+    assert torch.equal(loaded.predict(held_out.expand(17, -1, -1)), forest.predict(held_out.expand(17, -1, -1)))
+
+
+def test_bad_config_and_calls_raise_one_clear_error():
+    with pytest.raises(ValueError, match="temperature must be a finite number >= 0, got -0.1"):
+        SoftForestConfig(temperature=-0.1)
+    with pytest.raises(ValueError, match="temperature must be a finite number >= 0, got inf"):
+        SoftForestConfig(temperature=math.inf)
+    with pytest.raises(ValueError, match=r"min_path_probability must be in \(0, 0.5\), got 0.7"):
+        SoftForestConfig(min_path_probability=0.7)
+    with pytest.raises(ValueError, match="predict called before fit"):
+        SoftForest().predict(torch.zeros(1, 2, 3))
+    forest = one_split_forest(0.1)
+    with pytest.raises(ValueError, match=r"inputs must be \[G=1, Q, D\]"):
+        forest.predict(torch.zeros(2, 3, 1))
+
+
+def test_lightworld_accuracy_stays_the_hard_forests(lightworld):
+    """Measured (seed 0, N = 400, docs/soft_trees.md): the forest mean's argmax is the modal
+    change on 0.830 of the 905 held-out likely effects for the hard forest, 0.825 for the soft
+    one at the default T = 0.1 (0.830 at T = 0.05, 0.793 at T = 0.2), and on 0.9654 / 0.9659 of
+    all (query, feature) pairs."""
+    (_, _, held_out, modal_classes, likely_effect, _, _), _ = lightworld
+    scores = {}
+    for name, forest in (("hard", HardForest()), ("soft", SoftForest())):
+        predicted = fitted(forest, lightworld).predict(held_out.expand(17, -1, -1)).mean(dim=1).argmax(-1)
+        correct = (predicted == modal_classes).T  # [T, 17]
+        scores[name] = (correct[likely_effect].float().mean(), correct.float().mean())
+    assert scores["soft"][0] >= 0.8, scores
+    assert abs(scores["soft"][0] - scores["hard"][0]) <= 0.01, scores
+    assert abs(scores["soft"][1] - scores["hard"][1]) <= 0.005, scores

@@ -35,7 +35,7 @@ from vanir_torch.seen import SeenStateActions
 FORMAT = "vanir-torch-model"
 # 1: factored models with hard trees only; 2: seen sets without per-trial counts; 3: num_trees also in the
 # forest configs (always the model's; dropped on reading). All still read.
-VERSION = 4
+VERSION = 5
 FOREST_TYPES = {"hard": HardForest, "soft": SoftForest}
 
 
@@ -150,7 +150,7 @@ def model_from_payload(payload, device: torch.device | str = "cpu", source: str 
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{source} is not a vanir-torch model checkpoint (no {FORMAT!r} format tag)")
     version = payload.get("version")
-    if version not in (1, 2, 3, VERSION):
+    if version not in (1, 2, 3, 4, VERSION):
         raise CheckpointError(f"{source} has checkpoint version {version}, this code reads 1 to {VERSION}")
     model_class = payload.get("model_class", "FactoredForestModel")
     try:
@@ -162,6 +162,9 @@ def model_from_payload(payload, device: torch.device | str = "cpu", source: str 
         if spec is not None:
             _check_domain(payload, features, actions, spec, source)
         if model_class == "FactoredForestModel":
+            if payload.get("forest_type") == "soft" and version < 5:
+                raise CheckpointError(f"{source} holds soft trees trained from scratch (checkpoint version {version}); "
+                                      "this code's soft trees are grown as hard trees: refit the model")
             model = _factored_model(payload, trials, features, actions, device)
         elif model_class == "TabularModel":
             capacity = int(payload["max_experiences"])
@@ -230,8 +233,8 @@ def _factored_model(payload: dict, trials: int, features: int, actions: int, dev
         raise ValueError(f"unknown forest type {forest_type!r}")
     forest = None
     if forest_type == "soft":
-        soft = from_dict(SoftForestConfig, _without_num_trees(payload["forest_config"]))
-        forest = SoftForest(soft, num_trees=config.num_trees, device=device)
+        soft = from_dict(SoftForestConfig, payload["forest_config"])
+        forest = SoftForest(soft, num_trees=config.num_trees, device=device, growth=config.forest)
     return FactoredForestModel(
         config, trials, features, actions, payload["feature_low"], payload["feature_high"],
         seeds=payload["model"]["seeds"], forest=forest, device=device,

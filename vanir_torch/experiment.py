@@ -176,7 +176,7 @@ class ExperimentConfig:
     model: FactoredModelConfig = field(default_factory=FactoredModelConfig)
     """the forest model of every agent that learns one."""
     soft_forest: SoftForestConfig = field(default_factory=SoftForestConfig)
-    """the soft trees' training schedule, for the agents whose forest is "soft"."""
+    """the soft trees' temperature and pruning, for the agents whose forest is "soft"."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     """the UCT planner of the exploration phase (and of the others without a task_planner)."""
     task_planner: PlannerConfig | None = None
@@ -376,9 +376,8 @@ def batch_label(name: str, batch: int, config: ExperimentConfig) -> str:
     return name if config.trial_batches == 1 else f"{name} batch {batch}"
 
 
-# Runs go in inference mode: nothing here needs autograd (the soft forest's training turns it back
-# on for itself), and skipping its bookkeeping makes the many small tensor operations of a step
-# cheaper (an 8 x 8, B = 30 run: about 10% less wall time, the same actions).
+# Runs go in inference mode: nothing here needs autograd, and skipping its bookkeeping makes the
+# many small tensor operations of a step cheaper (docs/algorithm.md, "Speed").
 @torch.inference_mode()
 def run_agent(
     spec: AgentSpec, config: ExperimentConfig, domain: Domain, show_progress: bool = True, batch: int = 0,

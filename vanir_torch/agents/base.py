@@ -31,12 +31,12 @@ def make_forest_model(
     forest: ForestType = "hard", soft_forest: SoftForestConfig | None = None,
 ) -> FactoredForestModel:
     """The factored forest model of B trials over the spec's features, trial b with seed `seed + b`:
-    hard trees (config.forest's), or soft trees trained with `soft_forest`'s schedule; config.num_trees
-    trees per forest either way."""
+    hard trees (config.forest's), or those trees routed softly with `soft_forest`'s temperature;
+    config.num_trees trees per forest either way."""
     check_forest_type(forest)
     trees = None
     if forest == "soft":
-        trees = SoftForest(soft_forest, num_trees=config.num_trees, device=device)
+        trees = SoftForest(soft_forest, num_trees=config.num_trees, device=device, growth=config.forest)
     return FactoredForestModel(
         config, num_trials, spec.num_features, spec.num_actions, spec.feature_low.to(device),
         spec.feature_high.to(device), seeds=seed, forest=trees, device=device,

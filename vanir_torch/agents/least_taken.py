@@ -29,9 +29,9 @@ class LeastTakenConfig:
     model: FactoredModelConfig = field(default_factory=FactoredModelConfig)
     """the factored forest model that learns from the experience (as TEXPLORE-VANIR's)."""
     forest: ForestType = "hard"
-    """the forest model's trees: "hard" (C4.5-style, paper) or "soft" (differentiable)."""
+    """the forest model's trees: "hard" (C4.5-style, paper) or "soft" (them, tests as sigmoids)."""
     soft_forest: SoftForestConfig = field(default_factory=SoftForestConfig)
-    """the soft trees' training schedule, used when forest = "soft"."""
+    """the soft trees' temperature and pruning, used when forest = "soft"."""
 
     def __post_init__(self) -> None:
         check_forest_type(self.forest)

@@ -30,9 +30,9 @@ class RandomAgentConfig:
     model: FactoredModelConfig = field(default_factory=FactoredModelConfig)
     """the forest model's hyperparameters; for "tabular" only `max_experiences` is used."""
     forest: ForestType = "hard"
-    """the forest model's trees: "hard" (C4.5-style, paper) or "soft" (differentiable)."""
+    """the forest model's trees: "hard" (C4.5-style, paper) or "soft" (them, tests as sigmoids)."""
     soft_forest: SoftForestConfig = field(default_factory=SoftForestConfig)
-    """the soft trees' training schedule, used when forest = "soft"."""
+    """the soft trees' temperature and pruning, used when forest = "soft"."""
 
     def __post_init__(self) -> None:
         if self.model_type not in MODEL_TYPES:

@@ -35,13 +35,13 @@ class TexploreVanirConfig:
     """the coefficient of a task's external reward in the planning reward (the task and combined
     phases): how much a unit of the env's reward is worth against intrinsic rewards in [0, 1]."""
     forest: ForestType = "hard"
-    """the trees of every feature's forest: "hard" (C4.5-style, paper) or "soft" (differentiable)."""
+    """the trees of every feature's forest: "hard" (C4.5-style, paper) or "soft" (them, tests as sigmoids)."""
     reward_scale: RewardScale = "texplore_code"
     """"texplore_code" (authors' scaling, both rewards in [0, 1]) or "literal" (paper eqs. 3, 5)."""
     model: FactoredModelConfig = field(default_factory=FactoredModelConfig)
     """the factored forest model (trees per forest, sample rate w, refit policy)."""
     soft_forest: SoftForestConfig = field(default_factory=SoftForestConfig)
-    """the soft trees' training schedule, used when forest = "soft"."""
+    """the soft trees' temperature and pruning, used when forest = "soft"."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     """the UCT planning budget and constants."""
     replan_on_change: bool = True

@@ -4,8 +4,8 @@ know which model they are talking to.
 Two roles:
 
 * `Forest`: G independent random forests at once (one per trial and state feature), each of m
-  trees over D inputs predicting one of K classes. Hard (C4.5-style) and soft (differentiable)
-  trees implement it. A forest knows nothing of trials, features or Light World.
+  trees over D inputs predicting one of K classes. Hard (C4.5-style) trees and soft ones (the
+  hard trees routed by sigmoids) implement it. A forest knows nothing of trials, features or Light World.
 * `TransitionModel`: a factored model of P(s' | s, a) for a batch of B trials, predicting for
   every feature i a distribution over the relative change s'_i - s_i. The forest model and the
   tabular model implement it; its answer is a `FactoredPrediction`.

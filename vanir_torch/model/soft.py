@@ -1,31 +1,36 @@
-"""Soft (differentiable) forests: G independent forests of complete binary soft trees, trained
-together by gradient descent, that anneal into ordinary axis-aligned decision trees.
+"""Soft forests: the hard forest's trees, each test a sigmoid instead of a step.
 
-The model (docs/soft_trees.md). Every tree has a fixed depth d: I = 2^d - 1
-internal nodes in heap order and L = 2^d leaves. Internal node i holds
+A `SoftForest` grows its trees with a `HardForest` (the same splits, bags and seeds) and routes
+queries through them softly. A threshold test "x <= v" of a node on input f becomes
 
-* a feature selector, logits w_i [D]: the node tests the value v_i = softmax(w_i / T) . x, a
-  convex mix of the inputs that becomes the single input argmax(w_i) as T -> 0;
-* a threshold t_i: the sample goes right with probability sigmoid((v_i - t_i) / T), which
-  becomes the hard test "right iff x_f > t_i" (C4.5's x <= v goes left) as T -> 0.
+    P(left | x) = sigmoid((c - x) / (T * gap)),   c = v + gap / 2,
 
-A sample reaches leaf l with the product of the routing probabilities on l's path; leaf l holds a
-distribution softmax(leaf logits) over the K change classes, masked to the classes that exist.
-A tree predicts the mixture of its leaves' distributions; it is trained on the cross-entropy of
-that mixture over its own bag (tree_mask), while the temperature T anneals geometrically from
-`temperature_start` to `temperature_end`. Inputs are normalised per group to [0, 1] by the range
-observed in the data, so one temperature suits every input.
+where gap is the distance from v to the next larger value of input f among the tree's own training
+experiences: the soft boundary sits halfway between the two values the split separates, and the
+temperature T is measured in units of that gap, so one T suits every input (an action's one-hot,
+a position, a sensor on a 0.05 grid). An equality test "x == v" (the texplore_code preset) goes
+left with sigmoid((x - v + gap_below / 2) / (T * gap_below)) * sigmoid((v + gap_above / 2 - x) /
+(T * gap_above)). A query reaches each leaf with the product of its path's edge probabilities, and
+a tree predicts the mixture of its leaves' class distributions (the hard tree's counts).
 
-Why a learned selector and not a fixed random input per node: the hard trees choose each split's
-input by information gain, and in Light World the change of a feature hinges on one or two
-inputs out of D = 23 (the action's one-hot, a position). A random input per node would put the
-relevant input on a root-to-leaf path of a depth-6 tree only by luck, wasting most of the 63
-nodes; the learned selector lets gradient descent do the choosing the gain criterion does. Its
-price is the [Q, D] x [D, m * I] product per group, a cost of the same order as the routing
-itself (both touch G * m * Q * I numbers), so it is not what bounds the speed.
+* T = 0 is the hard forest exactly: every test is the hard one (bit-identical predictions, tested).
+* T > 0 small: on the values the tree was trained on a query still goes its hard way with
+  probability >= sigmoid(1 / (2T)) at each test (0.9933 at T = 0.1); a value the tree never saw
+  between two it did goes to the nearer side (the hard test sends the whole gap left), and values
+  near a boundary get a mixture. Disagreement between trees (the variance reward) then changes
+  smoothly with the state instead of jumping at leaf boundaries.
 
-Everything is batched: parameters are stacked as [G, m, ...], one loss sums every tree of every
-group, and the only Python loops run over optimiser steps and tree depth.
+Prediction is a walk, as the hard forest's: walkers (query, tree) start at the root with weight 1;
+at a test a walker goes both ways, each branch weighted by its edge probability, and a branch whose
+weight falls below `min_path_probability` is dropped unless it is the walker's heavier one (so a
+walker mostly follows one path, with a few light branches near boundaries, and never vanishes).
+The leaves reached are renormalised by the weight kept, so rows sum to 1; a tree drops at most
+about depth x min_path_probability of its mass (tested against the unpruned mixture).
+
+The soft parameters (c and T * gap per test) are computed when a tree is grown, from the tree's own
+bag, so a group's soft trees depend only on its experiences and seed, as the hard trees do. The
+same query asked in another batch gets the same numbers up to float32 rounding (torch's sigmoid
+rounds differently in its vector and scalar loops); the same run gives the same numbers.
 """
 
 from __future__ import annotations
@@ -37,120 +42,75 @@ import torch
 from torch import Tensor
 
 from vanir_torch.model.base import Forest
-from vanir_torch.model.random_streams import uniform
+from vanir_torch.model.hard import HardForest, HardForestConfig
+from vanir_torch.model.tree_tables import HardTrees
 
-# Key constants that name the random streams of the initial parameters (see `_initial_parameters`).
-_SELECTOR_STREAM = 1
-_THRESHOLD_STREAM = 2
+# Gap computation reads (split node, experience) pairs in chunks of about this many.
+_GAP_PAIRS_PER_CHUNK = 1 << 22
+# A leaf's test (lower, lower_width, upper, upper_width): everything goes "left", to itself.
+_LEAF_TEST = (-math.inf, 1.0, math.inf, 1.0)
 
 
 @dataclass(frozen=True)
 class SoftForestConfig:
-    """Hyperparameters of `SoftForest`."""
+    """Hyperparameters of `SoftForest` (its trees are grown by the model's hard forest config)."""
 
-    depth: int = 6
-    """Depth of every complete binary tree: 2^depth leaves; 64 leaves cover Light World's cases."""
-    temperature_start: float = 1.0
-    """Routing and selector temperature of a cold fit's first step: every sample reaches every leaf."""
-    temperature_end: float = 0.003
-    """Temperature of the last step and of `predict`; gaps of 1/20 of a range route 1 - 1e-4 hard."""
-    steps: int = 300
-    """Optimiser steps of a cold fit (full batch); enough to anneal and settle the leaves."""
-    learning_rate: float = 0.05
-    """Step size of the optimiser; thresholds live in [0, 1], so 0.05 moves them a grid gap a step."""
-    optimiser: str = "adam"
-    """'adam' (scale-free steps, so one rate fits selectors, thresholds and leaves) or 'sgd'."""
-    warm_start: bool = False
-    """A refit starts from the group's old splits (leaves reset); off: warm trees rarely add splits."""
-    warm_start_steps: int = 100
-    """Optimiser steps of a warm refit: a shorter anneal from `warm_start_temperature`."""
-    warm_start_temperature: float = 0.05
-    """First temperature of a warm refit: reheated enough to move splits, not to forget them."""
-    selector_init_scale: float = 0.1
-    """Std of the initial selector logits: near-uniform mixes, so no node commits to an input early."""
+    temperature: float = 0.1
+    """Routing temperature in units of each test's gap between values; 0: the hard trees exactly."""
+    min_path_probability: float = 1e-4
+    """A walker's branch lighter than this is dropped (the rest renormalised): prediction's cost."""
 
     def __post_init__(self) -> None:
-        if not 1 <= self.depth <= 12:
-            raise ValueError(f"depth must be in 1..12, got {self.depth}")
-        for name in ("temperature_start", "temperature_end", "warm_start_temperature", "learning_rate"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.temperature_end > self.temperature_start:
-            raise ValueError(
-                f"temperature_end must be <= temperature_start, got {self.temperature_end} > {self.temperature_start}"
-            )
-        if self.steps < 1 or self.warm_start_steps < 1:
-            raise ValueError(f"steps and warm_start_steps must be >= 1, got {self.steps}, {self.warm_start_steps}")
-        if self.optimiser not in ("adam", "sgd"):
-            raise ValueError(f"optimiser must be 'adam' or 'sgd', got {self.optimiser!r}")
-        if self.selector_init_scale < 0:
-            raise ValueError(f"selector_init_scale must be >= 0, got {self.selector_init_scale}")
+        if not (math.isfinite(self.temperature) and self.temperature >= 0):
+            raise ValueError(f"temperature must be a finite number >= 0, got {self.temperature}")
+        if not 0 < self.min_path_probability < 0.5:
+            raise ValueError(f"min_path_probability must be in (0, 0.5), got {self.min_path_probability}")
 
 
 @dataclass
-class _SoftTrees:
-    """The parameters of G forests of m soft trees (I internal nodes, L leaves, D inputs, K classes).
+class SoftTests:
+    """Every node's soft test, [G, m, M] float32 each: P(left | x) = sigmoid((x - lower) /
+    lower_width) * sigmoid((upper - x) / upper_width) for x the node's split input (a threshold
+    test has lower = -inf; a leaf upper = +inf, so everything goes "left", to itself)."""
 
-    selector_logits [G, m, I, D], thresholds [G, m, I] (normalised input units), leaf_logits
-    [G, m, L, K], class_mask [G, K], input_lower [G, D] and input_scale [G, D] (x_norm =
-    (x - lower) * scale).
-    """
+    lower: Tensor
+    lower_width: Tensor
+    upper: Tensor
+    upper_width: Tensor
 
-    selector_logits: Tensor
-    thresholds: Tensor
-    leaf_logits: Tensor
-    class_mask: Tensor
-    input_lower: Tensor
-    input_scale: Tensor
+    FIELDS = ("lower", "lower_width", "upper", "upper_width")
 
-    def select(self, groups: Tensor) -> "_SoftTrees":
-        """The trees of the given groups [G'] (copies)."""
-        return _SoftTrees(*(field.index_select(0, groups) for field in self._fields()))
+    @classmethod
+    def leaves(cls, shape: tuple[int, ...], device: torch.device) -> "SoftTests":
+        """Tests of leaf slots (everything goes left)."""
+        return cls(*(torch.full(shape, value, device=device) for value in _LEAF_TEST))
 
-    def assign(self, groups: Tensor, trees: "_SoftTrees") -> None:
-        """Overwrite the trees of the given groups [G'] with `trees` (G' groups)."""
-        for mine, theirs in zip(self._fields(), trees._fields(), strict=True):
-            mine.index_copy_(0, groups, theirs.detach().to(mine.dtype))
-
-    def _fields(self) -> tuple[Tensor, ...]:
-        return (
-            self.selector_logits,
-            self.thresholds,
-            self.leaf_logits,
-            self.class_mask,
-            self.input_lower,
-            self.input_scale,
-        )
+    def padded(self, num_nodes: int) -> "SoftTests":
+        """The same tests with M raised to num_nodes (new slots are leaves)."""
+        extra = num_nodes - self.lower.shape[2]
+        if extra == 0:
+            return self
+        filler = SoftTests.leaves((*self.lower.shape[:2], extra), self.lower.device)
+        return SoftTests(*(torch.cat([getattr(self, name), getattr(filler, name)], dim=2) for name in self.FIELDS))
 
 
 class SoftForest(Forest):
-    """G independent forests of m soft decision trees, fitted and queried all at once.
-
-    `fit` trains the selected groups from scratch (or warm, see `SoftForestConfig.warm_start`);
-    `predict` routes softly at `temperature_end` by default, at any `temperature` on request, or
-    hard (`hard=True`: each node tests its argmax input against its threshold, the T -> 0 limit).
-    """
+    """G forests of m soft trees: the trees of a `HardForest` (grown with `growth`), routed softly."""
 
     def __init__(self, config: SoftForestConfig | None = None, num_trees: int = 5,
-                 device: torch.device | str = "cpu") -> None:
-        if num_trees < 1:
-            raise ValueError(f"num_trees must be >= 1, got {num_trees}")
+                 device: torch.device | str = "cpu", growth: HardForestConfig | None = None) -> None:
         self.config = config if config is not None else SoftForestConfig()
-        self.device = torch.device(device)
+        self.hard = HardForest(growth, num_trees=num_trees, device=device)
         self.num_trees = num_trees
-        self.depth = self.config.depth
-        self.num_internal = 2**self.depth - 1
-        self.num_leaves = 2**self.depth
-        self._trees: _SoftTrees | None = None
-        self._fitted: Tensor | None = None  # [G] bool: the group has been trained at least once
-        self._input_mask: Tensor | None = None  # [G, D] bool: the inputs each group uses (None: all)
+        self.device = torch.device(device)
+        self.tests: SoftTests | None = None
+        self._walk_tables: tuple[Tensor, ...] | None = None  # flat node tables for `_walk`, built on first use
 
     @property
     def num_groups(self) -> int:
-        return 0 if self._trees is None else self._trees.selector_logits.shape[0]
+        return self.hard.num_groups
 
     # ------------------------------------------------------------------ fitting
-
     def fit(
         self,
         inputs: Tensor,
@@ -164,368 +124,197 @@ class SoftForest(Forest):
         appended: bool = False,
         input_mask: Tensor | None = None,
     ) -> None:
-        """Train every tree of the selected groups on its own bag; see `Forest.fit` for shapes.
-        An input a group may not use (input_mask) reads as 0, in training and in prediction.
-        The refit unit is the forest: all m trees of a refitted group are trained (regrow and
-        appended are not used).
+        """Grow the trees with the hard forest (`Forest.fit`'s arguments), then soften the tests
+        of the trees just grown."""
+        self.hard.fit(inputs, targets, tree_mask, class_mask, seeds, refit=refit, rows=rows, regrow=regrow,
+                      appended=appended, input_mask=input_mask)
+        trees = self.hard.trees
+        groups = trees.split_input.shape[0]
+        grown = torch.ones(groups, self.num_trees, dtype=torch.bool, device=self.device)
+        if refit is not None:
+            grown &= refit.to(self.device).unsqueeze(1)
+            if regrow is not None:
+                grown &= regrow.to(self.device)
+        if self.tests is None or refit is None:
+            self.tests = SoftTests.leaves(tuple(trees.split_input.shape), self.device)
+        self.tests = self.tests.padded(trees.num_nodes)
+        if rows is None and groups > 1 and inputs.stride(0) == 0:  # an expanded view: one shared copy
+            inputs, rows = inputs[:1], torch.zeros(groups, dtype=torch.int64)
+        elif rows is None:
+            rows = torch.arange(groups)
+        self._walk_tables = None
+        _soften(self.tests, trees, grown, inputs.to(self.device), rows.to(self.device), tree_mask.to(self.device),
+                self.config.temperature)
 
-        A group that is refitted after an earlier fit starts, with `warm_start`, from its old
-        splits (thresholds carried over to the new input range) with fresh leaves, and runs the
-        short `warm_start_steps` anneal; otherwise it is initialised from its seed and runs the
-        full `steps` anneal. Groups outside `refit` keep their parameters bit for bit.
-        """
-        if rows is not None:
-            inputs = inputs.index_select(0, rows.to(inputs.device))
-        inputs, targets, tree_mask, class_mask, seeds, refit = self._checked_fit_arguments(
-            inputs, targets, tree_mask, class_mask, seeds, refit
-        )
-        num_groups, _, num_inputs = inputs.shape
-        self._prepare_storage(num_groups, num_inputs, class_mask, seeds)
-        assert self._trees is not None and self._fitted is not None
-        if input_mask is not None:
-            if input_mask.shape != (num_groups, num_inputs) or input_mask.dtype != torch.bool:
-                raise ValueError(f"input_mask must be bool [G, D] = ({num_groups}, {num_inputs}), got "
-                                 f"{input_mask.dtype} {tuple(input_mask.shape)}")
-            self._input_mask = input_mask.to(self.device)
-            inputs = inputs * self._input_mask.unsqueeze(1)
+    # ---------------------------------------------------------------- prediction
+    def predict(self, inputs: Tensor, rows: Tensor | None = None, memo=None) -> Tensor:
+        """inputs [G, Q, D] (or [R, Q, D] with rows [G]) -> every tree's class distribution
+        [G, m, Q, K]. memo is not used."""
+        trees = self._fitted("predict")
+        groups = trees.split_input.shape[0]
+        if inputs.dim() != 3 or (rows is None and inputs.shape[0] != groups):
+            raise ValueError(f"inputs must be [G={groups}, Q, D], got shape {tuple(inputs.shape)}")
+        if rows is not None and rows.shape != (groups,):
+            raise ValueError(f"rows must be [G={groups}], got shape {tuple(rows.shape)}")
+        rows = torch.arange(groups, device=self.device) if rows is None else rows.to(self.device)
+        num_rows, queries, num_inputs = inputs.shape
+        tree = torch.arange(groups * self.num_trees, device=self.device)  # g * m + t
+        query = rows.repeat_interleave(self.num_trees)[:, None] * queries + torch.arange(queries, device=self.device)
+        probs = self._walk(inputs.reshape(num_rows * queries, num_inputs), query.reshape(-1),
+                           tree.repeat_interleave(queries))
+        return probs.view(groups, self.num_trees, queries, -1)
 
-        # The host sync of nonzero() happens once per fit, outside the optimiser loop.
-        warm = refit & self._fitted & self.config.warm_start
-        cold = refit & ~warm
-        for chosen, is_warm in ((cold, False), (warm, True)):
-            groups = chosen.nonzero().squeeze(1)
-            if groups.numel() == 0:
-                continue
-            # Training needs autograd, also when the caller runs in inference mode (experiments
-            # do): the tensors computed outside it are normal ones, which autograd may save.
-            with torch.inference_mode(False), torch.enable_grad():
-                trained = self._train(
-                    inputs.index_select(0, groups),
-                    targets.index_select(0, groups),
-                    tree_mask.index_select(0, groups),
-                    class_mask.index_select(0, groups),
-                    seeds.index_select(0, groups),
-                    self._trees.select(groups) if is_warm else None,
-                )
-            self._trees.assign(groups, trained)
-        self._fitted |= refit
+    def predict_in_groups(self, inputs: Tensor, groups: Tensor) -> Tensor:
+        """inputs [Q, D], groups [Q] int64 -> every tree's class distribution [Q, m, K]."""
+        self._fitted("predict_in_groups")
+        if inputs.dim() != 2 or groups.shape != inputs.shape[:1]:
+            raise ValueError(f"inputs must be [Q, D] with groups [Q], got {tuple(inputs.shape)}, {tuple(groups.shape)}")
+        groups = groups.to(self.device)
+        trees = torch.arange(self.num_trees, device=self.device)
+        tree = (groups[:, None] * self.num_trees + trees).reshape(-1)
+        query = torch.arange(inputs.shape[0], device=self.device).repeat_interleave(self.num_trees)
+        return self._walk(inputs, query, tree).view(inputs.shape[0], self.num_trees, -1)
 
-    def _checked_fit_arguments(
-        self,
-        inputs: Tensor,
-        targets: Tensor,
-        tree_mask: Tensor,
-        class_mask: Tensor,
-        seeds: Tensor,
-        refit: Tensor | None,
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-        """Validate the shapes and values of `fit`'s arguments and move them to the device."""
-        if inputs.dim() != 3:
-            raise ValueError(f"inputs must be [G, N, D], got shape {tuple(inputs.shape)}")
-        num_groups, num_samples, _ = inputs.shape
-        if targets.shape != (num_groups, num_samples):
-            raise ValueError(f"targets must be [G, N] = {(num_groups, num_samples)}, got {tuple(targets.shape)}")
-        if tree_mask.shape != (num_groups, self.num_trees, num_samples):
-            raise ValueError(
-                f"tree_mask must be [G, m, N] = {(num_groups, self.num_trees, num_samples)}, "
-                f"got {tuple(tree_mask.shape)}"
+    def predict_pairs_with_keys(self, inputs: Tensor, query_rows: Tensor, rows: Tensor) -> tuple[Tensor, None]:
+        """inputs [Q, D], query_rows [Q] int64, rows [G] int64 (nondecreasing, G_r groups per row)
+        -> every tree's class distribution [Q, G_r, m, K] of the query's row's groups; no keys (a
+        soft prediction is a function of the query, not of a leaf)."""
+        self._fitted("predict_pairs")
+        rows, query_rows = rows.to(self.device), query_rows.to(self.device)
+        num_rows = int(rows[-1]) + 1 if rows.numel() else 0
+        groups_in_row = rows.numel() // max(num_rows, 1)
+        columns = groups_in_row * self.num_trees
+        tree = (query_rows[:, None] * columns + torch.arange(columns, device=self.device)).reshape(-1)
+        query = torch.arange(inputs.shape[0], device=self.device).repeat_interleave(columns)
+        probs = self._walk(inputs, query, tree)
+        return probs.view(inputs.shape[0], groups_in_row, self.num_trees, -1), None
+
+    def _fitted(self, caller: str) -> HardTrees:
+        if self.hard.trees is None or self.tests is None:
+            raise ValueError(f"{caller} called before fit")
+        return self.hard.trees
+
+    def _walk(self, inputs: Tensor, query: Tensor, tree: Tensor) -> Tensor:
+        """The class distribution [W, K] that tree[w] (ids g * m + t) gives query inputs[query[w]]
+        (inputs [Q, D]), for every walker w: branching walks with light branches dropped."""
+        trees = self.hard.trees
+        num_nodes, num_inputs = trees.num_nodes, inputs.shape[1]
+        if self._walk_tables is None:
+            self._walk_tables = (
+                trees.split_input.reshape(-1), *(flat_slots(children) for children in (trees.left, trees.right)),
+                *(getattr(self.tests, name).reshape(-1) for name in SoftTests.FIELDS),
             )
-        if class_mask.dim() != 2 or class_mask.shape[0] != num_groups:
-            raise ValueError(f"class_mask must be [G, K] with G = {num_groups}, got {tuple(class_mask.shape)}")
-        if seeds.shape != (num_groups,):
-            raise ValueError(f"seeds must be [G] = ({num_groups},), got {tuple(seeds.shape)}")
-        if refit is not None and refit.shape != (num_groups,):
-            raise ValueError(f"refit must be [G] = ({num_groups},) or None, got {tuple(refit.shape)}")
-        if targets.dtype != torch.int64:
-            raise ValueError(f"targets must be int64, got {targets.dtype}")
-        device = self.device
-        inputs = inputs.to(device=device, dtype=torch.float32)
-        targets = targets.to(device)
-        tree_mask = tree_mask.to(device=device, dtype=torch.bool)
-        class_mask = class_mask.to(device=device, dtype=torch.bool)
-        seeds = seeds.to(device=device, dtype=torch.int64)
-        if refit is None:
-            refit = torch.ones(num_groups, dtype=torch.bool, device=device)
-        else:
-            refit = refit.to(device, torch.bool)
-
-        num_classes = class_mask.shape[1]
-        if not bool(class_mask.any(dim=1).all()):
-            empty = int((~class_mask.any(dim=1)).nonzero()[0])
-            raise ValueError(f"class_mask of group {empty} has no class; every group needs at least one")
-        used = tree_mask.any(dim=1)  # [G, N]: experiences some tree learns from
-        bad_range = used & ((targets < 0) | (targets >= num_classes))
-        if bool(bad_range.any()):
-            value = int(targets[bad_range][0])
-            raise ValueError(f"targets must be class ids in [0, {num_classes}), got {value}")
-        outside_mask = used & ~class_mask.gather(1, targets.clamp(0, num_classes - 1))
-        if bool(outside_mask.any()):
-            value = int(targets[outside_mask][0])
-            raise ValueError(f"target class {value} is outside its group's class_mask")
-        if not bool(torch.isfinite(inputs).all()):
-            raise ValueError("inputs must be finite, got nan or inf")
-        return inputs, targets, tree_mask, class_mask, seeds, refit
-
-    def _prepare_storage(self, num_groups: int, num_inputs: int, class_mask: Tensor, seeds: Tensor) -> None:
-        """Create the stored trees on the first fit; pad the leaves when the class count K grows."""
-        num_classes = class_mask.shape[1]
-        if self._trees is not None:
-            stored_groups, _, _, stored_inputs = self._trees.selector_logits.shape
-            if (stored_groups, stored_inputs) != (num_groups, num_inputs):
-                raise ValueError(
-                    f"inputs must keep the fitted [G, *, D] = {(stored_groups, stored_inputs)}, "
-                    f"got {(num_groups, num_inputs)}"
+        split_input, left, right, *tests = self._walk_tables
+        distribution = trees.distribution.reshape(-1, trees.distribution.shape[3])
+        inputs = inputs.to(self.device, torch.float32).reshape(-1)
+        walkers = tree.numel()
+        out = torch.arange(walkers, device=self.device)
+        slot = tree.to(self.device) * num_nodes
+        value_at = query.to(self.device) * num_inputs  # where the walker's query starts in `inputs`
+        weight = torch.ones(walkers, device=self.device)
+        probs = torch.zeros(walkers, distribution.shape[1], device=self.device)
+        kept = torch.zeros(walkers, device=self.device)
+        hard = self.config.temperature == 0
+        for _ in range(trees.depth + 1):
+            test_input = split_input.index_select(0, slot)
+            at_leaf = test_input < 0
+            leaf_walkers = at_leaf.nonzero().squeeze(1)
+            if leaf_walkers.numel():
+                leaf_weight = weight.index_select(0, leaf_walkers)
+                leaf_out = out.index_select(0, leaf_walkers)
+                probs.index_add_(0, leaf_out, distribution.index_select(0, slot.index_select(0, leaf_walkers))
+                                 * leaf_weight[:, None])
+                kept.index_add_(0, leaf_out, leaf_weight)
+                moving = (~at_leaf).nonzero().squeeze(1)
+                slot, value_at, weight, out, test_input = (
+                    table.index_select(0, moving) for table in (slot, value_at, weight, out, test_input)
                 )
-            stored_classes = self._trees.class_mask.shape[1]
-            if num_classes < stored_classes:
-                raise ValueError(f"class_mask may grow but not shrink: K was {stored_classes}, got {num_classes}")
-            if num_classes > stored_classes:
-                extra = num_classes - stored_classes
-                # New classes get no mass in the groups that are not refitted (they never saw them).
-                self._trees.leaf_logits = torch.nn.functional.pad(self._trees.leaf_logits, (0, extra))
-                self._trees.class_mask = torch.nn.functional.pad(self._trees.class_mask, (0, extra), value=False)
-            return
-        # Before a group's first training it predicts its initial trees: uniform leaves.
-        selector_logits, thresholds = self._initial_parameters(seeds, num_inputs)
-        self._trees = _SoftTrees(
-            selector_logits=selector_logits,
-            thresholds=thresholds,
-            leaf_logits=torch.zeros(num_groups, self.num_trees, self.num_leaves, num_classes, device=self.device),
-            class_mask=class_mask.clone(),
-            input_lower=torch.zeros(num_groups, num_inputs, device=self.device),
-            input_scale=torch.ones(num_groups, num_inputs, device=self.device),
-        )
-        self._fitted = torch.zeros(num_groups, dtype=torch.bool, device=self.device)
+            if slot.numel() == 0:
+                break
+            x = inputs.index_select(0, value_at + test_input)
+            lower, lower_width, upper, upper_width = (table.index_select(0, slot) for table in tests)
+            if hard:  # the hard tests (upper, lower hold v here)
+                go_left = ((x <= upper) & (x >= lower)).float()
+            else:
+                go_left = torch.sigmoid((x - lower) / lower_width) * torch.sigmoid((upper - x) / upper_width)
+            branch_weight = torch.cat([weight * go_left, weight * (1 - go_left)])
+            # A branch is kept when heavy enough, and a walker always keeps its heavier one.
+            heavier_left = go_left >= 0.5
+            keep = (branch_weight >= self.config.min_path_probability) | torch.cat([heavier_left, ~heavier_left])
+            branch = keep.nonzero().squeeze(1)
+            child = torch.cat([left.index_select(0, slot), right.index_select(0, slot)]).index_select(0, branch)
+            parent = branch % slot.numel()
+            slot, weight = child, branch_weight.index_select(0, branch)
+            value_at, out = value_at.index_select(0, parent), out.index_select(0, parent)
+        return probs / kept[:, None]
 
-    def _initial_parameters(self, seeds: Tensor, num_inputs: int) -> tuple[Tensor, Tensor]:
-        """Split parameters drawn from each group's seed: selector logits [G, m, I, D] ~ N(0, s^2)
-        and thresholds [G, m, I] ~ U(0, 1), as counter-based hashes of (seed, stream, tree, node, input).
-        """
-        tree = torch.arange(self.num_trees, device=self.device).view(1, -1, 1, 1)
-        node = torch.arange(self.num_internal, device=self.device).view(1, 1, -1, 1)
-        feature = torch.arange(num_inputs, device=self.device).view(1, 1, 1, -1)
-        seed = seeds.view(-1, 1, 1, 1)
-        # Box-Muller from two uniform streams; 1 - u keeps the logarithm's argument in (0, 1].
-        radius = torch.sqrt(-2.0 * torch.log1p(-uniform(seed, _SELECTOR_STREAM, 0, tree, node, feature)))
-        angle = 2.0 * math.pi * uniform(seed, _SELECTOR_STREAM, 1, tree, node, feature)
-        selector_logits = (self.config.selector_init_scale * radius * torch.cos(angle)).float()
-        thresholds = uniform(seed[..., 0], _THRESHOLD_STREAM, tree[..., 0], node[..., 0]).float()
-        return selector_logits, thresholds
-
-    def _train(
-        self,
-        inputs: Tensor,
-        targets: Tensor,
-        tree_mask: Tensor,
-        class_mask: Tensor,
-        seeds: Tensor,
-        warm_trees: _SoftTrees | None,
-    ) -> _SoftTrees:
-        """Anneal-train G' groups' trees; inputs [G', N, D], targets [G', N], tree_mask [G', m, N],
-        class_mask [G', K], seeds [G']; warm_trees: their previous trees, or None for a cold start.
-        """
-        input_lower, input_scale = _observed_range(inputs, tree_mask.any(dim=1))
-        normalised = (inputs - input_lower.unsqueeze(1)) * input_scale.unsqueeze(1)
-        num_groups, _, num_inputs = inputs.shape
-        num_classes = class_mask.shape[1]
-
-        if warm_trees is None:
-            selector_logits, thresholds = self._initial_parameters(seeds, num_inputs)
-            steps, temperature_start = self.config.steps, self.config.temperature_start
-        else:
-            selector_logits = warm_trees.selector_logits.clone()
-            thresholds = _rescaled_thresholds(warm_trees, input_lower, input_scale)
-            steps, temperature_start = self.config.warm_start_steps, self.config.warm_start_temperature
-        # Leaves always start uniform: they re-learn in a few steps, and stale confident leaves
-        # of a warm start would resist the new data.
-        leaf_logits = torch.zeros(num_groups, self.num_trees, self.num_leaves, num_classes, device=self.device)
-        parameters = [p.requires_grad_() for p in (selector_logits, thresholds, leaf_logits)]
-        optimiser = self._optimiser(parameters)
-
-        # Each tree's loss is the mean over its own bag, so a tree's gradient ignores other bags
-        # and a group's does not depend on which other groups are trained beside it.
-        bag_weights = tree_mask.float()
-        bag_weights = bag_weights / bag_weights.sum(dim=2, keepdim=True).clamp_min(1.0)  # [G', m, N]
-        # Unused experiences may carry any target; clamping keeps the gather in range.
-        target_index = targets.clamp(0, num_classes - 1)[:, None, :, None].expand(-1, self.num_trees, -1, 1)
-        temperatures = _geometric_schedule(temperature_start, self.config.temperature_end, steps)
-        for temperature in temperatures:
-            leaf_distributions = _masked_softmax(leaf_logits, class_mask)
-            routing = _soft_leaf_probabilities(normalised, selector_logits, thresholds, temperature)
-            class_probs = torch.einsum("gmnl,gmlk->gmnk", routing, leaf_distributions)
-            # Probability each tree gives each sample's observed class: [G', m, N].
-            target_probs = class_probs.gather(3, target_index).squeeze(3)
-            log_likelihood = torch.log(target_probs.clamp_min(torch.finfo(target_probs.dtype).tiny))
-            loss = -(log_likelihood * bag_weights).sum()
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            optimiser.step()
-
-        return _SoftTrees(
-            selector_logits=selector_logits.detach(),
-            thresholds=thresholds.detach(),
-            leaf_logits=leaf_logits.detach(),
-            class_mask=class_mask,
-            input_lower=input_lower,
-            input_scale=input_scale,
-        )
-
-    def _optimiser(self, parameters: list[Tensor]) -> torch.optim.Optimizer:
-        if self.config.optimiser == "adam":
-            return torch.optim.Adam(parameters, lr=self.config.learning_rate)
-        return torch.optim.SGD(parameters, lr=self.config.learning_rate, momentum=0.9)
-
-    # ------------------------------------------------------------------ prediction
-
-    def predict(self, inputs: Tensor, rows: Tensor | None = None, memo=None, temperature: float | None = None,
-                hard: bool = False) -> Tensor:
-        """inputs [G, Q, D] (or [R, Q, D] with rows [G]) -> every tree's class distribution [G, m, Q, K].
-
-        temperature: routing temperature (default `temperature_end`, the one training ended at);
-        hard: route every sample down its argmax path (the T -> 0 limit). Rows sum to 1 and are
-        0 on classes outside the group's class_mask. memo is not used (every call routes anew).
-        """
-        if rows is not None:
-            inputs = inputs.index_select(0, rows.to(inputs.device))
-        routing = self.leaf_probabilities(inputs, temperature=temperature, hard=hard)
-        assert self._trees is not None
-        leaf_distributions = _masked_softmax(self._trees.leaf_logits, self._trees.class_mask)
-        return torch.einsum("gmql,gmlk->gmqk", routing, leaf_distributions)
-
-    def leaf_probabilities(self, inputs: Tensor, temperature: float | None = None, hard: bool = False) -> Tensor:
-        """inputs [G, Q, D] -> probability of reaching each leaf [G, m, Q, L] (one-hot if hard)."""
-        if self._trees is None:
-            raise RuntimeError("SoftForest.predict called before fit")
-        stored_groups, _, _, stored_inputs = self._trees.selector_logits.shape
-        if inputs.dim() != 3 or (inputs.shape[0], inputs.shape[2]) != (stored_groups, stored_inputs):
-            raise ValueError(
-                f"inputs must be [G, Q, D] with (G, D) = {(stored_groups, stored_inputs)}, got {tuple(inputs.shape)}"
-            )
-        if temperature is not None and not temperature > 0:
-            raise ValueError(f"temperature must be > 0 (use hard=True for the limit), got {temperature}")
-        trees = self._trees
-        inputs = inputs.to(device=self.device, dtype=torch.float32)
-        if self._input_mask is not None:
-            inputs = inputs * self._input_mask.unsqueeze(1)
-        normalised = (inputs - trees.input_lower.unsqueeze(1)) * trees.input_scale.unsqueeze(1)
-        if hard:
-            leaves = _hard_leaf_indices(normalised, trees.selector_logits, trees.thresholds)
-            return torch.nn.functional.one_hot(leaves, self.num_leaves).float()
-        temperature = self.config.temperature_end if temperature is None else temperature
-        return _soft_leaf_probabilities(normalised, trees.selector_logits, trees.thresholds, temperature)
-
-    # ------------------------------------------------------------------ checkpointing
-
+    # ------------------------------------------------------------ checkpointing
     def state_dict(self) -> dict[str, Tensor]:
-        """The trees as plain tensors (empty before the first fit); the config is the caller's to keep."""
-        if self._trees is None or self._fitted is None:
+        """The hard trees and the soft tests as plain tensors (empty before the first fit)."""
+        if self.tests is None:
             return {}
-        state = {name: getattr(self._trees, name).clone() for name in _SoftTrees.__dataclass_fields__}
-        state["fitted"] = self._fitted.clone()
-        if self._input_mask is not None:
-            state["input_mask"] = self._input_mask.clone()
+        state = {f"hard.{name}": tensor for name, tensor in self.hard.state_dict().items()}
+        state.update({f"soft.{name}": getattr(self.tests, name).clone() for name in SoftTests.FIELDS})
         return state
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
-        """Restore trees saved by `state_dict` (into a forest built with the same config)."""
-        if not state:
-            self._trees, self._fitted, self._input_mask = None, None, None
-            return
-        trees = _SoftTrees(**{name: state[name].to(self.device).clone() for name in _SoftTrees.__dataclass_fields__})
-        _, num_trees, num_internal, _ = trees.selector_logits.shape
-        if (num_trees, num_internal) != (self.num_trees, self.num_internal):
-            raise ValueError(
-                f"state holds {num_trees} trees of {num_internal} internal nodes, this forest has "
-                f"{self.num_trees} of {self.num_internal}"
-            )
-        self._trees, self._fitted = trees, state["fitted"].to(self.device).clone()
-        self._input_mask = state["input_mask"].to(self.device).clone() if "input_mask" in state else None
+        """Restore a forest saved by `state_dict`."""
+        self.hard.load_state_dict({name[5:]: t for name, t in state.items() if name.startswith("hard.")})
+        self.tests = None if not state else SoftTests(
+            *(state[f"soft.{name}"].to(self.device, copy=True) for name in SoftTests.FIELDS)
+        )
+        self._walk_tables = None
 
 
-# ---------------------------------------------------------------------- tensor kernels
+def flat_slots(children: Tensor) -> Tensor:
+    """Child node ids [G, m, M] (local to their tree) as flat slots tree * M + node, [G * m * M]."""
+    groups, trees_per_group, num_nodes = children.shape
+    start = torch.arange(0, groups * trees_per_group * num_nodes, num_nodes, device=children.device)
+    return (start.view(groups, trees_per_group, 1) + children).reshape(-1)
 
 
-def _soft_leaf_probabilities(
-    normalised: Tensor, selector_logits: Tensor, thresholds: Tensor, temperature: float
-) -> Tensor:
-    """Soft routing: normalised inputs [G, Q, D], selector_logits [G, m, I, D], thresholds
-    [G, m, I] -> probability of reaching each leaf [G, m, Q, L], built level by level.
-    """
-    num_groups, num_trees, num_internal, num_inputs = selector_logits.shape
-    selectors = torch.softmax(selector_logits / temperature, dim=-1)
-    # One batched matmul per group: [Q, D] x [D, m * I] -> every node's tested value.
-    node_values = torch.bmm(normalised, selectors.reshape(num_groups, -1, num_inputs).transpose(1, 2))
-    node_values = node_values.view(num_groups, -1, num_trees, num_internal).transpose(1, 2)  # [G, m, Q, I]
-    go_right = torch.sigmoid((node_values - thresholds.unsqueeze(2)) / temperature)
-    reach = torch.ones_like(go_right[..., :1])  # [G, m, Q, 1]: the root is reached surely
-    depth = int(math.log2(num_internal + 1))
-    for level in range(depth):
-        first = 2**level - 1  # heap index of the level's first node
-        right = go_right[..., first : 2 * first + 1]
-        # Children of the level's j-th node are the next level's (2j, 2j + 1): left, right.
-        reach = torch.stack((reach * (1 - right), reach * right), dim=-1).flatten(-2)
-    return reach
+def _soften(tests: SoftTests, trees: HardTrees, grown: Tensor, inputs: Tensor, rows: Tensor, tree_mask: Tensor,
+            temperature: float) -> None:
+    """Write the soft tests of the grown trees [G, m] bool into `tests`, in place: each split
+    node's boundaries and widths from its gaps among the tree's bag (inputs [R, N, D] read by
+    rows [G], tree_mask [G, m, N]). At temperature 0 the bounds hold the hard test's v."""
+    group, tree, node = ((trees.split_input >= 0) & grown.unsqueeze(2)).nonzero(as_tuple=True)
+    leaf = ~(trees.split_input >= 0) & grown.unsqueeze(2)
+    for name, value in zip(SoftTests.FIELDS, _LEAF_TEST, strict=True):
+        getattr(tests, name)[leaf] = value
+    if group.numel() == 0:
+        return
+    split_input = trees.split_input[group, tree, node]
+    value = trees.threshold[group, tree, node]
+    equality = trees.is_equality[group, tree, node]
+    below, above = _gaps(inputs, rows.index_select(0, group), tree_mask[group, tree], split_input, value)
+    # A gap with no value beyond it (v at the edge of the bag's values) borrows the other side's.
+    above = torch.where(torch.isinf(above), below, above)
+    below = torch.where(torch.isinf(below), above, below)
+    above, below = (torch.where(torch.isinf(gap), torch.ones_like(gap), gap) for gap in (above, below))
+    if temperature == 0:
+        lower = torch.where(equality, value, torch.full_like(value, -math.inf))
+        upper, lower_width, upper_width = value, torch.ones_like(value), torch.ones_like(value)
+    else:
+        lower = torch.where(equality, value - below / 2, torch.full_like(value, -math.inf))
+        lower_width = torch.where(equality, temperature * below, torch.ones_like(value))
+        upper, upper_width = value + above / 2, temperature * above
+    for name, column in zip(SoftTests.FIELDS, (lower, lower_width, upper, upper_width), strict=True):
+        getattr(tests, name)[group, tree, node] = column
 
 
-def _hard_leaf_indices(normalised: Tensor, selector_logits: Tensor, thresholds: Tensor) -> Tensor:
-    """Hard routing: each node tests its argmax input, right iff value > threshold.
-
-    normalised [G, Q, D], selector_logits [G, m, I, D], thresholds [G, m, I] -> leaf ids [G, m, Q].
-    """
-    num_groups, num_trees, num_internal, _ = selector_logits.shape
-    num_queries = normalised.shape[1]
-    selected_inputs = selector_logits.argmax(dim=-1)  # [G, m, I]
-    node = torch.zeros(num_groups, num_trees, num_queries, dtype=torch.int64, device=normalised.device)
-    depth = int(math.log2(num_internal + 1))
-    for _ in range(depth):
-        feature = selected_inputs.gather(2, node)  # [G, m, Q]
-        threshold = thresholds.gather(2, node)
-        # value[g, t, q] = normalised[g, q, feature[g, t, q]]
-        value = normalised.gather(2, feature.transpose(1, 2)).transpose(1, 2)
-        node = 2 * node + 1 + (value > threshold).long()
-    return node - num_internal
-
-
-def _masked_softmax(logits: Tensor, class_mask: Tensor) -> Tensor:
-    """softmax over K of leaf logits [G, m, L, K] with classes outside class_mask [G, K] at 0."""
-    masked = logits.masked_fill(~class_mask[:, None, None, :], float("-inf"))
-    return torch.softmax(masked, dim=-1)
-
-
-def _observed_range(inputs: Tensor, observed: Tensor) -> tuple[Tensor, Tensor]:
-    """Per-group input normalisation from the observed experiences.
-
-    inputs [G, N, D], observed [G, N] bool -> lower [G, D] and scale [G, D] with
-    (x - lower) * scale in [0, 1] on the observed data; a constant input gets scale 1.
-    """
-    mask = observed.unsqueeze(2)
-    # A padding row of +-inf keeps the reductions defined when N = 0.
-    padding = inputs.new_full((inputs.shape[0], 1, inputs.shape[2]), torch.inf)
-    lower = torch.cat([torch.where(mask, inputs, torch.inf), padding], dim=1).amin(dim=1)
-    upper = torch.cat([torch.where(mask, inputs, -torch.inf), -padding], dim=1).amax(dim=1)
-    seen = torch.isfinite(lower)  # False where the group has no experience at all
-    lower = torch.where(seen, lower, 0.0)
-    spread = torch.where(seen, upper - lower, 0.0)
-    scale = torch.where(spread > 0, 1.0 / spread.clamp_min(torch.finfo(spread.dtype).tiny), 1.0)
-    return lower, scale
-
-
-def _rescaled_thresholds(trees: _SoftTrees, new_lower: Tensor, new_scale: Tensor) -> Tensor:
-    """Warm-start thresholds [G, m, I] moved from the old normalisation to the new one, through
-    each node's argmax input, so a split keeps testing the same raw value when the range grows.
-    """
-    selected = trees.selector_logits.argmax(dim=-1)  # [G, m, I]
-    old_lower = trees.input_lower.unsqueeze(1).expand(-1, selected.shape[1], -1).gather(2, selected)
-    old_scale = trees.input_scale.unsqueeze(1).expand(-1, selected.shape[1], -1).gather(2, selected)
-    lower = new_lower.unsqueeze(1).expand(-1, selected.shape[1], -1).gather(2, selected)
-    scale = new_scale.unsqueeze(1).expand(-1, selected.shape[1], -1).gather(2, selected)
-    raw_threshold = old_lower + trees.thresholds / old_scale
-    return ((raw_threshold - lower) * scale).clone()
-
-
-def _geometric_schedule(start: float, end: float, steps: int) -> list[float]:
-    """`steps` temperatures from start to end, evenly spaced in log T (one per optimiser step)."""
-    if steps == 1:
-        return [end]
-    ratio = (end / start) ** (1.0 / (steps - 1))
-    return [start * ratio**step for step in range(steps)]
+def _gaps(inputs: Tensor, rows: Tensor, bags: Tensor, split_input: Tensor, value: Tensor) -> tuple[Tensor, Tensor]:
+    """For split nodes [S] (their row, bag [S, N] bool, input, value v): the distance from v to the
+    nearest smaller and the nearest larger value of the input among the bag's experiences
+    (+inf where there is none), [S] each."""
+    samples = inputs.shape[1]
+    below, above = torch.empty_like(value), torch.empty_like(value)
+    chunk = max(1, _GAP_PAIRS_PER_CHUNK // max(samples, 1))
+    for start in range(0, value.numel(), chunk):
+        part = slice(start, start + chunk)
+        column = inputs[rows[part], :, split_input[part]]  # [s, N]: each node's input over its row
+        distance = column - value[part, None]
+        bag = bags[part]
+        above[part] = torch.where(bag & (distance > 0), distance, math.inf).amin(dim=1)
+        below[part] = torch.where(bag & (distance < 0), -distance, math.inf).amin(dim=1)
+    return below, above
