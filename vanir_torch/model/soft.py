@@ -47,6 +47,8 @@ from vanir_torch.model.tree_tables import HardTrees
 
 # Gap computation reads (split node, experience) pairs in chunks of about this many.
 _GAP_PAIRS_PER_CHUNK = 1 << 22
+# `_walk` moves this many walkers at a time, so that its per-walker arrays stay in cache.
+_WALKERS_PER_BLOCK = 1 << 15
 # A leaf's test (lower, lower_width, upper, upper_width): everything goes "left", to itself.
 _LEAF_TEST = (-math.inf, 1.0, math.inf, 1.0)
 
@@ -196,7 +198,18 @@ class SoftForest(Forest):
 
     def _walk(self, inputs: Tensor, query: Tensor, tree: Tensor) -> Tensor:
         """The class distribution [W, K] that tree[w] (ids g * m + t) gives query inputs[query[w]]
-        (inputs [Q, D]), for every walker w: branching walks with light branches dropped."""
+        (inputs [Q, D]), for every walker w: branching walks with light branches dropped, a block
+        of walkers at a time (a walker's answer is its own; a block changes at most the last bit,
+        as any batch does: see the module docstring)."""
+        inputs = inputs.to(self.device, torch.float32)
+        query, tree = query.to(self.device), tree.to(self.device)
+        blocks = [self._walk_block(inputs, query[start : start + _WALKERS_PER_BLOCK],
+                                   tree[start : start + _WALKERS_PER_BLOCK])
+                  for start in range(0, max(tree.numel(), 1), _WALKERS_PER_BLOCK)]
+        return blocks[0] if len(blocks) == 1 else torch.cat(blocks)
+
+    def _walk_block(self, inputs: Tensor, query: Tensor, tree: Tensor) -> Tensor:
+        """`_walk` for one block of walkers."""
         trees = self.hard.trees
         num_nodes, num_inputs = trees.num_nodes, inputs.shape[1]
         if self._walk_tables is None:
@@ -206,11 +219,11 @@ class SoftForest(Forest):
             )
         split_input, left, right, *tests = self._walk_tables
         distribution = trees.distribution.reshape(-1, trees.distribution.shape[3])
-        inputs = inputs.to(self.device, torch.float32).reshape(-1)
+        inputs = inputs.reshape(-1)
         walkers = tree.numel()
         out = torch.arange(walkers, device=self.device)
-        slot = tree.to(self.device) * num_nodes
-        value_at = query.to(self.device) * num_inputs  # where the walker's query starts in `inputs`
+        slot = tree * num_nodes
+        value_at = query * num_inputs  # where the walker's query starts in `inputs`
         weight = torch.ones(walkers, device=self.device)
         probs = torch.zeros(walkers, distribution.shape[1], device=self.device)
         kept = torch.zeros(walkers, device=self.device)
