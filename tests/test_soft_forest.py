@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from vanir_torch.model.hard import HardForest, HardForestConfig
-from vanir_torch.model.soft import SoftForest, SoftForestConfig
+from vanir_torch.model.soft import SoftForest, SoftForestConfig, _soften
 
 GROWTHS = {"paper": HardForestConfig(), "texplore_code": HardForestConfig.texplore_code()}
 
@@ -72,16 +72,20 @@ def fitted(forest, lightworld):
     return forest
 
 
-def one_split_forest(temperature: float, tests: str = "threshold", min_path_probability: float = 1e-4):
-    """One tree over one input with values 0..5: class 1 exactly where x <= 2 (threshold tests) or
-    where x == 2 (equality tests, gain ratio): a single split, at v = 2, with gaps 1 on each side."""
-    values = torch.arange(6.0).repeat(10)
-    targets = (values <= 2) if tests == "threshold" else (values == 2)
+def one_split_forest(temperature: float, tests: str = "threshold", min_path_probability: float = 1e-4,
+                     values: tuple[float, ...] = (0, 1, 2, 3, 4, 5), at: float = 2.0, bag_without: float | None = None):
+    """One tree over one input taking `values` (10 experiences each): class 1 exactly where x <= at
+    (threshold tests) or x == at (equality tests, gain ratio): a single split, at v = at.
+    bag_without: a value whose experiences the tree's bag leaves out."""
+    inputs = torch.tensor(values, dtype=torch.float32).repeat(10)
+    targets = (inputs <= at) if tests == "threshold" else (inputs == at)
+    bag = torch.ones(inputs.numel(), dtype=torch.bool) if bag_without is None else inputs != bag_without
     growth = HardForestConfig(split_dropout=0.0, candidate_tests="threshold" if tests == "threshold"
                               else "threshold_and_equality", criterion="gain_ratio")
     forest = SoftForest(SoftForestConfig(temperature, min_path_probability), num_trees=1, growth=growth)
-    forest.fit(values.view(1, -1, 1), targets.long().view(1, -1), torch.ones(1, 1, 60, dtype=torch.bool),
+    forest.fit(inputs.view(1, -1, 1), targets.long().view(1, -1), bag.view(1, 1, -1),
                torch.ones(1, 2, dtype=torch.bool), torch.tensor([0]))
+    assert int((forest.hard.trees.split_input >= 0).sum()) == 1 and float(forest.hard.trees.threshold[0, 0, 0]) == at
     return forest
 
 
@@ -127,6 +131,64 @@ def test_an_equality_split_routes_by_two_sigmoids():
     p_class_one = forest.predict(queries)[0, 0, :, 1]
     expected = [sigmoid((x - 1.5) / temperature) * sigmoid((2.5 - x) / temperature) for x in (2.0, 1.0, 2.4, 1.7, 3.0)]
     torch.testing.assert_close(p_class_one, torch.tensor(expected), atol=1e-6, rtol=1e-5)
+
+
+def test_a_gap_is_measured_in_the_trees_own_bag():
+    """Without the experiences at x = 3 in its bag, the tree's next value above 2 is 4: the
+    boundary moves to 3 and the width doubles."""
+    temperature = 0.1
+    forest = one_split_forest(temperature, min_path_probability=1e-12, bag_without=3.0)
+    queries = torch.tensor([[[2.0], [2.5], [3.0], [4.0]]])
+    expected = [sigmoid((3.0 - x) / (2 * temperature)) for x in (2.0, 2.5, 3.0, 4.0)]
+    torch.testing.assert_close(forest.predict(queries)[0, 0, :, 1], torch.tensor(expected), atol=1e-6, rtol=1e-5)
+
+
+def test_an_equality_splits_bounds_sit_halfway_to_its_neighbours():
+    """x == 2 among the values 0, 1, 2, 4, 5: a gap of 1 below and 2 above."""
+    temperature = 0.2
+    forest = one_split_forest(temperature, tests="equality", min_path_probability=1e-12, values=(0, 1, 2, 4, 5))
+    assert bool(forest.hard.trees.is_equality[0, 0, 0])
+    assert (float(forest.tests.lower[0, 0, 0]), float(forest.tests.upper[0, 0, 0])) == (1.5, 3.0)
+    queries = torch.tensor([[[2.0], [1.5], [3.0], [2.5], [1.0]]])
+    expected = [sigmoid((x - 1.5) / temperature) * sigmoid((3.0 - x) / (2 * temperature))
+                for x in queries.view(-1).tolist()]
+    torch.testing.assert_close(forest.predict(queries)[0, 0, :, 1], torch.tensor(expected), atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize("value, lower, upper", [(5.0, 4.5, 5.5), (0.0, -0.5, 0.5)])
+def test_an_equality_split_at_the_edge_of_its_bag_borrows_the_other_sides_gap(value, lower, upper):
+    """Split dropout can leave a node only "x == v" at its bag's largest or smallest value."""
+    forest = one_split_forest(0.2, tests="equality", values=(0, 1, 2, 3, 4, 5))
+    trees = forest.hard.trees
+    trees.threshold[0, 0, 0] = value
+    inputs = torch.arange(6.0).repeat(10).view(1, -1, 1)
+    _soften(forest.tests, trees, torch.ones(1, 1, dtype=torch.bool), inputs, torch.zeros(1, dtype=torch.int64),
+            torch.ones(1, 1, 60, dtype=torch.bool), 0.2)
+    assert (float(forest.tests.lower[0, 0, 0]), float(forest.tests.upper[0, 0, 0])) == (lower, upper)
+    torch.testing.assert_close(forest.tests.lower_width[0, 0, 0], torch.tensor(0.2))
+    torch.testing.assert_close(forest.tests.upper_width[0, 0, 0], torch.tensor(0.2))
+
+
+def test_a_walker_always_keeps_its_heavier_branch():
+    """A query on both boundaries of a depth-2 tree (class = 2 [x0 > 2] + [x1 > 2]): with
+    min_path_probability 0.49 both root branches (0.5) go on, and their branches (0.25) would all be
+    dropped; each walker keeps its heavier (at a tie, the left) one: two leaves at 1/2 each."""
+    grid = torch.cartesian_prod(torch.arange(6.0), torch.arange(6.0)).repeat(4, 1)
+    classes = 2 * (grid[:, 0] > 2).long() + (grid[:, 1] > 2).long()
+    forest = SoftForest(SoftForestConfig(0.1, 0.49), num_trees=1, growth=HardForestConfig(split_dropout=0.0))
+    forest.fit(grid[None], classes[None], torch.ones(1, 1, grid.shape[0], dtype=torch.bool),
+               torch.ones(1, 4, dtype=torch.bool), torch.tensor([0]))
+    assert forest.hard.trees.depth == 2
+    probs = forest.predict(torch.tensor([[[2.5, 2.5]]]))[0, 0, 0]
+    assert sorted(probs.tolist()) == [0.0, 0.0, 0.5, 0.5]
+
+
+def test_infinite_queries_go_where_the_hard_tests_send_them():
+    forest = one_split_forest(0.1)
+    probs = forest.predict(torch.tensor([[[-math.inf], [math.inf]]]))[0, 0, :, 1]
+    assert probs.tolist() == [1.0, 0.0]
+    equality = one_split_forest(0.1, tests="equality")
+    assert equality.predict(torch.tensor([[[-math.inf], [math.inf]]]))[0, 0, :, 1].tolist() == [0.0, 0.0]
 
 
 def dense_reference(forest: SoftForest, queries: torch.Tensor) -> torch.Tensor:
@@ -227,12 +289,59 @@ def test_a_refit_softens_only_the_trees_it_regrows(lightworld):
     assert torch.equal(after[3:4], fresh.predict(held_out[None]))
 
 
-def test_state_dict_round_trip_predicts_the_same(lightworld):
-    (_, _, held_out, _, _, _, _), _ = lightworld
-    forest = fitted(SoftForest(SoftForestConfig(0.2), growth=GROWTHS["texplore_code"]), lightworld)
+def test_a_partial_regrowth_softens_the_regrown_trees_as_a_fresh_fit_and_keeps_the_others(lightworld):
+    (inputs, targets, _, _, _, _, class_mask), bags = lightworld
+    forest = SoftForest()
+    forest.fit(inputs[:100].expand(17, -1, -1), targets[:, :100], bags[..., :100], class_mask, torch.arange(17))
+    before = {name: getattr(forest.tests, name).clone() for name in ("lower", "upper", "upper_width")}
+    refit = torch.arange(17) % 2 == 0
+    regrow = torch.rand(17, 5, generator=torch.Generator().manual_seed(4)) < 0.5
+    forest.fit(inputs.expand(17, -1, -1), targets, bags, class_mask, torch.arange(17), refit=refit, regrow=regrow,
+               appended=True)
+    fresh = fitted(SoftForest(), lightworld)
+    assert forest.hard.trees.num_nodes > before["upper"].shape[2]  # the table was laid out anew
+    regrown = refit[:, None] & regrow
+    for name, old in before.items():
+        now, new = getattr(forest.tests, name), getattr(fresh.tests, name)
+        split, fresh_split = forest.hard.trees.split_input >= 0, fresh.hard.trees.split_input >= 0
+        nodes = min(now.shape[2], new.shape[2])
+        both = (split[..., :nodes] & regrown[..., None])
+        assert torch.equal(split[..., :nodes][regrown], fresh_split[..., :nodes][regrown])
+        assert torch.equal(now[..., :nodes][both], new[..., :nodes][both]), name
+        kept = (split[..., : old.shape[2]] & ~regrown[..., None])
+        assert torch.equal(now[..., : old.shape[2]][kept], old[kept]), name
+
+
+def test_state_dict_round_trip_after_a_relayout_predicts_the_same(lightworld):
+    (inputs, targets, held_out, _, _, _, class_mask), bags = lightworld
+    forest = SoftForest(SoftForestConfig(0.2), growth=GROWTHS["texplore_code"])
+    forest.fit(inputs[:100].expand(17, -1, -1), targets[:, :100], bags[..., :100], class_mask, torch.arange(17))
+    forest.fit(inputs.expand(17, -1, -1), targets, bags, class_mask, torch.arange(17),
+               refit=torch.arange(17) % 3 == 0, appended=True)
     loaded = SoftForest(SoftForestConfig(0.2), growth=GROWTHS["texplore_code"])
     loaded.load_state_dict(forest.state_dict())
     assert torch.equal(loaded.predict(held_out.expand(17, -1, -1)), forest.predict(held_out.expand(17, -1, -1)))
+
+
+def test_pair_queries_are_asked_of_their_own_rows_groups(lightworld):
+    """Two trials (rows) of 17 forests each: a query asked of its row's forests gets what `predict`
+    gives it there; malformed rows are refused as by the hard forest."""
+    (inputs, targets, held_out, _, _, _, class_mask), bags = lightworld
+    rows = torch.arange(2).repeat_interleave(17)
+    two_trials = torch.stack([inputs[:200], inputs[200:]])
+    forest = SoftForest()
+    forest.fit(two_trials, torch.cat([targets[:, :200], targets[:, 200:]]),
+               torch.cat([bags[..., :200], bags[..., 200:]]), class_mask.repeat(2, 1), torch.arange(34), rows=rows)
+    query_rows = torch.tensor([0, 0, 1, 1, 1])
+    pairs, keys = forest.predict_pairs_with_keys(held_out[:5], query_rows, rows)
+    dense = forest.predict(held_out[:5].expand(2, -1, -1), rows=rows)  # [34, m, 5, K]
+    assert keys is None and pairs.shape == (5, 17, 5, dense.shape[-1])
+    expected = dense.view(2, 17, 5, 5, -1).permute(0, 3, 1, 2, 4)[query_rows, torch.arange(5)]
+    torch.testing.assert_close(pairs, expected, atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="same number of groups in every row"):
+        forest.predict_pairs_with_keys(held_out[:5], query_rows, torch.cat([torch.zeros(18), torch.ones(16)]).long())
+    with pytest.raises(ValueError, match=r"query_rows must be nondecreasing row ids in \[0, 2\)"):
+        forest.predict_pairs_with_keys(held_out[:5], torch.tensor([0, 0, 1, 1, 2]), rows)
 
 
 def test_bad_config_and_calls_raise_one_clear_error():

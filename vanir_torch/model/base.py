@@ -114,6 +114,40 @@ class Forest(ABC):
         """Restore trees saved by `state_dict` (into a forest built with the same config)."""
 
 
+def fit_rows(inputs: Tensor, rows: Tensor | None, groups: int) -> tuple[Tensor, Tensor]:
+    """`Forest.fit`'s inputs and the row [G] each group reads: rows as given, else group g reads
+    inputs[g], or, for an expanded view (every group the same copy), the one copy, row 0."""
+    if rows is None and groups > 1 and inputs.stride(0) == 0:
+        return inputs[:1], torch.zeros(groups, dtype=torch.int64, device=inputs.device)
+    if rows is None:
+        return inputs, torch.arange(groups, device=inputs.device)
+    return inputs, rows
+
+
+def checked_pair_rows(inputs: Tensor, query_rows: Tensor, rows: Tensor, groups: int,
+                      device: torch.device) -> tuple[Tensor, Tensor, int]:
+    """ValueError unless `predict_pairs_with_keys`' arguments are as it says (inputs [Q, D],
+    query_rows [Q] nondecreasing row ids, rows [G] nondecreasing with the same number of groups in
+    every row); returns rows and query_rows on `device`, and the number of rows R."""
+    if inputs.dim() != 2 or query_rows.shape != inputs.shape[:1]:
+        raise ValueError(
+            f"inputs must be [Q, D] with query_rows [Q], got {tuple(inputs.shape)}, {tuple(query_rows.shape)}"
+        )
+    if rows.shape != (groups,):
+        raise ValueError(f"rows must be [G={groups}], got shape {tuple(rows.shape)}")
+    rows, query_rows = rows.to(device), query_rows.to(device)
+    num_rows = int(rows[-1]) + 1  # the largest row, if rows are sorted (checked next)
+    groups_per_row = torch.bincount(rows.clamp_min(0), minlength=num_rows)
+    bad_rows = (rows[0] < 0) | (rows[1:] < rows[:-1]).any() | (groups_per_row != groups_per_row[0]).any()
+    bad_queries = (query_rows[1:] < query_rows[:-1]).any() | ((query_rows < 0) | (query_rows >= num_rows)).any()
+    bad_rows, bad_queries = torch.stack([bad_rows, bad_queries]).tolist()  # one host sync for both checks
+    if bad_rows:
+        raise ValueError("rows must be nondecreasing with the same number of groups in every row")
+    if bad_queries:
+        raise ValueError(f"query_rows must be nondecreasing row ids in [0, {num_rows})")
+    return rows, query_rows, num_rows
+
+
 def _padded_by(inputs: Tensor, owners: Tensor, num_owners: int) -> tuple[Tensor, Tensor]:
     """Queries inputs [Q, D] of owners [Q] as one padded [num_owners, most per owner, D] batch, and
     each query's rank [Q] among its owner's (its place in the padded batch)."""

@@ -45,7 +45,7 @@ import torch
 from torch import Tensor
 
 from vanir_torch.model import routing
-from vanir_torch.model.base import Forest, QueryMemo
+from vanir_torch.model.base import Forest, QueryMemo, checked_pair_rows, fit_rows
 from vanir_torch.model.indices import INT32_LIMIT, flatnonzero
 from vanir_torch.model.random_streams import shift_right_logical, splitmix64
 from vanir_torch.model.tree_growth import (
@@ -206,10 +206,7 @@ class HardForest(Forest):
         """
         groups, num_classes = self._check_fit_shapes(inputs, targets, tree_mask, class_mask, seeds, refit, rows)
         self._node_records = None
-        if rows is None and groups > 1 and inputs.stride(0) == 0:  # an expanded view: one shared copy
-            inputs, rows = inputs[:1], torch.zeros(groups, dtype=torch.int64, device=inputs.device)
-        if rows is None:
-            rows = torch.arange(groups, device=inputs.device)
+        inputs, rows = fit_rows(inputs, rows, groups)
         selected = None if refit is None else refit.nonzero().squeeze(1)
         if regrow is not None and (
             refit is None or regrow.shape != (groups, self.num_trees) or regrow.dtype != torch.bool
@@ -836,22 +833,7 @@ class HardForest(Forest):
         """`predict_pairs_with_keys`'s leaves [Q, G_r, m] (table slots tree * M + node)."""
         flat = self._flat_forest("predict_pairs")
         groups, trees_per_group, _ = self.trees.split_input.shape
-        if inputs.dim() != 2 or query_rows.shape != inputs.shape[:1]:
-            raise ValueError(
-                f"inputs must be [Q, D] with query_rows [Q], got {tuple(inputs.shape)}, {tuple(query_rows.shape)}"
-            )
-        if rows.shape != (groups,):
-            raise ValueError(f"rows must be [G={groups}], got shape {tuple(rows.shape)}")
-        rows, query_rows = rows.to(self.device), query_rows.to(self.device)
-        num_rows = int(rows[-1]) + 1  # the largest row, if rows are sorted (checked next)
-        groups_per_row = torch.bincount(rows.clamp_min(0), minlength=num_rows)
-        bad_rows = (rows[0] < 0) | (rows[1:] < rows[:-1]).any() | (groups_per_row != groups_per_row[0]).any()
-        bad_queries = (query_rows[1:] < query_rows[:-1]).any() | ((query_rows < 0) | (query_rows >= num_rows)).any()
-        bad_rows, bad_queries = torch.stack([bad_rows, bad_queries]).tolist()  # one host sync for both checks
-        if bad_rows:
-            raise ValueError("rows must be nondecreasing with the same number of groups in every row")
-        if bad_queries:
-            raise ValueError(f"query_rows must be nondecreasing row ids in [0, {num_rows})")
+        rows, query_rows, num_rows = checked_pair_rows(inputs, query_rows, rows, groups, self.device)
         groups_in_row = groups // num_rows
         queries = inputs.shape[0]
         num_tests = flat.test_input.numel()

@@ -15,7 +15,8 @@ a tree predicts the mixture of its leaves' class distributions (the hard tree's 
 
 * T = 0 is the hard forest exactly: every test is the hard one (bit-identical predictions, tested).
 * T > 0 small: on the values the tree was trained on a query still goes its hard way with
-  probability >= sigmoid(1 / (2T)) at each test (0.9933 at T = 0.1); a value the tree never saw
+  probability >= sigmoid(1 / (2T)) at a threshold test (0.9933 at T = 0.1), sigmoid(1 / (2T))^2
+  at an equality test (0.9867); a value the tree never saw
   between two it did goes to the nearer side (the hard test sends the whole gap left), and values
   near a boundary get a mixture. Disagreement between trees (the variance reward) then changes
   smoothly with the state instead of jumping at leaf boundaries.
@@ -24,8 +25,10 @@ Prediction is a walk, as the hard forest's: walkers (query, tree) start at the r
 at a test a walker goes both ways, each branch weighted by its edge probability, and a branch whose
 weight falls below `min_path_probability` is dropped unless it is the walker's heavier one (so a
 walker mostly follows one path, with a few light branches near boundaries, and never vanishes).
-The leaves reached are renormalised by the weight kept, so rows sum to 1; a tree drops at most
-about depth x min_path_probability of its mass (tested against the unpruned mixture).
+The leaves reached are renormalised by the weight kept, so rows sum to 1. Each dropped branch
+carries less than min_path_probability (on Light World's trees the kept mass stayed >= 0.9994
+even at T = 3; a chain of 50/50 tests longer than log2(1 / min_path_probability) would lose more).
+Inputs may be infinite, not NaN.
 
 The soft parameters (c and T * gap per test) are computed when a tree is grown, from the tree's own
 bag, so a group's soft trees depend only on its experiences and seed, as the hard trees do. The
@@ -41,7 +44,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from vanir_torch.model.base import Forest
+from vanir_torch.model.base import Forest, checked_pair_rows, fit_rows
 from vanir_torch.model.hard import HardForest, HardForestConfig
 from vanir_torch.model.tree_tables import HardTrees
 
@@ -49,8 +52,13 @@ from vanir_torch.model.tree_tables import HardTrees
 _GAP_PAIRS_PER_CHUNK = 1 << 22
 # `_walk` moves this many walkers at a time, so that its per-walker arrays stay in cache.
 _WALKERS_PER_BLOCK = 1 << 15
-# A leaf's test (lower, lower_width, upper, upper_width): everything goes "left", to itself.
-_LEAF_TEST = (-math.inf, 1.0, math.inf, 1.0)
+# The test a node slot holds until a split is softened there (a walker stops at a leaf before
+# reading its test): (lower, lower_width, upper, upper_width) of "everything goes left".
+_NO_TEST = (-math.inf, 1.0, math.inf, 1.0)
+# Queries are clamped to +-this, so that an infinite input meets an infinite bound without NaN.
+_LARGEST = torch.finfo(torch.float32).max
+# The narrowest test width: a temperature times a gap below it would divide by zero.
+_MIN_WIDTH = 1e-30
 
 
 @dataclass(frozen=True)
@@ -73,7 +81,7 @@ class SoftForestConfig:
 class SoftTests:
     """Every node's soft test, [G, m, M] float32 each: P(left | x) = sigmoid((x - lower) /
     lower_width) * sigmoid((upper - x) / upper_width) for x the node's split input (a threshold
-    test has lower = -inf; a leaf upper = +inf, so everything goes "left", to itself)."""
+    test has lower = -inf). Leaf slots hold `_NO_TEST` (never read)."""
 
     lower: Tensor
     lower_width: Tensor
@@ -83,16 +91,16 @@ class SoftTests:
     FIELDS = ("lower", "lower_width", "upper", "upper_width")
 
     @classmethod
-    def leaves(cls, shape: tuple[int, ...], device: torch.device) -> "SoftTests":
-        """Tests of leaf slots (everything goes left)."""
-        return cls(*(torch.full(shape, value, device=device) for value in _LEAF_TEST))
+    def empty(cls, shape: tuple[int, ...], device: torch.device) -> "SoftTests":
+        """Node slots with no test yet."""
+        return cls(*(torch.full(shape, value, device=device) for value in _NO_TEST))
 
     def padded(self, num_nodes: int) -> "SoftTests":
-        """The same tests with M raised to num_nodes (new slots are leaves)."""
+        """The same tests with M raised to num_nodes (new slots hold no test)."""
         extra = num_nodes - self.lower.shape[2]
         if extra == 0:
             return self
-        filler = SoftTests.leaves((*self.lower.shape[:2], extra), self.lower.device)
+        filler = SoftTests.empty((*self.lower.shape[:2], extra), self.lower.device)
         return SoftTests(*(torch.cat([getattr(self, name), getattr(filler, name)], dim=2) for name in self.FIELDS))
 
 
@@ -138,12 +146,9 @@ class SoftForest(Forest):
             if regrow is not None:
                 grown &= regrow.to(self.device)
         if self.tests is None or refit is None:
-            self.tests = SoftTests.leaves(tuple(trees.split_input.shape), self.device)
+            self.tests = SoftTests.empty(tuple(trees.split_input.shape), self.device)
         self.tests = self.tests.padded(trees.num_nodes)
-        if rows is None and groups > 1 and inputs.stride(0) == 0:  # an expanded view: one shared copy
-            inputs, rows = inputs[:1], torch.zeros(groups, dtype=torch.int64)
-        elif rows is None:
-            rows = torch.arange(groups)
+        inputs, rows = fit_rows(inputs, rows, groups)
         self._walk_tables = None
         _soften(self.tests, trees, grown, inputs.to(self.device), rows.to(self.device), tree_mask.to(self.device),
                 self.config.temperature)
@@ -181,10 +186,10 @@ class SoftForest(Forest):
         """inputs [Q, D], query_rows [Q] int64, rows [G] int64 (nondecreasing, G_r groups per row)
         -> every tree's class distribution [Q, G_r, m, K] of the query's row's groups; no keys (a
         soft prediction is a function of the query, not of a leaf)."""
-        self._fitted("predict_pairs")
-        rows, query_rows = rows.to(self.device), query_rows.to(self.device)
-        num_rows = int(rows[-1]) + 1 if rows.numel() else 0
-        groups_in_row = rows.numel() // max(num_rows, 1)
+        trees = self._fitted("predict_pairs")
+        rows, query_rows, num_rows = checked_pair_rows(inputs, query_rows, rows, trees.split_input.shape[0],
+                                                       self.device)
+        groups_in_row = rows.numel() // num_rows
         columns = groups_in_row * self.num_trees
         tree = (query_rows[:, None] * columns + torch.arange(columns, device=self.device)).reshape(-1)
         query = torch.arange(inputs.shape[0], device=self.device).repeat_interleave(columns)
@@ -244,7 +249,7 @@ class SoftForest(Forest):
                 )
             if slot.numel() == 0:
                 break
-            x = inputs.index_select(0, value_at + test_input)
+            x = inputs.index_select(0, value_at + test_input).clamp(-_LARGEST, _LARGEST)  # -inf - -inf is NaN
             lower, lower_width, upper, upper_width = (table.index_select(0, slot) for table in tests)
             if hard:  # the hard tests (upper, lower hold v here)
                 go_left = ((x <= upper) & (x >= lower)).float()
@@ -272,7 +277,8 @@ class SoftForest(Forest):
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
         """Restore a forest saved by `state_dict`."""
-        self.hard.load_state_dict({name[5:]: t for name, t in state.items() if name.startswith("hard.")})
+        hard = {name.removeprefix("hard."): tensor for name, tensor in state.items() if name.startswith("hard.")}
+        self.hard.load_state_dict(hard)
         self.tests = None if not state else SoftTests(
             *(state[f"soft.{name}"].to(self.device, copy=True) for name in SoftTests.FIELDS)
         )
@@ -288,46 +294,47 @@ def flat_slots(children: Tensor) -> Tensor:
 
 def _soften(tests: SoftTests, trees: HardTrees, grown: Tensor, inputs: Tensor, rows: Tensor, tree_mask: Tensor,
             temperature: float) -> None:
-    """Write the soft tests of the grown trees [G, m] bool into `tests`, in place: each split
-    node's boundaries and widths from its gaps among the tree's bag (inputs [R, N, D] read by
-    rows [G], tree_mask [G, m, N]). At temperature 0 the bounds hold the hard test's v."""
+    """Write the soft tests of the grown trees' splits ([G, m] bool) into `tests`, in place: each
+    split's boundaries and widths from its gaps among the tree's bag (inputs [R, N, D] read by rows
+    [G], tree_mask [G, m, N]). At temperature 0 the bounds hold the hard test's v."""
     group, tree, node = ((trees.split_input >= 0) & grown.unsqueeze(2)).nonzero(as_tuple=True)
-    leaf = ~(trees.split_input >= 0) & grown.unsqueeze(2)
-    for name, value in zip(SoftTests.FIELDS, _LEAF_TEST, strict=True):
-        getattr(tests, name)[leaf] = value
     if group.numel() == 0:
         return
     split_input = trees.split_input[group, tree, node]
     value = trees.threshold[group, tree, node]
     equality = trees.is_equality[group, tree, node]
-    below, above = _gaps(inputs, rows.index_select(0, group), tree_mask[group, tree], split_input, value)
-    # A gap with no value beyond it (v at the edge of the bag's values) borrows the other side's.
+    below, above = _gaps(inputs, rows, tree_mask, group, tree, split_input, value)
+    # A split separates two of its bag's values, so a threshold test always has a value above v;
+    # an equality test at the edge of the values borrows the gap of its other side.
     above = torch.where(torch.isinf(above), below, above)
     below = torch.where(torch.isinf(below), above, below)
-    above, below = (torch.where(torch.isinf(gap), torch.ones_like(gap), gap) for gap in (above, below))
+    minus_infinity = torch.full_like(value, -math.inf)
     if temperature == 0:
-        lower = torch.where(equality, value, torch.full_like(value, -math.inf))
+        lower = torch.where(equality, value, minus_infinity)
         upper, lower_width, upper_width = value, torch.ones_like(value), torch.ones_like(value)
-    else:
-        lower = torch.where(equality, value - below / 2, torch.full_like(value, -math.inf))
-        lower_width = torch.where(equality, temperature * below, torch.ones_like(value))
-        upper, upper_width = value + above / 2, temperature * above
+    else:  # the midpoints in float64: v + gap / 2 must not round back to v
+        lower = torch.where(equality, (value.double() - below.double() / 2).float(), minus_infinity)
+        lower_width = torch.where(equality, (temperature * below).clamp_min(_MIN_WIDTH), torch.ones_like(value))
+        upper = (value.double() + above.double() / 2).float()
+        upper_width = (temperature * above).clamp_min(_MIN_WIDTH)
     for name, column in zip(SoftTests.FIELDS, (lower, lower_width, upper, upper_width), strict=True):
         getattr(tests, name)[group, tree, node] = column
 
 
-def _gaps(inputs: Tensor, rows: Tensor, bags: Tensor, split_input: Tensor, value: Tensor) -> tuple[Tensor, Tensor]:
-    """For split nodes [S] (their row, bag [S, N] bool, input, value v): the distance from v to the
-    nearest smaller and the nearest larger value of the input among the bag's experiences
-    (+inf where there is none), [S] each."""
+def _gaps(inputs: Tensor, rows: Tensor, tree_mask: Tensor, group: Tensor, tree: Tensor, split_input: Tensor,
+          value: Tensor) -> tuple[Tensor, Tensor]:
+    """For split nodes [S] (of tree `tree` in group `group`, testing `split_input` at `value`): the
+    distance from v to the nearest smaller and the nearest larger value of the input among the
+    tree's bag (tree_mask [G, m, N]; inputs [R, N, D] read by rows [G]), +inf where there is none;
+    [S] each, a chunk of nodes at a time."""
     samples = inputs.shape[1]
     below, above = torch.empty_like(value), torch.empty_like(value)
     chunk = max(1, _GAP_PAIRS_PER_CHUNK // max(samples, 1))
     for start in range(0, value.numel(), chunk):
         part = slice(start, start + chunk)
-        column = inputs[rows[part], :, split_input[part]]  # [s, N]: each node's input over its row
+        column = inputs[rows[group[part]], :, split_input[part]]  # [s, N]: each node's input over its row
         distance = column - value[part, None]
-        bag = bags[part]
+        bag = tree_mask[group[part], tree[part]]  # [s, N]
         above[part] = torch.where(bag & (distance > 0), distance, math.inf).amin(dim=1)
         below[part] = torch.where(bag & (distance < 0), -distance, math.inf).amin(dim=1)
     return below, above
