@@ -34,7 +34,8 @@ from vanir_torch.seen import SeenStateActions
 
 FORMAT = "vanir-torch-model"
 # 1: factored models with hard trees only; 2: seen sets without per-trial counts; 3: num_trees also in the
-# forest configs (always the model's; dropped on reading). All still read.
+# forest configs (always the model's; dropped on reading); 4: soft trees trained from scratch. All still
+# read, except a version <= 4 soft forest (refused: this code's soft trees are grown as hard trees).
 VERSION = 5
 FOREST_TYPES = {"hard": HardForest, "soft": SoftForest}
 
