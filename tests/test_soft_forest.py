@@ -356,6 +356,8 @@ def test_bad_config_and_calls_raise_one_clear_error():
     forest = one_split_forest(0.1)
     with pytest.raises(ValueError, match=r"inputs must be \[G=1, Q, D\]"):
         forest.predict(torch.zeros(2, 3, 1))
+    with pytest.raises(ValueError, match=r"groups must be in \[0, 1\)"):
+        forest.predict_in_groups(torch.zeros(2, 1), torch.tensor([0, 1]))
 
 
 def test_lightworld_accuracy_stays_the_hard_forests(lightworld):

@@ -173,10 +173,12 @@ class SoftForest(Forest):
 
     def predict_in_groups(self, inputs: Tensor, groups: Tensor) -> Tensor:
         """inputs [Q, D], groups [Q] int64 -> every tree's class distribution [Q, m, K]."""
-        self._fitted("predict_in_groups")
+        num_groups = self._fitted("predict_in_groups").split_input.shape[0]
         if inputs.dim() != 2 or groups.shape != inputs.shape[:1]:
             raise ValueError(f"inputs must be [Q, D] with groups [Q], got {tuple(inputs.shape)}, {tuple(groups.shape)}")
         groups = groups.to(self.device)
+        if groups.numel() and not bool(((groups >= 0) & (groups < num_groups)).all()):
+            raise ValueError(f"groups must be in [0, {num_groups})")
         trees = torch.arange(self.num_trees, device=self.device)
         tree = (groups[:, None] * self.num_trees + trees).reshape(-1)
         query = torch.arange(inputs.shape[0], device=self.device).repeat_interleave(self.num_trees)
