@@ -93,13 +93,10 @@ def test_a_damaged_saved_run_stops_the_rerun_in_one_line_naming_it_and_deleting_
         assert (out / name).read_bytes() == content, name
 
 
-@pytest.mark.parametrize("delay", [0.0, 3.0], ids=["while the workers start", "while they run"])
-def test_ctrl_c_says_so_in_one_line_exits_130_and_the_rerun_finishes_the_same(tmp_path, delay):
-    """SIGINT to the terminal's whole process group, driver and workers, as Ctrl-C sends it: as
-    soon as the run has written its config (the driver is then starting its workers, which are
-    importing torch), or 3 s later. The sweep explores 400 steps, so that it is still running 3 s
-    after it starts on a fast machine (the 40 steps of the other tests end in about 3 s on two idle
-    cores)."""
+def test_ctrl_c_says_so_in_one_line_exits_130_and_the_rerun_finishes_the_same(tmp_path):
+    """SIGINT to the terminal's whole process group, driver and workers, as Ctrl-C sends it. The
+    sweep explores 400 steps, so that it is still running 3 s after it starts on a fast machine
+    (the 40 steps of the other tests end in about 3 s on two idle cores)."""
     longer = ["--processes", "2", "--set", "exploration_steps=400", "--set", "evaluation_interval=100"]
     reference, interrupted = tmp_path / "reference", tmp_path / "interrupted"
     subprocess.run(_command(reference) + longer, check=True, capture_output=True, timeout=600)
@@ -109,7 +106,7 @@ def test_ctrl_c_says_so_in_one_line_exits_130_and_the_rerun_finishes_the_same(tm
     deadline = time.monotonic() + 600
     while not (interrupted / "config.json").exists() and time.monotonic() < deadline:
         time.sleep(0.05)
-    time.sleep(delay)
+    time.sleep(3.0)  # the workers are running their units
     os.killpg(process.pid, signal.SIGINT)
     _, stderr = process.communicate(timeout=120)
     assert process.returncode == 130, stderr

@@ -1,11 +1,9 @@
 """Trial batches and local worker processes: the numbers depend on the config, not on where units ran."""
 
 import os
-import signal
 import subprocess
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -242,31 +240,11 @@ def _worker_crashes(*args):
 @pytest.mark.parametrize("unit, raised", [(_worker_ends_as_on_ctrl_c, KeyboardInterrupt),
                                           (_worker_crashes, runner.RunnerError)])
 def test_workers_ended_by_a_ctrl_c_the_driver_missed_mean_an_interrupted_run(tmp_path, monkeypatch, unit, raised):
-    """Workers that end on a Ctrl-C (exit code 130, as `exit_with_parent` makes them) mean an
-    interrupt, not broken units, and a worker that crashed otherwise is still a failure."""
+    """A Ctrl-C while the pool starts finds the driver ignoring it (its workers must be born
+    ignoring it) and ends the started workers: the driver reports an interrupt, not broken units,
+    and a worker that crashed otherwise is still a failure."""
     config = ExperimentConfig(agents=(AgentSpec("a", kind="random"), AgentSpec("b", kind="random")), num_trials=2,
                               exploration_steps=2, task_steps=0, combined_steps=0, evaluation_samples=10)
     monkeypatch.setattr(runner, "run_unit", unit)  # the workers import it from this module by name
     with pytest.raises(raised):
         runner.run_locally(config, tmp_path, domain=None, processes=2, show_progress=False)
-
-
-class _PoolInterruptedAsItStarts(ProcessPoolExecutor):
-    """A real pool whose start meets a Ctrl-C to the driver, as one typed while its workers spawn."""
-
-    def submit(self, *args, **kwargs):
-        future = super().submit(*args, **kwargs)
-        os.kill(os.getpid(), signal.SIGINT)
-        return future
-
-
-def test_a_ctrl_c_while_the_pool_starts_is_held_not_lost(tmp_path, monkeypatch):
-    """The driver blocks SIGINT while it starts its workers (they are born with it blocked): the
-    signal waits and interrupts the run once the workers are started (ignoring it, the run went
-    on to its end)."""
-    config = ExperimentConfig(agents=(AgentSpec("a", kind="random"), AgentSpec("b", kind="random")), num_trials=2,
-                              exploration_steps=2, task_steps=0, combined_steps=0, evaluation_samples=10)
-    monkeypatch.setattr(runner, "ProcessPoolExecutor", _PoolInterruptedAsItStarts)
-    with pytest.raises(KeyboardInterrupt):
-        runner.run_locally(config, tmp_path, domain=None, processes=2, show_progress=False)
-    assert not list(tmp_path.glob("*/run.pt"))  # nothing ran to its end

@@ -180,10 +180,8 @@ def exit_with_parent(parent: int, interval: float = 1.0) -> None:
 
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
     # Ctrl-C reaches every process of the terminal's group: the driver says it in one line, a
-    # worker ends without a traceback of its own (its unit was not saved, and reruns). The worker
-    # was born with SIGINT blocked (`run_locally`); one that came while it started is delivered now.
+    # worker ends without a traceback of its own (its unit was not saved, and reruns).
     signal.signal(signal.SIGINT, lambda number, frame: os._exit(130))
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
 def run_locally(config: ExperimentConfig, out: Path, domain: Domain, processes: int = 1, threads: int = 1,
@@ -204,20 +202,17 @@ def run_locally(config: ExperimentConfig, out: Path, domain: Domain, processes: 
         # spawn, not fork: a forked child would inherit this process's torch thread pools.
         context = multiprocessing.get_context("spawn")
         workers = min(processes, len(pending))
-        # The workers are born with Ctrl-C blocked (the signal mask survives exec), so one that is
-        # still starting prints no traceback, and the signal waits for `exit_with_parent` to end the
-        # worker quietly. The driver blocks it while it starts them: held, not lost, until the loop.
-        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        # The workers are born ignoring Ctrl-C (an ignored signal stays ignored across exec), so one
+        # that is still starting prints no traceback; each then ends quietly on it (`exit_with_parent`).
+        driver_handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
         try:
             pool = ProcessPoolExecutor(workers, context, initializer=exit_with_parent, initargs=(os.getpid(),))
             futures = {pool.submit(run_unit, unit, config, threads): unit for unit in pending}
             started = list(pool._processes.values())  # the worker processes, whose exit codes tell a Ctrl-C
-        except BaseException:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-            raise
+        finally:
+            signal.signal(signal.SIGINT, driver_handler)
         with pool:
             try:
-                signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # a Ctrl-C held so far arrives here
                 for future in progress(as_completed(futures), "units", total=len(futures), enabled=show_progress):
                     unit = futures[future]
                     try:
@@ -234,7 +229,8 @@ def run_locally(config: ExperimentConfig, out: Path, domain: Domain, processes: 
                     worker.terminate()
                 raise
         if failures:
-            # Workers that ended on a Ctrl-C (exit code 130): the run was interrupted, not broken.
+            # A Ctrl-C while the workers were being started found the driver ignoring it, and the
+            # started workers ending on it (exit code 130): the run was interrupted, not broken.
             if any(worker.exitcode == 130 for worker in started):
                 raise KeyboardInterrupt
             raise RunnerError(f"{len(failures)} unit(s) failed, the others are saved: {'; '.join(failures)}")
