@@ -124,6 +124,19 @@ def fit_rows(inputs: Tensor, rows: Tensor | None, groups: int) -> tuple[Tensor, 
     return inputs, rows
 
 
+def predict_rows(inputs: Tensor, rows: Tensor | None, groups: int, device: torch.device) -> tuple[Tensor, Tensor]:
+    """`Forest.predict`'s inputs (checked: [G, Q, D], or [R, Q, D] with rows [G]) on `device`, and
+    the row [G] each group reads; an expanded view (every group the same queries) is read once."""
+    if inputs.dim() != 3 or (rows is None and inputs.shape[0] != groups):
+        raise ValueError(f"inputs must be [G={groups}, Q, D], got shape {tuple(inputs.shape)}")
+    if rows is not None and rows.shape != (groups,):
+        raise ValueError(f"rows must be [G={groups}], got shape {tuple(rows.shape)}")
+    inputs = inputs.to(device)
+    if inputs.shape[0] > 1 and inputs.stride(0) == 0:
+        return inputs[:1], torch.zeros(groups, dtype=torch.int64, device=device)
+    return inputs, torch.arange(groups, device=device) if rows is None else rows.to(device)
+
+
 def checked_pair_rows(inputs: Tensor, query_rows: Tensor, rows: Tensor, groups: int,
                       device: torch.device) -> tuple[Tensor, Tensor, int]:
     """ValueError unless `predict_pairs_with_keys`' arguments are as it says (inputs [Q, D],

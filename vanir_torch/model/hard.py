@@ -45,7 +45,7 @@ import torch
 from torch import Tensor
 
 from vanir_torch.model import routing
-from vanir_torch.model.base import Forest, QueryMemo, checked_pair_rows, fit_rows
+from vanir_torch.model.base import Forest, QueryMemo, checked_pair_rows, fit_rows, predict_rows
 from vanir_torch.model.indices import INT32_LIMIT, flatnonzero
 from vanir_torch.model.random_streams import shift_right_logical, splitmix64
 from vanir_torch.model.tree_growth import (
@@ -691,15 +691,7 @@ class HardForest(Forest):
     ) -> Iterator[Tensor]:
         """Every tree's leaf for `predict`'s arguments: leaves [T, q] (trees in id order g * m + t)
         for consecutive blocks of the queries, each found when asked for."""
-        groups = self.trees.split_input.shape[0]
-        if inputs.dim() != 3 or (rows is None and inputs.shape[0] != groups):
-            raise ValueError(f"inputs must be [G={groups}, Q, D], got shape {tuple(inputs.shape)}")
-        if rows is not None and rows.shape != (groups,):
-            raise ValueError(f"rows must be [G={groups}], got shape {tuple(rows.shape)}")
-        inputs = inputs.to(self.device)
-        if inputs.shape[0] > 1 and inputs.stride(0) == 0:  # every group asks the same queries
-            inputs, rows = inputs[:1], torch.zeros(groups, dtype=torch.int64, device=self.device)
-        rows = torch.arange(groups, device=self.device) if rows is None else rows.to(self.device)
+        inputs, rows = predict_rows(inputs, rows, self.trees.split_input.shape[0], self.device)
         if memo is None:
             return self._leaf_blocks(flat, inputs, rows)
         return iter([self._remembered_leaves(flat, inputs, rows, memo)])
@@ -815,12 +807,11 @@ class HardForest(Forest):
                 raise ValueError("the forest is too large for predict_in_groups' int32 node records")
             test_input = trees.split_input.clamp_min(0)
             test_input = torch.where(trees.is_equality, -1 - test_input, test_input)
-            tree_start = torch.arange(0, groups * trees_per_group * num_nodes, num_nodes, device=self.device)
-            tree_start = tree_start.view(groups, trees_per_group, 1)
+            left, right = trees.child_slots()
             self._node_records = torch.stack([
-                test_input.to(torch.int32), trees.threshold.contiguous().view(torch.int32),
-                (tree_start + trees.left).to(torch.int32), (tree_start + trees.right).to(torch.int32),
-            ], dim=-1).view(-1, 4)
+                test_input.reshape(-1).to(torch.int32), trees.threshold.contiguous().view(torch.int32).reshape(-1),
+                left.to(torch.int32), right.to(torch.int32),
+            ], dim=-1)
             self._records_have_equality = bool(trees.is_equality.any())
         return self._node_records, self._records_have_equality
 

@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from vanir_torch.model.base import Forest, checked_pair_rows, fit_rows
+from vanir_torch.model.base import Forest, checked_pair_rows, fit_rows, predict_rows
 from vanir_torch.model.hard import HardForest, HardForestConfig
 from vanir_torch.model.tree_tables import HardTrees
 
@@ -157,13 +157,8 @@ class SoftForest(Forest):
     def predict(self, inputs: Tensor, rows: Tensor | None = None, memo=None) -> Tensor:
         """inputs [G, Q, D] (or [R, Q, D] with rows [G]) -> every tree's class distribution
         [G, m, Q, K]. memo is not used."""
-        trees = self._fitted("predict")
-        groups = trees.split_input.shape[0]
-        if inputs.dim() != 3 or (rows is None and inputs.shape[0] != groups):
-            raise ValueError(f"inputs must be [G={groups}, Q, D], got shape {tuple(inputs.shape)}")
-        if rows is not None and rows.shape != (groups,):
-            raise ValueError(f"rows must be [G={groups}], got shape {tuple(rows.shape)}")
-        rows = torch.arange(groups, device=self.device) if rows is None else rows.to(self.device)
+        groups = self._fitted("predict").split_input.shape[0]
+        inputs, rows = predict_rows(inputs, rows, groups, self.device)
         num_rows, queries, num_inputs = inputs.shape
         tree = torch.arange(groups * self.num_trees, device=self.device)  # g * m + t
         query = rows.repeat_interleave(self.num_trees)[:, None] * queries + torch.arange(queries, device=self.device)
@@ -221,7 +216,7 @@ class SoftForest(Forest):
         num_nodes, num_inputs = trees.num_nodes, inputs.shape[1]
         if self._walk_tables is None:
             self._walk_tables = (
-                trees.split_input.reshape(-1), *(flat_slots(children) for children in (trees.left, trees.right)),
+                trees.split_input.reshape(-1), *trees.child_slots(),
                 *(getattr(self.tests, name).reshape(-1) for name in SoftTests.FIELDS),
             )
         split_input, left, right, *tests = self._walk_tables
@@ -286,12 +281,6 @@ class SoftForest(Forest):
         )
         self._walk_tables = None
 
-
-def flat_slots(children: Tensor) -> Tensor:
-    """Child node ids [G, m, M] (local to their tree) as flat slots tree * M + node, [G * m * M]."""
-    groups, trees_per_group, num_nodes = children.shape
-    start = torch.arange(0, groups * trees_per_group * num_nodes, num_nodes, device=children.device)
-    return (start.view(groups, trees_per_group, 1) + children).reshape(-1)
 
 
 def _soften(tests: SoftTests, trees: HardTrees, grown: Tensor, inputs: Tensor, rows: Tensor, tree_mask: Tensor,

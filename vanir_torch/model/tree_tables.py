@@ -67,6 +67,14 @@ class HardTrees:
             depth=self.depth,
         )
 
+    def child_slots(self) -> tuple[Tensor, Tensor]:
+        """The left and right children of every node as flat slots tree * M + node, [G * m * M]
+        int64 each (trees in id order g * m + t)."""
+        groups, trees_per_group, num_nodes = self.left.shape
+        start = torch.arange(0, groups * trees_per_group * num_nodes, num_nodes, device=self.left.device)
+        start = start.view(groups, trees_per_group, 1)
+        return (start + self.left).reshape(-1), (start + self.right).reshape(-1)
+
     def index_select(self, groups: Tensor) -> "HardTrees":
         """The trees of the given groups [g] (depth stays that of all trees)."""
         tables = {
