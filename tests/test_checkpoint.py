@@ -223,6 +223,21 @@ def test_tabular_model_round_trip_predicts_bit_identically(tmp_path):
     _assert_keeps_learning_alike(model, loaded, world)
 
 
+def test_a_tabular_model_of_a_version_5_checkpoint_is_refused_in_one_line(tmp_path):
+    """Up to version 5 the tabular model keyed its experiences by its own hash; the stored keys
+    cannot be rekeyed (the states they hashed are not stored), and read as they are every query
+    would miss."""
+    world = LightWorld("paper")
+    model = TabularModel(2, 17, 6, max_experiences=64)
+    _explore_randomly(world, model, 5, seed=8)
+    payload = torch.load(save_model(tmp_path / "new.pt", model), weights_only=True)
+    payload["version"] = 5
+    torch.save(payload, tmp_path / "v5.pt")
+    with pytest.raises(CheckpointError, match=r"v5.pt holds a tabular model keyed by an older state-action hash "
+                                              r"\(checkpoint version 5\)"):
+        load_model(tmp_path / "v5.pt")
+
+
 def test_soft_forest_model_round_trip_predicts_bit_identically(tmp_path):
     world = LightWorld("paper")
     spec = EnvSpec.of(world)

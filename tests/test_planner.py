@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from vanir_torch.planner import PlannerConfig, UCTPlanner
-from vanir_torch.state_table import StateTable, state_codes
+from vanir_torch.state_table import StateTable, state_action_codes, state_codes, transition_codes
 
 
 @settings(max_examples=30, deadline=None)
@@ -63,6 +63,18 @@ def test_state_codes_tell_states_apart_and_ignore_the_batch_layout():
     assert codes[0] == codes[3] and len(set(codes[:3].tolist())) == 3
     assert (codes >= 0).all()
     assert torch.equal(state_codes(states.reshape(2, 2, 2)).reshape(-1), codes)
+
+
+def test_minus_zero_and_zero_are_one_state_and_a_state_action_is_its_own_key():
+    """A feature computed as -0.0 (e.g. a small negative change rounded to the grid) is the state
+    with 0.0 there; an action is part of a state-action's key, not a free feature."""
+    assert state_codes(torch.tensor([[-0.0, 1.0]])).item() == state_codes(torch.tensor([[0.0, 1.0]])).item()
+    states = torch.tensor([[0.0, 1.0], [0.0, 1.0], [1.0, 0.0]])
+    keys = state_action_codes(states, torch.tensor([0, 1, 0]))
+    assert len(set(keys.tolist())) == 3
+    assert keys[0] == state_action_codes(torch.tensor([[-0.0, 1.0]]), torch.tensor([0]))[0]
+    moves = transition_codes(states[:2], torch.tensor([0, 0]), torch.tensor([[1.0, 1.0], [0.0, 1.0]]))
+    assert moves[0] != moves[1] and (moves >= 0).all()
 
 
 class Chain:

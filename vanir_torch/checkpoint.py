@@ -19,7 +19,9 @@ one checkpoint per batch (`model-batch0.pt`, `model-batch1.pt`, ...: `model_file
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import torch
 
@@ -34,9 +36,11 @@ from vanir_torch.seen import SeenStateActions
 
 FORMAT = "vanir-torch-model"
 # 1: factored models with hard trees only; 2: seen sets without per-trial counts; 3: num_trees also in the
-# forest configs (always the model's; dropped on reading); 4: soft trees trained from scratch. All still
-# read, except a version <= 4 soft forest (refused: this code's soft trees are grown as hard trees).
-VERSION = 5
+# forest configs (always the model's; dropped on reading); 4: soft trees trained from scratch; 5: tabular
+# models keyed by their own state-action hash. All still read, except a version <= 4 soft forest (this
+# code's soft trees are grown as hard trees) and a version <= 5 tabular model (its stored keys are not
+# this code's `state_table` codes, and the states they hashed are not stored): both refused in one line.
+VERSION = 6
 FOREST_TYPES = {"hard": HardForest, "soft": SoftForest}
 
 
@@ -83,20 +87,11 @@ def batch_number(path: str | Path) -> int | None:
 
 def model_payload(model, seen: SeenStateActions | None = None) -> dict:
     """The checkpoint of a model (and seen set) as a dict of plain tensors and strings (on the CPU)."""
-    payload: dict = {"format": FORMAT, "version": VERSION, "model_class": type(model).__name__}
-    if isinstance(model, FactoredForestModel):
-        forest_type = next((name for name, kind in FOREST_TYPES.items() if type(model.forest) is kind), None)
-        if forest_type is None:
-            raise CheckpointError(f"checkpoints hold hard or soft forests, got {type(model.forest).__name__}")
-        payload["forest_type"] = forest_type
-        payload["config"] = to_dict(model.config)
-        if forest_type == "soft":
-            payload["forest_config"] = to_dict(model.forest.config)
-        payload["feature_low"], payload["feature_high"] = model.feature_low.cpu(), model.feature_high.cpu()
-    elif isinstance(model, TabularModel):
-        payload["max_experiences"] = torch.tensor(model.max_experiences)
-    else:
-        raise CheckpointError(f"checkpoints hold FactoredForestModel or TabularModel, got {type(model).__name__}")
+    model_class = type(model).__name__
+    if model_class not in _MODEL_CLASSES:
+        raise CheckpointError(f"checkpoints hold {' or '.join(_MODEL_CLASSES)}, got {model_class}")
+    payload: dict = {"format": FORMAT, "version": VERSION, "model_class": model_class}
+    payload.update(_MODEL_CLASSES[model_class].header(model))
     payload["shape"] = torch.tensor([model.num_trials, model.num_features, model.num_actions])
     payload["model"] = {name: tensor.cpu() for name, tensor in model.state_dict().items()}
     if seen is not None:
@@ -151,7 +146,7 @@ def model_from_payload(payload, device: torch.device | str = "cpu", source: str 
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{source} is not a vanir-torch model checkpoint (no {FORMAT!r} format tag)")
     version = payload.get("version")
-    if version not in (1, 2, 3, 4, VERSION):
+    if version not in range(1, VERSION + 1):
         raise CheckpointError(f"{source} has checkpoint version {version}, this code reads 1 to {VERSION}")
     model_class = payload.get("model_class", "FactoredForestModel")
     try:
@@ -162,18 +157,9 @@ def model_from_payload(payload, device: torch.device | str = "cpu", source: str 
             raise ValueError(f"its shape claims {trials} trials, its tensors hold {held}")
         if spec is not None:
             _check_domain(payload, features, actions, spec, source)
-        if model_class == "FactoredForestModel":
-            if payload.get("forest_type") == "soft" and version < 5:
-                raise CheckpointError(f"{source} holds soft trees trained from scratch (checkpoint version {version}); "
-                                      "this code's soft trees are grown as hard trees: refit the model")
-            model = _factored_model(payload, trials, features, actions, device)
-        elif model_class == "TabularModel":
-            capacity = int(payload["max_experiences"])
-            if not 1 <= capacity <= MAX_EXPERIENCES:
-                raise ValueError(f"max_experiences must be in [1, 2**20], got {capacity}")
-            model = TabularModel(trials, features, actions, capacity, device=device)
-        else:
+        if model_class not in _MODEL_CLASSES:
             raise CheckpointError(f"{source} holds an unknown model class {model_class!r}")
+        model = _MODEL_CLASSES[model_class].build(payload, version, source, trials, features, actions, device)
         model.load_state_dict({name: tensor.to(device) for name, tensor in payload["model"].items()})
         seen = None
         if "seen" in payload:
@@ -224,14 +210,29 @@ def _without_num_trees(table: dict) -> dict:
     return {name: value for name, value in table.items() if name != "num_trees"}
 
 
-def _factored_model(payload: dict, trials: int, features: int, actions: int, device) -> FactoredForestModel:
+def _factored_header(model: FactoredForestModel) -> dict:
+    forest_type = next((name for name, kind in FOREST_TYPES.items() if type(model.forest) is kind), None)
+    if forest_type is None:
+        raise CheckpointError(f"checkpoints hold hard or soft forests, got {type(model.forest).__name__}")
+    header = {"forest_type": forest_type, "config": to_dict(model.config),
+              "feature_low": model.feature_low.cpu(), "feature_high": model.feature_high.cpu()}
+    if forest_type == "soft":
+        header["forest_config"] = to_dict(model.forest.config)
+    return header
+
+
+def _factored_model(payload: dict, version: int, source: str, trials: int, features: int, actions: int,
+                    device) -> FactoredForestModel:
+    forest_type = payload.get("forest_type", "hard")
+    if forest_type not in FOREST_TYPES:
+        raise ValueError(f"unknown forest type {forest_type!r}")
+    if forest_type == "soft" and version < 5:
+        raise CheckpointError(f"{source} holds soft trees trained from scratch (checkpoint version {version}); "
+                              "this code's soft trees are grown as hard trees: refit the model")
     stored = dict(payload["config"])
     if isinstance(stored.get("forest"), dict):
         stored["forest"] = _without_num_trees(stored["forest"])
     config = from_dict(FactoredModelConfig, stored)
-    forest_type = payload.get("forest_type", "hard")
-    if forest_type not in FOREST_TYPES:
-        raise ValueError(f"unknown forest type {forest_type!r}")
     forest = None
     if forest_type == "soft":
         soft = from_dict(SoftForestConfig, payload["forest_config"])
@@ -240,3 +241,34 @@ def _factored_model(payload: dict, trials: int, features: int, actions: int, dev
         config, trials, features, actions, payload["feature_low"], payload["feature_high"],
         seeds=payload["model"]["seeds"], forest=forest, device=device,
     )
+
+
+def _tabular_header(model: TabularModel) -> dict:
+    return {"max_experiences": torch.tensor(model.max_experiences)}
+
+
+def _tabular_model(payload: dict, version: int, source: str, trials: int, features: int, actions: int,
+                   device) -> TabularModel:
+    if version < 6:
+        raise CheckpointError(f"{source} holds a tabular model keyed by an older state-action hash (checkpoint "
+                              f"version {version}); this code cannot rekey it: refit the model")
+    capacity = int(payload["max_experiences"])
+    if not 1 <= capacity <= MAX_EXPERIENCES:
+        raise ValueError(f"max_experiences must be in [1, 2**20], got {capacity}")
+    return TabularModel(trials, features, actions, capacity, device=device)
+
+
+@dataclass(frozen=True)
+class _ModelClass:
+    """How a checkpointable model class is written (`header`: what rebuilds it, beside its
+    state_dict) and rebuilt (`build`: an empty model of that header, refusing what it cannot read)."""
+
+    header: Callable[[object], dict]
+    build: Callable[..., object]
+
+
+# The model classes checkpoints hold, by the name a payload records.
+_MODEL_CLASSES = {
+    "FactoredForestModel": _ModelClass(_factored_header, _factored_model),
+    "TabularModel": _ModelClass(_tabular_header, _tabular_model),
+}

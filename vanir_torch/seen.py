@@ -7,12 +7,7 @@ import math
 import torch
 from torch import Tensor
 
-from vanir_torch.state_table import StateTable, state_codes
-
-
-def state_action_codes(states: Tensor, actions: Tensor) -> Tensor:
-    """int64 codes [B, S] of (state, action) pairs: states [B, S, F], actions [B, S]."""
-    return state_codes(torch.cat([states, actions[..., None].to(states.dtype)], dim=-1))
+from vanir_torch.state_table import StateTable, state_action_codes
 
 
 def pairs_by_action(states: Tensor, actions: Tensor, num_actions: int) -> tuple[Tensor, list[int]]:

@@ -26,8 +26,8 @@ from vanir_torch.rewards import (
     planning_reward,
     variance_reward,
 )
-from vanir_torch.seen import SeenStateActions, pairs_by_action, state_action_codes
-from vanir_torch.state_table import StateTable
+from vanir_torch.seen import SeenStateActions, pairs_by_action
+from vanir_torch.state_table import StateTable, state_action_codes
 
 ExternalReward = Callable[[Tensor, Tensor, Tensor], Tensor]
 """external(states [..., F], actions [...], next_states [..., F]) -> rewards [...]."""

@@ -34,16 +34,29 @@ def _mix64(values: Tensor) -> Tensor:
 
 
 def state_codes(states: Tensor) -> Tensor:
-    """Pack exact states [..., F] (float32) into non-negative int64 codes [...].
+    """Pack exact states [..., F] (float32) into non-negative int64 codes [...]: the one key of an
+    exact state in this package (the planner's values, the seen set, the prediction cache, the
+    tabular model; `random_streams` hashes the integers that name a random number, another job).
 
     Each feature's float bits are mixed with its position, the mixed words are summed (wrapping)
-    and mixed again: one vectorised pass over all features.
+    and mixed again: one vectorised pass over all features. -0.0 and 0.0 are one value.
     """
-    bits = states.contiguous().to(torch.float32).view(torch.int32).to(torch.int64) & 0xFFFFFFFF
+    bits = (states.to(torch.float32) + 0.0).view(torch.int32).to(torch.int64) & 0xFFFFFFFF
     position = torch.arange(states.shape[-1], device=states.device, dtype=torch.int64)
     words = _mix64(bits + (position + 1) * 0x100000001)
     return _mix64(words.sum(dim=-1)) & _MASK63
 
+
+
+def state_action_codes(states: Tensor, actions: Tensor) -> Tensor:
+    """int64 codes [...] of exact (state, action) pairs: states [..., F], actions [...]."""
+    return state_codes(torch.cat([states, actions[..., None].to(states.dtype)], dim=-1))
+
+
+def transition_codes(states: Tensor, actions: Tensor, next_states: Tensor) -> Tensor:
+    """int64 codes [...] of exact (state, action, next state) transitions: states and
+    next_states [..., F], actions [...]."""
+    return state_codes(torch.cat([states, actions[..., None].to(states.dtype), next_states], dim=-1))
 
 class StateTable:
     """One open-addressing hash table of state codes per trial: keys [B, C]."""

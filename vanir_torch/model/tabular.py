@@ -1,9 +1,9 @@
 """The tabular baseline: maximum-likelihood counts per exact (state, action) -> next state.
 
-Each state-action is hashed to an int64 code (a sum over features of splitmix64 hashes of
-(feature, float32 bits of the grid-rounded value), then mixed with the action); a collision needs
-two of the ~1e4 pairs of a run to share 64 random bits, which has probability ~1e-11. At `fit`
-the experiences of each trial are sorted by code; a query is looked up by `searchsorted`.
+Each grid-rounded state-action is keyed by the package's one exact-state code
+(`state_table.state_action_codes`, 63 bits; two of the ~1e4 pairs of a run share one with
+probability ~1e-11). At `fit` the experiences of each trial are sorted by code; a query is
+looked up by `searchsorted`.
 
 The model is joint, but `FactoredPrediction` is factored: `predict` gives m = 1 "tree" holding
 each feature's marginal of the empirical joint over the relative change, so
@@ -19,8 +19,8 @@ from torch import Tensor
 
 from vanir_torch.model.base import FactoredPrediction, TransitionModel, round_to_grid
 from vanir_torch.model.factored import check_transition_args
-from vanir_torch.model.random_streams import float_bits, hash_keys, splitmix64
 from vanir_torch.model.vocabulary import ChangeVocabulary
+from vanir_torch.state_table import state_action_codes, transition_codes
 
 _UNUSED_CODE = torch.iinfo(torch.int64).max  # sorts after every real code
 
@@ -41,20 +41,24 @@ class TabularModel(TransitionModel):
         self.max_experiences = max_experiences
         self.device = torch.device(device)
         self._pair_codes = torch.zeros(num_trials, max_experiences, dtype=torch.int64, device=self.device)
-        self._outcome_codes = torch.zeros_like(self._pair_codes)  # hash of (pair, next state)
+        self._outcome_codes = torch.zeros_like(self._pair_codes)  # code of (state, action, next state)
         self._targets = torch.zeros(num_trials, max_experiences, num_features, dtype=torch.int64, device=self.device)
         self.vocabulary = ChangeVocabulary(num_trials, num_features, 8, self.device)
-        self._feature_keys = hash_keys(torch.arange(num_features, device=self.device), 0x7AB1E)  # [F]
         self.num_experiences = 0
         self._fitted_experiences = 0
         self._table_codes = torch.full((num_trials, 1), _UNUSED_CODE, dtype=torch.int64, device=self.device)
         self._table_counts = torch.zeros(num_trials, 1, num_features, 1, device=self.device)
         self._sorted_outcomes = torch.full((num_trials, 1), _UNUSED_CODE, dtype=torch.int64, device=self.device)
 
-    def pair_codes(self, states: Tensor, actions: Tensor) -> Tensor:
-        """states [..., F], actions [...] -> int64 codes [...] of the exact state-action."""
-        per_feature = splitmix64(float_bits(round_to_grid(states.float())) ^ self._feature_keys)
-        return hash_keys(per_feature.sum(dim=-1), actions)  # int64 sums wrap, like uint64
+    @staticmethod
+    def pair_codes(states: Tensor, actions: Tensor) -> Tensor:
+        """states [..., F], actions [...] -> int64 codes [...] of the grid-rounded state-action."""
+        return state_action_codes(round_to_grid(states.float()), actions)
+
+    @staticmethod
+    def outcome_codes(states: Tensor, actions: Tensor, next_states: Tensor) -> Tensor:
+        """int64 codes [...] of the grid-rounded transitions (state, action, next state)."""
+        return transition_codes(round_to_grid(states.float()), actions, round_to_grid(next_states.float()))
 
     def add(self, states: Tensor, actions: Tensor, next_states: Tensor, terminated: Tensor | None = None,
             rewards: Tensor | None = None) -> None:
@@ -69,7 +73,7 @@ class TabularModel(TransitionModel):
         index = self.num_experiences
         codes = self.pair_codes(states, actions)
         self._pair_codes[:, index] = codes
-        self._outcome_codes[:, index] = hash_keys(codes, self.pair_codes(next_states, torch.zeros_like(actions)))
+        self._outcome_codes[:, index] = self.outcome_codes(states, actions, next_states)
         self._targets[:, index] = self.vocabulary.encode(round_to_grid(next_states.float() - states.float()))
         self.num_experiences += 1
 
@@ -123,7 +127,7 @@ class TabularModel(TransitionModel):
         check_transition_args(self, states, actions, next_states)
         states, actions, next_states = (t.to(self.device) for t in (states, actions, next_states))
         codes = self.pair_codes(states, actions)
-        outcome = hash_keys(codes, self.pair_codes(next_states, torch.zeros_like(actions)))
+        outcome = self.outcome_codes(states, actions, next_states)
 
         def occurrences(sorted_codes: Tensor, queries: Tensor) -> Tensor:
             left = torch.searchsorted(sorted_codes, queries)
