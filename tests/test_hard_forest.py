@@ -9,8 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from sklearn.tree import DecisionTreeClassifier
 
-from vanir_torch.model import hard, routing, tree_growth, tree_tables
+from vanir_torch.model import fitted_forest, hard, routing, tree_growth, tree_tables
 from vanir_torch.model.base import QueryMemo
+from vanir_torch.model.fitted_forest import FittedForest
 from vanir_torch.model.hard import HardForest, HardForestConfig
 from vanir_torch.model.random_streams import uniform
 from vanir_torch.model.tree_growth import Binning, compact_classes
@@ -342,10 +343,10 @@ def test_trees_and_predictions_do_not_depend_on_blocks_or_integer_types(monkeypa
 
     _, default, default_predict, default_pairs = fit_and_predict()
     monkeypatch.setattr(tree_growth, "_SLOT_BLOCK", 13)
-    monkeypatch.setattr(hard, "_WALKERS_PER_BLOCK", 20)
+    monkeypatch.setattr(fitted_forest, "_WALKERS_PER_BLOCK", 20)
     every_count_in_int64(monkeypatch)  # every count and index int64
     forest, small_blocks, small_predict, small_pairs = fit_and_predict()
-    assert forest._flat.table.dtype == torch.int64
+    assert forest.fitted.flat().table.dtype == torch.int64
     assert default.keys() == small_blocks.keys()
     assert all(torch.equal(default[name], small_blocks[name]) for name in default)
     assert torch.equal(default_predict, small_predict) and torch.equal(default_pairs, small_pairs)
@@ -572,11 +573,11 @@ def test_predict_matches_a_node_by_node_walk_and_tree_depths(texplore, walkers_p
                                                              monkeypatch):
     # Blocks of 1 query (fewer walkers than trees), and of 4 queries with a short last one.
     if walkers_per_block is not None:
-        monkeypatch.setattr(hard, "_WALKERS_PER_BLOCK", walkers_per_block)
+        monkeypatch.setattr(fitted_forest, "_WALKERS_PER_BLOCK", walkers_per_block)
     if routed:  # the queries routed as bit sets, not walked
-        monkeypatch.setattr(hard, "_MIN_ROUTED_QUERIES", 1)
+        monkeypatch.setattr(fitted_forest, "_MIN_ROUTED_QUERIES", 1)
     if groups_per_sum is not None:  # the mean summed 2 groups at a time (9 queries, 3 classes), a short last one
-        monkeypatch.setattr(hard, "_SUMMED_FLOATS_PER_CALL", groups_per_sum * 9 * 3)
+        monkeypatch.setattr(fitted_forest, "_SUMMED_FLOATS_PER_CALL", groups_per_sum * 9 * 3)
     generator = torch.Generator().manual_seed(7)
     inputs, targets = random_problem(generator, groups=3, samples=60)
     tree_mask = torch.rand(3, 4, 60, generator=generator) < 0.5
@@ -779,9 +780,9 @@ def test_a_memo_walks_only_the_trees_regrown_since_and_answers_as_without_it(wal
     predictions with a memo equal those without, and only the regrown trees are walked again. Each
     way of asking (an expanded view, every group its own queries, groups sharing rows) has a memo."""
     if walkers_per_block is not None:  # subset walks over several blocks
-        monkeypatch.setattr(hard, "_WALKERS_PER_BLOCK", walkers_per_block)
+        monkeypatch.setattr(fitted_forest, "_WALKERS_PER_BLOCK", walkers_per_block)
     if routed:  # subsets of trees routed as bit sets
-        monkeypatch.setattr(hard, "_MIN_ROUTED_QUERIES", 1)
+        monkeypatch.setattr(fitted_forest, "_MIN_ROUTED_QUERIES", 1)
     generator = torch.Generator().manual_seed(21)
     config = HardForestConfig()
     groups, total, num_classes = 4, 260, 3
@@ -800,13 +801,13 @@ def test_a_memo_walks_only_the_trees_regrown_since_and_answers_as_without_it(wal
     ]
     memos = [QueryMemo() for _ in ways]
     walked = []
-    leaf_blocks = HardForest._leaf_blocks
+    leaf_blocks = FittedForest._leaf_blocks
 
     def recording_leaf_blocks(self, flat, inputs, rows, trees=None):
         walked.append(None if trees is None else trees.tolist())
         return leaf_blocks(self, flat, inputs, rows, trees)
 
-    monkeypatch.setattr(HardForest, "_leaf_blocks", recording_leaf_blocks)
+    monkeypatch.setattr(FittedForest, "_leaf_blocks", recording_leaf_blocks)
 
     def check(expected_walk):
         for (queries, rows), memo in zip(ways, memos, strict=True):
@@ -828,7 +829,7 @@ def test_a_memo_walks_only_the_trees_regrown_since_and_answers_as_without_it(wal
         node_counts.add(forest.trees.num_nodes)
         check((refit[:, None] & regrow).reshape(-1).nonzero().squeeze(1).tolist())
     assert len(node_counts) > 1  # a refit made room for more nodes: the memos' slots moved
-    assert forest._flat.table.dtype == (torch.int64 if int64_on_growth else torch.int32)
+    assert forest.fitted.flat().table.dtype == (torch.int64 if int64_on_growth else torch.int32)
     check([])  # nothing regrown: nothing walked
     # Loaded trees are all new to a memo, whether another forest's or the forest's own.
     other = HardForest(config)
@@ -871,18 +872,18 @@ def test_queries_routed_as_bit_sets_reach_the_leaves_the_walk_reaches(words_per_
          torch.zeros(1, dtype=torch.int64), None),
     ]
     for model, queries, rows, trees in asked:
-        flat = model._flat_forest("test")
-        monkeypatch.setattr(hard, "_MIN_ROUTED_QUERIES", 10**9)
-        walked = torch.cat(list(model._leaf_blocks(flat, queries, rows, trees)), dim=1)
-        monkeypatch.setattr(hard, "_MIN_ROUTED_QUERIES", 1)
-        routed_blocks = list(model._leaf_blocks(flat, queries, rows, trees))
+        flat = model.fitted.flat()
+        monkeypatch.setattr(fitted_forest, "_MIN_ROUTED_QUERIES", 10**9)
+        walked = torch.cat(list(model.fitted._leaf_blocks(flat, queries, rows, trees)), dim=1)
+        monkeypatch.setattr(fitted_forest, "_MIN_ROUTED_QUERIES", 1)
+        routed_blocks = list(model.fitted._leaf_blocks(flat, queries, rows, trees))
         assert len(routed_blocks) == -(-3 // words_per_block)
         assert torch.equal(torch.cat(routed_blocks, dim=1), walked)
         if trees is None:  # the forest mean, each block averaged as soon as it is routed
             every_tree = model.predict(queries, rows=rows)  # [G, m, Q, K]
             tree_sum = sum(every_tree.unbind(1)[1:], every_tree[:, 0])  # in tree order
             assert torch.equal(model.predict_mean(queries, rows=rows), tree_sum / every_tree.shape[1])
-    assert many_leaves._flat.routing_plan().bits > 8
+    assert many_leaves.fitted.flat().routing_plan().bits > 8
 
 
 def chain_forest(num_leaves):
@@ -919,14 +920,14 @@ def test_routing_a_chain_of_splits_reaches_each_querys_leaf(num_leaves, monkeypa
     value = torch.arange(-2, 298)
     reached = value.clamp_min(0)  # the split that x fails first (below 0: the first)
     expected = torch.where(reached < num_leaves - 1, 2 * reached + 1, 2 * (num_leaves - 1))
-    flat = forest._flat_forest("test")
+    flat = forest.fitted.flat()
     leaves = torch.cat(
-        list(forest._leaf_blocks(flat, value.float().view(1, -1, 1), torch.zeros(1, dtype=torch.int64))), dim=1
+        list(forest.fitted._leaf_blocks(flat, value.float().view(1, -1, 1), torch.zeros(1, dtype=torch.int64))), dim=1
     )
     assert routed_calls == [1] and torch.equal(leaves[0].long(), expected)
     assert flat.routing_plan().bits == max(8, (num_leaves - 1).bit_length())
     walked = torch.cat(
-        list(forest._leaf_blocks(flat, value[:255].float().view(1, -1, 1), torch.zeros(1, dtype=torch.int64))), dim=1
+        list(forest.fitted._leaf_blocks(flat, value[:255].float().view(1, -1, 1), torch.zeros(1, dtype=torch.int64))), dim=1
     )
     assert routed_calls == [1] and torch.equal(walked[0].long(), expected[:255])
 
@@ -1001,7 +1002,7 @@ def hand_made_forest(shape):
 def test_routing_hand_made_trees_reaches_each_querys_leaf(shape, path_bits, additions, monkeypatch):
     """Every (chain, position) query reaches its leaf when routed, the tree takes the path bits
     that make the fewest additions that fit, and each level adds in plane order."""
-    monkeypatch.setattr(hard, "_MIN_ROUTED_QUERIES", 1)
+    monkeypatch.setattr(fitted_forest, "_MIN_ROUTED_QUERIES", 1)
     chosen = []
     path_bits_of = routing._path_bits
     monkeypatch.setattr(routing, "_path_bits", lambda *args: chosen.append(path_bits_of(*args)) or chosen[-1])
@@ -1010,8 +1011,8 @@ def test_routing_hand_made_trees_reaches_each_querys_leaf(shape, path_bits, addi
     queries = torch.tensor([[s, j] for s, leaves in enumerate(sizes) for j in range(leaves)]).float().view(1, -1, 2)
     expected = reference_leaves(forest.trees, queries)[0, 0]
     assert torch.unique(expected).numel() == sum(sizes)  # every leaf reached once
-    flat = forest._flat_forest("test")
-    routed = torch.cat(list(forest._leaf_blocks(flat, queries, torch.zeros(1, dtype=torch.int64))), dim=1)
+    flat = forest.fitted.flat()
+    routed = torch.cat(list(forest.fitted._leaf_blocks(flat, queries, torch.zeros(1, dtype=torch.int64))), dim=1)
     assert torch.equal(routed[0].long(), expected)
     plan = flat.routing_plan()
     assert chosen[-1].tolist() == [path_bits]
