@@ -927,7 +927,8 @@ def test_routing_a_chain_of_splits_reaches_each_querys_leaf(num_leaves, monkeypa
     assert routed_calls == [1] and torch.equal(leaves[0].long(), expected)
     assert flat.routing_plan().bits == max(8, (num_leaves - 1).bit_length())
     walked = torch.cat(
-        list(forest.fitted._leaf_blocks(flat, value[:255].float().view(1, -1, 1), torch.zeros(1, dtype=torch.int64))), dim=1
+        list(forest.fitted._leaf_blocks(flat, value[:255].float().view(1, -1, 1), torch.zeros(1, dtype=torch.int64))),
+        dim=1,
     )
     assert routed_calls == [1] and torch.equal(walked[0].long(), expected[:255])
 
