@@ -116,3 +116,41 @@ def test_ctrl_c_says_so_in_one_line_exits_130_and_the_rerun_finishes_the_same(tm
     subprocess.run(command, check=True, capture_output=True, timeout=600)
     for name in RESULT_FILES:
         assert (interrupted / name).read_bytes() == (reference / name).read_bytes(), name
+
+
+# A Ctrl-C that lands in the driver right after it started its first worker, while it still
+# starts the others (where an earlier runner ignored SIGINT, so that a loaded machine lost it
+# and the run finished with exit code 0).
+_CTRL_C_WHILE_THE_POOL_STARTS = """
+import os, signal, sys
+from concurrent.futures import ProcessPoolExecutor
+from vanir_torch import train
+
+submit = ProcessPoolExecutor.submit
+
+def submit_then_ctrl_c(self, *args, **kwargs):
+    future = submit(self, *args, **kwargs)
+    os.kill(os.getpid(), signal.SIGINT)
+    return future
+
+ProcessPoolExecutor.submit = submit_then_ctrl_c
+sys.exit(train.main(sys.argv[1:]))
+"""
+
+
+def test_a_ctrl_c_while_the_workers_start_is_not_lost_and_leaves_no_worker_behind(tmp_path, reference):
+    out = tmp_path / "interrupted"
+    arguments = _command(out)[3:] + ["--processes", "2"]  # train's arguments, after "python -m vanir_torch.train"
+    driver = subprocess.Popen([sys.executable, "-c", _CTRL_C_WHILE_THE_POOL_STARTS, *arguments],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    _, stderr = driver.communicate(timeout=600)
+    assert driver.returncode == 130, stderr
+    assert [line for line in stderr.splitlines() if line.strip()] == [
+        "interrupted; rerun the same command to resume (finished agents are kept)"]
+    # The driver's session holds its workers: none outlives it (a dead one not yet reaped, state Z, has ended).
+    session = subprocess.run(["ps", "-o", "stat=,args=", "-s", str(driver.pid)], capture_output=True, text=True)
+    assert [process for process in session.stdout.splitlines() if not process.lstrip().startswith("Z")] == []
+    assert not list(out.glob("*/run.pt"))  # stopped before any unit was saved
+    subprocess.run(_command(out), check=True, capture_output=True, timeout=600)
+    for name in RESULT_FILES:
+        assert (out / name).read_bytes() == (reference / name).read_bytes(), name

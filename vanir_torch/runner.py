@@ -184,6 +184,28 @@ def exit_with_parent(parent: int, interval: float = 1.0) -> None:
     signal.signal(signal.SIGINT, lambda number, frame: os._exit(130))
 
 
+class _WorkerProcess(multiprocessing.context.SpawnProcess):
+    """A spawned worker born ignoring Ctrl-C (an ignored signal stays ignored across exec), so that
+    one still starting, before `exit_with_parent` sets its handler, prints no traceback. The
+    driver ignores SIGINT only while it forks the worker, and sees a Ctrl-C at any other time."""
+
+    def start(self) -> None:
+        in_main_thread = threading.current_thread() is threading.main_thread()  # where signals are set
+        handler = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main_thread else None
+        try:
+            super().start()
+        finally:
+            if in_main_thread:
+                signal.signal(signal.SIGINT, handler)
+
+
+class _WorkerContext(multiprocessing.context.SpawnContext):
+    """spawn, not fork (a forked child would inherit this process's torch thread pools), with
+    workers born ignoring Ctrl-C (`_WorkerProcess`)."""
+
+    Process = _WorkerProcess
+
+
 def run_locally(config: ExperimentConfig, out: Path, domain: Domain, processes: int = 1, threads: int = 1,
                 show_progress: bool = True) -> list[AgentRun]:
     """Every unit not saved earlier, here (processes = 1) or in up to `processes` local worker
@@ -199,20 +221,12 @@ def run_locally(config: ExperimentConfig, out: Path, domain: Domain, processes: 
                 runs[unit.spec.name] = merged
     else:
         failures = []
-        # spawn, not fork: a forked child would inherit this process's torch thread pools.
-        context = multiprocessing.get_context("spawn")
         workers = min(processes, len(pending))
-        # The workers are born ignoring Ctrl-C (an ignored signal stays ignored across exec), so one
-        # that is still starting prints no traceback; each then ends quietly on it (`exit_with_parent`).
-        driver_handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
-        try:
-            pool = ProcessPoolExecutor(workers, context, initializer=exit_with_parent, initargs=(os.getpid(),))
-            futures = {pool.submit(run_unit, unit, config, threads): unit for unit in pending}
-            started = list(pool._processes.values())  # the worker processes, whose exit codes tell a Ctrl-C
-        finally:
-            signal.signal(signal.SIGINT, driver_handler)
+        pool = ProcessPoolExecutor(workers, _WorkerContext(), initializer=exit_with_parent, initargs=(os.getpid(),))
         with pool:
             try:
+                futures = {pool.submit(run_unit, unit, config, threads): unit for unit in pending}
+                started = list(pool._processes.values())  # the worker processes, whose exit codes tell a Ctrl-C
                 for future in progress(as_completed(futures), "units", total=len(futures), enabled=show_progress):
                     unit = futures[future]
                     try:
@@ -229,7 +243,7 @@ def run_locally(config: ExperimentConfig, out: Path, domain: Domain, processes: 
                     worker.terminate()
                 raise
         if failures:
-            # A Ctrl-C while the workers were being started found the driver ignoring it, and the
+            # A Ctrl-C in the instant a worker was forked found the driver ignoring it, and the
             # started workers ending on it (exit code 130): the run was interrupted, not broken.
             if any(worker.exitcode == 130 for worker in started):
                 raise KeyboardInterrupt
