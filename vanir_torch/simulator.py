@@ -348,4 +348,4 @@ def _sample(prediction: FactoredPrediction, states: Tensor, generator: torch.Gen
     if prediction.outcomes is not None:
         return prediction.sample(states, generator)
     values = prediction.change_values
-    return FactoredPrediction(prediction.mean().unsqueeze(3), values, values == values).sample(states, generator)
+    return FactoredPrediction(None, values, values == values, mean_probs=prediction.mean()).sample(states, generator)
