@@ -5,7 +5,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vanir_torch.planner import PlannerConfig, UCTPlanner
+from vanir_torch.planner import PlannerConfig, UCTPlanner, _rank_among_equal
 from vanir_torch.state_table import StateTable, state_action_codes, state_codes, transition_codes
 
 
@@ -243,3 +243,15 @@ def test_a_table_that_could_not_take_a_decisions_states_is_emptied_before_it():
     assert planner.table.size.tolist() == [7, 0]
     with pytest.raises(ValueError, match="table_capacity=16 cannot hold one decision"):
         PlannerConfig(num_simulations=2, parallel_rollouts=2, max_depth=3, table_capacity=16)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.lists(st.integers(0, 3), min_size=1, max_size=40), min_size=1, max_size=4).filter(
+    lambda rows: len({len(row) for row in rows}) == 1))
+def test_rollouts_that_share_a_state_are_ranked_by_how_many_came_before_them(rows):
+    """The rank of a wave's rollout among those in the same state: the number of earlier
+    rollouts of its trial with the same code (the pairwise definition, O(R^2))."""
+    codes = torch.tensor(rows, dtype=torch.int64)
+    earlier = torch.ones(codes.shape[1], codes.shape[1], dtype=torch.bool).tril(-1)
+    expected = ((codes[:, :, None] == codes[:, None, :]) & earlier).sum(dim=2)
+    assert torch.equal(_rank_among_equal(codes), expected)

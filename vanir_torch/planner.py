@@ -154,9 +154,6 @@ class UCTPlanner:
         self.q_values = torch.zeros(num_trials, capacity, num_actions, device=self.device)
         self.state_visits = torch.zeros(num_trials, capacity, device=self.device)
         self.action_visits = torch.zeros(num_trials, capacity, num_actions, device=self.device)
-        # [R, R] rollout r' < r: which rollouts of a wave come before another (for ranking duplicates)
-        rollouts = config.parallel_rollouts
-        self._earlier = torch.ones(rollouts, rollouts, dtype=torch.bool, device=self.device).tril(-1)
         # Each trial's salt for the initial Q of new states, drawn by every `plan` call.
         self._salt = torch.zeros(num_trials, dtype=torch.int64, device=self.device)
 
@@ -244,9 +241,7 @@ class UCTPlanner:
         order = torch.argsort(torch.where(untried, best_tried + 1.0 + value, value), dim=-1, descending=True)
         # Rollouts of the wave that share a state take its 1st, 2nd, ... action in that order, so
         # one wave spreads over the actions.
-        rollouts = codes.shape[1]
-        earlier = self._earlier[:rollouts, :rollouts]
-        rank = ((codes[:, :, None] == codes[:, None, :]) & earlier).sum(dim=2) % self.num_actions
+        rank = _rank_among_equal(codes) % self.num_actions
         return order.gather(2, rank[..., None]).squeeze(2)
 
     def _backward(self, slots: Tensor, actions: Tensor, rewards: Tensor, ended: Tensor | None = None) -> None:
@@ -318,3 +313,16 @@ class UCTPlanner:
         picked = values.gather(1, expanded)
         known = (slots >= 0).reshape(*slots.shape, *([1] * len(trailing)))
         return torch.where(known, picked, torch.full_like(picked, missing))
+
+
+def _rank_among_equal(codes: Tensor) -> Tensor:
+    """For codes [B, R], how many earlier entries of each row hold the same code, [B, R]: a stable
+    sort puts equal codes together in their order, and an entry's rank is its distance to the
+    start of its run (O(R log R), where comparing every pair is O(R^2) and dominates wide waves)."""
+    batch, width = codes.shape
+    ordered, order = torch.sort(codes, dim=1, stable=True)
+    position = torch.arange(width, device=codes.device).expand(batch, width)
+    starts_run = torch.ones_like(ordered, dtype=torch.bool)
+    starts_run[:, 1:] = ordered[:, 1:] != ordered[:, :-1]
+    run_start = torch.where(starts_run, position, 0).cummax(dim=1).values
+    return torch.empty_like(order).scatter_(1, order, position - run_start)

@@ -66,12 +66,14 @@ class PredictionCache:
         """the vocabulary size (K) the entries were computed with."""
 
     def fit_sampling(self, name: str, entries: Tensor) -> Tensor:
-        """The sampling table `name`, made or widened (zero-padded, entries kept) so that entries
-        [M, ...] of its kind fit."""
+        """The sampling table `name`, made or widened so that entries [M, ...] of its kind fit.
+        A new table is left unfilled: every entry is written whole (padded to the table's shape)
+        before it is read, and at a large budget the table is most of a gigabyte. A widened one
+        (a dependent model's outcomes) keeps its entries, zero-padded."""
         table = self.sampling.get(name)
         trials, capacity = self.states.shape[:2]
         if table is None or table.dim() != entries.dim() + 1 or table.dtype != entries.dtype:
-            table = torch.zeros(trials, capacity, *entries.shape[1:], dtype=entries.dtype, device=self.device)
+            table = torch.empty(trials, capacity, *entries.shape[1:], dtype=entries.dtype, device=self.device)
         elif any(have < need for have, need in zip(table.shape[2:], entries.shape[1:], strict=True)):
             grown = torch.zeros(trials, capacity, *map(max, zip(table.shape[2:], entries.shape[1:], strict=True)),
                                 dtype=table.dtype, device=self.device)
@@ -79,6 +81,13 @@ class PredictionCache:
             table = grown
         self.sampling[name] = table
         return table
+
+    def restart(self, num_classes: int) -> None:
+        """Forget every entry and sampling table: the vocabulary grew to num_classes classes, so
+        every entry's distributions are over too few (the tables are made anew at that width)."""
+        self.invalidate(torch.ones_like(self.table.size, dtype=torch.bool))
+        self.sampling.clear()
+        self.num_classes = num_classes
 
     def invalidate(self, trials: Tensor) -> None:
         """Forget every entry of the trials [B] bool whose model changed."""
@@ -248,8 +257,7 @@ class LearnedModelSimulator:
         cache = self.cache
         values = self.model.vocabulary.change_values()
         if values.shape[-1] != cache.num_classes:  # the vocabulary grew: start afresh
-            cache.invalidate(torch.ones_like(cache.table.size, dtype=torch.bool))
-            cache.num_classes = values.shape[-1]
+            cache.restart(values.shape[-1])
         keys = state_action_codes(states, actions)
         capacity = cache.table.capacity
         slots = cache.table.lookup(keys)
