@@ -118,30 +118,41 @@ def test_ctrl_c_says_so_in_one_line_exits_130_and_the_rerun_finishes_the_same(tm
         assert (interrupted / name).read_bytes() == (reference / name).read_bytes(), name
 
 
-# A Ctrl-C that lands in the driver right after it started its first worker, while it still
-# starts the others (where an earlier runner ignored SIGINT, so that a loaded machine lost it
-# and the run finished with exit code 0).
+# A Ctrl-C that lands in the driver while it starts its workers: inside the start of one (while
+# it spawns the process) or between two. An earlier runner ignored SIGINT there, so a loaded
+# machine lost it and the run finished with exit code 0.
 _CTRL_C_WHILE_THE_POOL_STARTS = """
 import os, signal, sys
 from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import popen_spawn_posix
 from vanir_torch import train
 
-submit = ProcessPoolExecutor.submit
+def ctrl_c_before(method):
+    def patched(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGINT)
+        return method(*args, **kwargs)
+    return patched
 
-def submit_then_ctrl_c(self, *args, **kwargs):
-    future = submit(self, *args, **kwargs)
-    os.kill(os.getpid(), signal.SIGINT)
-    return future
+def ctrl_c_after(method):
+    def patched(*args, **kwargs):
+        result = method(*args, **kwargs)
+        os.kill(os.getpid(), signal.SIGINT)
+        return result
+    return patched
 
-ProcessPoolExecutor.submit = submit_then_ctrl_c
-sys.exit(train.main(sys.argv[1:]))
+if sys.argv[1] == "inside a worker's start":
+    popen_spawn_posix.Popen._launch = ctrl_c_before(popen_spawn_posix.Popen._launch)
+else:
+    ProcessPoolExecutor.submit = ctrl_c_after(ProcessPoolExecutor.submit)
+sys.exit(train.main(sys.argv[2:]))
 """
 
 
-def test_a_ctrl_c_while_the_workers_start_is_not_lost_and_leaves_no_worker_behind(tmp_path, reference):
+@pytest.mark.parametrize("when", ["inside a worker's start", "after the first worker started"])
+def test_a_ctrl_c_while_the_workers_start_is_not_lost_and_leaves_no_worker_behind(tmp_path, reference, when):
     out = tmp_path / "interrupted"
     arguments = _command(out)[3:] + ["--processes", "2"]  # train's arguments, after "python -m vanir_torch.train"
-    driver = subprocess.Popen([sys.executable, "-c", _CTRL_C_WHILE_THE_POOL_STARTS, *arguments],
+    driver = subprocess.Popen([sys.executable, "-c", _CTRL_C_WHILE_THE_POOL_STARTS, when, *arguments],
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
     _, stderr = driver.communicate(timeout=600)
     assert driver.returncode == 130, stderr

@@ -240,9 +240,8 @@ def _worker_crashes(*args):
 @pytest.mark.parametrize("unit, raised", [(_worker_ends_as_on_ctrl_c, KeyboardInterrupt),
                                           (_worker_crashes, runner.RunnerError)])
 def test_workers_ended_by_a_ctrl_c_the_driver_missed_mean_an_interrupted_run(tmp_path, monkeypatch, unit, raised):
-    """A Ctrl-C while the pool starts finds the driver ignoring it (its workers must be born
-    ignoring it) and ends the started workers: the driver reports an interrupt, not broken units,
-    and a worker that crashed otherwise is still a failure."""
+    """A Ctrl-C that ends the workers but not the driver (sent to the workers alone): the driver
+    reports an interrupt, not broken units, and a worker that crashed otherwise is still a failure."""
     config = ExperimentConfig(agents=(AgentSpec("a", kind="random"), AgentSpec("b", kind="random")), num_trials=2,
                               exploration_steps=2, task_steps=0, combined_steps=0, evaluation_samples=10)
     monkeypatch.setattr(runner, "run_unit", unit)  # the workers import it from this module by name

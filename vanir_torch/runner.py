@@ -180,28 +180,40 @@ def exit_with_parent(parent: int, interval: float = 1.0) -> None:
 
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
     # Ctrl-C reaches every process of the terminal's group: the driver says it in one line, a
-    # worker ends without a traceback of its own (its unit was not saved, and reruns).
+    # worker ends without a traceback of its own (its unit was not saved, and reruns). A worker is
+    # born with it blocked (`_WorkerProcess`): one that came while it started ends it here.
     signal.signal(signal.SIGINT, lambda number, frame: os._exit(130))
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
 class _WorkerProcess(multiprocessing.context.SpawnProcess):
-    """A spawned worker born ignoring Ctrl-C (an ignored signal stays ignored across exec), so that
-    one still starting, before `exit_with_parent` sets its handler, prints no traceback. The
-    driver ignores SIGINT only while it forks the worker, and sees a Ctrl-C at any other time."""
+    """A spawned worker born with Ctrl-C blocked (a thread's signal mask survives fork and exec),
+    so that one still starting prints no traceback: `exit_with_parent` sets its handler, then
+    unblocks it, and a Ctrl-C held meanwhile ends the worker then.
+
+    While it starts the worker, the driver blocks Ctrl-C in the starting thread and, in the main
+    thread, notes one that another of its threads takes instead of raising it inside the start;
+    it raises KeyboardInterrupt once the worker is started (and known to `active_children`). A
+    Ctrl-C is held, never lost (ignoring it there lost it on a loaded machine)."""
 
     def start(self) -> None:
-        in_main_thread = threading.current_thread() is threading.main_thread()  # where signals are set
-        handler = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main_thread else None
+        noted: list[int] = []
+        in_main_thread = threading.current_thread() is threading.main_thread()  # where handlers are set
+        handler = signal.signal(signal.SIGINT, lambda number, frame: noted.append(number)) if in_main_thread else None
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
         try:
             super().start()
         finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # a held Ctrl-C arrives here, and is noted
             if in_main_thread:
-                signal.signal(signal.SIGINT, handler)
+                signal.signal(signal.SIGINT, handler if handler is not None else signal.SIG_DFL)
+        if noted:
+            raise KeyboardInterrupt
 
 
 class _WorkerContext(multiprocessing.context.SpawnContext):
     """spawn, not fork (a forked child would inherit this process's torch thread pools), with
-    workers born ignoring Ctrl-C (`_WorkerProcess`)."""
+    workers born with Ctrl-C blocked (`_WorkerProcess`)."""
 
     Process = _WorkerProcess
 
@@ -243,8 +255,8 @@ def run_locally(config: ExperimentConfig, out: Path, domain: Domain, processes: 
                     worker.terminate()
                 raise
         if failures:
-            # A Ctrl-C in the instant a worker was forked found the driver ignoring it, and the
-            # started workers ending on it (exit code 130): the run was interrupted, not broken.
+            # Workers ended by a Ctrl-C (exit code 130) that the driver did not take (sent to the
+            # workers alone): the run was interrupted, not broken.
             if any(worker.exitcode == 130 for worker in started):
                 raise KeyboardInterrupt
             raise RunnerError(f"{len(failures)} unit(s) failed, the others are saved: {'; '.join(failures)}")
