@@ -715,6 +715,28 @@ def test_an_appended_refit_of_no_group_changes_nothing_and_later_refits_still_ma
         forest.fit(grown_inputs, *grown, class_mask, seeds, refit=torch.tensor([False, True, True]), appended=True)
 
 
+def test_the_group_walk_follows_trees_regrown_in_place():
+    """`predict_in_groups` builds its node records on first use; a refit that regrows trees in
+    the same layout (the same `FittedForest`, rewritten in place) must not leave them stale."""
+    generator = torch.Generator().manual_seed(21)
+    inputs, targets = random_problem(generator, groups=3, samples=80)
+    tree_mask = torch.rand(3, NUM_TREES, 80, generator=generator) < 0.55
+    class_mask, seeds = torch.ones(3, 3, dtype=torch.bool), torch.arange(3)
+    shuffled = targets.clone()
+    shuffled[1] = shuffled[1, torch.randperm(80, generator=generator)]  # noise: group 1's trees grow large
+    forest = HardForest(HardForestConfig(), num_trees=NUM_TREES)
+    forest.fit(inputs, shuffled, tree_mask, class_mask, seeds)
+    queries = torch.randint(-1, 6, (12, inputs.shape[2]), generator=generator).float()
+    groups = torch.arange(12) % 3
+    forest.predict_in_groups(queries, groups)  # the records of the first trees
+    fitted, noisy_splits = forest.fitted, forest.trees.split_input[1].clone()
+    forest.fit(inputs, targets, tree_mask, class_mask, seeds, refit=torch.tensor([False, True, False]))
+    assert forest.fitted is fitted  # smaller trees: regrown in place
+    assert not torch.equal(forest.trees.split_input[1], noisy_splits)
+    every_group = forest.predict(queries[None].expand(3, -1, -1))  # [G, m, Q, K]
+    assert torch.equal(forest.predict_in_groups(queries, groups), every_group[groups, :, torch.arange(12)])
+
+
 @pytest.mark.parametrize("new_value", [False, True])
 def test_extending_a_binning_equals_binning_afresh(new_value):
     generator = torch.Generator().manual_seed(13)

@@ -15,10 +15,10 @@ from vanir_torch.seen import SeenStateActions
 from vanir_torch.simulator import LearnedModelSimulator
 
 
-def _simulators(world, seed, trials=2, capacity=256, scale="texplore_code"):
+def _simulators(world, seed, trials=2, capacity=256, scale="texplore_code", dependent=False):
     """A model and seen set shared by an uncached and a cached simulator, a generator and start states."""
     spec = EnvSpec.of(world)
-    model = FactoredForestModel(FactoredModelConfig(max_experiences=200), trials, 17, 6,
+    model = FactoredForestModel(FactoredModelConfig(max_experiences=200, dependent=dependent), trials, 17, 6,
                                 spec.feature_low, spec.feature_high, seeds=3)
     seen = SeenStateActions(trials, 17, 200)
     weights = RewardWeights(variance=1.0, novelty=3.0, external=1.0)
@@ -47,9 +47,28 @@ def _assert_steps_agree(plain, cached, queries, query_actions, seed, label=None)
     assert torch.allclose(expected[1], got[1], atol=1e-6), label
 
 
-@pytest.mark.parametrize("scale", ["texplore_code", "literal"])
-def test_cached_steps_equal_uncached_steps_through_model_changes(world, scale):
-    model, seen, plain, cached, generator, states = _simulators(world, seed=0, scale=scale)
+@pytest.fixture
+def unfilled_memory_is_poison(monkeypatch):
+    """torch.empty fills what it returns with -1e30 (the largest integer for integer types), so
+    that a read of memory nothing wrote (the cache's tables are made unfilled) shows in the
+    numbers (NaN would not: comparisons with it are false, and a NaN probability is never drawn)."""
+    empty = torch.empty
+
+    def poisoned(*args, **kwargs):
+        made = empty(*args, **kwargs)
+        if made.dtype == torch.bool:
+            return made.fill_(True)
+        return made.fill_(-1e30 if made.is_floating_point() else torch.iinfo(made.dtype).max)
+
+    monkeypatch.setattr(torch, "empty", poisoned)
+
+
+@pytest.mark.parametrize("scale, dependent", [("texplore_code", False), ("literal", False), ("texplore_code", True)],
+                         ids=["texplore_code", "literal", "dependent"])
+def test_cached_steps_equal_uncached_steps_through_model_changes(world, scale, dependent, unfilled_memory_is_poison):
+    """Through refits and vocabulary growth (new tables, unfilled), and for a dependent model's
+    outcome tables (widened as outcomes grow)."""
+    model, seen, plain, cached, generator, states = _simulators(world, seed=0, scale=scale, dependent=dependent)
     for step in range(40):
         # learn from a random walk, then query both simulators with the same random stream
         actions, next_states = _random_step(world, model, seen, states, generator)
@@ -65,6 +84,27 @@ def test_cached_steps_equal_uncached_steps_through_model_changes(world, scale):
     assert int(cached.cache.table.size.sum()) > 0
 
 
+def test_entries_kept_through_a_widening_of_the_outcome_tables_answer_like_the_model(world, unfilled_memory_is_poison):
+    """A dependent model's query with more outcomes than any before widens the outcome tables
+    while they hold entries: those entries, asked again, still answer as the model does."""
+    model, seen, plain, cached, generator, states = _simulators(world, seed=6, dependent=True)
+    for _ in range(40):
+        actions, next_states = _random_step(world, model, seen, states, generator)
+        previous, states = states, next_states
+    model.fit()
+    first, first_actions = previous[:, None], actions[:, None]  # pairs just seen: few outcomes, narrow tables
+    _assert_steps_agree(plain, cached, first, first_actions, seed=0)
+    widened_with_entries = 0
+    for call in range(30):
+        width = cached.cache.sampling["outcome_probs"].shape[2]
+        queries = world.sample_valid_states(2 * 8, generator).reshape(2, 8, 17)
+        query_actions = torch.randint(6, (2, 8), generator=generator)
+        _assert_steps_agree(plain, cached, queries, query_actions, seed=call, label=call)
+        widened_with_entries += cached.cache.sampling["outcome_probs"].shape[2] > width
+        _assert_steps_agree(plain, cached, first, first_actions, seed=call, label=call)  # the kept entries
+    assert widened_with_entries > 0
+
+
 def test_the_variance_reward_refuses_a_mean_only_prediction(world):
     model, _, plain, _, generator, states = _simulators(world, seed=4)
     actions = torch.zeros(2, 1, dtype=torch.int64)
@@ -73,7 +113,7 @@ def test_the_variance_reward_refuses_a_mean_only_prediction(world):
         plain.variance(model.predict_mean(states[:, None], actions))
 
 
-def test_a_full_cache_still_answers_every_query_like_the_model(world):
+def test_a_full_cache_still_answers_every_query_like_the_model(world, unfilled_memory_is_poison):
     """A table holds 4 of the 8 slots' worth: the misses past them are answered, not kept."""
     model, seen, plain, cached, generator, states = _simulators(world, seed=2, capacity=8)
     for _ in range(10):

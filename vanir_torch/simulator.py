@@ -68,7 +68,7 @@ class PredictionCache:
     def fit_sampling(self, name: str, entries: Tensor) -> Tensor:
         """The sampling table `name`, made or widened so that entries [M, ...] of its kind fit.
         A new table is left unfilled: every entry is written whole (padded to the table's shape)
-        before it is read, and at a large budget the table is most of a gigabyte. A widened one
+        before it is used, and at a large budget the table is most of a gigabyte. A widened one
         (a dependent model's outcomes) keeps its entries, zero-padded."""
         table = self.sampling.get(name)
         trials, capacity = self.states.shape[:2]

@@ -50,7 +50,6 @@ def state_codes(states: Tensor) -> Tensor:
     return _mix64(words.sum(dim=-1)).bitwise_and_(_MASK63)
 
 
-
 def state_action_codes(states: Tensor, actions: Tensor) -> Tensor:
     """int64 codes [...] of exact (state, action) pairs: states [..., F], actions [...]."""
     return state_codes(torch.cat([states, actions[..., None].to(states.dtype)], dim=-1))
@@ -60,6 +59,7 @@ def transition_codes(states: Tensor, actions: Tensor, next_states: Tensor) -> Te
     """int64 codes [...] of exact (state, action, next state) transitions: states and
     next_states [..., F], actions [...]."""
     return state_codes(torch.cat([states, actions[..., None].to(states.dtype), next_states], dim=-1))
+
 
 class StateTable:
     """One open-addressing hash table of state codes per trial: keys [B, C]."""

@@ -387,7 +387,7 @@ class FactoredForestModel(TransitionModel):
         """`predict` with the forest mean only (mean_probs [B, S, F, K], tree_probs None), which a
         hard forest computes without every tree's distribution (m times less memory): for the
         accuracy metric and sampling, not for the variance reward. With a memo, a hard forest walks
-        only the trees regrown since the memo last saw these queries (`HardForest.predict_mean`).
+        only the trees regrown since the memo last saw these queries (`FittedForest.predict_mean`).
         A dependent model answers with the joint outcomes (and ignores the memo)."""
         if self.config.dependent:
             return self._joint_prediction(states, actions, keep_levels=False)
@@ -483,7 +483,7 @@ class FactoredForestModel(TransitionModel):
 
     def _forest_predict(self, inputs: Tensor, mean_only: bool = False, memo: QueryMemo | None = None) -> Tensor:
         """inputs [B, S, D] -> tree_probs [B, S, F, m, K_fit] (K_fit: classes at the last fit), or
-        with mean_only the forests' means [B, S, F, K_fit]; memo: see `HardForest.predict`."""
+        with mean_only the forests' means [B, S, F, K_fit]; memo: see `FittedForest.predict`."""
         batch, queries, _ = inputs.shape
         trees = () if mean_only else (self.config.num_trees,)
         if not self._fitted:

@@ -150,7 +150,7 @@ class FittedForest:
         """Every tree's leaf [T, Q] (trees in id order) for inputs [R, Q, D] read by rows [G]:
         the memo's leaves of the trees not grown since it was filled with the same queries, the
         others walked. A tree's leaf for a query changes only when the tree is grown again (its
-        `_tree_version` then changes); its leaf distributions are read from the current table.
+        `tree_version` then changes); its leaf distributions are read from the current table.
         The memo then holds these leaves (4 bytes per tree and query, 8 with an int64 table: 51 MB
         at T = 2550, Q = 5000) and a copy of the inputs."""
         kept = memo.contents
