@@ -24,6 +24,12 @@ RESULT_FILES = ["summary.json", "config.json"] + [
 ]
 
 
+def _as_in_a_terminal() -> None:
+    """A child's Ctrl-C as a terminal's foreground job has it: the default action. The tests may
+    run as a background job, which is started ignoring SIGINT, and a child inherits that."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _command(out: Path) -> list[str]:
     return [sys.executable, "-m", "vanir_torch.train", "--quiet", "--no-record", "--out", str(out), *set_args(TINY)]
 
@@ -102,7 +108,7 @@ def test_ctrl_c_says_so_in_one_line_exits_130_and_the_rerun_finishes_the_same(tm
     subprocess.run(_command(reference) + longer, check=True, capture_output=True, timeout=600)
     command = _command(interrupted) + longer
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                               start_new_session=True)
+                               start_new_session=True, preexec_fn=_as_in_a_terminal)
     deadline = time.monotonic() + 600
     while not (interrupted / "config.json").exists() and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -153,7 +159,8 @@ def test_a_ctrl_c_while_the_workers_start_is_not_lost_and_leaves_no_worker_behin
     out = tmp_path / "interrupted"
     arguments = _command(out)[3:] + ["--processes", "2"]  # train's arguments, after "python -m vanir_torch.train"
     driver = subprocess.Popen([sys.executable, "-c", _CTRL_C_WHILE_THE_POOL_STARTS, when, *arguments],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                              preexec_fn=_as_in_a_terminal)
     _, stderr = driver.communicate(timeout=600)
     assert driver.returncode == 130, stderr
     assert [line for line in stderr.splitlines() if line.strip()] == [
@@ -163,5 +170,26 @@ def test_a_ctrl_c_while_the_workers_start_is_not_lost_and_leaves_no_worker_behin
     assert [process for process in session.stdout.splitlines() if not process.lstrip().startswith("Z")] == []
     assert not list(out.glob("*/run.pt"))  # stopped before any unit was saved
     subprocess.run(_command(out), check=True, capture_output=True, timeout=600)
+    for name in RESULT_FILES:
+        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+
+
+def test_a_run_started_ignoring_ctrl_c_as_a_background_job_ignores_it_in_every_process(tmp_path, reference):
+    """A background job of a shell is started with SIGINT ignored, so that a Ctrl-C in the
+    terminal does not stop it: the driver and its workers keep ignoring it, and the run finishes."""
+    out = tmp_path / "background"
+    ignoring = lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)  # noqa: E731
+    process = subprocess.Popen(_command(out) + ["--processes", "2"], stdout=subprocess.DEVNULL,
+                               stderr=subprocess.PIPE, text=True, start_new_session=True, preexec_fn=ignoring)
+    deadline = time.monotonic() + 600
+    while not (out / "config.json").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    for _ in range(10):  # Ctrl-C to the whole group, as the pool starts and while its workers run
+        time.sleep(0.3)
+        if process.poll() is not None:
+            break
+        os.killpg(process.pid, signal.SIGINT)
+    _, stderr = process.communicate(timeout=600)
+    assert process.returncode == 0, stderr
     for name in RESULT_FILES:
         assert (out / name).read_bytes() == (reference / name).read_bytes(), name

@@ -1,6 +1,7 @@
 """Trial batches and local worker processes: the numbers depend on the config, not on where units ran."""
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -98,7 +99,10 @@ def test_worker_processes_give_the_same_numbers_as_one_process(tmp_path, monkeyp
     assert _train(tmp_path / "here") == 0
     assert _train(tmp_path / "pool", "--processes", "2") == 0
     # its workers end with it (test_a_local_worker_ends_when_its_driver_is_killed)
-    assert pool_settings["initializer"] is runner.exit_with_parent and pool_settings["initargs"] == (os.getpid(),)
+    # and take Ctrl-C as the driver does (a driver ignoring it, as a background job, has workers ignoring it)
+    interruptible = signal.getsignal(signal.SIGINT) is not signal.SIG_IGN
+    assert pool_settings["initializer"] is runner.exit_with_parent
+    assert pool_settings["initargs"] == (os.getpid(), 1.0, interruptible)
     for name in METRIC_FILES:
         assert (tmp_path / "pool" / name).read_bytes() == (tmp_path / "here" / name).read_bytes(), name
     run = load_agent_run(tmp_path / "pool" / "vanir")

@@ -163,9 +163,10 @@ def discard_unfinished(out: Path) -> None:
         shutil.rmtree(path) if path.is_dir() else path.unlink()
 
 
-def exit_with_parent(parent: int, interval: float = 1.0) -> None:
+def exit_with_parent(parent: int, interval: float = 1.0, interruptible: bool = True) -> None:
     """A local worker's initializer: end this process once its parent `parent` (the pid) is gone,
-    and quietly on Ctrl-C.
+    and quietly on Ctrl-C (unless `interruptible` is False: the driver ignores Ctrl-C, as a
+    background job does, and so does the worker).
 
     A driver killed by a signal it does not handle (SIGTERM from `kill` or `timeout`) or cannot
     (SIGKILL) does not stop its pool, and the workers would run their units to the end for nobody: the driver
@@ -182,7 +183,7 @@ def exit_with_parent(parent: int, interval: float = 1.0) -> None:
     # Ctrl-C reaches every process of the terminal's group: the driver says it in one line, a
     # worker ends without a traceback of its own (its unit was not saved, and reruns). A worker is
     # born with it blocked (`_WorkerProcess`): one that came while it started ends it here.
-    signal.signal(signal.SIGINT, lambda number, frame: os._exit(130))
+    signal.signal(signal.SIGINT, (lambda number, frame: os._exit(130)) if interruptible else signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
@@ -198,15 +199,18 @@ class _WorkerProcess(multiprocessing.context.SpawnProcess):
 
     def start(self) -> None:
         noted: list[int] = []
-        in_main_thread = threading.current_thread() is threading.main_thread()  # where handlers are set
-        handler = signal.signal(signal.SIGINT, lambda number, frame: noted.append(number)) if in_main_thread else None
+        # Handlers are set in the main thread only; a driver that ignores Ctrl-C keeps ignoring it.
+        handler = signal.getsignal(signal.SIGINT) if threading.current_thread() is threading.main_thread() else None
+        noting = handler is not None and handler is not signal.SIG_IGN
+        if noting:
+            signal.signal(signal.SIGINT, lambda number, frame: noted.append(number))
         mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
         try:
             super().start()
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # a held Ctrl-C arrives here, and is noted
-            if in_main_thread:
-                signal.signal(signal.SIGINT, handler if handler is not None else signal.SIG_DFL)
+            if noting:
+                signal.signal(signal.SIGINT, handler)
         if noted:
             raise KeyboardInterrupt
 
@@ -234,7 +238,9 @@ def run_locally(config: ExperimentConfig, out: Path, domain: Domain, processes: 
     else:
         failures = []
         workers = min(processes, len(pending))
-        pool = ProcessPoolExecutor(workers, _WorkerContext(), initializer=exit_with_parent, initargs=(os.getpid(),))
+        interruptible = signal.getsignal(signal.SIGINT) is not signal.SIG_IGN
+        pool = ProcessPoolExecutor(workers, _WorkerContext(), initializer=exit_with_parent,
+                                   initargs=(os.getpid(), 1.0, interruptible))
         with pool:
             try:
                 futures = {pool.submit(run_unit, unit, config, threads): unit for unit in pending}
