@@ -155,7 +155,7 @@ sys.exit(train.main(sys.argv[2:]))
 
 
 @pytest.mark.parametrize("when", ["inside a worker's start", "after the first worker started"])
-def test_a_ctrl_c_while_the_workers_start_is_not_lost_and_leaves_no_worker_behind(tmp_path, reference, when):
+def test_a_ctrl_c_while_the_workers_start_is_not_lost_and_leaves_no_worker_behind(tmp_path, when):
     out = tmp_path / "interrupted"
     arguments = _command(out)[3:] + ["--processes", "2"]  # train's arguments, after "python -m vanir_torch.train"
     driver = subprocess.Popen([sys.executable, "-c", _CTRL_C_WHILE_THE_POOL_STARTS, when, *arguments],
@@ -168,10 +168,7 @@ def test_a_ctrl_c_while_the_workers_start_is_not_lost_and_leaves_no_worker_behin
     # The driver's session holds its workers: none outlives it (a dead one not yet reaped, state Z, has ended).
     session = subprocess.run(["ps", "-o", "stat=,args=", "-s", str(driver.pid)], capture_output=True, text=True)
     assert [process for process in session.stdout.splitlines() if not process.lstrip().startswith("Z")] == []
-    assert not list(out.glob("*/run.pt"))  # stopped before any unit was saved
-    subprocess.run(_command(out), check=True, capture_output=True, timeout=600)
-    for name in RESULT_FILES:
-        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+    assert not list(out.glob("*/run.pt"))  # stopped before any unit was saved (the rerun: the test above)
 
 
 def test_a_run_started_ignoring_ctrl_c_as_a_background_job_ignores_it_in_every_process(tmp_path, reference):
