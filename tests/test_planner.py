@@ -246,8 +246,8 @@ def test_a_table_that_could_not_take_a_decisions_states_is_emptied_before_it():
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(st.lists(st.integers(0, 3), min_size=1, max_size=40), min_size=1, max_size=4).filter(
-    lambda rows: len({len(row) for row in rows}) == 1))
+@given(st.integers(1, 40).flatmap(
+    lambda width: st.lists(st.lists(st.integers(0, 3), min_size=width, max_size=width), min_size=1, max_size=4)))
 def test_rollouts_that_share_a_state_are_ranked_by_how_many_came_before_them(rows):
     """The rank of a wave's rollout among those in the same state: the number of earlier
     rollouts of its trial with the same code (the pairwise definition, O(R^2))."""

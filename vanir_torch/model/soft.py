@@ -282,7 +282,6 @@ class SoftForest(Forest):
         self._walk_tables = None
 
 
-
 def _soften(tests: SoftTests, trees: HardTrees, grown: Tensor, inputs: Tensor, rows: Tensor, tree_mask: Tensor,
             temperature: float) -> None:
     """Write the soft tests of the grown trees' splits ([G, m] bool) into `tests`, in place: each
