@@ -57,6 +57,42 @@ def test_state_table_stops_at_half_full_and_reports_missing_codes():
     assert (table.lookup(torch.tensor([[100, 101]])) == -1).all()
 
 
+@settings(max_examples=60, deadline=None)
+@given(rows=st.lists(st.lists(st.tuples(st.integers(0, 12), st.booleans()), min_size=1, max_size=12),
+                     min_size=1, max_size=3),
+       already=st.lists(st.integers(0, 12), max_size=3), log_capacity=st.integers(1, 4))
+def test_state_table_insert_adds_each_new_valid_code_once_while_there_is_room(rows, already, log_capacity):
+    """Against a set per trial: a valid query finds its code's slot or adds the code, one slot per
+    distinct code; an invalid one gets -1; a trial takes min(room, its new codes) codes; `forget`'s
+    list of filled slots is exactly the occupied ones."""
+    capacity = 1 << log_capacity
+    width = max(len(row) for row in rows)
+    rows = [row + [(0, False)] * (width - len(row)) for row in rows]
+    codes = torch.tensor([[code for code, _ in row] for row in rows])
+    valid = torch.tensor([[ok for _, ok in row] for row in rows])
+    table = StateTable(len(rows), capacity)
+    present = [set() for _ in rows]
+    if already:
+        first_slots, _ = table.insert(torch.tensor([already] * len(rows)))
+        present = [{code for code, slot in zip(already, row, strict=True) if slot >= 0} for row in first_slots.tolist()]
+    slots, added = table.insert(codes, valid)
+    for trial, row in enumerate(rows):
+        new_codes = {code for code, ok in row if ok} - present[trial]
+        takes = min(capacity // 2 - len(present[trial]), len(new_codes))
+        assert int(table.size[trial]) == len(present[trial]) + takes
+        assert int(added[trial].sum()) == takes
+        by_code = {}
+        for (code, ok), slot, was_added in zip(row, slots[trial].tolist(), added[trial].tolist(), strict=True):
+            if not ok:
+                assert slot == -1 and not was_added
+            elif code in present[trial] or slot >= 0:
+                assert slot >= 0 and int(table.keys[trial, slot]) == code
+                assert by_code.setdefault(code, slot) == slot
+        occupied = (table.keys[trial] >= 0).nonzero().squeeze(1).tolist()
+        assert sorted(table._filled_slots[trial, : int(table.size[trial])].tolist()) == occupied
+    assert torch.equal(table.lookup(codes)[slots >= 0], slots[slots >= 0])
+
+
 def test_state_codes_tell_states_apart_and_ignore_the_batch_layout():
     states = torch.tensor([[0.0, 1.0], [1.0, 0.0], [0.05, 1.0], [0.0, 1.0]])
     codes = state_codes(states)

@@ -62,7 +62,8 @@ def transition_codes(states: Tensor, actions: Tensor, next_states: Tensor) -> Te
 
 
 class StateTable:
-    """One open-addressing hash table of state codes per trial: keys [B, C]."""
+    """One open-addressing hash table of state codes per trial: keys [B, C]. The codes are those
+    of `state_codes` (or the two functions beside it): non-negative, their bits mixed."""
 
     def __init__(self, num_trials: int, capacity: int, device: torch.device | str = "cpu") -> None:
         if capacity < 2 or capacity & (capacity - 1):
@@ -78,21 +79,22 @@ class StateTable:
         self._claim = torch.full_like(self.keys, _NOBODY)
 
     def _home(self, codes: Tensor) -> Tensor:
-        return _mix64(codes) & (self.capacity - 1)
+        # The codes are `state_codes` (a full 64-bit mix), so their low bits are already uniform.
+        return codes & (self.capacity - 1)
 
     def lookup(self, codes: Tensor) -> Tensor:
         """codes [B, Q] -> slots [B, Q], -1 where the state is not in its trial's table."""
-        home = self._home(codes)
+        index = self._home(codes)
         slots = torch.full_like(codes, -1)
         pending = torch.ones_like(codes, dtype=torch.bool)
-        for probe in range(self.capacity):
-            index = (home + probe) & (self.capacity - 1)
+        for _ in range(self.capacity):
             stored = self.keys.gather(1, index)
             found = pending & (stored == codes)
             slots = torch.where(found, index, slots)
-            pending = pending & ~found & (stored != EMPTY)
+            pending &= (stored != codes) & (stored != EMPTY)
             if not bool(pending.any()):  # most queries end at their first or second probe
                 break
+            index = (index + 1) & (self.capacity - 1)
         return slots
 
     def insert(self, codes: Tensor, valid: Tensor | None = None) -> tuple[Tensor, Tensor]:
@@ -105,45 +107,43 @@ class StateTable:
         load factor, which bounds the probe count, stays low.
         """
         batch, num_queries = codes.shape
-        valid = torch.ones_like(codes, dtype=torch.bool) if valid is None else valid
-        home = self._home(codes)
-        offset = torch.zeros_like(codes)
+        pending = torch.ones_like(codes, dtype=torch.bool) if valid is None else valid.clone()
+        index = self._home(codes)
         slots = torch.full_like(codes, -1)
-        added_here = torch.zeros_like(codes, dtype=torch.bool)
-        pending = valid.clone()
+        added = torch.zeros_like(pending)
         query_id = torch.arange(num_queries, device=codes.device).expand(batch, num_queries)
-        row = torch.arange(batch, device=codes.device)[:, None].expand(batch, num_queries)
         room = (self.capacity // 2 - self.size).clamp_min(0)  # [B] new states each trial may take
+        may_run_out = bool((room < num_queries).any())  # else no trial can fill up in this call
         claim = self._claim
         for _ in range(2 * self.capacity):
-            index = (home + offset) & (self.capacity - 1)
             stored = self.keys.gather(1, index)
             found = pending & (stored == codes)
-            slots = torch.where(found, index, slots)
-            pending = pending & ~found
             # An empty slot goes to the lowest query id that wants it (deterministic). A query
             # that loses stays put and sees the winner's code next round: its own (found) or
             # another one (probe on).
             wants = pending & (stored == EMPTY)
             claim.scatter_reduce_(1, index, torch.where(wants, query_id, _NOBODY), "amin")
             first = wants & (claim.gather(1, index) == query_id)
-            claim.scatter_(1, index, torch.full_like(index, _NOBODY))
-            # Each trial takes new states only while it has room (by query id order).
-            won = first & (torch.cumsum(first.long(), dim=1) <= room[:, None])
-            won_row, won_index = row[won], index[won]
-            self.keys[won_row, won_index] = codes[won]
-            fill_position = self.size[:, None] + torch.cumsum(won.long(), dim=1) - 1  # its place in _filled_slots
-            self._filled_slots[won_row, fill_position[won]] = won_index
-            added = won.sum(dim=1)
-            room = room - added
-            self.size += added
-            slots = torch.where(won, index, slots)
-            added_here |= won
-            pending = pending & ~won & ~(first & ~won)
-            offset = offset + (pending & (stored != EMPTY)).long()
+            claim.scatter_(1, index, _NOBODY)
+            won = first
+            if may_run_out:  # each trial takes new states only while it has room (by query id order)
+                won = first & (torch.cumsum(first, dim=1) <= room[:, None])
+                room = room - won.sum(dim=1)
+            # Codes are >= 0 and a won slot is EMPTY (-1), so the max writes each winner's code
+            # and leaves every other slot as it is.
+            self.keys.scatter_reduce_(1, index, torch.where(won, codes, EMPTY), "amax")
+            slots = torch.where(found | won, index, slots)
+            added |= won
+            pending &= ~(found | first)  # a query that won no room ends with slot -1
+            index = (index + (pending & (stored != EMPTY))) & (self.capacity - 1)
             if not bool(pending.any()):
                 break
-        return slots, added_here
+        # Note the filled slots, for `forget`.
+        trial = torch.arange(batch, device=codes.device)[:, None].expand(batch, num_queries)[added]
+        fill_position = (self.size[:, None] + torch.cumsum(added, dim=1) - 1)[added]
+        self._filled_slots[trial, fill_position] = slots[added]
+        self.size += added.sum(dim=1)
+        return slots, added
 
     def forget(self, trials: Tensor) -> None:
         """Empty the tables of the trials [B] bool."""
