@@ -225,10 +225,15 @@ class UCTPlanner:
     def _select(self, codes: Tensor, bonus_scale: float) -> Tensor:
         """UCB1 actions [B, R] for the states with codes [B, R]."""
         slots = self.table.lookup(codes)
-        # A state not yet in the table (reached earlier in this wave) has its initial Q already.
-        q = torch.where((slots >= 0)[..., None], self._gather_q(slots), self._initial_q(self._salt[:, None], codes))
-        state_visits = self._gather(self.state_visits, slots, 0.0)
-        action_visits = self._gather(self.action_visits, slots, 0.0)
+        known = slots >= 0
+        index = slots.clamp_min(0)
+        action_index = index[..., None].expand(*index.shape, self.num_actions)
+        # A state not yet in the table (reached earlier in this wave) has its initial Q already
+        # and no visits.
+        q = torch.where(known[..., None], self.q_values.gather(1, action_index),
+                        self._initial_q(self._salt[:, None], codes))
+        state_visits = torch.where(known, self.state_visits.gather(1, index), 0.0)
+        action_visits = torch.where(known[..., None], self.action_visits.gather(1, action_index), 0.0)
         bonus = self.config.exploration_constant * bonus_scale * torch.sqrt(
             torch.log(state_visits.clamp_min(1.0))[..., None] / action_visits.clamp_min(1e-9)
         )
@@ -302,17 +307,8 @@ class UCTPlanner:
 
     def _gather_q(self, slots: Tensor) -> Tensor:
         """Q [B, S, A] at slots [B, S]; zeros where the slot is -1."""
-        return self._gather(self.q_values, slots, 0.0)
-
-    @staticmethod
-    def _gather(values: Tensor, slots: Tensor, missing: float) -> Tensor:
-        """values [B, C, ...] at slots [B, S] -> [B, S, ...], `missing` where slot is -1."""
-        index = slots.clamp_min(0)
-        trailing = values.shape[2:]
-        expanded = index.reshape(*index.shape, *([1] * len(trailing))).expand(*index.shape, *trailing)
-        picked = values.gather(1, expanded)
-        known = (slots >= 0).reshape(*slots.shape, *([1] * len(trailing)))
-        return torch.where(known, picked, torch.full_like(picked, missing))
+        index = slots.clamp_min(0)[..., None].expand(*slots.shape, self.num_actions)
+        return torch.where((slots >= 0)[..., None], self.q_values.gather(1, index), 0.0)
 
 
 def _rank_among_equal(codes: Tensor) -> Tensor:

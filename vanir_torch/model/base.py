@@ -222,12 +222,13 @@ class FactoredPrediction:
             return round_to_grid(states + change.squeeze(3))
         probs = self.mean()
         # Inverse-CDF sampling: one uniform per feature, the first class whose cumulative mass
-        # passes it (cheaper than multinomial on many small rows). The last existing class takes
-        # any rounding shortfall of the cumulative sum.
+        # passes it (cheaper than multinomial on many small rows): the number of cumulative sums
+        # <= the draw, a binary search as they never decrease. The last existing class takes any
+        # rounding shortfall of the cumulative sum.
         cumulative = probs.cumsum(dim=3)
         draw = torch.rand(probs.shape[:3], generator=generator, device=probs.device, dtype=probs.dtype)
         last_class = (self.class_mask.sum(dim=2) - 1).unsqueeze(1)  # [B, 1, F]
-        drawn = torch.minimum((draw.unsqueeze(3) >= cumulative).sum(dim=3), last_class)
+        drawn = torch.minimum(torch.searchsorted(cumulative, draw.unsqueeze(3), right=True).squeeze(3), last_class)
         change = self.change_values.unsqueeze(1).expand_as(probs).gather(3, drawn.unsqueeze(3)).squeeze(3)
         return round_to_grid(states + change)
 
