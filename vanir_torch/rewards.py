@@ -193,10 +193,9 @@ def novelty_reward(
     an action < 0 or beyond A'), delta is the largest distance the scale allows.
 
     A `"texplore_code"` query is only compared with its own action's pairs, so the queries are
-    sorted by action and each action's queries searched against that action's rows alone, all
-    actions in one batched `cdist` (each action's queries and rows padded to the most of any),
-    instead of one search over every seen pair with the other actions masked out (half the time in
-    a 32 x 20 planning run). A
+    sorted by action and each action's queries searched against that action's rows alone: one
+    `cdist` per action (a Python loop over the A actions, not over data) instead of one over every
+    seen pair with the other actions masked out (half the time in a 32 x 20 planning run). A
     `"literal"` query is searched against every action's rows, the other actions' 2 farther.
     """
     _check_scale(scale)
@@ -230,9 +229,6 @@ def _nearest_of_own_action(points: Tensor, query_actions: Tensor, seen_by_action
     batch, num_queries, num_features = points.shape
     device = points.device
     num_known = len(rows_per_action)
-    most_rows = max(rows_per_action, default=0)
-    if most_rows == 0:
-        return points.new_full((batch, num_queries), math.inf)
     # Queries in action order within each trial; those of an action no trial has seen (or of no
     # action at all, < 0) are last, as novel as can be.
     query_actions = query_actions.long()
@@ -242,23 +238,19 @@ def _nearest_of_own_action(points: Tensor, query_actions: Tensor, seen_by_action
     per_action.scatter_add_(1, action_key, torch.ones_like(action_key))
     first = per_action.cumsum(dim=1) - per_action  # [B, A' + 1]: each action's first sorted query
     points = points.gather(1, order[..., None].expand(-1, -1, num_features))
-    # Every action's queries at once, each padded to the most queries of one action in one trial:
-    # [B * A', most_queries, F] against its seen states [B * A', most_rows, F] (+inf rows: no
-    # distance), one `cdist` for all actions. position [B, A', most_queries]: the sorted query of
-    # each padded row, num_queries for padding (its writes land in a spare column).
-    most_queries = int(per_action[:, :num_known].amax())
-    if most_queries == 0:
-        return points.new_full((batch, num_queries), math.inf)
-    rank = torch.arange(most_queries, device=device)
-    position = torch.where(rank < per_action[:, :num_known, None], first[:, :num_known, None] + rank, num_queries)
-    position = position.view(batch, num_known * most_queries)
-    action_points = points.gather(1, position.clamp_max(num_queries - 1)[..., None].expand(-1, -1, num_features))
-    seen_points = seen_by_action[:, :, :most_rows] / range_safe
-    distance = torch.cdist(action_points.view(batch * num_known, most_queries, num_features),
-                           seen_points.reshape(batch * num_known, most_rows, num_features), p=1.0).amin(dim=2)
-    # Sorted position -> distance, then back to query order.
+    most_queries = per_action.amax(dim=0).tolist()
+    # Sorted position -> distance; position num_queries takes the padding's writes.
     nearest = points.new_full((batch, num_queries + 1), math.inf)
-    nearest.scatter_(1, position, distance.view(batch, -1))
+    # most_queries has one entry more than rows_per_action, key num_known's (no known action): left novel.
+    for action, (queries, rows) in enumerate(zip(most_queries, rows_per_action, strict=False)):
+        if queries == 0 or rows == 0:
+            continue
+        rank = torch.arange(queries, device=device)
+        position = torch.where(rank < per_action[:, action, None], first[:, action, None] + rank, num_queries)
+        action_points = points.gather(1, position.clamp_max(num_queries - 1)[..., None].expand(-1, -1, num_features))
+        seen_points = seen_by_action[:, action, :rows] / range_safe
+        nearest.scatter_(1, position, torch.cdist(action_points, seen_points, p=1.0).amin(dim=2))
+    # Back to query order.
     return points.new_empty(batch, num_queries).scatter_(1, order, nearest[:, :num_queries])
 
 
