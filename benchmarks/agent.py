@@ -34,78 +34,97 @@ import sys
 import time
 
 
-def measure(trials: int, steps: int, simulations: int, depth: int, seed: int, dependent: bool = False,
-            forest: str = "hard") -> dict:
-    import torch
+class AgentRun:
+    """One TEXPLORE-VANIR run on Light World, stepped by the caller: `step()` acts and learns once
+    and returns where that step's time went (seconds of planning, of it the intrinsic rewards, and
+    of the model's add + refit); `actions` hashes the actions taken so far."""
 
-    from vanir_torch.allocator import keep_freed_memory
+    def __init__(self, trials: int, simulations: int, depth: int, seed: int, dependent: bool = False,
+                 forest: str = "hard") -> None:
+        import torch
 
-    keep_freed_memory()  # as a training unit runs (`runner.run_unit`)
-    torch.set_num_threads(1)
-    from envs.lightworld import LightWorld
-    from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirConfig
-    from vanir_torch.environment import EnvSpec
-    from vanir_torch.model.factored import FactoredModelConfig
-    from vanir_torch.planner import PlannerConfig
+        from vanir_torch.allocator import keep_freed_memory
 
-    with torch.inference_mode():  # as `experiment.run_agent` runs
-        world = LightWorld("paper")
-        planner = PlannerConfig(num_simulations=simulations, parallel_rollouts=simulations, max_depth=depth)
-        config = TexploreVanirConfig(planner=planner, model=FactoredModelConfig(dependent=dependent), forest=forest)
-        agent = TexploreVanirAgent(config, EnvSpec.of(world), trials, seed)
-        seconds = {"rewards": 0.0}
+        keep_freed_memory()  # as a training unit runs (`runner.run_unit`)
+        torch.set_num_threads(1)
+        from envs.lightworld import LightWorld
+        from vanir_torch.agents.texplore_vanir import TexploreVanirAgent, TexploreVanirConfig
+        from vanir_torch.environment import EnvSpec
+        from vanir_torch.model.factored import FactoredModelConfig
+        from vanir_torch.planner import PlannerConfig
+
+        self._torch = torch
+        with torch.inference_mode():  # as `experiment.run_agent` runs
+            self.world = LightWorld("paper")
+            planner = PlannerConfig(num_simulations=simulations, parallel_rollouts=simulations, max_depth=depth)
+            config = TexploreVanirConfig(planner=planner, model=FactoredModelConfig(dependent=dependent),
+                                         forest=forest)
+            self.agent = TexploreVanirAgent(config, EnvSpec.of(self.world), trials, seed)
+            self.generator = torch.Generator().manual_seed(seed)
+            self.states = self.world.initial_states(trials, self.generator)
+        self._rewards_s = 0.0
 
         def timed(method):  # the intrinsic rewards' share of planning
             def run(*args, **kwargs):
                 started = time.perf_counter()
                 result = method(*args, **kwargs)
-                seconds["rewards"] += time.perf_counter() - started
+                self._rewards_s += time.perf_counter() - started
                 return result
             return run
 
-        agent.simulator.variance = timed(agent.simulator.variance)
-        agent.simulator.novelty = timed(agent.simulator.novelty)
-        generator = torch.Generator().manual_seed(seed)
-        states = world.initial_states(trials, generator)
-        plan_time = refit_time = 0.0
-        step_times, plan_ms, rewards_ms, refit_ms = [], [], [], []
-        rewards_before = 0.0  # seconds["rewards"] at the start of the step
-        actions_taken = hashlib.sha256()
-        started = time.perf_counter()
-        for _ in range(steps):
-            step_start = time.perf_counter()
-            actions = agent.act(states, generator)
+        self.agent.simulator.variance = timed(self.agent.simulator.variance)
+        self.agent.simulator.novelty = timed(self.agent.simulator.novelty)
+        self._actions_taken = hashlib.sha256()
+
+    def step(self) -> dict[str, float]:
+        """One action and its experience: {"planning": s, "rewards": s, "refit": s}."""
+        with self._torch.inference_mode():
+            rewards_before = self._rewards_s
+            started = time.perf_counter()
+            actions = self.agent.act(self.states, self.generator)
             acted = time.perf_counter()
-            next_states, rewards = world.step(states, actions, generator)
+            next_states, rewards = self.world.step(self.states, actions, self.generator)
             observe_start = time.perf_counter()
-            agent.observe(states, actions, next_states, rewards)
+            self.agent.observe(self.states, actions, next_states, rewards)
             done = time.perf_counter()
-            plan_time += acted - step_start
-            refit_time += done - observe_start
-            step_times.append(done - step_start)
-            plan_ms.append(1000 * (acted - step_start))
-            rewards_ms.append(1000 * (seconds["rewards"] - rewards_before))
-            rewards_before = seconds["rewards"]
-            refit_ms.append(1000 * (done - observe_start))
-            actions_taken.update(actions.cpu().numpy().astype("int64").tobytes())
-            states = next_states
-        total = time.perf_counter() - started
-        thirds = [step_times[i * steps // 3 : (i + 1) * steps // 3] for i in range(3)]
-        return {
-            "trials": trials,
-            "steps": steps,
-            "budget": f"{simulations}x{depth}",
-            "model": "dependent" if dependent else "independent",
-            "forest": forest,
-            "wall_s": total,
-            "planning_s": plan_time,
-            "rewards_s": seconds["rewards"],
-            "refit_s": refit_time,
-            "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-            "step_ms_by_third": [1000 * sum(part) / max(len(part), 1) for part in thirds],
-            "actions": actions_taken.hexdigest()[:12],
-            "per_step_ms": {"planning": plan_ms, "rewards": rewards_ms, "refit": refit_ms},
-        }
+            self._actions_taken.update(actions.cpu().numpy().astype("int64").tobytes())
+            self.states = next_states
+        return {"planning": acted - started, "rewards": self._rewards_s - rewards_before,
+                "refit": done - observe_start}
+
+    @property
+    def actions(self) -> str:
+        return self._actions_taken.hexdigest()[:12]
+
+
+def measure(trials: int, steps: int, simulations: int, depth: int, seed: int, dependent: bool = False,
+            forest: str = "hard") -> dict:
+    run = AgentRun(trials, simulations, depth, seed, dependent, forest)
+    step_times, per_step_ms = [], {"planning": [], "rewards": [], "refit": []}
+    started = time.perf_counter()
+    for _ in range(steps):
+        step_start = time.perf_counter()
+        seconds = run.step()
+        step_times.append(time.perf_counter() - step_start)
+        for part, value in seconds.items():
+            per_step_ms[part].append(1000 * value)
+    total = time.perf_counter() - started
+    thirds = [step_times[i * steps // 3 : (i + 1) * steps // 3] for i in range(3)]
+    return {
+        "trials": trials,
+        "steps": steps,
+        "budget": f"{simulations}x{depth}",
+        "model": "dependent" if dependent else "independent",
+        "forest": forest,
+        "wall_s": total,
+        "planning_s": sum(per_step_ms["planning"]) / 1000,
+        "rewards_s": sum(per_step_ms["rewards"]) / 1000,
+        "refit_s": sum(per_step_ms["refit"]) / 1000,
+        "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "step_ms_by_third": [1000 * sum(part) / max(len(part), 1) for part in thirds],
+        "actions": run.actions,
+        "per_step_ms": per_step_ms,
+    }
 
 
 def run_batches(trials: int, processes: int, steps: int, budget: str, seed: int, model: str = "independent",
