@@ -8,9 +8,9 @@ This machine's speed drifts by tens of percent within minutes, so two runs one a
 or even at once on its two cores, can disagree about a 20% change. Here each version runs
 TEXPLORE-VANIR on Light World (`agent.AgentRun`, one thread) in its own process, and the two take
 turns: one step of A, one step of B (B first on odd steps), the other idle meanwhile, so both meet
-the same machine. Printed: each version's planning and refit seconds, the ratio B / A of each, a
-95% interval of the planning ratio from its 50-step windows (t interval of the windows' log
-ratios), and whether the two took the same actions (a pure speed-up keeps them). A version is a
+the same machine. Printed: each version's planning and refit seconds, the ratio B / A of each with
+a 95% interval from its 50-step windows (t interval of the windows' log ratios), and whether the
+two took the same actions (a pure speed-up keeps them). A version is a
 git revision (exported with `git archive` to a temporary folder) or a folder, `.` for the working
 tree as it is; each process imports `vanir_torch` and `envs` from its version, this script and
 `agent.py` from the working tree, so very old revisions may not fit its `AgentRun`.
@@ -147,10 +147,12 @@ def main() -> None:
     print(f"{'':>2} {'version':>20} {'planning s':>11} {'refit s':>8}  actions")
     for name, version, part, hashed in zip("AB", args.versions, seconds, actions, strict=True):
         print(f"{name:>2} {version:>20} {sum(part['planning']):>11.1f} {sum(part['refit']):>8.1f}  {hashed}")
-    ratio, low, high = log_ratio_interval(seconds[0]["planning"], seconds[1]["planning"])
-    refit = sum(seconds[1]["refit"]) / sum(seconds[0]["refit"])
-    print(f"B / A: planning {ratio:.3f} (95% interval {low:.3f}-{high:.3f}, {args.steps // WINDOW} windows of "
-          f"{WINDOW} steps), refit {refit:.3f}; the same actions: {'yes' if actions[0] == actions[1] else 'NO'}")
+    ratios = []
+    for part in ("planning", "refit"):
+        ratio, low, high = log_ratio_interval(seconds[0][part], seconds[1][part])
+        ratios.append(f"{part} {ratio:.3f} ({low:.3f}-{high:.3f})")
+    print(f"B / A (95% interval, {args.steps // WINDOW} windows of {WINDOW} steps): {', '.join(ratios)}; "
+          f"the same actions: {'yes' if actions[0] == actions[1] else 'NO'}")
 
 
 if __name__ == "__main__":
