@@ -63,8 +63,8 @@ def test_state_table_stops_at_half_full_and_reports_missing_codes():
        already=st.lists(st.integers(0, 12), max_size=3), log_capacity=st.integers(1, 4))
 def test_state_table_insert_adds_each_new_valid_code_once_while_there_is_room(rows, already, log_capacity):
     """Against a set per trial: a valid query finds its code's slot or adds the code, one slot per
-    distinct code; an invalid one gets -1; a trial takes min(room, its new codes) codes; `forget`'s
-    list of filled slots is exactly the occupied ones."""
+    distinct code; an invalid one gets -1; a trial takes min(room, its new codes) codes; `filled`
+    (what `forget` empties) lists exactly the occupied slots."""
     capacity = 1 << log_capacity
     width = max(len(row) for row in rows)
     rows = [row + [(0, False)] * (width - len(row)) for row in rows]
@@ -76,6 +76,7 @@ def test_state_table_insert_adds_each_new_valid_code_once_while_there_is_room(ro
         first_slots, _ = table.insert(torch.tensor([already] * len(rows)))
         present = [{code for code, slot in zip(already, row, strict=True) if slot >= 0} for row in first_slots.tolist()]
     slots, added = table.insert(codes, valid)
+    filled, real = table.filled(torch.arange(len(rows)))
     for trial, row in enumerate(rows):
         new_codes = {code for code, ok in row if ok} - present[trial]
         takes = min(capacity // 2 - len(present[trial]), len(new_codes))
@@ -89,7 +90,7 @@ def test_state_table_insert_adds_each_new_valid_code_once_while_there_is_room(ro
                 assert slot >= 0 and int(table.keys[trial, slot]) == code
                 assert by_code.setdefault(code, slot) == slot
         occupied = (table.keys[trial] >= 0).nonzero().squeeze(1).tolist()
-        assert sorted(table._filled_slots[trial, : int(table.size[trial])].tolist()) == occupied
+        assert sorted(filled[trial][real[trial]].tolist()) == occupied
     assert torch.equal(table.lookup(codes)[slots >= 0], slots[slots >= 0])
 
 

@@ -215,9 +215,17 @@ class LearnedModelSimulator:
         if trials.numel() == 0:
             return
         joined_pairs, rows_per_action = pairs_by_action(states[trials], actions[trials], self.model.num_actions)
-        distance = novelty_reward(cache.states[trials], cache.actions[trials], joined_pairs, rows_per_action,
-                                  self.feature_range, self.reward_scale)
-        cache.novelty[trials] = torch.minimum(cache.novelty[trials], distance)
+        # Only the entries the tables hold (a decision's queries fill a fraction of the capacity).
+        slots, real = cache.table.filled(trials)
+        entry = (trials[:, None] * cache.table.capacity + slots).view(-1)  # flat [B * C] entries
+        entry_states = _entries(cache.states).index_select(0, entry).view(*slots.shape, -1)
+        entry_actions = _entries(cache.actions).index_select(0, entry).view(slots.shape)
+        distance = novelty_reward(entry_states, entry_actions, joined_pairs, rows_per_action, self.feature_range,
+                                  self.reward_scale).view(-1)
+        novelty = _entries(cache.novelty)
+        updated = torch.minimum(novelty.index_select(0, entry), distance)
+        real = real.view(-1)
+        novelty.index_copy_(0, entry[real], updated[real])
 
     # ---- the planner's step -----------------------------------------------------------------
 

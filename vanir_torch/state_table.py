@@ -145,6 +145,15 @@ class StateTable:
         self.size += added.sum(dim=1)
         return slots, added
 
+    def filled(self, trials: Tensor) -> tuple[Tensor, Tensor]:
+        """The occupied slots of the trials [b] int64: slots [b, S] (S the most any of them holds)
+        and which are real [b, S] bool (the rest pad with slot 0)."""
+        sizes = self.size.index_select(0, trials)
+        most = int(sizes.max()) if trials.numel() else 0
+        real = torch.arange(most, device=sizes.device) < sizes[:, None]
+        slots = self._filled_slots[:, :most].index_select(0, trials)
+        return torch.where(real, slots, 0), real
+
     def forget(self, trials: Tensor) -> None:
         """Empty the tables of the trials [B] bool."""
         trials = trials.to(self.size.device)
