@@ -8,9 +8,9 @@ This machine's speed drifts by tens of percent within minutes, so two runs one a
 or even at once on its two cores, can disagree about a 20% change. Here each version runs
 TEXPLORE-VANIR on Light World (`agent.AgentRun`, one thread) in its own process, and the two take
 turns: one step of A, one step of B (B first on odd steps), the other idle meanwhile, so both meet
-the same machine. Printed: each version's planning and refit seconds, the ratio B / A of each with
-a 95% interval from its 50-step windows (t interval of the windows' log ratios), and whether the
-two took the same actions (a pure speed-up keeps them). A version is a
+the same machine. Printed: each version's planning and refit seconds, the ratio B / A of each (the
+geometric mean of its 50-step windows' ratios) with a 95% t interval, and whether the two took
+the same actions (a pure speed-up keeps them). A version is a
 git revision (exported with `git archive` to a temporary folder) or a folder, `.` for the working
 tree as it is; each process imports `vanir_torch` and `envs` from its version, this script and
 `agent.py` from the working tree, so very old revisions may not fit its `AgentRun`.
@@ -46,12 +46,13 @@ def source_tree(version: str, folder: Path) -> Path:
     if why:
         raise SystemExit(f"ab.py: {version!r} is neither a folder nor a git revision ({why})")
     subprocess.run(["tar", "-x", "-C", str(folder)], input=archive.stdout, check=True)
-    return folder
+    return folder.resolve()  # as the workers' module paths are: the temporary folder may be a link
 
 
 def worker(args: argparse.Namespace) -> None:
     """Step on every line read from stdin; answer each with the step's seconds as JSON."""
     sys.path.insert(0, str(HERE))
+    import envs
     import vanir_torch
     from agent import AgentRun
 
@@ -59,11 +60,13 @@ def worker(args: argparse.Namespace) -> None:
     run = AgentRun(args.trials, simulations, depth, args.seed)
     for _ in sys.stdin:
         seconds = run.step()
-        print(json.dumps({**seconds, "actions": run.actions, "package": vanir_torch.__file__}), flush=True)
+        print(json.dumps({**seconds, "actions": run.actions, "packages": [vanir_torch.__file__, envs.__file__]}),
+              flush=True)
 
 
 def start(tree: Path, args: argparse.Namespace) -> subprocess.Popen:
-    environment = {**os.environ, "PYTHONPATH": str(tree)}
+    search_path = os.pathsep.join(filter(None, [str(tree), os.environ.get("PYTHONPATH")]))  # the version first
+    environment = {**os.environ, "PYTHONPATH": search_path}
     return subprocess.Popen(
         [sys.executable, str(Path(__file__).resolve()), "--worker", "--trials", str(args.trials), "--budget",
          args.budget, "--seed", str(args.seed)],
@@ -72,9 +75,12 @@ def start(tree: Path, args: argparse.Namespace) -> subprocess.Popen:
 
 
 def one_step(process: subprocess.Popen, name: str) -> dict:
-    process.stdin.write("step\n")
-    process.stdin.flush()
-    line = process.stdout.readline()
+    try:
+        process.stdin.write("step\n")
+        process.stdin.flush()
+        line = process.stdout.readline()
+    except OSError:  # the worker ended: its pipe is closed
+        line = ""
     if not line:
         raise SystemExit(f"ab.py: version {name}'s process ended (exit code {process.wait()})")
     return json.loads(line)
@@ -91,14 +97,15 @@ def _t_quantile(df: int) -> float:
 
 
 def log_ratio_interval(a: list[float], b: list[float]) -> tuple[float, float, float]:
-    """The ratio sum(b) / sum(a), and a 95% interval of it from the windows' log ratios."""
+    """The ratio of b's times to a's, as the geometric mean of its full windows' ratios, and its
+    95% t interval (a window's time ratio is a product of the machine's drift and the versions'
+    difference, so the windows' log ratios are averaged)."""
     ratios = [math.log(sum(b[i:i + WINDOW]) / sum(a[i:i + WINDOW])) for i in range(0, len(a) - WINDOW + 1, WINDOW)]
-    ratio = sum(b) / sum(a)
-    if len(ratios) < 2:
-        return ratio, math.nan, math.nan
-    half = _t_quantile(len(ratios) - 1) * statistics.stdev(ratios) / math.sqrt(len(ratios))
     centre = statistics.mean(ratios)
-    return ratio, math.exp(centre - half), math.exp(centre + half)
+    if len(ratios) < 2:
+        return math.exp(centre), math.nan, math.nan
+    half = _t_quantile(len(ratios) - 1) * statistics.stdev(ratios) / math.sqrt(len(ratios))
+    return math.exp(centre), math.exp(centre - half), math.exp(centre + half)
 
 
 def main() -> None:
@@ -130,9 +137,10 @@ def main() -> None:
             for step in range(args.steps):
                 for index in ((0, 1) if step % 2 == 0 else (1, 0)):
                     answer = one_step(processes[index], "AB"[index])
-                    if step == 0 and trees[index] not in Path(answer["package"]).resolve().parents:
-                        raise SystemExit(f"ab.py: version {'AB'[index]} imported vanir_torch from "
-                                         f"{answer['package']}, not from {trees[index]}")
+                    for package in answer["packages"] if step == 0 else []:
+                        if trees[index] not in Path(package).resolve().parents:
+                            raise SystemExit(f"ab.py: version {'AB'[index]} imported {package}, "
+                                             f"not from {trees[index]}")
                     for part in ("planning", "refit"):
                         seconds[index][part].append(answer[part])
                     actions[index] = answer["actions"]
@@ -140,7 +148,10 @@ def main() -> None:
                     print(f"  step {step + 1} of {args.steps}", file=sys.stderr, flush=True)
         finally:
             for process in processes:
-                process.stdin.close()
+                try:
+                    process.stdin.close()
+                except OSError:  # a worker that ended
+                    pass
                 process.wait()
     print(f"TEXPLORE-VANIR v=1 n=3, Light World, B = {args.trials}, {args.budget}, {args.steps} steps, "
           "one thread each, A and B taking turns step by step")
@@ -151,8 +162,8 @@ def main() -> None:
     for part in ("planning", "refit"):
         ratio, low, high = log_ratio_interval(seconds[0][part], seconds[1][part])
         ratios.append(f"{part} {ratio:.3f} ({low:.3f}-{high:.3f})")
-    print(f"B / A (95% interval, {args.steps // WINDOW} windows of {WINDOW} steps): {', '.join(ratios)}; "
-          f"the same actions: {'yes' if actions[0] == actions[1] else 'NO'}")
+    print(f"B / A, the windows' geometric mean and its 95% interval ({args.steps // WINDOW} windows of {WINDOW} "
+          f"steps): {', '.join(ratios)}; the same actions: {'yes' if actions[0] == actions[1] else 'NO'}")
 
 
 if __name__ == "__main__":
