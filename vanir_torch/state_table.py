@@ -83,7 +83,7 @@ class StateTable:
         return codes & (self.capacity - 1)
 
     def lookup(self, codes: Tensor) -> Tensor:
-        """codes [B, Q] -> slots [B, Q], -1 where the state is not in its trial's table."""
+        """codes [B, Q] (>= 0) -> slots [B, Q], -1 where the state is not in its trial's table."""
         index = self._home(codes)
         slots = torch.full_like(codes, -1)
         pending = torch.ones_like(codes, dtype=torch.bool)
@@ -98,7 +98,7 @@ class StateTable:
         return slots
 
     def insert(self, codes: Tensor, valid: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """Add the codes [B, Q] (where valid [B, Q]) that are absent.
+        """Add the codes [B, Q] (>= 0, where valid [B, Q]) that are absent.
 
         Returns (slots [B, Q], added [B, Q]): every query's slot, and which queries added their code.
 
@@ -159,8 +159,6 @@ class StateTable:
         trials = trials.to(self.size.device)
         rows = trials.nonzero().squeeze(1)
         if rows.numel() > 0:
-            sizes = self.size.index_select(0, rows)
-            filled = self._filled_slots[:, : int(sizes.max())].index_select(0, rows)
-            is_filled = torch.arange(filled.shape[1], device=filled.device) < sizes[:, None]
-            self.keys[rows[:, None].expand_as(filled)[is_filled], filled[is_filled]] = EMPTY
+            slots, real = self.filled(rows)
+            self.keys[rows[:, None].expand_as(slots)[real], slots[real]] = EMPTY
         self.size[trials] = 0
