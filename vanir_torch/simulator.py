@@ -82,6 +82,11 @@ class PredictionCache:
         self.sampling[name] = table
         return table
 
+    def entry(self, trials: Tensor, slots: Tensor) -> Tensor:
+        """The flat index of trial `trials`' slot `slots` (broadcast) among the entries [B * C] of
+        a table viewed flat (`_entries`), which `index_select` / `index_copy_` read and write fastest."""
+        return trials * self.table.capacity + slots
+
     def restart(self, num_classes: int) -> None:
         """Forget every entry and sampling table: the vocabulary grew to num_classes classes, so
         every entry's distributions are over too few (the tables are made anew at that width)."""
@@ -217,7 +222,7 @@ class LearnedModelSimulator:
         joined_pairs, rows_per_action = pairs_by_action(states[trials], actions[trials], self.model.num_actions)
         # Only the entries the tables hold (a decision's queries fill a fraction of the capacity).
         slots, real = cache.table.filled(trials)
-        entry = (trials[:, None] * cache.table.capacity + slots).view(-1)  # flat [B * C] entries
+        entry = cache.entry(trials[:, None], slots).view(-1)
         entry_states = _entries(cache.states).index_select(0, entry).view(*slots.shape, -1)
         entry_actions = _entries(cache.actions).index_select(0, entry).view(slots.shape)
         distance = novelty_reward(entry_states, entry_actions, joined_pairs, rows_per_action, self.feature_range,
@@ -267,7 +272,6 @@ class LearnedModelSimulator:
         if values.shape[-1] != cache.num_classes:  # the vocabulary grew: start afresh
             cache.restart(values.shape[-1])
         keys = state_action_codes(states, actions)
-        capacity = cache.table.capacity
         slots = cache.table.lookup(keys)
         missing = slots < 0
         most_missing = int(missing.sum(dim=1).max())
@@ -290,9 +294,9 @@ class LearnedModelSimulator:
             miss_index = torch.full(is_miss.shape, -1, dtype=torch.int64, device=keys.device)
             miss_index[is_miss] = torch.arange(miss_trial.numel(), device=keys.device)
             # Each new entry is written once, by the query that added it (a repeat of it in the
-            # batch got the same slot); as flat [B * C] entries, which index_copy_ writes fastest.
+            # batch got the same slot).
             trial = torch.arange(keys.shape[0], device=keys.device)[:, None].expand_as(new_slots)[added]
-            at, miss = trial * capacity + new_slots[added], miss_index[added]
+            at, miss = cache.entry(trial, new_slots[added]), miss_index[added]
             new_entries = [
                 (cache.states, query_states[added]),
                 (cache.actions, query_actions[added]),
@@ -305,8 +309,7 @@ class LearnedModelSimulator:
                 _entries(table).index_copy_(0, at, _padded_to(entries, table.shape[2:]))
             # The misses' new slots (-1 where the table was full) next to the hits' old ones.
             slots = slots.scatter(1, order, torch.where(is_miss, new_slots, slots.gather(1, order)))
-        # Flat [B * C] entries: index_select is much faster than indexing by (trial, slot).
-        entry = (slots.clamp_min(0) + torch.arange(keys.shape[0], device=keys.device)[:, None] * capacity).view(-1)
+        entry = cache.entry(torch.arange(keys.shape[0], device=keys.device)[:, None], slots.clamp_min(0)).view(-1)
         names = ["variance", "novelty", *cache.sampling]
         tables = [cache.variance, cache.novelty, *cache.sampling.values()]
         answer = {
