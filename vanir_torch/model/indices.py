@@ -24,4 +24,5 @@ def flatnonzero(mask: Tensor) -> Tensor:
         raise ValueError(f"mask must be 1-d bool, got {mask.dtype} of shape {tuple(mask.shape)}")
     if mask.device.type != "cpu":
         return mask.nonzero().squeeze(1)
-    return torch.from_numpy(np.flatnonzero(mask.numpy())).to(torch.int64)
+    positions = torch.from_numpy(np.flatnonzero(mask.numpy()))
+    return positions if positions.dtype == torch.int64 else positions.long()  # NumPy's intp: int64 on 64-bit

@@ -16,6 +16,9 @@ from vanir_torch.model.random_streams import float_bits
 
 # A level's histogram is counted this many samples at a time (`slot_counts`).
 _SLOT_BLOCK = 65536
+# `columns_at` gathers up to this many values (K x E) along dim 1 at once: below it one call's
+# fixed cost outweighs the flat gather's speed (the two cross at 3-6 x 10^3 values).
+_FEW_COLUMN_VALUES = 4096
 _LN2 = math.log(2.0)
 # Experiences' binned inputs are compared as one packed int64 key (mixed radix) while the number
 # of possible keys stays below this, else row by row.
@@ -328,9 +331,12 @@ def merged_samples(
 
 
 def columns_at(matrix: Tensor, index: Tensor) -> Tensor:
-    """matrix [K, X] (contiguous), index [E] -> matrix[:, index], [K, E], by one flat gather with
-    int32 indices (twice as fast as index_select along dim 1)."""
+    """matrix [K, X] (contiguous), index [E] -> matrix[:, index], [K, E]: a few columns by
+    index_select along dim 1 (one call), many by one flat gather with int32 indices (twice as
+    fast along dim 1 at 10^4-10^5 values, but five calls more)."""
     rows, width = matrix.shape
+    if rows * index.numel() <= _FEW_COLUMN_VALUES:
+        return matrix.index_select(1, index)
     index_type = torch.int32 if matrix.numel() < INT32_LIMIT else torch.int64
     row_starts = torch.arange(0, rows * width, width, dtype=index_type, device=matrix.device)
     flat = row_starts.unsqueeze(1) + index.to(index_type)
@@ -339,7 +345,7 @@ def columns_at(matrix: Tensor, index: Tensor) -> Tensor:
 
 def table_xlogx(table: Tensor):
     """c log c of integer counts by lookup in `table` (exactly the values xlogy would give)."""
-    return lambda counts: table.index_select(0, counts.reshape(-1)).view(counts.shape)
+    return lambda counts: table.index_select(0, counts.view(-1)).view(counts.shape)
 
 
 def node_distributions(
