@@ -12,7 +12,7 @@ from vanir_torch.oracle_simulators import EnumeratedSimulator, ExactSimulator
 from vanir_torch.planner import PlannerConfig
 from vanir_torch.rewards import RewardWeights
 from vanir_torch.seen import SeenStateActions
-from vanir_torch.simulator import LearnedModelSimulator
+from vanir_torch.simulator import LearnedModelSimulator, PredictionCache
 
 
 def _simulators(world, seed, trials=2, capacity=256, scale="texplore_code", dependent=False):
@@ -47,20 +47,21 @@ def _assert_steps_agree(plain, cached, queries, query_actions, seed, label=None)
     assert torch.allclose(expected[1], got[1], atol=1e-6), label
 
 
+def _poison(made: torch.Tensor) -> torch.Tensor:
+    if made.dtype == torch.bool:
+        return made.fill_(True)
+    return made.fill_(-1e30 if made.is_floating_point() else torch.iinfo(made.dtype).max)
+
+
 @pytest.fixture
 def unfilled_memory_is_poison(monkeypatch):
-    """torch.empty fills what it returns with -1e30 (the largest integer for integer types), so
-    that a read of memory nothing wrote (the cache's tables are made unfilled) shows in the
-    numbers (NaN would not: comparisons with it are false, and a NaN probability is never drawn)."""
-    empty = torch.empty
-
-    def poisoned(*args, **kwargs):
-        made = empty(*args, **kwargs)
-        if made.dtype == torch.bool:
-            return made.fill_(True)
-        return made.fill_(-1e30 if made.is_floating_point() else torch.iinfo(made.dtype).max)
-
-    monkeypatch.setattr(torch, "empty", poisoned)
+    """torch.empty fills what it returns with -1e30 (the largest integer for integer types), and
+    so does the cache for a sampling table it makes in kept memory, so that a read of memory
+    nothing wrote (the cache's tables are made unfilled) shows in the numbers (NaN would not:
+    comparisons with it are false, and a NaN probability is never drawn)."""
+    empty, new_table = torch.empty, PredictionCache._new_table
+    monkeypatch.setattr(torch, "empty", lambda *args, **kwargs: _poison(empty(*args, **kwargs)))
+    monkeypatch.setattr(PredictionCache, "_new_table", lambda *args: _poison(new_table(*args)))
 
 
 @pytest.mark.parametrize("scale, dependent", [("texplore_code", False), ("literal", False), ("texplore_code", True)],
@@ -103,6 +104,20 @@ def test_entries_kept_through_a_widening_of_the_outcome_tables_answer_like_the_m
         widened_with_entries += cached.cache.sampling["outcome_probs"].shape[2] > width
         _assert_steps_agree(plain, cached, first, first_actions, seed=call, label=call)  # the kept entries
     assert widened_with_entries > 0
+
+
+def test_a_growing_vocabulary_makes_its_sampling_tables_in_the_memory_of_the_last():
+    """Each growth of the vocabulary makes the sampling table anew, in the memory kept from the
+    last one while it fits (the storage has room for half as many classes again), else in new."""
+    cache = PredictionCache(num_trials=2, num_features=3, capacity=8, device=torch.device("cpu"))
+    storages = []
+    for classes in (4, 5, 6, 7):
+        cache.restart(classes)
+        table = cache.fit_sampling("mean_probs", torch.zeros(1, 3, classes))
+        assert table.shape == (2, 8, 3, classes) and table.is_contiguous()
+        storages.append(table.untyped_storage().data_ptr())
+    assert storages[1] == storages[0] and storages[2] == storages[0]  # 2 x 8 x 3 x 6 fits in 1.5 x 2 x 8 x 3 x 4
+    assert storages[3] != storages[0]
 
 
 def test_the_variance_reward_refuses_a_mean_only_prediction(world):

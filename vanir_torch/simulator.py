@@ -62,6 +62,10 @@ class PredictionCache:
         self.variance = torch.zeros(num_trials, capacity, device=device)
         self.novelty = torch.zeros(num_trials, capacity, device=device)
         self.sampling: dict[str, Tensor] = {}
+        # The memory a new sampling table of each name is made in, kept when the vocabulary
+        # grows: a table made anew at each growth would leave the old one's memory behind in the
+        # process (`allocator.keep_freed_memory`), hundreds of MB a time at a large budget.
+        self._storage: dict[str, Tensor] = {}
         self.num_classes = 0
         """the vocabulary size (K) the entries were computed with."""
 
@@ -73,7 +77,7 @@ class PredictionCache:
         table = self.sampling.get(name)
         trials, capacity = self.states.shape[:2]
         if table is None or table.dim() != entries.dim() + 1 or table.dtype != entries.dtype:
-            table = torch.empty(trials, capacity, *entries.shape[1:], dtype=entries.dtype, device=self.device)
+            table = self._new_table(name, (trials, capacity, *entries.shape[1:]), entries.dtype)
         elif any(have < need for have, need in zip(table.shape[2:], entries.shape[1:], strict=True)):
             grown = torch.zeros(trials, capacity, *map(max, zip(table.shape[2:], entries.shape[1:], strict=True)),
                                 dtype=table.dtype, device=self.device)
@@ -81,6 +85,16 @@ class PredictionCache:
             table = grown
         self.sampling[name] = table
         return table
+
+    def _new_table(self, name: str, shape: tuple[int, ...], dtype: torch.dtype) -> Tensor:
+        """An unfilled table of `shape`, the start of name's storage; a storage too small is
+        replaced by one half as big again, so that a vocabulary growing class by class makes few."""
+        size = math.prod(shape)
+        storage = self._storage.get(name)
+        if storage is None or storage.dtype != dtype or storage.numel() < size:
+            self._storage.pop(name, None)  # freed first, so that the new storage may take its place
+            storage = self._storage[name] = torch.empty(size + size // 2, dtype=dtype, device=self.device)
+        return storage[:size].view(shape)
 
     def entry(self, trials: Tensor, slots: Tensor) -> Tensor:
         """The flat index of trial `trials`' slot `slots` (broadcast) among the entries [B * C] of
