@@ -31,6 +31,33 @@ def test_state_table_insert_then_lookup_finds_every_code_once(codes):
 
 
 @settings(max_examples=30, deadline=None)
+@given(batches=st.lists(st.lists(st.integers(0, 200), min_size=1, max_size=12), min_size=1, max_size=4),
+       forget_after=st.integers(0, 4))
+def test_state_table_rows_number_each_trials_codes_in_the_order_they_were_added(batches, forget_after):
+    """Row r is the trial's r-th code added since its table was last emptied (within one insert,
+    in query order), whatever slot probing gave it (codes up to 200 share home slots); -1 for a
+    code the half-full table did not take."""
+    table = StateTable(2, 32)  # takes 16 codes per trial
+    order = [[], []]
+    for step, batch in enumerate(batches):
+        if step == forget_after:
+            table.forget(torch.tensor([True, False]))
+            order[0] = []
+        codes = torch.tensor([batch, batch[::-1]])
+        slots, _ = table.insert(codes)
+        expected = []
+        for trial, (row, row_slots) in enumerate(zip(codes.tolist(), slots.tolist(), strict=True)):
+            for code, slot in zip(row, row_slots, strict=True):
+                if slot >= 0 and code not in order[trial]:
+                    order[trial].append(code)
+            expected.append([order[trial].index(code) if slot >= 0 else -1
+                             for code, slot in zip(row, row_slots, strict=True)])
+        assert [len(added) for added in order] == table.size.tolist()
+        assert table.rows(slots).tolist() == expected
+        assert table.rows(table.lookup(codes)).tolist() == expected
+
+
+@settings(max_examples=30, deadline=None)
 @given(first=st.lists(st.integers(0, 60), min_size=1, max_size=40),
        second=st.lists(st.integers(0, 60), min_size=1, max_size=40),
        forgotten=st.lists(st.booleans(), min_size=3, max_size=3))

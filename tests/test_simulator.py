@@ -47,10 +47,14 @@ def _assert_steps_agree(plain, cached, queries, query_actions, seed, label=None)
     assert torch.allclose(expected[1], got[1], atol=1e-6), label
 
 
+def _poison_value(dtype: torch.dtype) -> bool | float | int:
+    if dtype == torch.bool:
+        return True
+    return -1e30 if dtype.is_floating_point else torch.iinfo(dtype).max
+
+
 def _poison(made: torch.Tensor) -> torch.Tensor:
-    if made.dtype == torch.bool:
-        return made.fill_(True)
-    return made.fill_(-1e30 if made.is_floating_point() else torch.iinfo(made.dtype).max)
+    return made.fill_(_poison_value(made.dtype))
 
 
 @pytest.fixture
@@ -68,8 +72,10 @@ def unfilled_memory_is_poison(monkeypatch):
                          ids=["texplore_code", "literal", "dependent"])
 def test_cached_steps_equal_uncached_steps_through_model_changes(world, scale, dependent, unfilled_memory_is_poison):
     """Through refits and vocabulary growth (new tables, unfilled), and for a dependent model's
-    outcome tables (widened as outcomes grow)."""
+    outcome tables (widened as outcomes grow); and the cache writes only the rows in use, as many
+    as the fullest table has had (the rest of its memory is never touched)."""
     model, seen, plain, cached, generator, states = _simulators(world, seed=0, scale=scale, dependent=dependent)
+    most_rows = 0
     for step in range(40):
         # learn from a random walk, then query both simulators with the same random stream
         actions, next_states = _random_step(world, model, seen, states, generator)
@@ -81,8 +87,14 @@ def test_cached_steps_equal_uncached_steps_through_model_changes(world, scale, d
         query_actions = torch.randint(6, (2, 8), generator=generator)
         seed = int(torch.randint(1 << 30, (1,), generator=generator))
         _assert_steps_agree(plain, cached, queries, query_actions, seed, step)
+        most_rows = max(most_rows, int(cached.cache.table.size.max()))
         states = next_states
     assert int(cached.cache.table.size.sum()) > 0
+    cache = cached.cache
+    tables = [cache.states, cache.actions, cache.variance, cache.novelty, *cache.sampling.values()]
+    assert 0 < most_rows < cache.variance.shape[0]
+    for table in tables:
+        assert (table[most_rows:] == _poison_value(table.dtype)).all()
 
 
 def test_entries_kept_through_a_widening_of_the_outcome_tables_answer_like_the_model(world, unfilled_memory_is_poison):
@@ -114,9 +126,9 @@ def test_a_growing_vocabulary_makes_its_sampling_tables_in_the_memory_of_the_las
     for classes in (4, 5, 6, 7):
         cache.restart(classes)
         table = cache.fit_sampling("mean_probs", torch.zeros(1, 3, classes))
-        assert table.shape == (2, 8, 3, classes) and table.is_contiguous()
+        assert table.shape == (4, 2, 3, classes) and table.is_contiguous()  # [C / 2 rows, B, F, K]
         storages.append(table.untyped_storage().data_ptr())
-    assert storages[1] == storages[0] and storages[2] == storages[0]  # 2 x 8 x 3 x 6 fits in 1.5 x 2 x 8 x 3 x 4
+    assert storages[1] == storages[0] and storages[2] == storages[0]  # 4 x 2 x 3 x 6 fits in 1.5 x 4 x 2 x 3 x 4
     assert storages[3] != storages[0]
 
 

@@ -46,25 +46,32 @@ class PredictionCache:
 
     Rollouts revisit the same state-actions constantly (docs/model.md, "Speed"), so the simulator
     keeps, per trial, what sampling a next state needs and the two intrinsic rewards of every
-    (state, action) it has evaluated: `variance [B, C]`, `novelty [B, C]` and the `sampling`
-    tables [B, C, ...] (an independent model's mean next-feature distributions "mean_probs"
-    [B, C, F, K]; a dependent model's outcome table, "outcome_classes" [B, C, O, F] and
-    "outcome_probs" [B, C, O]), found by a `StateTable` keyed on (state, action). Entries stay
+    (state, action) it has evaluated, found by a `StateTable` keyed on (state, action). Entries stay
     valid until the trial's model changes (`invalidate`); a new experience only lowers novelty,
     which `on_experience` updates in place.
+
+    The entries are kept by row (`StateTable.rows`, the order they came), row-major across the
+    trials: `variance [R, B]`, `novelty [R, B]` and the `sampling` tables [R, B, ...] (an
+    independent model's mean next-feature distributions "mean_probs" [R, B, F, K]; a dependent
+    model's outcome table, "outcome_classes" [R, B, O, F] and "outcome_probs" [R, B, O]), R = C / 2
+    the most a trial's table holds. The tables are left unfilled, and memory costs only once it is
+    written, so what a run holds is the first rows, as many as the fullest table has had: the
+    worst case of a decision sizes the tables (half a gigabyte at 100 x 200, B = 30), what the
+    decisions really ask sizes the memory.
     """
 
     def __init__(self, num_trials: int, num_features: int, capacity: int, device: torch.device) -> None:
         self.table = StateTable(num_trials, capacity, device)
         self.num_features, self.device = num_features, device
-        self.states = torch.zeros(num_trials, capacity, num_features, device=device)
-        self.actions = torch.zeros(num_trials, capacity, dtype=torch.int64, device=device)
-        self.variance = torch.zeros(num_trials, capacity, device=device)
-        self.novelty = torch.zeros(num_trials, capacity, device=device)
+        rows = capacity // 2
+        self.states = torch.empty(rows, num_trials, num_features, device=device)
+        self.actions = torch.empty(rows, num_trials, dtype=torch.int64, device=device)
+        self.variance = torch.empty(rows, num_trials, device=device)
+        self.novelty = torch.empty(rows, num_trials, device=device)
         self.sampling: dict[str, Tensor] = {}
         # The memory a new sampling table of each name is made in, kept when the vocabulary
         # grows: a table made anew at each growth would leave the old one's memory behind in the
-        # process (`allocator.keep_freed_memory`), hundreds of MB a time at a large budget.
+        # process (`allocator.keep_freed_memory`), and write its first rows in new memory.
         self._storage: dict[str, Tensor] = {}
         self.num_classes = 0
         """the vocabulary size (K) the entries were computed with."""
@@ -72,17 +79,20 @@ class PredictionCache:
     def fit_sampling(self, name: str, entries: Tensor) -> Tensor:
         """The sampling table `name`, made or widened so that entries [M, ...] of its kind fit.
         A new table is left unfilled: every entry is written whole (padded to the table's shape)
-        before it is used, and at a large budget the table is most of a gigabyte. A widened one
-        (a dependent model's outcomes) keeps its entries, zero-padded."""
+        before it is used. A widened one (a dependent model's outcomes) keeps its entries,
+        zero-padded."""
         table = self.sampling.get(name)
-        trials, capacity = self.states.shape[:2]
+        rows, trials = self.variance.shape
         if table is None or table.dim() != entries.dim() + 1 or table.dtype != entries.dtype:
-            table = self._new_table(name, (trials, capacity, *entries.shape[1:]), entries.dtype)
+            table = self._new_table(name, (rows, trials, *entries.shape[1:]), entries.dtype)
         elif any(have < need for have, need in zip(table.shape[2:], entries.shape[1:], strict=True)):
-            grown = torch.zeros(trials, capacity, *map(max, zip(table.shape[2:], entries.shape[1:], strict=True)),
-                                dtype=table.dtype, device=self.device)
-            grown[(slice(None), slice(None), *map(slice, table.shape[2:]))] = table
+            widths = tuple(map(max, zip(table.shape[2:], entries.shape[1:], strict=True)))
+            grown = torch.empty(rows, trials, *widths, dtype=table.dtype, device=self.device)
+            used = int(self.table.size.max())  # the rows beyond hold no entry: left unfilled
+            grown[:used].zero_()
+            grown[(slice(used), slice(None), *map(slice, table.shape[2:]))] = table[:used]
             table = grown
+            self._storage[name] = grown.view(-1)
         self.sampling[name] = table
         return table
 
@@ -96,10 +106,10 @@ class PredictionCache:
             storage = self._storage[name] = torch.empty(size + size // 2, dtype=dtype, device=self.device)
         return storage[:size].view(shape)
 
-    def entry(self, trials: Tensor, slots: Tensor) -> Tensor:
-        """The flat index of trial `trials`' slot `slots` (broadcast) among the entries [B * C] of
-        a table viewed flat (`_entries`), which `index_select` / `index_copy_` read and write fastest."""
-        return trials * self.table.capacity + slots
+    def entry(self, trials: Tensor, rows: Tensor) -> Tensor:
+        """The flat index of trial `trials`' row `rows` (broadcast) among the entries [R * B] of a
+        table viewed flat (`_entries`), which `index_select` / `index_copy_` read and write fastest."""
+        return rows * self.variance.shape[1] + trials
 
     def restart(self, num_classes: int) -> None:
         """Forget every entry and sampling table: the vocabulary grew to num_classes classes, so
@@ -234,11 +244,14 @@ class LearnedModelSimulator:
         if trials.numel() == 0:
             return
         joined_pairs, rows_per_action = pairs_by_action(states[trials], actions[trials], self.model.num_actions)
-        # Only the entries the tables hold (a decision's queries fill a fraction of the capacity).
-        slots, real = cache.table.filled(trials)
-        entry = cache.entry(trials[:, None], slots).view(-1)
-        entry_states = _entries(cache.states).index_select(0, entry).view(*slots.shape, -1)
-        entry_actions = _entries(cache.actions).index_select(0, entry).view(slots.shape)
+        # Only the entries the tables hold, each trial's first `size` rows (padded with row 0).
+        sizes = cache.table.size.index_select(0, trials)
+        rows = torch.arange(int(sizes.max()), device=sizes.device)
+        real = rows < sizes[:, None]  # [b, S]
+        rows = torch.where(real, rows, 0)
+        entry = cache.entry(trials[:, None], rows).view(-1)
+        entry_states = _entries(cache.states).index_select(0, entry).view(*rows.shape, -1)
+        entry_actions = _entries(cache.actions).index_select(0, entry).view(rows.shape)
         distance = novelty_reward(entry_states, entry_actions, joined_pairs, rows_per_action, self.feature_range,
                                   self.reward_scale).view(-1)
         novelty = _entries(cache.novelty)
@@ -286,8 +299,8 @@ class LearnedModelSimulator:
         if values.shape[-1] != cache.num_classes:  # the vocabulary grew: start afresh
             cache.restart(values.shape[-1])
         keys = state_action_codes(states, actions)
-        slots = cache.table.lookup(keys)
-        missing = slots < 0
+        rows = cache.table.rows(cache.table.lookup(keys))
+        missing = rows < 0
         most_missing = int(missing.sum(dim=1).max())
         if most_missing:
             # Each trial's missing queries first, padded to the most any trial misses for the
@@ -305,12 +318,13 @@ class LearnedModelSimulator:
             if self.weights.novelty > 0:
                 novelty = self.novelty(query_states, query_actions)[is_miss]
             new_slots, added = cache.table.insert(keys.gather(1, order), valid=is_miss)
+            new_rows = cache.table.rows(new_slots)
             miss_index = torch.full(is_miss.shape, -1, dtype=torch.int64, device=keys.device)
             miss_index[is_miss] = torch.arange(miss_trial.numel(), device=keys.device)
             # Each new entry is written once, by the query that added it (a repeat of it in the
             # batch got the same slot).
-            trial = torch.arange(keys.shape[0], device=keys.device)[:, None].expand_as(new_slots)[added]
-            at, miss = cache.entry(trial, new_slots[added]), miss_index[added]
+            trial = torch.arange(keys.shape[0], device=keys.device)[:, None].expand_as(new_rows)[added]
+            at, miss = cache.entry(trial, new_rows[added]), miss_index[added]
             new_entries = [
                 (cache.states, query_states[added]),
                 (cache.actions, query_actions[added]),
@@ -321,17 +335,17 @@ class LearnedModelSimulator:
             ]
             for table, entries in new_entries:
                 _entries(table).index_copy_(0, at, _padded_to(entries, table.shape[2:]))
-            # The misses' new slots (-1 where the table was full) next to the hits' old ones.
-            slots = slots.scatter(1, order, torch.where(is_miss, new_slots, slots.gather(1, order)))
-        entry = cache.entry(torch.arange(keys.shape[0], device=keys.device)[:, None], slots.clamp_min(0)).view(-1)
+            # The misses' new rows (-1 where the table was full) next to the hits' old ones.
+            rows = rows.scatter(1, order, torch.where(is_miss, new_rows, rows.gather(1, order)))
+        entry = cache.entry(torch.arange(keys.shape[0], device=keys.device)[:, None], rows.clamp_min(0)).view(-1)
         names = ["variance", "novelty", *cache.sampling]
         tables = [cache.variance, cache.novelty, *cache.sampling.values()]
         answer = {
-            name: _entries(table).index_select(0, entry).view(*slots.shape, *table.shape[2:])
+            name: _entries(table).index_select(0, entry).view(*rows.shape, *table.shape[2:])
             for name, table in zip(names, tables, strict=True)
         }
         if most_missing:
-            unstored = (new_slots < 0) & is_miss  # a full table kept no entry: answer from the misses' results
+            unstored = (new_rows < 0) & is_miss  # a full table kept no entry: answer from the misses' results
             if bool(unstored.any()):
                 trial_of, column = unstored.nonzero(as_tuple=True)
                 query, miss = order[trial_of, column], miss_index[trial_of, column]
@@ -348,7 +362,7 @@ class LearnedModelSimulator:
 
 
 def _entries(table: Tensor) -> Tensor:
-    """A cache table [B, C, ...] as its flat entries [B * C, ...] (a view: writes reach the table)."""
+    """A cache table [R, B, ...] as its flat entries [R * B, ...] (a view: writes reach the table)."""
     return table.view(-1, *table.shape[2:])
 
 

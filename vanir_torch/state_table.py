@@ -5,7 +5,9 @@ The planner keeps values per exact state (as the authors' TEXPLORE code does), s
 packed into one int64 code by `state_codes` (a 64-bit mix of the float bits; two different states
 share a code with probability about 2^-63 per pair, which we treat as never). Each trial has its own
 open-addressing table with linear probing: `keys [B, C]`, C a power of two, `EMPTY` where free.
-Users keep their own value arrays `[B, C, ...]` and index them with the slots this table returns.
+Users keep their own value arrays `[B, C, ...]` and index them with the slots this table returns,
+or, for arrays whose memory should follow the states held, by rows (`rows`: a state's place in
+the order its trial's states came, so that the first `size` rows are the ones in use).
 
 Lookups and inserts are vectorised over the whole batch; the only loop is over probe steps, which
 ends as soon as every query is resolved (a handful of steps at the load factors used here).
@@ -74,6 +76,8 @@ class StateTable:
         # The slots each trial filled, in order ([B, C/2]: a table takes codes only while under
         # half full), so that `forget` empties those instead of the whole row.
         self._filled_slots = torch.zeros(num_trials, capacity // 2, dtype=torch.int64, device=device)
+        # Its inverse: the row of each occupied slot (`rows`).
+        self._row_of_slot = torch.zeros(num_trials, capacity, dtype=torch.int64, device=device)
         # insert's claims on empty slots, [B, C], `_NOBODY` between inserts: each probe step resets
         # the entries it touched, so a call costs its queries, not a fill of the whole table.
         self._claim = torch.full_like(self.keys, _NOBODY)
@@ -142,8 +146,15 @@ class StateTable:
         trial = torch.arange(batch, device=codes.device)[:, None].expand(batch, num_queries)[added]
         fill_position = (self.size[:, None] + torch.cumsum(added, dim=1) - 1)[added]
         self._filled_slots[trial, fill_position] = slots[added]
+        self._row_of_slot[trial, slots[added]] = fill_position
         self.size += added.sum(dim=1)
         return slots, added
+
+    def rows(self, slots: Tensor) -> Tensor:
+        """slots [B, Q] (of `lookup` or `insert`, -1 for none) -> rows [B, Q]: each state's place
+        among its trial's states in the order they were added (0 .. size - 1), -1 where the slot
+        is -1. A row stays its state's until the trial's table is emptied (`forget`)."""
+        return torch.where(slots >= 0, self._row_of_slot.gather(1, slots.clamp_min(0)), -1)
 
     def filled(self, trials: Tensor) -> tuple[Tensor, Tensor]:
         """The occupied slots of the trials [b] int64: slots [b, S] (S the most any of them holds)
