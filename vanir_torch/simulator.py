@@ -62,7 +62,7 @@ class PredictionCache:
 
     def __init__(self, num_trials: int, num_features: int, capacity: int, device: torch.device) -> None:
         self.table = StateTable(num_trials, capacity, device)
-        self.num_features, self.device = num_features, device
+        self.device = device
         rows = capacity // 2
         self.states = torch.empty(rows, num_trials, num_features, device=device)
         self.actions = torch.empty(rows, num_trials, dtype=torch.int64, device=device)
@@ -244,11 +244,8 @@ class LearnedModelSimulator:
         if trials.numel() == 0:
             return
         joined_pairs, rows_per_action = pairs_by_action(states[trials], actions[trials], self.model.num_actions)
-        # Only the entries the tables hold, each trial's first `size` rows (padded with row 0).
-        sizes = cache.table.size.index_select(0, trials)
-        rows = torch.arange(int(sizes.max()), device=sizes.device)
-        real = rows < sizes[:, None]  # [b, S]
-        rows = torch.where(real, rows, 0)
+        # Only the entries the tables hold, each trial's first `size` rows.
+        rows, real = cache.table.rows_in_use(trials)
         entry = cache.entry(trials[:, None], rows).view(-1)
         entry_states = _entries(cache.states).index_select(0, entry).view(*rows.shape, -1)
         entry_actions = _entries(cache.actions).index_select(0, entry).view(rows.shape)

@@ -156,13 +156,20 @@ class StateTable:
         is -1. A row stays its state's until the trial's table is emptied (`forget`)."""
         return torch.where(slots >= 0, self._row_of_slot.gather(1, slots.clamp_min(0)), -1)
 
-    def filled(self, trials: Tensor) -> tuple[Tensor, Tensor]:
-        """The occupied slots of the trials [b] int64: slots [b, S] (S the most any of them holds)
-        and which are real [b, S] bool (the rest pad with slot 0)."""
+    def rows_in_use(self, trials: Tensor) -> tuple[Tensor, Tensor]:
+        """The rows in use of the trials [b] int64: rows [b, S] (0 .. S - 1, S the most any of them
+        holds; past a trial's size, row 0) and which are real [b, S] bool."""
         sizes = self.size.index_select(0, trials)
         most = int(sizes.max()) if trials.numel() else 0
-        real = torch.arange(most, device=sizes.device) < sizes[:, None]
-        slots = self._filled_slots[:, :most].index_select(0, trials)
+        rows = torch.arange(most, device=sizes.device).expand(trials.numel(), most)
+        real = rows < sizes[:, None]
+        return torch.where(real, rows, 0), real
+
+    def filled(self, trials: Tensor) -> tuple[Tensor, Tensor]:
+        """The occupied slots of the trials [b] int64: slots [b, S] (those of `rows_in_use`, in
+        row order) and which are real [b, S] bool (the rest pad with slot 0)."""
+        rows, real = self.rows_in_use(trials)
+        slots = self._filled_slots[:, : rows.shape[1]].index_select(0, trials)
         return torch.where(real, slots, 0), real
 
     def forget(self, trials: Tensor) -> None:
