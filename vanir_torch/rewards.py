@@ -237,22 +237,27 @@ def _nearest_of_own_action(points: Tensor, query_actions: Tensor, seen_by_action
     per_action = torch.zeros(batch, num_known + 1, dtype=torch.int64, device=device)
     per_action.scatter_add_(1, action_key, torch.ones_like(action_key))
     first = per_action.cumsum(dim=1) - per_action  # [B, A' + 1]: each action's first sorted query
-    points = points.gather(1, order[..., None].expand(-1, -1, num_features))
     most_queries = per_action.amax(dim=0).tolist()
-    # Sorted position -> distance; position num_queries takes the padding's writes.
-    nearest = points.new_full((batch, num_queries + 1), math.inf)
+    # Each action's queries as one padded block [B, A', W]: the sorted positions of its queries in
+    # each trial, num_queries (which takes the padding's writes) past the trial's own; the
+    # blocks' points are gathered once for all actions.
+    widest = max(most_queries[:num_known], default=0)
+    rank = torch.arange(widest, device=device)
+    position = torch.where(rank < per_action[:, :num_known, None], first[:, :num_known, None] + rank, num_queries)
+    position = position.view(batch, -1)
+    query = order.gather(1, position.clamp_max(num_queries - 1))  # the query at each block slot
+    points = points.gather(1, query[..., None].expand(-1, -1, num_features)).view(batch, num_known, widest, num_features)
+    nearest = points.new_full((batch, num_known, widest), math.inf)
     # most_queries has one entry more than rows_per_action, key num_known's (no known action): left novel.
     for action, (queries, rows) in enumerate(zip(most_queries, rows_per_action, strict=False)):
         if queries == 0 or rows == 0:
             continue
-        rank = torch.arange(queries, device=device)
-        position = torch.where(rank < per_action[:, action, None], first[:, action, None] + rank, num_queries)
-        action_points = points.gather(1, position.clamp_max(num_queries - 1)[..., None].expand(-1, -1, num_features))
         seen_points = seen_by_action[:, action, :rows] / range_safe
-        nearest.scatter_(1, position, torch.cdist(action_points, seen_points, p=1.0).amin(dim=2))
-    # Back to query order.
-    return points.new_empty(batch, num_queries).scatter_(1, order, nearest[:, :num_queries])
-
+        nearest[:, action, :queries] = torch.cdist(points[:, action, :queries], seen_points, p=1.0).amin(dim=2)
+    # Back to query order (the padding writes to column num_queries, dropped).
+    by_query = nearest.new_full((batch, num_queries + 1), math.inf)
+    target = torch.where(position < num_queries, query, num_queries)
+    return by_query.scatter_(1, target, nearest.view(batch, -1))[:, :num_queries]
 
 MAX_REWARD_WEIGHT = 1e6
 
