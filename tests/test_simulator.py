@@ -155,6 +155,25 @@ def test_a_full_cache_still_answers_every_query_like_the_model(world, unfilled_m
     assert cached.cache.table.size.tolist() == [4, 4]
 
 
+def test_the_model_is_asked_once_about_each_new_pair_of_a_step(world):
+    """Repeats of a pair in one step, and pairs already cached, are not asked of the model again;
+    every query is still answered as the model does."""
+    model, seen, plain, cached, generator, states = _simulators(world, seed=5)
+    for _ in range(10):
+        _, states = _random_step(world, model, seen, states, generator)
+    model.fit()
+    asked = []
+    predict_pairs = model.predict_pairs
+    model.predict_pairs = lambda trials, *pairs: asked.append(trials.tolist()) or predict_pairs(trials, *pairs)
+    queries = world.sample_valid_states(2 * 6, generator).reshape(2, 6, 17)
+    query_actions = torch.randint(6, (2, 6), generator=generator)
+    queries[0, 3:], query_actions[0, 3:] = queries[0, 0], query_actions[0, 0]  # trial 0: 3 distinct pairs
+    _assert_steps_agree(plain, cached, queries, query_actions, seed=0)
+    queries[1, 3:] = world.sample_valid_states(3, generator)  # trial 1: 3 kept, 3 new
+    _assert_steps_agree(plain, cached, queries, query_actions, seed=1)
+    assert asked == [[0] * 3 + [1] * 6, [1] * 3]
+
+
 @pytest.mark.parametrize("scale", ["texplore_code", "literal"])
 def test_a_new_pair_lowers_the_cached_novelty_only_where_it_joined_and_the_cache_is_kept(world, scale):
     model, seen, plain, cached, generator, states = _simulators(world, seed=1, scale=scale)

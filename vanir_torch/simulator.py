@@ -288,43 +288,44 @@ class LearnedModelSimulator:
 
     def _cached(self, states: Tensor, actions: Tensor) -> tuple[FactoredPrediction, IntrinsicRewards]:
         """The prediction (what sampling needs: mean_probs or outcomes) and rewards of states
-        [B, S, F], actions [B, S] from the cache, asking the model only about the pairs it has not
-        seen (padded to the most per trial). A miss that finds its trial's table full is answered
-        all the same, just not kept."""
+        [B, S, F], actions [B, S] from the cache, asking the model only about the pairs it does not
+        hold, each once. A miss that finds its trial's table full is answered all the same, just
+        not kept."""
         cache = self.cache
         values = self.model.vocabulary.change_values()
         if values.shape[-1] != cache.num_classes:  # the vocabulary grew: start afresh
             cache.restart(values.shape[-1])
         keys = state_action_codes(states, actions)
-        rows = cache.table.rows(cache.table.lookup(keys))
-        missing = rows < 0
+        # One insert finds the hits and adds the misses (the first of repeats in the batch; a
+        # repeat gets the same slot, -1 where the trial's table is full).
+        slots, added = cache.table.insert(keys)
+        rows = cache.table.rows(slots)
+        missing = added | (slots < 0)  # the queries the model is asked about
         most_missing = int(missing.sum(dim=1).max())
         if most_missing:
             # Each trial's missing queries first, padded to the most any trial misses for the
-            # table insert and the novelty search; the model is asked the missing ones only.
+            # novelty search; the model is asked the missing ones only.
             order = torch.argsort(missing.to(torch.int8), dim=1, descending=True, stable=True)[:, :most_missing]
             query_states = states.gather(1, order[..., None].expand(-1, -1, states.shape[-1]))
             query_actions = actions.gather(1, order)
             is_miss = missing.gather(1, order)  # [B, most_missing]
             miss_trial = is_miss.nonzero()[:, 0]  # [M], nondecreasing
-            prediction = self.model.predict_pairs(miss_trial, query_states[is_miss], query_actions[is_miss])
+            miss_states, miss_actions = query_states[is_miss], query_actions[is_miss]
+            prediction = self.model.predict_pairs(miss_trial, miss_states, miss_actions)
             computed = _sampling_tables(prediction)  # name -> [M, ...]
             variance = novelty = torch.zeros(miss_trial.shape, device=states.device)
             if self.weights.variance > 0:
                 variance = self.variance(prediction)[:, 0]
             if self.weights.novelty > 0:
                 novelty = self.novelty(query_states, query_actions)[is_miss]
-            new_slots, added = cache.table.insert(keys.gather(1, order), valid=is_miss)
-            new_rows = cache.table.rows(new_slots)
-            miss_index = torch.full(is_miss.shape, -1, dtype=torch.int64, device=keys.device)
-            miss_index[is_miss] = torch.arange(miss_trial.numel(), device=keys.device)
-            # Each new entry is written once, by the query that added it (a repeat of it in the
-            # batch got the same slot).
-            trial = torch.arange(keys.shape[0], device=keys.device)[:, None].expand_as(new_rows)[added]
-            at, miss = cache.entry(trial, new_rows[added]), miss_index[added]
+            # Each new entry is written once, by the query that added it. The misses are numbered
+            # in (trial, query) order, which the stable sort kept.
+            miss_index = (missing.view(-1).cumsum(0) - 1).view_as(missing)
+            trial, query = added.nonzero(as_tuple=True)
+            at, miss = cache.entry(trial, rows[trial, query]), miss_index[trial, query]
             new_entries = [
-                (cache.states, query_states[added]),
-                (cache.actions, query_actions[added]),
+                (cache.states, miss_states.index_select(0, miss)),
+                (cache.actions, miss_actions.index_select(0, miss)),
                 (cache.variance, variance.index_select(0, miss)),
                 (cache.novelty, novelty.index_select(0, miss)),
             ] + [
@@ -332,8 +333,6 @@ class LearnedModelSimulator:
             ]
             for table, entries in new_entries:
                 _entries(table).index_copy_(0, at, _padded_to(entries, table.shape[2:]))
-            # The misses' new rows (-1 where the table was full) next to the hits' old ones.
-            rows = rows.scatter(1, order, torch.where(is_miss, new_rows, rows.gather(1, order)))
         entry = cache.entry(torch.arange(keys.shape[0], device=keys.device)[:, None], rows.clamp_min(0)).view(-1)
         names = ["variance", "novelty", *cache.sampling]
         tables = [cache.variance, cache.novelty, *cache.sampling.values()]
@@ -342,13 +341,13 @@ class LearnedModelSimulator:
             for name, table in zip(names, tables, strict=True)
         }
         if most_missing:
-            unstored = (new_rows < 0) & is_miss  # a full table kept no entry: answer from the misses' results
+            unstored = slots < 0  # a full table kept no entry: answer from the misses' results
             if bool(unstored.any()):
-                trial_of, column = unstored.nonzero(as_tuple=True)
-                query, miss = order[trial_of, column], miss_index[trial_of, column]
+                trial, query = unstored.nonzero(as_tuple=True)
+                miss = miss_index[trial, query]
                 computed.update(variance=variance, novelty=novelty)
                 for name, table in answer.items():
-                    table[trial_of, query] = _padded_to(computed[name][miss], table.shape[2:])
+                    table[trial, query] = _padded_to(computed[name][miss], table.shape[2:])
         class_mask = self.model.vocabulary.class_mask()
         if "outcome_probs" in answer:
             joint = JointOutcomes(answer["outcome_classes"].long(), answer["outcome_probs"])
