@@ -246,7 +246,8 @@ def _nearest_of_own_action(points: Tensor, query_actions: Tensor, seen_by_action
     position = torch.where(rank < per_action[:, :num_known, None], first[:, :num_known, None] + rank, num_queries)
     position = position.view(batch, -1)
     query = order.gather(1, position.clamp_max(num_queries - 1))  # the query at each block slot
-    points = points.gather(1, query[..., None].expand(-1, -1, num_features)).view(batch, num_known, widest, num_features)
+    points = points.gather(1, query[..., None].expand(-1, -1, num_features))
+    points = points.view(batch, num_known, widest, num_features)
     nearest = points.new_full((batch, num_known, widest), math.inf)
     # most_queries has one entry more than rows_per_action, key num_known's (no known action): left novel.
     for action, (queries, rows) in enumerate(zip(most_queries, rows_per_action, strict=False)):
