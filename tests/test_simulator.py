@@ -125,7 +125,7 @@ def test_a_growing_vocabulary_makes_its_sampling_tables_in_the_memory_of_the_las
     storages = []
     for classes in (4, 5, 6, 7):
         cache.restart(classes)
-        table = cache.fit_sampling("mean_probs", torch.zeros(1, 3, classes))
+        table = cache.fit_sampling("cumulative_probs", torch.zeros(1, 3, classes))
         assert table.shape == (4, 2, 3, classes) and table.is_contiguous()  # [C / 2 rows, B, F, K]
         storages.append(table.untyped_storage().data_ptr())
     assert storages[1] == storages[0] and storages[2] == storages[0]  # 4 x 2 x 3 x 6 fits in 1.5 x 4 x 2 x 3 x 4

@@ -15,7 +15,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from vanir_torch.model.base import FactoredPrediction, TransitionModel
+from vanir_torch.model.base import FactoredPrediction, TransitionModel, sample_changes
 from vanir_torch.model.chain import JointOutcomes
 from vanir_torch.planner import OUT_OF_RANGE_RULES
 from vanir_torch.rewards import (
@@ -52,8 +52,9 @@ class PredictionCache:
 
     The entries are kept by row (`StateTable.rows`, the order they came), row-major across the
     trials: `variance [R, B]`, `novelty [R, B]` and the `sampling` tables [R, B, ...] (an
-    independent model's mean next-feature distributions "mean_probs" [R, B, F, K]; a dependent
-    model's outcome table, "outcome_classes" [R, B, O, F] and "outcome_probs" [R, B, O]), R = C / 2
+    independent model's mean next-feature distributions as running sums over the classes, which
+    is what sampling reads, "cumulative_probs" [R, B, F, K]; a dependent model's outcome table,
+    "outcome_classes" [R, B, O, F] and "outcome_probs" [R, B, O]), R = C / 2
     the most a trial's table holds. The tables are left unfilled, and memory costs only once it is
     written, so what a run holds is the first rows, as many as the fullest table has had: the
     worst case of a decision sizes the tables (half a gigabyte at 100 x 200, B = 30), what the
@@ -262,9 +263,11 @@ class LearnedModelSimulator:
         if self.cache is None:
             prediction = self.model.predict(states, actions)
             intrinsic = self.intrinsic_rewards(states, actions, prediction)
+            next_states = _sample(prediction, states, generator)
         else:
-            prediction, intrinsic = self._cached(states, actions)
-        next_states = self._in_range(_sample(prediction, states, generator), states)
+            sampling, intrinsic = self._cached(states, actions)
+            next_states = self._sample_cached(sampling, states, generator)
+        next_states = self._in_range(next_states, states)
         external = torch.zeros_like(intrinsic.variance)
         if self.external_reward is not None and self.weights.external > 0:
             external = self.external_reward(states, actions, next_states)
@@ -286,11 +289,11 @@ class LearnedModelSimulator:
         outside = ((next_states < self.feature_low) | (next_states > self.feature_high)).any(-1, keepdim=True)
         return torch.where(outside, states, next_states)
 
-    def _cached(self, states: Tensor, actions: Tensor) -> tuple[FactoredPrediction, IntrinsicRewards]:
-        """The prediction (what sampling needs: mean_probs or outcomes) and rewards of states
-        [B, S, F], actions [B, S] from the cache, asking the model only about the pairs it does not
-        hold, each once. A miss that finds its trial's table full is answered all the same, just
-        not kept."""
+    def _cached(self, states: Tensor, actions: Tensor) -> tuple[dict[str, Tensor], IntrinsicRewards]:
+        """What sampling needs (each sampling table's entries of the queries, name -> [B, S, ...])
+        and the rewards of states [B, S, F], actions [B, S] from the cache, asking the model only
+        about the pairs it does not hold, each once. A miss that finds its trial's table full is
+        answered all the same, just not kept."""
         cache = self.cache
         values = self.model.vocabulary.change_values()
         if values.shape[-1] != cache.num_classes:  # the vocabulary grew: start afresh
@@ -348,13 +351,17 @@ class LearnedModelSimulator:
                 computed.update(variance=variance, novelty=novelty)
                 for name, table in answer.items():
                     table[trial, query] = _padded_to(computed[name][miss], table.shape[2:])
-        class_mask = self.model.vocabulary.class_mask()
-        if "outcome_probs" in answer:
-            joint = JointOutcomes(answer["outcome_classes"].long(), answer["outcome_probs"])
-            prediction = FactoredPrediction(None, values, class_mask, outcomes=joint)
-        else:
-            prediction = FactoredPrediction(None, values, class_mask, mean_probs=answer["mean_probs"])
-        return prediction, IntrinsicRewards(answer["variance"], answer["novelty"])
+        sampling = {name: answer[name] for name in cache.sampling}
+        return sampling, IntrinsicRewards(answer["variance"], answer["novelty"])
+
+    def _sample_cached(self, sampling: dict[str, Tensor], states: Tensor, generator: torch.Generator) -> Tensor:
+        """Next states [B, S, F] drawn from the cache's sampling entries of the queries (`_cached`)."""
+        values = self.model.vocabulary.change_values()
+        if "outcome_probs" in sampling:
+            joint = JointOutcomes(sampling["outcome_classes"].long(), sampling["outcome_probs"])
+            prediction = FactoredPrediction(None, values, self.model.vocabulary.class_mask(), outcomes=joint)
+            return prediction.sample(states, generator)
+        return _sample_every_class(sampling["cumulative_probs"], values, states, generator)
 
 
 def _entries(table: Tensor) -> Tensor:
@@ -374,10 +381,12 @@ def _padded_to(entries: Tensor, trailing: tuple[int, ...]) -> Tensor:
 
 def _sampling_tables(prediction: FactoredPrediction) -> dict[str, Tensor]:
     """What sampling a next state needs of each query of a one-query-per-row prediction [M, 1]:
-    the mean distributions [M, F, K], or the outcome table (classes [M, O, F] stored in int16
-    where the vocabulary allows, probabilities [M, O])."""
+    the running sums over the classes of the mean distributions [M, F, K] (their K is always the
+    table's: the cache restarts when the vocabulary grows, and a running sum must not be
+    zero-padded), or the outcome table (classes [M, O, F] stored in int16 where the vocabulary
+    allows, probabilities [M, O])."""
     if prediction.outcomes is None:
-        return {"mean_probs": prediction.mean()[:, 0]}
+        return {"cumulative_probs": prediction.mean()[:, 0].cumsum(dim=2)}
     classes = prediction.outcomes.classes[:, 0]
     small = prediction.change_values.shape[-1] <= torch.iinfo(torch.int16).max
     return {"outcome_classes": classes.to(torch.int16) if small else classes,
@@ -386,9 +395,14 @@ def _sampling_tables(prediction: FactoredPrediction) -> dict[str, Tensor]:
 
 def _sample(prediction: FactoredPrediction, states: Tensor, generator: torch.Generator) -> Tensor:
     """Next states [B, S, F] of a prediction: one of a dependent prediction's outcomes, or each
-    feature's change drawn from the mean [B, S, F, K] (with every class counted as possible,
-    the padding's mass being 0)."""
+    feature's change drawn from the mean [B, S, F, K]."""
     if prediction.outcomes is not None:
         return prediction.sample(states, generator)
-    values = prediction.change_values
-    return FactoredPrediction(None, values, values == values, mean_probs=prediction.mean()).sample(states, generator)
+    return _sample_every_class(prediction.mean().cumsum(dim=3), prediction.change_values, states, generator)
+
+
+def _sample_every_class(cumulative: Tensor, change_values: Tensor, states: Tensor,
+                        generator: torch.Generator) -> Tensor:
+    """`sample_changes` with every class counted as possible (the padding's mass is 0)."""
+    last_class = torch.full((1, 1, 1), change_values.shape[-1] - 1, device=cumulative.device)
+    return sample_changes(cumulative, last_class, change_values, states, generator)

@@ -174,6 +174,22 @@ def _padded_by(inputs: Tensor, owners: Tensor, num_owners: int) -> tuple[Tensor,
     return padded, rank
 
 
+def sample_changes(cumulative: Tensor, last_class: Tensor, change_values: Tensor, states: Tensor,
+                   generator: torch.Generator | None = None) -> Tensor:
+    """Next states [B, S, F] of states [B, S, F], each feature's change class drawn from its
+    distribution given as running sums over the classes, cumulative [B, S, F, K] (`cumsum`):
+    change_values [B, F, K], and last_class [B, 1, F] the last class that exists.
+
+    Inverse-CDF sampling: one uniform per feature, the first class whose cumulative mass passes
+    it (cheaper than multinomial on many small rows): the number of cumulative sums <= the draw,
+    a binary search as they never decrease. The last existing class takes any rounding shortfall
+    of the cumulative sum."""
+    draw = torch.rand(cumulative.shape[:3], generator=generator, device=cumulative.device, dtype=cumulative.dtype)
+    drawn = torch.minimum(torch.searchsorted(cumulative, draw.unsqueeze(3), right=True).squeeze(3), last_class)
+    change = change_values.unsqueeze(1).expand_as(cumulative).gather(3, drawn.unsqueeze(3)).squeeze(3)
+    return round_to_grid(states + change)
+
+
 @dataclass
 class FactoredPrediction:
     """A model's answer for S state-actions in each of B trials.
@@ -220,17 +236,8 @@ class FactoredPrediction:
             classes = sample_outcomes(self.outcomes, generator)  # [B, S, F]
             change = self.change_values.unsqueeze(1).expand(*classes.shape, -1).gather(3, classes.unsqueeze(3))
             return round_to_grid(states + change.squeeze(3))
-        probs = self.mean()
-        # Inverse-CDF sampling: one uniform per feature, the first class whose cumulative mass
-        # passes it (cheaper than multinomial on many small rows): the number of cumulative sums
-        # <= the draw, a binary search as they never decrease. The last existing class takes any
-        # rounding shortfall of the cumulative sum.
-        cumulative = probs.cumsum(dim=3)
-        draw = torch.rand(probs.shape[:3], generator=generator, device=probs.device, dtype=probs.dtype)
         last_class = (self.class_mask.sum(dim=2) - 1).unsqueeze(1)  # [B, 1, F]
-        drawn = torch.minimum(torch.searchsorted(cumulative, draw.unsqueeze(3), right=True).squeeze(3), last_class)
-        change = self.change_values.unsqueeze(1).expand_as(probs).gather(3, drawn.unsqueeze(3)).squeeze(3)
-        return round_to_grid(states + change)
+        return sample_changes(self.mean().cumsum(dim=3), last_class, self.change_values, states, generator)
 
     def feature_probability(self, states: Tensor, next_states: Tensor) -> Tensor:
         """P(s'_i | s, a) of each feature under the mean prediction, [B, S, F].
