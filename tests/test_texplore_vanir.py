@@ -62,7 +62,8 @@ def test_every_decision_fits_in_the_prediction_cache(world):
 
     def recording_insert(codes, valid=None):
         slots, added = insert(codes, valid)
-        refused.append(int(((slots < 0) & valid).sum()))
+        refused_slots = slots < 0 if valid is None else (slots < 0) & valid
+        refused.append(int(refused_slots.sum()))
         return slots, added
 
     table.insert = recording_insert
