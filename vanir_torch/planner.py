@@ -273,11 +273,11 @@ class UCTPlanner:
             )
             mean_target = torch.zeros_like(count).index_add_(0, member, target[known]) / count
             q_flat, visits_flat = self.q_values.view(-1), self.action_visits.view(-1)
-            rate = config.learning_rate_offset / (visits_flat[groups] + config.learning_rate_offset)
+            rate = config.learning_rate_offset / (visits_flat.index_select(0, groups) + config.learning_rate_offset)
             # c updates with the same target at rate alpha move Q by 1 - (1 - alpha)^c of the gap.
             step = 1.0 - (1.0 - rate) ** count
-            q_flat[groups] += step * (mean_target - q_flat[groups])
-            visits_flat[groups] += count
+            q_flat.index_add_(0, groups, step * (mean_target - q_flat.index_select(0, groups)))  # groups are distinct
+            visits_flat.index_add_(0, groups, count)
             self.state_visits.view(-1).index_add_(0, groups // num_actions, count)
             updated_max = self._gather_q(slot).amax(dim=2)
             value_below = torch.where(

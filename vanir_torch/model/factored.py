@@ -432,12 +432,11 @@ class FactoredForestModel(TransitionModel):
             if low < 0 or high >= self.num_trials:
                 raise ValueError(f"trials must be in [0, {self.num_trials}), got {low}..{high}")
         inputs = self.encode_inputs(states.to(self.device).float(), actions.to(self.device))
+        change_values = self.vocabulary.change_values().index_select(0, trials)
+        class_mask = self.vocabulary.class_mask().index_select(0, trials)
         if self.config.dependent:
             outcomes = self._outcomes(inputs, trials, keep_levels=True)
-            return FactoredPrediction(
-                None, self.vocabulary.change_values()[trials], self.vocabulary.class_mask()[trials],
-                outcomes=outcomes.reshape(trials.numel(), 1),
-            )
+            return FactoredPrediction(None, change_values, class_mask, outcomes=outcomes.reshape(trials.numel(), 1))
         row_keys = None
         if not self._fitted:
             tree_probs = torch.ones(trials.numel(), self.num_features, self.config.num_trees, 1, device=self.device)
@@ -446,8 +445,7 @@ class FactoredForestModel(TransitionModel):
             tree_probs, row_keys = self.forest.predict_pairs_with_keys(inputs, trials, self._group_trial)
         tree_probs = self._padded(tree_probs)
         return FactoredPrediction(
-            tree_probs[:, None], self.vocabulary.change_values()[trials], self.vocabulary.class_mask()[trials],
-            row_keys=None if row_keys is None else row_keys[:, None],
+            tree_probs[:, None], change_values, class_mask, row_keys=None if row_keys is None else row_keys[:, None],
         )
 
     def _joint_prediction(self, states: Tensor, actions: Tensor, keep_levels: bool) -> FactoredPrediction:
