@@ -60,10 +60,9 @@ def test_every_decision_fits_in_the_prediction_cache(world):
     table = agent.simulator.cache.table
     insert, refused = table.insert, []
 
-    def recording_insert(codes, valid=None):
-        slots, added = insert(codes, valid)
-        refused_slots = slots < 0 if valid is None else (slots < 0) & valid
-        refused.append(int(refused_slots.sum()))
+    def recording_insert(codes):  # the cache inserts every query of a step at once
+        slots, added = insert(codes)
+        refused.append(int((slots < 0).sum()))
         return slots, added
 
     table.insert = recording_insert

@@ -80,8 +80,9 @@ class PredictionCache:
     def fit_sampling(self, name: str, entries: Tensor) -> Tensor:
         """The sampling table `name`, made or widened so that entries [M, ...] of its kind fit.
         A new table is left unfilled: every entry is written whole (padded to the table's shape)
-        before it is used. A widened one (a dependent model's outcomes) keeps its entries,
-        zero-padded."""
+        before it is used. A widened one keeps its entries, zero-padded: only a dependent model's
+        outcome tables widen (more outcomes, where zeros are outcomes of no mass); the running sums
+        over the classes never do, as the cache restarts when the vocabulary grows."""
         table = self.sampling.get(name)
         rows, trials = self.variance.shape
         if table is None or table.dim() != entries.dim() + 1 or table.dtype != entries.dtype:
@@ -249,7 +250,8 @@ class LearnedModelSimulator:
         rows, real = cache.table.rows_in_use(trials)
         entry = cache.entry(trials[:, None], rows).view(-1)
         entry_states = _entries(cache.states).index_select(0, entry).view(*rows.shape, -1)
-        entry_actions = _entries(cache.actions).index_select(0, entry).view(rows.shape)
+        # The padding rows ask with no action (-1), so that they join no action's block of the search.
+        entry_actions = torch.where(real, _entries(cache.actions).index_select(0, entry).view(rows.shape), -1)
         distance = novelty_reward(entry_states, entry_actions, joined_pairs, rows_per_action, self.feature_range,
                                   self.reward_scale).view(-1)
         novelty = _entries(cache.novelty)
@@ -292,8 +294,9 @@ class LearnedModelSimulator:
     def _cached(self, states: Tensor, actions: Tensor) -> tuple[dict[str, Tensor], IntrinsicRewards]:
         """What sampling needs (each sampling table's entries of the queries, name -> [B, S, ...])
         and the rewards of states [B, S, F], actions [B, S] from the cache, asking the model only
-        about the pairs it does not hold, each once. A miss that finds its trial's table full is
-        answered all the same, just not kept."""
+        about the pairs it does not hold: each new pair once (a repeat in the batch reads the entry
+        its first wrote), and where a trial's table is full every query it could not keep, which
+        is answered all the same."""
         cache = self.cache
         values = self.model.vocabulary.change_values()
         if values.shape[-1] != cache.num_classes:  # the vocabulary grew: start afresh
@@ -303,36 +306,36 @@ class LearnedModelSimulator:
         # repeat gets the same slot, -1 where the trial's table is full).
         slots, added = cache.table.insert(keys)
         rows = cache.table.rows(slots)
-        missing = added | (slots < 0)  # the queries the model is asked about
-        most_missing = int(missing.sum(dim=1).max())
-        if most_missing:
-            # Each trial's missing queries first, padded to the most any trial misses for the
-            # novelty search; the model is asked the missing ones only.
-            order = torch.argsort(missing.to(torch.int8), dim=1, descending=True, stable=True)[:, :most_missing]
+        asked = added | (slots < 0)  # the queries the model is asked about
+        most_asked = int(asked.sum(dim=1).max())
+        if most_asked:
+            # Each trial's asked queries first, padded to the most any trial asks, for the
+            # novelty search; the model is given the asked ones only.
+            order = torch.argsort(asked.to(torch.int8), dim=1, descending=True, stable=True)[:, :most_asked]
             query_states = states.gather(1, order[..., None].expand(-1, -1, states.shape[-1]))
             query_actions = actions.gather(1, order)
-            is_miss = missing.gather(1, order)  # [B, most_missing]
-            miss_trial = is_miss.nonzero()[:, 0]  # [M], nondecreasing
-            miss_states, miss_actions = query_states[is_miss], query_actions[is_miss]
-            prediction = self.model.predict_pairs(miss_trial, miss_states, miss_actions)
+            is_asked = asked.gather(1, order)  # [B, most_asked]
+            asked_trial = is_asked.nonzero()[:, 0]  # [M], nondecreasing
+            prediction = self.model.predict_pairs(asked_trial, query_states[is_asked], query_actions[is_asked])
             computed = _sampling_tables(prediction)  # name -> [M, ...]
-            variance = novelty = torch.zeros(miss_trial.shape, device=states.device)
+            variance = novelty = torch.zeros(asked_trial.shape, device=states.device)
             if self.weights.variance > 0:
                 variance = self.variance(prediction)[:, 0]
             if self.weights.novelty > 0:
-                novelty = self.novelty(query_states, query_actions)[is_miss]
-            # Each new entry is written once, by the query that added it. The misses are numbered
-            # in (trial, query) order, which the stable sort kept.
-            miss_index = (missing.view(-1).cumsum(0) - 1).view_as(missing)
+                novelty = self.novelty(query_states, query_actions)[is_asked]
+            # The asked queries' answers are numbered in (trial, query) order, which the stable
+            # sort kept. Each new entry is written once, by the query that added it.
+            answer_index = (asked.view(-1).cumsum(0) - 1).view_as(asked)
             trial, query = added.nonzero(as_tuple=True)
-            at, miss = cache.entry(trial, rows[trial, query]), miss_index[trial, query]
+            at, computed_at = cache.entry(trial, rows[trial, query]), answer_index[trial, query]
             new_entries = [
-                (cache.states, miss_states.index_select(0, miss)),
-                (cache.actions, miss_actions.index_select(0, miss)),
-                (cache.variance, variance.index_select(0, miss)),
-                (cache.novelty, novelty.index_select(0, miss)),
+                (cache.states, states[trial, query]),
+                (cache.actions, actions[trial, query]),
+                (cache.variance, variance.index_select(0, computed_at)),
+                (cache.novelty, novelty.index_select(0, computed_at)),
             ] + [
-                (cache.fit_sampling(name, entries), entries.index_select(0, miss)) for name, entries in computed.items()
+                (cache.fit_sampling(name, entries), entries.index_select(0, computed_at))
+                for name, entries in computed.items()
             ]
             for table, entries in new_entries:
                 _entries(table).index_copy_(0, at, _padded_to(entries, table.shape[2:]))
@@ -343,14 +346,14 @@ class LearnedModelSimulator:
             name: _entries(table).index_select(0, entry).view(*rows.shape, *table.shape[2:])
             for name, table in zip(names, tables, strict=True)
         }
-        if most_missing:
-            unstored = slots < 0  # a full table kept no entry: answer from the misses' results
+        if most_asked:
+            unstored = slots < 0  # a full table kept no entry: answer from the model's answers
             if bool(unstored.any()):
                 trial, query = unstored.nonzero(as_tuple=True)
-                miss = miss_index[trial, query]
+                computed_at = answer_index[trial, query]
                 computed.update(variance=variance, novelty=novelty)
                 for name, table in answer.items():
-                    table[trial, query] = _padded_to(computed[name][miss], table.shape[2:])
+                    table[trial, query] = _padded_to(computed[name][computed_at], table.shape[2:])
         sampling = {name: answer[name] for name in cache.sampling}
         return sampling, IntrinsicRewards(answer["variance"], answer["novelty"])
 

@@ -178,7 +178,7 @@ def sample_changes(cumulative: Tensor, last_class: Tensor, change_values: Tensor
                    generator: torch.Generator | None = None) -> Tensor:
     """Next states [B, S, F] of states [B, S, F], each feature's change class drawn from its
     distribution given as running sums over the classes, cumulative [B, S, F, K] (`cumsum`):
-    change_values [B, F, K], and last_class [B, 1, F] the last class that exists.
+    change_values [B, F, K], and last_class (broadcast to [B, S, F]) the last class that exists.
 
     Inverse-CDF sampling: one uniform per feature, the first class whose cumulative mass passes
     it (cheaper than multinomial on many small rows): the number of cumulative sums <= the draw,
