@@ -7,8 +7,10 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from vanir_torch.model.chain import ChainLevel
 from vanir_torch.rewards import (
     RewardWeights,
+    chain_variance_reward,
     novelty_reward,
     planning_reward,
     variance_reward,
@@ -281,3 +283,32 @@ def test_novelty_takes_any_float_type_and_calls_a_negative_action_unseen():
     assert value.dtype == torch.float64
     # action 0: (1/4 + 1/2) / 2; no action -1 was seen; action 1: (2/4 + 1/2) / 2
     assert value.tolist() == [[0.375, 1.0, 0.5]]
+
+
+def _random_chain(num_queries: int, num_features: int, generator: torch.Generator) -> list[ChainLevel]:
+    """One chain level per feature, 1-3 prefixes per query, trees' distributions with zeros."""
+    levels = []
+    for feature in range(num_features):
+        prefixes = torch.randint(1, 4, (num_queries,), generator=generator)
+        query = torch.repeat_interleave(torch.arange(num_queries), prefixes)
+        probs = torch.rand(query.numel(), 5, 6, generator=generator)
+        probs = torch.where(probs < 0.3, 0.0, probs)
+        probs = probs / probs.sum(dim=-1, keepdim=True).clamp_min(1e-9)
+        levels.append(ChainLevel(feature, query, torch.rand(query.numel(), generator=generator), probs))
+    return levels
+
+
+@pytest.mark.parametrize("scale", ["texplore_code", "literal"])
+def test_a_chains_variance_reward_of_a_query_does_not_depend_on_the_queries_asked_with_it(scale):
+    """The prediction cache asks the model only about its new pairs, so a query's D must be the
+    same bits in a batch of any size: here the first q of 300 queries alone, against all 300."""
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        levels = _random_chain(300, 17, generator)
+        class_mask = torch.rand(300, 17, 6, generator=generator) < 0.8
+        first = int(torch.randint(1, 300, (1,), generator=generator))
+        kept = [level.query < first for level in levels]
+        alone = [ChainLevel(level.feature, level.query[keep], level.prefix_probs[keep], level.tree_probs[keep])
+                 for level, keep in zip(levels, kept, strict=True)]
+        everything = chain_variance_reward(levels, class_mask, scale=scale)
+        assert torch.equal(chain_variance_reward(alone, class_mask[:first], scale=scale), everything[:first])

@@ -44,7 +44,7 @@ def _assert_steps_agree(plain, cached, queries, query_actions, seed, label=None)
     expected = plain.step(queries, query_actions, torch.Generator().manual_seed(seed))
     got = cached.step(queries, query_actions, torch.Generator().manual_seed(seed))
     assert torch.equal(expected[0], got[0]), label
-    assert torch.allclose(expected[1], got[1], atol=1e-6), label
+    assert torch.equal(expected[1], got[1]), label
 
 
 def _poison_value(dtype: torch.dtype) -> bool | float | int:

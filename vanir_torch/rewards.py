@@ -101,22 +101,24 @@ def chain_variance_reward(
     if not 0.0 < probability_floor < 1.0:
         raise ValueError(f"probability_floor must be in (0, 1), got {probability_floor}")
     num_queries, num_features, num_classes = class_mask.shape
-    per_feature = torch.zeros(num_features * num_queries, device=class_mask.device)
+    # Query-major [Q, F], so that each query's sum over features is the same whatever the number
+    # of queries asked with it (the prediction cache asks only its new pairs).
+    per_feature = torch.zeros(num_queries * num_features, device=class_mask.device)
     num_trees = levels[0].tree_probs.shape[1] if levels else 1
-    if levels:  # every level's prefixes at once: rows [N, m, K] of all levels, and their feature's row
+    if levels:  # every level's prefixes at once: rows [N, m, K] of all levels, and their (query, feature)
         known = max(level.tree_probs.shape[2] for level in levels)
         tree_probs = torch.cat([torch.nn.functional.pad(level.tree_probs, (0, known - level.tree_probs.shape[2]))
                                 for level in levels])
-        row = torch.cat([level.feature * num_queries + level.query for level in levels])
-        row_mask = class_mask.transpose(0, 1).reshape(-1, num_classes).index_select(0, row)
+        row = torch.cat([level.query * num_features + level.feature for level in levels])
+        row_mask = class_mask.reshape(-1, num_classes).index_select(0, row)
         row_mask = torch.nn.functional.pad(row_mask, (0, max(known - num_classes, 0)))[:, :known]
         kl_sum = _pairwise_kl_sum(tree_probs, row_mask, probability_floor)
         per_feature.index_add_(0, row, torch.cat([level.prefix_probs for level in levels]) * kl_sum)
-    per_feature = per_feature.view(num_features, num_queries)
+    per_feature = per_feature.view(num_queries, num_features)
     if scale == "literal":
-        return per_feature.sum(dim=0)
+        return per_feature.sum(dim=1)
     num_pairs = max(num_trees * (num_trees - 1), 1)
-    return (per_feature / (num_pairs * math.log(1.0 / probability_floor))).mean(dim=0)
+    return (per_feature / (num_pairs * math.log(1.0 / probability_floor))).mean(dim=1)
 
 
 def _pairwise_kl_sum(tree_probs: Tensor, class_mask: Tensor, probability_floor: float) -> Tensor:
@@ -239,8 +241,8 @@ def _nearest_of_own_action(points: Tensor, query_actions: Tensor, seen_by_action
     first = per_action.cumsum(dim=1) - per_action  # [B, A' + 1]: each action's first sorted query
     most_queries = per_action.amax(dim=0).tolist()
     # Each action's queries as one padded block [B, A', W]: the sorted positions of its queries in
-    # each trial, num_queries (which takes the padding's writes) past the trial's own; the
-    # blocks' points are gathered once for all actions.
+    # each trial, num_queries (padding) past the trial's own; the blocks' points are gathered
+    # once for all actions.
     widest = max(most_queries[:num_known], default=0)
     rank = torch.arange(widest, device=device)
     position = torch.where(rank < per_action[:, :num_known, None], first[:, :num_known, None] + rank, num_queries)
@@ -259,6 +261,7 @@ def _nearest_of_own_action(points: Tensor, query_actions: Tensor, seen_by_action
     by_query = nearest.new_full((batch, num_queries + 1), math.inf)
     target = torch.where(position < num_queries, query, num_queries)
     return by_query.scatter_(1, target, nearest.view(batch, -1))[:, :num_queries]
+
 
 MAX_REWARD_WEIGHT = 1e6
 
